@@ -89,6 +89,10 @@ def _subtended_angle(p: Point2, c: Curve) -> float:
     m = c.mid
     side_p = _cross(ex, ey, p[0] - c.start[0], p[1] - c.start[1])
     side_m = _cross(ex, ey, m[0] - c.start[0], m[1] - c.start[1])
+    if abs(side_p) <= 1e-12 * (ex * ex + ey * ey):
+        # p on the chord (inside the circle, so between the endpoints): the chord angle
+        # is +-pi with the sign of a rounding error; the arc turns pi the way it sweeps.
+        return math.copysign(math.pi, c.sweep)
     if side_p * side_m > 0:
         return chord_angle + math.copysign(TWO_PI, c.sweep)
     return chord_angle
@@ -102,7 +106,9 @@ def winding_number(p: Point2, loop: Loop) -> int:
 def interior_point(loop: Loop) -> Point2:
     """A point strictly inside the loop, just off the middle of its longest curve."""
     if len(loop.curves) == 1 and isinstance(loop.curves[0], Circle):
-        return loop.curves[0].center
+        # off the centre, which other loops often share (a hole concentric with a slot end)
+        (cx, cy), r = loop.curves[0].center, loop.curves[0].radius
+        return (cx + 0.5 * r * math.cos(1.0), cy + 0.5 * r * math.sin(1.0))
     c = max(loop.curves, key=lambda cv: cv.length)
     x0, y0, x1, y1 = loop_bbox(loop)
     eps = 1e-6 * math.hypot(x1 - x0, y1 - y0)

@@ -84,7 +84,7 @@ def _check_loop(loop: Loop, where: str) -> None:
                 raise DegenerateCurveError(f"{where}, curve {k}: circle of radius {c.radius:.3g}")
             continue
         _check_finite((*c.start, *c.end), where)
-        if c.length <= CONFUSION:
+        if math.dist(c.start, c.end) <= CONFUSION:
             raise DegenerateCurveError(f"{where}, curve {k}: zero-length {type(c).__name__.lower()}")
         if isinstance(c, Arc):
             _check_finite((c.sweep,), where)

@@ -1,0 +1,123 @@
+"""Normalisation and quantisation of programs, as explicit functions (never done by
+the reader).
+
+`normalize` centres the program on its bounding box and scales it by
+0.75 / max|coordinate| (DeepCAD's NORM_FACTOR), so the shape fits [-0.75, 0.75]^3
+inside the unit cube [-1, 1]^3. The box is the program's additive bounding box (the
+union of its New/Join extrusions' profile boxes), which contains the solid, as in
+DeepCAD; pass the compiled solid's box for an exact fit.
+
+`quantize` snaps a normalised program to an n-bit grid, as DeepCAD does before
+training: coordinates, radii and distances on 2^n levels over [-1, 1], angles on 2^n
+levels over [-pi, pi] (arc sweeps over [-2pi, 2pi]). Endpoints shared by two curves
+stay shared, so loops stay closed; tiny curves may collapse (the kernel then reports a
+degenerate curve, as DeepCAD's quantised data has).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from . import geometry2d as g2
+from .frames import canonical_frame
+from .program import Arc, CADProgram, Circle, Extent, Extrude, Line, Loop, Operation, Profile, SketchPlane
+
+NORM_FACTOR = 0.75
+
+
+def program_bbox(program: CADProgram) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Box of the union of the additive (New/Join) extrusions, in world coordinates."""
+    pts = []
+    for ext in program.extrudes:
+        if ext.operation not in (Operation.NEW, Operation.JOIN):
+            continue
+        x0, y0, x1, y1 = g2.merge_bboxes(g2.loop_bbox(lp) for lp in ext.loops)
+        lo, hi = ext.extent.interval()
+        o, X, Y, n = (np.asarray(v, float) for v in (ext.plane.origin, ext.plane.x_axis,
+                                                      ext.plane.y_axis, ext.plane.normal))
+        for u in (x0, x1):
+            for v in (y0, y1):
+                for w in (lo, hi):
+                    pts.append(o + u * X + v * Y + w * n)
+    pts = np.asarray(pts)
+    return tuple(pts.min(0).tolist()), tuple(pts.max(0).tolist())
+
+
+def transform_program(program: CADProgram, scale: float, translate=(0.0, 0.0, 0.0)) -> CADProgram:
+    """The program of the solid mapped by p -> scale * p + translate (scale > 0)."""
+    t = np.asarray(translate, float)
+    m = (scale, 0.0, 0.0, scale)
+    out = []
+    for ext in program.extrudes:
+        plane = replace(ext.plane, origin=tuple((scale * np.asarray(ext.plane.origin) + t).tolist()))
+        profiles = tuple(g2.transform_profile(p, m, (0.0, 0.0)) for p in ext.profiles)
+        extent = Extent(ext.extent.type, ext.extent.distance_one * scale, ext.extent.distance_two * scale)
+        out.append(replace(ext, plane=plane, profiles=profiles, extent=extent))
+    return program.with_extrudes(out)
+
+
+def normalize(program: CADProgram, bbox=None, size: float = NORM_FACTOR) -> tuple[CADProgram, float, tuple]:
+    """Centre and scale into the unit cube; returns (program, scale, translate) with
+    normalised = scale * original + translate."""
+    lo, hi = (np.asarray(v, float) for v in (bbox or program_bbox(program)))
+    center = (lo + hi) / 2.0
+    half = float(np.max(hi - lo)) / 2.0
+    if not half > 0:
+        raise ValueError("cannot normalise a program with an empty bounding box")
+    scale = size / half
+    translate = tuple((-scale * center).tolist())
+    return transform_program(program, scale, translate), scale, translate
+
+
+# --- quantisation -------------------------------------------------------------------
+
+def _q(v: float, bits: int, bound: float) -> float:
+    levels = 2 ** bits - 1
+    k = round((min(max(v, -bound), bound) + bound) / (2 * bound) * levels)
+    return k / levels * 2 * bound - bound
+
+
+def _qp(p, bits: int) -> tuple[float, float]:
+    return (_q(p[0], bits, 1.0), _q(p[1], bits, 1.0))
+
+
+def _quantize_curve(c, bits: int):
+    if isinstance(c, Line):
+        return Line(_qp(c.start, bits), _qp(c.end, bits))
+    if isinstance(c, Arc):
+        return Arc(_qp(c.start, bits), _qp(c.end, bits), _q(c.sweep, bits, 2 * math.pi))
+    return Circle(_qp(c.center, bits), _q(c.radius, bits, 1.0), c.ccw)
+
+
+def _quantize_plane(plane: SketchPlane, bits: int) -> SketchPlane:
+    """Normal as spherical angles (theta, phi) and the x axis as its angle gamma from the
+    canonical frame, each on the grid."""
+    n = np.asarray(plane.normal, float)
+    theta = math.acos(max(-1.0, min(1.0, n[2])))
+    phi = math.atan2(n[1], n[0])
+    cx, cy = canonical_frame(n)
+    x = np.asarray(plane.x_axis, float)
+    gamma = math.atan2(float(x @ cy), float(x @ cx))
+    qt, qf, qg = (_q(a, bits, math.pi) for a in (theta, phi, gamma))
+    qn = np.array([math.sin(qt) * math.cos(qf), math.sin(qt) * math.sin(qf), math.cos(qt)])
+    ax, ay = canonical_frame(qn)
+    qx = math.cos(qg) * ax + math.sin(qg) * ay
+    origin = tuple(_q(v, bits, 1.0) for v in plane.origin)
+    return SketchPlane(origin, tuple(qx.tolist()), tuple(np.cross(qn, qx).tolist()), tuple(qn.tolist()))
+
+
+def quantize(program: CADProgram, bits: int = 8) -> CADProgram:
+    """Snap a normalised program (values in [-1, 1]) to an n-bit grid."""
+    if not 2 <= bits <= 24:
+        raise ValueError(f"bits must be in [2, 24], got {bits}")
+    out = []
+    for ext in program.extrudes:
+        plane = _quantize_plane(ext.plane, bits)
+        profiles = tuple(Profile(tuple(Loop(tuple(_quantize_curve(c, bits) for c in lp.curves))
+                                       for lp in p.loops)) for p in ext.profiles)
+        extent = Extent(ext.extent.type, _q(ext.extent.distance_one, bits, 1.0),
+                        _q(ext.extent.distance_two, bits, 1.0))
+        out.append(Extrude(plane, profiles, extent, ext.operation, ext.name))
+    return program.with_extrudes(out)

@@ -1,0 +1,177 @@
+"""The `img2cadseq` command.
+
+    img2cadseq cad compile IN.json -o OUT.step [--normalize]
+    img2cadseq cad info FILE.step|FILE.json [--json]
+    img2cadseq cad roundtrip IN.json [--json]
+    img2cadseq cad synth --n N --seed S -o DIR
+    img2cadseq cad script IN.json -o OUT.py
+
+Exit status: 0 on success, 2 on bad input (one line on stderr, no traceback).
+Lengths are reported in millimetres: DeepCAD JSON is read as metres.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+EXIT_BAD_INPUT = 2
+
+
+class UsageError(Exception):
+    """A user mistake that is not about CAD content (a bad path or option)."""
+
+
+def _load_program(path: str, normalize: bool = False):
+    from .cad.deepcad_json import read_deepcad_json
+    from .cad.normalize import normalize as normalize_program
+    program = read_deepcad_json(path)
+    if normalize:
+        program = normalize_program(program)[0]
+    return program
+
+
+def _info_for(path: str):
+    """SolidInfo in millimetres for a STEP or DeepCAD JSON file."""
+    from .cad import kernel
+    suffix = Path(path).suffix.lower()
+    if suffix in (".step", ".stp"):
+        return kernel.solid_info(kernel.read_step(path))
+    if suffix == ".json":
+        return kernel.solid_info(kernel.compile_program(_load_program(path))).scaled(kernel.METRES_TO_MM)
+    raise UsageError(f"{path}: expected a .step, .stp or .json file")
+
+
+def cmd_compile(args) -> int:
+    from .cad import kernel
+    out = Path(args.output)
+    if out.suffix.lower() not in (".step", ".stp", ".stl"):
+        raise UsageError(f"{out}: output must end in .step, .stp or .stl")
+    shape = kernel.compile_program(_load_program(args.input, args.normalize))
+    _ensure_parent(out)
+    if out.suffix.lower() == ".stl":
+        kernel.export_stl(shape, out)
+    else:
+        kernel.export_step(shape, out)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_info(args) -> int:
+    info = _info_for(args.file)
+    if args.json:
+        print(json.dumps(info.to_dict()))
+        return 0
+    (x0, y0, z0), (x1, y1, z1) = info.bbox
+    types = ", ".join(f"{k} {v}" for k, v in info.face_types.items() if v)
+    print(f"valid: {info.valid}\nsolids: {info.solids}\nfaces: {info.faces} ({types})\n"
+          f"hanging faces: {info.hanging_faces}\nvolume: {info.volume:.6g} mm^3\n"
+          f"size: {x1 - x0:.6g} x {y1 - y0:.6g} x {z1 - z0:.6g} mm")
+    return 0
+
+
+def roundtrip_report(program) -> dict:
+    """Program -> hierarchy -> program -> solid, measured against the original."""
+    from .cad import kernel
+    from .encoding.hierarchy import decode_program, encode_program
+    feats = encode_program(program)
+    decoded = decode_program(feats)
+    a = kernel.solid_info(kernel.compile_program(program))
+    b = kernel.solid_info(kernel.compile_program(decoded))
+    diag = math.dist(a.bbox[0], a.bbox[1])
+    bbox_err = max(abs(p - q) for ca, cb in zip(a.bbox, b.bbox) for p, q in zip(ca, cb)) / diag
+    return {
+        "max_feature_error": feats.max_abs_difference(encode_program(decoded)),
+        "volume_rel_error": abs(a.volume - b.volume) / abs(a.volume),
+        "bbox_rel_error": bbox_err,
+        "valid": b.valid,
+        "extrudes": int(len(feats.eb)), "loops": int(len(feats.sp)), "curves": int((feats.cc[:, 7] == 0).sum()),
+    }
+
+
+def cmd_roundtrip(args) -> int:
+    report = roundtrip_report(_load_program(args.input))
+    if args.json:
+        print(json.dumps(report))
+    else:
+        for k, v in report.items():
+            print(f"{k}: {v}")
+    return 0
+
+
+def cmd_synth(args) -> int:
+    from .cad.synth_batch import write_synth_batch
+    if args.n < 1:
+        raise UsageError("--n must be at least 1")
+    summary = write_synth_batch(args.n, args.seed, Path(args.output), progress=not args.quiet)
+    print(f"wrote {summary['written']} parts to {args.output} "
+          f"({summary['failed']} failed; summary.json has the reasons)")
+    return 0
+
+
+def cmd_script(args) -> int:
+    from .cad.cq_script import program_to_cadquery_script
+    program = _load_program(args.input)
+    from .cad import kernel
+    kernel.validate_program(program)
+    out = Path(args.output)
+    _ensure_parent(out)
+    out.write_text(program_to_cadquery_script(program))
+    print(f"wrote {out}")
+    return 0
+
+
+def _ensure_parent(path: Path) -> None:
+    if not path.parent.exists():
+        raise UsageError(f"{path.parent}: no such directory")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="img2cadseq", description="Img2CADSeq: images to editable CAD.")
+    top = parser.add_subparsers(dest="group", required=True)
+    cad = top.add_parser("cad", help="CAD programs, solids and files").add_subparsers(dest="command", required=True)
+
+    p = cad.add_parser("compile", help="compile a DeepCAD JSON program to STEP (mm) or STL")
+    p.add_argument("input")
+    p.add_argument("-o", "--output", required=True)
+    p.add_argument("--normalize", action="store_true", help="centre and scale into the unit cube first")
+    p.set_defaults(func=cmd_compile)
+
+    p = cad.add_parser("info", help="checks of a STEP file or a DeepCAD JSON program")
+    p.add_argument("file")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_info)
+
+    p = cad.add_parser("roundtrip", help="program -> hierarchical features -> program -> solid")
+    p.add_argument("input")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_roundtrip)
+
+    p = cad.add_parser("synth", help="generate procedural parts (JSON + STEP each)")
+    p.add_argument("--n", type=int, required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("-o", "--output", required=True)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_synth)
+
+    p = cad.add_parser("script", help="write an editable CadQuery script that rebuilds the part")
+    p.add_argument("input")
+    p.add_argument("-o", "--output", required=True)
+    p.set_defaults(func=cmd_script)
+    return parser
+
+
+def main(argv=None) -> int:
+    from .cad.errors import CADError
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (CADError, UsageError, OSError) as e:
+        print(f"img2cadseq: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

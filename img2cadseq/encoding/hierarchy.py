@@ -1,0 +1,250 @@
+"""The paper's three-level encoding of a sketch-and-extrude program (section 3.1).
+
+Extrude-Block (EB), one 10-d row per extrude:
+    [n_x, n_y, n_z, o_x, o_y, o_z, h, New, Join, Cut]
+  - n: unit sketch normal; o: sketch origin; h > 0: extrusion depth.
+  - Two-sided, symmetric and negative extents are carried by moving the origin along
+    the normal to the start of the swept interval [lo, hi] (o' = o + lo*n, h = hi-lo):
+    the solid is the same, and every block becomes a one-sided extrude.
+  - Intersect is carried as the all-zero boolean one-hot (the paper's one-hot has only
+    New/Join/Cut); `decode_program` reads a one-hot whose largest entry is < 0.5 as
+    Intersect.
+  - The sketch's in-plane x axis is not in the vector: each block is re-expressed in a
+    canonical frame that depends only on n (`canonical_frame`), and its curves are
+    rotated into that frame, so the 10 numbers fix the plane completely.
+
+Sketch-Patch (SP), one 4-d row per loop: [S_m, x_0, y_0, theta_0]
+  - S_m = w*h + alpha*sqrt(w^2+h^2) - beta*(x_m+y_m) over the loop's exact bounding box
+    (w, h its size, (x_m, y_m) its min corner); loops of a block are sorted by
+    descending S_m (alpha >> beta: size first, position as tie-break).
+  - (x_0, y_0): the loop's start point (its lowest-left vertex after canonicalisation,
+    the left-most point for a circle); theta_0: the start tangent of its first curve.
+  - Profiles are not stored: the decoder regroups loops into faces by nesting
+    (`geometry2d.loops_to_profiles`), which gives the same region.
+
+Curve-Cluster (CC), one 8-d row per curve, each loop ended by an EOS row:
+    [l, dtheta, kappa, dx, dy, Line, Arc/Circle, EOS]
+  - l: chord length; dtheta: turn from the previous curve's end tangent (theta_0 for the
+    first curve) to this curve's start tangent, wrapped to (-pi, pi]; kappa: signed
+    curvature (0 for a line, +1/r turning left);
+  - (dx, dy): the chord (end - start) in the curve's own start-tangent frame (dx along the
+    tangent, dy to its left). They make the encoding exact: an arc's sweep is
+    2*atan2(dy, dx), which also tells a major arc from a minor one; a full circle has
+    l = dx = dy = 0 and radius 1/|kappa|.
+  - Loops are canonicalised first: counter-clockwise, starting at the lowest-left vertex.
+
+`decode_program(encode_program(p))` compiles to the same solid as p.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..cad import geometry2d as g2
+from ..cad.frames import block_in_frame, canonical_frame
+from ..cad.program import (Arc, CADProgram, Circle, Curve, Extent, ExtentType, Extrude, Line, Loop,
+                           Operation, SketchPlane)
+
+EB_DIM, SP_DIM, CC_DIM = 10, 4, 8
+LINE, ARC, EOS = 0, 1, 2  # curve-type one-hot positions (columns 5, 6, 7 of a CC row)
+_OPS = (Operation.NEW, Operation.JOIN, Operation.CUT)
+
+
+@dataclass(frozen=True)
+class HierarchyConfig:
+    alpha: float = 1.0    # weight of the diagonal in the loop score
+    beta: float = 0.01    # weight of the position penalty (alpha >> beta)
+    snap_tolerance: float = 1e-6  # decoded loops closer than this (x loop size) to closed are closed
+
+
+@dataclass
+class ProgramFeatures:
+    """Flat arrays of one program's hierarchy.
+
+    eb: (E, 10); sp: (L, 4) with sp_block: (L,) the block of each loop;
+    cc: (C, 8) with cc_loop: (C,) the loop of each row (EOS rows included).
+    """
+    eb: np.ndarray
+    sp: np.ndarray
+    sp_block: np.ndarray
+    cc: np.ndarray
+    cc_loop: np.ndarray
+
+    def loop_rows(self, loop_index: int) -> np.ndarray:
+        return self.cc[self.cc_loop == loop_index]
+
+    def max_abs_difference(self, other: "ProgramFeatures") -> float:
+        """Largest absolute difference of any feature (inf when the layouts differ)."""
+        pairs = ((self.eb, other.eb), (self.sp, other.sp), (self.cc, other.cc),
+                 (self.sp_block, other.sp_block), (self.cc_loop, other.cc_loop))
+        if any(a.shape != b.shape for a, b in pairs) or not (
+                np.array_equal(self.sp_block, other.sp_block) and np.array_equal(self.cc_loop, other.cc_loop)):
+            return math.inf
+        diffs = [np.abs(self.eb - other.eb), np.abs(self.sp - other.sp), np.abs(self.cc - other.cc)]
+        # Angles are compared on the circle: pi and -pi are the same direction.
+        diffs[1][:, 3] = np.abs(_wrap(self.sp[:, 3] - other.sp[:, 3]))
+        diffs[2][:, 1] = np.abs(_wrap(self.cc[:, 1] - other.cc[:, 1]))
+        return float(max((d.max() if d.size else 0.0) for d in diffs))
+
+
+def _wrap(a):
+    """Wrap angles to (-pi, pi]."""
+    return np.pi - np.mod(np.pi - a, 2 * np.pi)
+
+
+def _wrap1(a: float) -> float:
+    return math.pi - math.fmod(math.fmod(math.pi - a, 2 * math.pi) + 2 * math.pi, 2 * math.pi)
+
+
+# --- frames and canonical loops ------------------------------------------------------
+
+def canonicalize_loop(loop: Loop) -> Loop:
+    """Counter-clockwise, starting at the lowest-left vertex (x first, then y)."""
+    if g2.loop_signed_area(loop) < 0:
+        loop = loop.reversed()
+    curves = loop.curves
+    if len(curves) == 1 and isinstance(curves[0], Circle):
+        return loop
+    x0, y0, x1, y1 = g2.loop_bbox(loop)
+    size = math.hypot(x1 - x0, y1 - y0) or 1.0
+    key = [(round(c.start[0] / size, 9), round(c.start[1] / size, 9)) for c in curves]
+    k = min(range(len(curves)), key=lambda i: key[i])
+    return Loop(curves[k:] + curves[:k])
+
+
+def loop_score(loop: Loop, alpha: float, beta: float) -> float:
+    x0, y0, x1, y1 = g2.loop_bbox(loop)
+    w, h = x1 - x0, y1 - y0
+    return w * h + alpha * math.hypot(w, h) - beta * (x0 + y0)
+
+
+# --- encoding ---------------------------------------------------------------------------
+
+def _cc_row(c: Curve, heading: float) -> tuple[list[float], float]:
+    """The 8-d row of a curve entered with tangent `heading`, and its end tangent."""
+    theta = c.start_tangent()
+    dtheta = _wrap1(theta - heading)
+    if isinstance(c, Circle):
+        return [0.0, dtheta, c.curvature, 0.0, 0.0, 0.0, 1.0, 0.0], theta
+    ex, ey = c.end[0] - c.start[0], c.end[1] - c.start[1]
+    ct, st = math.cos(theta), math.sin(theta)
+    dx, dy = ex * ct + ey * st, -ex * st + ey * ct
+    if isinstance(c, Line):
+        return [math.hypot(ex, ey), dtheta, 0.0, dx, dy, 1.0, 0.0, 0.0], theta
+    return [math.hypot(ex, ey), dtheta, c.curvature, dx, dy, 0.0, 1.0, 0.0], theta + c.sweep
+
+
+def encode_loop(loop: Loop, cfg: HierarchyConfig) -> tuple[list[float], list[list[float]]]:
+    """(SP row, CC rows with the closing EOS) of a canonical loop."""
+    first = loop.curves[0]
+    theta0 = _wrap1(first.start_tangent())
+    heading = theta0
+    rows = []
+    for c in loop.curves:
+        row, heading = _cc_row(c, heading)
+        rows.append(row)
+    rows.append([0.0] * 7 + [1.0])
+    sp = [loop_score(loop, cfg.alpha, cfg.beta), first.start[0], first.start[1], theta0]
+    return sp, rows
+
+
+def encode_program(program: CADProgram, cfg: HierarchyConfig = HierarchyConfig()) -> ProgramFeatures:
+    eb, sp, sp_block, cc, cc_loop = [], [], [], [], []
+    for b, ext in enumerate(program.extrudes):
+        plane, loops, depth = block_in_frame(ext)
+        onehot = [1.0 if ext.operation is op else 0.0 for op in _OPS]
+        eb.append([*plane.normal, *plane.origin, depth, *onehot])
+        loops = [canonicalize_loop(lp) for lp in loops]
+        loops.sort(key=lambda lp: -loop_score(lp, cfg.alpha, cfg.beta))
+        for lp in loops:
+            sp_row, cc_rows = encode_loop(lp, cfg)
+            cc_loop += [len(sp)] * len(cc_rows)
+            sp.append(sp_row)
+            sp_block.append(b)
+            cc += cc_rows
+    return ProgramFeatures(np.asarray(eb, float).reshape(-1, EB_DIM), np.asarray(sp, float).reshape(-1, SP_DIM),
+                           np.asarray(sp_block, np.int64), np.asarray(cc, float).reshape(-1, CC_DIM),
+                           np.asarray(cc_loop, np.int64))
+
+
+# --- decoding ---------------------------------------------------------------------------
+
+def decode_loop(sp_row, cc_rows, cfg: HierarchyConfig = HierarchyConfig()) -> Loop:
+    """Rebuild a loop from its SP row and CC rows (read up to the first EOS)."""
+    p = (float(sp_row[1]), float(sp_row[2]))
+    heading = float(sp_row[3])
+    curves: list[Curve] = []
+    for row in cc_rows:
+        kind = int(np.argmax(row[5:8]))
+        if kind == EOS:
+            break
+        l, dtheta, kappa, dx, dy = (float(v) for v in row[:5])
+        theta = heading + dtheta
+        ct, st = math.cos(theta), math.sin(theta)
+        end = (p[0] + dx * ct - dy * st, p[1] + dx * st + dy * ct)
+        if kind == LINE:
+            curves.append(Line(p, end))
+            heading = math.atan2(end[1] - p[1], end[0] - p[0])
+        elif kappa != 0.0 and math.hypot(dx, dy) <= 1e-9 / abs(kappa):
+            r = 1.0 / abs(kappa)
+            inv = 1.0 / kappa  # the centre lies 1/kappa along the left normal
+            curves.append(Circle((p[0] - inv * st, p[1] + inv * ct), r, kappa > 0))
+            heading = theta
+        else:
+            sweep = 2.0 * math.atan2(dy, dx)
+            curves.append(Arc(p, end, sweep))
+            heading = theta + sweep
+        p = end
+    if len(curves) > 1 or (curves and not isinstance(curves[0], Circle)):
+        start = curves[0].start
+        last = curves[-1]
+        x0, y0, x1, y1 = g2.merge_bboxes(g2.curve_bbox(c) for c in curves)
+        if math.dist(last.end, start) <= cfg.snap_tolerance * math.hypot(x1 - x0, y1 - y0):
+            curves[-1] = (Line(last.start, start) if isinstance(last, Line)
+                          else Arc(last.start, start, last.sweep))
+    return Loop(tuple(curves))
+
+
+def decode_program(feats: ProgramFeatures, cfg: HierarchyConfig = HierarchyConfig(),
+                   name: str = "") -> CADProgram:
+    extrudes = []
+    for b, row in enumerate(np.asarray(feats.eb, float)):
+        n = row[0:3] / np.linalg.norm(row[0:3])
+        cx, cy = canonical_frame(n)
+        plane = SketchPlane(tuple(row[3:6].tolist()), tuple(cx.tolist()), tuple(cy.tolist()), tuple(n.tolist()))
+        onehot = row[7:10]
+        op = _OPS[int(np.argmax(onehot))] if onehot.max() >= 0.5 else Operation.INTERSECT
+        loops = [decode_loop(feats.sp[i], feats.loop_rows(i), cfg) for i in np.flatnonzero(feats.sp_block == b)]
+        loops = [lp for lp in loops if lp.curves]
+        profiles = tuple(g2.loops_to_profiles(loops))
+        extrudes.append(Extrude(plane, profiles, Extent(ExtentType.ONE_SIDE, float(row[6])), op,
+                                f"Extrude {b + 1}"))
+    return CADProgram(tuple(extrudes), name)
+
+
+# --- losses -----------------------------------------------------------------------------
+
+def _namespace(x):
+    if isinstance(x, np.ndarray):
+        return np
+    import torch  # only when called with tensors
+    return torch
+
+
+def loop_closure_residual(cc):
+    """Sum of a loop's chord vectors in its start frame: (..., n, 8) -> (..., 2).
+
+    Zero for a closed loop. Works on numpy arrays and torch tensors alike (differentiable
+    in the latter), reading each loop up to its first EOS row; padded rows of zeros add
+    nothing. The paper's L_closure is the squared norm of this vector.
+    """
+    xp = _namespace(cc)
+    valid = 1 - xp.clip(xp.cumsum(cc[..., 7], -1), 0, 1)
+    dx, dy = cc[..., 3] * valid, cc[..., 4] * valid
+    sweep = 2 * xp.arctan2(cc[..., 4], cc[..., 3]) * cc[..., 6] * valid
+    # tangent at each curve's start: all turns before it, plus the sweeps of earlier arcs
+    heading = xp.cumsum(cc[..., 1] * valid, -1) + xp.cumsum(sweep, -1) - sweep
+    c, s = xp.cos(heading), xp.sin(heading)
+    return xp.stack([xp.sum(c * dx - s * dy, -1), xp.sum(s * dx + c * dy, -1)], -1)

@@ -1,0 +1,39 @@
+"""Shared fixtures. Real DeepCAD/ABC samples are read from ../shared/data beside the
+clone (or $IMG2CADSEQ_SHARED_DATA); tests that need them skip with a reason without."""
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = Path(os.environ.get("IMG2CADSEQ_SHARED_DATA", REPO.parent / "shared" / "data"))
+DEEPCAD = SHARED_DATA / "deepcad"
+ABC = SHARED_DATA / "abc"
+
+# Files with an extrude that names no profile (see shared/data/README.md).
+EMPTY_PROFILE_FILES = {"00000073", "00000175"}
+# Its properties.bounding_box (0.61 x 0.61 x 0.020 m, below z=0) matches no geometry in the
+# file: both sketches span 0.34 x 0.48 m and its only extrude goes 0.03175 m up.
+BBOX_MISMATCH_FILES = {"00950156"}
+
+
+def deepcad_files() -> list[Path]:
+    if not DEEPCAD.is_dir():
+        return []
+    return sorted(p for p in DEEPCAD.glob("*.json") if p.name != "train_val_test_split.json")
+
+
+def compilable_deepcad_files() -> list[Path]:
+    return [p for p in deepcad_files() if p.stem not in EMPTY_PROFILE_FILES]
+
+
+needs_deepcad = pytest.mark.skipif(not DEEPCAD.is_dir(), reason=f"real DeepCAD samples not found at {DEEPCAD}")
+needs_abc = pytest.mark.skipif(not ABC.is_dir(), reason=f"real ABC samples not found at {ABC}")
+
+
+def bbox_error(a, b) -> float:
+    """Largest corner-coordinate difference of two boxes, over the diagonal of a."""
+    return max(abs(p - q) for ca, cb in zip(a, b) for p, q in zip(ca, cb)) / math.dist(a[0], a[1])
