@@ -102,9 +102,9 @@ def cmd_roundtrip(args) -> int:
 
 
 def cmd_synth(args) -> int:
-    from .cad.synth_batch import write_synth_batch
     if args.n < 1:
         raise UsageError("--n must be at least 1")
+    from .cad.synth_batch import write_synth_batch
     summary = write_synth_batch(args.n, args.seed, Path(args.output), progress=not args.quiet)
     print(f"wrote {summary['written']} parts to {args.output} "
           f"({summary['failed']} failed; summary.json has the reasons)")

@@ -13,7 +13,10 @@
 """
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import sys
 from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -361,13 +364,30 @@ def export_step(shape: TopoDS_Shape, path: str | Path, to_mm: float = METRES_TO_
         raise KernelError(f"could not write STEP file {path}")
 
 
+@contextlib.contextmanager
+def _native_stdout_silenced():
+    """Point file descriptor 1 at /dev/null for the duration (native code writes there)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
 def read_step(path: str | Path) -> TopoDS_Shape:
     """Read a STEP file; OCC converts its geometry to millimetres."""
     path = Path(path)
     if not path.is_file():
         raise InvalidInputError(f"{path}: no such file")
     reader = STEPControl_Reader()
-    if reader.ReadFile(str(path)) != IFSelect_RetDone:
+    with _native_stdout_silenced():  # OCC's parser prints its complaints on stdout
+        status = reader.ReadFile(str(path))
+    if status != IFSelect_RetDone:
         raise InvalidInputError(f"{path}: not a readable STEP file")
     reader.TransferRoots()
     shape = reader.OneShape()

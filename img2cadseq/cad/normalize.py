@@ -8,10 +8,13 @@ union of its New/Join extrusions' profile boxes), which contains the solid, as i
 DeepCAD; pass the compiled solid's box for an exact fit.
 
 `quantize` snaps a normalised program to an n-bit grid, as DeepCAD does before
-training: coordinates, radii and distances on 2^n levels over [-1, 1], angles on 2^n
-levels over [-pi, pi] (arc sweeps over [-2pi, 2pi]). Endpoints shared by two curves
-stay shared, so loops stay closed; tiny curves may collapse (the kernel then reports a
-degenerate curve, as DeepCAD's quantised data has).
+training: 2^n levels k = round((v/b + 1)/2 * 2^n) clipped to [0, 2^n - 1], so that 0 is
+on the grid. Origins and distances use b = 1; sketch coordinates and radii use b = 2,
+after each sketch's origin is moved to the centre of its profiles (an exact change of
+frame; local coordinates then stay within +-1.3 for a program in the unit cube);
+angles use b = pi (arc sweeps b = 2pi). Endpoints shared by two curves stay shared, so
+loops stay closed; tiny curves may collapse (the kernel then reports a degenerate curve,
+as DeepCAD's quantised data has).
 """
 from __future__ import annotations
 
@@ -73,14 +76,17 @@ def normalize(program: CADProgram, bbox=None, size: float = NORM_FACTOR) -> tupl
 
 # --- quantisation -------------------------------------------------------------------
 
+SKETCH_BOUND = 2.0
+
+
 def _q(v: float, bits: int, bound: float) -> float:
-    levels = 2 ** bits - 1
-    k = round((min(max(v, -bound), bound) + bound) / (2 * bound) * levels)
-    return k / levels * 2 * bound - bound
+    n = 2 ** bits
+    k = min(max(round((v / bound + 1.0) / 2.0 * n), 0), n - 1)
+    return (k / n * 2.0 - 1.0) * bound
 
 
 def _qp(p, bits: int) -> tuple[float, float]:
-    return (_q(p[0], bits, 1.0), _q(p[1], bits, 1.0))
+    return (_q(p[0], bits, SKETCH_BOUND), _q(p[1], bits, SKETCH_BOUND))
 
 
 def _quantize_curve(c, bits: int):
@@ -88,13 +94,15 @@ def _quantize_curve(c, bits: int):
         return Line(_qp(c.start, bits), _qp(c.end, bits))
     if isinstance(c, Arc):
         return Arc(_qp(c.start, bits), _qp(c.end, bits), _q(c.sweep, bits, 2 * math.pi))
-    return Circle(_qp(c.center, bits), _q(c.radius, bits, 1.0), c.ccw)
+    return Circle(_qp(c.center, bits), _q(c.radius, bits, SKETCH_BOUND), c.ccw)
 
 
 def _quantize_plane(plane: SketchPlane, bits: int) -> SketchPlane:
     """Normal as spherical angles (theta, phi) and the x axis as its angle gamma from the
     canonical frame, each on the grid."""
     n = np.asarray(plane.normal, float)
+    if float(np.dot(np.cross(plane.x_axis, plane.y_axis), n)) < 0:
+        raise ValueError("quantize needs right-handed sketch planes")
     theta = math.acos(max(-1.0, min(1.0, n[2])))
     phi = math.atan2(n[1], n[0])
     cx, cy = canonical_frame(n)
@@ -108,12 +116,23 @@ def _quantize_plane(plane: SketchPlane, bits: int) -> SketchPlane:
     return SketchPlane(origin, tuple(qx.tolist()), tuple(np.cross(qn, qx).tolist()), tuple(qn.tolist()))
 
 
+def _centred(ext: Extrude) -> Extrude:
+    """The same extrude with its sketch origin moved to the centre of its profiles."""
+    x0, y0, x1, y1 = g2.merge_bboxes(g2.loop_bbox(lp) for lp in ext.loops)
+    cu, cv = (x0 + x1) / 2.0, (y0 + y1) / 2.0
+    o, X, Y = (np.asarray(v, float) for v in (ext.plane.origin, ext.plane.x_axis, ext.plane.y_axis))
+    plane = replace(ext.plane, origin=tuple((o + cu * X + cv * Y).tolist()))
+    shift = (1.0, 0.0, 0.0, 1.0)
+    profiles = tuple(g2.transform_profile(p, shift, (-cu, -cv)) for p in ext.profiles)
+    return replace(ext, plane=plane, profiles=profiles)
+
+
 def quantize(program: CADProgram, bits: int = 8) -> CADProgram:
-    """Snap a normalised program (values in [-1, 1]) to an n-bit grid."""
+    """Snap a normalised program (inside the unit cube) to an n-bit grid."""
     if not 2 <= bits <= 24:
         raise ValueError(f"bits must be in [2, 24], got {bits}")
     out = []
-    for ext in program.extrudes:
+    for ext in map(_centred, program.extrudes):
         plane = _quantize_plane(ext.plane, bits)
         profiles = tuple(Profile(tuple(Loop(tuple(_quantize_curve(c, bits) for c in lp.curves))
                                        for lp in p.loops)) for p in ext.profiles)
