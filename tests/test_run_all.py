@@ -1,0 +1,22 @@
+"""The main job, as `make demo` runs it (small)."""
+import json
+import subprocess
+import sys
+
+from conftest import REPO
+
+
+def test_run_all_writes_parts_and_summary(tmp_path):
+    r = subprocess.run([sys.executable, str(REPO / "jobs" / "run_all.py"), "--out", str(tmp_path), "--n", "6"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    parts = tmp_path / "parts"
+    summary = json.loads((parts / "summary.json").read_text())
+    assert summary["written"] == 6 and len(list(parts.glob("*.step"))) == 6
+    assert len(summary["families"]) == 6  # one part from each of the first six families
+
+
+def test_run_all_rejects_bad_n(tmp_path):
+    r = subprocess.run([sys.executable, str(REPO / "jobs" / "run_all.py"), "--out", str(tmp_path), "--n", "0"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
