@@ -133,3 +133,13 @@ def test_abc_step_file_reads():
     path = next(ABC.glob("*.step"))
     info = kernel.solid_info(kernel.read_step(path))
     assert info.valid and info.solids >= 1 and info.faces > 0 and info.volume > 0
+
+
+def test_intersect_keeps_the_part_inside_any_of_its_profiles():
+    from img2cadseq.cad.program import XY_PLANE, Extrude
+    base = shapes.one_extrude([shapes.rect_loop(0, 0, 1, 1)], 1.0)
+    two = Extrude(XY_PLANE, (Profile((shapes.rect_loop(0.1, 0.1, 0.3, 0.3),)),
+                             Profile((shapes.rect_loop(0.5, 0.5, 0.9, 0.9),))),
+                  Extent(ExtentType.SYMMETRIC, 0.25), Operation.INTERSECT, "Intersect")
+    info = kernel.solid_info(kernel.compile_program(CADProgram((base, two))))
+    assert info.solids == 2 and info.volume == pytest.approx((0.04 + 0.16) * 0.25, rel=1e-9)

@@ -19,7 +19,8 @@ from pathlib import Path
 from typing import Any
 
 from . import geometry2d as g2
-from .errors import EmptyProfileError, InvalidInputError, OpenLoopError, UnsupportedFeatureError
+from .errors import (DegenerateCurveError, EmptyProfileError, InvalidInputError, OpenLoopError,
+                     UnsupportedFeatureError)
 from .program import (Arc, CADProgram, Circle, Curve, Extent, ExtentType, Extrude, Line, Loop,
                       Operation, Profile, SketchPlane)
 
@@ -73,6 +74,10 @@ def _curve(d: dict) -> Curve:
         sweep = float(d["end_angle"]) - float(d["start_angle"])
         ccw_start = (c[0] + r * math.cos(a0), c[1] + r * math.sin(a0))
         start, end = _p2(d["start_point"]), _p2(d["end_point"])
+        if not (math.isfinite(sweep) and math.isfinite(r)) or abs(sweep) <= 1e-12:
+            raise DegenerateCurveError(f"arc with sweep {sweep!r} and radius {r!r}")
+        if abs(sweep) >= 2 * math.pi - 1e-9:
+            return Circle(c, r, True)  # a closed 'arc' is a circle
         # The file's start/end order is not the ccw order in every file.
         if math.dist(start, ccw_start) > math.dist(end, ccw_start):
             sweep = -sweep
@@ -192,14 +197,16 @@ def program_from_deepcad(data: dict[str, Any], name: str = "") -> CADProgram:
             for sid, profiles in by_sketch.items():
                 extrudes.append(Extrude(_plane(entities[sid]["transform"]), tuple(profiles),
                                         extent, op, fname))
-    except (KeyError, TypeError, ValueError) as e:
-        raise InvalidInputError(f"malformed cad_json: missing or bad field {e}") from None
+        meta = {}
+        bb = (data.get("properties") or {}).get("bounding_box")
+        if bb:
+            meta["bounding_box"] = [list(_p3(bb["min_point"])), list(_p3(bb["max_point"]))]
+    except KeyError as e:
+        raise InvalidInputError(f"malformed cad_json: missing field {e}") from None
+    except (TypeError, ValueError, AttributeError, IndexError) as e:
+        raise InvalidInputError(f"malformed cad_json: a field has the wrong type ({e})") from None
     if not extrudes:
         raise InvalidInputError("the program has no extrude feature")
-    meta = {}
-    bb = data.get("properties", {}).get("bounding_box")
-    if bb:
-        meta["bounding_box"] = [list(_p3(bb["min_point"])), list(_p3(bb["max_point"]))]
     return CADProgram(tuple(extrudes), name, meta)
 
 
