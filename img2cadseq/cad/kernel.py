@@ -236,9 +236,14 @@ def count_subshapes(shape: TopoDS_Shape, kind) -> int:
     return m.Extent()
 
 
-def volume(shape: TopoDS_Shape) -> float:
+def volume(shape: TopoDS_Shape, rel_precision: float | None = 1e-9) -> float:
+    """Volume by adaptive Gauss integration to `rel_precision`; None is OCC's quick
+    fixed-order rule, which is off by ~1e-6 relative on some curved parts."""
     props = GProp_GProps()
-    BRepGProp.VolumeProperties_s(shape, props)
+    if rel_precision is None:
+        BRepGProp.VolumeProperties_s(shape, props)
+    else:
+        BRepGProp.VolumeProperties_s(shape, props, rel_precision, False)
     return props.Mass()
 
 
@@ -258,7 +263,7 @@ def compile_program(program: CADProgram, clean: bool = True) -> TopoDS_Shape:
                 body = tools[0] if len(tools) == 1 else _boolean(BRepAlgoAPI_Fuse, tools[:1], tools[1:])
             else:
                 body = _boolean(_BOOLEANS[ext.operation], [body], tools)
-            if count_subshapes(body, TopAbs_SOLID) == 0 or volume(body) <= 0.0:
+            if count_subshapes(body, TopAbs_SOLID) == 0 or volume(body, None) <= 0.0:
                 raise EmptyResultError(f"{where} ({ext.operation.value}) leaves an empty body")
         if clean:
             unify = ShapeUpgrade_UnifySameDomain(body, True, True, True)

@@ -232,7 +232,8 @@ def _plate_holes(rng: np.random.Generator) -> Parts:
         centres = _bolt_circle(bolt_r, count, float(rng.uniform(0, 2 * math.pi / count)))
         corner = _length(rng, 1 * MM, 0.2 * short) if rng.random() < 0.6 else 0.0
         bore_max = bolt_r - 1.5 * d
-        bore = [circle_loop(0, 0, _length(rng, 2 * MM, bore_max))] if bore_max > 2.5 * MM and rng.random() < 0.6 else []
+        with_bore = bore_max > 2.5 * MM and rng.random() < 0.6
+        bore = [circle_loop(0, 0, _length(rng, 2 * MM, bore_max))] if with_bore else []
     else:  # grid; corner arcs no larger than the edge margin keep corner holes clear
         d = _hole_diameter(rng, short / 5)
         margin = d * float(rng.uniform(1.5, 2.5))
@@ -356,7 +357,7 @@ def _shaft_chain(rng: np.random.Generator, r: float, z: float, direction: float,
         if r_next < 3 * MM:
             break
         r = r_next
-        length = _length(rng, 10 * MM, 60 * MM)
+        length = _length(rng, 10 * MM, 50 * MM)  # six sections at most: 300 mm overall
         p = _penetration(rng, 10 * MM)
         plane = plane_from_normal((0.0, 0.0, z - direction * p), (0.0, 0.0, direction))
         parts.append(_extrude(f"step {len(sections)}", JOIN, plane, Extent(ONE_SIDE, length + p),
@@ -392,7 +393,7 @@ def _cross_hole(rng: np.random.Generator, r: float, z_lo: float, z_hi: float) ->
 
 def _stepped_shaft(rng: np.random.Generator) -> Parts:
     r0 = _length(rng, 8 * MM, 50 * MM)
-    extent, z_lo, z_hi = _slab(rng, _length(rng, 10 * MM, 60 * MM))
+    extent, z_lo, z_hi = _slab(rng, _length(rng, 10 * MM, 50 * MM))
     sections = [(r0, z_lo, z_hi)]
     parts = [_extrude("collar", NEW, _xy_plane(0.0), extent, [[circle_loop(0, 0, r0)]])]
     parts += _shaft_chain(rng, r0, z_hi, 1.0, int(rng.integers(1, 4)), sections)
@@ -405,7 +406,8 @@ def _stepped_shaft(rng: np.random.Generator) -> Parts:
         bore_r = float(rng.uniform(0.2, 0.45)) * min(s[0] for s in sections)
         bottom, top = min(s[1] for s in sections), max(s[2] for s in sections)
         parts.append(_extrude("bore", CUT, _xy_plane(0.5 * (bottom + top)),
-                              Extent(SYMMETRIC, 0.5 * (top - bottom) + OVERSHOOT), [[circle_loop(0, 0, bore_r)]]))
+                              Extent(SYMMETRIC, 0.5 * (top - bottom) + OVERSHOOT),
+                              [[circle_loop(0, 0, bore_r)]]))
     pinnable = [s for s in sections if s[0] >= 4 * MM and s[2] - s[1] >= 12 * MM]
     if pinnable and rng.random() < 0.35:
         parts.append(_cross_hole(rng, *pinnable[int(rng.integers(len(pinnable)))]))
@@ -436,8 +438,8 @@ def _ring_washer(rng: np.random.Generator) -> Parts:
         a = float(rng.uniform(0, 2 * math.pi))
         start, end = 0.8 * inner_r, inner_r + depth
         centre = 0.5 * (start + end)
-        parts.append(_cut_through_z("key notch", z_lo, z_hi,
-                                    [rect_loop(centre * math.cos(a), centre * math.sin(a), end - start, width, a)]))
+        notch = rect_loop(centre * math.cos(a), centre * math.sin(a), end - start, width, a)
+        parts.append(_cut_through_z("key notch", z_lo, z_hi, [notch]))
     return parts
 
 
@@ -497,7 +499,7 @@ def _slotted_block(rng: np.random.Generator) -> Parts:
 
 def _pocketed_housing(rng: np.random.Generator) -> Parts:
     w = _length(rng, 40 * MM, 180 * MM)
-    h = _length(rng, 30 * MM, min(w, 160 * MM))
+    h = _length(rng, 40 * MM, min(w, 160 * MM))
     t = _length(rng, 15 * MM, 60 * MM)
     short = min(w, h)
     variant = int(rng.integers(3))  # 0 flange holes, 1 floor holes, 2 tapped wall holes
@@ -523,7 +525,7 @@ def _pocketed_housing(rng: np.random.Generator) -> Parts:
         top = z_hi + t
         ys = _spread(-0.5 * fh + 1.5 * d, 0.5 * fh - 1.5 * d, _fit_count(rng, fh - 3 * d, 2 * d, 3))
         holes = _holes(_grid([-0.5 * (w + ear), 0.5 * (w + ear)], ys), d)
-        flange = rounded_rect_loop(0, 0, fw, fh, _length(rng, 0.0, 1.5 * d))
+        flange = rounded_rect_loop(0, 0, fw, fh, _length(rng, 1 * MM, 1.5 * d))
         return [_extrude("flange", NEW, _xy_plane(0.0), extent, [[flange]]),
                 _extrude("housing", JOIN, _xy_plane(z_hi - p), Extent(ONE_SIDE, t + p), [[outline]]),
                 _cut_down_z("pocket", top, _length(rng, 0.4 * t, 0.85 * t), [pocket]),
@@ -549,8 +551,8 @@ def _pocketed_housing(rng: np.random.Generator) -> Parts:
 def _rib_outline(rng: np.random.Generator, lo: float, hi: float, base: float, top: float) -> Loop:
     """A rib's side view from u = lo..hi, v = base..top: a rectangle or a trapezoid with
     sloped ends."""
-    taper = float(rng.uniform(0.2, 1.0)) * min(top - base, 0.5 * (hi - lo) - 1 * MM)
     if rng.random() < 0.5:
+        taper = float(rng.uniform(0.2, 1.0)) * min(top - base, 0.5 * (hi - lo) - 1 * MM)
         return loop_through([(lo, base), (hi, base), (hi - taper, top), (lo + taper, top)])
     return rect_loop(0.5 * (lo + hi), 0.5 * (base + top), hi - lo, top - base)
 
@@ -574,11 +576,10 @@ def _ribbed_grid(rng: np.random.Generator) -> Parts:
         outline = _rib_outline(rng, -0.5 * w + inset, 0.5 * w - inset, base, top)
         parts.append(_extrude(f"rib {k}", JOIN, _front_plane(y), Extent(SYMMETRIC, 0.5 * rib_t), [[outline]]))
     n_cross = min(int(rng.integers(0, 3)), int((w - 2 * edge) // (rib_t + 10 * MM)))
-    if n_cross:
-        for k, x in enumerate(_spread(-0.5 * w + edge, 0.5 * w - edge, n_cross)):
-            outline = _rib_outline(rng, -0.5 * h + inset, 0.5 * h - inset, base, top)
-            parts.append(_extrude(f"cross rib {k}", JOIN, _side_plane(x), Extent(SYMMETRIC, 0.5 * rib_t),
-                                  [[outline]]))
+    for k, x in enumerate(_spread(-0.5 * w + edge, 0.5 * w - edge, n_cross)):
+        outline = _rib_outline(rng, -0.5 * h + inset, 0.5 * h - inset, base, top)
+        parts.append(_extrude(f"cross rib {k}", JOIN, _side_plane(x), Extent(SYMMETRIC, 0.5 * rib_t),
+                              [[outline]]))
     return parts
 
 
@@ -599,29 +600,29 @@ def _ribbed_wall(rng: np.random.Generator) -> Parts:
     reach = _length(rng, 0.3 * (h - wall_t), 0.8 * (h - wall_t))
     rise = _length(rng, 0.3 * wall_h, 0.9 * wall_h)
     gusset = loop_through([(face + p, z_hi - p), (face - reach, z_hi - p), (face + p, z_hi + rise)])
-    end = 0.5 * w - 0.5 * rib_t - _length(rng, 2 * MM, 10 * MM)
-    wall_holes = rng.random() < 0.5 and w - 2 * end + 2 * 0.5 * rib_t < w
-    if wall_holes:  # gussets at the ends only, holes through the wall between them
-        xs = [-end, end]
-    else:
-        xs = _spread(-end, end, _fit_count(rng, 2 * end, rib_t + 15 * MM, 4, least=2))
-    for k, x in enumerate(xs):
-        parts.append(_extrude(f"gusset {k}", JOIN, _side_plane(x), Extent(SYMMETRIC, 0.5 * rib_t), [[gusset]]))
-    if wall_holes:
-        clear = end - 0.5 * rib_t  # free wall between the gussets: |x| < clear
+    end = 0.5 * w - 0.5 * rib_t - _length(rng, 2 * MM, 10 * MM)  # outermost gusset centres
+    clear = end - 0.5 * rib_t  # wall free between the outermost gussets: |x| < clear
+    if rng.random() < 0.5 and min(2 * clear, wall_h) / 4 >= HOLE_DIAMETERS[0]:
+        xs = [-end, end]  # gussets at the ends only, holes through the wall between them
         d = _hole_diameter(rng, min(2 * clear, wall_h) / 4)
         n = _fit_count(rng, 2 * clear - 3 * d, 2 * d, 4)
-        zs = [z_hi + 0.5 * wall_h] if wall_h < 8 * d else [z_hi + wall_h * float(rng.uniform(0.4, 0.7))]
-        holes = _holes(_grid(_spread(-clear + 1.5 * d, clear - 1.5 * d, n), zs), d)
-        parts.append(_extrude("wall holes", CUT, _front_plane(0.5 * h), Extent(TWO_SIDES, wall_t + OVERSHOOT, OVERSHOOT),
-                              _each(holes)))
-    free = face - reach - (-0.5 * h)  # plate in front of the gussets
-    d = _hole_diameter(rng, min(w, h) / 6) if min(w, h) / 6 >= HOLE_DIAMETERS[0] else 0.0
-    if d and free >= 4 * d and rng.random() < 0.6:
+        z = z_hi + float(rng.uniform(1.5 * d, wall_h - 1.5 * d))
+        holes = _holes(_grid(_spread(-clear + 1.5 * d, clear - 1.5 * d, n), [z]), d)
+        cuts = [_extrude("wall holes", CUT, _front_plane(0.5 * h),
+                         Extent(TWO_SIDES, wall_t + OVERSHOOT, OVERSHOOT), _each(holes))]
+    else:
+        xs = _spread(-end, end, _fit_count(rng, 2 * end, rib_t + 15 * MM, 4, least=2))
+        cuts = []
+    for k, x in enumerate(xs):
+        parts.append(_extrude(f"gusset {k}", JOIN, _side_plane(x), Extent(SYMMETRIC, 0.5 * rib_t), [[gusset]]))
+    parts += cuts
+    free = h - wall_t - reach  # plate in front of the gussets
+    d = _hole_diameter(rng, min(w, h) / 6)
+    if free >= 4 * d and rng.random() < 0.6:
         n = _fit_count(rng, w - 3 * d, 2 * d, 4, least=2)
-        ys = [-0.5 * h + free * float(rng.uniform(0.4, 0.6))]
+        y = -0.5 * h + free * float(rng.uniform(0.4, 0.6))
         parts.append(_cut_through_z("plate holes", z_lo, z_hi,
-                                    _holes(_grid(_spread(-0.5 * w + 1.5 * d, 0.5 * w - 1.5 * d, n), ys), d)))
+                                    _holes(_grid(_spread(-0.5 * w + 1.5 * d, 0.5 * w - 1.5 * d, n), [y]), d)))
     return parts
 
 
@@ -629,30 +630,40 @@ def _ribbed_part(rng: np.random.Generator) -> Parts:
     return _ribbed_grid(rng) if rng.random() < 0.6 else _ribbed_wall(rng)
 
 
+_JOIN_FEATURES = ("round boss", "rect boss")
+_CUT_FEATURES = ("round pocket", "rect pocket", "hole", "counterbore")
+
+
+def _boss_on_top(rng: np.random.Generator, name: str, loops: Sequence[Loop], z_hi: float, t: float) -> Extrude:
+    """Join a 3-30 mm boss onto the top face z_hi of a body t thick, sunk a little into it."""
+    p = _penetration(rng, t)
+    height = _length(rng, 3 * MM, 30 * MM)
+    return _extrude(name, JOIN, _xy_plane(z_hi - p), Extent(ONE_SIDE, height + p), [loops])
+
+
+def _cell_loop(rng: np.random.Generator, round_: bool, cx: float, cy: float, cw: float, ch: float) -> Loop:
+    """A circle or a rounded rectangle inside the cw x ch cell centred at (cx, cy)."""
+    if round_:
+        return circle_loop(cx, cy, _length(rng, 0.25 * min(cw, ch), 0.5 * min(cw, ch)))
+    bw, bh = _length(rng, 0.4 * cw, cw), _length(rng, 0.4 * ch, ch)
+    return rounded_rect_loop(cx, cy, bw, bh, _length(rng, 0.5 * MM, 0.3 * min(bw, bh)))
+
+
 def _cell_feature(rng: np.random.Generator, kind: str, cx: float, cy: float, cw: float, ch: float,
                   z_lo: float, z_hi: float) -> Parts:
     """One feature inside a cw x ch cell of the block's top face, centred at (cx, cy)."""
     t = z_hi - z_lo
     small = min(cw, ch)
-    p = _penetration(rng, t)
     if kind == "round boss":
-        r = _length(rng, 0.25 * small, 0.5 * small)
-        loops = [circle_loop(cx, cy, r)]
-        if r >= 4 * MM and rng.random() < 0.5:
+        loops = [_cell_loop(rng, True, cx, cy, cw, ch)]
+        r = loops[0].curves[0].radius
+        if r >= 4 * MM and rng.random() < 0.5:  # a tube
             loops.append(circle_loop(cx, cy, float(rng.uniform(0.3, 0.6)) * r))
-        return [_extrude(kind, JOIN, _xy_plane(z_hi - p), Extent(ONE_SIDE, _length(rng, 3 * MM, 30 * MM) + p),
-                         [loops])]
+        return [_boss_on_top(rng, kind, loops, z_hi, t)]
     if kind == "rect boss":
-        bw, bh = _length(rng, 0.4 * cw, cw), _length(rng, 0.4 * ch, ch)
-        loop = rounded_rect_loop(cx, cy, bw, bh, _length(rng, 0.0, 0.3 * min(bw, bh)))
-        return [_extrude(kind, JOIN, _xy_plane(z_hi - p), Extent(ONE_SIDE, _length(rng, 3 * MM, 30 * MM) + p),
-                         [[loop]])]
-    if kind == "round pocket":
-        loop = circle_loop(cx, cy, _length(rng, 0.25 * small, 0.5 * small))
-        return [_cut_down_z(kind, z_hi, _length(rng, 0.2 * t, 0.7 * t), [loop])]
-    if kind == "rect pocket":
-        bw, bh = _length(rng, 0.4 * cw, cw), _length(rng, 0.4 * ch, ch)
-        loop = rounded_rect_loop(cx, cy, bw, bh, _length(rng, 0.0, 0.3 * min(bw, bh)))
+        return [_boss_on_top(rng, kind, [_cell_loop(rng, False, cx, cy, cw, ch)], z_hi, t)]
+    if kind in ("round pocket", "rect pocket"):
+        loop = _cell_loop(rng, kind == "round pocket", cx, cy, cw, ch)
         return [_cut_down_z(kind, z_hi, _length(rng, 0.2 * t, 0.7 * t), [loop])]
     if kind == "hole":
         return [_cut_through_z(kind, z_lo, z_hi, [circle_loop(cx, cy, 0.5 * _hole_diameter(rng, small / 3))])]
@@ -662,13 +673,9 @@ def _cell_feature(rng: np.random.Generator, kind: str, cx: float, cy: float, cw:
             _cut_through_z("hole", z_lo, z_hi, [circle_loop(cx, cy, 0.5 * d)])]
 
 
-_JOIN_FEATURES = ("round boss", "rect boss")
-_CUT_FEATURES = ("round pocket", "rect pocket", "hole", "counterbore")
-
-
 def _multi_extrude(rng: np.random.Generator) -> Parts:
-    w = _length(rng, 50 * MM, 200 * MM)
-    h = _length(rng, 30 * MM, min(w, 150 * MM))
+    w = _length(rng, 60 * MM, 200 * MM)
+    h = _length(rng, 40 * MM, min(w, 150 * MM))
     t = _length(rng, 8 * MM, 40 * MM)
     corner = _length(rng, 1 * MM, 0.1 * min(w, h)) if rng.random() < 0.5 else 0.0
     extent, z_lo, z_hi = _slab(rng, t)
@@ -718,7 +725,7 @@ def _bevel(rng: np.random.Generator, outward: np.ndarray, half: float, length: f
     if min(face, length) / 3 >= HOLE_DIAMETERS[0] and rng.random() < 0.6:
         d = _hole_diameter(rng, min(face, length) / 3)
         u = float(rng.uniform(-1, 1)) * (0.5 * length - 1.5 * d)
-        depth = _length(rng, 0.3, 0.6) * min(z_hi - z_lo - drop, 2 * half - run)
+        depth = float(rng.uniform(0.3, 0.6)) * min(z_hi - z_lo - drop, 2 * half - run)
         parts.append(_extrude("bevel hole", CUT, plane, Extent(TWO_SIDES, OVERSHOOT, depth),
                               [[circle_loop(u, 0, 0.5 * d)]]))
     return parts
@@ -734,14 +741,16 @@ def _inclined_boss(rng: np.random.Generator, w: float, h: float, z_lo: float, z_
     top face and reaching back far enough that its whole base disc is under the top."""
     t = z_hi - z_lo
     r = _length(rng, 4 * MM, min(0.2 * min(w, h), (t - 3 * MM) / 0.6))
-    alpha = float(rng.uniform(math.radians(15), min(math.radians(50), math.asin(min(1.0, (t - 3 * MM) / (2 * r))))))
+    alpha_hi = min(math.radians(50), math.asin(min(1.0, (t - 3 * MM) / (2 * r))))  # >= 17 deg for this r
+    alpha = float(rng.uniform(math.radians(15), alpha_hi))
     axis = _tilted_direction(alpha, float(rng.uniform(0, 2 * math.pi)))
     p = _penetration(rng, t)
     x = float(rng.uniform(-1, 1)) * max(0.0, 0.5 * w - 2 * r - 2 * MM)
     y = float(rng.uniform(-1, 1)) * max(0.0, 0.5 * h - 2 * r - 2 * MM)
     origin = np.array([x, y, z_hi])
     length = _length(rng, 8 * MM, 50 * MM)
-    sink = (r * math.sin(alpha) + p) / math.cos(alpha)  # bottom disc spans z_hi - 2 r sin(alpha) - p .. z_hi - p
+    # reaching back this far puts the bottom disc at z_hi - 2 r sin(alpha) - p .. z_hi - p
+    sink = (r * math.sin(alpha) + p) / math.cos(alpha)
     parts = [_extrude("inclined boss", JOIN, plane_from_normal(origin, axis), Extent(TWO_SIDES, length, sink),
                       [[circle_loop(0, 0, r)]])]
     if rng.random() < 0.6:  # coaxial blind hole from the boss's end face
