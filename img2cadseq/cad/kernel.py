@@ -104,8 +104,9 @@ def _check_plane(p: SketchPlane, where: str) -> None:
     for name, v in (("x axis", p.x_axis), ("y axis", p.y_axis), ("normal", p.normal)):
         if abs(math.hypot(*v) - 1.0) > 1e-6:
             raise InvalidProgramError(f"{where}: sketch {name} is not a unit vector")
-    n = np.cross(p.x_axis, p.y_axis)
-    if abs(abs(float(np.dot(n, p.normal))) - 1.0) > 1e-6:
+    (ax, ay, az), (bx, by, bz), (nx, ny, nz) = p.x_axis, p.y_axis, p.normal
+    triple = (ay * bz - az * by) * nx + (az * bx - ax * bz) * ny + (ax * by - ay * bx) * nz
+    if abs(abs(triple) - 1.0) > 1e-6:
         raise InvalidProgramError(f"{where}: sketch axes are not orthonormal")
 
 
@@ -168,7 +169,8 @@ def _wire(loop: Loop, plane: SketchPlane, where: str):
 
 
 def _right_handed(plane: SketchPlane) -> bool:
-    return float(np.dot(np.cross(plane.x_axis, plane.y_axis), plane.normal)) > 0
+    (ax, ay, az), (bx, by, bz), (nx, ny, nz) = plane.x_axis, plane.y_axis, plane.normal
+    return (ay * bz - az * by) * nx + (az * bx - ax * bz) * ny + (ax * by - ay * bx) * nz > 0
 
 
 def profile_face(profile, plane: SketchPlane, where: str):
@@ -263,7 +265,8 @@ def compile_program(program: CADProgram, clean: bool = True) -> TopoDS_Shape:
                 body = tools[0] if len(tools) == 1 else _boolean(BRepAlgoAPI_Fuse, tools[:1], tools[1:])
             else:
                 body = _boolean(_BOOLEANS[ext.operation], [body], tools)
-            if count_subshapes(body, TopAbs_SOLID) == 0 or volume(body, None) <= 0.0:
+            removes = ext.operation in (Operation.CUT, Operation.INTERSECT)
+            if count_subshapes(body, TopAbs_SOLID) == 0 or (removes and volume(body, None) <= 0.0):
                 raise EmptyResultError(f"{where} ({ext.operation.value}) leaves an empty body")
         if clean:
             unify = ShapeUpgrade_UnifySameDomain(body, True, True, True)
@@ -364,14 +367,18 @@ def export_step(shape: TopoDS_Shape, path: str | Path, to_mm: float = METRES_TO_
     writer = STEPControl_Writer()
     Interface_Static.SetCVal_s("write.step.unit", "MM")
     Interface_Static.SetCVal_s("write.step.schema", "AP214IS")
-    writer.Transfer(scaled_shape(shape, to_mm) if to_mm != 1.0 else shape, STEPControl_AsIs)
-    if writer.Write(str(path)) != IFSelect_RetDone:
+    with _native_stdout_silenced():  # OCC reports each transfer and write on stdout
+        writer.Transfer(scaled_shape(shape, to_mm) if to_mm != 1.0 else shape, STEPControl_AsIs)
+        status = writer.Write(str(path))
+    if status != IFSelect_RetDone:
         raise KernelError(f"could not write STEP file {path}")
 
 
 @contextlib.contextmanager
 def _native_stdout_silenced():
-    """Point file descriptor 1 at /dev/null for the duration (native code writes there)."""
+    """Point file descriptor 1 at /dev/null for the duration (native code writes there).
+
+    Output that other threads of the process send to stdout meanwhile is lost too."""
     sys.stdout.flush()
     saved = os.dup(1)
     devnull = os.open(os.devnull, os.O_WRONLY)

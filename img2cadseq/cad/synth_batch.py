@@ -20,7 +20,7 @@ def write_synth_batch(n: int, seed: int, out: Path, progress: bool = True) -> di
     failures, families, valid_single = [], Counter(), 0
     programs = generate(n, seed)
     for i, program in enumerate(programs, 1):
-        families[program.name.rsplit("_", 2)[0]] += 1
+        families[program.meta.get("family", "unknown")] += 1
         try:
             shape = kernel.compile_program(program)
             info = kernel.solid_info(shape)
