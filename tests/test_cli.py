@@ -1,6 +1,5 @@
 """The `img2cadseq cad ...` commands, run as a user would (a subprocess)."""
 import json
-import math
 import subprocess
 import sys
 

@@ -1,7 +1,6 @@
 """The DeepCAD reader on real files and on crafted quirks; the writer is lossless."""
 import copy
 import json
-import math
 
 import pytest
 
@@ -9,7 +8,7 @@ from conftest import DEEPCAD, EMPTY_PROFILE_FILES, compilable_deepcad_files, dee
 from img2cadseq.cad import geometry2d as g2
 from img2cadseq.cad.deepcad_json import program_from_deepcad, program_to_deepcad, read_deepcad_json
 from img2cadseq.cad.errors import EmptyProfileError, InvalidInputError, OpenLoopError
-from img2cadseq.cad.program import Arc, Circle, ExtentType, Line, Operation
+from img2cadseq.cad.program import Arc, Circle, ExtentType, Operation
 from img2cadseq.encoding.hierarchy import encode_program
 
 

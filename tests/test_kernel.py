@@ -94,6 +94,7 @@ def _with_loop(loop):
     (CADProgram((replace(shapes.box().extrudes[0], operation=Operation.CUT),)), EmptyResultError, "no body"),
     (_with_loop(Loop((Line((0, 0), (math.nan, 0)), Line((math.nan, 0), (0, 0))))), InvalidProgramError, "finite"),
     (_with_loop(Loop((Arc((0, 0), (1, 0), 0.0), Line((1, 0), (0, 0))))), DegenerateCurveError, "sweep"),
+    (CADProgram(shapes.box().extrudes * (kernel.MAX_EXTRUDES + 1)), InvalidProgramError, "too large"),
 ])
 def test_bad_programs_raise_typed_one_line_errors(program, error, words):
     with pytest.raises(error, match=words) as e:

@@ -57,6 +57,10 @@ from .program import Arc, CADProgram, Circle, Extrude, Line, Loop, Operation, Sk
 CONFUSION = 1e-7
 # Largest coordinate accepted, in program units; beyond it OCC tolerances break down.
 MAX_COORD = 1e6
+# Size limits far beyond DeepCAD (at most 59 operations): past them a program is more
+# likely garbage than a part, and OCC would grind on it for minutes.
+MAX_EXTRUDES = 500
+MAX_CURVES = 20000
 PAPER_LINEAR_DEFLECTION = 0.001
 PAPER_ANGULAR_DEFLECTION = 0.1
 METRES_TO_MM = 1000.0
@@ -118,6 +122,9 @@ def validate_program(program: CADProgram) -> None:
     """Raise a typed `CADError` for the first problem found; return None when clean."""
     if not program.extrudes:
         raise InvalidProgramError("the program has no extrude")
+    if len(program.extrudes) > MAX_EXTRUDES or program.num_curves > MAX_CURVES:
+        raise InvalidProgramError(f"the program is too large ({len(program.extrudes)} extrudes, "
+                                  f"{program.num_curves} curves; limits {MAX_EXTRUDES} and {MAX_CURVES})")
     if program.extrudes[0].operation not in (Operation.NEW, Operation.JOIN):
         raise EmptyResultError(f"{feature_label(program.extrudes[0], 0)}: the first extrude "
                                f"is a {program.extrudes[0].operation.value} with no body to act on")

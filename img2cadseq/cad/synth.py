@@ -39,6 +39,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from .frames import canonical_frame
 from .program import (Arc, CADProgram, Circle, Extent, ExtentType, Extrude, Line, Loop,
                       Operation, Point2, Profile, SketchPlane)
 
@@ -171,9 +172,12 @@ def plane_from_normal(origin, normal, x_hint=None) -> SketchPlane:
     with it) and y = normal x x."""
     n = np.asarray(normal, dtype=float)
     n = n / np.linalg.norm(n)
-    hint = np.eye(3)[int(np.argmin(np.abs(n)))] if x_hint is None else np.asarray(x_hint, dtype=float)
-    x = hint - np.dot(hint, n) * n
-    x = x / np.linalg.norm(x)
+    if x_hint is None:
+        x = canonical_frame(n)[0]
+    else:
+        hint = np.asarray(x_hint, dtype=float)
+        x = hint - np.dot(hint, n) * n
+        x = x / np.linalg.norm(x)
     return SketchPlane(_vec(origin), _vec(x), _vec(np.cross(n, x)), _vec(n))
 
 

@@ -180,7 +180,7 @@ def decode_loop(sp_row, cc_rows, cfg: HierarchyConfig = HierarchyConfig()) -> Lo
         kind = int(np.argmax(row[5:8]))
         if kind == EOS:
             break
-        l, dtheta, kappa, dx, dy = (float(v) for v in row[:5])
+        dtheta, kappa, dx, dy = (float(v) for v in row[1:5])  # the chord length is |(dx, dy)|
         theta = heading + dtheta
         ct, st = math.cos(theta), math.sin(theta)
         end = (p[0] + dx * ct - dy * st, p[1] + dx * st + dy * ct)
