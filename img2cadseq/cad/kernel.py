@@ -49,7 +49,7 @@ from OCP.TopTools import TopTools_IndexedMapOfShape, TopTools_ListOfShape
 from OCP.gp import gp_Ax2, gp_Ax3, gp_Circ, gp_Dir, gp_Pln, gp_Pnt, gp_Trsf, gp_Vec
 
 from . import geometry2d as g2
-from .errors import (DegenerateCurveError, EmptyResultError, InvalidInputError, InvalidProgramError,
+from .errors import (CADError, DegenerateCurveError, EmptyResultError, InvalidInputError, InvalidProgramError,
                      KernelError, OpenLoopError, SelfIntersectionError, ZeroExtentError)
 from .program import Arc, CADProgram, Circle, Extrude, Line, Loop, Operation, SketchPlane
 
@@ -279,11 +279,9 @@ def compile_program(program: CADProgram, clean: bool = True) -> TopoDS_Shape:
             unify = ShapeUpgrade_UnifySameDomain(body, True, True, True)
             unify.Build()
             body = unify.Shape()
-    except InvalidProgramError:
+    except CADError:
         raise
     except Exception as e:  # OCP raises Standard_Failure subclasses for kernel errors
-        if isinstance(e, (KernelError, InvalidInputError)):
-            raise
         raise KernelError(f"OpenCascade failed: {type(e).__name__}: {e}".splitlines()[0]) from None
     return body
 
