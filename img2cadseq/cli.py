@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -80,12 +79,10 @@ def roundtrip_report(program) -> dict:
     decoded = decode_program(feats)
     a = kernel.solid_info(kernel.compile_program(program))
     b = kernel.solid_info(kernel.compile_program(decoded))
-    diag = math.dist(a.bbox[0], a.bbox[1])
-    bbox_err = max(abs(p - q) for ca, cb in zip(a.bbox, b.bbox) for p, q in zip(ca, cb)) / diag
     return {
         "max_feature_error": feats.max_abs_difference(encode_program(decoded)),
         "volume_rel_error": abs(a.volume - b.volume) / abs(a.volume),
-        "bbox_rel_error": bbox_err,
+        "bbox_rel_error": kernel.bbox_rel_error(a.bbox, b.bbox),
         "valid": b.valid,
         "extrudes": int(len(feats.eb)), "loops": int(len(feats.sp)), "curves": int((feats.cc[:, 7] == 0).sum()),
     }
@@ -112,9 +109,9 @@ def cmd_synth(args) -> int:
 
 
 def cmd_script(args) -> int:
+    from .cad import kernel
     from .cad.cq_script import program_to_cadquery_script
     program = _load_program(args.input)
-    from .cad import kernel
     kernel.validate_program(program)
     out = Path(args.output)
     _ensure_parent(out)

@@ -2,7 +2,6 @@
 clone (or $IMG2CADSEQ_SHARED_DATA); tests that need them skip with a reason without."""
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 
@@ -32,8 +31,3 @@ def compilable_deepcad_files() -> list[Path]:
 
 needs_deepcad = pytest.mark.skipif(not DEEPCAD.is_dir(), reason=f"real DeepCAD samples not found at {DEEPCAD}")
 needs_abc = pytest.mark.skipif(not ABC.is_dir(), reason=f"real ABC samples not found at {ABC}")
-
-
-def bbox_error(a, b) -> float:
-    """Largest corner-coordinate difference of two boxes, over the diagonal of a."""
-    return max(abs(p - q) for ca, cb in zip(a, b) for p, q in zip(ca, cb)) / math.dist(a[0], a[1])

@@ -2,7 +2,7 @@
 import pytest
 
 import shapes
-from conftest import bbox_error, compilable_deepcad_files, needs_deepcad
+from conftest import compilable_deepcad_files, needs_deepcad
 from img2cadseq.cad import kernel
 from img2cadseq.cad.cq_script import program_to_cadquery_script
 from img2cadseq.cad.deepcad_json import read_deepcad_json
@@ -16,7 +16,7 @@ def _check_script(program):
     rebuilt = kernel.solid_info(namespace["result"].val().wrapped)
     assert rebuilt.valid and rebuilt.solids == direct.solids
     assert rebuilt.volume == pytest.approx(direct.volume, rel=1e-6)
-    assert bbox_error(direct.bbox, rebuilt.bbox) < 1e-6
+    assert kernel.bbox_rel_error(direct.bbox, rebuilt.bbox) < 1e-6
     return source
 
 

@@ -8,7 +8,7 @@ import pytest
 import trimesh
 
 import shapes
-from conftest import ABC, BBOX_MISMATCH_FILES, bbox_error, compilable_deepcad_files, needs_abc, needs_deepcad
+from conftest import ABC, BBOX_MISMATCH_FILES, compilable_deepcad_files, needs_abc, needs_deepcad
 from img2cadseq.cad import kernel
 from img2cadseq.cad.deepcad_json import read_deepcad_json
 from img2cadseq.cad.errors import (CADError, DegenerateCurveError, EmptyResultError, InvalidProgramError,
@@ -26,10 +26,10 @@ def test_deepcad_sample_compiles_to_its_recorded_box(path):
     ours_mm = info.scaled(1000).bbox
     if path.stem in BBOX_MISMATCH_FILES:
         # the recorded box describes another model; ours is the box of the file's own sketch
-        assert bbox_error(recorded_mm, ours_mm) > 0.1
+        assert kernel.bbox_rel_error(recorded_mm, ours_mm) > 0.1
         assert ours_mm[1][2] - ours_mm[0][2] == pytest.approx(31.75)
         return
-    assert bbox_error(recorded_mm, ours_mm) < 1e-6
+    assert kernel.bbox_rel_error(recorded_mm, ours_mm) < 1e-6
 
 
 def test_box_known_answers():

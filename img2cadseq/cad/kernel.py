@@ -108,9 +108,7 @@ def _check_plane(p: SketchPlane, where: str) -> None:
     for name, v in (("x axis", p.x_axis), ("y axis", p.y_axis), ("normal", p.normal)):
         if abs(math.hypot(*v) - 1.0) > 1e-6:
             raise InvalidProgramError(f"{where}: sketch {name} is not a unit vector")
-    (ax, ay, az), (bx, by, bz), (nx, ny, nz) = p.x_axis, p.y_axis, p.normal
-    triple = (ay * bz - az * by) * nx + (az * bx - ax * bz) * ny + (ax * by - ay * bx) * nz
-    if abs(abs(triple) - 1.0) > 1e-6:
+    if abs(abs(p.handedness()) - 1.0) > 1e-6:
         raise InvalidProgramError(f"{where}: sketch axes are not orthonormal")
 
 
@@ -176,8 +174,7 @@ def _wire(loop: Loop, plane: SketchPlane, where: str):
 
 
 def _right_handed(plane: SketchPlane) -> bool:
-    (ax, ay, az), (bx, by, bz), (nx, ny, nz) = plane.x_axis, plane.y_axis, plane.normal
-    return (ay * bz - az * by) * nx + (az * bx - ax * bz) * ny + (ax * by - ay * bx) * nz > 0
+    return plane.handedness() > 0
 
 
 def profile_face(profile, plane: SketchPlane, where: str):
@@ -312,6 +309,11 @@ def bounding_box(shape: TopoDS_Shape) -> list:
     BRepBndLib.AddOptimal_s(shape, box, False, False)
     x0, y0, z0, x1, y1, z1 = box.Get()
     return [[x0, y0, z0], [x1, y1, z1]]
+
+
+def bbox_rel_error(a, b) -> float:
+    """Largest corner-coordinate difference of two boxes, over the diagonal of a."""
+    return max(abs(p - q) for ca, cb in zip(a, b) for p, q in zip(ca, cb)) / math.dist(a[0], a[1])
 
 
 def face_type(face) -> str:

@@ -101,7 +101,7 @@ def _quantize_plane(plane: SketchPlane, bits: int) -> SketchPlane:
     """Normal as spherical angles (theta, phi) and the x axis as its angle gamma from the
     canonical frame, each on the grid."""
     n = np.asarray(plane.normal, float)
-    if float(np.dot(np.cross(plane.x_axis, plane.y_axis), n)) < 0:
+    if plane.handedness() < 0:
         raise ValueError("quantize needs right-handed sketch planes")
     theta = math.acos(max(-1.0, min(1.0, n[2])))
     phi = math.atan2(n[1], n[0])

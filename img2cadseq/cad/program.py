@@ -184,6 +184,11 @@ class SketchPlane:
     y_axis: Vec3
     normal: Vec3
 
+    def handedness(self) -> float:
+        """(x_axis x y_axis) . normal: +1 for a right-handed frame, -1 for a mirrored one."""
+        (ax, ay, az), (bx, by, bz), (nx, ny, nz) = self.x_axis, self.y_axis, self.normal
+        return (ay * bz - az * by) * nx + (az * bx - ax * bz) * ny + (ax * by - ay * bx) * nz
+
     def to_world(self, p: Point2) -> Vec3:
         o, x, y = self.origin, self.x_axis, self.y_axis
         return (o[0] + p[0] * x[0] + p[1] * y[0],

@@ -90,12 +90,8 @@ class ProgramFeatures:
 
 
 def _wrap(a):
-    """Wrap angles to (-pi, pi]."""
+    """Wrap angles (a float or an array) to (-pi, pi]."""
     return np.pi - np.mod(np.pi - a, 2 * np.pi)
-
-
-def _wrap1(a: float) -> float:
-    return math.pi - math.fmod(math.fmod(math.pi - a, 2 * math.pi) + 2 * math.pi, 2 * math.pi)
 
 
 # --- frames and canonical loops ------------------------------------------------------
@@ -125,7 +121,7 @@ def loop_score(loop: Loop, alpha: float, beta: float) -> float:
 def _cc_row(c: Curve, heading: float) -> tuple[list[float], float]:
     """The 8-d row of a curve entered with tangent `heading`, and its end tangent."""
     theta = c.start_tangent()
-    dtheta = _wrap1(theta - heading)
+    dtheta = float(_wrap(theta - heading))
     if isinstance(c, Circle):
         return [0.0, dtheta, c.curvature, 0.0, 0.0, 0.0, 1.0, 0.0], theta
     ex, ey = c.end[0] - c.start[0], c.end[1] - c.start[1]
@@ -139,7 +135,7 @@ def _cc_row(c: Curve, heading: float) -> tuple[list[float], float]:
 def encode_loop(loop: Loop, cfg: HierarchyConfig) -> tuple[list[float], list[list[float]]]:
     """(SP row, CC rows with the closing EOS) of a canonical loop."""
     first = loop.curves[0]
-    theta0 = _wrap1(first.start_tangent())
+    theta0 = float(_wrap(first.start_tangent()))
     heading = theta0
     rows = []
     for c in loop.curves:
