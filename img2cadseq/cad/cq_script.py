@@ -60,10 +60,10 @@ def program_to_cadquery_script(program: CADProgram, to_mm: float = 1000.0) -> st
                      f"depth {_num(depth * to_mm)} mm starting {_num(lo * to_mm)} mm along the normal")
         lines.append(f"plane_{i} = cq.Plane(origin={_vec(plane.origin, to_mm)}, "
                      f"xDir={_vec(plane.x_axis)}, normal={_vec(plane.normal)})")
-        groups, k = [], 0  # block_in_frame keeps the loops in profile order
+        groups, first = [], 0  # block_in_frame keeps the loops in profile order
         for prof in ext.profiles:
-            groups.append(_outer_first(loops[k:k + len(prof.loops)]))
-            k += len(prof.loops)
+            groups.append(_outer_first(loops[first:first + len(prof.loops)]))
+            first += len(prof.loops)
         names = []
         for j, group in enumerate(groups, 1):
             name = f"extrude_{i}" if len(groups) == 1 else f"extrude_{i}_{j}"

@@ -8,6 +8,17 @@ from . import geometry2d as g2
 from .program import Extrude, Loop, SketchPlane
 
 
+def frame_from_hint(normal, x_hint) -> tuple[np.ndarray, np.ndarray]:
+    """The right-handed in-plane (x, y) for a normal: x is `x_hint` made perpendicular to
+    the normal and unit, y = n x x."""
+    n = np.asarray(normal, dtype=float)
+    n = n / np.linalg.norm(n)
+    hint = np.asarray(x_hint, dtype=float)
+    x = hint - np.dot(hint, n) * n
+    x /= np.linalg.norm(x)
+    return x, np.cross(n, x)
+
+
 def canonical_frame(normal) -> tuple[np.ndarray, np.ndarray]:
     """A deterministic right-handed (x, y) for a normal: x from the world axis least
     aligned with it (lowest index on ties), y = n x x."""
@@ -15,9 +26,7 @@ def canonical_frame(normal) -> tuple[np.ndarray, np.ndarray]:
     n = n / np.linalg.norm(n)
     a = np.zeros(3)
     a[int(np.argmin(np.abs(n) + np.arange(3) * 1e-12))] = 1.0
-    x = a - np.dot(a, n) * n
-    x /= np.linalg.norm(x)
-    return x, np.cross(n, x)
+    return frame_from_hint(n, a)
 
 
 def block_in_frame(ext: Extrude, x_axis=None) -> tuple[SketchPlane, list[Loop], float]:
@@ -26,13 +35,7 @@ def block_in_frame(ext: Extrude, x_axis=None) -> tuple[SketchPlane, list[Loop], 
     interval so that the extrude becomes one-sided with depth > 0."""
     n = np.asarray(ext.plane.normal, dtype=float)
     n = n / np.linalg.norm(n)
-    if x_axis is None:
-        cx, cy = canonical_frame(n)
-    else:
-        cx = np.asarray(x_axis, dtype=float)
-        cx = cx - np.dot(cx, n) * n
-        cx /= np.linalg.norm(cx)
-        cy = np.cross(n, cx)
+    cx, cy = canonical_frame(n) if x_axis is None else frame_from_hint(n, x_axis)
     lo, hi = ext.extent.interval()
     origin = np.asarray(ext.plane.origin, dtype=float) + lo * n
     X, Y = np.asarray(ext.plane.x_axis), np.asarray(ext.plane.y_axis)

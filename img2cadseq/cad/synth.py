@@ -39,7 +39,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from .frames import canonical_frame
+from .frames import canonical_frame, frame_from_hint
 from .program import (Arc, CADProgram, Circle, Extent, ExtentType, Extrude, Line, Loop,
                       Operation, Point2, Profile, SketchPlane)
 
@@ -172,13 +172,8 @@ def plane_from_normal(origin, normal, x_hint=None) -> SketchPlane:
     with it) and y = normal x x."""
     n = np.asarray(normal, dtype=float)
     n = n / np.linalg.norm(n)
-    if x_hint is None:
-        x = canonical_frame(n)[0]
-    else:
-        hint = np.asarray(x_hint, dtype=float)
-        x = hint - np.dot(hint, n) * n
-        x = x / np.linalg.norm(x)
-    return SketchPlane(_vec(origin), _vec(x), _vec(np.cross(n, x)), _vec(n))
+    x, y = canonical_frame(n) if x_hint is None else frame_from_hint(n, x_hint)
+    return SketchPlane(_vec(origin), _vec(x), _vec(y), _vec(n))
 
 
 def _xy_plane(z: float) -> SketchPlane:
