@@ -5,6 +5,7 @@
     img2cadseq cad roundtrip IN.json [--json]
     img2cadseq cad synth --n N --seed S -o DIR
     img2cadseq cad script IN.json -o OUT.py
+    img2cadseq data prepare --source synth|deepcad|abc|printcad [--input DIR] -o OUT [options]
 
 Exit status: 0 on success, 2 on bad input (one line on stderr, no traceback).
 Lengths are reported in millimetres: DeepCAD JSON is read as metres.
@@ -157,15 +158,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("input")
     p.add_argument("-o", "--output", required=True)
     p.set_defaults(func=cmd_script)
+
+    from .data.cli import add_prepare_arguments, run_prepare
+    data = top.add_parser("data", help="prepared datasets (Ray Data)").add_subparsers(dest="command", required=True)
+    p = data.add_parser("prepare", help="models -> parquet shards of points, renders and features")
+    add_prepare_arguments(p)
+    p.set_defaults(func=run_prepare)
     return parser
 
 
 def main(argv=None) -> int:
     from .cad.errors import CADError
+    from .config import ConfigError
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (CADError, UsageError, OSError) as e:
+    except (CADError, ConfigError, UsageError, OSError) as e:
         print(f"img2cadseq: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
 

@@ -31,3 +31,12 @@ def compilable_deepcad_files() -> list[Path]:
 
 needs_deepcad = pytest.mark.skipif(not DEEPCAD.is_dir(), reason=f"real DeepCAD samples not found at {DEEPCAD}")
 needs_abc = pytest.mark.skipif(not ABC.is_dir(), reason=f"real ABC samples not found at {ABC}")
+
+
+@pytest.fixture(scope="session")
+def ray_local():
+    """One private local Ray instance (2 CPUs) for the tests that need Ray."""
+    import ray
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()

@@ -122,9 +122,11 @@ def test_stl_uses_the_paper_tessellation_in_mm(tmp_path):
     assert np.allclose(mesh.extents, [60, 40, 8], atol=1e-3)
     assert mesh.volume == pytest.approx((60 * 40 - math.pi * 36) * 8, rel=2e-3)
     # 0.1 rad angular deflection: the hole of the plate has at least 2*pi/0.1 segments
-    verts, tris, face_id = kernel.tessellate(shape)
+    tess = kernel.tessellate(shape)
+    verts, tris, face_id = tess.vertices, tess.triangles, tess.face_id
     assert tris.shape[1] == 3 and face_id.shape == (len(tris),)
-    assert len(np.unique(face_id)) == 7
+    assert len(np.unique(face_id)) == 7 and sorted(tess.face_types) == ["cylinder"] + ["plane"] * 6
+    assert np.allclose(np.linalg.norm(tess.normals, axis=1), 1.0)
     on_hole = np.abs(np.hypot(verts[:, 0] - 0.03, verts[:, 1] - 0.02) - 0.006) < 1e-9
     assert on_hole.sum() >= 2 * 63
 

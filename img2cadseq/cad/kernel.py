@@ -29,6 +29,7 @@ from OCP.BRepBndLib import BRepBndLib
 from OCP.BRepBuilderAPI import (BRepBuilderAPI_MakeEdge, BRepBuilderAPI_MakeFace,
                                 BRepBuilderAPI_MakeWire, BRepBuilderAPI_Transform)
 from OCP.BRepCheck import BRepCheck_Analyzer
+from OCP.BRepLib import BRepLib_ToolTriangulatedShape
 from OCP.BRepGProp import BRepGProp
 from OCP.BRepMesh import BRepMesh_IncrementalMesh
 from OCP.BRepPrimAPI import BRepPrimAPI_MakePrism
@@ -242,6 +243,10 @@ def count_subshapes(shape: TopoDS_Shape, kind) -> int:
     return m.Extent()
 
 
+def face_count(shape: TopoDS_Shape) -> int:
+    return count_subshapes(shape, TopAbs_FACE)
+
+
 def volume(shape: TopoDS_Shape, rel_precision: float | None = 1e-9) -> float:
     """Volume by adaptive Gauss integration to `rel_precision`; None is OCC's quick
     fixed-order rule, which is off by ~1e-6 relative on some curved parts."""
@@ -369,6 +374,22 @@ def scaled_shape(shape: TopoDS_Shape, factor: float) -> TopoDS_Shape:
     return BRepBuilderAPI_Transform(shape, t, True).Shape()
 
 
+def normalized_shape(shape: TopoDS_Shape, size: float = 0.75) -> tuple[TopoDS_Shape, float, tuple]:
+    """Centre the shape's exact box at the origin and scale its largest half-extent to
+    `size` (the normalisation of programs, for shapes read from STEP files); returns
+    (shape, scale, translate) with normalised = scale * original + translate."""
+    lo, hi = (np.asarray(c, float) for c in bounding_box(shape))
+    half = float(np.max(hi - lo)) / 2.0
+    if not half > 0:
+        raise EmptyResultError("the shape has an empty bounding box")
+    scale = size / half
+    translate = -scale * (lo + hi) / 2.0
+    t = gp_Trsf()
+    t.SetScale(gp_Pnt(0, 0, 0), scale)
+    t.SetTranslationPart(gp_Vec(*translate))
+    return BRepBuilderAPI_Transform(shape, t, True).Shape(), scale, tuple(translate.tolist())
+
+
 def export_step(shape: TopoDS_Shape, path: str | Path, to_mm: float = METRES_TO_MM) -> None:
     """Write AP214 STEP in millimetres; `to_mm` converts the shape's units (metres: 1000)."""
     writer = STEPControl_Writer()
@@ -427,37 +448,67 @@ def mesh(shape: TopoDS_Shape, linear: float = PAPER_LINEAR_DEFLECTION,
     BRepMesh_IncrementalMesh(shape, linear * normalized_length_unit(shape), False, angular, False)
 
 
-def tessellate(shape: TopoDS_Shape, linear: float = PAPER_LINEAR_DEFLECTION,
-               angular: float = PAPER_ANGULAR_DEFLECTION):
-    """Mesh the shape: (vertices (V, 3) float64, triangles (T, 3) int64, face_id (T,) int64).
+@dataclass
+class Tessellation:
+    """A triangulated solid.
 
-    face_id indexes the faces in TopExp.MapShapes order (1-based there, 0-based here).
-    Triangles are wound so that their normals point out of the solid.
+    vertices (V, 3) float64; triangles (T, 3) int64, wound so that normals point out of
+    the solid; face_id (T,) int64, the BRep face of each triangle in TopExp.MapShapes
+    order (1-based there, 0-based here); normals (V, 3) float64, the exact unit surface
+    normal at each vertex (outward); face_types (F,) the surface type of each face.
+    Every face has its own vertices, so normals do not blur across edges.
     """
+    vertices: np.ndarray
+    triangles: np.ndarray
+    face_id: np.ndarray
+    normals: np.ndarray
+    face_types: tuple
+
+
+def _face_arrays(face):
+    """(nodes (n, 3), triangles (t, 3) 0-based local, normals (n, 3)) of a meshed face, or None."""
+    loc = TopLoc_Location()
+    tri = BRep_Tool.Triangulation_s(face, loc)
+    if tri is None or tri.NbTriangles() == 0:
+        return None
+    if not tri.HasNormals():
+        BRepLib_ToolTriangulatedShape.ComputeNormals_s(face, tri)
+    trsf = loc.Transformation()
+    n = tri.NbNodes()
+    nodes = np.array([tri.Node(k).Transformed(trsf).Coord() for k in range(1, n + 1)])
+    normals = np.array([tri.Normal(k).Transformed(trsf).Coord() for k in range(1, n + 1)])
+    t = np.array([tri.Triangle(k).Get() for k in range(1, tri.NbTriangles() + 1)], dtype=np.int64) - 1
+    if face.Orientation() == TopAbs_REVERSED:
+        t = t[:, ::-1]
+        normals = -normals
+    return nodes, t, normals
+
+
+def tessellate(shape: TopoDS_Shape, linear: float = PAPER_LINEAR_DEFLECTION,
+               angular: float = PAPER_ANGULAR_DEFLECTION) -> Tessellation:
+    """Mesh the shape with the paper's deflections (`linear` in normalised units)."""
     mesh(shape, linear, angular)
     faces = TopTools_IndexedMapOfShape()
     TopExp.MapShapes_s(shape, TopAbs_FACE, faces)
-    verts, tris, ids = [], [], []
+    verts, tris, ids, normals, types = [], [], [], [], []
     offset = 0
     for i in range(1, faces.Extent() + 1):
         face = TopoDS.Face_s(faces.FindKey(i))
-        loc = TopLoc_Location()
-        tri = BRep_Tool.Triangulation_s(face, loc)
-        if tri is None:
+        types.append(face_type(face))
+        arrays = _face_arrays(face)
+        if arrays is None:
             continue
-        trsf = loc.Transformation()
-        nodes = np.array([[p.X(), p.Y(), p.Z()] for p in
-                          (tri.Node(k).Transformed(trsf) for k in range(1, tri.NbNodes() + 1))])
-        t = np.array([tri.Triangle(k).Get() for k in range(1, tri.NbTriangles() + 1)], dtype=np.int64) - 1
-        if face.Orientation() == TopAbs_REVERSED:
-            t = t[:, ::-1]
+        nodes, t, nrm = arrays
         verts.append(nodes)
         tris.append(t + offset)
+        normals.append(nrm)
         ids.append(np.full(len(t), i - 1, dtype=np.int64))
         offset += len(nodes)
     if not verts:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
-    return np.concatenate(verts), np.concatenate(tris), np.concatenate(ids)
+        return Tessellation(np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.int64),
+                            np.zeros((0, 3)), tuple(types))
+    return Tessellation(np.concatenate(verts), np.concatenate(tris), np.concatenate(ids),
+                        np.concatenate(normals), tuple(types))
 
 
 def export_stl(shape: TopoDS_Shape, path: str | Path, to_mm: float = METRES_TO_MM,

@@ -825,14 +825,30 @@ def generate_program(family: str, rng: np.random.Generator, name: str = "") -> C
     return CADProgram(tuple(build(rng)), name or family, {"family": family})
 
 
-def generate(n: int, seed: int = 0, families: Sequence[str] | None = None) -> list[CADProgram]:
-    """n parts; part i is of family families[i % len(families)] and drawn from its own
-    generator seeded with (seed, i), so it is the same whatever n is."""
+def _checked_families(families: Sequence[str] | None) -> tuple[str, ...]:
     families = FAMILIES if families is None else tuple(families)
     if not families:
         raise ValueError("no part families given")
     for family in families:
         if family not in _BUILDERS:
             raise ValueError(f"unknown part family {family!r}; known: {', '.join(FAMILIES)}")
-    return [generate_program(family, np.random.default_rng([seed, i]), f"{family}_{seed}_{i:05d}")
-            for i, family in ((i, families[i % len(families)]) for i in range(n))]
+    return families
+
+
+def part_name(index: int, seed: int = 0, families: Sequence[str] | None = None) -> str:
+    families = _checked_families(families)
+    return f"{families[index % len(families)]}_{seed}_{index:05d}"
+
+
+def generate_part(index: int, seed: int = 0, families: Sequence[str] | None = None) -> CADProgram:
+    """Part `index` of the batch `generate(n, seed, families)`, for any n > index."""
+    families = _checked_families(families)
+    family = families[index % len(families)]
+    return generate_program(family, np.random.default_rng([seed, index]), part_name(index, seed, families))
+
+
+def generate(n: int, seed: int = 0, families: Sequence[str] | None = None) -> list[CADProgram]:
+    """n parts; part i is of family families[i % len(families)] and drawn from its own
+    generator seeded with (seed, i), so it is the same whatever n is."""
+    families = _checked_families(families)
+    return [generate_part(i, seed, families) for i in range(n)]

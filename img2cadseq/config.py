@@ -1,0 +1,109 @@
+"""Dataclass configs, one per stage, with the paper's values as defaults.
+
+A config file (JSON or YAML) holds a mapping with the same nested keys; unknown keys are
+an error (a typo must not silently fall back to a default). Resources (CPUs per Ray
+worker or actor) live here and nowhere else: on 2 CPUs several Ray defaults deadlock
+(see the README), so every stage sizes its slots from its config.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, get_type_hints
+
+
+class ConfigError(ValueError):
+    """A config file or option that cannot be used (one-line message)."""
+
+
+@dataclass
+class RecordConfig:
+    """What one prepared model holds (the paper's settings by default)."""
+    n_points: int = 4096
+    n_views: int = 4
+    image_size: int = 224
+    linear_deflection: float = 0.001   # in normalised units
+    angular_deflection: float = 0.1    # radians
+    sharp_angle_deg: float = 30.0      # faces meeting at more than this form a sharp edge
+    elevation_range: tuple = (-20.0, 60.0)
+    camera_distance: float = 3.0       # with the 45 degree view, a 1.15-radius sphere fits the frame
+    view_angle_deg: float = 45.0
+    render: bool = True
+    seed: int = 0                      # with the model id, seeds its points and cameras
+
+
+@dataclass
+class CurationConfig:
+    """CAD-220K: ABC models binned by face count, then downsampled per tier."""
+    tier_edges: tuple = (10, 50, 100)  # tiers 1-10, 11-50, 51-100, >100 faces
+    tier_targets: tuple = (40_000, 120_000, 30_000, 30_000)
+    total: int | None = None           # default: min(sum(targets), models that read)
+    seed: int = 0
+
+
+@dataclass
+class DataResources:
+    """Ray slots of the prepare job; the defaults fit a 2-CPU machine."""
+    num_cpus: int | None = None        # for a private local instance; None = all cores
+    workers: int = 2                   # actors building records
+    cpus_per_worker: float = 0.5       # < 1 leaves CPU slots for Ray Data's own tasks
+    batches_in_flight: int = 2         # per actor, so the next shard is queued
+
+
+@dataclass
+class PrepareConfig:
+    source: str = "synth"              # synth | deepcad | abc | printcad
+    input: str | None = None           # folder (deepcad, abc, printcad); unused for synth
+    output: str = "data/prepared"
+    shard_size: int = 8                # models per parquet shard (one actor call)
+    limit: int | None = None           # first N models only (sorted by id)
+    synth_n: int = 300
+    synth_seed: int = 0
+    split_file: str | None = None      # default: <input>/train_val_test_split.json if present
+    curate: bool = False               # abc: curate CAD-220K tiers first
+    record: RecordConfig = field(default_factory=RecordConfig)
+    curation: CurationConfig = field(default_factory=CurationConfig)
+    resources: DataResources = field(default_factory=DataResources)
+
+
+def from_dict(cls, data: dict[str, Any], where: str = "config"):
+    """Build dataclass `cls` from a nested mapping, rejecting unknown keys."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
+    hints = get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}")
+    values = {}
+    for key, value in data.items():
+        hint = hints[key]
+        if dataclasses.is_dataclass(hint):
+            values[key] = from_dict(hint, value, f"{where}.{key}")
+        elif isinstance(value, list):
+            values[key] = tuple(value)
+        else:
+            values[key] = value
+    return cls(**values)
+
+
+def to_dict(config) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def read_config_file(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such config file")
+    text = path.read_text()
+    try:
+        if path.suffix.lower() in (".yaml", ".yml"):
+            import yaml
+            data = yaml.safe_load(text) or {}
+        else:
+            data = json.loads(text)
+    except Exception as e:  # a parse error, whatever the parser's class
+        raise ConfigError(f"{path}: not a valid config file: {str(e).splitlines()[0]}") from None
+    return data

@@ -1,0 +1,83 @@
+"""`img2cadseq data prepare` and `jobs/prepare_data.py`: options -> PrepareConfig -> prepare().
+
+A config file (--config, JSON or YAML, keys as in `config.PrepareConfig`) is read
+first; command-line options override it.
+"""
+from __future__ import annotations
+
+import argparse
+
+from ..config import ConfigError, PrepareConfig, from_dict, read_config_file
+
+# option -> (path in the config, type)
+_OVERRIDES = {
+    "source": (("source",), str), "input": (("input",), str), "output": (("output",), str),
+    "n": (("synth_n",), int), "seed": (("synth_seed",), int), "limit": (("limit",), int),
+    "shard_size": (("shard_size",), int), "split_file": (("split_file",), str),
+    "points": (("record", "n_points"), int), "views": (("record", "n_views"), int),
+    "image_size": (("record", "image_size"), int),
+    "workers": (("resources", "workers"), int), "cpus_per_worker": (("resources", "cpus_per_worker"), float),
+    "num_cpus": (("resources", "num_cpus"), int), "curation_total": (("curation", "total"), int),
+}
+
+
+def add_prepare_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--source", choices=("synth", "deepcad", "abc", "printcad"), help="default: synth")
+    p.add_argument("--input", help="folder of models (deepcad, abc, printcad)")
+    p.add_argument("--output", "-o", help="output folder (default data/prepared); a rerun resumes")
+    p.add_argument("--config", help="JSON or YAML file with PrepareConfig keys")
+    p.add_argument("--n", type=int, help="synth: number of generated parts (default 300)")
+    p.add_argument("--seed", type=int, help="synth: generator seed")
+    p.add_argument("--limit", type=int, help="only the first N models (by id)")
+    p.add_argument("--shard-size", type=int, help="models per shard (default 8)")
+    p.add_argument("--split-file", help="official split JSON (default: <input>/train_val_test_split.json)")
+    p.add_argument("--points", type=int, help="points per model (default 4096)")
+    p.add_argument("--views", type=int, help="rendered views per model (default 4)")
+    p.add_argument("--image-size", type=int, help="view size in pixels (default 224)")
+    p.add_argument("--no-render", action="store_true", help="skip the renders (programs and points only)")
+    p.add_argument("--curate", action="store_true", help="abc: select CAD-220K face-count tiers first")
+    p.add_argument("--curation-total", type=int, help="abc --curate: models to select (default: all tiers allow)")
+    p.add_argument("--workers", type=int, help="Ray actors building records (default 2)")
+    p.add_argument("--cpus-per-worker", type=float, help="Ray CPU slots per actor (default 0.5)")
+    p.add_argument("--num-cpus", type=int, help="CPUs of the private local Ray instance (default: all)")
+
+
+def config_from_args(args: argparse.Namespace) -> PrepareConfig:
+    data = read_config_file(args.config) if args.config else {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{args.config}: expected a mapping at the top level")
+    for option, (path, kind) in _OVERRIDES.items():
+        value = getattr(args, option)
+        if value is None:
+            continue
+        node = data
+        for key in path[:-1]:
+            node = node.setdefault(key, {})
+        node[path[-1]] = kind(value)
+    if args.no_render:
+        data.setdefault("record", {})["render"] = False
+    if args.curate:
+        data["curate"] = True
+    cfg = from_dict(PrepareConfig, data)
+    _check(cfg)
+    return cfg
+
+
+def _check(cfg: PrepareConfig) -> None:
+    positive = {"shard_size": cfg.shard_size, "record.n_points": cfg.record.n_points,
+                "record.n_views": cfg.record.n_views, "record.image_size": cfg.record.image_size,
+                "resources.workers": cfg.resources.workers}
+    for name, value in positive.items():
+        if not isinstance(value, int) or value < 1:
+            raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+    if not cfg.resources.cpus_per_worker > 0:
+        raise ConfigError("resources.cpus_per_worker must be > 0")
+    if cfg.source == "synth" and cfg.synth_n < 1:
+        raise ConfigError("synth_n must be at least 1")
+
+
+def run_prepare(args: argparse.Namespace) -> int:
+    from .prepare import prepare
+    prepare(config_from_args(args))
+    return 0
+

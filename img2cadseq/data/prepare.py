@@ -1,0 +1,270 @@
+"""The prepare job: items -> records in parquet shards, on Ray Data.
+
+Output folder:
+
+    plan.json              the items, their splits and their shard (fixed on the first run)
+    shards/shard-00000.parquet       records (see data/shards.py)
+    shards/shard-00000.done.json     written last: ids built, errors, timings
+    errors.parquet         one row per failed model: id, source, path, error_type, reason
+    manifest.json          counts, failures by reason, splits, config, package versions
+    curation.json          (abc with curate) the CAD-220K tiers and the chosen ids
+
+Each Ray Data row is one shard; a pool of `ShardBuilder` actors (persistent processes,
+so OpenCascade never runs in a forked child) builds its records and writes the shard.
+A model that fails becomes an error row and the shard goes on. A shard counts as
+finished when its `.done.json` exists, so a rerun on the same folder skips finished
+shards and builds the rest.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import sys
+import time
+from collections import Counter
+from datetime import datetime, timezone
+from pathlib import Path
+
+from ..config import ConfigError, PrepareConfig, RecordConfig, from_dict, to_dict
+from . import splits as split_lib
+from .records import try_build_record
+from .shards import errors_to_table, write_atomically, write_shard
+from .sources import SPLIT_FILE_NAME, list_items
+
+PLAN_FILE, MANIFEST_FILE, ERRORS_FILE = "plan.json", "manifest.json", "errors.parquet"
+SHARD_DIR = "shards"
+
+
+def shard_stem(k: int) -> str:
+    return f"shard-{k:05d}"
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+# --- the per-shard work (runs in Ray actors, or in any process) ----------------------
+
+def build_shard(k: int, items: list[dict], cfg: RecordConfig, out: Path, renderer=None) -> dict:
+    """Build and write shard k; returns (and writes) its done marker."""
+    t0 = time.perf_counter()
+    rows, errors, timing = [], [], Counter()
+    for item in items:
+        record, error = try_build_record(item, cfg, renderer)
+        if record is None:
+            errors.append(error)
+            continue
+        rows.append(record)
+        timing.update({key[2:]: value for key, value in record.items() if key.startswith("t_")})
+    shard_dir = out / SHARD_DIR
+    file = None
+    if rows:
+        file = f"{SHARD_DIR}/{shard_stem(k)}.parquet"
+        write_shard(rows, out / file, cfg)
+    marker = {"shard": k, "file": file, "ids": [r["id"] for r in rows],
+              "splits": [r["split"] for r in rows], "has_program": [bool(r["program_json"]) for r in rows],
+              "errors": errors,
+              "timing_ms": {key: round(v, 2) for key, v in timing.items()},
+              "seconds": round(time.perf_counter() - t0, 3)}
+    tmp = shard_dir / f"{shard_stem(k)}.done.json.tmp"
+    shard_dir.mkdir(parents=True, exist_ok=True)
+    tmp.write_text(json.dumps(marker))
+    tmp.replace(shard_dir / f"{shard_stem(k)}.done.json")
+    return marker
+
+
+class ShardBuilder:
+    """Ray Data actor: one renderer (one offscreen GL context) per process."""
+
+    def __init__(self, record_config: dict, output: str):
+        self.cfg = from_dict(RecordConfig, record_config)
+        self.out = Path(output)
+        self._renderer = None
+
+    def renderer(self, items: list[dict]):
+        if self._renderer is None and self.cfg.render and any(i["source"] != "printcad" for i in items):
+            from ..geometry.render import MeshRenderer
+            self._renderer = MeshRenderer(self.cfg.image_size)
+        return self._renderer
+
+    def __call__(self, batch: dict) -> dict:
+        out = {"shard": [], "ok": [], "failed": [], "seconds": []}
+        for k, items_json in zip(batch["shard"], batch["items"]):
+            items = json.loads(str(items_json))
+            marker = build_shard(int(k), items, self.cfg, self.out, self.renderer(items))
+            out["shard"].append(int(k))
+            out["ok"].append(len(marker["ids"]))
+            out["failed"].append(len(marker["errors"]))
+            out["seconds"].append(marker["seconds"])
+        return out
+
+
+# --- plan -----------------------------------------------------------------------------
+
+def _fingerprint(cfg: PrepareConfig) -> dict:
+    """What decides the content of the shards (resources do not)."""
+    d = to_dict(cfg)
+    d.pop("resources")
+    d.pop("output")
+    if d["input"]:
+        d["input"] = str(Path(d["input"]).resolve())
+    return d
+
+
+def _split_file(cfg: PrepareConfig) -> Path | None:
+    if cfg.split_file:
+        path = Path(cfg.split_file)
+        if not path.is_file():
+            raise ConfigError(f"{path}: no such split file")
+        return path
+    if cfg.input and (Path(cfg.input) / SPLIT_FILE_NAME).is_file():
+        return Path(cfg.input) / SPLIT_FILE_NAME
+    return None
+
+
+def make_plan(cfg: PrepareConfig, out: Path) -> dict:
+    items = list_items(cfg.source, cfg.input, cfg.synth_n, cfg.synth_seed, None if cfg.curate else cfg.limit)
+    curation = None
+    if cfg.curate:
+        if cfg.source != "abc":
+            raise ConfigError("--curate applies to --source abc only")
+        from .curate import curate_cad220k
+        curation = curate_cad220k(items, cfg.curation, cfg.resources, out)
+        items = curation.pop("items")
+        if cfg.limit is not None:
+            items = items[:cfg.limit]
+    split_path = _split_file(cfg)
+    official = split_lib.load_official_split(split_path) if split_path else None
+    split_summary = split_lib.assign_splits(items, official)
+    split_summary["official_file"] = str(split_path) if split_path else None
+    size = max(1, cfg.shard_size)
+    shards = [items[i:i + size] for i in range(0, len(items), size)]
+    plan = {"fingerprint": _fingerprint(cfg), "n_items": len(items), "splits": split_summary,
+            "curation": curation, "shards": shards}
+    write_json(out / PLAN_FILE, plan)
+    return plan
+
+
+def load_plan(cfg: PrepareConfig, out: Path) -> dict | None:
+    path = out / PLAN_FILE
+    if not path.is_file():
+        return None
+    plan = json.loads(path.read_text())
+    mine = _fingerprint(cfg)
+    if plan["fingerprint"] != mine:
+        keys = sorted(k for k in mine if mine[k] != plan["fingerprint"].get(k))
+        raise ConfigError(f"{out} was prepared with another config (differs in: {', '.join(keys)}); "
+                          "use a new --output folder or delete this one")
+    return plan
+
+
+def write_json(path: Path, data) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    tmp.replace(path)
+
+
+# --- the job ---------------------------------------------------------------------------
+
+def pending_shards(plan: dict, out: Path) -> list[int]:
+    return [k for k in range(len(plan["shards"]))
+            if not (out / SHARD_DIR / f"{shard_stem(k)}.done.json").is_file()]
+
+
+def run_shards_on_ray(plan: dict, pending: list[int], cfg: PrepareConfig, out: Path, log=_log) -> None:
+    import ray
+    from ray.data import ActorPoolStrategy, DataContext
+    res = cfg.resources
+    DataContext.get_current().enable_progress_bars = False  # one line per shard instead
+    rows = [{"shard": k, "items": json.dumps(plan["shards"][k])} for k in pending]
+    ds = ray.data.from_items(rows, override_num_blocks=len(rows))
+    ds = ds.map_batches(
+        ShardBuilder, batch_size=1, num_cpus=res.cpus_per_worker,
+        fn_constructor_kwargs={"record_config": to_dict(cfg.record), "output": str(out.resolve())},
+        compute=ActorPoolStrategy(size=max(1, min(res.workers, len(rows))),
+                                  max_tasks_in_flight_per_actor=res.batches_in_flight))
+    t0, done, models, failed = time.perf_counter(), 0, 0, 0
+    for row in ds.iter_rows():
+        done += 1
+        models += row["ok"] + row["failed"]
+        failed += row["failed"]
+        elapsed = time.perf_counter() - t0
+        log(f"  shard {row['shard']:5d} done ({row['ok']} ok, {row['failed']} failed) | "
+            f"{done}/{len(rows)} shards, {models} models, {failed} failed, {models / elapsed:.2f} models/s")
+
+
+def prepare(cfg: PrepareConfig, log=_log) -> dict:
+    """Run (or resume) the job; returns the manifest."""
+    from ..ray_session import ray_session
+    out = Path(cfg.output)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    plan = load_plan(cfg, out)
+    with ray_session(cfg.resources.num_cpus) if (plan is None and cfg.curate) else contextlib.nullcontext():
+        if plan is None:
+            plan = make_plan(cfg, out)
+    pending = pending_shards(plan, out)
+    log(f"prepare {cfg.source}: {plan['n_items']} models in {len(plan['shards'])} shards; "
+        f"{len(plan['shards']) - len(pending)} already done, {len(pending)} to build")
+    if pending:
+        with ray_session(cfg.resources.num_cpus):
+            run_shards_on_ray(plan, pending, cfg, out, log)
+    manifest = write_manifest(cfg, plan, out, time.perf_counter() - t0, resumed=len(plan["shards"]) - len(pending))
+    log(f"wrote {out / MANIFEST_FILE}: {manifest['counts']['records']} records, "
+        f"{manifest['counts']['failed']} failed ({', '.join(f'{k}: {v}' for k, v in manifest['failures_by_reason'].items()) or 'none'})")
+    return manifest
+
+
+def package_versions() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+    out = {"python": sys.version.split()[0]}
+    for name in ("img2cadseq", "ray", "torch", "cadquery", "cadquery-ocp", "vtk", "numpy", "pyarrow", "scipy",
+                 "trimesh", "pillow"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def write_manifest(cfg: PrepareConfig, plan: dict, out: Path, seconds: float, resumed: int) -> dict:
+    markers = []
+    for k in range(len(plan["shards"])):
+        path = out / SHARD_DIR / f"{shard_stem(k)}.done.json"
+        if path.is_file():
+            markers.append(json.loads(path.read_text()))
+        else:  # the job stopped before this shard finished (e.g. a worker died)
+            markers.append({"shard": k, "file": None, "ids": [], "splits": [], "has_program": [],
+                            "timing_ms": {}, "seconds": 0,
+                            "errors": [{"id": i["id"], "source": i["source"], "path": str(i.get("path", "")),
+                                        "error_type": "ShardNotFinished",
+                                        "reason": f"shard {k} did not finish; rerun to resume"}
+                                       for i in plan["shards"][k]]})
+    errors = [e for m in markers for e in m["errors"]]
+    write_atomically(errors_to_table(errors), out / ERRORS_FILE)
+    timing = Counter()
+    for m in markers:
+        timing.update(m["timing_ms"])
+    records = sum(len(m["ids"]) for m in markers)
+    by_split = Counter(s for m in markers for s in m["splits"])
+    manifest = {
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "source": cfg.source, "input": cfg.input,
+        "counts": {"models": plan["n_items"], "records": records, "failed": len(errors),
+                   "by_split": {s: by_split.get(s, 0) for s in split_lib.SPLITS},
+                   "shards": len(plan["shards"]), "shards_resumed": resumed},
+        "failures_by_reason": dict(Counter(e["error_type"] for e in errors).most_common()),
+        "errors_table": ERRORS_FILE,
+        "splits": plan["splits"],
+        "curation": plan["curation"] and {k: v for k, v in plan["curation"].items() if k not in ("ids", "faces")},
+        "shards": [{"file": m["file"], "rows": len(m["ids"]), "ids": m["ids"], "splits": m["splits"],
+                    "has_program": m["has_program"]} for m in markers if m["file"]],
+        "timing_ms_total": {k: round(v, 1) for k, v in timing.items()},
+        "seconds_this_run": round(seconds, 2),
+        "config": to_dict(cfg),
+        "record_config": dataclasses.asdict(cfg.record),
+        "versions": package_versions(),
+    }
+    write_json(out / MANIFEST_FILE, manifest)
+    return manifest

@@ -1,0 +1,15 @@
+"""Prepare a dataset on Ray Data: `python jobs/prepare_data.py --source deepcad --input DIR -o OUT`.
+
+Also `ray job submit --working-dir . -- python jobs/prepare_data.py ...` on a cluster
+(the output folder must then be on storage every node sees). Options: see --help or
+`img2cadseq data prepare --help`; the work is `img2cadseq.data.prepare.prepare`.
+"""
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from img2cadseq.cli import main  # noqa: E402
+
+if __name__ == "__main__":
+    sys.exit(main(["data", "prepare", *sys.argv[1:]]))
