@@ -1,6 +1,10 @@
-"""The main job. For now: generate a batch of procedural parts and write their STEP
-files, DeepCAD JSON and a summary under --out. Later stages (data, training,
-reconstruction) are added here as they land.
+"""The main job, end to end on whatever machine it runs on. So far:
+
+1. parts: generate --n procedural parts; STEP, DeepCAD JSON and summary.json in OUT/parts;
+2. data: prepare the same parts on Ray Data (points, labels, renders, features) into
+   OUT/data (parquet shards + manifest.json; a rerun resumes).
+
+Later stages (training, reconstruction) are added here as they land.
 
     python jobs/run_all.py --out runs/demo [--n 48] [--seed 0]
 """
@@ -28,6 +32,13 @@ def main(argv=None) -> int:
     summary = write_synth_batch(args.n, args.seed, out)
     print(json.dumps({k: v for k, v in summary.items() if k != "failures"}, indent=1))
     print(f"STEP files and summary.json in {out}")
+
+    from img2cadseq.config import PrepareConfig
+    from img2cadseq.data.prepare import prepare
+    data = Path(args.out) / "data"
+    manifest = prepare(PrepareConfig(source="synth", synth_n=args.n, synth_seed=args.seed, output=str(data)))
+    print(json.dumps(manifest["counts"], indent=1))
+    print(f"prepared shards and manifest.json in {data}")
     return 0
 
 

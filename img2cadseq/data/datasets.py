@@ -76,7 +76,7 @@ class ProgramDataset(PreparedDataset):
         r = self.row(i)
         out = {k: r[k] for k in ("id", "program_json")}
         for k in ("eb", "sp", "cc"):
-            out[k] = torch.from_numpy(np.ascontiguousarray(r[k], np.float32))
+            out[k] = torch.from_numpy(np.array(r[k], np.float32))
         for k in ("sp_block", "cc_loop"):
             out[k] = torch.from_numpy(r[k].astype(np.int64))
         return out
@@ -119,7 +119,7 @@ class PointDataset(PreparedDataset):
             keep = torch.randperm(len(r["points"]))[:self.n_points].numpy()
         out = {"id": r["id"]}
         for k in ("points", "normals", "sharp_distance"):
-            out[k] = torch.from_numpy(np.ascontiguousarray(r[k][keep], np.float32))
+            out[k] = torch.from_numpy(np.array(r[k][keep], np.float32))
         for k in ("primitive", "face_id"):
             out[k] = torch.from_numpy(r[k][keep].astype(np.int64))
         return out
@@ -145,9 +145,9 @@ class ImagePointDataset(PreparedDataset):
             v = int(self.view)
             if not r["view_mask"][v]:
                 raise IndexError(f"model {r['id']} has no view {v}")
-        image = torch.from_numpy(np.ascontiguousarray(r["images"][v])).permute(2, 0, 1).float() / 255.0
+        image = torch.from_numpy(np.array(r["images"][v])).permute(2, 0, 1).float() / 255.0
         return {"id": r["id"], "image": image, "view": v,
                 "intrinsics": torch.from_numpy(r["camera_intrinsics"][v].astype(np.float32)),
                 "extrinsics": torch.from_numpy(r["camera_extrinsics"][v].astype(np.float32)),
-                "points": torch.from_numpy(np.ascontiguousarray(r["points"], np.float32)),
-                "normals": torch.from_numpy(np.ascontiguousarray(r["normals"], np.float32))}
+                "points": torch.from_numpy(np.array(r["points"], np.float32)),
+                "normals": torch.from_numpy(np.array(r["normals"], np.float32))}
