@@ -9,9 +9,10 @@ fresh folder under /tmp (deleted at the end):
 - loop:  this process, shards one after another, one `MeshRenderer`;
 - pool:  `multiprocessing` spawn Pool(2), one renderer per worker (initializer),
          `imap_unordered(chunksize=1)`;
-- ray1 / ray2: `prepare(cfg)` with workers = num_cpus = 1 / 2, inside a private Ray
-         instance that this script starts (`ray.init(address="local", ...)`) before the
-         clock starts and shuts down after.
+- ray1 / ray2: `prepare(cfg)` with workers = num_cpus = 1 / 2 (other resources at their
+         defaults), inside a private Ray instance that this script starts before the
+         clock (`ray.init(address="local", ..., log_to_driver=False)`: the actors' VTK
+         warnings at shutdown would flood the output) and shuts down after.
 
 Wall seconds run from just before the plan is made to the mtime of the last shard's
 `.done.json`. They include worker start-up (spawn, imports, renderer, first frame) but
@@ -29,6 +30,10 @@ the shards' build seconds summed over W x wall (below 1: idle workers).
 
 Where the time goes: the markers' `timing_ms` summed, in ms per model, beside the
 one-core floors of perf-notes.md (a 3-extrude part; the synth parts vary in size).
+
+Takes a few minutes at the defaults. Run it on an idle machine: Ray starts its workers
+at nice 15, so any other load slows the Ray modes far more than loop and pool, and
+compare runs of the same `--n` only (the parts differ in size).
 """
 from __future__ import annotations
 
@@ -91,11 +96,11 @@ def measure(mode: str, args, root: Path) -> dict:
     cfg = PrepareConfig(source="synth", synth_n=args.n, synth_seed=args.seed, shard_size=args.shard_size,
                         output=str(out))
     cfg.resources.workers = cfg.resources.num_cpus = workers
+    print(f"{mode}: {args.n} models, {workers} worker(s) ...", file=sys.stderr, flush=True)
     if ray.is_initialized():
         ray.shutdown()
     if mode.startswith("ray"):
-        ray.init(address="local", num_cpus=workers, include_dashboard=False)
-    print(f"{mode}: {args.n} models, {workers} worker(s) ...", file=sys.stderr, flush=True)
+        ray.init(address="local", num_cpus=workers, include_dashboard=False, log_to_driver=False)
     try:
         t0 = time.time()
         {"loop": run_loop, "pool": run_pool}.get(mode, run_ray)(cfg, out)
@@ -131,7 +136,8 @@ def report(res: dict) -> dict:
             wall = res[a]["models_per_s"] / res[b]["models_per_s"]
             steady = res[a]["steady_models_per_s"] / res[b]["steady_models_per_s"]
             ratios[f"{a}/{b}"] = {"wall": wall, "steady": steady, "target": target}
-            verdict = "" if target is None else f"  target >= {target:.2f}: {'ok' if wall >= target else 'BELOW'}"
+            verdict = "" if target is None else (f"  target >= {target:.2f}: wall {'ok' if wall >= target else 'BELOW'}, "
+                                                 f"steady {'ok' if steady >= target else 'BELOW'}")
             print(f"{a + ' / ' + b:12} wall {wall:5.2f}x  steady {steady:5.2f}x{verdict}")
     print(f"\nms per model (share){'':2}" + "".join(f"{m:>14}" for m in res) + f"{'floor':>8}")
     for step in (*STEPS, "total"):
@@ -142,6 +148,8 @@ def report(res: dict) -> dict:
             cells += f"{v:8.1f} ({100 * v / tot:3.0f}%)" if tot else f"{'-':>14}"
         floor = FLOORS.get(step)
         print(f"  {step:20}" + cells + (f"{floor:8.1f}" if floor else f"{'-':>8}"))
+    print("  (floors: one core, a 3-extrude part, tessellate = mesh 78 + copy 12, render = 4 x 3.7; "
+          "the sample floor is trimesh's bare sampling, without normals, face ids or sharp-edge distances)")
     return ratios
 
 

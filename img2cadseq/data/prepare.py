@@ -28,7 +28,6 @@ from pathlib import Path
 
 from ..config import ConfigError, PrepareConfig, RecordConfig, from_dict, to_dict
 from . import splits as split_lib
-from .records import try_build_record
 from .shards import errors_to_table, write_atomically, write_shard
 from .sources import SPLIT_FILE_NAME, list_items
 
@@ -48,6 +47,7 @@ def _log(msg: str) -> None:
 
 def build_shard(k: int, items: list[dict], cfg: RecordConfig, out: Path, renderer=None) -> dict:
     """Build and write shard k; returns (and writes) its done marker."""
+    from .records import try_build_record  # OpenCascade: only where records are built, not in the driver
     t0 = time.perf_counter()
     rows, errors, timing = [], [], Counter()
     for item in items:

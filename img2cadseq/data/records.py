@@ -32,9 +32,7 @@ from ..cad.normalize import normalize
 from ..config import RecordConfig
 from ..encoding.hierarchy import encode_program
 from ..geometry.sampling import PRIMITIVE_INDEX, sample_surface
-
-PROGRAM_SUFFIXES = (".json",)
-STEP_SUFFIXES = (".step", ".stp")
+from .sources import PROGRAM_SUFFIXES, STEP_SUFFIXES
 
 
 def model_rng(model_id: str, seed: int) -> np.random.Generator:

@@ -23,9 +23,10 @@ from pathlib import Path
 
 from ..cad.errors import InvalidInputError
 from ..cad.synth import part_name
-from .records import PROGRAM_SUFFIXES, STEP_SUFFIXES
 
 SOURCES = ("synth", "deepcad", "abc", "printcad")
+PROGRAM_SUFFIXES = (".json",)
+STEP_SUFFIXES = (".step", ".stp")
 SPLIT_FILE_NAME = "train_val_test_split.json"
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png")
 MAX_PHOTOS = 4
