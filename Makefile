@@ -25,6 +25,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(VPY) benchmarks/bench_compile.py
+	$(VPY) benchmarks/bench_prepare.py
 
 clean:
 	rm -rf $(VENV) runs
