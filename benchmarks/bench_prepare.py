@@ -1,6 +1,6 @@
 """Prepare-job throughput (models/s): the same per-model function four ways, in one run.
 
-    python benchmarks/bench_prepare.py [--n 192] [--shard-size 8] [--modes loop,pool,ray1,ray2] [--json FILE]
+    python benchmarks/bench_prepare.py [--n 192] [--shard-size 8] [--modes loop,pool,ray1,ray2,actors1,actors2] [--json FILE]
 
 Every mode runs `data.prepare.build_shard` (one `try_build_record` per item, one parquet
 shard) over the same plan (`--source synth`, `--n` parts, `--seed`), each into its own
@@ -10,7 +10,8 @@ fresh folder under /tmp (deleted at the end):
 - pool:  `multiprocessing` spawn Pool(2), one renderer per worker (initializer),
          `imap_unordered(chunksize=1)`;
 - ray1 / ray2: `prepare(cfg)` with workers = num_cpus = 1 / 2 (other resources at their
-         defaults), inside a private Ray instance that this script starts before the
+         defaults: the Ray Data executor); actors1 / actors2 the same with
+         `resources.executor = "actors"` (plain Ray actors fed by `ray.wait`); all inside a private Ray instance that this script starts before the
          clock (`ray.init(address="local", ..., log_to_driver=False)`: the actors' VTK
          warnings at shutdown would flood the output) and shuts down after.
 
@@ -49,10 +50,11 @@ from pathlib import Path
 from img2cadseq.config import PrepareConfig
 from img2cadseq.data import prepare as prep
 
-MODES = ("loop", "pool", "ray1", "ray2")
+MODES = ("loop", "pool", "ray1", "ray2", "actors1", "actors2")
 STEPS = ("load", "compile", "tessellate", "sample", "encode", "render")
 FLOORS = {"compile": 21, "tessellate": 90, "sample": 1.5, "render": 4 * 3.7, "total": 130}
-TARGETS = (("ray1", "loop", 0.85), ("ray2", "pool", 0.90), ("pool", "loop", None))
+TARGETS = (("ray1", "loop", 0.85), ("ray2", "pool", 0.90), ("actors1", "loop", 0.85), ("actors2", "pool", 0.90),
+           ("pool", "loop", None))
 
 _renderer = None  # one per pool worker
 
@@ -90,16 +92,18 @@ def run_ray(cfg: PrepareConfig, out: Path) -> None:
 
 def measure(mode: str, args, root: Path) -> dict:
     import ray
-    workers = 1 if mode in ("loop", "ray1") else 2
+    workers = 1 if mode in ("loop", "ray1", "actors1") else 2
     out = root / mode
     out.mkdir()
     cfg = PrepareConfig(source="synth", synth_n=args.n, synth_seed=args.seed, shard_size=args.shard_size,
                         output=str(out))
     cfg.resources.workers = cfg.resources.num_cpus = workers
+    if mode.startswith("actors"):
+        cfg.resources.executor = "actors"
     print(f"{mode}: {args.n} models, {workers} worker(s) ...", file=sys.stderr, flush=True)
     if ray.is_initialized():
         ray.shutdown()
-    if mode.startswith("ray"):
+    if mode.startswith(("ray", "actors")):
         ray.init(address="local", num_cpus=workers, include_dashboard=False, log_to_driver=False)
     try:
         t0 = time.time()
@@ -125,9 +129,9 @@ def measure(mode: str, args, root: Path) -> dict:
 
 
 def report(res: dict) -> dict:
-    print(f"\n{'mode':6} {'models':>6} {'failed':>6} {'seconds':>8} {'models/s':>9} {'steady/s':>9} {'start':>6} {'util':>5}")
+    print(f"\n{'mode':7} {'models':>6} {'failed':>6} {'seconds':>8} {'models/s':>9} {'steady/s':>9} {'start':>6} {'util':>5}")
     for mode, r in res.items():
-        print(f"{mode:6} {r['models']:6d} {r['models'] - r['records']:6d} {r['seconds']:8.2f} "
+        print(f"{mode:7} {r['models']:6d} {r['models'] - r['records']:6d} {r['seconds']:8.2f} "
               f"{r['models_per_s']:9.2f} {r['steady_models_per_s']:9.2f} {r['start_seconds']:6.2f} {r['util']:5.2f}")
     ratios = {}
     print()

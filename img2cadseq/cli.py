@@ -126,8 +126,15 @@ def _ensure_parent(path: Path) -> None:
         raise UsageError(f"{path.parent}: no such directory")
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """Option mistakes get the same one-line error and exit status 2 as bad input."""
+
+    def error(self, message: str):
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="img2cadseq", description="Img2CADSeq: images to editable CAD.")
+    parser = OneLineParser(prog="img2cadseq", description="Img2CADSeq: images to editable CAD.")
     top = parser.add_subparsers(dest="group", required=True)
     cad = top.add_parser("cad", help="CAD programs, solids and files").add_subparsers(dest="command", required=True)
 

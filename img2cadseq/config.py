@@ -49,7 +49,8 @@ class DataResources:
     num_cpus: int | None = None        # for a private local instance; None = all cores
     workers: int = 2                   # actors building records
     cpus_per_worker: float = 0.5       # < 1 leaves CPU slots for Ray Data's own tasks
-    batches_in_flight: int = 2         # per actor, so the next shard is queued
+    batches_in_flight: int = 2         # ray_data: shards queued per actor (1 leaves gaps)
+    executor: str = "ray_data"         # ray_data | actors (plain actors: less start-up, see README)
 
 
 @dataclass

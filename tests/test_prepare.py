@@ -66,9 +66,13 @@ def test_deepcad_job_records_empty_profiles_and_resumes(tmp_path, ray_local):
     assert again["counts"]["records"] == manifest["counts"]["records"]
 
 
-def test_synth_job_builds_every_part(tmp_path, ray_local):
+@pytest.mark.parametrize("executor", ["ray_data", "actors"])
+def test_synth_job_builds_every_part(tmp_path, ray_local, executor):
     cfg = config(tmp_path, source="synth", synth_n=40, synth_seed=3, shard_size=6)
-    manifest = prepare(cfg, log=lambda m: None)
+    cfg.resources.executor = executor
+    lines = []
+    manifest = prepare(cfg, log=lines.append)
+    assert sum(line.startswith("  shard") for line in lines) == 7  # progress: a line per shard
     assert manifest["counts"]["records"] == 40 and manifest["counts"]["failed"] == 0
     assert manifest["splits"]["method"] == "hashed"
     counts = manifest["splits"]["counts"]
@@ -115,7 +119,8 @@ def test_prepare_cli_bad_input_exits_2_with_one_line(tmp_path):
     cases = [["--source", "deepcad", "--input", str(tmp_path / "missing")],
              ["--source", "abc"],
              ["--config", str(tmp_path / "nope.json")],
-             ["--shard-size", "0"]]
+             ["--shard-size", "0"],
+             ["--executor", "threads"]]
     (tmp_path / "bad.json").write_text(json.dumps({"record": {"n_pionts": 3}}))
     cases.append(["--config", str(tmp_path / "bad.json")])
     for args in cases:
@@ -123,7 +128,7 @@ def test_prepare_cli_bad_input_exits_2_with_one_line(tmp_path):
                               capture_output=True, text=True, env=env, timeout=120)
         assert proc.returncode == 2, (args, proc.stderr)
         lines = proc.stderr.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("img2cadseq: error:"), (args, proc.stderr)
+        assert len(lines) == 1 and lines[0].startswith("img2cadseq") and ": error: " in lines[0], (args, proc.stderr)
 
 
 def test_scaled_targets_keep_the_paper_proportions():

@@ -17,7 +17,7 @@ _OVERRIDES = {
     "points": (("record", "n_points"), int), "views": (("record", "n_views"), int),
     "image_size": (("record", "image_size"), int),
     "workers": (("resources", "workers"), int), "cpus_per_worker": (("resources", "cpus_per_worker"), float),
-    "num_cpus": (("resources", "num_cpus"), int), "curation_total": (("curation", "total"), int),
+    "num_cpus": (("resources", "num_cpus"), int), "executor": (("resources", "executor"), str), "curation_total": (("curation", "total"), int),
 }
 
 
@@ -40,6 +40,8 @@ def add_prepare_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, help="Ray actors building records (default 2)")
     p.add_argument("--cpus-per-worker", type=float, help="Ray CPU slots per actor (default 0.5)")
     p.add_argument("--num-cpus", type=int, help="CPUs of the private local Ray instance (default: all)")
+    p.add_argument("--executor", choices=("ray_data", "actors"),
+                   help="ray_data (default): a Ray Data actor pool; actors: plain Ray actors (less start-up)")
 
 
 def config_from_args(args: argparse.Namespace) -> PrepareConfig:
@@ -70,6 +72,8 @@ def _check(cfg: PrepareConfig) -> None:
     for name, value in positive.items():
         if not isinstance(value, int) or value < 1:
             raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+    if cfg.resources.executor not in ("ray_data", "actors"):
+        raise ConfigError(f"resources.executor must be ray_data or actors, got {cfg.resources.executor!r}")
     if not cfg.resources.cpus_per_worker > 0:
         raise ConfigError("resources.cpus_per_worker must be > 0")
     if cfg.source == "synth" and cfg.synth_n < 1:

@@ -11,6 +11,8 @@ Output folder:
 
 Each Ray Data row is one shard; a pool of `ShardBuilder` actors (persistent processes,
 so OpenCascade never runs in a forked child) builds its records and writes the shard.
+`resources.executor = "actors"` feeds the same actors with plain Ray calls instead,
+which skips Ray Data's fixed start-up (see the README for the measured difference).
 A model that fails becomes an error row and the shard goes on. A shard counts as
 finished when its `.done.json` exists, so a rerun on the same folder skips finished
 shards and builds the rest.
@@ -172,26 +174,83 @@ def pending_shards(plan: dict, out: Path) -> list[int]:
             if not (out / SHARD_DIR / f"{shard_stem(k)}.done.json").is_file()]
 
 
-def run_shards_on_ray(plan: dict, pending: list[int], cfg: PrepareConfig, out: Path, log=_log) -> None:
+class _Progress:
+    """One line per finished shard, with the running totals."""
+
+    def __init__(self, shards: int, log):
+        self.shards, self.log = shards, log
+        self.t0, self.done, self.models, self.failed = time.perf_counter(), 0, 0, 0
+
+    def shard_done(self, shard: int, ok: int, failed: int) -> None:
+        self.done += 1
+        self.models += ok + failed
+        self.failed += failed
+        rate = self.models / max(time.perf_counter() - self.t0, 1e-9)
+        self.log(f"  shard {shard:5d} done ({ok} ok, {failed} failed) | {self.done}/{self.shards} shards, "
+                 f"{self.models} models, {self.failed} failed, {rate:.2f} models/s")
+
+
+def _shard_rows(plan: dict, pending: list[int]) -> list[dict]:
+    return [{"shard": k, "items": json.dumps(plan["shards"][k])} for k in pending]
+
+
+def run_shards_on_ray_data(plan: dict, pending: list[int], cfg: PrepareConfig, out: Path, log=_log) -> None:
+    """Ray Data: one row per shard, mapped by a fixed pool of ShardBuilder actors."""
     import ray
     from ray.data import ActorPoolStrategy, DataContext
     res = cfg.resources
     DataContext.get_current().enable_progress_bars = False  # one line per shard instead
-    rows = [{"shard": k, "items": json.dumps(plan["shards"][k])} for k in pending]
+    rows = _shard_rows(plan, pending)
     ds = ray.data.from_items(rows, override_num_blocks=len(rows))
     ds = ds.map_batches(
         ShardBuilder, batch_size=1, num_cpus=res.cpus_per_worker,
         fn_constructor_kwargs={"record_config": to_dict(cfg.record), "output": str(out.resolve())},
         compute=ActorPoolStrategy(size=max(1, min(res.workers, len(rows))),
                                   max_tasks_in_flight_per_actor=res.batches_in_flight))
-    t0, done, models, failed = time.perf_counter(), 0, 0, 0
+    progress = _Progress(len(rows), log)
     for row in ds.iter_rows():
-        done += 1
-        models += row["ok"] + row["failed"]
-        failed += row["failed"]
-        elapsed = time.perf_counter() - t0
-        log(f"  shard {row['shard']:5d} done ({row['ok']} ok, {row['failed']} failed) | "
-            f"{done}/{len(rows)} shards, {models} models, {failed} failed, {models / elapsed:.2f} models/s")
+        progress.shard_done(row["shard"], row["ok"], row["failed"])
+
+
+def run_shards_on_actors(plan: dict, pending: list[int], cfg: PrepareConfig, out: Path, log=_log) -> None:
+    """Plain Ray actors fed one shard at a time with `ray.wait`: none of Ray Data's
+    start-up (its stats, autoscaling and location actors) and no queued tail, which
+    matters on a small machine. A dead actor (a crash in native code) is replaced and
+    its shard left unfinished, so the manifest lists it and a rerun retries it."""
+    import ray
+    from ray.exceptions import RayActorError
+    res = cfg.resources
+    builder = ray.remote(num_cpus=res.cpus_per_worker, max_restarts=0)(ShardBuilder)
+    args = (to_dict(cfg.record), str(out.resolve()))
+    queue = _shard_rows(plan, pending)
+    running: dict = {}
+    progress = _Progress(len(queue), log)
+
+    def submit(actor) -> None:
+        if queue:
+            row = queue.pop(0)
+            running[actor.__call__.remote({"shard": [row["shard"]], "items": [row["items"]]})] = (actor, row)
+
+    actors = [builder.remote(*args) for _ in range(max(1, min(res.workers, len(queue))))]
+    for actor in actors:
+        submit(actor)
+    while running:
+        [ref], _ = ray.wait(list(running), num_returns=1)
+        actor, row = running.pop(ref)
+        try:
+            result = ray.get(ref)
+            progress.shard_done(result["shard"][0], result["ok"][0], result["failed"][0])
+        except RayActorError as e:
+            log(f"  shard {row['shard']:5d} lost: its worker died ({type(e).__name__}); left for a rerun")
+            ray.kill(actor)
+            actor = builder.remote(*args)
+            actors.append(actor)
+        submit(actor)
+    for actor in actors:
+        ray.kill(actor)
+
+
+EXECUTORS = {"ray_data": run_shards_on_ray_data, "actors": run_shards_on_actors}
 
 
 def prepare(cfg: PrepareConfig, log=_log) -> dict:
@@ -209,7 +268,7 @@ def prepare(cfg: PrepareConfig, log=_log) -> dict:
         f"{len(plan['shards']) - len(pending)} already done, {len(pending)} to build")
     if pending:
         with ray_session(cfg.resources.num_cpus):
-            run_shards_on_ray(plan, pending, cfg, out, log)
+            EXECUTORS[cfg.resources.executor](plan, pending, cfg, out, log)
     manifest = write_manifest(cfg, plan, out, time.perf_counter() - t0, resumed=len(plan["shards"]) - len(pending))
     log(f"wrote {out / MANIFEST_FILE}: {manifest['counts']['records']} records, "
         f"{manifest['counts']['failed']} failed ({', '.join(f'{k}: {v}' for k, v in manifest['failures_by_reason'].items()) or 'none'})")
