@@ -1,6 +1,7 @@
 """Prepare-job throughput (models/s): the same per-model function four ways, in one run.
 
-    python benchmarks/bench_prepare.py [--n 192] [--shard-size 8] [--modes loop,pool,ray1,ray2,actors1,actors2] [--json FILE]
+    python benchmarks/bench_prepare.py [--n 192] [--shard-size 8] [--repeat R]
+        [--modes loop,pool,ray1,ray2,actors1,actors2] [--json FILE]
 
 Every mode runs `data.prepare.build_shard` (one `try_build_record` per item, one parquet
 shard) over the same plan (`--source synth`, `--n` parts, `--seed`), each into its own
@@ -163,19 +164,31 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--shard-size", type=int, default=8, help="models per shard")
     ap.add_argument("--modes", default=",".join(MODES), help=f"comma-separated subset of {','.join(MODES)}")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="rounds of all modes, interleaved; each mode's median round is reported")
     ap.add_argument("--json", help="also write the figures to this file")
     args = ap.parse_args(argv)
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     if bad := sorted(set(modes) - set(MODES)):
         ap.error(f"unknown mode(s) {', '.join(bad)}; choose from {', '.join(MODES)}")
     root = Path(tempfile.mkdtemp(prefix="bench_prepare-", dir="/tmp"))
+    rounds: dict[str, list] = {m: [] for m in modes}
     try:
-        results = {m: measure(m, args, root) for m in modes}
+        for r in range(max(1, args.repeat)):
+            (root / f"round{r}").mkdir()
+            for m in modes:
+                rounds[m].append(measure(m, args, root / f"round{r}"))
     finally:
         shutil.rmtree(root, ignore_errors=True)
+    # the machine's speed drifts between runs: interleaved rounds and medians damp it
+    results = {m: sorted(runs, key=lambda x: x["models_per_s"])[len(runs) // 2] for m, runs in rounds.items()}
+    if args.repeat > 1:
+        for m, runs in rounds.items():
+            print(f"{m}: models/s per round " + ", ".join(f"{x['models_per_s']:.2f}" for x in runs), file=sys.stderr)
     ratios = report(results)
     if args.json:
-        Path(args.json).write_text(json.dumps({"args": vars(args), "modes": results, "ratios": ratios}, indent=1))
+        Path(args.json).write_text(json.dumps({"args": vars(args), "modes": results, "rounds": rounds,
+                                               "ratios": ratios}, indent=1))
     return 0
 
 

@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# A one-node Ray cluster started from the project's environment, for `ray job submit`.
+#
+#   cluster/local.sh start [NUM_CPUS]   # head node; job server on http://127.0.0.1:8265
+#   cluster/local.sh stop
+#
+# Jobs run with the `python` that was on PATH where the cluster started, so this puts
+# .venv/bin first. Ray 2.61 refuses to start a head node without an auth token: one is
+# generated in ~/.ray/auth_token when missing (the job CLI reads it from there).
+# Then, from the repo root:
+#   .venv/bin/ray job submit --address http://127.0.0.1:8265 --working-dir . -- \
+#       python jobs/prepare_data.py --source synth --n 300 -o /abs/path/out
+# (the upload honours .gitignore, so .venv, runs/ and data/ stay behind; use an absolute
+# output path: the job runs in a copy of the working dir).
+set -euo pipefail
+repo=$(cd "$(dirname "$0")/.." && pwd)
+export PATH="$repo/.venv/bin:$PATH"
+case "${1:-}" in
+  start)
+    [ -s "$HOME/.ray/auth_token" ] || ray get-auth-token --generate >/dev/null
+    ray start --head --num-cpus="${2:-$(nproc)}" --dashboard-host=127.0.0.1 --disable-usage-stats
+    ;;
+  stop)
+    ray stop
+    ;;
+  *)
+    echo "usage: cluster/local.sh start [NUM_CPUS] | stop" >&2
+    exit 2
+    ;;
+esac
