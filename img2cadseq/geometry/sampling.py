@@ -109,8 +109,8 @@ def sharp_edges(tess: Tessellation, sharp_angle_deg: float = 30.0) -> np.ndarray
     return tess.vertices[edges]
 
 
-def sharp_edge_distance(points: np.ndarray, segments: np.ndarray, spacing: float = 0.02,
-                        candidates: int = 8) -> np.ndarray:
+def sharp_edge_distance(points: np.ndarray, segments: np.ndarray, spacing: float = 0.01,
+                        candidates: int = 4) -> np.ndarray:
     """Distance (N,) float32 from each point to the nearest segment; inf when there are none.
 
     Segments are indexed by sample points at most `spacing` apart along them (in the
