@@ -137,3 +137,47 @@ def test_scaled_targets_keep_the_paper_proportions():
     assert sum(scaled_targets((40_000, 120_000, 30_000, 30_000), 13)) == 13
     assert [tier_of(n, (10, 50, 100)) for n in (1, 10, 11, 50, 51, 100, 101)] == [0, 0, 1, 1, 2, 2, 3]
     assert np.all(np.diff([tier_of(n, (10, 50, 100)) for n in range(1, 300)]) >= 0)
+
+
+def _shard_builders() -> list[int]:
+    pids = []
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            cmd = open(f"/proc/{pid}/cmdline").read()
+        except OSError:
+            continue
+        if "ShardBuilder" in cmd:
+            pids.append(int(pid))
+    return pids
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("executor", ["ray_data", "actors"])
+def test_a_worker_killed_mid_job_loses_no_model(tmp_path, ray_local, executor):
+    """SIGKILL one record-building worker while the job runs (a crash in native code
+    looks the same): Ray Data retries its shard on a restarted actor; the actors
+    executor records the shard as unfinished and the rerun builds it."""
+    import signal
+    import threading
+    import time
+    cfg = config(tmp_path, source="synth", synth_n=48, shard_size=4)
+    cfg.resources.executor = executor
+    result = {}
+    job = threading.Thread(target=lambda: result.update(manifest=prepare(cfg, log=lambda m: None)))
+    job.start()
+    shards = tmp_path / "out" / "shards"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (shards.is_dir() and any(shards.glob("*.done.json"))):
+        time.sleep(0.05)
+    victims = _shard_builders()
+    assert victims, "no worker found to kill"
+    os.kill(victims[0], signal.SIGKILL)
+    job.join(timeout=300)
+    assert not job.is_alive()
+    counts = result["manifest"]["counts"]
+    if executor == "ray_data":
+        assert counts["records"] == 48 and counts["failed"] == 0
+    else:
+        unfinished = result["manifest"]["failures_by_reason"].get("ShardNotFinished", 0)
+        assert counts["records"] + unfinished == 48 and counts["failed"] == unfinished
+        assert prepare(cfg, log=lambda m: None)["counts"]["records"] == 48

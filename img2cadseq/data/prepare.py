@@ -24,6 +24,7 @@ import dataclasses
 import json
 import sys
 import time
+import warnings
 from collections import Counter
 from datetime import datetime, timezone
 from pathlib import Path
@@ -35,6 +36,7 @@ from .sources import SPLIT_FILE_NAME, list_items
 
 PLAN_FILE, MANIFEST_FILE, ERRORS_FILE = "plan.json", "manifest.json", "errors.parquet"
 SHARD_DIR = "shards"
+SHARD_RETRIES = 2  # reruns of a shard whose worker died, before it is left for a rerun
 
 
 def shard_stem(k: int) -> str:
@@ -199,14 +201,23 @@ def run_shards_on_ray_data(plan: dict, pending: list[int], cfg: PrepareConfig, o
     import ray
     from ray.data import ActorPoolStrategy, DataContext
     res = cfg.resources
-    DataContext.get_current().enable_progress_bars = False  # one line per shard instead
+    ctx = DataContext.get_current()
+    ctx.enable_progress_bars = False  # one line per shard instead
+    # A shard whose worker keeps dying (a model crashing native code) must not stop the
+    # job or be retried forever: it is retried SHARD_RETRIES times, then skipped, and
+    # the manifest lists it as unfinished. Read when the dataset is created.
+    ctx.max_errored_blocks = len(pending)
     rows = _shard_rows(plan, pending)
     ds = ray.data.from_items(rows, override_num_blocks=len(rows))
-    ds = ds.map_batches(
-        ShardBuilder, batch_size=1, num_cpus=res.cpus_per_worker,
-        fn_constructor_kwargs={"record_config": to_dict(cfg.record), "output": str(out.resolve())},
-        compute=ActorPoolStrategy(size=max(1, min(res.workers, len(rows))),
-                                  max_tasks_in_flight_per_actor=res.batches_in_flight))
+    with warnings.catch_warnings():
+        # Ray 2.61 has no named parameter for actor retries yet (ray is pinned).
+        warnings.filterwarnings("ignore", message="`ray_remote_args` is deprecated")
+        ds = ds.map_batches(
+            ShardBuilder, batch_size=1, num_cpus=res.cpus_per_worker,
+            max_restarts=-1, max_task_retries=SHARD_RETRIES,
+            fn_constructor_kwargs={"record_config": to_dict(cfg.record), "output": str(out.resolve())},
+            compute=ActorPoolStrategy(size=max(1, min(res.workers, len(rows))),
+                                      max_tasks_in_flight_per_actor=res.batches_in_flight))
     progress = _Progress(len(rows), log)
     for row in ds.iter_rows():
         progress.shard_done(row["shard"], row["ok"], row["failed"])
