@@ -19,6 +19,17 @@ case "${1:-}" in
   start)
     [ -s "$HOME/.ray/auth_token" ] || ray get-auth-token --generate >/dev/null
     ray start --head --num-cpus="${2:-$(nproc)}" --dashboard-host=127.0.0.1 --disable-usage-stats
+    # `ray start` returns before the job agent has registered ("No available agent to
+    # submit job"): wait until a no-op job is accepted.
+    for _ in $(seq 90); do
+      if ray job submit --address http://127.0.0.1:8265 --no-wait -- true >/dev/null 2>&1; then
+        echo "job server ready on http://127.0.0.1:8265"
+        exit 0
+      fi
+      sleep 1
+    done
+    echo "cluster/local.sh: the job server did not accept jobs within 90 s" >&2
+    exit 1
     ;;
   stop)
     ray stop
