@@ -71,15 +71,14 @@ def build_shard(k: int, items: list[dict], cfg: RecordConfig, out: Path, rendere
               "errors": errors,
               "timing_ms": {key: round(v, 2) for key, v in timing.items()},
               "seconds": round(time.perf_counter() - t0, 3)}
-    tmp = shard_dir / f"{shard_stem(k)}.done.json.tmp"
     shard_dir.mkdir(parents=True, exist_ok=True)
-    tmp.write_text(json.dumps(marker))
-    tmp.replace(shard_dir / f"{shard_stem(k)}.done.json")
+    write_json(shard_dir / f"{shard_stem(k)}.done.json", marker)
     return marker
 
 
 class ShardBuilder:
-    """Ray Data actor: one renderer (one offscreen GL context) per process."""
+    """The record-building actor of both executors: one renderer (one offscreen GL
+    context) per process, made on the first shard that needs it."""
 
     def __init__(self, record_config: dict, output: str):
         self.cfg = from_dict(RecordConfig, record_config)
