@@ -210,6 +210,9 @@ class MeshRenderer:
         for i, cam in enumerate(cameras):
             _apply_camera(self._camera, cam)
             images[i] = self._grab()
+        # Ray may run later calls, and the window's destructor, on another thread: an
+        # EGL context still current here would then fail there (EGL_BAD_ACCESS).
+        self._window.ReleaseCurrent()
         return images
 
     def _set_mesh(self, poly: vtkPolyData) -> None:
