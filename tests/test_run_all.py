@@ -14,6 +14,7 @@ def test_run_all_writes_parts_and_summary(tmp_path):
     summary = json.loads((parts / "summary.json").read_text())
     assert summary["written"] == 6 and len(list(parts.glob("*.step"))) == 6
     assert len(summary["families"]) == 6  # one part from each of the first six families
+    assert "eglMakeCurrent" not in r.stderr  # the renderer must not leave its GL context current
     manifest = json.loads((tmp_path / "data" / "manifest.json").read_text())
     assert manifest["counts"]["records"] == 6 and manifest["counts"]["failed"] == 0
 
