@@ -52,6 +52,7 @@ from OCP.gp import gp_Ax2, gp_Ax3, gp_Circ, gp_Dir, gp_Pln, gp_Pnt, gp_Trsf, gp_
 from . import geometry2d as g2
 from .errors import (CADError, DegenerateCurveError, EmptyResultError, InvalidInputError, InvalidProgramError,
                      KernelError, OpenLoopError, SelfIntersectionError, ZeroExtentError)
+from .normalize import NORM_FACTOR, normalization
 from .program import Arc, CADProgram, Circle, Extrude, Line, Loop, Operation, SketchPlane
 
 # OCC's Precision::Confusion: shorter than this, an edge cannot exist.
@@ -374,20 +375,18 @@ def scaled_shape(shape: TopoDS_Shape, factor: float) -> TopoDS_Shape:
     return BRepBuilderAPI_Transform(shape, t, True).Shape()
 
 
-def normalized_shape(shape: TopoDS_Shape, size: float = 0.75) -> tuple[TopoDS_Shape, float, tuple]:
-    """Centre the shape's exact box at the origin and scale its largest half-extent to
-    `size` (the normalisation of programs, for shapes read from STEP files); returns
-    (shape, scale, translate) with normalised = scale * original + translate."""
-    lo, hi = (np.asarray(c, float) for c in bounding_box(shape))
-    half = float(np.max(hi - lo)) / 2.0
-    if not half > 0:
-        raise EmptyResultError("the shape has an empty bounding box")
-    scale = size / half
-    translate = -scale * (lo + hi) / 2.0
+def normalized_shape(shape: TopoDS_Shape, size: float = NORM_FACTOR) -> tuple[TopoDS_Shape, float, tuple]:
+    """The normalisation of programs (`normalize.normalization`) applied to a shape read
+    from a STEP file, on its exact box; returns (shape, scale, translate) with
+    normalised = scale * original + translate."""
+    try:
+        scale, translate = normalization(bounding_box(shape), size)
+    except ValueError:
+        raise EmptyResultError("the shape has an empty bounding box") from None
     t = gp_Trsf()
     t.SetScale(gp_Pnt(0, 0, 0), scale)
     t.SetTranslationPart(gp_Vec(*translate))
-    return BRepBuilderAPI_Transform(shape, t, True).Shape(), scale, tuple(translate.tolist())
+    return BRepBuilderAPI_Transform(shape, t, True).Shape(), scale, translate
 
 
 def export_step(shape: TopoDS_Shape, path: str | Path, to_mm: float = METRES_TO_MM) -> None:
@@ -439,7 +438,7 @@ def read_step(path: str | Path) -> TopoDS_Shape:
 def normalized_length_unit(shape: TopoDS_Shape) -> float:
     """One unit of the DeepCAD-normalised frame in the shape's units (max half-extent / 0.75)."""
     (x0, y0, z0), (x1, y1, z1) = bounding_box(shape)
-    return max(x1 - x0, y1 - y0, z1 - z0) / 2.0 / 0.75
+    return max(x1 - x0, y1 - y0, z1 - z0) / 2.0 / NORM_FACTOR
 
 
 def mesh(shape: TopoDS_Shape, linear: float = PAPER_LINEAR_DEFLECTION,

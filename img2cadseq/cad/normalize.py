@@ -64,14 +64,19 @@ def transform_program(program: CADProgram, scale: float, translate=(0.0, 0.0, 0.
 def normalize(program: CADProgram, bbox=None, size: float = NORM_FACTOR) -> tuple[CADProgram, float, tuple]:
     """Centre and scale into the unit cube; returns (program, scale, translate) with
     normalised = scale * original + translate."""
-    lo, hi = (np.asarray(v, float) for v in (bbox or program_bbox(program)))
-    center = (lo + hi) / 2.0
+    scale, translate = normalization(bbox or program_bbox(program), size)
+    return transform_program(program, scale, translate), scale, translate
+
+
+def normalization(bbox, size: float = NORM_FACTOR) -> tuple[float, tuple]:
+    """(scale, translate) that centre the box [lo, hi] at the origin and bring its
+    largest half-extent to `size`; raises ValueError for an empty box."""
+    lo, hi = (np.asarray(v, float) for v in bbox)
     half = float(np.max(hi - lo)) / 2.0
     if not half > 0:
-        raise ValueError("cannot normalise a program with an empty bounding box")
+        raise ValueError("cannot normalise an empty bounding box")
     scale = size / half
-    translate = tuple((-scale * center).tolist())
-    return transform_program(program, scale, translate), scale, translate
+    return scale, tuple((-scale * (lo + hi) / 2.0).tolist())
 
 
 # --- quantisation -------------------------------------------------------------------

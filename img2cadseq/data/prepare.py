@@ -31,7 +31,7 @@ from pathlib import Path
 
 from ..config import ConfigError, PrepareConfig, RecordConfig, from_dict, to_dict
 from . import splits as split_lib
-from .shards import errors_to_table, write_atomically, write_shard
+from .shards import error_row, errors_to_table, write_atomically, write_shard
 from .sources import SPLIT_FILE_NAME, list_items
 
 PLAN_FILE, MANIFEST_FILE, ERRORS_FILE = "plan.json", "manifest.json", "errors.parquet"
@@ -41,6 +41,11 @@ SHARD_RETRIES = 2  # reruns of a shard whose worker died, before it is left for 
 
 def shard_stem(k: int) -> str:
     return f"shard-{k:05d}"
+
+
+def marker_path(out: Path, k: int) -> Path:
+    """The `.done.json` of shard k: written last, so its presence means the shard is finished."""
+    return out / SHARD_DIR / f"{shard_stem(k)}.done.json"
 
 
 def _log(msg: str) -> None:
@@ -61,7 +66,6 @@ def build_shard(k: int, items: list[dict], cfg: RecordConfig, out: Path, rendere
             continue
         rows.append(record)
         timing.update({key[2:]: value for key, value in record.items() if key.startswith("t_")})
-    shard_dir = out / SHARD_DIR
     file = None
     if rows:
         file = f"{SHARD_DIR}/{shard_stem(k)}.parquet"
@@ -71,8 +75,8 @@ def build_shard(k: int, items: list[dict], cfg: RecordConfig, out: Path, rendere
               "errors": errors,
               "timing_ms": {key: round(v, 2) for key, v in timing.items()},
               "seconds": round(time.perf_counter() - t0, 3)}
-    shard_dir.mkdir(parents=True, exist_ok=True)
-    write_json(shard_dir / f"{shard_stem(k)}.done.json", marker)
+    marker_path(out, k).parent.mkdir(parents=True, exist_ok=True)
+    write_json(marker_path(out, k), marker)
     return marker
 
 
@@ -171,8 +175,7 @@ def write_json(path: Path, data) -> None:
 # --- the job ---------------------------------------------------------------------------
 
 def pending_shards(plan: dict, out: Path) -> list[int]:
-    return [k for k in range(len(plan["shards"]))
-            if not (out / SHARD_DIR / f"{shard_stem(k)}.done.json").is_file()]
+    return [k for k in range(len(plan["shards"])) if not marker_path(out, k).is_file()]
 
 
 class _Progress:
@@ -300,15 +303,13 @@ def package_versions() -> dict:
 def write_manifest(cfg: PrepareConfig, plan: dict, out: Path, seconds: float, resumed: int) -> dict:
     markers = []
     for k in range(len(plan["shards"])):
-        path = out / SHARD_DIR / f"{shard_stem(k)}.done.json"
+        path = marker_path(out, k)
         if path.is_file():
             markers.append(json.loads(path.read_text()))
         else:  # the job stopped before this shard finished (e.g. a worker died)
             markers.append({"shard": k, "file": None, "ids": [], "splits": [], "has_program": [],
                             "timing_ms": {}, "seconds": 0,
-                            "errors": [{"id": i["id"], "source": i["source"], "path": str(i.get("path", "")),
-                                        "error_type": "ShardNotFinished",
-                                        "reason": f"shard {k} did not finish; rerun to resume"}
+                            "errors": [error_row(i, "ShardNotFinished", f"shard {k} did not finish; rerun to resume")
                                        for i in plan["shards"][k]]})
     errors = [e for m in markers for e in m["errors"]]
     write_atomically(errors_to_table(errors), out / ERRORS_FILE)

@@ -31,7 +31,8 @@ from ..cad.errors import CADError, InvalidInputError
 from ..cad.normalize import normalize
 from ..config import RecordConfig
 from ..encoding.hierarchy import encode_program
-from ..geometry.sampling import PRIMITIVE_INDEX, sample_surface
+from ..geometry.sampling import face_primitives, sample_surface
+from .shards import error_row
 from .sources import PROGRAM_SUFFIXES, STEP_SUFFIXES
 
 
@@ -83,18 +84,17 @@ def build_record(item: dict, cfg: RecordConfig, renderer=None) -> dict:
     with timer("compile"):
         if shape is None:
             shape = kernel.compile_program(program)
-        faces = kernel.face_count(shape)
-        if faces == 0:
-            raise CADError("the model has no faces")
     with timer("tessellate"):
         tess = kernel.tessellate(shape, cfg.linear_deflection, cfg.angular_deflection)
+    if not tess.face_types:
+        raise CADError("the model has no faces")
     rng = model_rng(item["id"], cfg.seed)
     with timer("sample"):
         sample = sample_surface(tess, cfg.n_points, rng, cfg.sharp_angle_deg)
     record = {
         "id": item["id"], "source": item["source"], "split": item.get("split", ""),
         "tier": item.get("tier", ""), "scale": float(scale), "translate": np.asarray(translate, np.float64),
-        "n_faces": faces, "face_primitive": np.array([PRIMITIVE_INDEX[t] for t in tess.face_types], np.int8),
+        "n_faces": len(tess.face_types), "face_primitive": face_primitives(tess),
         "points": sample.points, "normals": sample.normals, "face_id": sample.face_id,
         "primitive": sample.primitive, "sharp_distance": sample.sharp_distance,
     }
@@ -168,5 +168,4 @@ def try_build_record(item: dict, cfg: RecordConfig, renderer=None) -> tuple[dict
         kind, reason = type(e).__name__, str(e)
     except Exception as e:  # an unexpected failure is recorded too, marked as such
         kind, reason = f"internal:{type(e).__name__}", str(e)
-    return None, {"id": item["id"], "source": item["source"], "path": str(item.get("path", "")),
-                  "error_type": kind, "reason": reason.splitlines()[0] if reason else kind}
+    return None, error_row(item, kind, reason.splitlines()[0] if reason else kind)

@@ -73,6 +73,12 @@ def write_shard(rows: list[dict], path: Path, cfg: RecordConfig) -> None:
     write_atomically(records_to_table(rows, cfg), path, row_group_size=1)
 
 
+def error_row(item: dict, error_type: str, reason: str) -> dict:
+    """One row of the errors table (ERROR_COLUMNS) for a model that has no record."""
+    return {"id": item["id"], "source": item["source"], "path": str(item.get("path", "")),
+            "error_type": error_type, "reason": reason}
+
+
 def errors_to_table(errors: list[dict]) -> pa.Table:
     return pa.table({c: pa.array([e[c] for e in errors], pa.string()) for c in ERROR_COLUMNS})
 

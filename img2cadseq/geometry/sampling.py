@@ -49,9 +49,13 @@ def sample_surface(tess: Tessellation, n: int, rng: np.random.Generator,
     points = np.einsum("nk,nkd->nd", w, tess.vertices[corners])
     normals = _unit(np.einsum("nk,nkd->nd", w, tess.normals[corners]), fallback=_facet_normals(tess, tri))
     face_id = tess.face_id[tri]
-    types = np.array([PRIMITIVE_INDEX[t] for t in tess.face_types], dtype=np.int8)
     return SurfaceSample(points.astype(np.float32), normals.astype(np.float32), face_id.astype(np.int32),
-                         types[face_id], sharp_edge_distance(points, sharp_edges(tess, sharp_angle_deg)))
+                         face_primitives(tess)[face_id], sharp_edge_distance(points, sharp_edges(tess, sharp_angle_deg)))
+
+
+def face_primitives(tess: Tessellation) -> np.ndarray:
+    """(F,) int8: the primitive type index of each BRep face."""
+    return np.array([PRIMITIVE_INDEX[t] for t in tess.face_types], dtype=np.int8)
 
 
 def _facet_normals(tess: Tessellation, tri: np.ndarray) -> np.ndarray:
