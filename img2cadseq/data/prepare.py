@@ -273,14 +273,16 @@ def prepare(cfg: PrepareConfig, log=_log) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     plan = load_plan(cfg, out)
-    with ray_session(cfg.resources.num_cpus) if (plan is None and cfg.curate) else contextlib.nullcontext():
+    with contextlib.ExitStack() as ray_up:  # Ray starts at most once, and only when needed
         if plan is None:
+            if cfg.curate:  # curation counts faces on Ray
+                ray_up.enter_context(ray_session(cfg.resources.num_cpus))
             plan = make_plan(cfg, out)
-    pending = pending_shards(plan, out)
-    log(f"prepare {cfg.source}: {plan['n_items']} models in {len(plan['shards'])} shards; "
-        f"{len(plan['shards']) - len(pending)} already done, {len(pending)} to build")
-    if pending:
-        with ray_session(cfg.resources.num_cpus):
+        pending = pending_shards(plan, out)
+        log(f"prepare {cfg.source}: {plan['n_items']} models in {len(plan['shards'])} shards; "
+            f"{len(plan['shards']) - len(pending)} already done, {len(pending)} to build")
+        if pending:
+            ray_up.enter_context(ray_session(cfg.resources.num_cpus))  # no-op when already up
             EXECUTORS[cfg.resources.executor](plan, pending, cfg, out, log)
     manifest = write_manifest(cfg, plan, out, time.perf_counter() - t0, resumed=len(plan["shards"]) - len(pending))
     log(f"wrote {out / MANIFEST_FILE}: {manifest['counts']['records']} records, "
