@@ -6,6 +6,10 @@
     img2cadseq cad synth --n N --seed S -o DIR
     img2cadseq cad script IN.json -o OUT.py
     img2cadseq data prepare --source synth|deepcad|abc|printcad [--input DIR] -o OUT [options]
+    img2cadseq train vqvae --data DIR --run RUN [--level eb|sp|cc|all] [--profile paper|cpu|tiny]
+    img2cadseq train diffusion --run RUN [--profile ...]
+    img2cadseq train tokens --run RUN --data DIR [--evaluate]
+    img2cadseq generate --checkpoint RUN --n N -o DIR [--steps S] [--truncation R]
 
 Exit status: 0 on success, 2 on bad input (one line on stderr, no traceback).
 Lengths are reported in millimetres: DeepCAD JSON is read as metres.
@@ -171,6 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = data.add_parser("prepare", help="models -> parquet shards of points, renders and features")
     add_prepare_arguments(p)
     p.set_defaults(func=run_prepare)
+    from .train.cli import add_train_parsers
+    add_train_parsers(top)
     return parser
 
 

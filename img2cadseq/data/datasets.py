@@ -151,3 +151,29 @@ class ImagePointDataset(PreparedDataset):
                 "extrinsics": torch.from_numpy(r["camera_extrinsics"][v].astype(np.float32)),
                 "points": torch.from_numpy(np.array(r["points"], np.float32)),
                 "normals": torch.from_numpy(np.array(r["normals"], np.float32))}
+
+
+def load_program_features(root: str | Path, split: str | None = None) -> list[dict]:
+    """Every program of a prepared folder (optionally one split) in memory, read column by
+    column: [{"id", "split", "program_json", "eb", "sp", "sp_block", "cc", "cc_loop"}].
+
+    The features are small (tens of rows per model), so the codebook stages hold them all
+    instead of reading a row group per item.
+    """
+    root = Path(root)
+    manifest_path = root / "manifest.json"
+    if not manifest_path.is_file():
+        raise FileNotFoundError(f"{root}: no manifest.json (not a prepared data folder)")
+    manifest = json.loads(manifest_path.read_text())
+    out = []
+    for shard in manifest["shards"]:
+        wanted = [r for r, (s, has) in enumerate(zip(shard["splits"], shard["has_program"]))
+                  if has and (split is None or s == split)]
+        if not wanted:
+            continue
+        cols = ShardFile(root / shard["file"]).read_columns(list(ProgramDataset.columns))
+        for r in wanted:
+            item = {k: cols[k][r] for k in ProgramDataset.columns}
+            item["split"] = shard["splits"][r]
+            out.append(item)
+    return out

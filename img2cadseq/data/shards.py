@@ -112,13 +112,18 @@ class ShardFile:
         return self._file.read(columns=[name]).column(name).to_pylist()
 
     def row(self, index: int, columns: list[str]) -> dict:
-        table = self._file.read_row_group(index, columns=columns)
+        return {k: v[0] for k, v in self._decode(self._file.read_row_group(index, columns=columns), columns).items()}
+
+    def read_columns(self, columns: list[str]) -> dict[str, list]:
+        """Whole columns, one entry per row (arrays for array columns)."""
+        return {k: list(v) for k, v in self._decode(self._file.read(columns=columns), columns).items()}
+
+    def _decode(self, table: pa.Table, columns: list[str]) -> dict:
         out = {}
         for name in columns:
             if name in self.shapes:
                 shape, dtype = self.shapes[name]
-                value = column_to_numpy(table.column(name), shape, dtype)
-                out[name] = value[0]
+                out[name] = column_to_numpy(table.column(name), shape, dtype)
             else:
-                out[name] = table.column(name)[0].as_py()
+                out[name] = table.column(name).to_pylist()
         return out

@@ -57,6 +57,8 @@ class HierarchyConfig:
     alpha: float = 1.0    # weight of the diagonal in the loop score
     beta: float = 0.01    # weight of the position penalty (alpha >> beta)
     snap_tolerance: float = 1e-6  # decoded loops closer than this (x loop size) to closed are closed
+    circle_chord_ratio: float = 1e-9  # an Arc/Circle row whose chord is below this x radius is a full circle
+    min_arc_sweep: float = 0.0    # decoded arcs sweeping less than this (radians) become lines
 
 
 @dataclass
@@ -183,14 +185,17 @@ def decode_loop(sp_row, cc_rows, cfg: HierarchyConfig = HierarchyConfig()) -> Lo
         if kind == LINE:
             curves.append(Line(p, end))
             heading = math.atan2(end[1] - p[1], end[0] - p[0])
-        elif kappa != 0.0 and math.hypot(dx, dy) <= 1e-9 / abs(kappa):
+        elif kappa != 0.0 and math.hypot(dx, dy) <= cfg.circle_chord_ratio / abs(kappa):
             r = 1.0 / abs(kappa)
             inv = 1.0 / kappa  # the centre lies 1/kappa along the left normal
             curves.append(Circle((p[0] - inv * st, p[1] + inv * ct), r, kappa > 0))
             heading = theta
         else:
             sweep = 2.0 * math.atan2(dy, dx)
-            curves.append(Arc(p, end, sweep))
+            if abs(sweep) < cfg.min_arc_sweep:
+                curves.append(Line(p, end))
+            else:
+                curves.append(Arc(p, end, sweep))
             heading = theta + sweep
         p = end
     if len(curves) > 1 or (curves and not isinstance(curves[0], Circle)):

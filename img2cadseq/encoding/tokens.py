@@ -1,0 +1,287 @@
+"""One token sequence per program over the three codebooks, and back.
+
+Layout (ids):
+
+    0            PAD   fills the sequence after END
+    1            END   ends the program
+    2 ..         EB codes  (eb_size of them): one per extrude
+    .. ..        SP codes  (sp_size): one per loop
+    .. ..        CC codes  (cc_size): one per curve, and one for each loop's EOS row
+
+A program reads block by block: EB, then for each of its loops (in the SP sort order) SP
+followed by the loop's CC tokens (its curves, then its EOS row), then the next EB; END
+after the last loop, PAD up to `seq_len`. The level of a token is given by its id range,
+so the structure needs no separators: an SP token opens a loop in the current block, a
+CC token extends the current loop. `seq_len` is the longest program of the data the
+layout was built from, plus END.
+
+`HierarchicalTokenizer` holds the three trained VQ-VAEs (`models.vqvae`) and turns
+program features into sequences (`encode`) and sequences into features and programs
+(`decode`); decoding is lenient where a lossy code makes a program almost valid (loops
+snapped closed, near-zero chords read as circles) and reports what it cannot read.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..cad.program import CADProgram
+from .hierarchy import HierarchyConfig, ProgramFeatures, decode_program
+
+PAD, END = 0, 1
+N_SPECIAL = 2
+LEVEL_ORDER = ("eb", "sp", "cc")
+
+# Decoding generated or reconstructed features: loops are snapped closed when their end
+# is within half their size of the start, an arc row whose chord is under 0.2 radius is
+# a circle, and arcs sweeping under ~0.6 degrees are lines.
+LENIENT = HierarchyConfig(snap_tolerance=0.5, circle_chord_ratio=0.2, min_arc_sweep=0.01)
+
+
+class TokenError(ValueError):
+    """A token sequence that does not describe a program."""
+
+
+@dataclass(frozen=True)
+class TokenLayout:
+    eb_size: int
+    sp_size: int
+    cc_size: int
+    seq_len: int
+
+    @property
+    def offsets(self) -> dict[str, int]:
+        return {"eb": N_SPECIAL, "sp": N_SPECIAL + self.eb_size, "cc": N_SPECIAL + self.eb_size + self.sp_size}
+
+    @property
+    def vocab_size(self) -> int:
+        return N_SPECIAL + self.eb_size + self.sp_size + self.cc_size
+
+    def level_of(self, token: int) -> str:
+        """'pad', 'end', 'eb', 'sp' or 'cc'; raises TokenError outside the vocabulary."""
+        if token == PAD:
+            return "pad"
+        if token == END:
+            return "end"
+        off = self.offsets
+        if off["eb"] <= token < off["sp"]:
+            return "eb"
+        if off["sp"] <= token < off["cc"]:
+            return "sp"
+        if off["cc"] <= token < self.vocab_size:
+            return "cc"
+        raise TokenError(f"token {token} is outside the vocabulary of {self.vocab_size}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class ProgramCodes:
+    """The codes of one program by level: eb (E,), sp (L,) with sp_block (L,), cc[j] the
+    codes of loop j (its curves and its EOS row)."""
+    eb: list[int] = field(default_factory=list)
+    sp: list[int] = field(default_factory=list)
+    sp_block: list[int] = field(default_factory=list)
+    cc: list[list[int]] = field(default_factory=list)
+
+
+def assemble(codes: ProgramCodes, layout: TokenLayout, pad: bool = True) -> list[int]:
+    off = layout.offsets
+    seq = []
+    for b, eb in enumerate(codes.eb):
+        seq.append(off["eb"] + eb)
+        for j in (j for j, blk in enumerate(codes.sp_block) if blk == b):
+            seq.append(off["sp"] + codes.sp[j])
+            seq += [off["cc"] + c for c in codes.cc[j]]
+    seq.append(END)
+    if pad:
+        if len(seq) > layout.seq_len:
+            raise TokenError(f"program needs {len(seq)} tokens; the layout holds {layout.seq_len}")
+        seq += [PAD] * (layout.seq_len - len(seq))
+    return seq
+
+
+def parse(tokens, layout: TokenLayout) -> ProgramCodes:
+    """Read a sequence up to END (or the first PAD); raises TokenError when the order is
+    not EB (SP CC+)+ ..., or when a block or loop is empty."""
+    off = layout.offsets
+    codes = ProgramCodes()
+    for pos, tok in enumerate(int(t) for t in tokens):
+        level = layout.level_of(tok)
+        if level in ("end", "pad"):
+            break
+        if level == "eb":
+            if codes.eb and (not codes.sp_block or codes.sp_block[-1] != len(codes.eb) - 1):
+                raise TokenError(f"block {len(codes.eb)} has no loop (position {pos})")
+            codes.eb.append(tok - off["eb"])
+        elif level == "sp":
+            if not codes.eb:
+                raise TokenError(f"a loop before the first block (position {pos})")
+            if codes.cc and not codes.cc[-1]:
+                raise TokenError(f"loop {len(codes.sp) - 1} has no curve (position {pos})")
+            codes.sp.append(tok - off["sp"])
+            codes.sp_block.append(len(codes.eb) - 1)
+            codes.cc.append([])
+        else:
+            if not codes.sp:
+                raise TokenError(f"a curve before the first loop (position {pos})")
+            codes.cc[-1].append(tok - off["cc"])
+    if not codes.eb:
+        raise TokenError("no block")
+    if not codes.sp_block or codes.sp_block[-1] != len(codes.eb) - 1:
+        raise TokenError(f"block {len(codes.eb)} has no loop")
+    if not codes.cc[-1]:
+        raise TokenError(f"loop {len(codes.sp)} has no curve")
+    return codes
+
+
+def _pad_batch(seqs: list[np.ndarray], value=0) -> tuple[torch.Tensor, torch.Tensor]:
+    n = max(len(s) for s in seqs)
+    first = np.asarray(seqs[0])
+    out = np.full((len(seqs), n, *first.shape[1:]), value, dtype=first.dtype)
+    mask = np.zeros((len(seqs), n), bool)
+    for i, s in enumerate(seqs):
+        out[i, :len(s)] = s
+        mask[i, :len(s)] = True
+    return torch.from_numpy(out), torch.from_numpy(mask)
+
+
+class HierarchicalTokenizer:
+    """Program features <-> token sequences through the three level VQ-VAEs.
+
+    models: {"eb"|"sp"|"cc": (LevelVQVAE, FeatureCodec)}; layout defaults to the models'
+    codebook sizes and `seq_len` (set it with `fit_length`).
+    """
+
+    def __init__(self, models: dict, seq_len: int = 0, device: str | torch.device = "cpu", batch_size: int = 512):
+        self.models = {k: (m.eval().to(device), c) for k, (m, c) in models.items()}
+        sizes = {k: m.cfg.codebook_size for k, (m, _) in self.models.items()}
+        self.layout = TokenLayout(sizes["eb"], sizes["sp"], sizes["cc"], seq_len)
+        self.device, self.batch_size = torch.device(device), batch_size
+
+    @classmethod
+    def load(cls, vqvae_dir: str | Path, seq_len: int = 0, device="cpu") -> "HierarchicalTokenizer":
+        """From `<run>/vqvae/{eb,sp,cc}/model.pt`."""
+        from ..models.vqvae import load_state
+        models = {}
+        for level in LEVEL_ORDER:
+            path = Path(vqvae_dir) / level / "model.pt"
+            if not path.is_file():
+                raise FileNotFoundError(f"{path}: no trained {level} VQ-VAE (run jobs/train_vqvae.py --level {level})")
+            models[level] = load_state(torch.load(path, map_location="cpu", weights_only=False))
+        return cls(models, seq_len, device)
+
+    # --- per level, batched -------------------------------------------------------------
+
+    def _level_codes(self, level: str, sequences: list[np.ndarray], groups: list) -> list[np.ndarray]:
+        from ..data.level_datasets import network_input
+        model, codec = self.models[level]
+        out = []
+        for a in range(0, len(sequences), self.batch_size):
+            chunk = sequences[a:a + self.batch_size]
+            x, mask = _pad_batch([network_input(codec, r)[0] for r in chunk])
+            g = _pad_batch([gr if gr is not None else np.zeros(len(r), np.int64)
+                            for r, gr in zip(chunk, groups[a:a + self.batch_size])])[0]
+            codes = model.codes(x.to(self.device), mask.to(self.device), g.to(self.device)).cpu().numpy()
+            out += [codes[i, :len(r)] for i, r in enumerate(chunk)]
+        return out
+
+    def _level_rows(self, level: str, code_seqs: list[list[int]], groups: list) -> list[np.ndarray]:
+        model, codec = self.models[level]
+        out = []
+        for a in range(0, len(code_seqs), self.batch_size):
+            chunk = code_seqs[a:a + self.batch_size]
+            codes, mask = _pad_batch([np.asarray(c, np.int64) for c in chunk])
+            g = _pad_batch([np.asarray(gr if gr is not None else [0] * len(c), np.int64)
+                            for c, gr in zip(chunk, groups[a:a + self.batch_size])])[0]
+            cont, logits = model.decode_codes(codes.to(self.device), mask.to(self.device), g.to(self.device))
+            cont = cont.float().cpu().numpy()
+            cls = logits.argmax(-1).cpu().numpy() if logits is not None else np.zeros(mask.shape, np.int64)
+            out += [codec.decode(cont[i, :len(c)], cls[i, :len(c)]) for i, c in enumerate(chunk)]
+        return out
+
+    # --- programs -----------------------------------------------------------------------
+
+    def encode_codes(self, programs: list[dict]) -> list[ProgramCodes]:
+        """Feature dicts ({"eb", "sp", "sp_block", "cc", "cc_loop"}) -> codes per program."""
+        from ..data.level_datasets import level_sequences
+        per_level = {}
+        for level in LEVEL_ORDER:
+            seqs, groups = level_sequences(level, programs)
+            per_level[level] = self._level_codes(level, seqs, groups)
+        result, loop = [], 0
+        for i, p in enumerate(programs):
+            n_loops = len(p["sp"])
+            result.append(ProgramCodes(per_level["eb"][i].tolist(), per_level["sp"][i].tolist(),
+                                       np.asarray(p["sp_block"]).tolist(),
+                                       [c.tolist() for c in per_level["cc"][loop:loop + n_loops]]))
+            loop += n_loops
+        return result
+
+    def encode(self, programs: list[dict], pad: bool = True) -> list[list[int]]:
+        return [assemble(c, self.layout, pad) for c in self.encode_codes(programs)]
+
+    def fit_length(self, sequences: list[list[int]]) -> None:
+        """Set seq_len to the longest unpadded sequence (END included)."""
+        longest = max(len(s) for s in sequences)
+        self.layout = TokenLayout(self.layout.eb_size, self.layout.sp_size, self.layout.cc_size, longest)
+
+    def decode_features(self, codes: list[ProgramCodes]) -> list[ProgramFeatures]:
+        eb = self._level_rows("eb", [c.eb for c in codes], [None] * len(codes))
+        sp = self._level_rows("sp", [c.sp for c in codes], [c.sp_block for c in codes])
+        loops = [lp for c in codes for lp in c.cc]
+        cc = self._level_rows("cc", loops, [None] * len(loops))
+        out, k = [], 0
+        for i, c in enumerate(codes):
+            rows = cc[k:k + len(c.cc)]
+            k += len(c.cc)
+            out.append(ProgramFeatures(eb[i], sp[i], np.asarray(c.sp_block, np.int64),
+                                       np.concatenate(rows).reshape(-1, 8),
+                                       np.concatenate([np.full(len(r), j) for j, r in enumerate(rows)]).astype(np.int64)))
+        return out
+
+    def decode(self, sequences, name_prefix: str = "sample") -> list[CADProgram | Exception]:
+        """Token sequences -> programs; an entry is the exception when a sequence cannot
+        be read (TokenError) or its features do not form a program."""
+        parsed: list[ProgramCodes | Exception] = []
+        for seq in sequences:
+            try:
+                codes = parse(seq, self.layout)
+                self._check_lengths(codes)
+                parsed.append(codes)
+            except TokenError as e:
+                parsed.append(e)
+        good = [p for p in parsed if isinstance(p, ProgramCodes)]
+        feats = iter(self.decode_features(good) if good else [])
+        out = []
+        for i, p in enumerate(parsed):
+            if isinstance(p, Exception):
+                out.append(p)
+                continue
+            try:
+                out.append(features_to_program(next(feats), f"{name_prefix}_{i:05d}"))
+            except (ValueError, ZeroDivisionError) as e:
+                out.append(e)
+        return out
+
+    def _check_lengths(self, codes: ProgramCodes) -> None:
+        for level, seqs in (("eb", [codes.eb]), ("sp", [codes.sp]), ("cc", codes.cc)):
+            limit = self.models[level][0].cfg.max_len
+            if max(len(s) for s in seqs) > limit:
+                raise TokenError(f"{level}: more than {limit} rows in one sequence")
+
+
+def features_to_program(feats: ProgramFeatures, name: str = "", cfg: HierarchyConfig = LENIENT) -> CADProgram:
+    """Decoded (lossy) features -> program: normals renormalised, depths made positive."""
+    eb = np.array(feats.eb, float)
+    if np.any(np.linalg.norm(eb[:, 0:3], axis=1) < 1e-6):
+        raise ValueError("a sketch normal is zero")
+    eb[:, 6] = np.maximum(np.abs(eb[:, 6]), 1e-3)
+    program = decode_program(ProgramFeatures(eb, feats.sp, feats.sp_block, feats.cc, feats.cc_loop), cfg, name)
+    if not program.extrudes or any(not e.profiles for e in program.extrudes):
+        raise ValueError("an extrude has no closed profile")
+    return program

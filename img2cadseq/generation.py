@@ -1,0 +1,108 @@
+"""Unconditional generation from a trained run: sample token sequences with the diffusion
+model, decode them through the VQ-VAEs, compile them with OpenCascade (on Ray tasks) and
+write what a person inspects.
+
+Output folder:
+- `<name>.step` (1 unit = 100 mm) and `<name>.json` (DeepCAD) for every valid sample;
+- `samples.json`: per sample its tokens, validity, the reason when invalid, and whether
+  its token sequence is a copy of a training sequence;
+- `summary.json`: invalid rate, copy share, sampling settings;
+- `contact_sheet.png`: a shaded render of each sample (grey with a cross when invalid).
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .config import ConfigError
+from .encoding.tokens import HierarchicalTokenizer
+from .ray_session import ray_session
+
+
+def _run_files(run: Path) -> tuple[Path, Path]:
+    model = run / "diffusion" / "model.pt"
+    if not model.is_file():
+        raise ConfigError(f"{run}: no diffusion/model.pt (train it with jobs/train_diffusion.py --run {run})")
+    if not (run / "vqvae").is_dir():
+        raise ConfigError(f"{run}: no vqvae/ folder (train the codebooks with jobs/train_vqvae.py --level all)")
+    return model, run / "vqvae"
+
+
+def sample_tokens(model, n: int, batch_size: int, steps: int | None, truncation: float, seed: int,
+                  device: torch.device) -> np.ndarray:
+    gen = torch.Generator(device=device).manual_seed(seed)
+    out = []
+    for a in range(0, n, batch_size):
+        out.append(model.sample(min(batch_size, n - a), steps=steps, truncation=truncation, generator=gen).cpu())
+    return torch.cat(out).numpy()
+
+
+def contact_sheet(images: list[np.ndarray | None], labels: list[str], tile: int) -> "Image":
+    from PIL import Image, ImageDraw
+    cols = max(1, math.ceil(math.sqrt(len(images))))
+    rows = max(1, math.ceil(len(images) / cols))
+    sheet = Image.new("RGB", (cols * tile, rows * (tile + 14)), "white")
+    draw = ImageDraw.Draw(sheet)
+    for i, (img, label) in enumerate(zip(images, labels)):
+        x, y = (i % cols) * tile, (i // cols) * (tile + 14)
+        if img is None:
+            draw.rectangle([x + 2, y + 2, x + tile - 3, y + tile - 3], fill=(200, 200, 200))
+            draw.line([x + 8, y + 8, x + tile - 9, y + tile - 9], fill=(170, 40, 40), width=3)
+            draw.line([x + tile - 9, y + 8, x + 8, y + tile - 9], fill=(170, 40, 40), width=3)
+        else:
+            sheet.paste(Image.fromarray(img), (x, y))
+        draw.text((x + 3, y + tile), label, fill=(0, 0, 0))
+    return sheet
+
+
+def generate(run: str | Path, n: int, out: str | Path, steps: int | None = None, truncation: float = 1.0,
+             seed: int = 0, batch_size: int = 64, render_size: int = 128, log=print) -> dict:
+    """Sample n programs from a run; returns the summary (also written to out/summary.json)."""
+    from .train.compile_check import check_programs
+    from .train.diffusion_stage import load_diffusion
+    from .train.tokens_stage import load_tokens
+    if n < 1:
+        raise ConfigError("--n must be at least 1")
+    if not 0 < truncation <= 1:
+        raise ConfigError("--truncation must be in (0, 1]")
+    run, out = Path(run), Path(out)
+    model_path, vqvae_dir = _run_files(run)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    model, meta = load_diffusion(model_path)
+    model.to(device)
+    tokenizer = HierarchicalTokenizer.load(vqvae_dir, seq_len=meta["layout"]["seq_len"], device=device)
+    t0 = time.time()
+    tokens = sample_tokens(model, n, batch_size, steps, truncation, seed, device)
+    t_sample = time.time() - t0
+    programs = tokenizer.decode(tokens, name_prefix="sample")
+    out.mkdir(parents=True, exist_ok=True)
+    with ray_session():
+        checks = check_programs(programs, out_dir=out, render_size=render_size)
+    train_set = set()
+    try:
+        arrays, _ = load_tokens(run)
+        train_set = {tuple(t) for t in arrays["tokens"][arrays["splits"] == "train"].tolist()}
+    except FileNotFoundError:
+        pass
+    samples = []
+    for i, (seq, c) in enumerate(zip(tokens.tolist(), checks)):
+        samples.append({"name": f"sample_{i:05d}", "valid": c["valid"], "reason": c["reason"],
+                        "faces": c["faces"], "training_copy": tuple(seq) in train_set, "tokens": seq})
+    valid = sum(s["valid"] for s in samples)
+    summary = {"run": str(run), "n": n, "valid": valid, "invalid_rate": 1 - valid / n,
+               "training_copies": sum(s["training_copy"] for s in samples) / n,
+               "unique_sequences": len({tuple(s["tokens"]) for s in samples}) / n,
+               "steps": steps or model.cfg.num_timesteps, "truncation": truncation, "seed": seed,
+               "sampling_seconds": round(t_sample, 2), "device": str(device)}
+    (out / "samples.json").write_text(json.dumps(samples))
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    contact_sheet([c["image"] for c in checks], [s["name"][-5:] for s in samples], render_size).save(
+        out / "contact_sheet.png")
+    log(f"generated {n} samples into {out}: {valid} valid, invalid rate {100 * summary['invalid_rate']:.1f}%, "
+        f"{100 * summary['training_copies']:.1f}% copies of training sequences")
+    return summary

@@ -1,0 +1,1 @@
+"""Networks: the VQ-VAE levels, the quantizer and the VQ-Diffusion generator."""

@@ -1,0 +1,444 @@
+"""VQ-Diffusion over CAD token sequences with an absorbing [MASK] state (section 3.4).
+
+Tokens are ids 0..K-1 (K = `vocab_size`; special tokens such as PAD are ordinary ids
+here); the mask id is K, which the network reads but never predicts.
+
+Forward process (`AbsorbingSchedule`): every token is replaced by [MASK] independently,
+and stays masked, so q(x_t | x_0) keeps x_0 with probability alpha_bar(t) and masks it
+otherwise. Linear schedule alpha_bar(t) = 1 - t/T: x_T is all mask, so the prior term
+KL(q(x_T | x_0) || p(x_T)) of the bound is exactly 0.
+
+Reverse process: the network predicts p_theta(x_0 | x_t, c) and
+    p_theta(x_s | x_t, c) = sum_{x_0} q(x_s | x_t, x_0) p_theta(x_0 | x_t, c),  s < t
+(`AbsorbingSchedule.posterior_log_probs`), with s = t - 1 in training and any s < t when
+sampling with fewer steps.
+
+Objective (`VQDiffusion.training_loss`), the paper's L_gen = L_vlb + lambda_aux * CE:
+  - vlb = T * mean_b KL_t(b): the Monte-Carlo estimate of the whole bound with t uniform
+    in 1..T, where KL_t(b) is the per-position KL(q(x_{t-1}|x_t,x_0) || p_theta(x_{t-1}|x_t))
+    averaged over all L positions (0 at unmasked positions; -log p_theta(x_0|x_1) at
+    masked ones when t = 1), i.e. nats per token;
+  - aux = mean over the masked positions of the batch of -log p_theta(x_0 | x_t)
+    (0 when none is masked).
+
+Classifier-free guidance: a learned null condition replaces the condition with
+probability `cond_drop_prob` in training; sampling mixes the two predictions.
+
+Mixed precision is left to the caller (torch.autocast); log-softmax and everything in the
+schedule run in float32.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+# log(0) is clamped to this: exp(-70) ~ 4e-31 is still a normal float32, and differences
+# of clamped logs stay far from overflow, so KLs and logsumexps never produce inf/NaN.
+LOG_ZERO = -70.0
+
+
+@dataclass
+class DiffusionConfig:
+    vocab_size: int            # K: real token ids 0..K-1; the mask id is K (never predicted)
+    seq_len: int               # L
+    num_timesteps: int = 100   # T, linear schedule
+    width: int = 512
+    depth: int = 8
+    heads: int = 8
+    cond_dim: int = 512        # feature size of the condition
+    dropout: float = 0.0
+    lambda_aux: float = 1.0    # weight of the auxiliary x0 cross-entropy
+    cond_drop_prob: float = 0.1  # training: P(null condition) per row, for classifier-free guidance
+
+
+def _log(x: torch.Tensor) -> torch.Tensor:
+    return torch.log(x.clamp(min=math.exp(LOG_ZERO)))
+
+
+def _one_hot_log(x: torch.Tensor, num_classes: int) -> torch.Tensor:
+    """(...,) long -> (..., num_classes) float32 log of the one-hot (0 / LOG_ZERO)."""
+    hot = F.one_hot(x, num_classes).bool()
+    return torch.where(hot, 0.0, LOG_ZERO).float()
+
+
+def _sample_categorical(log_probs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Gumbel-max draw from (..., C) log-probabilities -> (...,) long."""
+    u = torch.rand(log_probs.shape, generator=generator, device=log_probs.device, dtype=torch.float32)
+    gumbel = -torch.log(-torch.log(u.clamp(min=1e-20)))
+    return (log_probs.float() + gumbel).argmax(-1)
+
+
+def truncate_log_probs(log_p: torch.Tensor, r: float) -> torch.Tensor:
+    """Keep the most probable classes whose cumulative probability reaches r, renormalised.
+
+    log_p (..., K) log-probabilities -> (..., K); r in (0, 1]; the top class is always
+    kept, r = 1 keeps everything. Dropped classes get LOG_ZERO.
+    """
+    if not 0.0 < r <= 1.0:
+        raise ValueError(f"truncation must be in (0, 1], got {r}")
+    log_p = log_p.float()
+    if r >= 1.0:
+        return log_p
+    sorted_log_p, order = log_p.sort(dim=-1, descending=True)
+    # a class is kept when the mass strictly before it is still short of r
+    mass_before = sorted_log_p.exp().cumsum(-1) - sorted_log_p.exp()
+    keep_sorted = mass_before < r
+    keep_sorted[..., 0] = True
+    keep = torch.zeros_like(keep_sorted).scatter(-1, order, keep_sorted)
+    return F.log_softmax(torch.where(keep, log_p, LOG_ZERO), dim=-1)
+
+
+def guided_log_probs(log_p_cond: torch.Tensor, log_p_uncond: torch.Tensor, scale: float) -> torch.Tensor:
+    """Classifier-free guidance: log_softmax(log p_u + w * (log p_c - log p_u)), (..., K)."""
+    log_p_cond, log_p_uncond = log_p_cond.float(), log_p_uncond.float()
+    return F.log_softmax(log_p_uncond + scale * (log_p_cond - log_p_uncond), dim=-1)
+
+
+class AbsorbingSchedule:
+    """Forward process q(x_t | x_0) with an absorbing mask state, no learnable parameters.
+
+    Timesteps t are ints in 0..T (t = 0 is the data). The mask id must be K, the last id:
+    distributions over x_t / x_s are (B, L, K+1) with the mask in the last column, and
+    the network's x_0 distributions are (B, L, K).
+    """
+
+    def __init__(self, num_timesteps: int, mask_id: int):
+        if num_timesteps < 1:
+            raise ValueError(f"num_timesteps must be >= 1, got {num_timesteps}")
+        self.num_timesteps = num_timesteps
+        self.mask_id = mask_id
+        self.timesteps: list[int] = list(range(num_timesteps, 0, -1))
+
+    def alpha_bar(self, t: torch.Tensor) -> torch.Tensor:
+        """Probability that a token is still unmasked after t steps: 1 - t/T (float32, t's shape)."""
+        t = torch.as_tensor(t)
+        return 1.0 - t.float() / self.num_timesteps
+
+    def add_noise(self, x0: torch.Tensor, t: torch.Tensor,
+                  generator: torch.Generator | None = None) -> torch.Tensor:
+        """x0 (B, L) long, t (B,) long -> x_t (B, L): each token masked with prob 1 - alpha_bar(t)."""
+        p_mask = 1.0 - self.alpha_bar(t.to(x0.device))
+        u = torch.rand(x0.shape, generator=generator, device=x0.device)
+        return torch.where(u < p_mask[:, None], self.mask_id, x0)
+
+    def q_xt_given_x0_log_probs(self, x0: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """x0 (B, L), t (B,) -> (B, L, K+1) log q(x_t | x_0)."""
+        ab = self.alpha_bar(t.to(x0.device))[:, None, None]
+        hot = F.one_hot(x0, self.mask_id + 1).bool()
+        logs = torch.where(hot, _log(ab), LOG_ZERO)
+        logs[..., self.mask_id] = _log(1.0 - ab)[..., 0]
+        return logs
+
+    def posterior_log_probs(self, log_p_x0: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor,
+                            s: torch.Tensor) -> torch.Tensor:
+        """log sum_{x0} q(x_s | x_t, x0) p(x0), for 0 <= s < t.
+
+        log_p_x0 (B, L, K) log-probabilities, x_t (B, L) long in [0, K], t, s (B,) long
+        -> (B, L, K+1) float32, every entry >= LOG_ZERO.
+        An unmasked x_t stays put; a masked one becomes k with prob
+        (alpha_bar(s) - alpha_bar(t)) / (1 - alpha_bar(t)) * p(x0 = k) and stays masked with
+        prob (1 - alpha_bar(s)) / (1 - alpha_bar(t)).
+        """
+        K = log_p_x0.shape[-1]
+        if K != self.mask_id:
+            raise ValueError(f"log_p_x0 has {K} classes, the mask id is {self.mask_id}: they must match")
+        log_p_x0 = log_p_x0.float().clamp(min=LOG_ZERO)
+        ab_t = self.alpha_bar(t.to(x_t.device))[:, None, None]
+        ab_s = self.alpha_bar(s.to(x_t.device))[:, None, None]
+        log_denom = _log(1.0 - ab_t)
+        log_unmask = _log(ab_s - ab_t) - log_denom
+        log_stay = _log(1.0 - ab_s) - log_denom
+        from_mask = torch.cat([log_p_x0 + log_unmask,
+                               log_stay + torch.logsumexp(log_p_x0, dim=-1, keepdim=True)], dim=-1)
+        from_token = _one_hot_log(x_t, K + 1)
+        is_mask = (x_t == self.mask_id)[..., None]
+        return torch.where(is_mask, from_mask, from_token).clamp(min=LOG_ZERO)
+
+    def set_timesteps(self, num_inference_steps: int) -> list[int]:
+        """Evenly spaced descending timesteps from T down to > 0 (1 <= n <= T), kept in self.timesteps."""
+        T, n = self.num_timesteps, num_inference_steps
+        if not 1 <= n <= T:
+            raise ValueError(f"num_inference_steps must be in 1..{T}, got {n}")
+        # round(T * (n - i) / n) in integers: distinct because the spacing T/n >= 1
+        self.timesteps = [(T * (n - i) * 2 + n) // (2 * n) for i in range(n)]
+        return self.timesteps
+
+    def step(self, log_p_x0: torch.Tensor, t: int, s: int, x_t: torch.Tensor,
+             generator: torch.Generator | None = None) -> torch.Tensor:
+        """One reverse step: draw x_s (B, L) from p(x_s | x_t); s = 0 unmasks every position."""
+        B = x_t.shape[0]
+        tt = torch.full((B,), t, dtype=torch.long, device=x_t.device)
+        ss = torch.full((B,), s, dtype=torch.long, device=x_t.device)
+        log_post = self.posterior_log_probs(log_p_x0, x_t, tt, ss)
+        if s == 0:
+            # the mask's probability is exactly 0 here; rule out the clamped LOG_ZERO too
+            log_post[..., self.mask_id] = float("-inf")
+        x_s = _sample_categorical(log_post, generator)
+        return torch.where(x_t == self.mask_id, x_s, x_t)
+
+    def vlb_loss(self, log_p_x0: torch.Tensor, x0: torch.Tensor, x_t: torch.Tensor,
+                 t: torch.Tensor) -> torch.Tensor:
+        """KL(q(x_{t-1} | x_t, x0) || p_theta(x_{t-1} | x_t)), mean over positions -> (B,).
+
+        log_p_x0 (B, L, K) the network's prediction, x0 / x_t (B, L), t (B,) in 1..T.
+        Both sides come from posterior_log_probs (q with the one-hot of x0), so at t = 1 this
+        is -log p_theta(x0 | x_1) on masked positions and 0 on unmasked ones.
+        """
+        s = t - 1
+        log_q = self.posterior_log_probs(_one_hot_log(x0, self.mask_id), x_t, t, s)
+        log_p = self.posterior_log_probs(log_p_x0, x_t, t, s)
+        kl = (log_q.exp() * (log_q - log_p)).sum(-1)
+        return kl.mean(-1)
+
+
+def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
+    """Sinusoidal embedding, t (B,) -> (B, dim) float32."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    args = t.float()[:, None] * freqs[None]
+    emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+    if dim % 2:
+        emb = F.pad(emb, (0, 1))
+    return emb
+
+
+def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    return x * (1 + scale[:, None]) + shift[:, None]
+
+
+class SelfAttention(nn.Module):
+    """Bidirectional multi-head self-attention, (B, L, C) -> (B, L, C)."""
+
+    def __init__(self, cfg: DiffusionConfig):
+        super().__init__()
+        assert cfg.width % cfg.heads == 0
+        self.heads = cfg.heads
+        self.dropout = cfg.dropout
+        self.qkv = nn.Linear(cfg.width, 3 * cfg.width)
+        self.proj = nn.Linear(cfg.width, cfg.width)
+        self.resid_drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, L, C = x.shape
+        h = self.heads
+        q, k, v = (z.view(B, L, h, C // h).transpose(1, 2) for z in self.qkv(x).split(C, dim=2))
+        y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
+        return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, L, C)))
+
+
+class CrossAttention(nn.Module):
+    """Multi-head attention from the tokens to the condition: x (B, L, C), c (B, Lc, C) -> (B, L, C)."""
+
+    def __init__(self, cfg: DiffusionConfig):
+        super().__init__()
+        assert cfg.width % cfg.heads == 0
+        self.heads = cfg.heads
+        self.dropout = cfg.dropout
+        self.q = nn.Linear(cfg.width, cfg.width)
+        self.kv = nn.Linear(cfg.width, 2 * cfg.width)
+        self.proj = nn.Linear(cfg.width, cfg.width)
+        self.resid_drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        B, L, C = x.shape
+        Lc, h = c.shape[1], self.heads
+        q = self.q(x).view(B, L, h, C // h).transpose(1, 2)
+        k, v = (z.view(B, Lc, h, C // h).transpose(1, 2) for z in self.kv(c).split(C, dim=2))
+        y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
+        return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, L, C)))
+
+
+class MLP(nn.Module):
+    """(B, L, C) -> (B, L, C), 4x GELU expansion."""
+
+    def __init__(self, cfg: DiffusionConfig):
+        super().__init__()
+        self.fc = nn.Linear(cfg.width, 4 * cfg.width)
+        self.proj = nn.Linear(4 * cfg.width, cfg.width)
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.drop(self.proj(F.gelu(self.fc(x))))
+
+
+class Block(nn.Module):
+    """x (B, L, C), c (B, Lc, C), temb (B, C) -> (B, L, C).
+
+    Pre-norm self-attention, cross-attention and MLP; each LayerNorm is modulated by a
+    scale/shift computed from the timestep embedding (adaptive LayerNorm).
+    """
+
+    def __init__(self, cfg: DiffusionConfig):
+        super().__init__()
+        C = cfg.width
+        self.ln1 = nn.LayerNorm(C, elementwise_affine=False)
+        self.attn = SelfAttention(cfg)
+        self.ln2 = nn.LayerNorm(C, elementwise_affine=False)
+        self.xattn = CrossAttention(cfg)
+        self.ln3 = nn.LayerNorm(C, elementwise_affine=False)
+        self.mlp = MLP(cfg)
+        self.ada = nn.Sequential(nn.SiLU(), nn.Linear(C, 6 * C))
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor, temb: torch.Tensor) -> torch.Tensor:
+        sh1, sc1, sh2, sc2, sh3, sc3 = self.ada(temb).chunk(6, dim=-1)
+        x = x + self.attn(_modulate(self.ln1(x), sh1, sc1))
+        x = x + self.xattn(_modulate(self.ln2(x), sh2, sc2), c)
+        x = x + self.mlp(_modulate(self.ln3(x), sh3, sc3))
+        return x
+
+
+class DenoisingTransformer(nn.Module):
+    """x_t (B, L) long in [0, K] (K = mask), t (B,) long, cond -> logits (B, L, K) over x_0.
+
+    cond: (B, Lc, cond_dim) condition tokens, (B, cond_dim) one condition vector, or None.
+    None, or the rows of `drop` (B,) bool that are True, use the learned null condition
+    (one token of width C) instead. The head has exactly K outputs: the mask is never
+    predicted.
+    """
+
+    def __init__(self, cfg: DiffusionConfig):
+        super().__init__()
+        self.cfg = cfg
+        C = cfg.width
+        self.tok_emb = nn.Embedding(cfg.vocab_size + 1, C)
+        self.pos_emb = nn.Parameter(torch.zeros(1, cfg.seq_len, C))
+        self.time_mlp = nn.Sequential(nn.Linear(C, C), nn.SiLU(), nn.Linear(C, C))
+        self.cond_proj = nn.Linear(cfg.cond_dim, C)
+        self.null_cond = nn.Parameter(torch.zeros(1, 1, C))
+        self.drop = nn.Dropout(cfg.dropout)
+        self.blocks = nn.ModuleList([Block(cfg) for _ in range(cfg.depth)])
+        self.ln_f = nn.LayerNorm(C)
+        self.head = nn.Linear(C, cfg.vocab_size)
+        self.apply(self._init_weights)
+        nn.init.normal_(self.pos_emb, std=0.02)
+        nn.init.normal_(self.null_cond, std=0.02)
+        for block in self.blocks:
+            # adaLN starts as the identity modulation: every block is a plain pre-norm block at init
+            nn.init.zeros_(block.ada[-1].weight)
+            nn.init.zeros_(block.ada[-1].bias)
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        if isinstance(module, nn.Linear):
+            nn.init.normal_(module.weight, std=0.02)
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+        elif isinstance(module, nn.Embedding):
+            nn.init.normal_(module.weight, std=0.02)
+
+    def condition(self, cond: torch.Tensor | None, drop: torch.Tensor | None, batch: int) -> torch.Tensor:
+        """cond (B, Lc, cond_dim) | (B, cond_dim) | None, drop (B,) bool | None -> (B, Lc, C)."""
+        if cond is None:
+            return self.null_cond.expand(batch, 1, -1)
+        if cond.dim() == 2:
+            cond = cond[:, None]
+        c = self.cond_proj(cond)
+        if drop is not None:
+            # Lc copies of the null token attend exactly like one
+            c = torch.where(drop.to(c.device)[:, None, None], self.null_cond.to(c.dtype).expand_as(c), c)
+        return c
+
+    def forward(self, x_t: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None = None,
+                drop: torch.Tensor | None = None) -> torch.Tensor:
+        B, L = x_t.shape
+        if L > self.cfg.seq_len:
+            raise ValueError(f"sequence length {L} > seq_len {self.cfg.seq_len}")
+        c = self.condition(cond, drop, B)
+        temb = self.time_mlp(timestep_embedding(t, self.cfg.width))
+        x = self.drop(self.tok_emb(x_t) + self.pos_emb[:, :L])
+        for block in self.blocks:
+            x = block(x, c, temb)
+        return self.head(self.ln_f(x))
+
+
+class VQDiffusion(nn.Module):
+    """Absorbing-state schedule + denoising transformer.
+
+    training_loss: x0 (B, L) long in [0, K), cond (B, Lc, cond_dim) | (B, cond_dim) | None
+    -> {loss, vlb, aux} scalars. sample: n, cond -> (n, L) long in [0, K).
+    """
+
+    def __init__(self, cfg: DiffusionConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.schedule = AbsorbingSchedule(cfg.num_timesteps, mask_id=cfg.vocab_size)
+        self.denoiser = DenoisingTransformer(cfg)
+
+    @property
+    def mask_id(self) -> int:
+        return self.cfg.vocab_size
+
+    def log_p_x0(self, x_t: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None = None,
+                 drop: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, L, K) float32 log p_theta(x0 | x_t, cond)."""
+        return F.log_softmax(self.denoiser(x_t, t, cond, drop).float(), dim=-1)
+
+    def training_loss(self, x0: torch.Tensor, cond: torch.Tensor | None = None, t: torch.Tensor | None = None,
+                      generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """loss = vlb + lambda_aux * aux (see the module docstring for the normalisation).
+
+        t (B,) in 1..T is drawn uniformly unless given; in training mode the condition of
+        each row is replaced by the null one with probability cfg.cond_drop_prob.
+        """
+        B, T = x0.shape[0], self.cfg.num_timesteps
+        device = x0.device
+        if t is None:
+            t = torch.randint(1, T + 1, (B,), generator=generator, device=device)
+        t = t.to(device)
+        x_t = self.schedule.add_noise(x0, t, generator)
+        drop = None
+        if cond is not None and self.training and self.cfg.cond_drop_prob > 0:
+            drop = torch.rand(B, generator=generator, device=device) < self.cfg.cond_drop_prob
+        log_p = self.log_p_x0(x_t, t, cond, drop)
+        vlb = T * self.schedule.vlb_loss(log_p, x0, x_t, t).mean()
+        masked = x_t == self.mask_id
+        nll = -log_p.gather(-1, x0[..., None])[..., 0]
+        aux = (nll * masked).sum() / masked.sum().clamp(min=1)
+        return dict(loss=vlb + self.cfg.lambda_aux * aux, vlb=vlb, aux=aux)
+
+    @torch.no_grad()
+    def sample(self, n: int, cond: torch.Tensor | None = None, steps: int | None = None,
+               truncation: float = 1.0, guidance_scale: float = 1.0, temperature: float = 1.0,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        """Generate (n, L) long tokens in [0, K) from all-mask, on the parameters' device.
+
+        cond: (n, ...) or (1, ...) (broadcast), or None (unconditional). steps: number of
+        reverse steps (default T). With cond and guidance_scale != 1 the prediction is
+        log p_u + w * (log p_c - log p_u), renormalised; then temperature divides the log-
+        probabilities and truncation keeps the top classes reaching cumulative mass r.
+        A generator must live on the parameters' device. Call .eval() first when using dropout.
+        """
+        device = next(self.parameters()).device
+        L, K = self.cfg.seq_len, self.cfg.vocab_size
+        if temperature <= 0:
+            raise ValueError(f"temperature must be > 0, got {temperature}")
+        if cond is not None:
+            cond = cond.to(device)
+            if cond.shape[0] == 1 and n > 1:
+                cond = cond.expand(n, *cond.shape[1:])
+            if cond.shape[0] != n:
+                raise ValueError(f"cond has batch {cond.shape[0]}, expected {n} or 1")
+        guided = cond is not None and guidance_scale != 1.0
+        if guided:
+            cond2 = torch.cat([cond, cond])
+            drop2 = torch.arange(2 * n, device=device) >= n
+        x = torch.full((n, L), K, dtype=torch.long, device=device)
+        timesteps = self.schedule.set_timesteps(steps if steps is not None else self.cfg.num_timesteps)
+        for i, t in enumerate(timesteps):
+            s = timesteps[i + 1] if i + 1 < len(timesteps) else 0
+            if guided:
+                tt = torch.full((2 * n,), t, dtype=torch.long, device=device)
+                log_p_c, log_p_u = self.log_p_x0(torch.cat([x, x]), tt, cond2, drop2).chunk(2)
+                log_p = guided_log_probs(log_p_c, log_p_u, guidance_scale)
+            else:
+                tt = torch.full((n,), t, dtype=torch.long, device=device)
+                log_p = self.log_p_x0(x, tt, cond)
+            if temperature != 1.0:
+                log_p = F.log_softmax(log_p / temperature, dim=-1)
+            log_p = truncate_log_probs(log_p, truncation)
+            x = self.schedule.step(log_p, t, s, x, generator)
+        return x

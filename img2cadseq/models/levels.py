@@ -1,0 +1,127 @@
+"""What each VQ-VAE level reads and predicts, and how raw feature rows map to network
+inputs and back (`FeatureCodec`).
+
+A raw row (`encoding.hierarchy`) mixes continuous parameters and one-hot indicators:
+
+- EB (10): 7 continuous [n_x, n_y, n_z, o_x, o_y, o_z, h] + the boolean one-hot
+  (New, Join, Cut), read as 4 classes: the all-zero one-hot is Intersect.
+- SP (4): 4 continuous [S_m, x_0, y_0, theta_0].
+- CC (8): 5 continuous [l, dtheta, kappa, dx, dy] + the type one-hot (Line, Arc/Circle,
+  EOS), 3 classes.
+
+Continuous columns are standardised with the training set's mean and std. Curvature is
+first mapped through asinh: hole radii span two orders of magnitude (|kappa| up to ~200
+in normalised units), and asinh gives a roughly uniform relative precision on radius
+while keeping lines at 0.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..encoding.hierarchy import CC_DIM, EB_DIM, SP_DIM
+
+
+@dataclass(frozen=True)
+class LevelSpec:
+    name: str
+    raw_dim: int
+    continuous: tuple[int, ...]          # raw columns predicted by regression
+    onehot: tuple[int, ...]              # raw columns of the categorical one-hot (may be empty)
+    n_classes: int                       # classes of the categorical head (0 when none)
+    asinh: tuple[int, ...] = ()          # raw columns mapped through asinh before standardising
+    group_ids: bool = False              # rows carry a group index (SP: the block of each loop)
+    angles: tuple[int, ...] = ()         # raw columns that are angles (compared on the circle)
+
+    @property
+    def input_dim(self) -> int:
+        return len(self.continuous) + self.n_classes
+
+    def classes(self, rows: np.ndarray) -> np.ndarray:
+        """(N, raw_dim) -> (N,) class index; an all-zero EB one-hot is the extra class."""
+        if not self.n_classes:
+            return np.zeros(len(rows), np.int64)
+        oh = rows[:, list(self.onehot)]
+        cls = oh.argmax(1)
+        if self.n_classes > len(self.onehot):
+            cls = np.where(oh.max(1) < 0.5, len(self.onehot), cls)
+        return cls.astype(np.int64)
+
+
+LEVELS: dict[str, LevelSpec] = {
+    "eb": LevelSpec("eb", EB_DIM, (0, 1, 2, 3, 4, 5, 6), (7, 8, 9), 4),
+    "sp": LevelSpec("sp", SP_DIM, (0, 1, 2, 3), (), 0, group_ids=True, angles=(3,)),
+    "cc": LevelSpec("cc", CC_DIM, (0, 1, 2, 3, 4), (5, 6, 7), 3, asinh=(2,), angles=(1,)),
+}
+CC_EOS_CLASS = 2
+CC_ARC_CLASS = 1
+
+
+class FeatureCodec:
+    """Raw rows <-> (standardised continuous values, class index) for one level."""
+
+    def __init__(self, spec: LevelSpec, mean: np.ndarray, std: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+        self.spec = spec
+        self.mean, self.std = np.asarray(mean, np.float64), np.asarray(std, np.float64)
+        self.lo, self.hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)  # raw range, for tolerances
+
+    @classmethod
+    def fit(cls, spec: LevelSpec, rows: np.ndarray) -> "FeatureCodec":
+        """Statistics of the continuous columns over (N, raw_dim) training rows."""
+        rows = np.asarray(rows, np.float64)
+        x = cls._forward_transform(spec, rows[:, list(spec.continuous)])
+        std = x.std(0)
+        raw = rows[:, list(spec.continuous)]
+        return cls(spec, x.mean(0), np.where(std > 1e-8, std, 1.0), raw.min(0), raw.max(0))
+
+    @staticmethod
+    def _forward_transform(spec: LevelSpec, cont: np.ndarray) -> np.ndarray:
+        cont = cont.copy()
+        for c in spec.asinh:
+            j = spec.continuous.index(c)
+            cont[:, j] = np.arcsinh(cont[:, j])
+        return cont
+
+    def encode(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, raw_dim) -> continuous (N, n_cont) float32, classes (N,) int64."""
+        rows = np.asarray(rows, np.float64).reshape(-1, self.spec.raw_dim)
+        x = self._forward_transform(self.spec, rows[:, list(self.spec.continuous)])
+        return ((x - self.mean) / self.std).astype(np.float32), self.spec.classes(rows)
+
+    def to_raw_continuous(self, x):
+        """Standardised (..., n_cont) -> raw units; numpy or torch (differentiable)."""
+        if isinstance(x, torch.Tensor):
+            raw = x * torch.as_tensor(self.std, dtype=x.dtype, device=x.device) + \
+                torch.as_tensor(self.mean, dtype=x.dtype, device=x.device)
+            cols = [torch.sinh(raw[..., j]) if c in self.spec.asinh else raw[..., j]
+                    for j, c in enumerate(self.spec.continuous)]
+            return torch.stack(cols, -1)
+        raw = np.asarray(x, np.float64) * self.std + self.mean
+        for c in self.spec.asinh:
+            j = self.spec.continuous.index(c)
+            raw[..., j] = np.sinh(raw[..., j])
+        return raw
+
+    def decode(self, cont: np.ndarray, classes: np.ndarray) -> np.ndarray:
+        """Standardised continuous (N, n_cont) + classes (N,) -> raw rows (N, raw_dim)."""
+        n = len(classes)
+        rows = np.zeros((n, self.spec.raw_dim))
+        rows[:, list(self.spec.continuous)] = self.to_raw_continuous(np.asarray(cont).reshape(n, -1))
+        for k, col in enumerate(self.spec.onehot):
+            rows[:, col] = (np.asarray(classes) == k)
+        return rows
+
+    def tolerance(self, levels: int = 256, eta: float = 3.0) -> np.ndarray:
+        """DeepCAD-style tolerance per continuous column: eta quantisation steps of the
+        column's training range split into `levels` levels (raw units)."""
+        return eta * (self.hi - self.lo) / levels
+
+    def state_dict(self) -> dict:
+        return {"level": self.spec.name, "mean": self.mean.tolist(), "std": self.std.tolist(),
+                "lo": self.lo.tolist(), "hi": self.hi.tolist()}
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> "FeatureCodec":
+        return cls(LEVELS[state["level"]], state["mean"], state["std"], state["lo"], state["hi"])

@@ -1,0 +1,128 @@
+"""`img2cadseq train vqvae|diffusion|tokens` and `img2cadseq generate`, also behind
+jobs/train_vqvae.py, jobs/train_diffusion.py and jobs/encode_tokens.py.
+
+A stage config is built from a profile (`--profile paper|cpu|tiny`; default `paper`
+when CUDA is present, `cpu` otherwise), then a config file (`--config`, JSON or YAML
+with the stage config's nested keys), then the options given on the command line.
+"""
+from __future__ import annotations
+
+import argparse
+
+from ..config import ConfigError, read_config_file
+from .config import PROFILES, apply_overrides
+
+LEVELS = ("eb", "sp", "cc")
+
+
+def _default_profile() -> str:
+    import torch
+    return "paper" if torch.cuda.is_available() else "cpu"
+
+
+def add_common_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run", required=True, help="run folder (e.g. runs/demo); stages write under it")
+    p.add_argument("--profile", choices=PROFILES, help="paper | cpu | tiny (default: paper with CUDA, else cpu)")
+    p.add_argument("--config", help="JSON or YAML file with the stage config's keys")
+    p.add_argument("--max-steps", type=int, help="stop after this many optimiser steps")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--batch-size", type=int, help="per worker")
+    p.add_argument("--lr", type=float)
+    p.add_argument("--checkpoint-every", type=int, help="steps between checkpoints")
+    p.add_argument("--workers", type=int, help="Ray Train workers (DDP ranks)")
+    p.add_argument("--cpus-per-worker", type=float)
+    p.add_argument("--max-failures", type=int, help="worker-group restarts from the last checkpoint")
+    device = p.add_mutually_exclusive_group()
+    device.add_argument("--gpu", dest="use_gpu", action="store_true", default=None, help="one GPU per worker")
+    device.add_argument("--cpu", dest="use_gpu", action="store_false", help="CPU workers (gloo)")
+
+
+def _overrides(args) -> dict:
+    sched = {k: getattr(args, a) for k, a in (("max_steps", "max_steps"), ("epochs", "epochs"),
+                                              ("batch_size", "batch_size"), ("lr", "lr"),
+                                              ("checkpoint_every", "checkpoint_every"))}
+    res = {k: getattr(args, a) for k, a in (("num_workers", "workers"), ("cpus_per_worker", "cpus_per_worker"),
+                                            ("max_failures", "max_failures"), ("use_gpu", "use_gpu"))}
+    out = {"schedule": {k: v for k, v in sched.items() if v is not None},
+           "resources": {k: v for k, v in res.items() if v is not None}, "run": args.run}
+    if getattr(args, "data", None):
+        out["data"] = args.data
+    return out
+
+
+def _file_overrides(args) -> dict:
+    if not args.config:
+        return {}
+    data = read_config_file(args.config)
+    if not isinstance(data, dict):
+        raise ConfigError(f"{args.config}: expected a mapping at the top level")
+    return data
+
+
+def run_vqvae(args) -> int:
+    from .config import vqvae_profile
+    from .tokens_stage import encode_tokens, evaluate_autoencoding
+    from .vqvae_stage import train_vqvae
+    levels = LEVELS if args.level == "all" else (args.level,)
+    profile = args.profile or _default_profile()
+    for level in levels:
+        cfg = vqvae_profile(profile, level)
+        cfg = apply_overrides(cfg, _file_overrides(args), args.config or "config")
+        cfg = apply_overrides(cfg, {**_overrides(args), "level": level})
+        train_vqvae(cfg)
+    if args.level == "all":
+        evaluate_autoencoding(args.run, args.data)
+        encode_tokens(args.run, args.data)
+    return 0
+
+
+def run_diffusion(args) -> int:
+    from .config import diffusion_profile
+    from .diffusion_stage import train_diffusion
+    cfg = diffusion_profile(args.profile or _default_profile())
+    cfg = apply_overrides(cfg, _file_overrides(args), args.config or "config")
+    train_diffusion(apply_overrides(cfg, _overrides(args)))
+    return 0
+
+
+def run_tokens(args) -> int:
+    from .tokens_stage import encode_tokens, evaluate_autoencoding
+    encode_tokens(args.run, args.data)
+    if args.evaluate:
+        evaluate_autoencoding(args.run, args.data)
+    return 0
+
+
+def run_generate(args) -> int:
+    from ..generation import generate
+    generate(args.checkpoint, args.n, args.output, steps=args.steps, truncation=args.truncation,
+             seed=args.seed, batch_size=args.batch_size)
+    return 0
+
+
+def add_train_parsers(top) -> None:
+    train = top.add_parser("train", help="train a stage on Ray Train").add_subparsers(dest="command", required=True)
+    p = train.add_parser("vqvae", help="the three codebooks (then tokens and the autoencoding check with --level all)")
+    p.add_argument("--level", choices=(*LEVELS, "all"), default="all")
+    p.add_argument("--data", required=True, help="prepared data folder")
+    add_common_arguments(p)
+    p.set_defaults(func=run_vqvae)
+    p = train.add_parser("diffusion", help="the VQ-Diffusion model on <run>/tokens")
+    p.add_argument("--data", help="prepared data folder (only to encode tokens when <run>/tokens is missing)")
+    add_common_arguments(p)
+    p.set_defaults(func=run_diffusion)
+    p = train.add_parser("tokens", help="encode a prepared dataset with the run's codebooks")
+    p.add_argument("--run", required=True)
+    p.add_argument("--data", required=True)
+    p.add_argument("--evaluate", action="store_true", help="also measure held-out autoencoding (compile rate)")
+    p.set_defaults(func=run_tokens)
+
+    p = top.add_parser("generate", help="unconditional samples from a trained run -> STEP, JSON, contact sheet")
+    p.add_argument("--checkpoint", required=True, help="run folder, e.g. runs/demo")
+    p.add_argument("--n", type=int, default=16)
+    p.add_argument("-o", "--output", required=True)
+    p.add_argument("--steps", type=int, help="sampling steps (default: the training steps, 100)")
+    p.add_argument("--truncation", type=float, default=1.0, help="keep the top classes up to this probability mass")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.set_defaults(func=run_generate)

@@ -1,0 +1,175 @@
+"""What every training stage shares: the Ray Train launcher, checkpoints, the learning-rate
+schedule, mixed precision and the per-run metrics file.
+
+A stage folder (`<run>/<stage>/`) holds:
+- `ray/`            Ray Train's storage (checkpoints; a rerun with the same folder resumes);
+- `metrics.csv`     one row per logged step (rank 0), for plotting;
+- `events.jsonl`    starts, resumes and the end, one JSON object per line;
+- `workers/`        the pid of each training worker of the current attempt;
+- `model.pt`        the exported model once training has finished.
+"""
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import math
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+
+def lr_factor(step: int, warmup: int, total: int) -> float:
+    """Linear warm-up to 1, then cosine decay to 0 at `total` steps."""
+    if step < warmup:
+        return (step + 1) / max(1, warmup)
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def autocast(device: torch.device, enabled: bool):
+    """bf16 autocast on CUDA; a no-op elsewhere (CPU training stays in float32)."""
+    if enabled and device.type == "cuda":
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+class StageLog:
+    """Rank 0's metrics.csv and events.jsonl of one stage folder."""
+
+    def __init__(self, stage_dir: str | Path, enabled: bool = True):
+        self.dir = Path(stage_dir)
+        self.enabled = enabled
+        self.csv_path = self.dir / "metrics.csv"
+
+    def event(self, kind: str, **data) -> None:
+        if self.enabled:
+            with open(self.dir / "events.jsonl", "a") as f:
+                f.write(json.dumps({"event": kind, "time": time.time(), **data}) + "\n")
+
+    def truncate_after(self, step: int) -> None:
+        """Drop rows logged after `step` (they are recomputed after a resume)."""
+        if not (self.enabled and self.csv_path.is_file()):
+            return
+        with open(self.csv_path) as f:
+            rows = list(csv.DictReader(f))
+        kept = [r for r in rows if int(r["step"]) <= step]
+        if rows:
+            self._write(list(rows[0]), kept, "w")
+
+    def row(self, values: dict) -> None:
+        if not self.enabled:
+            return
+        values = {k: (round(v, 6) if isinstance(v, float) else v) for k, v in values.items()}
+        if self.csv_path.is_file():
+            with open(self.csv_path) as f:
+                header = next(csv.reader(f), None)
+            if header == list(values):
+                self._write(header, [values], "a", header=False)
+                return
+            # a new column: rewrite with the union of the headers
+            with open(self.csv_path) as f:
+                rows = list(csv.DictReader(f))
+            keys = list(dict.fromkeys([*(header or []), *values]))
+            self._write(keys, rows + [values], "w")
+        else:
+            self._write(list(values), [values], "w")
+
+    def _write(self, keys, rows, mode, header=True):
+        with open(self.csv_path, mode, newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys)
+            if header:
+                w.writeheader()
+            w.writerows(rows)
+
+
+def write_worker_pid(stage_dir: str | Path, rank: int) -> None:
+    d = Path(stage_dir) / "workers"
+    d.mkdir(parents=True, exist_ok=True)
+    (d / f"rank{rank}.pid").write_text(str(os.getpid()))
+
+
+def report(metrics: dict, state: dict | None, rank: int) -> None:
+    """ray.train.report on every worker (it is a barrier); rank 0 attaches `state` as a
+    checkpoint (state.pt) when one is given."""
+    import ray.train
+    if state is not None and rank == 0:
+        with tempfile.TemporaryDirectory() as tmp:
+            torch.save(state, os.path.join(tmp, "state.pt"))
+            ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(tmp))
+    else:
+        ray.train.report(metrics)
+
+
+def resume_state() -> dict | None:
+    """The state of the checkpoint Ray Train resumes from, or None on a fresh start."""
+    import ray.train
+    ckpt = ray.train.get_checkpoint()
+    if ckpt is None:
+        return None
+    with ckpt.as_directory() as d:
+        return torch.load(os.path.join(d, "state.pt"), map_location="cpu", weights_only=False)
+
+
+def unwrap(model: torch.nn.Module) -> torch.nn.Module:
+    return model.module if hasattr(model, "module") else model
+
+
+def run_trainer(loop, loop_config: dict, stage_dir: Path, resources, name: str = "ray"):
+    """Fit a TorchTrainer (DDP: gloo on CPU, NCCL on GPU) whose storage is `stage_dir/ray`.
+
+    Returns the Ray Train Result; raises RuntimeError with the workers' error when the
+    run failed after its restarts.
+    """
+    import ray
+    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
+    from ray.train.torch import TorchTrainer
+    check_fits(ray.cluster_resources(), resources)
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    trainer = TorchTrainer(
+        loop, train_loop_config=loop_config,
+        scaling_config=ScalingConfig(num_workers=resources.num_workers, use_gpu=resources.use_gpu,
+                                     resources_per_worker={"CPU": resources.cpus_per_worker}),
+        run_config=RunConfig(name=name, storage_path=str((stage_dir / "ray").resolve()),
+                             checkpoint_config=CheckpointConfig(num_to_keep=2),
+                             failure_config=FailureConfig(max_failures=resources.max_failures)))
+    result = trainer.fit()
+    if result.error is not None:
+        raise RuntimeError(f"training failed: {result.error}")
+    return result
+
+
+def check_fits(cluster: dict, resources) -> None:
+    """Refuse a worker group the cluster can never place (Ray would wait forever)."""
+    from ..config import ConfigError
+    need_cpu = resources.num_workers * resources.cpus_per_worker
+    if need_cpu > cluster.get("CPU", 0) + 1e-9:
+        raise ConfigError(f"{resources.num_workers} workers x {resources.cpus_per_worker} CPU need {need_cpu:g} CPUs; "
+                          f"the Ray cluster has {cluster.get('CPU', 0):g} (lower --workers or --cpus-per-worker)")
+    if resources.use_gpu and cluster.get("GPU", 0) < resources.num_workers:
+        raise ConfigError(f"{resources.num_workers} GPU workers requested; the Ray cluster has "
+                          f"{cluster.get('GPU', 0):g} GPUs (use --cpu or fewer --workers)")
+
+
+def result_state(result) -> dict:
+    """The state.pt of a Result's last checkpoint."""
+    if result.checkpoint is None:
+        raise RuntimeError("training finished without a checkpoint")
+    with result.checkpoint.as_directory() as d:
+        return torch.load(os.path.join(d, "state.pt"), map_location="cpu", weights_only=False)
+
+
+def worker_setup(config: dict) -> tuple[int, int, torch.device]:
+    """(rank, world size, device) of this Ray Train worker; seeds torch per rank and
+    records the worker's pid; threads follow the worker's CPU share."""
+    import ray.train
+    import ray.train.torch
+    ctx = ray.train.get_context()
+    rank, world = ctx.get_world_rank(), ctx.get_world_size()
+    torch.manual_seed(config["schedule"]["seed"] + 1000 * rank)
+    torch.set_num_threads(max(1, int(config["resources"]["cpus_per_worker"])))
+    write_worker_pid(config["stage_dir"], rank)
+    return rank, world, ray.train.torch.get_device()

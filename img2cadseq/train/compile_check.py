@@ -1,0 +1,78 @@
+"""Compile decoded programs in parallel on Ray tasks and say which ones are valid.
+
+A program is valid when OpenCascade builds it into a non-empty solid that passes
+BRepCheck (`kernel.solid_info(...).valid`). Each task compiles a chunk of programs in
+its own (spawned) worker process, so OCC never runs in a forked child; with `out_dir`
+the valid ones are written there as <name>.step (mm) and <name>.json (DeepCAD), and
+with `render_size` each valid one also comes back as a small shaded render.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+_RENDERER = {}
+
+
+# Generated programs live in the normalised frame (largest half-extent 0.75) and have no
+# absolute size: STEP files are written at 1 unit = 100 mm, i.e. parts about 150 mm across.
+UNIT_MM = 100.0
+
+
+def check_program(program, out_dir: str | None = None, render_size: int = 0) -> dict:
+    """{"name", "valid", "reason", "solids", "faces", "image" (H, W, 3) uint8 or None}."""
+    from ..cad import kernel
+    from ..cad.deepcad_json import write_deepcad_json
+    from ..cad.errors import CADError
+    result = {"name": getattr(program, "name", ""), "valid": False, "reason": "", "solids": 0, "faces": 0,
+              "image": None}
+    if isinstance(program, Exception):
+        result["reason"] = f"{type(program).__name__}: {program}"
+        return result
+    try:
+        shape = kernel.compile_program(program)
+        info = kernel.solid_info(shape)
+    except (CADError, ValueError, RuntimeError) as e:
+        result["reason"] = f"{type(e).__name__}: {e}"
+        return result
+    result.update(solids=info.solids, faces=info.faces, valid=bool(info.valid and info.solids >= 1))
+    if not result["valid"]:
+        result["reason"] = f"invalid solid (valid={info.valid}, solids={info.solids})"
+        return result
+    if out_dir:
+        write_deepcad_json(program, Path(out_dir) / f"{program.name}.json", info.bbox)
+        kernel.export_step(shape, Path(out_dir) / f"{program.name}.step", to_mm=UNIT_MM)
+    if render_size:
+        result["image"] = _render(shape, render_size)
+    return result
+
+
+def _render(shape, size: int) -> np.ndarray:
+    from ..cad import kernel
+    from ..geometry.render import Camera, MeshRenderer
+    renderer = _RENDERER.get(size)
+    if renderer is None:
+        renderer = _RENDERER[size] = MeshRenderer(size)
+    norm, _, _ = kernel.normalized_shape(shape)
+    tess = kernel.tessellate(norm, linear=0.005, angular=0.3)
+    cam = Camera(azimuth_deg=45.0, elevation_deg=30.0, distance=3.0, view_angle_deg=45.0, image_size=size)
+    return renderer.render(tess.vertices, tess.triangles, [cam], normals=tess.normals)[0]
+
+
+def _check_chunk(programs, out_dir, render_size):
+    return [check_program(p, out_dir, render_size) for p in programs]
+
+
+def check_programs(programs: list, out_dir: str | Path | None = None, render_size: int = 0,
+                   chunk_size: int = 8, cpus_per_task: float = 1.0) -> list[dict]:
+    """check_program over `programs` (CADProgram or the Exception that stood in its way)
+    on Ray tasks, in order; Ray must be initialised."""
+    import ray
+    if out_dir is not None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        out_dir = str(Path(out_dir).resolve())
+    remote = ray.remote(num_cpus=cpus_per_task, max_retries=1)(_check_chunk)
+    futures = [remote.remote(programs[a:a + chunk_size], out_dir, render_size)
+               for a in range(0, len(programs), chunk_size)]
+    return [r for chunk in ray.get(futures) for r in chunk]

@@ -1,0 +1,132 @@
+"""Training configs: one per stage, with named profiles.
+
+- `paper`: the paper's settings (section 4.2) on 8 GPUs: VQ-VAEs 200 epochs, global batch
+  1,024 (128 per GPU), cosine schedule warmed up to 1e-4; VQ-Diffusion 50,000
+  iterations, global batch 2,048 (256 per GPU), lr 1e-4 with 5,000 warm-up steps, 100
+  diffusion steps with a linear schedule.
+- `cpu`: small models that train in minutes on a 2-CPU machine (2 workers x 1 CPU).
+- `tiny`: seconds; for tests and the demo pipeline.
+
+A profile is a starting point: a config file (JSON/YAML with the same nested keys) or
+command-line options override its fields.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from ..config import ConfigError, from_dict
+from ..models.diffusion import DiffusionConfig
+from ..models.vqvae import VQVAEConfig
+
+
+@dataclass
+class TrainSchedule:
+    epochs: int = 200
+    max_steps: int = 0             # 0: no limit besides epochs
+    batch_size: int = 128          # per worker
+    lr: float = 1e-4
+    warmup_steps: int = 1000
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    checkpoint_every: int = 500    # steps (and at the end)
+    log_every: int = 50            # steps
+    seed: int = 0
+
+
+@dataclass
+class TrainResources:
+    num_workers: int = 8
+    cpus_per_worker: float = 1.0
+    use_gpu: bool = True
+    max_failures: int = 2          # worker-group restarts from the last checkpoint
+
+
+@dataclass
+class VQVAEStageConfig:
+    level: str = "cc"
+    data: str = "data/prepared"    # a prepared folder (jobs/prepare_data.py)
+    run: str = "runs/default"      # the run folder; this stage writes <run>/vqvae/<level>/
+    model: VQVAEConfig = field(default_factory=VQVAEConfig)
+    schedule: TrainSchedule = field(default_factory=TrainSchedule)
+    resources: TrainResources = field(default_factory=TrainResources)
+    restart_every: int = 100       # steps between dead-code restarts
+    amp: bool = True               # bf16 autocast on CUDA (ignored on CPU)
+
+
+@dataclass
+class DiffusionStageConfig:
+    run: str = "runs/default"      # reads <run>/tokens, writes <run>/diffusion/
+    data: str = "data/prepared"    # used to encode tokens when <run>/tokens is missing
+    model: DiffusionConfig = field(default_factory=lambda: DiffusionConfig(vocab_size=0, seq_len=0))
+    schedule: TrainSchedule = field(default_factory=lambda: TrainSchedule(
+        epochs=10**6, max_steps=50_000, batch_size=256, lr=1e-4, warmup_steps=5000, checkpoint_every=2000))
+    resources: TrainResources = field(default_factory=TrainResources)
+    amp: bool = True
+
+
+CODEBOOK_SIZES = {"paper": {"eb": 512, "sp": 1024, "cc": 1024},
+                  "cpu": {"eb": 256, "sp": 512, "cc": 512},
+                  "tiny": {"eb": 16, "sp": 32, "cc": 32}}
+PROFILES = tuple(CODEBOOK_SIZES)
+_CPU_RESOURCES = dict(num_workers=2, cpus_per_worker=1.0, use_gpu=False, max_failures=2)
+
+
+def vqvae_profile(name: str, level: str) -> VQVAEStageConfig:
+    if name not in CODEBOOK_SIZES:
+        raise ConfigError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}")
+    k = CODEBOOK_SIZES[name][level]
+    if name == "paper":
+        return VQVAEStageConfig(level=level, model=VQVAEConfig(level=level, codebook_size=k))
+    if name == "cpu":
+        return VQVAEStageConfig(
+            level=level, model=VQVAEConfig(level=level, width=128, depth=2, heads=4, dropout=0.0,
+                                           codebook_size=k, code_dim=32),
+            schedule=TrainSchedule(epochs=10**6, max_steps=1500, batch_size=64, lr=1e-3, warmup_steps=100,
+                                   checkpoint_every=500, log_every=50),
+            resources=TrainResources(**_CPU_RESOURCES))
+    return VQVAEStageConfig(
+        level=level, model=VQVAEConfig(level=level, width=32, depth=1, heads=2, dropout=0.0,
+                                       codebook_size=k, code_dim=8),
+        schedule=TrainSchedule(epochs=10**6, max_steps=40, batch_size=16, lr=2e-3, warmup_steps=5,
+                               checkpoint_every=20, log_every=10),
+        resources=TrainResources(num_workers=1, cpus_per_worker=1.0, use_gpu=False, max_failures=1),
+        restart_every=20)
+
+
+def diffusion_profile(name: str) -> DiffusionStageConfig:
+    if name not in CODEBOOK_SIZES:
+        raise ConfigError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}")
+    if name == "paper":
+        return DiffusionStageConfig()
+    if name == "cpu":
+        return DiffusionStageConfig(
+            model=DiffusionConfig(vocab_size=0, seq_len=0, width=192, depth=4, heads=4, cond_dim=192),
+            schedule=TrainSchedule(epochs=10**6, max_steps=4000, batch_size=64, lr=1e-3, warmup_steps=200,
+                                   checkpoint_every=500, log_every=50),
+            resources=TrainResources(**_CPU_RESOURCES))
+    return DiffusionStageConfig(
+        model=DiffusionConfig(vocab_size=0, seq_len=0, width=32, depth=1, heads=2, cond_dim=32),
+        schedule=TrainSchedule(epochs=10**6, max_steps=40, batch_size=16, lr=2e-3, warmup_steps=5,
+                               checkpoint_every=20, log_every=10),
+        resources=TrainResources(num_workers=1, cpus_per_worker=1.0, use_gpu=False, max_failures=1))
+
+
+def apply_overrides(cfg, overrides: dict, where: str = "config"):
+    """A copy of dataclass `cfg` with a nested mapping of fields replaced (unknown keys
+    are an error)."""
+    updates = {}
+    for key, value in overrides.items():
+        fields = {f.name: f for f in dataclasses.fields(cfg)}
+        if key not in fields:
+            raise ConfigError(f"{where}: unknown key {key!r}; known: {', '.join(sorted(fields))}")
+        current = getattr(cfg, key)
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            updates[key] = apply_overrides(current, value, f"{where}.{key}")
+        else:
+            updates[key] = value
+    return dataclasses.replace(cfg, **updates)
+
+
+__all__ = ["TrainSchedule", "TrainResources", "VQVAEStageConfig", "DiffusionStageConfig", "vqvae_profile",
+           "diffusion_profile", "apply_overrides", "PROFILES", "from_dict"]

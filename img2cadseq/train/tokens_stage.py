@@ -1,0 +1,94 @@
+"""Encode every program of a prepared dataset into token sequences with a run's trained
+VQ-VAEs (`<run>/tokens/`), and measure how well the codebooks autoencode held-out
+programs (`<run>/vqvae/autoencode.json`).
+
+`<run>/tokens/tokens.npz`: ids (N,), splits (N,), tokens (N, seq_len) int32, padded with
+PAD after END; `<run>/tokens/layout.json`: the `TokenLayout` plus where the data came from.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..data.datasets import load_program_features
+from ..encoding.tokens import HierarchicalTokenizer, TokenLayout, assemble, parse
+from ..ray_session import ray_session
+from .compile_check import check_programs
+from .vqvae_stage import heldout_split
+
+
+def encode_tokens(run: str | Path, data: str | Path, log=print) -> dict:
+    run, data = Path(run).resolve(), Path(data).resolve()
+    tokenizer = HierarchicalTokenizer.load(run / "vqvae")
+    programs = load_program_features(data)
+    codes = tokenizer.encode_codes(programs)
+    unpadded = [assemble(c, tokenizer.layout, pad=False) for c in codes]
+    tokenizer.fit_length(unpadded)
+    layout = tokenizer.layout
+    tokens = np.array([s + [0] * (layout.seq_len - len(s)) for s in unpadded], np.int32)
+    out = run / "tokens"
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out / "tokens.npz", ids=np.array([p["id"] for p in programs]),
+                        splits=np.array([p["split"] for p in programs]), tokens=tokens)
+    lengths = np.array([len(s) for s in unpadded])
+    summary = {"layout": layout.to_dict(), "vocab_size": layout.vocab_size, "data": str(data),
+               "programs": len(programs), "length_mean": float(lengths.mean()), "length_max": int(lengths.max())}
+    (out / "layout.json").write_text(json.dumps(summary, indent=1))
+    log(f"tokens: {len(programs)} programs, seq_len {layout.seq_len}, vocab {layout.vocab_size}, in {out}")
+    return summary
+
+
+def load_tokens(run: str | Path) -> tuple[dict, TokenLayout]:
+    """(npz arrays {"ids", "splits", "tokens"}, layout) of a run's tokens folder."""
+    folder = Path(run) / "tokens"
+    if not (folder / "tokens.npz").is_file():
+        raise FileNotFoundError(f"{folder}: no tokens.npz (run jobs/encode_tokens.py or train the VQ-VAEs first)")
+    meta = json.loads((folder / "layout.json").read_text())
+    with np.load(folder / "tokens.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    return arrays, TokenLayout(**meta["layout"])
+
+
+def evaluate_autoencoding(run: str | Path, data: str | Path, log=print) -> dict:
+    """Held-out programs -> tokens -> programs -> OpenCascade: the share that compiles,
+    and how many come back with the same structure (blocks, loops, curves per loop)."""
+    run, data = Path(run).resolve(), Path(data).resolve()
+    tokenizer = HierarchicalTokenizer.load(run / "vqvae")
+    programs = load_program_features(data)
+    split = heldout_split(programs)
+    held = [p for p in programs if p["split"] == split]
+    t0 = time.time()
+    seqs = tokenizer.encode(held, pad=False)
+    for s in seqs:
+        parse(s, tokenizer.layout)  # every encoded program must read back
+    decoded = tokenizer.decode(seqs, name_prefix="heldout")
+    same_structure = 0
+    for p, f in zip(held, tokenizer.decode_features([parse(s, tokenizer.layout) for s in seqs])):
+        same_structure += (len(f.eb) == len(p["eb"]) and len(f.sp) == len(p["sp"])
+                           and np.array_equal(np.bincount(f.cc_loop[f.cc[:, 7] < 0.5], minlength=len(p["sp"])),
+                                              np.bincount(np.asarray(p["cc_loop"])[np.asarray(p["cc"])[:, 7] < 0.5],
+                                                          minlength=len(p["sp"]))))
+    with ray_session():
+        checks = check_programs(decoded)
+    valid = sum(c["valid"] for c in checks)
+    reasons: dict[str, int] = {}
+    for c in checks:
+        if not c["valid"]:
+            key = c["reason"].split(":")[0]
+            reasons[key] = reasons.get(key, 0) + 1
+    result = {"split": split, "programs": len(held), "compile_rate": valid / max(1, len(held)),
+              "same_structure": same_structure / max(1, len(held)), "failures": reasons,
+              "seconds": round(time.time() - t0, 1),
+              "levels": {lv: json.loads(json.dumps(_level_metrics(run, lv))) for lv in ("eb", "sp", "cc")}}
+    (run / "vqvae" / "autoencode.json").write_text(json.dumps(result, indent=1))
+    log(f"autoencoding on {split}: {valid}/{len(held)} compile ({100 * result['compile_rate']:.1f}%), "
+        f"same structure {100 * result['same_structure']:.1f}%, failures {reasons}")
+    return result
+
+
+def _level_metrics(run: Path, level: str) -> dict:
+    import torch
+    return torch.load(run / "vqvae" / level / "model.pt", map_location="cpu", weights_only=False)["metrics"]
