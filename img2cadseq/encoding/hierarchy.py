@@ -59,6 +59,8 @@ class HierarchyConfig:
     snap_tolerance: float = 1e-6  # decoded loops closer than this (x loop size) to closed are closed
     circle_chord_ratio: float = 1e-9  # an Arc/Circle row whose chord is below this x radius is a full circle
     min_arc_sweep: float = 0.0    # decoded arcs sweeping less than this (radians) become lines
+    angle_snap_deg: float = 0.0   # lossy decoding: directions and sweeps this close to the grid snap to it
+    angle_grid_deg: float = 15.0
 
 
 @dataclass
@@ -169,20 +171,38 @@ def encode_program(program: CADProgram, cfg: HierarchyConfig = HierarchyConfig()
 
 # --- decoding ---------------------------------------------------------------------------
 
+def _snap_angle(a: float, cfg: HierarchyConfig) -> float:
+    """a moved onto the nearest multiple of cfg.angle_grid_deg when within cfg.angle_snap_deg."""
+    if cfg.angle_snap_deg <= 0:
+        return a
+    grid = math.radians(cfg.angle_grid_deg)
+    k = round(a / grid)
+    return k * grid if abs(a - k * grid) <= math.radians(cfg.angle_snap_deg) else a
+
+
 def decode_loop(sp_row, cc_rows, cfg: HierarchyConfig = HierarchyConfig()) -> Loop:
-    """Rebuild a loop from its SP row and CC rows (read up to the first EOS)."""
+    """Rebuild a loop from its SP row and CC rows (read up to the first EOS).
+
+    With the default config this is the exact inverse of `encode_loop`. The lenient
+    options are for lossy (decoded or generated) rows: `angle_snap_deg` snaps curve
+    directions and arc sweeps onto a grid (which stops heading errors from accumulating
+    along the relative path), and a loop whose end misses its start by less than
+    `snap_tolerance` x its size is closed by spreading the gap over all its vertices.
+    """
     p = (float(sp_row[1]), float(sp_row[2]))
-    heading = float(sp_row[3])
+    heading = _snap_angle(float(sp_row[3]), cfg)
     curves: list[Curve] = []
     for row in cc_rows:
         kind = int(np.argmax(row[5:8]))
         if kind == EOS:
             break
         dtheta, kappa, dx, dy = (float(v) for v in row[1:5])  # the chord length is |(dx, dy)|
-        theta = heading + dtheta
+        theta = _snap_angle(heading + dtheta, cfg)
         ct, st = math.cos(theta), math.sin(theta)
-        end = (p[0] + dx * ct - dy * st, p[1] + dx * st + dy * ct)
         if kind == LINE:
+            if cfg.angle_snap_deg > 0:  # a lossy line runs along its (snapped) tangent
+                dx, dy = math.hypot(dx, dy), 0.0
+            end = (p[0] + dx * ct - dy * st, p[1] + dx * st + dy * ct)
             curves.append(Line(p, end))
             heading = math.atan2(end[1] - p[1], end[0] - p[0])
         elif kappa != 0.0 and math.hypot(dx, dy) <= cfg.circle_chord_ratio / abs(kappa):
@@ -190,8 +210,13 @@ def decode_loop(sp_row, cc_rows, cfg: HierarchyConfig = HierarchyConfig()) -> Lo
             inv = 1.0 / kappa  # the centre lies 1/kappa along the left normal
             curves.append(Circle((p[0] - inv * st, p[1] + inv * ct), r, kappa > 0))
             heading = theta
+            end = p
         else:
-            sweep = 2.0 * math.atan2(dy, dx)
+            sweep = _snap_angle(2.0 * math.atan2(dy, dx), cfg)
+            chord = math.hypot(dx, dy)
+            if cfg.angle_snap_deg > 0:  # the chord leaves at half the sweep from the tangent
+                dx, dy = chord * math.cos(sweep / 2), chord * math.sin(sweep / 2)
+            end = (p[0] + dx * ct - dy * st, p[1] + dx * st + dy * ct)
             if abs(sweep) < cfg.min_arc_sweep:
                 curves.append(Line(p, end))
             else:
@@ -199,13 +224,24 @@ def decode_loop(sp_row, cc_rows, cfg: HierarchyConfig = HierarchyConfig()) -> Lo
             heading = theta + sweep
         p = end
     if len(curves) > 1 or (curves and not isinstance(curves[0], Circle)):
-        start = curves[0].start
-        last = curves[-1]
         x0, y0, x1, y1 = g2.merge_bboxes(g2.curve_bbox(c) for c in curves)
-        if math.dist(last.end, start) <= cfg.snap_tolerance * math.hypot(x1 - x0, y1 - y0):
-            curves[-1] = (Line(last.start, start) if isinstance(last, Line)
-                          else Arc(last.start, start, last.sweep))
+        gap = np.subtract(curves[0].start, curves[-1].end)
+        if 0 < math.hypot(*gap) <= cfg.snap_tolerance * math.hypot(x1 - x0, y1 - y0):
+            curves = _close_path(curves, gap)
     return Loop(tuple(curves))
+
+
+def _close_path(curves: list[Curve], gap) -> list[Curve]:
+    """Move the k-th of n vertices by k/n of the gap: the last end lands on the start."""
+    n = len(curves)
+    pts = [np.asarray(curves[0].start, float)] + [np.asarray(c.end, float) + gap * (k + 1) / n
+                                                   for k, c in enumerate(curves)]
+    pts[-1] = pts[0]
+    out: list[Curve] = []
+    for c, a, b in zip(curves, pts[:-1], pts[1:]):
+        a, b = (float(a[0]), float(a[1])), (float(b[0]), float(b[1]))
+        out.append(Line(a, b) if isinstance(c, Line) else Arc(a, b, c.sweep))
+    return out
 
 
 def decode_program(feats: ProgramFeatures, cfg: HierarchyConfig = HierarchyConfig(),

@@ -35,10 +35,12 @@ PAD, END = 0, 1
 N_SPECIAL = 2
 LEVEL_ORDER = ("eb", "sp", "cc")
 
-# Decoding generated or reconstructed features: loops are snapped closed when their end
-# is within half their size of the start, an arc row whose chord is under 0.2 radius is
-# a circle, and arcs sweeping under ~0.6 degrees are lines.
-LENIENT = HierarchyConfig(snap_tolerance=0.5, circle_chord_ratio=0.2, min_arc_sweep=0.01)
+# Decoding generated or reconstructed features: curve directions and arc sweeps within 2
+# degrees of a multiple of 15 degrees snap to it, loops are closed (the gap spread over
+# their vertices) when their end is within half their size of the start, an arc row
+# whose chord is under 0.2 radius is a circle, and arcs sweeping under ~0.6 degrees are
+# lines.
+LENIENT = HierarchyConfig(snap_tolerance=0.5, circle_chord_ratio=0.2, min_arc_sweep=0.01, angle_snap_deg=2.0)
 
 
 class TokenError(ValueError):

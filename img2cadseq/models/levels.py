@@ -9,10 +9,17 @@ A raw row (`encoding.hierarchy`) mixes continuous parameters and one-hot indicat
 - CC (8): 5 continuous [l, dtheta, kappa, dx, dy] + the type one-hot (Line, Arc/Circle,
   EOS), 3 classes.
 
-Continuous columns are standardised with the training set's mean and std. Curvature is
-first mapped through asinh: hole radii span two orders of magnitude (|kappa| up to ~200
-in normalised units), and asinh gives a roughly uniform relative precision on radius
-while keeping lines at 0.
+Continuous columns are standardised with the training set's mean and std. The CC level
+is first mapped into a scale-free form (`transform="curve"`), because curve sizes span
+two orders of magnitude (fillets and holes of radius 0.01 beside 1.5-long edges) and an
+absolute error that is nothing on a long edge turns a small arc inside out:
+
+    [l, dtheta, kappa, dx, dy] -> [asinh(l / 0.01), dtheta, asinh(kappa), cos phi, sin phi]
+
+with phi = atan2(dy, dx) the chord's direction in the curve's frame (half the sweep of
+an arc, 0 for a line). asinh keeps a roughly uniform relative precision on lengths and
+radii; (cos phi, sin phi) carries the sweep independently of the size. Back in raw
+units (dx, dy) = l * (cos phi, sin phi) / |(cos phi, sin phi)|.
 """
 from __future__ import annotations
 
@@ -31,7 +38,7 @@ class LevelSpec:
     continuous: tuple[int, ...]          # raw columns predicted by regression
     onehot: tuple[int, ...]              # raw columns of the categorical one-hot (may be empty)
     n_classes: int                       # classes of the categorical head (0 when none)
-    asinh: tuple[int, ...] = ()          # raw columns mapped through asinh before standardising
+    transform: str = "none"              # "curve": the CC level's scale-free form (module docstring)
     group_ids: bool = False              # rows carry a group index (SP: the block of each loop)
     angles: tuple[int, ...] = ()         # raw columns that are angles (compared on the circle)
 
@@ -53,10 +60,29 @@ class LevelSpec:
 LEVELS: dict[str, LevelSpec] = {
     "eb": LevelSpec("eb", EB_DIM, (0, 1, 2, 3, 4, 5, 6), (7, 8, 9), 4),
     "sp": LevelSpec("sp", SP_DIM, (0, 1, 2, 3), (), 0, group_ids=True, angles=(3,)),
-    "cc": LevelSpec("cc", CC_DIM, (0, 1, 2, 3, 4), (5, 6, 7), 3, asinh=(2,), angles=(1,)),
+    "cc": LevelSpec("cc", CC_DIM, (0, 1, 2, 3, 4), (5, 6, 7), 3, transform="curve", angles=(1,)),
 }
 CC_EOS_CLASS = 2
 CC_ARC_CLASS = 1
+LENGTH_SCALE = 0.01  # normalised units: lengths well above it are compared relatively
+
+
+def _to_net(spec: LevelSpec, cont, xp):
+    """Raw continuous columns (..., n) -> the network's form (numpy or torch as xp)."""
+    if spec.transform != "curve":
+        return cont
+    l, dtheta, kappa, dx, dy = (cont[..., j] for j in range(5))
+    phi = xp.arctan2(dy, dx)
+    return xp.stack([xp.arcsinh(l / LENGTH_SCALE), dtheta, xp.arcsinh(kappa), xp.cos(phi), xp.sin(phi)], -1)
+
+
+def _to_raw(spec: LevelSpec, net, xp):
+    if spec.transform != "curve":
+        return net
+    a_l, dtheta, a_k, c, s = (net[..., j] for j in range(5))
+    l = xp.sinh(a_l) * LENGTH_SCALE
+    norm = xp.sqrt(c * c + s * s + 1e-12)
+    return xp.stack([l, dtheta, xp.sinh(a_k), l * c / norm, l * s / norm], -1)
 
 
 class FeatureCodec:
@@ -78,11 +104,7 @@ class FeatureCodec:
 
     @staticmethod
     def _forward_transform(spec: LevelSpec, cont: np.ndarray) -> np.ndarray:
-        cont = cont.copy()
-        for c in spec.asinh:
-            j = spec.continuous.index(c)
-            cont[:, j] = np.arcsinh(cont[:, j])
-        return cont
+        return _to_net(spec, np.asarray(cont, np.float64), np)
 
     def encode(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, raw_dim) -> continuous (N, n_cont) float32, classes (N,) int64."""
@@ -93,16 +115,10 @@ class FeatureCodec:
     def to_raw_continuous(self, x):
         """Standardised (..., n_cont) -> raw units; numpy or torch (differentiable)."""
         if isinstance(x, torch.Tensor):
-            raw = x * torch.as_tensor(self.std, dtype=x.dtype, device=x.device) + \
+            net = x * torch.as_tensor(self.std, dtype=x.dtype, device=x.device) + \
                 torch.as_tensor(self.mean, dtype=x.dtype, device=x.device)
-            cols = [torch.sinh(raw[..., j]) if c in self.spec.asinh else raw[..., j]
-                    for j, c in enumerate(self.spec.continuous)]
-            return torch.stack(cols, -1)
-        raw = np.asarray(x, np.float64) * self.std + self.mean
-        for c in self.spec.asinh:
-            j = self.spec.continuous.index(c)
-            raw[..., j] = np.sinh(raw[..., j])
-        return raw
+            return _to_raw(self.spec, net, torch)
+        return _to_raw(self.spec, np.asarray(x, np.float64) * self.std + self.mean, np)
 
     def decode(self, cont: np.ndarray, classes: np.ndarray) -> np.ndarray:
         """Standardised continuous (N, n_cont) + classes (N,) -> raw rows (N, raw_dim)."""

@@ -65,11 +65,12 @@ def run_vqvae(args) -> int:
     from .vqvae_stage import train_vqvae
     levels = LEVELS if args.level == "all" else (args.level,)
     profile = args.profile or _default_profile()
+    cfgs = []
     for level in levels:
         cfg = vqvae_profile(profile, level)
         cfg = apply_overrides(cfg, _file_overrides(args), args.config or "config")
-        cfg = apply_overrides(cfg, {**_overrides(args), "level": level})
-        train_vqvae(cfg)
+        cfgs.append(apply_overrides(cfg, {**_overrides(args), "level": level}))
+    train_vqvae(cfgs)
     if args.level == "all":
         evaluate_autoencoding(args.run, args.data)
         encode_tokens(args.run, args.data)

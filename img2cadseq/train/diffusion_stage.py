@@ -57,7 +57,8 @@ def train_loop_per_worker(config: dict) -> None:
         log.event("resume", step=step, epoch=epoch, world_size=world)
     else:
         log.event("start", world_size=world, total_steps=total, device=str(device))
-    net = ray.train.torch.prepare_model(DiffusionLoss(model))
+    # the condition projection gets no gradient in a batch trained only with the null condition
+    net = ray.train.torch.prepare_model(DiffusionLoss(model), parallel_strategy_kwargs={"find_unused_parameters": True})
     opt = torch.optim.AdamW(net.parameters(), lr=sched["lr"], weight_decay=sched["weight_decay"])
     if state is not None:
         opt.load_state_dict(state["optimizer"])
@@ -85,11 +86,10 @@ def train_loop_per_worker(config: dict) -> None:
                            **{k: float(v.detach()) for k, v in terms.items()},
                            "samples_per_s": seen / max(1e-9, time.time() - t0)}
                 log.row(metrics)
-                ckpt = None
                 if step % sched["checkpoint_every"] == 0 or last:
                     ckpt = {"model": unwrap(net).model.state_dict(), "optimizer": opt.state_dict(),
                             "step": step, "epoch": epoch + (1 if last else 0)}
-                report(metrics, ckpt, rank)
+                    report(metrics, ckpt, rank)  # a barrier: only at checkpoints
             if last:
                 break
         epoch += 1
@@ -129,7 +129,7 @@ def train_diffusion(cfg: DiffusionStageConfig, log=print) -> dict:
     log(f"diffusion: {n_train} training sequences of {layout.seq_len} tokens (vocab {layout.vocab_size}), "
         f"{cfg.resources.num_workers} worker(s), stage folder {stage_dir}")
     t0 = time.time()
-    with ray_session():
+    with ray_session(dashboard=True):
         result = run_trainer(train_loop_per_worker, loop_config, stage_dir, cfg.resources)
     state = result_state(result)
     model = VQDiffusion(model_cfg)

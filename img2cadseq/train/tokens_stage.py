@@ -60,6 +60,9 @@ def evaluate_autoencoding(run: str | Path, data: str | Path, log=print) -> dict:
     programs = load_program_features(data)
     split = heldout_split(programs)
     held = [p for p in programs if p["split"] == split]
+    if not held:
+        log("autoencoding: no held-out programs (val and test are empty); nothing measured")
+        return {"split": split, "programs": 0, "compile_rate": None, "same_structure": None, "failures": {}}
     t0 = time.time()
     seqs = tokenizer.encode(held, pad=False)
     for s in seqs:

@@ -30,33 +30,54 @@ def _to(batch: dict, device) -> dict:
 
 
 def train_loop_per_worker(config: dict) -> None:
-    import ray.train.torch
+    """Train config["levels"] one after the other in this worker group.
+
+    The checkpoint holds the finished levels' weights and the current level's full
+    state, so a restarted group resumes mid-level.
+    """
     rank, world, device = worker_setup(config)
     log = StageLog(config["stage_dir"], rank == 0)
+    state = resume_state()
+    done = dict(state["done"]) if state is not None else {}
+    if state is not None:
+        log.event("resume", level=state["current"]["level"] if state["current"] else None,
+                  step=state["current"]["step"] if state["current"] else None, world_size=world)
+    for level_config in config["levels"]:
+        level = level_config["model"]["level"]
+        if level in done:
+            continue
+        current = state["current"] if state is not None and state["current"] and \
+            state["current"]["level"] == level else None
+        done[level] = _train_level(level_config, config, current, done, rank, world, device)
+
+
+def _train_level(level_config: dict, config: dict, current: dict | None, done: dict, rank: int, world: int,
+                 device) -> dict:
+    import ray.train.torch
     sched = config["schedule"]
-    codec = FeatureCodec.from_state_dict(config["codec"])
-    model_cfg = VQVAEConfig(**config["model"])
+    model_cfg = VQVAEConfig(**level_config["model"])
+    log = StageLog(Path(config["stage_dir"]) / model_cfg.level, rank == 0)
+    if rank == 0:
+        log.dir.mkdir(parents=True, exist_ok=True)
+    codec = FeatureCodec.from_state_dict(level_config["codec"])
     dataset = LevelDataset(model_cfg.level, load_program_features(config["data"], "train"), codec, model_cfg.max_len)
     loader = DataLoader(dataset, batch_size=sched["batch_size"], shuffle=True, collate_fn=collate_level,
                         drop_last=len(dataset) >= 2 * sched["batch_size"] * world)
     loader = ray.train.torch.prepare_data_loader(loader, move_to_device=False)
-    total = sched["max_steps"] or sched["epochs"] * len(loader)
-    total = min(total, sched["epochs"] * len(loader))
+    total = min(sched["max_steps"] or sched["epochs"] * len(loader), sched["epochs"] * len(loader))
 
     model = LevelVQVAE(model_cfg)
-    state = resume_state()
     step, epoch = 0, 0
-    if state is not None:
-        model.load_state_dict(state["model"])
-        step, epoch = state["step"], state["epoch"]
+    if current is not None:
+        model.load_state_dict(current["model"])
+        step, epoch = current["step"], current["epoch"]
         log.truncate_after(step)
-        log.event("resume", step=step, epoch=epoch, world_size=world)
-    else:
-        log.event("start", world_size=world, total_steps=total, device=str(device))
+    log.event("start" if current is None else "resume", step=step, world_size=world, total_steps=total,
+              device=str(device))
     model = ray.train.torch.prepare_model(model)
     opt = torch.optim.AdamW(model.parameters(), lr=sched["lr"], weight_decay=sched["weight_decay"])
-    if state is not None:
-        opt.load_state_dict(state["optimizer"])
+    if current is not None:
+        opt.load_state_dict(current["optimizer"])
 
     t0, seen = time.time(), 0
     while step < total:
@@ -81,20 +102,23 @@ def train_loop_per_worker(config: dict) -> None:
                 restarted = unwrap(model).quantizer.restart_dead_codes(out.z_e[batch["mask"]].detach())
             last = step >= total
             if step % sched["log_every"] == 0 or last or step % sched["checkpoint_every"] == 0:
-                metrics = {"step": step, "epoch": epoch, "lr": opt.param_groups[0]["lr"],
+                metrics = {"level": model_cfg.level, "step": step, "epoch": epoch, "lr": opt.param_groups[0]["lr"],
                            **{k: float(v.detach()) for k, v in terms.items()},
                            "perplexity": unwrap(model).quantizer.perplexity(), "restarted": restarted,
                            "samples_per_s": seen / max(1e-9, time.time() - t0)}
                 log.row(metrics)
-                ckpt = None
                 if step % sched["checkpoint_every"] == 0 or last:
-                    ckpt = {"model": unwrap(model).state_dict(), "optimizer": opt.state_dict(),
-                            "step": step, "epoch": epoch + (1 if last else 0)}
-                report(metrics, ckpt, rank)
+                    weights = unwrap(model).state_dict()
+                    ckpt = {"done": {**done, model_cfg.level: weights} if last else done,
+                            "current": None if last else {"level": model_cfg.level, "model": weights,
+                                                          "optimizer": opt.state_dict(), "step": step,
+                                                          "epoch": epoch}}
+                    report(metrics, ckpt, rank)  # a barrier: only at checkpoints
             if last:
                 break
         epoch += 1
     log.event("end", step=step)
+    return unwrap(model).state_dict()
 
 
 def heldout_split(programs: list[dict]) -> str:
@@ -117,43 +141,66 @@ def evaluate_level(model: LevelVQVAE, codec: FeatureCodec, programs: list[dict],
         for batch in DataLoader(ds, batch_size=batch_size, collate_fn=collate_level):
             codes = model.codes(batch["x"], batch["mask"], batch["groups"])
             used |= set(codes[batch["mask"]].tolist())
-    return {"sequences": len(ds), "rows": totals.get("rows", 0),
-            "type_accuracy": totals["class_correct"] / max(1, totals["rows"]),
+    if not totals.get("rows"):
+        return {"sequences": 0, "rows": 0, "type_accuracy": None, "param_accuracy": None,
+                "codes_used": 0, "codebook_size": model.cfg.codebook_size}
+    return {"sequences": len(ds), "rows": totals["rows"],
+            "type_accuracy": totals["class_correct"] / totals["rows"],
             "param_accuracy": totals["param_correct"] / max(1, totals["params"]),
             "codes_used": len(used), "codebook_size": model.cfg.codebook_size}
 
 
-def train_vqvae(cfg: VQVAEStageConfig, log=print) -> dict:
-    """Train, evaluate and export one level; returns the held-out metrics."""
-    if cfg.level not in ("eb", "sp", "cc"):
-        raise ConfigError(f"unknown level {cfg.level!r}; known: eb, sp, cc")
-    data, run = Path(cfg.data).resolve(), Path(cfg.run).resolve()
+def train_vqvae(cfgs: list[VQVAEStageConfig], log=print) -> dict:
+    """Train the given levels (one worker group, one after the other), then evaluate
+    each on the held-out split and export `<run>/vqvae/<level>/model.pt`.
+
+    Schedule and resources come from the first config (they must agree); the Ray run is
+    named after the levels, so rerunning the same levels into the same run folder
+    resumes an interrupted run.
+    """
+    first = cfgs[0]
+    for cfg in cfgs:
+        if cfg.level not in ("eb", "sp", "cc"):
+            raise ConfigError(f"unknown level {cfg.level!r}; known: eb, sp, cc")
+        if (cfg.run, cfg.data, cfg.resources, cfg.schedule) != (first.run, first.data, first.resources, first.schedule):
+            raise ConfigError("levels trained together need the same run, data, schedule and resources")
+    data, run = Path(first.data).resolve(), Path(first.run).resolve()
     programs = load_program_features(data)
     train = [p for p in programs if p["split"] == "train"]
     if not train:
         raise ConfigError(f"{data}: no training programs (prepare a dataset with programs first)")
-    stage_dir = run / "vqvae" / cfg.level
-    codec = fit_codec(cfg.level, train)
-    longest = max(len(r) for r in level_sequences(cfg.level, programs)[0])
-    model_cfg = dataclasses.replace(cfg.model, level=cfg.level, max_len=max(cfg.model.max_len, longest))
-    loop_config = {"data": str(data), "stage_dir": str(stage_dir), "model": dataclasses.asdict(model_cfg),
-                   "schedule": dataclasses.asdict(cfg.schedule), "resources": dataclasses.asdict(cfg.resources),
-                   "codec": codec.state_dict(), "restart_every": cfg.restart_every, "amp": cfg.amp}
-    log(f"vqvae {cfg.level}: {len(train)} training programs, longest sequence {longest}, "
-        f"{cfg.resources.num_workers} worker(s), stage folder {stage_dir}")
+    stage_dir = run / "vqvae"
+    levels, codecs = [], {}
+    for cfg in cfgs:
+        codecs[cfg.level] = fit_codec(cfg.level, train)
+        longest = max(len(r) for r in level_sequences(cfg.level, programs)[0])
+        model_cfg = dataclasses.replace(cfg.model, level=cfg.level, max_len=max(cfg.model.max_len, longest))
+        levels.append({"model": dataclasses.asdict(model_cfg), "codec": codecs[cfg.level].state_dict()})
+        log(f"vqvae {cfg.level}: {len(train)} training programs, longest sequence {longest}")
+    loop_config = {"data": str(data), "stage_dir": str(stage_dir), "levels": levels,
+                   "schedule": dataclasses.asdict(first.schedule), "resources": dataclasses.asdict(first.resources),
+                   "restart_every": first.restart_every, "amp": first.amp}
+    log(f"vqvae: {first.resources.num_workers} worker(s), stage folder {stage_dir}")
     t0 = time.time()
-    with ray_session():
-        result = run_trainer(train_loop_per_worker, loop_config, stage_dir, cfg.resources)
+    with ray_session(dashboard=True):
+        result = run_trainer(train_loop_per_worker, loop_config, stage_dir, first.resources,
+                             name="train_" + "_".join(cfg.level for cfg in cfgs))
     state = result_state(result)
-    model = LevelVQVAE(model_cfg)
-    model.load_state_dict(state["model"])
     split = heldout_split(programs)
-    metrics = {"level": cfg.level, "split": split, "train_seconds": round(time.time() - t0, 1),
-               "steps": state["step"], **evaluate_level(model, codec, [p for p in programs if p["split"] == split])}
-    torch.save(export_state(model, codec, metrics), stage_dir / "model.pt")
-    log(f"vqvae {cfg.level}: " + ", ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}"
-                                          for k, v in metrics.items()))
-    return metrics
+    held = [p for p in programs if p["split"] == split]
+    all_metrics = {}
+    for level_config in levels:
+        model_cfg = VQVAEConfig(**level_config["model"])
+        model = LevelVQVAE(model_cfg)
+        model.load_state_dict(state["done"][model_cfg.level])
+        metrics = {"level": model_cfg.level, "split": split, "train_seconds": round(time.time() - t0, 1),
+                   **evaluate_level(model, codecs[model_cfg.level], held)}
+        (stage_dir / model_cfg.level).mkdir(parents=True, exist_ok=True)
+        torch.save(export_state(model, codecs[model_cfg.level], metrics), stage_dir / model_cfg.level / "model.pt")
+        log(f"vqvae {model_cfg.level}: " + ", ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}"
+                                                   for k, v in metrics.items()))
+        all_metrics[model_cfg.level] = metrics
+    return all_metrics
 
 
 def heldout_programs(data: str | Path) -> list[dict]:

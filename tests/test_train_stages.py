@@ -1,0 +1,126 @@
+"""The sequence-side stages on real Ray Train (a private local instance, 2 CPUs): the
+three VQ-VAEs, tokens, the diffusion model, generation, and resuming after a worker is
+killed. Tiny models on a few generated parts: this checks the plumbing, not quality
+(the closing note of the issue has the quality figures of the `cpu` profile)."""
+import csv
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from img2cadseq.config import DataResources, PrepareConfig, RecordConfig
+from img2cadseq.data.prepare import prepare
+from img2cadseq.encoding.tokens import parse
+from img2cadseq.generation import generate
+from img2cadseq.train.config import apply_overrides, diffusion_profile, vqvae_profile
+from img2cadseq.train.diffusion_stage import train_diffusion
+from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding, load_tokens
+from img2cadseq.train.vqvae_stage import train_vqvae
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory, ray_local):
+    out = tmp_path_factory.mktemp("data")
+    prepare(PrepareConfig(source="synth", synth_n=24, output=str(out), shard_size=8,
+                          record=RecordConfig(n_points=128, render=False),
+                          resources=DataResources(executor="actors")), log=lambda *a, **k: None)
+    return out
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tiny_data, tmp_path_factory):
+    run = tmp_path_factory.mktemp("run")
+    cfgs = [apply_overrides(vqvae_profile("tiny", level), {"run": str(run), "data": str(tiny_data)})
+            for level in ("eb", "sp", "cc")]
+    metrics = train_vqvae(cfgs, log=lambda *a: None)
+    autoencode = evaluate_autoencoding(run, tiny_data, log=lambda *a: None)
+    encode_tokens(run, tiny_data, log=lambda *a: None)
+    return run, metrics, autoencode
+
+
+def _csv_steps(path: Path) -> list[int]:
+    with open(path) as f:
+        return [int(r["step"]) for r in csv.DictReader(f)]
+
+
+def test_vqvae_levels_export_models_metrics_and_tokens(tiny_run):
+    run, metrics, autoencode = tiny_run
+    for level in ("eb", "sp", "cc"):
+        assert (run / "vqvae" / level / "model.pt").is_file()
+        steps = _csv_steps(run / "vqvae" / level / "metrics.csv")
+        assert steps == sorted(set(steps)) and steps[-1] == 40
+        m = metrics[level]
+        assert 0 <= m["type_accuracy"] <= 1 and 0 <= m["param_accuracy"] <= 1 and m["codes_used"] >= 1
+    assert autoencode["programs"] >= 1 and 0 <= autoencode["compile_rate"] <= 1
+    assert json.loads((run / "vqvae" / "autoencode.json").read_text())["programs"] == autoencode["programs"]
+    arrays, layout = load_tokens(run)
+    assert arrays["tokens"].shape == (len(arrays["ids"]), layout.seq_len)
+    for seq in arrays["tokens"]:
+        parse(seq, layout)  # every stored sequence is a program
+
+
+def test_diffusion_trains_and_generate_writes_steps_json_and_contact_sheet(tiny_run, tmp_path):
+    run = tiny_run[0]
+    cfg = apply_overrides(diffusion_profile("tiny"), {"run": str(run)})
+    metrics = train_diffusion(cfg, log=lambda *a: None)
+    assert metrics["steps"] == 40 and np.isfinite(metrics["loss"])
+    out = tmp_path / "samples"
+    summary = generate(run, 6, out, steps=10, seed=1, log=lambda *a: None)
+    samples = json.loads((out / "samples.json").read_text())
+    assert len(samples) == 6 and summary["n"] == 6
+    assert summary["invalid_rate"] == pytest.approx(1 - sum(s["valid"] for s in samples) / 6)
+    for s in samples:
+        assert s["valid"] == (out / f"{s['name']}.step").is_file() == (out / f"{s['name']}.json").is_file()
+        assert s["valid"] or s["reason"]
+    with Image.open(out / "contact_sheet.png") as im:
+        assert im.width >= 128 and im.height >= 128
+
+
+def test_training_resumes_from_the_last_checkpoint_after_a_worker_is_killed(tiny_run, tmp_path):
+    """Two DDP workers; rank 1 is SIGKILLed after the first checkpoint; Ray Train restarts
+    the group, which resumes from that checkpoint and finishes."""
+    src = tiny_run[0]
+    run = tmp_path / "run"
+    (run / "tokens").mkdir(parents=True)
+    for name in ("tokens.npz", "layout.json"):
+        (run / "tokens" / name).write_bytes((src / "tokens" / name).read_bytes())
+    cfg = apply_overrides(diffusion_profile("tiny"), {
+        "run": str(run), "schedule": {"max_steps": 1500, "checkpoint_every": 100, "log_every": 50, "batch_size": 8},
+        "resources": {"num_workers": 2, "cpus_per_worker": 0.5, "max_failures": 2}})
+    stage = run / "diffusion"
+    killed = {}
+
+    def kill_after_first_checkpoint():
+        # the checkpoint folder appears while it is being written; Ray Train registers it
+        # once every worker has reported, so wait until training has gone past it
+        deadline = time.time() + 300
+        while time.time() < deadline:
+            steps = _csv_steps(stage / "metrics.csv") if (stage / "metrics.csv").is_file() else [0]
+            if list(stage.glob("ray/*/checkpoint_*")) and steps[-1] >= 200 and \
+                    (stage / "workers" / "rank1.pid").is_file():
+                pid = int((stage / "workers" / "rank1.pid").read_text())
+                os.kill(pid, signal.SIGKILL)
+                killed.update(pid=pid, step=steps[-1])
+                return
+            time.sleep(0.2)
+
+    watcher = threading.Thread(target=kill_after_first_checkpoint, daemon=True)
+    watcher.start()
+    metrics = train_diffusion(cfg, log=lambda *a: None)
+    watcher.join(5)
+    assert killed and killed["step"] < 1500, "the worker was not killed mid-run"
+    events = [json.loads(line) for line in (stage / "events.jsonl").read_text().splitlines()]
+    resumes = [e for e in events if e["event"] == "resume"]
+    assert resumes and resumes[0]["step"] >= 100 and resumes[0]["step"] % 100 == 0
+    assert int((stage / "workers" / "rank1.pid").read_text()) != killed["pid"]  # a new worker took over
+    assert metrics["steps"] == 1500
+    steps = _csv_steps(stage / "metrics.csv")
+    assert steps == sorted(set(steps)) and steps[-1] == 1500  # rows after the checkpoint were redone once
