@@ -42,7 +42,8 @@ def sample_tokens(model, n: int, batch_size: int, steps: int | None, truncation:
     return torch.cat(out).numpy()
 
 
-def contact_sheet(images: list[np.ndarray | None], labels: list[str], tile: int) -> "Image":
+def contact_sheet(images: list[np.ndarray | None], labels: list[str], tile: int):
+    """A PIL image: one tile per sample (its render, or a crossed grey tile), label below."""
     from PIL import Image, ImageDraw
     cols = max(1, math.ceil(math.sqrt(len(images))))
     rows = max(1, math.ceil(len(images) / cols))

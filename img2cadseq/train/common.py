@@ -173,3 +173,50 @@ def worker_setup(config: dict) -> tuple[int, int, torch.device]:
     torch.set_num_threads(max(1, int(config["resources"]["cpus_per_worker"])))
     write_worker_pid(config["stage_dir"], rank)
     return rank, world, ray.train.torch.get_device()
+
+
+def optimise(net, opt, loader, *, step: int, epoch: int, total: int, sched: dict, device, amp: bool,
+             loss_fn, log: StageLog, rank: int, world: int, checkpoint, after_step=None, tags: dict | None = None) -> int:
+    """The step loop every stage shares; returns the last step.
+
+    loss_fn(batch) -> (terms with a "loss" entry, samples in the batch); after_step(step)
+    -> extra metrics (run after each optimiser step); checkpoint(step, epoch, last) ->
+    the state to save. Warm-up + cosine learning rate, gradient clipping, a metrics row
+    every log_every steps, a checkpoint (and a Ray Train report, a barrier) every
+    checkpoint_every steps and at the end.
+    """
+    t0, seen = time.time(), 0
+    while step < total:
+        if hasattr(loader.sampler, "set_epoch"):
+            loader.sampler.set_epoch(epoch)
+        for batch in loader:
+            for g in opt.param_groups:
+                g["lr"] = sched["lr"] * lr_factor(step, sched["warmup_steps"], total)
+            net.train()
+            with autocast(device, amp):
+                terms, n = loss_fn(batch)
+            opt.zero_grad(set_to_none=True)
+            terms["loss"].backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), sched["grad_clip"])
+            opt.step()
+            step += 1
+            seen += n * world
+            extra = after_step(step) if after_step else {}
+            last = step >= total
+            if step % sched["log_every"] == 0 or last or step % sched["checkpoint_every"] == 0:
+                metrics = {**(tags or {}), "step": step, "epoch": epoch, "lr": opt.param_groups[0]["lr"],
+                           **{k: float(v.detach()) for k, v in terms.items()}, **extra,
+                           "samples_per_s": seen / max(1e-9, time.time() - t0)}
+                log.row(metrics)
+                if step % sched["checkpoint_every"] == 0 or last:
+                    report(metrics, checkpoint(step, epoch, last), rank)
+            if last:
+                break
+        epoch += 1
+    return step
+
+
+def loader_total_steps(loader, sched: dict) -> int:
+    """max_steps when set, capped by epochs x batches per epoch."""
+    per_epoch = sched["epochs"] * len(loader)
+    return min(sched["max_steps"] or per_epoch, per_epoch)

@@ -18,7 +18,8 @@ from torch.utils.data import DataLoader, TensorDataset
 from ..config import ConfigError
 from ..models.diffusion import DiffusionConfig, VQDiffusion
 from ..ray_session import ray_session
-from .common import StageLog, autocast, lr_factor, report, result_state, resume_state, run_trainer, unwrap, worker_setup
+from .common import (StageLog, loader_total_steps, optimise, result_state, resume_state, run_trainer, unwrap,
+                     worker_setup)
 from .config import DiffusionStageConfig
 from .tokens_stage import encode_tokens, load_tokens
 
@@ -45,7 +46,7 @@ def train_loop_per_worker(config: dict) -> None:
     loader = DataLoader(TensorDataset(train), batch_size=sched["batch_size"], shuffle=True,
                         drop_last=len(train) >= 2 * sched["batch_size"] * world)
     loader = ray.train.torch.prepare_data_loader(loader, move_to_device=False)
-    total = min(sched["max_steps"] or sched["epochs"] * len(loader), sched["epochs"] * len(loader))
+    total = loader_total_steps(loader, sched)
 
     model = VQDiffusion(DiffusionConfig(**config["model"]))
     state = resume_state()
@@ -63,36 +64,16 @@ def train_loop_per_worker(config: dict) -> None:
     if state is not None:
         opt.load_state_dict(state["optimizer"])
 
-    t0, seen = time.time(), 0
-    while step < total:
-        if hasattr(loader.sampler, "set_epoch"):
-            loader.sampler.set_epoch(epoch)
-        for (x0,) in loader:
-            x0 = x0.to(device, non_blocking=True)
-            for g in opt.param_groups:
-                g["lr"] = sched["lr"] * lr_factor(step, sched["warmup_steps"], total)
-            net.train()
-            with autocast(device, config["amp"]):
-                terms = net(x0)
-            opt.zero_grad(set_to_none=True)
-            terms["loss"].backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), sched["grad_clip"])
-            opt.step()
-            step += 1
-            seen += len(x0) * world
-            last = step >= total
-            if step % sched["log_every"] == 0 or last or step % sched["checkpoint_every"] == 0:
-                metrics = {"step": step, "epoch": epoch, "lr": opt.param_groups[0]["lr"],
-                           **{k: float(v.detach()) for k, v in terms.items()},
-                           "samples_per_s": seen / max(1e-9, time.time() - t0)}
-                log.row(metrics)
-                if step % sched["checkpoint_every"] == 0 or last:
-                    ckpt = {"model": unwrap(net).model.state_dict(), "optimizer": opt.state_dict(),
-                            "step": step, "epoch": epoch + (1 if last else 0)}
-                    report(metrics, ckpt, rank)  # a barrier: only at checkpoints
-            if last:
-                break
-        epoch += 1
+    def loss_fn(batch):
+        x0 = batch[0].to(device, non_blocking=True)
+        return net(x0), len(x0)
+
+    def checkpoint(step, epoch, last):
+        return {"model": unwrap(net).model.state_dict(), "optimizer": opt.state_dict(), "step": step,
+                "epoch": epoch + (1 if last else 0)}
+
+    step = optimise(net, opt, loader, step=step, epoch=epoch, total=total, sched=sched, device=device,
+                    amp=config["amp"], loss_fn=loss_fn, log=log, rank=rank, world=world, checkpoint=checkpoint)
     log.event("end", step=step)
 
 

@@ -20,7 +20,7 @@ from ..data.level_datasets import LevelDataset, collate_level, fit_codec, level_
 from ..models.levels import FeatureCodec
 from ..models.vqvae import LevelVQVAE, VQVAEConfig, export_state, reconstruction_counts, vqvae_loss
 from ..ray_session import ray_session
-from .common import (StageLog, autocast, lr_factor, report, result_state, resume_state, run_trainer, unwrap,
+from .common import (StageLog, loader_total_steps, optimise, result_state, resume_state, run_trainer, unwrap,
                      worker_setup)
 from .config import VQVAEStageConfig
 
@@ -64,7 +64,7 @@ def _train_level(level_config: dict, config: dict, current: dict | None, done: d
     loader = DataLoader(dataset, batch_size=sched["batch_size"], shuffle=True, collate_fn=collate_level,
                         drop_last=len(dataset) >= 2 * sched["batch_size"] * world)
     loader = ray.train.torch.prepare_data_loader(loader, move_to_device=False)
-    total = min(sched["max_steps"] or sched["epochs"] * len(loader), sched["epochs"] * len(loader))
+    total = loader_total_steps(loader, sched)
 
     model = LevelVQVAE(model_cfg)
     step, epoch = 0, 0
@@ -78,45 +78,29 @@ def _train_level(level_config: dict, config: dict, current: dict | None, done: d
     opt = torch.optim.AdamW(model.parameters(), lr=sched["lr"], weight_decay=sched["weight_decay"])
     if current is not None:
         opt.load_state_dict(current["optimizer"])
+    latest = {}
 
-    t0, seen = time.time(), 0
-    while step < total:
-        if hasattr(loader.sampler, "set_epoch"):
-            loader.sampler.set_epoch(epoch)
-        for batch in loader:
-            batch = _to(batch, device)
-            for g in opt.param_groups:
-                g["lr"] = sched["lr"] * lr_factor(step, sched["warmup_steps"], total)
-            model.train()
-            with autocast(device, config["amp"]):
-                out = model(batch["x"], batch["mask"], batch["groups"])
-                terms = vqvae_loss(model, out, batch["cont"], batch["cls"], batch["mask"], codec, batch["circle"])
-            opt.zero_grad(set_to_none=True)
-            terms["loss"].backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), sched["grad_clip"])
-            opt.step()
-            step += 1
-            seen += len(batch["x"]) * world
-            restarted = 0
-            if step % config["restart_every"] == 0:
-                restarted = unwrap(model).quantizer.restart_dead_codes(out.z_e[batch["mask"]].detach())
-            last = step >= total
-            if step % sched["log_every"] == 0 or last or step % sched["checkpoint_every"] == 0:
-                metrics = {"level": model_cfg.level, "step": step, "epoch": epoch, "lr": opt.param_groups[0]["lr"],
-                           **{k: float(v.detach()) for k, v in terms.items()},
-                           "perplexity": unwrap(model).quantizer.perplexity(), "restarted": restarted,
-                           "samples_per_s": seen / max(1e-9, time.time() - t0)}
-                log.row(metrics)
-                if step % sched["checkpoint_every"] == 0 or last:
-                    weights = unwrap(model).state_dict()
-                    ckpt = {"done": {**done, model_cfg.level: weights} if last else done,
-                            "current": None if last else {"level": model_cfg.level, "model": weights,
-                                                          "optimizer": opt.state_dict(), "step": step,
-                                                          "epoch": epoch}}
-                    report(metrics, ckpt, rank)  # a barrier: only at checkpoints
-            if last:
-                break
-        epoch += 1
+    def loss_fn(batch):
+        batch = _to(batch, device)
+        out = model(batch["x"], batch["mask"], batch["groups"])
+        latest["z_e"] = out.z_e[batch["mask"]].detach()
+        terms = vqvae_loss(model, out, batch["cont"], batch["cls"], batch["mask"], codec, batch["circle"])
+        return terms, len(batch["x"])
+
+    def after_step(step):
+        quantizer = unwrap(model).quantizer
+        restarted = quantizer.restart_dead_codes(latest["z_e"]) if step % config["restart_every"] == 0 else 0
+        return {"perplexity": quantizer.perplexity(), "restarted": restarted}
+
+    def checkpoint(step, epoch, last):
+        weights = unwrap(model).state_dict()
+        return {"done": {**done, model_cfg.level: weights} if last else done,
+                "current": None if last else {"level": model_cfg.level, "model": weights,
+                                              "optimizer": opt.state_dict(), "step": step, "epoch": epoch}}
+
+    step = optimise(model, opt, loader, step=step, epoch=epoch, total=total, sched=sched, device=device,
+                    amp=config["amp"], loss_fn=loss_fn, log=log, rank=rank, world=world, checkpoint=checkpoint,
+                    after_step=after_step, tags={"level": model_cfg.level})
     log.event("end", step=step)
     return unwrap(model).state_dict()
 
