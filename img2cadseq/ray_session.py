@@ -5,26 +5,18 @@ Under `ray job submit` (RAY_ADDRESS is set) the job joins its cluster with a bar
 count (a bare `ray.init(num_cpus=...)` would try to join a running `ray start` cluster).
 An instance that is already up (a test's, a notebook's) is used as it is.
 
-Training stages ask for the dashboard: Ray Train's placement-group cleaner polls the
-State API, which the dashboard serves (without it, it logs a warning every second). The
-private instance's dashboard takes a free port, so it never shadows a `ray start`
-cluster's job server on 8265.
+The private instance runs without a dashboard: with one, its dashboard agent takes the
+fixed port 52365 (ray.init cannot move it), and a `ray start` cluster on the same
+machine then never gets a job agent ("No available agent to submit job").
 """
 from __future__ import annotations
 
 import contextlib
 import os
-import socket
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @contextlib.contextmanager
-def ray_session(num_cpus: int | None = None, dashboard: bool = False):
+def ray_session(num_cpus: int | None = None):
     import ray
     if ray.is_initialized():
         yield
@@ -32,9 +24,8 @@ def ray_session(num_cpus: int | None = None, dashboard: bool = False):
     if os.environ.get("RAY_ADDRESS"):
         ray.init()
     else:
-        extra = {"dashboard_port": free_port(), "dashboard_host": "127.0.0.1"} if dashboard else {}
-        ray.init(address="local", num_cpus=num_cpus or os.cpu_count(), include_dashboard=dashboard,
-                 log_to_driver=True, **extra)
+        ray.init(address="local", num_cpus=num_cpus or os.cpu_count(), include_dashboard=False,
+                 log_to_driver=True)
     try:
         yield
     finally:

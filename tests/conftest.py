@@ -35,12 +35,9 @@ needs_abc = pytest.mark.skipif(not ABC.is_dir(), reason=f"real ABC samples not f
 
 @pytest.fixture(scope="session")
 def ray_local():
-    """One private local Ray instance (2 CPUs) for the tests that need Ray; its dashboard
-    (which Ray Train's State API queries need) on a free port, away from 8265."""
+    """One private local Ray instance (2 CPUs) for the tests that need Ray (no dashboard:
+    its agent would take port 52365 from the cluster that test_cluster_job starts)."""
     import ray
-
-    from img2cadseq.ray_session import free_port
-    ray.init(address="local", num_cpus=2, include_dashboard=True, dashboard_host="127.0.0.1",
-             dashboard_port=free_port(), log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield ray
     ray.shutdown()

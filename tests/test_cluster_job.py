@@ -21,7 +21,7 @@ def cluster_env(tmp_path_factory):
     env = dict(os.environ, HOME=str(tmp_path_factory.mktemp("home")))
     env.pop("RAY_ADDRESS", None)
     subprocess.run([str(REPO / "cluster" / "local.sh"), "start", "2"], env=env, check=True,
-                   capture_output=True, timeout=180)
+                   capture_output=True, timeout=400)
     yield env
     subprocess.run([str(REPO / "cluster" / "local.sh"), "stop"], env=env, capture_output=True, timeout=120)
 
