@@ -18,7 +18,10 @@ export PATH="$repo/.venv/bin:$PATH"
 case "${1:-}" in
   start)
     [ -s "$HOME/.ray/auth_token" ] || ray get-auth-token --generate >/dev/null
-    ray start --head --num-cpus="${2:-$(nproc)}" --dashboard-host=127.0.0.1 --disable-usage-stats
+    # RAY_AGENT_PORT: the dashboard agent's port (default 52365, which any other Ray
+    # instance on this machine already holds; the cluster then never accepts jobs).
+    ray start --head --num-cpus="${2:-$(nproc)}" --dashboard-host=127.0.0.1 --disable-usage-stats \
+      --dashboard-agent-listen-port="${RAY_AGENT_PORT:-52365}"
     # `ray start` returns before the job agent has registered ("No available agent to
     # submit job"): wait until a no-op job is accepted.
     for _ in $(seq 90); do

@@ -5,18 +5,40 @@ Under `ray job submit` (RAY_ADDRESS is set) the job joins its cluster with a bar
 count (a bare `ray.init(num_cpus=...)` would try to join a running `ray start` cluster).
 An instance that is already up (a test's, a notebook's) is used as it is.
 
-The private instance runs without a dashboard: with one, its dashboard agent takes the
-fixed port 52365 (ray.init cannot move it), and a `ray start` cluster on the same
-machine then never gets a job agent ("No available agent to submit job").
+Training stages ask for the dashboard: Ray Train's placement-group cleaner polls the
+State API, which the dashboard serves (without it the cleaner logs a warning every
+second). The private dashboard takes a free port, so it never shadows a `ray start`
+cluster's job server on 8265. Every instance also runs a dashboard agent on port 52365
+(dashboard or not; ray.init cannot move it): a `ray start` cluster started on the same
+machine while a private instance is up needs `--dashboard-agent-listen-port` elsewhere
+(cluster/local.sh takes RAY_AGENT_PORT), or it never accepts jobs.
 """
 from __future__ import annotations
 
 import contextlib
 import os
+import socket
+
+
+def free_port(low: int | None = None, high: int | None = None) -> int:
+    """A port nothing listens on: any (from the OS) or the first free one in [low, high).
+
+    Pick a port Ray will use later from a range below the OS's ephemeral ports (32768+):
+    an ephemeral port that was free a moment ago may be handed to Ray's own processes.
+    """
+    candidates = range(low, high) if low is not None else [0]
+    for port in candidates:
+        with socket.socket() as s:
+            try:
+                s.bind(("0.0.0.0", port))
+            except OSError:
+                continue
+            return s.getsockname()[1]
+    raise OSError(f"no free port in [{low}, {high})")
 
 
 @contextlib.contextmanager
-def ray_session(num_cpus: int | None = None):
+def ray_session(num_cpus: int | None = None, dashboard: bool = False):
     import ray
     if ray.is_initialized():
         yield
@@ -24,8 +46,9 @@ def ray_session(num_cpus: int | None = None):
     if os.environ.get("RAY_ADDRESS"):
         ray.init()
     else:
-        ray.init(address="local", num_cpus=num_cpus or os.cpu_count(), include_dashboard=False,
-                 log_to_driver=True)
+        extra = {"dashboard_port": free_port(), "dashboard_host": "127.0.0.1"} if dashboard else {}
+        ray.init(address="local", num_cpus=num_cpus or os.cpu_count(), include_dashboard=dashboard,
+                 log_to_driver=True, **extra)
     try:
         yield
     finally:

@@ -35,9 +35,12 @@ needs_abc = pytest.mark.skipif(not ABC.is_dir(), reason=f"real ABC samples not f
 
 @pytest.fixture(scope="session")
 def ray_local():
-    """One private local Ray instance (2 CPUs) for the tests that need Ray (no dashboard:
-    its agent would take port 52365 from the cluster that test_cluster_job starts)."""
+    """One private local Ray instance (2 CPUs) for the tests that need Ray, with its
+    dashboard on a free port (Ray Train's State API queries need one)."""
     import ray
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+
+    from img2cadseq.ray_session import free_port
+    ray.init(address="local", num_cpus=2, include_dashboard=True, dashboard_host="127.0.0.1",
+             dashboard_port=free_port(), log_to_driver=False)
     yield ray
     ray.shutdown()

@@ -18,12 +18,16 @@ pytestmark = [pytest.mark.slow,
 
 @pytest.fixture(scope="module")
 def cluster_env(tmp_path_factory):
-    env = dict(os.environ, HOME=str(tmp_path_factory.mktemp("home")))
+    from img2cadseq.ray_session import free_port
+    # a free agent port: the session's private Ray instance may already hold 52365
+    env = dict(os.environ, HOME=str(tmp_path_factory.mktemp("home")), RAY_AGENT_PORT=str(free_port(21000, 22000)))
     env.pop("RAY_ADDRESS", None)
-    subprocess.run([str(REPO / "cluster" / "local.sh"), "start", "2"], env=env, check=True,
-                   capture_output=True, timeout=400)
-    yield env
-    subprocess.run([str(REPO / "cluster" / "local.sh"), "stop"], env=env, capture_output=True, timeout=120)
+    try:
+        subprocess.run([str(REPO / "cluster" / "local.sh"), "start", "2"], env=env, check=True,
+                       capture_output=True, timeout=400)
+        yield env
+    finally:  # also when the start fails half-way: never leave a cluster behind
+        subprocess.run([str(REPO / "cluster" / "local.sh"), "stop"], env=env, capture_output=True, timeout=120)
 
 
 def _submit(env, *args, timeout=400):

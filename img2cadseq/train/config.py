@@ -101,8 +101,8 @@ def diffusion_profile(name: str) -> DiffusionStageConfig:
         return DiffusionStageConfig()
     if name == "cpu":
         return DiffusionStageConfig(
-            model=DiffusionConfig(vocab_size=0, seq_len=0, width=192, depth=4, heads=4, cond_dim=192),
-            schedule=TrainSchedule(epochs=10**6, max_steps=4000, batch_size=64, lr=1e-3, warmup_steps=200,
+            model=DiffusionConfig(vocab_size=0, seq_len=0, width=128, depth=3, heads=4, cond_dim=128),
+            schedule=TrainSchedule(epochs=10**6, max_steps=2500, batch_size=32, lr=1e-3, warmup_steps=200,
                                    checkpoint_every=500, log_every=50),
             resources=TrainResources(**_CPU_RESOURCES))
     return DiffusionStageConfig(

@@ -110,7 +110,7 @@ def train_diffusion(cfg: DiffusionStageConfig, log=print) -> dict:
     log(f"diffusion: {n_train} training sequences of {layout.seq_len} tokens (vocab {layout.vocab_size}), "
         f"{cfg.resources.num_workers} worker(s), stage folder {stage_dir}")
     t0 = time.time()
-    with ray_session():
+    with ray_session(dashboard=True):
         result = run_trainer(train_loop_per_worker, loop_config, stage_dir, cfg.resources)
     state = result_state(result)
     model = VQDiffusion(model_cfg)

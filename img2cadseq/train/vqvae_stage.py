@@ -166,7 +166,7 @@ def train_vqvae(cfgs: list[VQVAEStageConfig], log=print) -> dict:
                    "restart_every": first.restart_every, "amp": first.amp}
     log(f"vqvae: {first.resources.num_workers} worker(s), stage folder {stage_dir}")
     t0 = time.time()
-    with ray_session():
+    with ray_session(dashboard=True):
         result = run_trainer(train_loop_per_worker, loop_config, stage_dir, first.resources,
                              name="train_" + "_".join(cfg.level for cfg in cfgs))
     state = result_state(result)
