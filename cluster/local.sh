@@ -15,13 +15,17 @@
 set -euo pipefail
 repo=$(cd "$(dirname "$0")/.." && pwd)
 export PATH="$repo/.venv/bin:$PATH"
+# The cluster's own temp dir: `stop` ends only the processes started under it. (`ray
+# stop` would end every Ray process on the machine, private instances included.) Keep
+# it short: Ray's socket paths under it must fit in 107 characters.
+tmp="${RAY_CLUSTER_TMP:-/tmp/ray-cluster-$(id -u)}"
 case "${1:-}" in
   start)
     [ -s "$HOME/.ray/auth_token" ] || ray get-auth-token --generate >/dev/null
     # RAY_AGENT_PORT: the dashboard agent's port (default 52365, which any other Ray
     # instance on this machine already holds; the cluster then never accepts jobs).
     ray start --head --num-cpus="${2:-$(nproc)}" --dashboard-host=127.0.0.1 --disable-usage-stats \
-      --dashboard-agent-listen-port="${RAY_AGENT_PORT:-52365}"
+      --dashboard-agent-listen-port="${RAY_AGENT_PORT:-52365}" --temp-dir="$tmp"
     # `ray start` returns before the job agent has registered ("No available agent to
     # submit job"): wait until a no-op job is accepted.
     for _ in $(seq 90); do
@@ -35,7 +39,12 @@ case "${1:-}" in
     exit 1
     ;;
   stop)
-    ray stop
+    pkill -TERM -f -- "$tmp/" || true
+    for _ in $(seq 20); do
+      pgrep -f -- "$tmp/" >/dev/null || exit 0
+      sleep 0.5
+    done
+    pkill -KILL -f -- "$tmp/" || true
     ;;
   *)
     echo "usage: cluster/local.sh start [NUM_CPUS] | stop" >&2

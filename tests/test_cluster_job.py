@@ -20,7 +20,8 @@ pytestmark = [pytest.mark.slow,
 def cluster_env(tmp_path_factory):
     from img2cadseq.ray_session import free_port
     # a free agent port: the session's private Ray instance may already hold 52365
-    env = dict(os.environ, HOME=str(tmp_path_factory.mktemp("home")), RAY_AGENT_PORT=str(free_port(21000, 22000)))
+    env = dict(os.environ, HOME=str(tmp_path_factory.mktemp("home")), RAY_AGENT_PORT=str(free_port(21000, 22000)),
+               RAY_CLUSTER_TMP=f"/tmp/ray-test-{os.getpid()}")
     env.pop("RAY_ADDRESS", None)
     try:
         subprocess.run([str(REPO / "cluster" / "local.sh"), "start", "2"], env=env, check=True,
