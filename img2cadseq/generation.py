@@ -4,9 +4,12 @@ write what a person inspects.
 
 Output folder:
 - `<name>.step` (1 unit = 100 mm) and `<name>.json` (DeepCAD) for every valid sample;
-- `samples.json`: per sample its tokens, validity, the reason when invalid, and whether
-  its token sequence is a copy of a training sequence;
-- `summary.json`: invalid rate, copy share, sampling settings;
+- `samples.json`: per sample its tokens, validity, the reason when invalid, whether it
+  reads as a program without leaving tokens out (`strict_grammar`), and whether its
+  token sequence is a copy of a training sequence;
+- `summary.json`: invalid rate (decoded leniently: tokens that belong to nothing, such
+  as a loop with no curve, are left out) and the same with the strict grammar, copy
+  share, sampling settings;
 - `contact_sheet.png`: a shaded render of each sample (grey with a cross when invalid).
 """
 from __future__ import annotations
@@ -31,6 +34,16 @@ def _run_files(run: Path) -> tuple[Path, Path]:
     if not (run / "vqvae").is_dir():
         raise ConfigError(f"{run}: no vqvae/ folder (train the codebooks with jobs/train_vqvae.py --level all)")
     return model, run / "vqvae"
+
+
+def _reads_strictly(seq, layout) -> bool:
+    """Whether a sequence is a program without leaving any token out."""
+    from .encoding.tokens import TokenError, parse
+    try:
+        parse(seq, layout, strict=True)
+        return True
+    except TokenError:
+        return False
 
 
 def sample_tokens(model, n: int, batch_size: int, steps: int | None, truncation: float, seed: int,
@@ -93,9 +106,12 @@ def generate(run: str | Path, n: int, out: str | Path, steps: int | None = None,
     samples = []
     for i, (seq, c) in enumerate(zip(tokens.tolist(), checks)):
         samples.append({"name": f"sample_{i:05d}", "valid": c["valid"], "reason": c["reason"],
-                        "faces": c["faces"], "training_copy": tuple(seq) in train_set, "tokens": seq})
+                        "faces": c["faces"], "strict_grammar": _reads_strictly(seq, tokenizer.layout),
+                        "training_copy": tuple(seq) in train_set, "tokens": seq})
     valid = sum(s["valid"] for s in samples)
+    strict_valid = sum(s["valid"] and s["strict_grammar"] for s in samples)
     summary = {"run": str(run), "n": n, "valid": valid, "invalid_rate": 1 - valid / n,
+               "invalid_rate_strict_grammar": 1 - strict_valid / n,
                "training_copies": sum(s["training_copy"] for s in samples) / n,
                "unique_sequences": len({tuple(s["tokens"]) for s in samples}) / n,
                "steps": steps or model.cfg.num_timesteps, "truncation": truncation, "seed": seed,

@@ -108,3 +108,16 @@ def test_real_deepcad_programs_tokenize_and_parse():
     seqs = tok.encode(programs, pad=False)
     for p, s in zip(programs, seqs):
         assert len(parse(s, tok.layout).eb) == len(p["eb"])
+
+
+def test_lenient_parse_leaves_out_tokens_that_belong_to_nothing():
+    off = LAYOUT.offsets
+    eb, sp, cc = off["eb"], off["sp"], off["cc"]
+    # a loop before any block, an empty block, an empty loop, a stray curve: all left out
+    seq = [sp + 1, cc, eb + 0, eb + 1, cc + 2, sp + 2, sp + 3, cc + 4, cc + 5, END]
+    codes = parse(seq, LAYOUT, strict=False)
+    assert codes.eb == [1] and codes.sp == [3] and codes.cc == [[4, 5]] and codes.skipped == 5
+    with pytest.raises(TokenError):
+        parse(seq, LAYOUT)
+    with pytest.raises(TokenError, match="no block"):
+        parse([eb, sp, END], LAYOUT, strict=False)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+from .errors import SelfIntersectionError
 from .program import Arc, Circle, Curve, Line, Loop, Point2, Profile, TWO_PI
 
 
@@ -153,6 +154,8 @@ def loops_to_profiles(loops: Sequence[Loop]) -> list[Profile]:
     for i in parents:
         if depth[i] % 2 == 1:
             parent = min(parents[i], key=lambda j: areas[j])  # the innermost container
+            if parent not in holes:  # only loops that cross each other nest inconsistently
+                raise SelfIntersectionError(f"loops {parent + 1} and {i + 1} of a sketch cross each other")
             holes[parent].append(i)
     return [Profile((loops[o],) + tuple(loops[h] for h in holes[o])) for o in outers]
 

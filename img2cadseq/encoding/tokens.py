@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..cad.errors import CADError
 from ..cad.program import CADProgram
 from .hierarchy import HierarchyConfig, ProgramFeatures, decode_program
 
@@ -89,6 +90,7 @@ class ProgramCodes:
     sp: list[int] = field(default_factory=list)
     sp_block: list[int] = field(default_factory=list)
     cc: list[list[int]] = field(default_factory=list)
+    skipped: int = 0  # tokens a lenient parse left out
 
 
 def assemble(codes: ProgramCodes, layout: TokenLayout, pad: bool = True) -> list[int]:
@@ -107,37 +109,68 @@ def assemble(codes: ProgramCodes, layout: TokenLayout, pad: bool = True) -> list
     return seq
 
 
-def parse(tokens, layout: TokenLayout) -> ProgramCodes:
-    """Read a sequence up to END (or the first PAD); raises TokenError when the order is
-    not EB (SP CC+)+ ..., or when a block or loop is empty."""
+def parse(tokens, layout: TokenLayout, strict: bool = True) -> ProgramCodes:
+    """Read a sequence up to END (or the first PAD).
+
+    strict: raise TokenError when the order is not EB (SP CC+)+ ..., or a block or loop
+    is empty. Otherwise (for generated sequences) leave out what belongs to nothing:
+    loops before the first block, curves before their block's first loop, loops with
+    no curve and blocks with no loop; `codes.skipped` counts the tokens left out, and
+    TokenError is raised only when no block with a loop remains.
+    """
     off = layout.offsets
-    codes = ProgramCodes()
+    blocks: list[tuple[int, list[tuple[int, list[int]]]]] = []  # (eb, [(sp, [cc, ...]), ...])
+    skipped = 0
+
+    def fail(message: str):
+        nonlocal skipped
+        if strict:
+            raise TokenError(message)
+        skipped += 1
+
     for pos, tok in enumerate(int(t) for t in tokens):
         level = layout.level_of(tok)
         if level in ("end", "pad"):
             break
         if level == "eb":
-            if codes.eb and (not codes.sp_block or codes.sp_block[-1] != len(codes.eb) - 1):
-                raise TokenError(f"block {len(codes.eb)} has no loop (position {pos})")
-            codes.eb.append(tok - off["eb"])
+            if blocks and not blocks[-1][1]:
+                fail(f"block {len(blocks)} has no loop (position {pos})")
+                blocks.pop()
+            elif blocks and not blocks[-1][1][-1][1]:
+                fail(f"loop {sum(len(b[1]) for b in blocks) - 1} has no curve (position {pos})")
+                blocks[-1][1].pop()
+                if not blocks[-1][1]:
+                    blocks.pop()
+            blocks.append((tok - off["eb"], []))
         elif level == "sp":
-            if not codes.eb:
-                raise TokenError(f"a loop before the first block (position {pos})")
-            if codes.cc and not codes.cc[-1]:
-                raise TokenError(f"loop {len(codes.sp) - 1} has no curve (position {pos})")
-            codes.sp.append(tok - off["sp"])
-            codes.sp_block.append(len(codes.eb) - 1)
-            codes.cc.append([])
+            if not blocks:
+                fail(f"a loop before the first block (position {pos})")
+                continue
+            loops = blocks[-1][1]
+            if loops and not loops[-1][1]:
+                fail(f"loop {sum(len(b[1]) for b in blocks) - 1} has no curve (position {pos})")
+                loops.pop()
+            loops.append((tok - off["sp"], []))
         else:
-            if not codes.sp:
-                raise TokenError(f"a curve before the first loop (position {pos})")
-            codes.cc[-1].append(tok - off["cc"])
-    if not codes.eb:
+            if not blocks or not blocks[-1][1]:
+                fail(f"a curve before the first loop (position {pos})")
+                continue
+            blocks[-1][1][-1][1].append(tok - off["cc"])
+    if blocks and blocks[-1][1] and not blocks[-1][1][-1][1]:
+        fail(f"loop {sum(len(b[1]) for b in blocks) - 1} has no curve")
+        blocks[-1][1].pop()
+    if blocks and not blocks[-1][1]:
+        fail(f"block {len(blocks)} has no loop")
+        blocks.pop()
+    if not blocks:
         raise TokenError("no block")
-    if not codes.sp_block or codes.sp_block[-1] != len(codes.eb) - 1:
-        raise TokenError(f"block {len(codes.eb)} has no loop")
-    if not codes.cc[-1]:
-        raise TokenError(f"loop {len(codes.sp)} has no curve")
+    codes = ProgramCodes(skipped=skipped)
+    for b, (eb, loops) in enumerate(blocks):
+        codes.eb.append(eb)
+        for sp, cc in loops:
+            codes.sp.append(sp)
+            codes.sp_block.append(b)
+            codes.cc.append(cc)
     return codes
 
 
@@ -246,13 +279,14 @@ class HierarchicalTokenizer:
                                        np.concatenate([np.full(len(r), j) for j, r in enumerate(rows)]).astype(np.int64)))
         return out
 
-    def decode(self, sequences, name_prefix: str = "sample") -> list[CADProgram | Exception]:
+    def decode(self, sequences, name_prefix: str = "sample", strict: bool = False) -> list[CADProgram | Exception]:
         """Token sequences -> programs; an entry is the exception when a sequence cannot
-        be read (TokenError) or its features do not form a program."""
+        be read (TokenError) or its features do not form a program. Not strict: tokens
+        that belong to nothing are left out (see `parse`)."""
         parsed: list[ProgramCodes | Exception] = []
         for seq in sequences:
             try:
-                codes = parse(seq, self.layout)
+                codes = parse(seq, self.layout, strict=strict)
                 self._check_lengths(codes)
                 parsed.append(codes)
             except TokenError as e:
@@ -266,7 +300,7 @@ class HierarchicalTokenizer:
                 continue
             try:
                 out.append(features_to_program(next(feats), f"{name_prefix}_{i:05d}"))
-            except (ValueError, ZeroDivisionError) as e:
+            except (CADError, ValueError, ZeroDivisionError) as e:
                 out.append(e)
         return out
 
