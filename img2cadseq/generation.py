@@ -74,7 +74,7 @@ def contact_sheet(images: list[np.ndarray | None], labels: list[str], tile: int)
     return sheet
 
 
-def generate(run: str | Path, n: int, out: str | Path, steps: int | None = None, truncation: float = 1.0,
+def generate(run: str | Path, n: int, out: str | Path, steps: int | None = None, truncation: float = 0.8,
              seed: int = 0, batch_size: int = 64, render_size: int = 128, log=print) -> dict:
     """Sample n programs from a run; returns the summary (also written to out/summary.json)."""
     from .train.compile_check import check_programs

@@ -123,7 +123,8 @@ def add_train_parsers(top) -> None:
     p.add_argument("--n", type=int, default=16)
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--steps", type=int, help="sampling steps (default: the training steps, 100)")
-    p.add_argument("--truncation", type=float, default=1.0, help="keep the top classes up to this probability mass")
+    p.add_argument("--truncation", type=float, default=0.8,
+                   help="keep the most probable tokens up to this probability mass (default 0.8; 1 = none)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch-size", type=int, default=64)
     p.set_defaults(func=run_generate)
