@@ -130,7 +130,7 @@ def test_tiny_vqvae_learns_a_few_programs(level):
         first = first if first is not None else float(terms["mse"].detach())
         if step % 50 == 49:
             model.quantizer.restart_dead_codes(out.z_e[batch["mask"]].detach())
-    assert float(terms["mse"]) < 0.5 * first
+    assert float(terms["mse"].detach()) < 0.5 * first
     model.eval()
     counts = reconstruction_counts(model(batch["x"], batch["mask"], batch["groups"]), batch["cont"], batch["cls"],
                                    batch["mask"], codec)

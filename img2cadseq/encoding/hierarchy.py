@@ -192,7 +192,11 @@ def decode_loop(sp_row, cc_rows, cfg: HierarchyConfig = HierarchyConfig()) -> Lo
     p = (float(sp_row[1]), float(sp_row[2]))
     heading = _snap_angle(float(sp_row[3]), cfg)
     curves: list[Curve] = []
-    for row in cc_rows:
+    rows = list(cc_rows)
+    n_curves = next((k for k, r in enumerate(rows) if int(np.argmax(r[5:8])) == EOS), len(rows))
+    # a full circle is a loop of its own: in a longer loop an Arc/Circle row is an arc
+    circle_ratio = cfg.circle_chord_ratio if n_curves == 1 else 0.0
+    for row in rows:
         kind = int(np.argmax(row[5:8]))
         if kind == EOS:
             break
@@ -205,7 +209,7 @@ def decode_loop(sp_row, cc_rows, cfg: HierarchyConfig = HierarchyConfig()) -> Lo
             end = (p[0] + dx * ct - dy * st, p[1] + dx * st + dy * ct)
             curves.append(Line(p, end))
             heading = math.atan2(end[1] - p[1], end[0] - p[0])
-        elif kappa != 0.0 and math.hypot(dx, dy) <= cfg.circle_chord_ratio / abs(kappa):
+        elif kappa != 0.0 and math.hypot(dx, dy) <= circle_ratio / abs(kappa):
             r = 1.0 / abs(kappa)
             inv = 1.0 / kappa  # the centre lies 1/kappa along the left normal
             curves.append(Circle((p[0] - inv * st, p[1] + inv * ct), r, kappa > 0))
