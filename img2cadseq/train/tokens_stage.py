@@ -65,11 +65,10 @@ def evaluate_autoencoding(run: str | Path, data: str | Path, log=print) -> dict:
         return {"split": split, "programs": 0, "compile_rate": None, "same_structure": None, "failures": {}}
     t0 = time.time()
     seqs = tokenizer.encode(held, pad=False)
-    for s in seqs:
-        parse(s, tokenizer.layout)  # every encoded program must read back
+    codes = [parse(s, tokenizer.layout) for s in seqs]  # every encoded program must read back strictly
     decoded = tokenizer.decode(seqs, name_prefix="heldout")
     same_structure = 0
-    for p, f in zip(held, tokenizer.decode_features([parse(s, tokenizer.layout) for s in seqs])):
+    for p, f in zip(held, tokenizer.decode_features(codes)):
         same_structure += (len(f.eb) == len(p["eb"]) and len(f.sp) == len(p["sp"])
                            and np.array_equal(np.bincount(f.cc_loop[f.cc[:, 7] < 0.5], minlength=len(p["sp"])),
                                               np.bincount(np.asarray(p["cc_loop"])[np.asarray(p["cc"])[:, 7] < 0.5],
@@ -85,7 +84,7 @@ def evaluate_autoencoding(run: str | Path, data: str | Path, log=print) -> dict:
     result = {"split": split, "programs": len(held), "compile_rate": valid / max(1, len(held)),
               "same_structure": same_structure / max(1, len(held)), "failures": reasons,
               "seconds": round(time.time() - t0, 1),
-              "levels": {lv: json.loads(json.dumps(_level_metrics(run, lv))) for lv in ("eb", "sp", "cc")}}
+              "levels": {lv: _level_metrics(run, lv) for lv in ("eb", "sp", "cc")}}
     (run / "vqvae" / "autoencode.json").write_text(json.dumps(result, indent=1))
     log(f"autoencoding on {split}: {valid}/{len(held)} compile ({100 * result['compile_rate']:.1f}%), "
         f"same structure {100 * result['same_structure']:.1f}%, failures {reasons}")

@@ -185,12 +185,3 @@ def train_vqvae(cfgs: list[VQVAEStageConfig], log=print) -> dict:
                                                    for k, v in metrics.items()))
         all_metrics[model_cfg.level] = metrics
     return all_metrics
-
-
-def heldout_programs(data: str | Path) -> list[dict]:
-    programs = load_program_features(data)
-    split = heldout_split(programs)
-    return [p for p in programs if p["split"] == split]
-
-
-
