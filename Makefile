@@ -26,6 +26,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(VPY) benchmarks/bench_compile.py
 	$(VPY) benchmarks/bench_prepare.py
+	$(VPY) benchmarks/bench_metrics.py
 
 clean:
 	rm -rf $(VENV) runs
