@@ -367,6 +367,17 @@ def solid_info(shape: TopoDS_Shape) -> SolidInfo:
     )
 
 
+def compile_valid(program: CADProgram) -> tuple[TopoDS_Shape, SolidInfo]:
+    """Compile and require what the invalid rate counts as valid: at least one solid, and
+    BRepCheck accepts the result. Raises CADError (InvalidProgramError for a compiled
+    shape that fails the check)."""
+    shape = compile_program(program)
+    info = solid_info(shape)
+    if not (info.valid and info.solids >= 1):
+        raise InvalidProgramError(f"invalid solid (valid={info.valid}, solids={info.solids})")
+    return shape, info
+
+
 # --- files ---------------------------------------------------------------------------
 
 def scaled_shape(shape: TopoDS_Shape, factor: float) -> TopoDS_Shape:

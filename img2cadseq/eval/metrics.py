@@ -227,11 +227,10 @@ def is_valid_program(program) -> bool:
     `CADError`, the result holds at least one solid and `BRepCheck_Analyzer` accepts it.
     The flag `invalid_rate` counts."""
     try:
-        shape = kernel.compile_program(program)
+        kernel.compile_valid(program)
     except CADError:
         return False
-    info = kernel.solid_info(shape)
-    return bool(info.valid and info.solids > 0)
+    return True
 
 
 # --- primitive labels ------------------------------------------------------------------

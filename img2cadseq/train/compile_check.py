@@ -1,7 +1,7 @@
 """Compile decoded programs in parallel on Ray tasks and say which ones are valid.
 
 A program is valid when OpenCascade builds it into a non-empty solid that passes
-BRepCheck (`kernel.solid_info(...).valid`). Each task compiles a chunk of programs in
+BRepCheck (`kernel.compile_valid`). Each task compiles a chunk of programs in
 its own (spawned) worker process, so OCC never runs in a forked child; with `out_dir`
 the valid ones are written there as <name>.step (mm) and <name>.json (DeepCAD), and
 with `render_size` each valid one also comes back as a small shaded render.
@@ -31,15 +31,11 @@ def check_program(program, out_dir: str | None = None, render_size: int = 0) -> 
         result["reason"] = f"{type(program).__name__}: {program}"
         return result
     try:
-        shape = kernel.compile_program(program)
-        info = kernel.solid_info(shape)
+        shape, info = kernel.compile_valid(program)
     except (CADError, ValueError, RuntimeError) as e:
         result["reason"] = f"{type(e).__name__}: {e}"
         return result
-    result.update(solids=info.solids, faces=info.faces, valid=bool(info.valid and info.solids >= 1))
-    if not result["valid"]:
-        result["reason"] = f"invalid solid (valid={info.valid}, solids={info.solids})"
-        return result
+    result.update(solids=info.solids, faces=info.faces, valid=True)
     if out_dir:
         write_deepcad_json(program, Path(out_dir) / f"{program.name}.json", info.bbox)
         kernel.export_step(shape, Path(out_dir) / f"{program.name}.step", to_mm=UNIT_MM)
