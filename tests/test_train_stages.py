@@ -98,19 +98,29 @@ def test_training_resumes_from_the_last_checkpoint_after_a_worker_is_killed(tiny
     stage = run / "diffusion"
     killed = {}
 
+    def registered_checkpoint_steps() -> list[int]:
+        # Ray Train records a checkpoint in this snapshot only once its controller has polled
+        # every worker's report (every 2 s); the folder on disk appears earlier, and a worker
+        # killed in between would restart the group from scratch
+        steps = []
+        for snap in stage.glob("ray/*/checkpoint_manager_snapshot.json"):
+            try:
+                results = json.loads(snap.read_text()).get("checkpoint_results", [])
+            except (OSError, json.JSONDecodeError):  # caught while being rewritten
+                continue
+            steps += [r["metrics"]["step"] for r in results]
+        return steps
+
     def kill_after_first_checkpoint():
-        # the checkpoint folder appears while it is being written; Ray Train registers it
-        # once every worker has reported, so wait until training has gone past it
         deadline = time.time() + 300
         while time.time() < deadline:
             steps = _csv_steps(stage / "metrics.csv") if (stage / "metrics.csv").is_file() else [0]
-            if list(stage.glob("ray/*/checkpoint_*")) and steps[-1] >= 200 and \
-                    (stage / "workers" / "rank1.pid").is_file():
+            if registered_checkpoint_steps() and (stage / "workers" / "rank1.pid").is_file():
                 pid = int((stage / "workers" / "rank1.pid").read_text())
                 os.kill(pid, signal.SIGKILL)
                 killed.update(pid=pid, step=steps[-1])
                 return
-            time.sleep(0.2)
+            time.sleep(0.1)
 
     watcher = threading.Thread(target=kill_after_first_checkpoint, daemon=True)
     watcher.start()
