@@ -5,11 +5,17 @@
    OUT/data (parquet shards + manifest.json; a rerun resumes);
 3. codebooks: the three VQ-VAEs on Ray Train (OUT/vqvae), the held-out autoencoding
    check (OUT/vqvae/autoencode.json) and the token sequences (OUT/tokens);
-4. diffusion: the VQ-Diffusion model on those tokens (OUT/diffusion);
-5. samples: unconditional generation into OUT/samples (STEP, JSON, contact sheet).
+4. image -> points: the base model (OUT/image2points_base), then LoRA on its attention
+   q/v projections from that checkpoint (OUT/image2points);
+5. alignment: UA-DGCNN + contrastive sequence encoder (OUT/align) and the condition bank;
+6. diffusion: the VQ-Diffusion model on the tokens, conditioned on z_P (OUT/diffusion);
+7. samples: unconditional generation into OUT/samples (STEP, JSON, contact sheet);
+8. reconstructions: held-out renders -> STEP files and one PNG sheet each (input |
+   predicted points | reconstruction | ground truth) in OUT/reconstructions, with the
+   Chamfer distances against unconditional samples and a random training part.
 
-OUT is then a run folder for `img2cadseq generate --checkpoint OUT`. The image stage is
-added here as it lands.
+OUT is then a run folder for `img2cadseq reconstruct IMAGE --checkpoint OUT -o X.step`
+and `img2cadseq generate --checkpoint OUT`.
 
     python jobs/run_all.py --out runs/demo [--n 48] [--seed 0] [--profile cpu] [--max-steps 300]
 """
@@ -18,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable from a clone without install
@@ -31,16 +38,25 @@ def main(argv=None) -> int:
     ap.add_argument("--profile", default="cpu", choices=("paper", "cpu", "tiny"), help="training profile")
     ap.add_argument("--max-steps", type=int, default=300, help="optimiser steps per stage (0: the profile's)")
     ap.add_argument("--samples", type=int, default=16, help="generated samples")
+    ap.add_argument("--examples", type=int, default=4, help="held-out renders to reconstruct")
+    ap.add_argument("--candidates", type=int, default=8, help="candidates per reconstruction")
     args = ap.parse_args(argv)
     if args.n < 1:
         print("run_all: error: --n must be at least 1", file=sys.stderr)
         return 2
+    t_start = time.time()
+
+    def stage(name):
+        print(f"\n== [{time.time() - t_start:5.0f} s] {name}", flush=True)
+
+    stage("parts")
     from img2cadseq.cad.synth_batch import write_synth_batch
     out = Path(args.out) / "parts"
     summary = write_synth_batch(args.n, args.seed, out)
     print(json.dumps({k: v for k, v in summary.items() if k != "failures"}, indent=1))
     print(f"STEP files and summary.json in {out}")
 
+    stage("data (Ray Data)")
     from img2cadseq.config import PrepareConfig
     from img2cadseq.data.prepare import prepare
     data = Path(args.out) / "data"
@@ -49,19 +65,39 @@ def main(argv=None) -> int:
     print(f"prepared shards and manifest.json in {data}")
 
     from img2cadseq.generation import generate
-    from img2cadseq.train.config import apply_overrides, diffusion_profile, vqvae_profile
+    from img2cadseq.heldout import reconstruct_heldout
+    from img2cadseq.train.align_stage import build_condition_bank, train_alignment
+    from img2cadseq.train.config import (align_profile, apply_overrides, diffusion_profile, image2points_profile,
+                                         vqvae_profile)
+    from img2cadseq.train.image2points_stage import train_image2points
     from img2cadseq.train.diffusion_stage import train_diffusion
     from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
     from img2cadseq.train.vqvae_stage import train_vqvae
     run = Path(args.out)
     steps = {"schedule": {"max_steps": args.max_steps}} if args.max_steps else {}
+    stage("VQ-VAEs (EB, SP, CC), tokens")
     train_vqvae([apply_overrides(vqvae_profile(args.profile, level), {"run": str(run), "data": str(data), **steps})
                  for level in ("eb", "sp", "cc")])
     evaluate_autoencoding(run, data)
     encode_tokens(run, data)
+    stage("image -> points (base, then LoRA on q/v)")
+    for mode in ("base", "lora"):
+        train_image2points(apply_overrides(image2points_profile(args.profile, mode),
+                                           {"run": str(run), "data": str(data), **steps}))
+    stage("UA-DGCNN + contrastive alignment, condition bank")
+    align = apply_overrides(align_profile(args.profile), {"run": str(run), "data": str(data), **steps})
+    train_alignment(align)
+    build_condition_bank(run, data, draws=align.bank_draws)
+    stage("conditional VQ-Diffusion")
     train_diffusion(apply_overrides(diffusion_profile(args.profile), {"run": str(run), **steps}))
+    stage("unconditional samples")
     generate(run, args.samples, run / "samples", steps=50)
-    print(f"run folder {run}: try `img2cadseq generate --checkpoint {run} --n 16 -o samples`")
+    stage("held-out reconstructions")
+    summary = reconstruct_heldout(run, data, run / "reconstructions", n=args.examples, candidates=args.candidates)
+    print(f"{summary['reconstructed']}/{summary['n']} held-out renders reconstructed into {run / 'reconstructions'} "
+          f"(in {time.time() - t_start:.0f} s)")
+    print(f"run folder {run}: try `img2cadseq reconstruct IMAGE --checkpoint {run} -o out.step` "
+          f"or `img2cadseq generate --checkpoint {run} --n 16 -o samples`")
     return 0
 
 

@@ -1,5 +1,5 @@
-"""`img2cadseq train vqvae|diffusion|tokens` and `img2cadseq generate`, also behind
-jobs/train_vqvae.py, jobs/train_diffusion.py and jobs/encode_tokens.py.
+"""`img2cadseq train vqvae|tokens|image2points|align|diffusion`, `img2cadseq generate` and
+`img2cadseq reconstruct`, also behind jobs/train_*.py and jobs/encode_tokens.py.
 
 A stage config is built from a profile (`--profile paper|cpu|tiny`; default `paper`
 when CUDA is present, `cpu` otherwise), then a config file (`--config`, JSON or YAML
@@ -82,7 +82,31 @@ def run_diffusion(args) -> int:
     from .diffusion_stage import train_diffusion
     cfg = diffusion_profile(args.profile or _default_profile())
     cfg = apply_overrides(cfg, _file_overrides(args), args.config or "config")
-    train_diffusion(apply_overrides(cfg, _overrides(args)))
+    extra = {"condition": args.condition} if args.condition else {}
+    train_diffusion(apply_overrides(cfg, {**_overrides(args), **extra}))
+    return 0
+
+
+def run_image2points(args) -> int:
+    from .config import image2points_profile
+    from .image2points_stage import train_image2points
+    cfg = image2points_profile(args.profile or _default_profile(), args.mode)
+    cfg = apply_overrides(cfg, _file_overrides(args), args.config or "config")
+    extra = {"base_checkpoint": args.base_checkpoint} if args.base_checkpoint else {}
+    train_image2points(apply_overrides(cfg, {**_overrides(args), **extra}))
+    return 0
+
+
+def run_align(args) -> int:
+    from .align_stage import build_condition_bank, train_alignment
+    from .config import align_profile
+    cfg = align_profile(args.profile or _default_profile())
+    cfg = apply_overrides(cfg, _file_overrides(args), args.config or "config")
+    point = {k: v for k, v in (("lam", args.lam), ("beta", args.beta)) if v is not None}
+    seq = {"init_temperature": args.temperature} if args.temperature is not None else {}
+    cfg = apply_overrides(cfg, {**_overrides(args), "point": point, "sequence": seq})
+    train_alignment(cfg)
+    build_condition_bank(cfg.run, cfg.data, draws=cfg.bank_draws)
     return 0
 
 
@@ -108,10 +132,27 @@ def add_train_parsers(top) -> None:
     p.add_argument("--data", required=True, help="prepared data folder")
     add_common_arguments(p)
     p.set_defaults(func=run_vqvae)
-    p = train.add_parser("diffusion", help="the VQ-Diffusion model on <run>/tokens")
+    p = train.add_parser("diffusion", help="the VQ-Diffusion model on <run>/tokens (conditioned on z_P "
+                                           "once <run>/align has a condition bank)")
     p.add_argument("--data", help="prepared data folder (only to encode tokens when <run>/tokens is missing)")
+    p.add_argument("--condition", choices=("auto", "points", "none"),
+                   help="auto (default): points when <run>/align/condition_bank.npz exists")
     add_common_arguments(p)
     p.set_defaults(func=run_diffusion)
+    p = train.add_parser("image2points", help="image -> coarse points: the base model, or LoRA on its q/v")
+    p.add_argument("--mode", choices=("base", "lora"), default="base")
+    p.add_argument("--base-checkpoint", help="lora: the base model (default <run>/image2points_base/model.pt)")
+    p.add_argument("--data", required=True, help="prepared data folder with renders")
+    add_common_arguments(p)
+    p.set_defaults(func=run_image2points)
+    p = train.add_parser("align", help="UA-DGCNN + contrastive alignment with the token sequences, "
+                                       "then the condition bank for the diffusion model")
+    p.add_argument("--data", required=True, help="prepared data folder")
+    p.add_argument("--lam", type=float, help="resampling lambda (saliency share)")
+    p.add_argument("--beta", type=float, help="resampling beta (saliency temperature)")
+    p.add_argument("--temperature", type=float, help="initial InfoNCE temperature (learnable)")
+    add_common_arguments(p)
+    p.set_defaults(func=run_align)
     p = train.add_parser("tokens", help="encode a prepared dataset with the run's codebooks")
     p.add_argument("--run", required=True)
     p.add_argument("--data", required=True)
@@ -128,3 +169,53 @@ def add_train_parsers(top) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch-size", type=int, default=64)
     p.set_defaults(func=run_generate)
+
+    p = top.add_parser("reconstruct", help="an image (or a point cloud) -> STEP, DeepCAD JSON and CadQuery script")
+    p.add_argument("image", nargs="?", help="a photo or render of one part")
+    p.add_argument("--points", help="a point cloud instead (.ply, .xyz, .txt, .csv, .npy, ...)")
+    p.add_argument("-o", "--output", required=True, help="OUT.step (OUT.json, OUT.py, OUT.report.json beside it)")
+    p.add_argument("--checkpoint", default="runs/demo", help="run folder with every stage trained (default runs/demo)")
+    p.add_argument("--candidates", type=int, default=8, help="token sequences sampled and ranked (default 8)")
+    p.add_argument("--all-candidates", action="store_true", help="also write every valid candidate")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=50, help="diffusion sampling steps (default 50)")
+    p.add_argument("--truncation", type=float, default=0.8)
+    p.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance scale (1 = none)")
+    p.set_defaults(func=run_reconstruct)
+
+
+def run_reconstruct(args) -> int:
+    import sys
+    from ..pipeline import InputError, Reconstructor, load_image, load_points, write_reconstruction
+    if bool(args.image) == bool(args.points):
+        raise InputError("give either an IMAGE or --points CLOUD (one of them)")
+    if args.candidates < 1:
+        raise InputError("--candidates must be at least 1")
+    if not 0 < args.truncation <= 1:
+        raise InputError("--truncation must be in (0, 1]")
+    if not args.output.lower().endswith((".step", ".stp")):
+        raise InputError(f"{args.output}: the output must be a .step file")
+    # read the input before loading models, so a bad file fails fast
+    points = load_points(args.points) if args.points else None
+    rec = Reconstructor(args.checkpoint, steps=args.steps, truncation=args.truncation,
+                        guidance_scale=args.guidance)
+    if points is not None:
+        result = rec.reconstruct_points(points, args.candidates, args.seed)
+    else:
+        result = rec.reconstruct_image(load_image(args.image, rec.image_size), args.candidates, args.seed)
+    report = write_reconstruction(result, args.output, args.all_candidates)
+    valid = sum(c.valid for c in result.candidates)
+    if report["best"] is None:
+        reasons = sorted({c.reason.split(":")[0] for c in result.candidates})
+        print(f"img2cadseq: no valid candidate among {args.candidates} ({', '.join(reasons)}); "
+              f"see {report_path(args.output)}", file=sys.stderr)
+        return 1
+    print(f"{args.output}: best of {args.candidates} candidates ({valid} valid), Chamfer "
+          f"{report['best']['chamfer']:.4f} to the {'predicted' if args.image else 'given'} cloud; "
+          f"program in {report['best']['json']} and {report['best']['cadquery']}")
+    return 0
+
+
+def report_path(output: str) -> str:
+    from pathlib import Path
+    return str(Path(output).with_suffix("")) + ".report.json"

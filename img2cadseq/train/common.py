@@ -216,6 +216,44 @@ def optimise(net, opt, loader, *, step: int, epoch: int, total: int, sched: dict
     return step
 
 
+def fit_module(config: dict, module: torch.nn.Module, loader, loss_fn, *, rank: int, world: int, device,
+               log: StageLog, extra_state=None, find_unused: bool = False) -> torch.nn.Module:
+    """The body of a one-model stage's train loop: resume, DDP, AdamW over the trainable
+    parameters, the shared step loop, checkpoints; returns the trained module (unwrapped).
+
+    loss_fn(net, batch) -> (terms with a "loss" entry, samples in the batch), where net is
+    the DDP-wrapped module (call it, not `module`, so gradients are synchronised);
+    extra_state() -> more entries for the checkpoint.
+    """
+    import ray.train.torch
+    sched = config["schedule"]
+    total = loader_total_steps(loader, sched)
+    state = resume_state()
+    step, epoch = 0, 0
+    if state is not None:
+        module.load_state_dict(state["model"])
+        step, epoch = state["step"], state["epoch"]
+        log.truncate_after(step)
+        log.event("resume", step=step, epoch=epoch, world_size=world)
+    else:
+        log.event("start", world_size=world, total_steps=total, device=str(device))
+    net = ray.train.torch.prepare_model(module, parallel_strategy_kwargs={"find_unused_parameters": find_unused})
+    params = [p for p in net.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=sched["lr"], weight_decay=sched["weight_decay"])
+    if state is not None:
+        opt.load_state_dict(state["optimizer"])
+
+    def checkpoint(step, epoch, last):
+        return {"model": unwrap(net).state_dict(), "optimizer": opt.state_dict(), "step": step,
+                "epoch": epoch + (1 if last else 0), **(extra_state() if extra_state else {})}
+
+    step = optimise(net, opt, loader, step=step, epoch=epoch, total=total, sched=sched, device=device,
+                    amp=config["amp"], loss_fn=lambda batch: loss_fn(net, batch), log=log, rank=rank, world=world,
+                    checkpoint=checkpoint)
+    log.event("end", step=step)
+    return unwrap(net)
+
+
 def loader_total_steps(loader, sched: dict) -> int:
     """max_steps when set, capped by epochs x batches per epoch."""
     per_epoch = sched["epochs"] * len(loader)

@@ -7,6 +7,11 @@
 - `cpu`: small models that train in minutes on a 2-CPU machine (2 workers x 1 CPU).
 - `tiny`: seconds; for tests and the demo pipeline.
 
+Stages, in the order `jobs/run_all.py` runs them: VQ-VAEs (`vqvae_profile`), tokens,
+image -> points base model and its LoRA fine-tuning (`image2points_profile`), UA-DGCNN
++ contrastive alignment (`align_profile`), then the VQ-Diffusion model conditioned on
+the aligned point embedding (`diffusion_profile`).
+
 A profile is a starting point: a config file (JSON/YAML with the same nested keys) or
 command-line options override its fields.
 """
@@ -16,7 +21,10 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from ..config import ConfigError, from_dict
+from ..models.contrastive import ContrastiveConfig
 from ..models.diffusion import DiffusionConfig
+from ..models.image2points import ImageToPointsConfig, LoRAConfig
+from ..models.uadgcnn import UADGCNNConfig
 from ..models.vqvae import VQVAEConfig
 
 
@@ -61,6 +69,50 @@ class DiffusionStageConfig:
     model: DiffusionConfig = field(default_factory=lambda: DiffusionConfig(vocab_size=0, seq_len=0))
     schedule: TrainSchedule = field(default_factory=lambda: TrainSchedule(
         epochs=10**6, max_steps=50_000, batch_size=256, lr=1e-4, warmup_steps=5000, checkpoint_every=2000))
+    resources: TrainResources = field(default_factory=TrainResources)
+    amp: bool = True
+    # "points": condition on the aligned point embedding z_P (<run>/align/condition_bank.npz,
+    # with the null condition for a share cond_drop_prob of rows, so the same model also
+    # samples unconditionally); "none": unconditional only; "auto": points when the bank exists
+    condition: str = "auto"
+
+
+IMAGE2POINTS_MODES = ("base", "lora")
+
+
+@dataclass
+class ImageToPointsStageConfig:
+    """Image -> coarse point cloud. mode "base" trains every weight (the stand-in for a
+    pretrained backbone such as Dens3R) into <run>/image2points_base/; mode "lora"
+    starts from `base_checkpoint` and trains LoRA adapters on the backbone's attention
+    q/v projections (plus the point decoder when lora.train_decoder) into <run>/image2points/."""
+    mode: str = "base"
+    data: str = "data/prepared"
+    run: str = "runs/default"
+    base_checkpoint: str = ""      # lora: default <run>/image2points_base/model.pt
+    model: ImageToPointsConfig = field(default_factory=ImageToPointsConfig)
+    lora: LoRAConfig = field(default_factory=LoRAConfig)
+    target_points: int = 2048      # ground-truth points in each Chamfer term
+    schedule: TrainSchedule = field(default_factory=lambda: TrainSchedule(
+        epochs=100, batch_size=64, lr=1e-4, warmup_steps=1000, checkpoint_every=2000))
+    resources: TrainResources = field(default_factory=TrainResources)
+    amp: bool = True
+
+
+@dataclass
+class AlignStageConfig:
+    """UA-DGCNN (importance + resampling + geometric encoder) and the causal CAD
+    sequence encoder, trained together: symmetric InfoNCE between z_S and z_P plus the
+    importance loss against the stored sharp-edge distances. Writes <run>/align/."""
+    data: str = "data/prepared"
+    run: str = "runs/default"      # reads <run>/tokens
+    point: UADGCNNConfig = field(default_factory=UADGCNNConfig)
+    sequence: ContrastiveConfig = field(default_factory=lambda: ContrastiveConfig(vocab_size=0, seq_len=0))
+    importance_weight: float = 1.0
+    jitter: float = 0.005          # Gaussian noise on the training clouds (predicted clouds are noisy)
+    bank_draws: int = 2            # condition bank: resampled draws per ground-truth cloud (+ one per view)
+    schedule: TrainSchedule = field(default_factory=lambda: TrainSchedule(
+        epochs=300, batch_size=64, lr=1e-3, warmup_steps=500, checkpoint_every=2000))
     resources: TrainResources = field(default_factory=TrainResources)
     amp: bool = True
 
@@ -112,6 +164,60 @@ def diffusion_profile(name: str) -> DiffusionStageConfig:
         resources=TrainResources(num_workers=1, cpus_per_worker=1.0, use_gpu=False, max_failures=1))
 
 
+def image2points_profile(name: str, mode: str = "base") -> ImageToPointsStageConfig:
+    if name not in CODEBOOK_SIZES:
+        raise ConfigError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}")
+    if mode not in IMAGE2POINTS_MODES:
+        raise ConfigError(f"unknown image2points mode {mode!r}; known: {', '.join(IMAGE2POINTS_MODES)}")
+    if name == "paper":
+        return ImageToPointsStageConfig(mode=mode, model=ImageToPointsConfig(n_points=4096),
+                                        target_points=4096)
+    if name == "cpu":
+        return ImageToPointsStageConfig(
+            mode=mode, model=ImageToPointsConfig(image_size=128, patch_size=16, width=128, depth=4, heads=4,
+                                                 n_points=1024, n_queries=64, decoder_depth=2),
+            target_points=1024,
+            schedule=TrainSchedule(epochs=10**6, max_steps=800 if mode == "base" else 300, batch_size=16,
+                                   lr=1e-3 if mode == "base" else 5e-4, warmup_steps=100,
+                                   checkpoint_every=500, log_every=50),
+            resources=TrainResources(**_CPU_RESOURCES))
+    return ImageToPointsStageConfig(
+        mode=mode, model=ImageToPointsConfig(image_size=32, patch_size=8, width=32, depth=2, heads=2,
+                                             n_points=128, n_queries=16, decoder_depth=1),
+        lora=LoRAConfig(r=4, alpha=8), target_points=128,
+        schedule=TrainSchedule(epochs=10**6, max_steps=20, batch_size=8, lr=2e-3, warmup_steps=2,
+                               checkpoint_every=10, log_every=5),
+        resources=TrainResources(num_workers=1, cpus_per_worker=1.0, use_gpu=False, max_failures=1))
+
+
+def align_profile(name: str) -> AlignStageConfig:
+    if name not in CODEBOOK_SIZES:
+        raise ConfigError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}")
+    if name == "paper":
+        return AlignStageConfig(point=UADGCNNConfig(n_out=2048),
+                                sequence=ContrastiveConfig(vocab_size=0, seq_len=0, bootstrap_points=2048))
+    if name == "cpu":
+        return AlignStageConfig(
+            # the importance net's EdgeConvs dominate the cost: 512 points, k 10 and narrow
+            # layers give about 40 samples/s on 2 CPUs (1,024 points and k 16: 9)
+            point=UADGCNNConfig(k=10, edge_dims=(16, 16, 32, 32), encoder_edge_dims=(32, 32, 64, 64),
+                                embed_dim=256, out_dim=128, n_out=256),
+            sequence=ContrastiveConfig(vocab_size=0, seq_len=0, width=128, depth=2, heads=4, embed_dim=128,
+                                       bootstrap_points=512),
+            schedule=TrainSchedule(epochs=10**6, max_steps=800, batch_size=32, lr=1e-3, warmup_steps=100,
+                                   checkpoint_every=500, log_every=50),
+            resources=TrainResources(**_CPU_RESOURCES))
+    return AlignStageConfig(
+        point=UADGCNNConfig(k=8, edge_dims=(16, 16, 16, 16), encoder_edge_dims=(16, 16), embed_dim=32,
+                            out_dim=32, n_out=64),
+        sequence=ContrastiveConfig(vocab_size=0, seq_len=0, width=32, depth=1, heads=2, embed_dim=32,
+                                   bootstrap_points=128),
+        bank_draws=1,
+        schedule=TrainSchedule(epochs=10**6, max_steps=20, batch_size=8, lr=2e-3, warmup_steps=2,
+                               checkpoint_every=10, log_every=5),
+        resources=TrainResources(num_workers=1, cpus_per_worker=1.0, use_gpu=False, max_failures=1))
+
+
 def apply_overrides(cfg, overrides: dict, where: str = "config"):
     """A copy of dataclass `cfg` with a nested mapping of fields replaced (unknown keys
     are an error)."""
@@ -128,5 +234,6 @@ def apply_overrides(cfg, overrides: dict, where: str = "config"):
     return dataclasses.replace(cfg, **updates)
 
 
-__all__ = ["TrainSchedule", "TrainResources", "VQVAEStageConfig", "DiffusionStageConfig", "vqvae_profile",
-           "diffusion_profile", "apply_overrides", "PROFILES", "from_dict"]
+__all__ = ["TrainSchedule", "TrainResources", "VQVAEStageConfig", "DiffusionStageConfig",
+           "ImageToPointsStageConfig", "AlignStageConfig", "vqvae_profile", "diffusion_profile",
+           "image2points_profile", "align_profile", "apply_overrides", "PROFILES", "from_dict"]

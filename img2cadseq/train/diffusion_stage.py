@@ -2,8 +2,12 @@
 
 `train_diffusion(cfg)` (driver): encodes the tokens first when `<run>/tokens` is missing,
 sizes the model to the token layout, runs `train_loop_per_worker` on a TorchTrainer and
-writes `<run>/diffusion/model.pt`. Unconditional here: every sequence is trained with the
-learned null condition (the point-cloud condition comes with the image stage).
+writes `<run>/diffusion/model.pt`.
+
+With condition "points" (the default once <run>/align/condition_bank.npz exists) each
+sequence is trained with one of its model's point embeddings z_P from the bank, and a
+share cond_drop_prob of rows with the learned null condition, so the one model samples
+image-, point- and unconditionally. With "none" every row uses the null condition.
 """
 from __future__ import annotations
 
@@ -18,8 +22,7 @@ from torch.utils.data import DataLoader, TensorDataset
 from ..config import ConfigError
 from ..models.diffusion import DiffusionConfig, VQDiffusion
 from ..ray_session import ray_session
-from .common import (StageLog, loader_total_steps, optimise, result_state, resume_state, run_trainer, unwrap,
-                     worker_setup)
+from .common import StageLog, fit_module, result_state, run_trainer, worker_setup
 from .config import DiffusionStageConfig
 from .tokens_stage import encode_tokens, load_tokens
 
@@ -42,43 +45,48 @@ def train_loop_per_worker(config: dict) -> None:
     log = StageLog(config["stage_dir"], rank == 0)
     sched = config["schedule"]
     with np.load(config["tokens"]) as z:
-        train = torch.from_numpy(z["tokens"][z["splits"] == "train"].astype(np.int64))
-    loader = DataLoader(TensorDataset(train), batch_size=sched["batch_size"], shuffle=True,
+        keep = z["splits"] == "train"
+        train = torch.from_numpy(z["tokens"][keep].astype(np.int64))
+        ids = z["ids"][keep].tolist()
+    bank = None
+    if config["condition"] == "points":
+        bank, has = condition_lookup(config["bank"], ids)
+        train, bank = train[has], bank[has]
+    rows = torch.arange(len(train))
+    loader = DataLoader(TensorDataset(train, rows), batch_size=sched["batch_size"], shuffle=True,
                         drop_last=len(train) >= 2 * sched["batch_size"] * world)
     loader = ray.train.torch.prepare_data_loader(loader, move_to_device=False)
-    total = loader_total_steps(loader, sched)
 
-    model = VQDiffusion(DiffusionConfig(**config["model"]))
-    state = resume_state()
-    step, epoch = 0, 0
-    if state is not None:
-        model.load_state_dict(state["model"])
-        step, epoch = state["step"], state["epoch"]
-        log.truncate_after(step)
-        log.event("resume", step=step, epoch=epoch, world_size=world)
-    else:
-        log.event("start", world_size=world, total_steps=total, device=str(device))
+    def loss_fn(net, batch):
+        x0, row = batch[0].to(device, non_blocking=True), batch[1]
+        cond = None
+        if bank is not None:
+            # one of the model's bank embeddings (ground-truth draws or predicted views) at random
+            pick = torch.randint(bank.shape[1], (len(row),))
+            cond = bank[row, pick].to(device, non_blocking=True)
+        return net(x0, cond), len(x0)
+
     # the condition projection gets no gradient in a batch trained only with the null condition
-    net = ray.train.torch.prepare_model(DiffusionLoss(model), parallel_strategy_kwargs={"find_unused_parameters": True})
-    opt = torch.optim.AdamW(net.parameters(), lr=sched["lr"], weight_decay=sched["weight_decay"])
-    if state is not None:
-        opt.load_state_dict(state["optimizer"])
-
-    def loss_fn(batch):
-        x0 = batch[0].to(device, non_blocking=True)
-        return net(x0), len(x0)
-
-    def checkpoint(step, epoch, last):
-        return {"model": unwrap(net).model.state_dict(), "optimizer": opt.state_dict(), "step": step,
-                "epoch": epoch + (1 if last else 0)}
-
-    step = optimise(net, opt, loader, step=step, epoch=epoch, total=total, sched=sched, device=device,
-                    amp=config["amp"], loss_fn=loss_fn, log=log, rank=rank, world=world, checkpoint=checkpoint)
-    log.event("end", step=step)
+    fit_module(config, DiffusionLoss(VQDiffusion(DiffusionConfig(**config["model"]))), loader, loss_fn,
+               rank=rank, world=world, device=device, log=log, find_unused=True)
 
 
-def export_diffusion(model: VQDiffusion, layout, metrics: dict) -> dict:
-    return {"kind": "diffusion", "config": dataclasses.asdict(model.cfg), "layout": layout.to_dict(),
+def condition_lookup(bank_path: str | Path, ids: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+    """(z (len(ids), A, D) float, has (len(ids),) bool) from a condition bank; rows of ids
+    missing from the bank are zero and has=False."""
+    with np.load(bank_path) as b:
+        index = {m: i for i, m in enumerate(b["ids"].tolist())}
+        z = torch.from_numpy(b["z"].astype(np.float32))
+    has = torch.tensor([m in index for m in ids], dtype=torch.bool)
+    out = torch.zeros(len(ids), *z.shape[1:])
+    rows = [index[m] for m in ids if m in index]
+    out[has] = z[rows]
+    return out, has
+
+
+def export_diffusion(model: VQDiffusion, layout, metrics: dict, condition: str = "none") -> dict:
+    return {"kind": "diffusion", "condition": condition, "config": dataclasses.asdict(model.cfg),
+            "layout": layout.to_dict(),
             "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}, "metrics": metrics}
 
 
@@ -92,6 +100,17 @@ def load_diffusion(path: str | Path) -> tuple[VQDiffusion, dict]:
     return model.eval(), state
 
 
+def resolve_condition(cfg: DiffusionStageConfig, run: Path) -> tuple[str, Path | None]:
+    bank = run / "align" / "condition_bank.npz"
+    if cfg.condition not in ("auto", "points", "none"):
+        raise ConfigError(f"condition must be auto, points or none, not {cfg.condition!r}")
+    if cfg.condition == "none" or (cfg.condition == "auto" and not bank.is_file()):
+        return "none", None
+    if not bank.is_file():
+        raise ConfigError(f"{bank}: no condition bank (train the alignment first: jobs/train_align.py --run {run})")
+    return "points", bank
+
+
 def train_diffusion(cfg: DiffusionStageConfig, log=print) -> dict:
     run = Path(cfg.run).resolve()
     if not (run / "tokens" / "tokens.npz").is_file():
@@ -102,21 +121,26 @@ def train_diffusion(cfg: DiffusionStageConfig, log=print) -> dict:
     n_train = int((arrays["splits"] == "train").sum())
     if n_train == 0:
         raise ConfigError(f"{run}/tokens: no training sequences")
+    condition, bank = resolve_condition(cfg, run)
     model_cfg = dataclasses.replace(cfg.model, vocab_size=layout.vocab_size, seq_len=layout.seq_len)
+    if bank is not None:
+        with np.load(bank) as b:
+            model_cfg = dataclasses.replace(model_cfg, cond_dim=int(b["z"].shape[-1]))
     stage_dir = run / "diffusion"
     loop_config = {"tokens": str(run / "tokens" / "tokens.npz"), "stage_dir": str(stage_dir),
+                   "condition": condition, "bank": str(bank) if bank else None,
                    "model": dataclasses.asdict(model_cfg), "schedule": dataclasses.asdict(cfg.schedule),
                    "resources": dataclasses.asdict(cfg.resources), "amp": cfg.amp}
     log(f"diffusion: {n_train} training sequences of {layout.seq_len} tokens (vocab {layout.vocab_size}), "
-        f"{cfg.resources.num_workers} worker(s), stage folder {stage_dir}")
+        f"condition {condition}, {cfg.resources.num_workers} worker(s), stage folder {stage_dir}")
     t0 = time.time()
     with ray_session(dashboard=True):
         result = run_trainer(train_loop_per_worker, loop_config, stage_dir, cfg.resources)
     state = result_state(result)
     model = VQDiffusion(model_cfg)
-    model.load_state_dict(state["model"])
-    metrics = {"steps": state["step"], "train_seconds": round(time.time() - t0, 1),
+    DiffusionLoss(model).load_state_dict(state["model"])
+    metrics = {"steps": state["step"], "train_seconds": round(time.time() - t0, 1), "condition": condition,
                **{k: v for k, v in result.metrics.items() if k in ("loss", "vlb", "aux", "samples_per_s")}}
-    torch.save(export_diffusion(model, layout, metrics), stage_dir / "model.pt")
+    torch.save(export_diffusion(model, layout, metrics, condition), stage_dir / "model.pt")
     log(f"diffusion: done, {metrics}")
     return metrics

@@ -1,0 +1,150 @@
+"""Reconstruct held-out renders of a prepared dataset and measure whether the condition
+is used.
+
+For each of n held-out models (test split, else val; view 0) the reconstructor turns the
+render into a STEP file; its surface is compared with the model's ground-truth points
+(Chamfer distance, unsquared, the paper's image-conditioned CD, in the normalised frame
+where the part's largest half-extent is 0.75). The same model is also scored against:
+- `unconditional`: the first valid of K samples drawn with the null condition;
+- `unconditional_ranked`: K unconditional samples ranked by the predicted cloud, like the
+  reconstructor ranks its own (what ranking alone buys, without the condition);
+- `conditional_first`: the first valid conditional sample, unranked (the condition alone);
+- `random_training_part`: the points of a random training model;
+- `predicted_cloud`: the image -> points output itself.
+
+Writes OUT/<id>.step (+ .json, .py, .report.json), OUT/<id>.png (input image |
+predicted points coloured by importance | rendered reconstruction | ground truth) and
+OUT/summary.json (per model and mean of each score).
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .config import ConfigError
+
+
+def points_image(points: np.ndarray, scores: np.ndarray | None, size: int) -> np.ndarray:
+    """(size, size, 3) uint8: the points seen from the sheet's camera, far ones first,
+    coloured from blue (score 0) to red (score 1)."""
+    from PIL import Image, ImageDraw
+    from .geometry.render import Camera
+    cam = Camera(azimuth_deg=45.0, elevation_deg=30.0, distance=3.0, view_angle_deg=45.0, image_size=size)
+    uv = cam.project(points)
+    depth = (np.asarray(points) - cam.position()) @ (-cam.position() / cam.distance)
+    s = np.zeros(len(points)) if scores is None else np.clip(np.asarray(scores, float), 0, 1)
+    im = Image.new("RGB", (size, size), "white")
+    draw = ImageDraw.Draw(im)
+    r = max(1, size // 128)
+    for i in np.argsort(-depth):
+        u, v = uv[i]
+        colour = (int(40 + 200 * s[i]), 60, int(220 - 180 * s[i]))
+        draw.ellipse([u - r, v - r, u + r, v + r], fill=colour)
+    return np.asarray(im)
+
+
+def example_sheet(tiles: list[np.ndarray | None], labels: list[str], size: int):
+    """One row of tiles with a label under each; a missing tile is grey with a cross."""
+    from .generation import contact_sheet
+    from PIL import Image
+    sheet = contact_sheet([None if t is None else np.asarray(Image.fromarray(t).resize((size, size)))
+                           for t in tiles], labels, size)
+    # contact_sheet lays tiles on a square grid; a sheet per example reads better as one row
+    row = Image.new("RGB", (size * len(tiles), size + 14), "white")
+    cols = max(1, int(np.ceil(np.sqrt(len(tiles)))))
+    for i in range(len(tiles)):
+        x, y = (i % cols) * size, (i // cols) * (size + 14)
+        row.paste(sheet.crop((x, y, x + size, y + size + 14)), (i * size, 0))
+    return row
+
+
+def _first_valid(rec):
+    """The first valid candidate in sampling order (no ranking)."""
+    return next((c for c in rec.candidates_in_order if c.valid), None)
+
+
+def _program_json(ds, i: int) -> str:
+    from .data.shards import ShardFile
+    file, row, _ = ds.index[i]
+    return ShardFile(ds.root / file).row(row, ["program_json"])["program_json"]
+
+
+def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: int = 8, candidates: int = 8,
+                        seed: int = 0, steps: int | None = 50, sheet_size: int = 160, log=print) -> dict:
+    from .cad.deepcad_json import program_from_deepcad
+    from .cad import kernel
+    from .data.datasets import ImagePointDataset
+    from .eval.metrics import chamfer_distance
+    from .pipeline import Reconstructor, surface_points, write_reconstruction
+    from .train.compile_check import _render
+    run, out = Path(run), Path(out)
+    ds = ImagePointDataset(data, view=0)
+    manifest = json.loads((Path(data) / "manifest.json").read_text())
+    split_of = {m: s for sh in manifest["shards"] for m, s in zip(sh["ids"], sh["splits"])}
+    rows = []
+    for split in ("test", "val", "train"):
+        rows = [i for i, m in enumerate(ds.ids) if split_of[m] == split]
+        if rows:
+            break
+    if not rows:
+        raise ConfigError(f"{data}: no models to reconstruct")
+    train_rows = [i for i, m in enumerate(ds.ids) if split_of[m] == "train"] or rows
+    rows = rows[:n]
+    rec = Reconstructor(run, steps=steps)
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    t0 = time.time()
+    results = []
+    for i in rows:
+        item = ds[i]
+        model_id = item["id"]
+        image = (item["image"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        gt = item["points"].numpy()
+        r = rec.reconstruct_image(image, candidates, seed)
+        write_reconstruction(r, out / f"{model_id}.step")
+        uncond = rec.reconstruct_cloud(r.coarse_points, candidates, seed, conditional=False)
+
+        def cd(c):
+            if c is None or not c.valid:
+                return None
+            return float(chamfer_distance(surface_points(c.shape, len(gt), rng), gt, squared=False))
+
+        other = ds[int(rng.choice(train_rows))]["points"].numpy()
+        scores = {"reconstruction": cd(r.best), "conditional_first": cd(_first_valid(r)),
+                  "unconditional": cd(_first_valid(uncond)),
+                  "unconditional_ranked": cd(uncond.best),
+                  "random_training_part": float(chamfer_distance(other, gt, squared=False)),
+                  "predicted_cloud": float(chamfer_distance(r.coarse_points, gt, squared=False))}
+        truth = None
+        try:
+            program = program_from_deepcad(json.loads(_program_json(ds, i)), name=model_id)
+            truth = _render(kernel.compile_program(program), sheet_size)
+        except Exception as e:  # the sheet shows a crossed tile; the scores above do not need it
+            log(f"{model_id}: no ground-truth render ({type(e).__name__})")
+        recon_img = _render(r.best.shape, sheet_size) if r.best is not None else None
+        example_sheet([image, points_image(r.coarse_points, r.scores, sheet_size), recon_img, truth],
+                      ["input", "predicted points", "reconstruction", "ground truth"], sheet_size).save(
+            out / f"{model_id}.png")
+        valid = sum(c.valid for c in r.candidates)
+        results.append({"id": model_id, "valid_candidates": valid, "candidates": candidates, **scores})
+        log(f"{model_id}: {valid}/{candidates} valid, CD reconstruction {scores['reconstruction']}, "
+            f"unconditional {scores['unconditional']}, random part {scores['random_training_part']:.4f}")
+
+    def mean(key):
+        vals = [x[key] for x in results if x[key] is not None]
+        return {"mean": float(np.mean(vals)) if vals else None, "models": len(vals)}
+
+    keys = ("reconstruction", "conditional_first", "unconditional", "unconditional_ranked",
+            "random_training_part", "predicted_cloud")
+    summary = {"run": str(run), "data": str(data), "n": len(results), "candidates": candidates, "seed": seed,
+               "cd": "unsquared Chamfer (sum of the two mean nearest distances), normalised frame",
+               "means": {k: mean(k) for k in keys},
+               "reconstructed": sum(x["reconstruction"] is not None for x in results),
+               "seconds": round(time.time() - t0, 1), "models": results}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    log(f"held-out reconstruction: {summary['reconstructed']}/{len(results)} reconstructed; mean CD "
+        + ", ".join(f"{k} {v['mean']:.4f}" for k, v in summary["means"].items() if v["mean"] is not None))
+    return summary

@@ -1,0 +1,454 @@
+"""Single image -> coarse point cloud (the paper's image-lifting stage, section 3.1).
+
+The paper lifts the image with a pretrained Dens3R backbone fine-tuned by LoRA on the
+attention Query and Value projections. No pretrained backbone ships with this project, so
+`ImageToPoints` has two halves:
+
+  - `backbone`: any module mapping images (B, 3, H, W) in [0, 1] to tokens (B, T, D).
+    The built-in `ImageEncoder` is a small pre-norm ViT whose attention uses separate
+    `q_proj` / `k_proj` / `v_proj` / `out_proj` Linears, so peft's LoRA can target the
+    Query and Value projections by name; a user's pretrained backbone is passed in instead
+    (cfg.backbone_dim = D) and should name its projections the same way, or be given
+    other `LoRAConfig.target_modules`.
+  - `decoder` (`PointDecoder`): learned point queries that self-attend and cross-attend to
+    the tokens, each query emitting n_points // n_queries unconstrained xyz points. Its
+    attention Linears are deliberately not called q_proj / v_proj, and adapters are only
+    ever injected into `model.backbone`, so LoRA never lands in the decoder.
+
+LoRA itself is the real peft library (`peft.inject_adapter_in_model` on the backbone):
+`add_lora` injects fresh adapters and freezes everything of the backbone but them,
+`merge_lora` folds them into the base weights and removes the wrappers, so a merged model
+is a plain base model again (same state-dict keys as one that never had LoRA).
+
+Checkpoints are plain torch files {"config", "lora", "model", "extra"}; loading one with
+LoRA re-injects the adapters first so the state-dict keys (`...q_proj.base_layer.weight`,
+`...q_proj.lora_A.default.weight`) match.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import peft
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from peft.tuners.lora import LoraLayer
+
+from img2cadseq.models.point_ops import chamfer_distance
+
+# images in [0, 1] are mapped to roughly [-2, 2]: (x - 0.5) / 0.25
+PIXEL_MEAN = 0.5
+PIXEL_STD = 0.25
+
+
+@dataclass
+class ImageToPointsConfig:
+    image_size: int = 224      # the built-in encoder's input side; other sizes are resized to it
+    patch_size: int = 16
+    width: int = 384           # encoder and decoder width
+    depth: int = 6             # encoder blocks
+    heads: int = 6
+    n_points: int = 2048       # points out
+    n_queries: int = 256       # decoder point queries, n_points // n_queries points each
+    decoder_depth: int = 2
+    dropout: float = 0.0
+    backbone_dim: int = 0      # 0: the built-in encoder's width; else a user backbone's token size
+
+    def __post_init__(self):
+        if self.image_size % self.patch_size != 0:
+            raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
+        if self.width % self.heads != 0:
+            raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
+        if self.n_queries < 1 or self.n_points % self.n_queries != 0:
+            raise ValueError(f"n_points {self.n_points} must be a positive multiple of n_queries {self.n_queries} "
+                             f"(each query emits n_points // n_queries points)")
+        if self.backbone_dim < 0:
+            raise ValueError(f"backbone_dim must be >= 0, got {self.backbone_dim}")
+
+    @property
+    def points_per_query(self) -> int:
+        return self.n_points // self.n_queries
+
+    @property
+    def token_dim(self) -> int:
+        """Size of the backbone's tokens: backbone_dim, or the width for the built-in encoder."""
+        return self.backbone_dim or self.width
+
+
+@dataclass
+class LoRAConfig:
+    r: int = 8
+    alpha: int = 16
+    dropout: float = 0.0
+    target_modules: tuple[str, ...] = ("q_proj", "v_proj")  # names of backbone Linears to adapt
+    train_decoder: bool = True  # the point decoder (and adapter) also train; the backbone never does
+
+    def __post_init__(self):
+        self.target_modules = tuple(self.target_modules)
+        if self.r < 1:
+            raise ValueError(f"LoRA rank r must be >= 1, got {self.r}")
+        if not self.target_modules:
+            raise ValueError("LoRA target_modules is empty")
+
+
+def _init_weights(module: nn.Module) -> None:
+    if isinstance(module, nn.Linear):
+        nn.init.normal_(module.weight, std=0.02)
+        if module.bias is not None:
+            nn.init.zeros_(module.bias)
+
+
+# ---------------------------------------------------------------------------------------
+# image encoder (the built-in backbone)
+
+
+class Attention(nn.Module):
+    """Multi-head self-attention with separate projections, (B, T, C) -> (B, T, C).
+
+    q_proj / k_proj / v_proj / out_proj are separate Linears so LoRA can target them by name.
+    """
+
+    def __init__(self, cfg: ImageToPointsConfig):
+        super().__init__()
+        C = cfg.width
+        self.heads = cfg.heads
+        self.dropout = cfg.dropout
+        self.q_proj = nn.Linear(C, C)
+        self.k_proj = nn.Linear(C, C)
+        self.v_proj = nn.Linear(C, C)
+        self.out_proj = nn.Linear(C, C)
+        self.resid_drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, T, C = x.shape
+        h = self.heads
+        q, k, v = (z.view(B, T, h, C // h).transpose(1, 2) for z in (self.q_proj(x), self.k_proj(x), self.v_proj(x)))
+        y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
+        return self.resid_drop(self.out_proj(y.transpose(1, 2).reshape(B, T, C)))
+
+
+class MLP(nn.Module):
+    """(B, L, C) -> (B, L, C), 4x GELU expansion."""
+
+    def __init__(self, cfg: ImageToPointsConfig):
+        super().__init__()
+        self.fc = nn.Linear(cfg.width, 4 * cfg.width)
+        self.proj = nn.Linear(4 * cfg.width, cfg.width)
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.drop(self.proj(F.gelu(self.fc(x))))
+
+
+class EncoderBlock(nn.Module):
+    """Pre-norm ViT block, (B, T, C) -> (B, T, C)."""
+
+    def __init__(self, cfg: ImageToPointsConfig):
+        super().__init__()
+        self.ln1 = nn.LayerNorm(cfg.width)
+        self.attn = Attention(cfg)
+        self.ln2 = nn.LayerNorm(cfg.width)
+        self.mlp = MLP(cfg)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x + self.attn(self.ln1(x))
+        return x + self.mlp(self.ln2(x))
+
+
+class ImageEncoder(nn.Module):
+    """ViT encoder: images (B, 3, H, W) float in [0, 1] -> tokens (B, T, width).
+
+    T = (image_size // patch_size) ** 2; inputs of another size are resized (bilinear,
+    antialiased) to image_size x image_size first, aspect ratio not kept.
+    """
+
+    def __init__(self, cfg: ImageToPointsConfig):
+        super().__init__()
+        self.cfg = cfg
+        n_tokens = (cfg.image_size // cfg.patch_size) ** 2
+        self.patch_embed = nn.Conv2d(3, cfg.width, kernel_size=cfg.patch_size, stride=cfg.patch_size)
+        self.pos_emb = nn.Parameter(torch.zeros(1, n_tokens, cfg.width))
+        self.drop = nn.Dropout(cfg.dropout)
+        self.blocks = nn.ModuleList([EncoderBlock(cfg) for _ in range(cfg.depth)])
+        self.ln_f = nn.LayerNorm(cfg.width)
+        self.apply(_init_weights)
+        nn.init.normal_(self.pos_emb, std=0.02)
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        if image.dim() != 4 or image.shape[1] != 3:
+            raise ValueError(f"expected images (B, 3, H, W), got {tuple(image.shape)}")
+        S = self.cfg.image_size
+        x = image.float()
+        if x.shape[-2:] != (S, S):
+            x = F.interpolate(x, size=(S, S), mode="bilinear", antialias=True, align_corners=False)
+        x = (x - PIXEL_MEAN) / PIXEL_STD
+        x = self.patch_embed(x).flatten(2).transpose(1, 2)  # (B, T, C)
+        x = self.drop(x + self.pos_emb)
+        for block in self.blocks:
+            x = block(x)
+        return self.ln_f(x)
+
+
+# ---------------------------------------------------------------------------------------
+# point decoder (never receives LoRA: none of its Linears is named q_proj / v_proj)
+
+
+class QuerySelfAttention(nn.Module):
+    """Self-attention among the point queries, (B, Q, C) -> (B, Q, C), fused qkv."""
+
+    def __init__(self, cfg: ImageToPointsConfig):
+        super().__init__()
+        self.heads = cfg.heads
+        self.dropout = cfg.dropout
+        self.qkv = nn.Linear(cfg.width, 3 * cfg.width)
+        self.proj = nn.Linear(cfg.width, cfg.width)
+        self.resid_drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, Q, C = x.shape
+        h = self.heads
+        q, k, v = (z.view(B, Q, h, C // h).transpose(1, 2) for z in self.qkv(x).split(C, dim=2))
+        y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
+        return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, Q, C)))
+
+
+class TokenCrossAttention(nn.Module):
+    """Point queries attend to the image tokens: x (B, Q, C), tokens (B, T, C) -> (B, Q, C)."""
+
+    def __init__(self, cfg: ImageToPointsConfig):
+        super().__init__()
+        self.heads = cfg.heads
+        self.dropout = cfg.dropout
+        self.to_q = nn.Linear(cfg.width, cfg.width)
+        self.to_kv = nn.Linear(cfg.width, 2 * cfg.width)
+        self.proj = nn.Linear(cfg.width, cfg.width)
+        self.resid_drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+        B, Q, C = x.shape
+        T, h = tokens.shape[1], self.heads
+        q = self.to_q(x).view(B, Q, h, C // h).transpose(1, 2)
+        k, v = (z.view(B, T, h, C // h).transpose(1, 2) for z in self.to_kv(tokens).split(C, dim=2))
+        y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
+        return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, Q, C)))
+
+
+class DecoderBlock(nn.Module):
+    """Pre-norm self-attention, cross-attention to the tokens, MLP: x (B, Q, C), tokens (B, T, C) -> (B, Q, C)."""
+
+    def __init__(self, cfg: ImageToPointsConfig):
+        super().__init__()
+        self.ln1 = nn.LayerNorm(cfg.width)
+        self.attn = QuerySelfAttention(cfg)
+        self.ln2 = nn.LayerNorm(cfg.width)
+        self.xattn = TokenCrossAttention(cfg)
+        self.ln3 = nn.LayerNorm(cfg.width)
+        self.mlp = MLP(cfg)
+
+    def forward(self, x: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+        x = x + self.attn(self.ln1(x))
+        x = x + self.xattn(self.ln2(x), tokens)
+        return x + self.mlp(self.ln3(x))
+
+
+class PointDecoder(nn.Module):
+    """Image tokens (B, T, width) -> points (B, n_points, 3), unconstrained coordinates.
+
+    Query i emits points [i * P, (i + 1) * P) with P = n_points // n_queries.
+    """
+
+    def __init__(self, cfg: ImageToPointsConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.queries = nn.Parameter(torch.zeros(1, cfg.n_queries, cfg.width))
+        self.ln_tokens = nn.LayerNorm(cfg.width)
+        self.blocks = nn.ModuleList([DecoderBlock(cfg) for _ in range(cfg.decoder_depth)])
+        self.ln_f = nn.LayerNorm(cfg.width)
+        self.head = nn.Linear(cfg.width, cfg.points_per_query * 3)
+        self.apply(_init_weights)
+        # distinct queries are what separates the points: at zero they would all coincide
+        nn.init.normal_(self.queries, std=1.0)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        B = tokens.shape[0]
+        tokens = self.ln_tokens(tokens)
+        x = self.queries.to(tokens.dtype).expand(B, -1, -1)
+        for block in self.blocks:
+            x = block(x, tokens)
+        return self.head(self.ln_f(x)).reshape(B, self.cfg.n_points, 3)
+
+
+class ImageToPoints(nn.Module):
+    """images (B, 3, H, W) float in [0, 1] -> points (B, n_points, 3).
+
+    backbone: None builds the built-in `ImageEncoder`; otherwise any module mapping
+    (B, 3, H, W) -> (B, T, cfg.backbone_dim) tokens (it is not re-initialised). `adapter`
+    maps the token size to the decoder width (identity when they are equal).
+    """
+
+    def __init__(self, cfg: ImageToPointsConfig, backbone: nn.Module | None = None):
+        super().__init__()
+        self.cfg = cfg
+        if backbone is None:
+            if cfg.backbone_dim not in (0, cfg.width):
+                raise ValueError(f"backbone_dim {cfg.backbone_dim} is set but no backbone was given "
+                                 f"(the built-in encoder makes width {cfg.width} tokens)")
+            backbone = ImageEncoder(cfg)
+        self.backbone = backbone
+        self.adapter = nn.Identity() if cfg.token_dim == cfg.width else nn.Linear(cfg.token_dim, cfg.width)
+        self.adapter.apply(_init_weights)
+        self.decoder = PointDecoder(cfg)
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        tokens = self.backbone(image)
+        if tokens.dim() != 3 or tokens.shape[-1] != self.cfg.token_dim:
+            raise ValueError(f"backbone returned {tuple(tokens.shape)}, expected (B, T, {self.cfg.token_dim}) "
+                             f"(set cfg.backbone_dim to the backbone's token size)")
+        return self.decoder(self.adapter(tokens))
+
+
+def point_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """pred (B, N, 3), gt (B, M, 3) -> scalar: Chamfer distance, mean over the batch."""
+    return chamfer_distance(pred, gt).mean()
+
+
+# ---------------------------------------------------------------------------------------
+# LoRA (peft)
+
+
+def has_lora(model: ImageToPoints) -> bool:
+    return any(isinstance(m, LoraLayer) for m in model.backbone.modules())
+
+
+def add_lora(model: ImageToPoints, lora: LoRAConfig) -> ImageToPoints:
+    """Inject fresh LoRA adapters into model.backbone's target Linears, in place; returns model.
+
+    Afterwards only the adapters (and, with lora.train_decoder, the decoder and adapter)
+    require grad. lora_B starts at zero, so the output is unchanged at injection.
+    """
+    if has_lora(model):
+        raise ValueError("model already has LoRA adapters; merge_lora it first")
+    targets = set(lora.target_modules)
+    matched = [n for n, _ in model.backbone.named_modules() if n.rpartition(".")[2] in targets]
+    if not matched:
+        linears = sorted({n.rpartition(".")[2] for n, m in model.backbone.named_modules() if isinstance(m, nn.Linear)})
+        raise ValueError(f"no backbone module matches LoRA target_modules {sorted(targets)}; "
+                         f"the backbone's Linear names are {linears}")
+    peft_cfg = peft.LoraConfig(r=lora.r, lora_alpha=lora.alpha, lora_dropout=lora.dropout,
+                               target_modules=list(lora.target_modules))
+    try:
+        peft.inject_adapter_in_model(peft_cfg, model.backbone)
+    except ValueError as e:  # e.g. a matched module of a type LoRA cannot wrap
+        raise ValueError(f"LoRA injection into the backbone failed: {e}") from e
+    for name, p in model.named_parameters():
+        if name.startswith("backbone."):
+            p.requires_grad_("lora_" in name)
+        else:
+            p.requires_grad_(lora.train_decoder)
+    return model
+
+
+def lora_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
+    """The LoRA tensors only, keyed by their names in model.state_dict()."""
+    return {k: v for k, v in model.state_dict().items() if "lora_" in k}
+
+
+def trainable_parameter_names(model: nn.Module) -> list[str]:
+    return [n for n, p in model.named_parameters() if p.requires_grad]
+
+
+def merge_lora(model: ImageToPoints) -> ImageToPoints:
+    """Fold the adapters into the base weights and drop the peft wrappers, in place.
+
+    The result is a plain base model (base state-dict keys, no `lora_` tensors) with the
+    same output; requires_grad flags are left as they were. No-op without adapters.
+    """
+    for name, module in list(model.backbone.named_modules()):
+        if isinstance(module, LoraLayer):
+            module.merge()
+            parent_name, _, child = name.rpartition(".")
+            parent = model.backbone.get_submodule(parent_name) if parent_name else model.backbone
+            setattr(parent, child, module.get_base_layer())
+    # peft leaves its config on the module; a later injection would warn about "multiple adapters"
+    if hasattr(model.backbone, "peft_config"):
+        del model.backbone.peft_config
+    return model
+
+
+# ---------------------------------------------------------------------------------------
+# checkpoints
+
+
+def save_checkpoint(path: str | Path, model: ImageToPoints, cfg: ImageToPointsConfig,
+                    lora: LoRAConfig | None = None, extra: dict | None = None) -> None:
+    """Plain torch file {"config", "lora", "model", "extra"}; extra must be plain data
+    (numbers, strings, lists, dicts, tensors) since loading uses weights_only."""
+    if has_lora(model) != (lora is not None):
+        raise ValueError("pass lora= exactly when the model has LoRA adapters (else the checkpoint cannot be rebuilt)")
+    torch.save({"config": asdict(cfg), "lora": asdict(lora) if lora is not None else None,
+                "model": model.state_dict(), "extra": extra or {}}, Path(path))
+
+
+def _from_dict(cls, d, path, what):
+    names = {f.name for f in dataclasses.fields(cls)}
+    if not isinstance(d, dict) or set(d) - names:
+        raise ValueError(f"{path}: bad {what} in checkpoint: {d!r}")
+    try:
+        return cls(**d)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{path}: bad {what} in checkpoint: {e}") from e
+
+
+def load_checkpoint(path: str | Path, map_location="cpu", backbone: nn.Module | None = None):
+    """-> (ImageToPoints, ImageToPointsConfig, LoRAConfig | None, extra).
+
+    backbone: a fresh instance of the user backbone the checkpoint was saved with (None:
+    the built-in encoder). LoRA is re-injected before loading when the checkpoint has it.
+    The model comes back in eval mode.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such checkpoint file")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # unpickling garbage raises a zoo of types
+        # torch's own message advises weights_only=False, which is wrong advice for garbage
+        raise ValueError(f"{path}: not a readable torch checkpoint ({type(e).__name__}; loaded with "
+                         f"weights_only=True, so only tensors and plain data are accepted)") from e
+    keys = {"config", "lora", "model", "extra"}
+    if not isinstance(ckpt, dict) or not keys <= set(ckpt):
+        raise ValueError(f"{path}: not an ImageToPoints checkpoint (needs keys {sorted(keys)})")
+    cfg = _from_dict(ImageToPointsConfig, ckpt["config"], path, "config")
+    lora = None if ckpt["lora"] is None else _from_dict(LoRAConfig, ckpt["lora"], path, "lora config")
+    try:
+        model = ImageToPoints(cfg, backbone)
+        if lora is not None:
+            add_lora(model, lora)
+    except ValueError as e:
+        raise ValueError(f"{path}: cannot rebuild the model: {e}") from e
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as e:
+        reason = " ".join(str(e).split())
+        raise ValueError(f"{path}: weights do not fit the model: {reason[:500]}") from e
+    if isinstance(map_location, (str, torch.device)):
+        model.to(map_location)
+    return model.eval(), cfg, lora, ckpt["extra"]
+
+
+def load_base_for_finetune(path: str | Path, lora: LoRAConfig, backbone: nn.Module | None = None) -> ImageToPoints:
+    """Load a base checkpoint and add fresh LoRA adapters (a LoRA checkpoint is merged first).
+
+    The model comes back in train mode.
+    """
+    model, _, old_lora, _ = load_checkpoint(path, backbone=backbone)
+    if old_lora is not None:
+        merge_lora(model)
+    return add_lora(model, lora).train()
+
+
+__all__ = ["ImageToPointsConfig", "LoRAConfig", "ImageEncoder", "PointDecoder", "ImageToPoints", "point_loss",
+           "add_lora", "has_lora", "merge_lora", "lora_state_dict", "trainable_parameter_names",
+           "save_checkpoint", "load_checkpoint", "load_base_for_finetune"]

@@ -1,0 +1,296 @@
+"""The reconstructor: one image (or point cloud) in, a STEP file and its program out.
+
+    image -> coarse points (image2points, LoRA-tuned) -> UA-DGCNN importance, resampling
+    and z_P -> K token sequences (VQ-Diffusion conditioned on z_P) -> programs (the
+    VQ-VAE decoders) -> solids (OpenCascade)
+
+Candidates are ranked valid first, then by the Chamfer distance between points sampled
+on the candidate's surface and the cloud the condition came from (the predicted cloud
+for an image, the given one for a point file). Everything lives in the normalised frame
+of the training data (centred, largest half-extent 0.75): a point file is normalised on
+the way in and its STEP file is written back in the file's own units (taken as mm); an
+image has no scale, so its STEP is written at 1 unit = 100 mm like generated samples.
+
+The same input with the same seed gives the same candidates (every random draw comes
+from one seeded generator, and the models run in eval mode).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .config import ConfigError
+
+MAX_IMAGE_PIXELS = 40_000_000      # a larger "photo" is refused (decompression bombs, mistakes)
+MIN_IMAGE_SIDE = 8
+MIN_POINTS = 16
+IMAGE_UNIT_MM = 100.0              # as train.compile_check.UNIT_MM
+POINT_FILE_SUFFIXES = (".ply", ".xyz", ".txt", ".csv", ".npy", ".pts", ".obj", ".off")
+
+
+class InputError(ConfigError):
+    """An input the reconstructor cannot use (one-line reason; exit code 2 in the CLI)."""
+
+
+def load_image(path: str | Path, size: int) -> np.ndarray:
+    """(size, size, 3) uint8: the image padded to a square with its border colour, resized."""
+    from PIL import Image, UnidentifiedImageError
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such file")
+    Image.MAX_IMAGE_PIXELS = MAX_IMAGE_PIXELS
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+            if w * h > MAX_IMAGE_PIXELS:
+                raise InputError(f"{path}: {w}x{h} pixels is more than the {MAX_IMAGE_PIXELS:,} accepted")
+            if min(w, h) < MIN_IMAGE_SIDE:
+                raise InputError(f"{path}: {w}x{h} pixels is too small (at least {MIN_IMAGE_SIDE} a side)")
+            im = im.convert("RGB")
+            im.load()
+    except (UnidentifiedImageError, Image.DecompressionBombError) as e:
+        raise InputError(f"{path}: not a readable image ({type(e).__name__})") from None
+    except OSError as e:
+        raise InputError(f"{path}: not a readable image ({e})") from None
+    arr = np.asarray(im)
+    border = np.concatenate([arr[0], arr[-1], arr[:, 0], arr[:, -1]]).reshape(-1, 3)
+    fill = tuple(int(v) for v in np.median(border, axis=0))
+    side = max(w, h)
+    square = Image.new("RGB", (side, side), fill)
+    square.paste(im, ((side - w) // 2, (side - h) // 2))
+    return np.asarray(square.resize((size, size), Image.Resampling.LANCZOS))
+
+
+def load_points(path: str | Path) -> np.ndarray:
+    """(N, 3) float64 from a .ply/.obj/.off (vertices), .npy, or a text file with x y z
+    in the first three columns."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such file")
+    suffix = path.suffix.lower()
+    if suffix not in POINT_FILE_SUFFIXES:
+        raise InputError(f"{path}: unknown point file type {suffix or '(none)'}; use one of "
+                         f"{', '.join(POINT_FILE_SUFFIXES)}")
+    try:
+        if suffix == ".npy":
+            pts = np.load(path, allow_pickle=False)
+        elif suffix in (".ply", ".obj", ".off"):
+            import trimesh
+            pts = np.asarray(trimesh.load(path, process=False).vertices)
+        else:
+            pts = np.loadtxt(path, delimiter="," if suffix == ".csv" else None, ndmin=2)[:, :3]
+    except Exception as e:  # every reader has its own error types
+        raise InputError(f"{path}: not a readable point file ({type(e).__name__}: {str(e)[:120]})") from None
+    pts = np.asarray(pts, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise InputError(f"{path}: expected N x 3 coordinates, got shape {pts.shape}")
+    pts = pts[:, :3]
+    if not np.isfinite(pts).all():
+        raise InputError(f"{path}: {int((~np.isfinite(pts)).any(1).sum())} points have NaN or infinite coordinates")
+    if len(pts) < MIN_POINTS:
+        raise InputError(f"{path}: {len(pts)} points; at least {MIN_POINTS} are needed")
+    if not np.ptp(pts, axis=0).max() > 0:
+        raise InputError(f"{path}: every point is the same")
+    return pts
+
+
+def normalize_points(points: np.ndarray, size: float = 0.75) -> tuple[np.ndarray, float, np.ndarray]:
+    """(normalised points, scale, translate), normalised = scale * points + translate: the
+    box centred at the origin, its largest half-extent `size` (the data's frame)."""
+    lo, hi = points.min(0), points.max(0)
+    scale = size / (0.5 * float((hi - lo).max()))
+    translate = -scale * 0.5 * (lo + hi)
+    return points * scale + translate, scale, translate
+
+
+def surface_points(shape, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) points uniformly over a solid's surface (a coarse mesh is enough to rank)."""
+    from .cad import kernel
+    from .geometry.sampling import triangle_areas
+    tess = kernel.tessellate(shape, linear=0.005, angular=0.3)
+    areas = triangle_areas(tess.vertices, tess.triangles)
+    if not len(areas) or not areas.sum() > 0:
+        raise ValueError("the solid has no surface")
+    tri = rng.choice(len(areas), size=n, p=areas / areas.sum())
+    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
+    w = np.stack([1.0 - r1, r1 * (1.0 - r2), r1 * r2], axis=1)
+    return np.einsum("nk,nkd->nd", w, tess.vertices[tess.triangles[tri]])
+
+
+@dataclass
+class Candidate:
+    rank: int                              # after ranking (0 = best)
+    sample: int                            # order in which it was sampled
+    tokens: list[int]
+    valid: bool
+    reason: str = ""
+    chamfer: float | None = None          # to the condition cloud, normalised frame
+    faces: int = 0
+    program: object = None                 # CADProgram (normalised frame) when it decoded
+    shape: object = None                   # TopoDS_Shape when valid
+
+    def summary(self) -> dict:
+        return {"rank": self.rank, "sample": self.sample, "valid": self.valid, "reason": self.reason, "chamfer": self.chamfer,
+                "faces": self.faces, "tokens": self.tokens}
+
+
+@dataclass
+class Reconstruction:
+    candidates: list[Candidate]             # ranked: valid first, then by Chamfer
+    coarse_points: np.ndarray               # (N, 3) the predicted (or given, normalised) cloud
+    refined_points: np.ndarray              # (M, 3) after the importance resampling
+    scores: np.ndarray                      # (N,) importance of each coarse point
+    input_kind: str                         # "image" | "points"
+    scale: float = 1.0                      # normalised = scale * input + translate (points)
+    translate: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    @property
+    def candidates_in_order(self) -> list[Candidate]:
+        return sorted(self.candidates, key=lambda c: c.sample)
+
+    @property
+    def best(self) -> Candidate | None:
+        return self.candidates[0] if self.candidates and self.candidates[0].valid else None
+
+
+class Reconstructor:
+    """The trained stages of a run folder, loaded once; see the module docstring."""
+
+    def __init__(self, run: str | Path, device: str | torch.device | None = None, steps: int | None = 50,
+                 truncation: float = 0.8, guidance_scale: float = 1.0, rank_points: int = 2048):
+        from .encoding.tokens import HierarchicalTokenizer
+        from .models.image2points import load_checkpoint
+        from .train.align_stage import load_alignment
+        from .train.diffusion_stage import load_diffusion
+        from .train.image2points_stage import latest_image2points
+        run = Path(run)
+        self.run = run
+        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        diffusion = run / "diffusion" / "model.pt"
+        if not diffusion.is_file():
+            raise ConfigError(f"{run}: no diffusion/model.pt (train the stages first: jobs/run_all.py)")
+        self.diffusion, meta = load_diffusion(diffusion)
+        if meta.get("condition") != "points":
+            raise ConfigError(f"{diffusion}: trained without the point condition (retrain it after jobs/train_align.py)")
+        self.diffusion.to(self.device)
+        self.align, _ = load_alignment(run / "align" / "model.pt")
+        self.align.to(self.device)
+        i2p = latest_image2points(run)
+        self.image2points = load_checkpoint(i2p)[0].eval().to(self.device) if i2p else None
+        self.tokenizer = HierarchicalTokenizer.load(run / "vqvae", seq_len=meta["layout"]["seq_len"],
+                                                    device=self.device)
+        self.steps, self.truncation, self.guidance_scale = steps, truncation, guidance_scale
+        self.rank_points = rank_points
+
+    @property
+    def image_size(self) -> int:
+        if self.image2points is None:
+            raise ConfigError(f"{self.run}: no image -> points model (train jobs/train_image2points.py)")
+        return self.image2points.cfg.image_size
+
+    @torch.no_grad()
+    def predict_points(self, image: np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 -> (N, 3) coarse cloud in the normalised frame."""
+        x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div(255.0)[None]
+        self.image_size  # raises without a model
+        return self.image2points(x.to(self.device))[0].float().cpu().numpy()
+
+    def reconstruct_image(self, image: np.ndarray, candidates: int = 8, seed: int = 0) -> Reconstruction:
+        return self.reconstruct_cloud(self.predict_points(image), candidates, seed)
+
+    def reconstruct_points(self, points: np.ndarray, candidates: int = 8, seed: int = 0) -> Reconstruction:
+        normalised, scale, translate = normalize_points(np.asarray(points, np.float64))
+        rec = self.reconstruct_cloud(normalised.astype(np.float32), candidates, seed, kind="points")
+        rec.scale, rec.translate = scale, translate
+        return rec
+
+    @torch.no_grad()
+    def reconstruct_cloud(self, coarse: np.ndarray, k: int, seed: int = 0, conditional: bool = True,
+                          kind: str = "image") -> Reconstruction:
+        """Candidates for a cloud (N, 3) in the normalised frame; conditional=False samples
+        with the null condition (a baseline) but ranks the same way."""
+        from .train.align_stage import bootstrap_indices
+        if k < 1:
+            raise ConfigError("--candidates must be at least 1")
+        gen = torch.Generator(device=self.device).manual_seed(seed)
+        cloud = torch.from_numpy(coarse).float().to(self.device)[None]
+        idx = bootstrap_indices(1, cloud.shape[1], self.align.bootstrap_points, self.device, gen)
+        cloud_in = cloud.gather(1, idx[..., None].expand(-1, -1, 3))
+        out = self.align.point(cloud_in, generator=gen)
+        z = out["z"].float()
+        tokens = self.diffusion.sample(k, cond=z.expand(k, -1) if conditional else None, steps=self.steps, truncation=self.truncation,
+                                       guidance_scale=self.guidance_scale, generator=gen).cpu().numpy()
+        programs = self.tokenizer.decode(tokens, name_prefix="candidate")
+        rng = np.random.default_rng(seed)
+        scores = np.zeros(len(coarse), np.float32)
+        scores[idx[0].cpu().numpy()] = out["scores"][0].float().cpu().numpy()
+        cands = [self._candidate(i, seq, prog, coarse, rng) for i, (seq, prog) in enumerate(zip(tokens.tolist(), programs))]
+        cands.sort(key=lambda c: (not c.valid, c.chamfer if c.chamfer is not None else float("inf")))
+        for r, c in enumerate(cands):
+            c.rank = r
+        return Reconstruction(cands, coarse, out["refined"][0].float().cpu().numpy(), scores, kind)
+
+    def _candidate(self, index: int, seq, program, target: np.ndarray, rng) -> Candidate:
+        from .cad import kernel
+        from .cad.errors import CADError
+        from .eval.metrics import chamfer_distance
+        if isinstance(program, Exception):
+            return Candidate(0, index, seq, False, f"{type(program).__name__}: {program}")
+        try:
+            shape, info = kernel.compile_valid(program)
+            pts = surface_points(shape, self.rank_points, rng)
+        except (CADError, ValueError, RuntimeError) as e:
+            return Candidate(0, index, seq, False, f"{type(e).__name__}: {e}", program=program)
+        cd = chamfer_distance(pts, target, squared=False)
+        return Candidate(0, index, seq, True, "", float(cd), info.faces, program, shape)
+
+
+def write_reconstruction(rec: Reconstruction, out_step: str | Path, all_candidates: bool = False) -> dict:
+    """Write the best candidate as OUT.step, OUT.json (DeepCAD), OUT.py (CadQuery) and
+    OUT.report.json (every candidate's rank, validity, reason, Chamfer); with
+    all_candidates also OUT_candidates/candidate_<rank>.{step,json,py}. Returns the report."""
+    from .cad import kernel
+    from .cad.cq_script import program_to_cadquery_script
+    from .cad.deepcad_json import write_deepcad_json
+    out_step = Path(out_step)
+    out_step.parent.mkdir(parents=True, exist_ok=True)
+    stem = out_step.with_suffix("")
+
+    def write(c: Candidate, base: Path) -> dict:
+        shape, to_mm = c.shape, IMAGE_UNIT_MM
+        if rec.input_kind == "points":
+            shape, to_mm = _to_input_frame(c.shape, rec.scale, rec.translate), 1.0
+        kernel.export_step(shape, base.with_suffix(".step"), to_mm=to_mm)
+        write_deepcad_json(c.program, base.with_suffix(".json"))
+        base.with_suffix(".py").write_text(program_to_cadquery_script(
+            c.program, to_mm=to_mm / rec.scale if rec.input_kind == "points" else to_mm))
+        return {"step": str(base.with_suffix(".step")), "json": str(base.with_suffix(".json")),
+                "cadquery": str(base.with_suffix(".py"))}
+
+    report = {"input": rec.input_kind, "candidates": [c.summary() for c in rec.candidates],
+              "units": "input units (mm)" if rec.input_kind == "points" else f"1 unit = {IMAGE_UNIT_MM:g} mm",
+              "best": None}
+    if rec.best is not None:
+        report["best"] = {"rank": 0, "chamfer": rec.best.chamfer, **write(rec.best, stem)}
+    if all_candidates:
+        folder = Path(f"{stem}_candidates")
+        folder.mkdir(exist_ok=True)
+        for c in rec.candidates:
+            if c.valid:
+                report["candidates"][c.rank].update(write(c, folder / f"candidate_{c.rank:02d}"))
+    Path(f"{stem}.report.json").write_text(json.dumps(report, indent=1))
+    return report
+
+
+def _to_input_frame(shape, scale: float, translate: np.ndarray):
+    """The inverse of normalize_points on a solid: input = (normalised - translate) / scale."""
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_Transform
+    from OCP.gp import gp_Trsf, gp_Vec
+    shift, grow = gp_Trsf(), gp_Trsf()
+    shift.SetTranslation(gp_Vec(*(-np.asarray(translate, float))))
+    grow.SetScale(__import__("OCP.gp", fromlist=["gp_Pnt"]).gp_Pnt(0, 0, 0), 1.0 / scale)
+    return BRepBuilderAPI_Transform(BRepBuilderAPI_Transform(shape, shift, True).Shape(), grow, True).Shape()
