@@ -17,6 +17,7 @@ from one seeded generator, and the models run in eval mode).
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,15 +37,19 @@ class InputError(ConfigError):
     """An input the reconstructor cannot use (one-line reason; exit code 2 in the CLI)."""
 
 
-def load_image(path: str | Path, size: int) -> np.ndarray:
-    """(size, size, 3) uint8: the image padded to a square with its border colour, resized."""
+def load_image(path: str | Path, size: int | None = None) -> np.ndarray:
+    """(S, S, 3) uint8: the image padded to a square with its border colour, then resized
+    to size x size (kept at its own size when size is None; see `resize_square`)."""
     from PIL import Image, UnidentifiedImageError
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such file")
     Image.MAX_IMAGE_PIXELS = MAX_IMAGE_PIXELS
     try:
-        with Image.open(path) as im:
+        with warnings.catch_warnings():  # PIL warns past the limit; the check below says why in one line
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            im = Image.open(path)
+        with im:
             w, h = im.size
             if w * h > MAX_IMAGE_PIXELS:
                 raise InputError(f"{path}: {w}x{h} pixels is more than the {MAX_IMAGE_PIXELS:,} accepted")
@@ -62,7 +67,15 @@ def load_image(path: str | Path, size: int) -> np.ndarray:
     side = max(w, h)
     square = Image.new("RGB", (side, side), fill)
     square.paste(im, ((side - w) // 2, (side - h) // 2))
-    return np.asarray(square.resize((size, size), Image.Resampling.LANCZOS))
+    return resize_square(np.asarray(square), size) if size else np.asarray(square)
+
+
+def resize_square(image: np.ndarray, size: int) -> np.ndarray:
+    """(S, S, 3) uint8 -> (size, size, 3) uint8."""
+    from PIL import Image
+    if image.shape[0] == size:
+        return image
+    return np.asarray(Image.fromarray(image).resize((size, size), Image.Resampling.LANCZOS))
 
 
 def load_points(path: str | Path) -> np.ndarray:
@@ -200,6 +213,8 @@ class Reconstructor:
         return self.image2points(x.to(self.device))[0].float().cpu().numpy()
 
     def reconstruct_image(self, image: np.ndarray, candidates: int = 8, seed: int = 0) -> Reconstruction:
+        """image: (S, S, 3) uint8 (`load_image`); resized to the model's input size."""
+        image = resize_square(image, self.image_size)
         return self.reconstruct_cloud(self.predict_points(image), candidates, seed)
 
     def reconstruct_points(self, points: np.ndarray, candidates: int = 8, seed: int = 0) -> Reconstruction:

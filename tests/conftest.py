@@ -44,3 +44,14 @@ def ray_local():
              dashboard_port=free_port(), log_to_driver=False)
     yield ray
     ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """Tiny models are overhead-bound: one thread is faster and immune to a busy 2-CPU box
+    (use with `pytestmark = pytest.mark.usefixtures("one_thread")`)."""
+    import torch
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

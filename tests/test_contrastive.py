@@ -14,13 +14,7 @@ VOCAB, SEQ_LEN, EMBED = 40, 12, 16
 TINY = dict(vocab_size=VOCAB, seq_len=SEQ_LEN, width=32, depth=2, heads=2, embed_dim=EMBED)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models are overhead-bound: one thread is faster and immune to a busy 2-CPU box."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 class MaxPoolPointEncoder(nn.Module):

@@ -13,13 +13,7 @@ SEQ_A = [0, 1, 2, 3, 4, 5, 6, 7]
 SEQ_B = [7, 6, 5, 4, 3, 2, 1, 0]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models are overhead-bound: one thread is faster and immune to a busy 2-CPU box."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def uniform_log_p(B, L, K):

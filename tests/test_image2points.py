@@ -12,13 +12,7 @@ from img2cadseq.models.point_ops import chamfer_distance
 TINY = dict(image_size=32, patch_size=8, width=32, depth=2, heads=2, n_points=64, n_queries=16, decoder_depth=2)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models are overhead-bound: one thread is faster and immune to a busy 2-CPU box."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def tiny_model(seed=0, **kw) -> ImageToPoints:

@@ -1,32 +1,153 @@
-"""The main job, as `make demo` runs it (small)."""
+"""The main job, as `make demo` runs it (small), and `img2cadseq reconstruct` on its run."""
 import json
 import subprocess
 import sys
 
+import numpy as np
+import pytest
+
 from conftest import REPO
 
+CLI = [sys.executable, "-m", "img2cadseq.cli"]
 
-def test_run_all_writes_parts_data_models_and_samples(tmp_path):
-    r = subprocess.run([sys.executable, str(REPO / "jobs" / "run_all.py"), "--out", str(tmp_path), "--n", "6",
-                        "--profile", "tiny", "--max-steps", "0", "--samples", "3"],
-                       capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr
-    parts = tmp_path / "parts"
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    r = subprocess.run([sys.executable, str(REPO / "jobs" / "run_all.py"), "--out", str(out), "--n", "6",
+                        "--profile", "tiny", "--max-steps", "0", "--samples", "3", "--examples", "2",
+                        "--candidates", "3"], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return out, r
+
+
+@pytest.mark.slow
+def test_run_all_writes_parts_data_models_samples_and_reconstructions(demo_run):
+    out, r = demo_run
+    parts = out / "parts"
     summary = json.loads((parts / "summary.json").read_text())
     assert summary["written"] == 6 and len(list(parts.glob("*.step"))) == 6
     assert len(summary["families"]) == 6  # one part from each of the first six families
     assert "eglMakeCurrent" not in r.stderr  # the renderer must not leave its GL context current
-    manifest = json.loads((tmp_path / "data" / "manifest.json").read_text())
+    manifest = json.loads((out / "data" / "manifest.json").read_text())
     assert manifest["counts"]["records"] == 6 and manifest["counts"]["failed"] == 0
-    # the run folder that `img2cadseq generate --checkpoint` reads
     for level in ("eb", "sp", "cc"):
-        assert (tmp_path / "vqvae" / level / "model.pt").is_file()
-    assert (tmp_path / "tokens" / "tokens.npz").is_file() and (tmp_path / "diffusion" / "model.pt").is_file()
-    samples = json.loads((tmp_path / "samples" / "summary.json").read_text())
-    assert samples["n"] == 3 and (tmp_path / "samples" / "contact_sheet.png").is_file()
+        assert (out / "vqvae" / level / "model.pt").is_file()
+    assert (out / "tokens" / "tokens.npz").is_file()
+    # every stage's checkpoint: image -> points base and LoRA, alignment, conditional diffusion
+    base = json.loads((out / "image2points_base" / "metrics.json").read_text())
+    lora = json.loads((out / "image2points" / "metrics.json").read_text())
+    assert base["mode"] == "base" and lora["mode"] == "lora"
+    assert lora["base_checkpoint"] == str((out / "image2points_base" / "model.pt").resolve())
+    assert lora["trainable_parameters"] < base["trainable_parameters"]
+    bank = np.load(out / "align" / "condition_bank.npz")
+    assert bank["z"].shape[:2] == (6, 1 + 4)  # one ground-truth draw + the four views
+    assert np.isfinite(bank["z"]).all()
+    import torch
+    assert torch.load(out / "diffusion" / "model.pt", weights_only=False)["condition"] == "points"
+    samples = json.loads((out / "samples" / "summary.json").read_text())
+    assert samples["n"] == 3 and (out / "samples" / "contact_sheet.png").is_file()
+    # reconstructions: a sheet and a report per example, a STEP file for each one that compiled
+    rec = json.loads((out / "reconstructions" / "summary.json").read_text())
+    assert rec["n"] == 2 and set(rec["means"]) >= {"reconstruction", "unconditional", "random_training_part"}
+    from PIL import Image
+    for model in rec["models"]:
+        with Image.open(out / "reconstructions" / f"{model['id']}.png") as im:
+            assert im.width == 4 * im.height - 4 * 14  # four tiles in a row, a label strip under them
+        report = json.loads((out / "reconstructions" / f"{model['id']}.report.json").read_text())
+        assert len(report["candidates"]) == 3
+        assert (report["best"] is not None) == (out / "reconstructions" / f"{model['id']}.step").is_file()
+        assert model["random_training_part"] > 0 and model["predicted_cloud"] > 0
 
 
 def test_run_all_rejects_bad_n(tmp_path):
     r = subprocess.run([sys.executable, str(REPO / "jobs" / "run_all.py"), "--out", str(tmp_path), "--n", "0"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+def _reconstruct(run, *args, timeout=300):
+    return subprocess.run([*CLI, "reconstruct", *args, "--checkpoint", str(run)], capture_output=True, text=True,
+                          timeout=timeout, cwd=REPO)
+
+
+def _a_render(run, tmp_path):
+    from PIL import Image
+
+    from img2cadseq.data.datasets import ImagePointDataset
+    item = ImagePointDataset(run / "data", view=1)[0]
+    path = tmp_path / "view.png"
+    Image.fromarray((item["image"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)).save(path)
+    return path, item["points"].numpy()
+
+
+@pytest.mark.slow
+def test_reconstruct_an_image_is_ranked_reported_and_repeatable(demo_run, tmp_path):
+    run, _ = demo_run
+    image, _ = _a_render(run, tmp_path)
+    reports = []
+    for name in ("a", "b"):
+        r = _reconstruct(run, str(image), "-o", str(tmp_path / f"{name}.step"), "--candidates", "6", "--seed", "3",
+                         "--steps", "20")
+        # the tiny models may find no valid candidate: that is exit 1 with the reasons, never a crash
+        assert r.returncode in (0, 1), r.stderr[-2000:]
+        assert "Traceback" not in r.stderr
+        reports.append(json.loads((tmp_path / f"{name}.report.json").read_text()))
+    assert reports[0]["candidates"] == reports[1]["candidates"]  # same input, same seed: same output
+    cands = reports[0]["candidates"]
+    assert [c["rank"] for c in cands] == list(range(6)) and sorted(c["sample"] for c in cands) == list(range(6))
+    valid = [c for c in cands if c["valid"]]
+    assert cands[:len(valid)] == valid  # valid first ...
+    assert [c["chamfer"] for c in valid] == sorted(c["chamfer"] for c in valid)  # ... then by Chamfer
+    assert all(c["reason"] for c in cands if not c["valid"])
+    if valid:
+        from img2cadseq.cad import kernel
+        shape = kernel.read_step(tmp_path / "a.step")
+        assert kernel.solid_info(shape).valid
+        assert (tmp_path / "a.json").is_file() and "cadquery" in (tmp_path / "a.py").read_text()
+
+
+@pytest.mark.slow
+def test_reconstruct_a_point_cloud_file(demo_run, tmp_path):
+    run, _ = demo_run
+    _, points = _a_render(run, tmp_path)
+    import trimesh
+    cloud = tmp_path / "cloud.ply"
+    trimesh.PointCloud(points * 40.0 + 5.0).export(cloud)  # arbitrary units and offset
+    r = _reconstruct(run, "--points", str(cloud), "-o", str(tmp_path / "p.step"), "--candidates", "4",
+                     "--steps", "20", "--all-candidates")
+    assert r.returncode in (0, 1), r.stderr[-2000:]
+    report = json.loads((tmp_path / "p.report.json").read_text())
+    assert report["input"] == "points" and len(report["candidates"]) == 4
+    if report["best"] is not None:
+        from img2cadseq.cad import kernel
+        lo, hi = np.array(kernel.bounding_box(kernel.read_step(tmp_path / "p.step"))).reshape(2, 3)
+        # written back in the cloud's own frame: about 40 x the normalised size, centred near 5
+        assert 10 < (hi - lo).max() < 150 and np.all(np.abs((lo + hi) / 2 - 5.0) < 40)
+
+
+@pytest.mark.parametrize("make,args,message", [
+    (lambda p: p.write_bytes(b"not an image at all"), ["IMG"], "not a readable image"),
+    (lambda p: p.write_bytes(b""), ["IMG"], "not a readable image"),
+    (None, ["missing.png"], "no such file"),
+    (lambda p: p.write_text("0 0 0\n1 nan 1\n" * 20), ["--points", "IMG"], "NaN"),
+    (None, [], "give either an IMAGE or --points"),
+])
+def test_reconstruct_bad_input_is_one_line_and_exit_2(tmp_path, make, args, message):
+    path = tmp_path / ("cloud.xyz" if "--points" in args else "photo.png")
+    if make:
+        make(path)
+    args = [str(path) if a == "IMG" else a for a in args]
+    # no trained run is needed: the input is read and refused before any model is loaded
+    r = subprocess.run([*CLI, "reconstruct", *args, "-o", str(tmp_path / "out.step"), "--checkpoint",
+                        str(tmp_path / "no-run")], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert message in r.stderr and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
+def test_reconstruct_without_a_trained_run_is_exit_2(tmp_path):
+    cloud = tmp_path / "cloud.npy"
+    np.save(cloud, np.random.default_rng(0).normal(size=(64, 3)))
+    r = subprocess.run([*CLI, "reconstruct", "--points", str(cloud), "-o", str(tmp_path / "o.step"), "--checkpoint",
+                        str(tmp_path / "no-run")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "no diffusion/model.pt" in r.stderr and "Traceback" not in r.stderr

@@ -14,13 +14,7 @@ TINY = dict(k=8, edge_dims=(16, 16, 16, 16), encoder_edge_dims=(16, 16, 16, 16),
 N, M = 256, 64
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models are overhead-bound: one thread is faster and immune to a busy 2-CPU box."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def tiny(**kw):

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from .blocks import MLP, SelfAttention
 
 
 @dataclass
@@ -66,51 +67,18 @@ class ContrastiveConfig:
                 raise ValueError(f"{msg}: {self}")
 
 
-class CausalSelfAttention(nn.Module):
-    """Causal multi-head self-attention, (B, L, C) -> (B, L, C)."""
-
-    def __init__(self, cfg: ContrastiveConfig):
-        super().__init__()
-        self.heads = cfg.heads
-        self.dropout = cfg.dropout
-        self.qkv = nn.Linear(cfg.width, 3 * cfg.width)
-        self.proj = nn.Linear(cfg.width, cfg.width)
-        self.resid_drop = nn.Dropout(cfg.dropout)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        B, L, C = x.shape
-        h = self.heads
-        q, k, v = (z.view(B, L, h, C // h).transpose(1, 2) for z in self.qkv(x).split(C, dim=2))
-        # No padding mask: PAD only ever follows END, so under the causal mask a real token
-        # (at or before END) never attends to padding; the PAD positions' own outputs are
-        # never read (pooling happens at END).
-        y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0,
-                                           is_causal=True)
-        return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, L, C)))
-
-
-class MLP(nn.Module):
-    """(B, L, C) -> (B, L, C), 4x GELU expansion."""
-
-    def __init__(self, cfg: ContrastiveConfig):
-        super().__init__()
-        self.fc = nn.Linear(cfg.width, 4 * cfg.width)
-        self.proj = nn.Linear(4 * cfg.width, cfg.width)
-        self.drop = nn.Dropout(cfg.dropout)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.drop(self.proj(F.gelu(self.fc(x))))
-
-
 class Block(nn.Module):
     """Pre-norm causal self-attention + MLP, (B, L, C) -> (B, L, C)."""
 
     def __init__(self, cfg: ContrastiveConfig):
         super().__init__()
         self.ln1 = nn.LayerNorm(cfg.width)
-        self.attn = CausalSelfAttention(cfg)
+        # No padding mask: PAD only ever follows END, so under the causal mask a real token
+        # (at or before END) never attends to padding; the PAD positions' own outputs are
+        # never read (pooling happens at END).
+        self.attn = SelfAttention(cfg.width, cfg.heads, cfg.dropout, causal=True)
         self.ln2 = nn.LayerNorm(cfg.width)
-        self.mlp = MLP(cfg)
+        self.mlp = MLP(cfg.width, cfg.dropout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x + self.attn(self.ln1(x))

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from .blocks import MLP, CrossAttention, SelfAttention
 
 # log(0) is clamped to this: exp(-70) ~ 4e-31 is still a normal float32, and differences
 # of clamped logs stay far from overflow, so KLs and logsumexps never produce inf/NaN.
@@ -210,61 +211,6 @@ def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torc
     return x * (1 + scale[:, None]) + shift[:, None]
 
 
-class SelfAttention(nn.Module):
-    """Bidirectional multi-head self-attention, (B, L, C) -> (B, L, C)."""
-
-    def __init__(self, cfg: DiffusionConfig):
-        super().__init__()
-        assert cfg.width % cfg.heads == 0
-        self.heads = cfg.heads
-        self.dropout = cfg.dropout
-        self.qkv = nn.Linear(cfg.width, 3 * cfg.width)
-        self.proj = nn.Linear(cfg.width, cfg.width)
-        self.resid_drop = nn.Dropout(cfg.dropout)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        B, L, C = x.shape
-        h = self.heads
-        q, k, v = (z.view(B, L, h, C // h).transpose(1, 2) for z in self.qkv(x).split(C, dim=2))
-        y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
-        return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, L, C)))
-
-
-class CrossAttention(nn.Module):
-    """Multi-head attention from the tokens to the condition: x (B, L, C), c (B, Lc, C) -> (B, L, C)."""
-
-    def __init__(self, cfg: DiffusionConfig):
-        super().__init__()
-        assert cfg.width % cfg.heads == 0
-        self.heads = cfg.heads
-        self.dropout = cfg.dropout
-        self.q = nn.Linear(cfg.width, cfg.width)
-        self.kv = nn.Linear(cfg.width, 2 * cfg.width)
-        self.proj = nn.Linear(cfg.width, cfg.width)
-        self.resid_drop = nn.Dropout(cfg.dropout)
-
-    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        B, L, C = x.shape
-        Lc, h = c.shape[1], self.heads
-        q = self.q(x).view(B, L, h, C // h).transpose(1, 2)
-        k, v = (z.view(B, Lc, h, C // h).transpose(1, 2) for z in self.kv(c).split(C, dim=2))
-        y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
-        return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, L, C)))
-
-
-class MLP(nn.Module):
-    """(B, L, C) -> (B, L, C), 4x GELU expansion."""
-
-    def __init__(self, cfg: DiffusionConfig):
-        super().__init__()
-        self.fc = nn.Linear(cfg.width, 4 * cfg.width)
-        self.proj = nn.Linear(4 * cfg.width, cfg.width)
-        self.drop = nn.Dropout(cfg.dropout)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.drop(self.proj(F.gelu(self.fc(x))))
-
-
 class Block(nn.Module):
     """x (B, L, C), c (B, Lc, C), temb (B, C) -> (B, L, C).
 
@@ -276,11 +222,11 @@ class Block(nn.Module):
         super().__init__()
         C = cfg.width
         self.ln1 = nn.LayerNorm(C, elementwise_affine=False)
-        self.attn = SelfAttention(cfg)
+        self.attn = SelfAttention(cfg.width, cfg.heads, cfg.dropout)
         self.ln2 = nn.LayerNorm(C, elementwise_affine=False)
-        self.xattn = CrossAttention(cfg)
+        self.xattn = CrossAttention(cfg.width, cfg.heads, cfg.dropout)
         self.ln3 = nn.LayerNorm(C, elementwise_affine=False)
-        self.mlp = MLP(cfg)
+        self.mlp = MLP(cfg.width, cfg.dropout)
         self.ada = nn.Sequential(nn.SiLU(), nn.Linear(C, 6 * C))
 
     def forward(self, x: torch.Tensor, c: torch.Tensor, temb: torch.Tensor) -> torch.Tensor:

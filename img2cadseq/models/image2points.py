@@ -36,7 +36,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from peft.tuners.lora import LoraLayer
 
-from img2cadseq.models.point_ops import chamfer_distance
+from .blocks import MLP, CrossAttention, SelfAttention
+from .point_ops import chamfer_distance
 
 # images in [0, 1] are mapped to roughly [-2, 2]: (x - 0.5) / 0.25
 PIXEL_MEAN = 0.5
@@ -129,19 +130,6 @@ class Attention(nn.Module):
         return self.resid_drop(self.out_proj(y.transpose(1, 2).reshape(B, T, C)))
 
 
-class MLP(nn.Module):
-    """(B, L, C) -> (B, L, C), 4x GELU expansion."""
-
-    def __init__(self, cfg: ImageToPointsConfig):
-        super().__init__()
-        self.fc = nn.Linear(cfg.width, 4 * cfg.width)
-        self.proj = nn.Linear(4 * cfg.width, cfg.width)
-        self.drop = nn.Dropout(cfg.dropout)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.drop(self.proj(F.gelu(self.fc(x))))
-
-
 class EncoderBlock(nn.Module):
     """Pre-norm ViT block, (B, T, C) -> (B, T, C)."""
 
@@ -150,7 +138,7 @@ class EncoderBlock(nn.Module):
         self.ln1 = nn.LayerNorm(cfg.width)
         self.attn = Attention(cfg)
         self.ln2 = nn.LayerNorm(cfg.width)
-        self.mlp = MLP(cfg)
+        self.mlp = MLP(cfg.width, cfg.dropout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x + self.attn(self.ln1(x))
@@ -195,57 +183,17 @@ class ImageEncoder(nn.Module):
 # point decoder (never receives LoRA: none of its Linears is named q_proj / v_proj)
 
 
-class QuerySelfAttention(nn.Module):
-    """Self-attention among the point queries, (B, Q, C) -> (B, Q, C), fused qkv."""
-
-    def __init__(self, cfg: ImageToPointsConfig):
-        super().__init__()
-        self.heads = cfg.heads
-        self.dropout = cfg.dropout
-        self.qkv = nn.Linear(cfg.width, 3 * cfg.width)
-        self.proj = nn.Linear(cfg.width, cfg.width)
-        self.resid_drop = nn.Dropout(cfg.dropout)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        B, Q, C = x.shape
-        h = self.heads
-        q, k, v = (z.view(B, Q, h, C // h).transpose(1, 2) for z in self.qkv(x).split(C, dim=2))
-        y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
-        return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, Q, C)))
-
-
-class TokenCrossAttention(nn.Module):
-    """Point queries attend to the image tokens: x (B, Q, C), tokens (B, T, C) -> (B, Q, C)."""
-
-    def __init__(self, cfg: ImageToPointsConfig):
-        super().__init__()
-        self.heads = cfg.heads
-        self.dropout = cfg.dropout
-        self.to_q = nn.Linear(cfg.width, cfg.width)
-        self.to_kv = nn.Linear(cfg.width, 2 * cfg.width)
-        self.proj = nn.Linear(cfg.width, cfg.width)
-        self.resid_drop = nn.Dropout(cfg.dropout)
-
-    def forward(self, x: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
-        B, Q, C = x.shape
-        T, h = tokens.shape[1], self.heads
-        q = self.to_q(x).view(B, Q, h, C // h).transpose(1, 2)
-        k, v = (z.view(B, T, h, C // h).transpose(1, 2) for z in self.to_kv(tokens).split(C, dim=2))
-        y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
-        return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, Q, C)))
-
-
 class DecoderBlock(nn.Module):
     """Pre-norm self-attention, cross-attention to the tokens, MLP: x (B, Q, C), tokens (B, T, C) -> (B, Q, C)."""
 
     def __init__(self, cfg: ImageToPointsConfig):
         super().__init__()
         self.ln1 = nn.LayerNorm(cfg.width)
-        self.attn = QuerySelfAttention(cfg)
+        self.attn = SelfAttention(cfg.width, cfg.heads, cfg.dropout)
         self.ln2 = nn.LayerNorm(cfg.width)
-        self.xattn = TokenCrossAttention(cfg)
+        self.xattn = CrossAttention(cfg.width, cfg.heads, cfg.dropout)
         self.ln3 = nn.LayerNorm(cfg.width)
-        self.mlp = MLP(cfg)
+        self.mlp = MLP(cfg.width, cfg.dropout)
 
     def forward(self, x: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
         x = x + self.attn(self.ln1(x))

@@ -197,12 +197,13 @@ def run_reconstruct(args) -> int:
         raise InputError(f"{args.output}: the output must be a .step file")
     # read the input before loading models, so a bad file fails fast
     points = load_points(args.points) if args.points else None
+    image = load_image(args.image) if args.image else None
     rec = Reconstructor(args.checkpoint, steps=args.steps, truncation=args.truncation,
                         guidance_scale=args.guidance)
     if points is not None:
         result = rec.reconstruct_points(points, args.candidates, args.seed)
     else:
-        result = rec.reconstruct_image(load_image(args.image, rec.image_size), args.candidates, args.seed)
+        result = rec.reconstruct_image(image, args.candidates, args.seed)
     report = write_reconstruction(result, args.output, args.all_candidates)
     valid = sum(c.valid for c in result.candidates)
     if report["best"] is None:

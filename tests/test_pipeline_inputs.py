@@ -1,0 +1,111 @@
+"""The reconstructor's input handling and the small helpers of the image-side stages
+(no trained models needed)."""
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from img2cadseq.pipeline import InputError, load_image, load_points, normalize_points, resize_square
+from img2cadseq.train.align_stage import bootstrap_indices
+from img2cadseq.train.diffusion_stage import condition_lookup
+from img2cadseq.train.image2points_stage import subsample
+
+
+def test_load_image_pads_to_a_square_with_the_border_colour(tmp_path):
+    im = Image.new("RGB", (40, 20), (250, 250, 250))
+    im.paste((10, 20, 30), (15, 5, 25, 15))
+    im.save(tmp_path / "wide.png")
+    arr = load_image(tmp_path / "wide.png")
+    assert arr.shape == (40, 40, 3) and arr.dtype == np.uint8
+    assert tuple(arr[0, 0]) == (250, 250, 250) and tuple(arr[20, 20]) == (10, 20, 30)  # centred
+    assert load_image(tmp_path / "wide.png", 16).shape == (16, 16, 3)
+    assert resize_square(arr, 8).shape == (8, 8, 3)
+
+
+def test_load_image_reads_grey_and_rgba(tmp_path):
+    Image.new("L", (30, 30), 128).save(tmp_path / "grey.png")
+    Image.new("RGBA", (30, 30), (1, 2, 3, 255)).save(tmp_path / "rgba.png")
+    assert load_image(tmp_path / "grey.png").shape == (30, 30, 3)
+    assert tuple(load_image(tmp_path / "rgba.png")[5, 5]) == (1, 2, 3)
+
+
+@pytest.mark.parametrize("make,message", [
+    (lambda p: p.write_bytes(b"GIF89a broken"), "not a readable image"),
+    (lambda p: p.write_bytes(b""), "not a readable image"),
+    (lambda p: Image.new("RGB", (4, 300)).save(p), "too small"),
+    # 41 million pixels (a 1-bit image keeps the file and the test small)
+    (lambda p: Image.new("1", (6400, 6400)).save(p), "more than the 40,000,000"),
+])
+def test_bad_images_are_refused_with_a_reason(tmp_path, make, message):
+    path = tmp_path / "x.png"
+    make(path)
+    with pytest.raises(InputError, match=message):
+        load_image(path)
+
+
+def test_missing_image_is_refused(tmp_path):
+    with pytest.raises(InputError, match="no such file"):
+        load_image(tmp_path / "nope.png")
+
+
+def test_load_points_reads_text_npy_and_ply(tmp_path):
+    import trimesh
+    pts = np.random.default_rng(0).normal(size=(50, 3))
+    np.savetxt(tmp_path / "a.xyz", pts)
+    np.savetxt(tmp_path / "a.csv", np.c_[pts, np.ones(50)], delimiter=",")  # extra columns are ignored
+    np.save(tmp_path / "a.npy", pts)
+    trimesh.PointCloud(pts).export(tmp_path / "a.ply")
+    for name in ("a.xyz", "a.csv", "a.npy", "a.ply"):
+        np.testing.assert_allclose(load_points(tmp_path / name), pts, atol=1e-6)
+
+
+@pytest.mark.parametrize("content,message", [
+    ("0 0 0\n" + "1 nan 1\n" * 20, "NaN or infinite"),
+    ("0 0 0\n1 inf 1\n" * 10, "NaN or infinite"),
+    ("0 0 0\n1 1 1\n", "at least 16"),
+    ("1 2 3\n" * 20, "every point is the same"),
+    ("1 2\n3 4\n" * 10, "expected N x 3"),
+    ("hello world\n", "not a readable point file"),
+])
+def test_bad_point_files_are_refused(tmp_path, content, message):
+    (tmp_path / "c.xyz").write_text(content)
+    with pytest.raises(InputError, match=message):
+        load_points(tmp_path / "c.xyz")
+
+
+def test_unknown_point_file_type_is_refused(tmp_path):
+    (tmp_path / "c.docx").write_text("0 0 0")
+    with pytest.raises(InputError, match="unknown point file type"):
+        load_points(tmp_path / "c.docx")
+
+
+def test_normalize_points_known_answer():
+    pts = np.array([[0.0, 0, 0], [10, 0, 0], [10, 4, 2], [0, 4, 2]])
+    out, scale, translate = normalize_points(pts)
+    assert scale == pytest.approx(0.15)  # largest extent 10 -> half-extent 0.75
+    np.testing.assert_allclose(out.min(0), [-0.75, -0.3, -0.15])
+    np.testing.assert_allclose(out.max(0), [0.75, 0.3, 0.15])
+    np.testing.assert_allclose(pts * scale + translate, out)
+
+
+def test_bootstrap_indices_and_subsample_draw_distinct_points():
+    gen = torch.Generator().manual_seed(0)
+    idx = bootstrap_indices(3, 100, 40, "cpu", gen)
+    assert idx.shape == (3, 40) and all(len(set(r.tolist())) == 40 for r in idx)
+    assert not torch.equal(idx[0], idx[1])
+    assert bootstrap_indices(2, 10, 50, "cpu").shape == (2, 10)
+    pts = torch.randn(2, 30, 3)
+    sub = subsample(pts, 12)
+    assert sub.shape == (2, 12, 3)
+    assert all((sub[b, :, None] == pts[b][None]).all(-1).any(-1).all() for b in range(2))
+    assert subsample(pts, 64) is pts
+
+
+def test_condition_lookup_orders_rows_by_id_and_flags_missing_ones(tmp_path):
+    z = np.arange(3 * 2 * 4, dtype=np.float32).reshape(3, 2, 4)
+    np.savez(tmp_path / "bank.npz", ids=np.array(["a", "b", "c"]), z=z)
+    out, has = condition_lookup(tmp_path / "bank.npz", ["c", "x", "a"])
+    assert has.tolist() == [True, False, True]
+    np.testing.assert_array_equal(out[0].numpy(), z[2])
+    np.testing.assert_array_equal(out[2].numpy(), z[0])
+    assert not out[1].any()
