@@ -17,7 +17,7 @@
 OUT is then a run folder for `img2cadseq reconstruct IMAGE --checkpoint OUT -o X.step`
 and `img2cadseq generate --checkpoint OUT`.
 
-    python jobs/run_all.py --out runs/demo [--n 48] [--seed 0] [--profile cpu] [--max-steps 300]
+    python jobs/run_all.py --out runs/demo [--n 48] [--seed 0] [--profile cpu] [--max-steps 150]
 """
 from __future__ import annotations
 
@@ -36,7 +36,8 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=48)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--profile", default="cpu", choices=("paper", "cpu", "tiny"), help="training profile")
-    ap.add_argument("--max-steps", type=int, default=300, help="optimiser steps per stage (0: the profile's)")
+    ap.add_argument("--max-steps", type=int, default=150,
+                    help="optimiser steps per stage (default 150: about 15 minutes on 2 CPUs; 0: the profile's)")
     ap.add_argument("--samples", type=int, default=16, help="generated samples")
     ap.add_argument("--examples", type=int, default=4, help="held-out renders to reconstruct")
     ap.add_argument("--candidates", type=int, default=8, help="candidates per reconstruction")

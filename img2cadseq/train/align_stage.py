@@ -152,7 +152,7 @@ def heldout_retrieval(model: AlignmentModel, data: str | Path, tokens_npz: Path,
         return {}
     gen = torch.Generator().manual_seed(seed)
     model.eval()
-    accs, matched, unmatched = [], [], []
+    accs, matched, unmatched, n = [], [], [], 0
     for a in range(0, len(ds) - 1, batch):
         rows = collate([ds[i] for i in range(a, min(len(ds), a + batch))])
         if len(rows["tokens"]) < 2:
@@ -163,7 +163,7 @@ def heldout_retrieval(model: AlignmentModel, data: str | Path, tokens_npz: Path,
         accs.append(retrieval_accuracy(z_s, z_p) * len(sim))
         matched.append(sim.diag().sum())
         unmatched.append((sim.sum() - sim.diag().sum()) / max(1, len(sim) - 1))
-    n = sum(len(ds.rows[a:a + batch]) for a in range(0, len(ds) - 1, batch))
+        n += len(sim)
     return {"split": split, "models": n, "batch": batch, "retrieval_accuracy": float(sum(accs) / n),
             "mean_cos_matched": float(sum(matched) / n), "mean_cos_unmatched": float(sum(unmatched) / n)}
 
