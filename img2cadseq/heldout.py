@@ -73,7 +73,8 @@ def _program_json(ds, i: int) -> str:
 
 
 def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: int = 8, candidates: int = 8,
-                        seed: int = 0, steps: int | None = 50, sheet_size: int = 160, log=print) -> dict:
+                        seed: int = 0, steps: int | None = 50, guidance_scale: float = 1.0, sheet_size: int = 160,
+                        log=print) -> dict:
     from .cad.deepcad_json import program_from_deepcad
     from .cad import kernel
     from .data.datasets import ImagePointDataset
@@ -93,7 +94,7 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
         raise ConfigError(f"{data}: no models to reconstruct")
     train_rows = [i for i, m in enumerate(ds.ids) if split_of[m] == "train"] or rows
     rows = rows[:n]
-    rec = Reconstructor(run, steps=steps)
+    rec = Reconstructor(run, steps=steps, guidance_scale=guidance_scale)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     t0 = time.time()
@@ -140,6 +141,7 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
     keys = ("reconstruction", "conditional_first", "unconditional", "unconditional_ranked",
             "random_training_part", "predicted_cloud")
     summary = {"run": str(run), "data": str(data), "n": len(results), "candidates": candidates, "seed": seed,
+               "guidance_scale": guidance_scale, "steps": steps,
                "cd": "unsquared Chamfer (sum of the two mean nearest distances), normalised frame",
                "means": {k: mean(k) for k in keys},
                "reconstructed": sum(x["reconstruction"] is not None for x in results),

@@ -55,7 +55,13 @@ def load_image(path: str | Path, size: int | None = None) -> np.ndarray:
                 raise InputError(f"{path}: {w}x{h} pixels is more than the {MAX_IMAGE_PIXELS:,} accepted")
             if min(w, h) < MIN_IMAGE_SIDE:
                 raise InputError(f"{path}: {w}x{h} pixels is too small (at least {MIN_IMAGE_SIDE} a side)")
-            im = im.convert("RGB")
+            if im.mode in ("RGBA", "LA", "PA") or "transparency" in im.info:
+                # a cut-out part: transparent pixels become the white of the training renders
+                rgba = im.convert("RGBA")
+                im = Image.new("RGB", rgba.size, (255, 255, 255))
+                im.paste(rgba, mask=rgba.getchannel("A"))
+            else:
+                im = im.convert("RGB")
             im.load()
     except (UnidentifiedImageError, Image.DecompressionBombError) as e:
         raise InputError(f"{path}: not a readable image ({type(e).__name__})") from None

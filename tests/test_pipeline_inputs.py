@@ -27,6 +27,8 @@ def test_load_image_reads_grey_and_rgba(tmp_path):
     Image.new("RGBA", (30, 30), (1, 2, 3, 255)).save(tmp_path / "rgba.png")
     assert load_image(tmp_path / "grey.png").shape == (30, 30, 3)
     assert tuple(load_image(tmp_path / "rgba.png")[5, 5]) == (1, 2, 3)
+    Image.new("RGBA", (30, 30), (1, 2, 3, 0)).save(tmp_path / "clear.png")
+    assert tuple(load_image(tmp_path / "clear.png")[5, 5]) == (255, 255, 255)  # transparent -> white
 
 
 @pytest.mark.parametrize("make,message", [
