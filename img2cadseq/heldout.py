@@ -10,7 +10,9 @@ where the part's largest half-extent is 0.75). The same model is also scored aga
   reconstructor ranks its own (what ranking alone buys, without the condition);
 - `conditional_first`: the first valid conditional sample, unranked (the condition alone);
 - `random_training_part`: the points of a random training model;
-- `predicted_cloud`: the image -> points output itself.
+- `predicted_cloud`: the image -> points output itself;
+- `point_conditioned`: K samples conditioned on the ground-truth cloud itself (the
+  point-cloud-conditioned task), ranked by it: what a good cloud buys.
 
 Writes OUT/<id>.step (+ .json, .py, .report.json), OUT/<id>.png (input image |
 predicted points coloured by importance | rendered reconstruction | ground truth) and
@@ -107,6 +109,8 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
         r = rec.reconstruct_image(image, candidates, seed)
         write_reconstruction(r, out / f"{model_id}.step")
         uncond = rec.reconstruct_cloud(r.coarse_points, candidates, seed, conditional=False)
+        # point-cloud-conditioned: the ground-truth cloud itself as the input
+        from_points = rec.reconstruct_cloud(gt, candidates, seed, kind="points")
 
         def cd(c):
             if c is None or not c.valid:
@@ -118,7 +122,8 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
                   "unconditional": cd(_first_valid(uncond)),
                   "unconditional_ranked": cd(uncond.best),
                   "random_training_part": float(chamfer_distance(other, gt, squared=False)),
-                  "predicted_cloud": float(chamfer_distance(r.coarse_points, gt, squared=False))}
+                  "predicted_cloud": float(chamfer_distance(r.coarse_points, gt, squared=False)),
+                  "point_conditioned": cd(from_points.best)}
         truth = None
         try:
             program = program_from_deepcad(json.loads(_program_json(ds, i)), name=model_id)
@@ -139,7 +144,7 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
         return {"mean": float(np.mean(vals)) if vals else None, "models": len(vals)}
 
     keys = ("reconstruction", "conditional_first", "unconditional", "unconditional_ranked",
-            "random_training_part", "predicted_cloud")
+            "random_training_part", "predicted_cloud", "point_conditioned")
     summary = {"run": str(run), "data": str(data), "n": len(results), "candidates": candidates, "seed": seed,
                "guidance_scale": guidance_scale, "steps": steps,
                "cd": "unsquared Chamfer (sum of the two mean nearest distances), normalised frame",
