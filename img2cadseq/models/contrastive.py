@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from .blocks import MLP, SelfAttention
+from .blocks import MLP, SelfAttention, init_weights
 
 
 @dataclass
@@ -117,17 +117,8 @@ class CADSequenceEncoder(nn.Module):
         self.blocks = nn.ModuleList([Block(cfg) for _ in range(cfg.depth)])
         self.ln_f = nn.LayerNorm(C)
         self.head = nn.Linear(C, cfg.embed_dim)
-        self.apply(self._init_weights)
+        self.apply(init_weights)
         nn.init.normal_(self.pos_emb, std=0.02)
-
-    @staticmethod
-    def _init_weights(module: nn.Module) -> None:
-        if isinstance(module, nn.Linear):
-            nn.init.normal_(module.weight, std=0.02)
-            if module.bias is not None:
-                nn.init.zeros_(module.bias)
-        elif isinstance(module, nn.Embedding):
-            nn.init.normal_(module.weight, std=0.02)
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         B, L = tokens.shape

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from .blocks import MLP, CrossAttention, SelfAttention
+from .blocks import MLP, CrossAttention, SelfAttention, init_weights
 
 # log(0) is clamped to this: exp(-70) ~ 4e-31 is still a normal float32, and differences
 # of clamped logs stay far from overflow, so KLs and logsumexps never produce inf/NaN.
@@ -259,22 +259,13 @@ class DenoisingTransformer(nn.Module):
         self.blocks = nn.ModuleList([Block(cfg) for _ in range(cfg.depth)])
         self.ln_f = nn.LayerNorm(C)
         self.head = nn.Linear(C, cfg.vocab_size)
-        self.apply(self._init_weights)
+        self.apply(init_weights)
         nn.init.normal_(self.pos_emb, std=0.02)
         nn.init.normal_(self.null_cond, std=0.02)
         for block in self.blocks:
             # adaLN starts as the identity modulation: every block is a plain pre-norm block at init
             nn.init.zeros_(block.ada[-1].weight)
             nn.init.zeros_(block.ada[-1].bias)
-
-    @staticmethod
-    def _init_weights(module: nn.Module) -> None:
-        if isinstance(module, nn.Linear):
-            nn.init.normal_(module.weight, std=0.02)
-            if module.bias is not None:
-                nn.init.zeros_(module.bias)
-        elif isinstance(module, nn.Embedding):
-            nn.init.normal_(module.weight, std=0.02)
 
     def condition(self, cond: torch.Tensor | None, drop: torch.Tensor | None, batch: int) -> torch.Tensor:
         """cond (B, Lc, cond_dim) | (B, cond_dim) | None, drop (B,) bool | None -> (B, Lc, C)."""

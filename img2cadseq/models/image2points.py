@@ -36,7 +36,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from peft.tuners.lora import LoraLayer
 
-from .blocks import MLP, CrossAttention, SelfAttention
+from .blocks import MLP, CrossAttention, SelfAttention, init_weights
 from .point_ops import chamfer_distance
 
 # images in [0, 1] are mapped to roughly [-2, 2]: (x - 0.5) / 0.25
@@ -92,13 +92,6 @@ class LoRAConfig:
             raise ValueError(f"LoRA rank r must be >= 1, got {self.r}")
         if not self.target_modules:
             raise ValueError("LoRA target_modules is empty")
-
-
-def _init_weights(module: nn.Module) -> None:
-    if isinstance(module, nn.Linear):
-        nn.init.normal_(module.weight, std=0.02)
-        if module.bias is not None:
-            nn.init.zeros_(module.bias)
 
 
 # ---------------------------------------------------------------------------------------
@@ -161,7 +154,7 @@ class ImageEncoder(nn.Module):
         self.drop = nn.Dropout(cfg.dropout)
         self.blocks = nn.ModuleList([EncoderBlock(cfg) for _ in range(cfg.depth)])
         self.ln_f = nn.LayerNorm(cfg.width)
-        self.apply(_init_weights)
+        self.apply(init_weights)
         nn.init.normal_(self.pos_emb, std=0.02)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
@@ -215,7 +208,7 @@ class PointDecoder(nn.Module):
         self.blocks = nn.ModuleList([DecoderBlock(cfg) for _ in range(cfg.decoder_depth)])
         self.ln_f = nn.LayerNorm(cfg.width)
         self.head = nn.Linear(cfg.width, cfg.points_per_query * 3)
-        self.apply(_init_weights)
+        self.apply(init_weights)
         # distinct queries are what separates the points: at zero they would all coincide
         nn.init.normal_(self.queries, std=1.0)
 
@@ -246,7 +239,7 @@ class ImageToPoints(nn.Module):
             backbone = ImageEncoder(cfg)
         self.backbone = backbone
         self.adapter = nn.Identity() if cfg.token_dim == cfg.width else nn.Linear(cfg.token_dim, cfg.width)
-        self.adapter.apply(_init_weights)
+        self.adapter.apply(init_weights)
         self.decoder = PointDecoder(cfg)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:

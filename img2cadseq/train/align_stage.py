@@ -30,8 +30,7 @@ from ..config import ConfigError
 from ..data.datasets import ImagePointDataset, PointDataset
 from ..models.contrastive import CADSequenceEncoder, ContrastiveConfig, LearnableTemperature, info_nce, retrieval_accuracy
 from ..models.uadgcnn import UADGCNN, UADGCNNConfig, importance_loss, importance_target
-from ..ray_session import ray_session
-from .common import StageLog, fit_module, result_state, run_trainer, worker_setup
+from .common import StageLog, fit_module, fit_stage, worker_setup
 from .config import AlignStageConfig
 from .tokens_stage import encode_tokens, load_tokens
 
@@ -191,9 +190,7 @@ def train_alignment(cfg: AlignStageConfig, log=print) -> dict:
                    "amp": cfg.amp}
     log(f"align: {n_train} training pairs, {cfg.resources.num_workers} worker(s), stage folder {stage_dir}")
     t0 = time.time()
-    with ray_session(dashboard=True):
-        result = run_trainer(train_loop_per_worker, loop_config, stage_dir, cfg.resources)
-    state = result_state(result)
+    state, result = fit_stage(train_loop_per_worker, loop_config, stage_dir, cfg.resources)
     model = _model(loop_config)
     model.load_state_dict(state["model"])
     metrics = {"steps": state["step"], "train_seconds": round(time.time() - t0, 1),

@@ -142,6 +142,15 @@ def run_trainer(loop, loop_config: dict, stage_dir: Path, resources, name: str =
     return result
 
 
+def fit_stage(loop, loop_config: dict, stage_dir: Path, resources, name: str = "ray") -> tuple[dict, object]:
+    """Run a stage's train loop in its own Ray session (dashboard on: Ray Train's State API
+    wants it); returns (the last checkpoint's state, the Ray Train Result)."""
+    from ..ray_session import ray_session
+    with ray_session(dashboard=True):
+        result = run_trainer(loop, loop_config, stage_dir, resources, name)
+    return result_state(result), result
+
+
 def check_fits(cluster: dict, resources) -> None:
     """Refuse a worker group the cluster can never place (Ray would wait forever)."""
     from ..config import ConfigError

@@ -21,8 +21,7 @@ from torch.utils.data import DataLoader, TensorDataset
 
 from ..config import ConfigError
 from ..models.diffusion import DiffusionConfig, VQDiffusion
-from ..ray_session import ray_session
-from .common import StageLog, fit_module, result_state, run_trainer, worker_setup
+from .common import StageLog, fit_module, fit_stage, worker_setup
 from .config import DiffusionStageConfig
 from .tokens_stage import encode_tokens, load_tokens
 
@@ -134,9 +133,7 @@ def train_diffusion(cfg: DiffusionStageConfig, log=print) -> dict:
     log(f"diffusion: {n_train} training sequences of {layout.seq_len} tokens (vocab {layout.vocab_size}), "
         f"condition {condition}, {cfg.resources.num_workers} worker(s), stage folder {stage_dir}")
     t0 = time.time()
-    with ray_session(dashboard=True):
-        result = run_trainer(train_loop_per_worker, loop_config, stage_dir, cfg.resources)
-    state = result_state(result)
+    state, result = fit_stage(train_loop_per_worker, loop_config, stage_dir, cfg.resources)
     model = VQDiffusion(model_cfg)
     DiffusionLoss(model).load_state_dict(state["model"])
     metrics = {"steps": state["step"], "train_seconds": round(time.time() - t0, 1), "condition": condition,

@@ -27,8 +27,7 @@ from ..data.datasets import ImagePointDataset
 from ..models.image2points import (ImageToPoints, ImageToPointsConfig, LoRAConfig, load_base_for_finetune,
                                    load_checkpoint, point_loss, save_checkpoint, trainable_parameter_names)
 from ..models.point_ops import chamfer_distance
-from ..ray_session import ray_session
-from .common import StageLog, fit_module, result_state, run_trainer, worker_setup
+from .common import StageLog, fit_module, fit_stage, worker_setup
 from .config import ImageToPointsStageConfig
 
 
@@ -121,9 +120,7 @@ def train_image2points(cfg: ImageToPointsStageConfig, log=print) -> dict:
     log(f"image2points ({cfg.mode}): {len(ImagePointDataset(cfg.data, 'train'))} training models, "
         f"{cfg.resources.num_workers} worker(s), stage folder {stage_dir}; held-out Chamfer before {before}")
     t0 = time.time()
-    with ray_session(dashboard=True):
-        result = run_trainer(train_loop_per_worker, loop_config, stage_dir, cfg.resources)
-    state = result_state(result)
+    state, result = fit_stage(train_loop_per_worker, loop_config, stage_dir, cfg.resources)
     model = build_model(loop_config)
     model.load_state_dict(state["model"])
     after = heldout_chamfer(model, cfg.data)

@@ -19,8 +19,7 @@ from ..data.datasets import load_program_features
 from ..data.level_datasets import LevelDataset, collate_level, fit_codec, level_sequences
 from ..models.levels import FeatureCodec
 from ..models.vqvae import LevelVQVAE, VQVAEConfig, export_state, reconstruction_counts, vqvae_loss
-from ..ray_session import ray_session
-from .common import (StageLog, loader_total_steps, optimise, result_state, resume_state, run_trainer, unwrap,
+from .common import (StageLog, fit_stage, loader_total_steps, optimise, resume_state, unwrap,
                      worker_setup)
 from .config import VQVAEStageConfig
 
@@ -166,10 +165,8 @@ def train_vqvae(cfgs: list[VQVAEStageConfig], log=print) -> dict:
                    "restart_every": first.restart_every, "amp": first.amp}
     log(f"vqvae: {first.resources.num_workers} worker(s), stage folder {stage_dir}")
     t0 = time.time()
-    with ray_session(dashboard=True):
-        result = run_trainer(train_loop_per_worker, loop_config, stage_dir, first.resources,
-                             name="train_" + "_".join(cfg.level for cfg in cfgs))
-    state = result_state(result)
+    state, _ = fit_stage(train_loop_per_worker, loop_config, stage_dir, first.resources,
+                         name="train_" + "_".join(cfg.level for cfg in cfgs))
     split = heldout_split(programs)
     held = [p for p in programs if p["split"] == split]
     all_metrics = {}
