@@ -95,22 +95,23 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
     if not rows:
         raise ConfigError(f"{data}: no models to reconstruct")
     train_rows = [i for i, m in enumerate(ds.ids) if split_of[m] == "train"] or rows
-    rows = rows[:n]
+    rows = rows[::max(1, len(rows) // n)][:n]  # spread over the split (ids are grouped by part family)
     rec = Reconstructor(run, steps=steps, guidance_scale=guidance_scale)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     t0 = time.time()
     results = []
-    for i in rows:
+    for n_done, i in enumerate(rows):
+        seed_i = seed + n_done  # every example its own draws (one fixed seed would repeat the baselines)
         item = ds[i]
         model_id = item["id"]
         image = (item["image"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
         gt = item["points"].numpy()
-        r = rec.reconstruct_image(image, candidates, seed)
+        r = rec.reconstruct_image(image, candidates, seed_i)
         write_reconstruction(r, out / f"{model_id}.step")
-        uncond = rec.reconstruct_cloud(r.coarse_points, candidates, seed, conditional=False)
+        uncond = rec.reconstruct_cloud(r.coarse_points, candidates, seed_i, conditional=False)
         # point-cloud-conditioned: the ground-truth cloud itself as the input
-        from_points = rec.reconstruct_cloud(gt, candidates, seed, kind="points")
+        from_points = rec.reconstruct_cloud(gt, candidates, seed_i, kind="points")
 
         def cd(c):
             if c is None or not c.valid:
@@ -141,7 +142,8 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
 
     def mean(key):
         vals = [x[key] for x in results if x[key] is not None]
-        return {"mean": float(np.mean(vals)) if vals else None, "models": len(vals)}
+        return {"mean": float(np.mean(vals)) if vals else None, "median": float(np.median(vals)) if vals else None,
+                "models": len(vals)}
 
     keys = ("reconstruction", "conditional_first", "unconditional", "unconditional_ranked",
             "random_training_part", "predicted_cloud", "point_conditioned")
@@ -153,5 +155,6 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
                "seconds": round(time.time() - t0, 1), "models": results}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     log(f"held-out reconstruction: {summary['reconstructed']}/{len(results)} reconstructed; mean CD "
-        + ", ".join(f"{k} {v['mean']:.4f}" for k, v in summary["means"].items() if v["mean"] is not None))
+        + ", ".join(f"{k} {v['mean']:.4f} (median {v['median']:.4f})" for k, v in summary["means"].items()
+                    if v["mean"] is not None))
     return summary
