@@ -82,7 +82,7 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
     from .data.datasets import ImagePointDataset
     from .eval.metrics import chamfer_distance
     from .pipeline import Reconstructor, surface_points, write_reconstruction
-    from .train.compile_check import _render
+    from .train.compile_check import render_shape
     run, out = Path(run), Path(out)
     ds = ImagePointDataset(data, view=0)
     manifest = json.loads((Path(data) / "manifest.json").read_text())
@@ -128,10 +128,10 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
         truth = None
         try:
             program = program_from_deepcad(json.loads(_program_json(ds, i)), name=model_id)
-            truth = _render(kernel.compile_program(program), sheet_size)
+            truth = render_shape(kernel.compile_program(program), sheet_size)
         except Exception as e:  # the sheet shows a crossed tile; the scores above do not need it
             log(f"{model_id}: no ground-truth render ({type(e).__name__})")
-        recon_img = _render(r.best.shape, sheet_size) if r.best is not None else None
+        recon_img = render_shape(r.best.shape, sheet_size) if r.best is not None else None
         example_sheet([image, points_image(r.coarse_points, r.scores, sheet_size), recon_img, truth],
                       ["input", "predicted points", "reconstruction", "ground truth"], sheet_size).save(
             out / f"{model_id}.png")

@@ -214,8 +214,9 @@ class Reconstructor:
     @torch.no_grad()
     def predict_points(self, image: np.ndarray) -> np.ndarray:
         """(H, W, 3) uint8 -> (N, 3) coarse cloud in the normalised frame."""
+        if self.image2points is None:
+            raise ConfigError(f"{self.run}: no image -> points model (train jobs/train_image2points.py)")
         x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div(255.0)[None]
-        self.image_size  # raises without a model
         return self.image2points(x.to(self.device))[0].float().cpu().numpy()
 
     def reconstruct_image(self, image: np.ndarray, candidates: int = 8, seed: int = 0) -> Reconstruction:
@@ -277,18 +278,21 @@ def write_reconstruction(rec: Reconstruction, out_step: str | Path, all_candidat
     from .cad import kernel
     from .cad.cq_script import program_to_cadquery_script
     from .cad.deepcad_json import write_deepcad_json
+    from .cad.normalize import transform_program
     out_step = Path(out_step)
     out_step.parent.mkdir(parents=True, exist_ok=True)
     stem = out_step.with_suffix("")
 
     def write(c: Candidate, base: Path) -> dict:
-        shape, to_mm = c.shape, IMAGE_UNIT_MM
+        program, shape, to_mm = c.program, c.shape, IMAGE_UNIT_MM
         if rec.input_kind == "points":
-            shape, to_mm = _to_input_frame(c.shape, rec.scale, rec.translate), 1.0
+            # back into the point file's frame, the inverse of normalize_points
+            inv, shift = 1.0 / rec.scale, -np.asarray(rec.translate) / rec.scale
+            program = transform_program(c.program, inv, shift)
+            shape, to_mm = kernel.affine_shape(c.shape, inv, shift), 1.0
         kernel.export_step(shape, base.with_suffix(".step"), to_mm=to_mm)
-        write_deepcad_json(c.program, base.with_suffix(".json"))
-        base.with_suffix(".py").write_text(program_to_cadquery_script(
-            c.program, to_mm=to_mm / rec.scale if rec.input_kind == "points" else to_mm))
+        write_deepcad_json(program, base.with_suffix(".json"))
+        base.with_suffix(".py").write_text(program_to_cadquery_script(program, to_mm=to_mm))
         return {"step": str(base.with_suffix(".step")), "json": str(base.with_suffix(".json")),
                 "cadquery": str(base.with_suffix(".py"))}
 
@@ -305,13 +309,3 @@ def write_reconstruction(rec: Reconstruction, out_step: str | Path, all_candidat
                 report["candidates"][c.rank].update(write(c, folder / f"candidate_{c.rank:02d}"))
     Path(f"{stem}.report.json").write_text(json.dumps(report, indent=1))
     return report
-
-
-def _to_input_frame(shape, scale: float, translate: np.ndarray):
-    """The inverse of normalize_points on a solid: input = (normalised - translate) / scale."""
-    from OCP.BRepBuilderAPI import BRepBuilderAPI_Transform
-    from OCP.gp import gp_Trsf, gp_Vec
-    shift, grow = gp_Trsf(), gp_Trsf()
-    shift.SetTranslation(gp_Vec(*(-np.asarray(translate, float))))
-    grow.SetScale(__import__("OCP.gp", fromlist=["gp_Pnt"]).gp_Pnt(0, 0, 0), 1.0 / scale)
-    return BRepBuilderAPI_Transform(BRepBuilderAPI_Transform(shape, shift, True).Shape(), grow, True).Shape()

@@ -124,6 +124,12 @@ def test_reconstruct_a_point_cloud_file(demo_run, tmp_path):
         lo, hi = np.array(kernel.bounding_box(kernel.read_step(tmp_path / "p.step"))).reshape(2, 3)
         # written back in the cloud's own frame: about 40 x the normalised size, centred near 5
         assert 10 < (hi - lo).max() < 150 and np.all(np.abs((lo + hi) / 2 - 5.0) < 40)
+        # the CadQuery script builds the same solid, in the same frame
+        r = subprocess.run([sys.executable, "-c", "import runpy, numpy as np; r = runpy.run_path('p.py')['result'];"
+                            "b = r.val().BoundingBox(); print(b.xmin, b.ymin, b.zmin, b.xmax, b.ymax, b.zmax)"],
+                           capture_output=True, text=True, timeout=120, cwd=tmp_path)
+        assert r.returncode == 0, r.stderr[-2000:]
+        np.testing.assert_allclose(np.array(r.stdout.split(), float).reshape(2, 3), [lo, hi], atol=0.05 * (hi - lo).max())
 
 
 @pytest.mark.parametrize("make,args,message", [

@@ -394,10 +394,15 @@ def normalized_shape(shape: TopoDS_Shape, size: float = NORM_FACTOR) -> tuple[To
         scale, translate = normalization(bounding_box(shape), size)
     except ValueError:
         raise EmptyResultError("the shape has an empty bounding box") from None
+    return affine_shape(shape, scale, translate), scale, translate
+
+
+def affine_shape(shape: TopoDS_Shape, scale: float, translate) -> TopoDS_Shape:
+    """A copy of the shape mapped by x -> scale * x + translate."""
     t = gp_Trsf()
     t.SetScale(gp_Pnt(0, 0, 0), scale)
-    t.SetTranslationPart(gp_Vec(*translate))
-    return BRepBuilderAPI_Transform(shape, t, True).Shape(), scale, translate
+    t.SetTranslationPart(gp_Vec(*(float(v) for v in translate)))
+    return BRepBuilderAPI_Transform(shape, t, True).Shape()
 
 
 def export_step(shape: TopoDS_Shape, path: str | Path, to_mm: float = METRES_TO_MM) -> None:

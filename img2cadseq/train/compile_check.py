@@ -40,11 +40,12 @@ def check_program(program, out_dir: str | None = None, render_size: int = 0) -> 
         write_deepcad_json(program, Path(out_dir) / f"{program.name}.json", info.bbox)
         kernel.export_step(shape, Path(out_dir) / f"{program.name}.step", to_mm=UNIT_MM)
     if render_size:
-        result["image"] = _render(shape, render_size)
+        result["image"] = render_shape(shape, render_size)
     return result
 
 
-def _render(shape, size: int) -> np.ndarray:
+def render_shape(shape, size: int) -> np.ndarray:
+    """(size, size, 3) uint8: a shaded view of the solid, normalised, from azimuth 45 / elevation 30."""
     from ..cad import kernel
     from ..geometry.render import Camera, MeshRenderer
     renderer = _RENDERER.get(size)
