@@ -118,11 +118,12 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
                 return None
             return float(chamfer_distance(surface_points(c.shape, len(gt), rng), gt, squared=False))
 
-        other = ds[int(rng.choice(train_rows))]["points"].numpy()
+        others = [j for j in train_rows if j != i]  # never the model itself (tiny sets hold out nothing)
+        other = ds[int(rng.choice(others))]["points"].numpy() if others else None
         scores = {"reconstruction": cd(r.best), "conditional_first": cd(_first_valid(r)),
                   "unconditional": cd(_first_valid(uncond)),
                   "unconditional_ranked": cd(uncond.best),
-                  "random_training_part": float(chamfer_distance(other, gt, squared=False)),
+                  "random_training_part": None if other is None else float(chamfer_distance(other, gt, squared=False)),
                   "predicted_cloud": float(chamfer_distance(r.coarse_points, gt, squared=False)),
                   "point_conditioned": cd(from_points.best)}
         truth = None
@@ -138,7 +139,7 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
         valid = sum(c.valid for c in r.candidates)
         results.append({"id": model_id, "valid_candidates": valid, "candidates": candidates, **scores})
         log(f"{model_id}: {valid}/{candidates} valid, CD reconstruction {scores['reconstruction']}, "
-            f"unconditional {scores['unconditional']}, random part {scores['random_training_part']:.4f}")
+            f"unconditional {scores['unconditional']}, random part {scores['random_training_part']}")
 
     def mean(key):
         vals = [x[key] for x in results if x[key] is not None]

@@ -216,7 +216,7 @@ class Reconstructor:
         """(H, W, 3) uint8 -> (N, 3) coarse cloud in the normalised frame."""
         if self.image2points is None:
             raise ConfigError(f"{self.run}: no image -> points model (train jobs/train_image2points.py)")
-        x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div(255.0)[None]
+        x = torch.from_numpy(np.array(image, np.uint8)).permute(2, 0, 1).float().div(255.0)[None]
         return self.image2points(x.to(self.device))[0].float().cpu().numpy()
 
     def reconstruct_image(self, image: np.ndarray, candidates: int = 8, seed: int = 0) -> Reconstruction:

@@ -57,7 +57,7 @@ def test_run_all_writes_parts_data_models_samples_and_reconstructions(demo_run):
         report = json.loads((out / "reconstructions" / f"{model['id']}.report.json").read_text())
         assert len(report["candidates"]) == 3
         assert (report["best"] is not None) == (out / "reconstructions" / f"{model['id']}.step").is_file()
-        assert model["random_training_part"] > 0 and model["predicted_cloud"] > 0
+        assert model["random_training_part"] > 0 and model["predicted_cloud"] > 0  # another part, never itself
 
 
 def test_run_all_rejects_bad_n(tmp_path):
