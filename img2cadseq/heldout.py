@@ -85,8 +85,7 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
     from .train.compile_check import render_shape
     run, out = Path(run), Path(out)
     ds = ImagePointDataset(data, view=0)
-    manifest = json.loads((Path(data) / "manifest.json").read_text())
-    split_of = {m: s for sh in manifest["shards"] for m, s in zip(sh["ids"], sh["splits"])}
+    split_of = {m: s for sh in ds.manifest["shards"] for m, s in zip(sh["ids"], sh["splits"])}
     rows = []
     for split in ("test", "val", "train"):
         rows = [i for i, m in enumerate(ds.ids) if split_of[m] == split]

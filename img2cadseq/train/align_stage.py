@@ -227,17 +227,18 @@ def build_condition_bank(run: str | Path, data: str | Path, draws: int = 2, batc
     rows = [i for i, m in enumerate(points.ids) if m in wanted]
     n_views = 0
     if images is not None and rows:
-        n_views = int(images.row(rows[0])["view_mask"].shape[0])
-        if not any(images.row(rows[0])["view_mask"]):
-            images, n_views = None, 0
+        first_mask = images.row(rows[0])["view_mask"]
+        n_views = int(first_mask.shape[0]) if first_mask.any() else 0
     gen = torch.Generator().manual_seed(seed)
     t0 = time.time()
     zs = []
     for a in range(0, len(rows), batch):
         chunk = rows[a:a + batch]
-        clouds = torch.stack([points[i]["points"] for i in chunk])
-        per_model = [embed_cloud(model, clouds, gen) for _ in range(draws)]
+        # one read per model: an image row carries its points too
         views = [images.row(i) for i in chunk] if n_views else []
+        clouds = torch.stack([torch.from_numpy(np.array(r["points"], np.float32)) for r in views] if views
+                             else [points[i]["points"] for i in chunk])
+        per_model = [embed_cloud(model, clouds, gen) for _ in range(draws)]
         for v in range(n_views):
             img = torch.stack([torch.from_numpy(np.array(r["images"][v])).permute(2, 0, 1).float() / 255.0
                                for r in views])
