@@ -10,6 +10,8 @@
     img2cadseq train diffusion --run RUN [--profile ...]
     img2cadseq train tokens --run RUN --data DIR [--evaluate]
     img2cadseq generate --checkpoint RUN --n N -o DIR [--steps S] [--truncation R]
+    img2cadseq reconstruct IMAGE|POINTS --checkpoint RUN -o OUT.step [--candidates K]
+    img2cadseq evaluate --run RUN [--setting image|points|unconditional|all] [--train-baselines]
 
 Exit status: 0 on success, 2 on bad input (one line on stderr, no traceback).
 Lengths are reported in millimetres: DeepCAD JSON is read as metres.
@@ -177,6 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=run_prepare)
     from .train.cli import add_train_parsers
     add_train_parsers(top)
+    from .eval.cli import add_evaluate_parser
+    add_evaluate_parser(top)
     return parser
 
 

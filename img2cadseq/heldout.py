@@ -26,7 +26,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import ConfigError
 
 
 def points_image(points: np.ndarray, scores: np.ndarray | None, size: int) -> np.ndarray:
@@ -68,32 +67,19 @@ def _first_valid(rec):
     return next((c for c in rec.candidates_in_order if c.valid), None)
 
 
-def _program_json(ds, i: int) -> str:
-    from .data.shards import ShardFile
-    file, row, _ = ds.index[i]
-    return ShardFile(ds.root / file).row(row, ["program_json"])["program_json"]
-
-
 def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: int = 8, candidates: int = 8,
                         seed: int = 0, steps: int | None = 50, guidance_scale: float = 1.0, sheet_size: int = 160,
                         log=print) -> dict:
     from .cad.deepcad_json import program_from_deepcad
     from .cad import kernel
-    from .data.datasets import ImagePointDataset
+    from .eval.dataset import EvalData
     from .eval.metrics import chamfer_distance
     from .pipeline import Reconstructor, surface_points, write_reconstruction
     from .train.compile_check import render_shape
     run, out = Path(run), Path(out)
-    ds = ImagePointDataset(data, view=0)
-    split_of = {m: s for sh in ds.manifest["shards"] for m, s in zip(sh["ids"], sh["splits"])}
-    rows = []
-    for split in ("test", "val", "train"):
-        rows = [i for i, m in enumerate(ds.ids) if split_of[m] == split]
-        if rows:
-            break
-    if not rows:
-        raise ConfigError(f"{data}: no models to reconstruct")
-    train_rows = [i for i, m in enumerate(ds.ids) if split_of[m] == "train"] or rows
+    ds = EvalData(data)
+    _, rows = ds.heldout_rows()
+    train_rows = ds.rows("train") or rows
     rows = rows[::max(1, len(rows) // n)][:n]  # spread over the split (ids are grouped by part family)
     rec = Reconstructor(run, steps=steps, guidance_scale=guidance_scale)
     out.mkdir(parents=True, exist_ok=True)
@@ -102,10 +88,8 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
     results = []
     for n_done, i in enumerate(rows):
         seed_i = seed + n_done  # every example its own draws (one fixed seed would repeat the baselines)
-        item = ds[i]
-        model_id = item["id"]
-        image = (item["image"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
-        gt = item["points"].numpy()
+        item = ds.item(i)
+        model_id, image, gt = item["id"], item["image"], item["points"]
         r = rec.reconstruct_image(image, candidates, seed_i)
         write_reconstruction(r, out / f"{model_id}.step")
         uncond = rec.reconstruct_cloud(r.coarse_points, candidates, seed_i, conditional=False)
@@ -118,7 +102,7 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
             return float(chamfer_distance(surface_points(c.shape, len(gt), rng), gt, squared=False))
 
         others = [j for j in train_rows if j != i]  # never the model itself (tiny sets hold out nothing)
-        other = ds[int(rng.choice(others))]["points"].numpy() if others else None
+        other = ds.item(int(rng.choice(others)))["points"] if others else None
         scores = {"reconstruction": cd(r.best), "conditional_first": cd(_first_valid(r)),
                   "unconditional": cd(_first_valid(uncond)),
                   "unconditional_ranked": cd(uncond.best),
@@ -127,7 +111,7 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
                   "point_conditioned": cd(from_points.best)}
         truth = None
         try:
-            program = program_from_deepcad(json.loads(_program_json(ds, i)), name=model_id)
+            program = program_from_deepcad(json.loads(ds.programs[model_id]), name=model_id)
             truth = render_shape(kernel.compile_program(program), sheet_size)
         except Exception as e:  # the sheet shows a crossed tile; the scores above do not need it
             log(f"{model_id}: no ground-truth render ({type(e).__name__})")

@@ -176,34 +176,84 @@ class Reconstruction:
         return self.candidates[0] if self.candidates and self.candidates[0].valid else None
 
 
+class CandidateSampler:
+    """A diffusion model and its tokenizer: k token sequences for one condition, decoded
+    to programs, compiled, and ranked valid first, then by the Chamfer distance of each
+    valid solid to `target` (a cloud in the normalised frame; without one, valid ones keep
+    their sampling order). Used by the reconstructor and by the evaluation baselines."""
+
+    def __init__(self, diffusion, tokenizer, steps: int | None = 50, truncation: float = 0.8,
+                 guidance_scale: float = 1.0, rank_points: int = 2048):
+        self.diffusion, self.tokenizer = diffusion, tokenizer
+        self.steps, self.truncation, self.guidance_scale = steps, truncation, guidance_scale
+        self.rank_points = rank_points
+
+    @classmethod
+    def load(cls, run: str | Path, device: torch.device, **options) -> tuple["CandidateSampler", dict]:
+        """From <run>/diffusion/model.pt and <run>/vqvae; also returns the export's metadata."""
+        from .encoding.tokens import HierarchicalTokenizer
+        from .train.diffusion_stage import load_diffusion
+        run = Path(run)
+        path = run / "diffusion" / "model.pt"
+        if not path.is_file():
+            raise ConfigError(f"{run}: no diffusion/model.pt (train the stages first: jobs/run_all.py)")
+        diffusion, meta = load_diffusion(path)
+        tokenizer = HierarchicalTokenizer.load(run / "vqvae", seq_len=meta["layout"]["seq_len"], device=device)
+        return cls(diffusion.to(device), tokenizer, **options), meta
+
+    @torch.no_grad()
+    def candidates(self, cond: torch.Tensor | None, k: int, generator: torch.Generator, seed: int,
+                   target: np.ndarray | None = None) -> list[Candidate]:
+        """cond: (1, D) (repeated for the k samples) or None for the null condition."""
+        if k < 1:
+            raise ConfigError("--candidates must be at least 1")
+        tokens = self.diffusion.sample(k, cond=None if cond is None else cond.expand(k, -1), steps=self.steps,
+                                       truncation=self.truncation, guidance_scale=self.guidance_scale,
+                                       generator=generator).cpu().numpy()
+        programs = self.tokenizer.decode(tokens, name_prefix="candidate")
+        rng = np.random.default_rng(seed)
+        cands = [self._candidate(i, seq, prog, target, rng) for i, (seq, prog) in enumerate(zip(tokens.tolist(), programs))]
+        cands.sort(key=lambda c: (not c.valid, c.chamfer if c.chamfer is not None else float("inf"), c.sample))
+        for r, c in enumerate(cands):
+            c.rank = r
+        return cands
+
+    def _candidate(self, index: int, seq, program, target: np.ndarray | None, rng) -> Candidate:
+        from .cad import kernel
+        from .cad.errors import CADError
+        from .eval.metrics import chamfer_distance
+        if isinstance(program, Exception):
+            return Candidate(0, index, seq, False, f"{type(program).__name__}: {program}")
+        try:
+            shape, info = kernel.compile_valid(program)
+            pts = surface_points(shape, self.rank_points, rng) if target is not None else None
+        except (CADError, ValueError, RuntimeError) as e:
+            return Candidate(0, index, seq, False, f"{type(e).__name__}: {e}", program=program)
+        cd = float(chamfer_distance(pts, target, squared=False)) if target is not None else None
+        return Candidate(0, index, seq, True, "", cd, info.faces, program, shape)
+
+
 class Reconstructor:
     """The trained stages of a run folder, loaded once; see the module docstring."""
 
     def __init__(self, run: str | Path, device: str | torch.device | None = None, steps: int | None = 50,
                  truncation: float = 0.8, guidance_scale: float = 1.0, rank_points: int = 2048):
-        from .encoding.tokens import HierarchicalTokenizer
         from .models.image2points import load_checkpoint
         from .train.align_stage import load_alignment
-        from .train.diffusion_stage import load_diffusion
         from .train.image2points_stage import latest_image2points
         run = Path(run)
         self.run = run
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-        diffusion = run / "diffusion" / "model.pt"
-        if not diffusion.is_file():
-            raise ConfigError(f"{run}: no diffusion/model.pt (train the stages first: jobs/run_all.py)")
-        self.diffusion, meta = load_diffusion(diffusion)
+        self.sampler, meta = CandidateSampler.load(run, self.device, steps=steps, truncation=truncation,
+                                                   guidance_scale=guidance_scale, rank_points=rank_points)
         if meta.get("condition") != "points":
-            raise ConfigError(f"{diffusion}: trained without the point condition (retrain it after jobs/train_align.py)")
-        self.diffusion.to(self.device)
+            raise ConfigError(f"{run / 'diffusion' / 'model.pt'}: trained without the point condition "
+                              f"(retrain it after jobs/train_align.py)")
+        self.diffusion, self.tokenizer = self.sampler.diffusion, self.sampler.tokenizer
         self.align, _ = load_alignment(run / "align" / "model.pt")
         self.align.to(self.device)
         i2p = latest_image2points(run)
         self.image2points = load_checkpoint(i2p)[0].eval().to(self.device) if i2p else None
-        self.tokenizer = HierarchicalTokenizer.load(run / "vqvae", seq_len=meta["layout"]["seq_len"],
-                                                    device=self.device)
-        self.steps, self.truncation, self.guidance_scale = steps, truncation, guidance_scale
-        self.rank_points = rank_points
 
     @property
     def image_size(self) -> int:
@@ -216,8 +266,7 @@ class Reconstructor:
         """(H, W, 3) uint8 -> (N, 3) coarse cloud in the normalised frame."""
         if self.image2points is None:
             raise ConfigError(f"{self.run}: no image -> points model (train jobs/train_image2points.py)")
-        x = torch.from_numpy(np.array(image, np.uint8)).permute(2, 0, 1).float().div(255.0)[None]
-        return self.image2points(x.to(self.device))[0].float().cpu().numpy()
+        return self.image2points(image_tensor(image).to(self.device))[0].float().cpu().numpy()
 
     def reconstruct_image(self, image: np.ndarray, candidates: int = 8, seed: int = 0) -> Reconstruction:
         """image: (S, S, 3) uint8 (`load_image`); resized to the model's input size."""
@@ -231,44 +280,32 @@ class Reconstructor:
         return rec
 
     @torch.no_grad()
+    def embed(self, coarse: np.ndarray, generator: torch.Generator) -> tuple[dict, torch.Tensor]:
+        """(N, 3) normalised cloud -> (UA-DGCNN outputs for a bootstrap of it, the bootstrap's
+        indices (1, M)), as in training; out["z"] (1, D) is z_P."""
+        from .train.align_stage import bootstrap_indices
+        cloud = torch.from_numpy(np.asarray(coarse, np.float32)).to(self.device)[None]
+        idx = bootstrap_indices(1, cloud.shape[1], self.align.bootstrap_points, self.device, generator)
+        return self.align.point(cloud.gather(1, idx[..., None].expand(-1, -1, 3)), generator=generator), idx
+
+    @torch.no_grad()
     def reconstruct_cloud(self, coarse: np.ndarray, k: int, seed: int = 0, conditional: bool = True,
                           kind: str = "image") -> Reconstruction:
         """Candidates for a cloud (N, 3) in the normalised frame; conditional=False samples
         with the null condition (a baseline) but ranks the same way."""
-        from .train.align_stage import bootstrap_indices
         if k < 1:
             raise ConfigError("--candidates must be at least 1")
         gen = torch.Generator(device=self.device).manual_seed(seed)
-        cloud = torch.from_numpy(coarse).float().to(self.device)[None]
-        idx = bootstrap_indices(1, cloud.shape[1], self.align.bootstrap_points, self.device, gen)
-        cloud_in = cloud.gather(1, idx[..., None].expand(-1, -1, 3))
-        out = self.align.point(cloud_in, generator=gen)
-        z = out["z"].float()
-        tokens = self.diffusion.sample(k, cond=z.expand(k, -1) if conditional else None, steps=self.steps, truncation=self.truncation,
-                                       guidance_scale=self.guidance_scale, generator=gen).cpu().numpy()
-        programs = self.tokenizer.decode(tokens, name_prefix="candidate")
-        rng = np.random.default_rng(seed)
+        out, idx = self.embed(coarse, gen)
+        cands = self.sampler.candidates(out["z"].float() if conditional else None, k, gen, seed, coarse)
         scores = np.zeros(len(coarse), np.float32)
         scores[idx[0].cpu().numpy()] = out["scores"][0].float().cpu().numpy()
-        cands = [self._candidate(i, seq, prog, coarse, rng) for i, (seq, prog) in enumerate(zip(tokens.tolist(), programs))]
-        cands.sort(key=lambda c: (not c.valid, c.chamfer if c.chamfer is not None else float("inf")))
-        for r, c in enumerate(cands):
-            c.rank = r
         return Reconstruction(cands, coarse, out["refined"][0].float().cpu().numpy(), scores, kind)
 
-    def _candidate(self, index: int, seq, program, target: np.ndarray, rng) -> Candidate:
-        from .cad import kernel
-        from .cad.errors import CADError
-        from .eval.metrics import chamfer_distance
-        if isinstance(program, Exception):
-            return Candidate(0, index, seq, False, f"{type(program).__name__}: {program}")
-        try:
-            shape, info = kernel.compile_valid(program)
-            pts = surface_points(shape, self.rank_points, rng)
-        except (CADError, ValueError, RuntimeError) as e:
-            return Candidate(0, index, seq, False, f"{type(e).__name__}: {e}", program=program)
-        cd = chamfer_distance(pts, target, squared=False)
-        return Candidate(0, index, seq, True, "", float(cd), info.faces, program, shape)
+
+def image_tensor(image: np.ndarray) -> torch.Tensor:
+    """(H, W, 3) uint8 -> (1, 3, H, W) float in [0, 1], the image models' input."""
+    return torch.from_numpy(np.array(image, np.uint8)).permute(2, 0, 1).float().div(255.0)[None]
 
 
 def write_reconstruction(rec: Reconstruction, out_step: str | Path, all_candidates: bool = False) -> dict:

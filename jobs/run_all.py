@@ -12,12 +12,18 @@
 7. samples: unconditional generation into OUT/samples (STEP, JSON, contact sheet);
 8. reconstructions: held-out renders -> STEP files and one PNG sheet each (input |
    predicted points | reconstruction | ground truth) in OUT/reconstructions, with the
-   Chamfer distances against unconditional samples and a random training part.
+   Chamfer distances against unconditional samples and a random training part;
+9. baselines: the ablation's Model 1 (flat codebook: VQ-VAEs, tokens, diffusion again)
+   and Model 3 (no point-cloud bridge: diffusion on image features) in OUT/baselines;
+10. evaluation: the paper's metrics in the three settings on the held-out split, the
+   baselines (and retrieval) beside the full model: OUT/eval/{metrics.json, report.md,
+   grid.png, distributions.png} (`jobs/evaluate.py` alone does the same on any run).
 
 OUT is then a run folder for `img2cadseq reconstruct IMAGE --checkpoint OUT -o X.step`
 and `img2cadseq generate --checkpoint OUT`.
 
     python jobs/run_all.py --out runs/demo [--n 48] [--seed 0] [--profile cpu] [--max-steps 150]
+        [--no-baselines] [--eval-points 10000]
 """
 from __future__ import annotations
 
@@ -41,6 +47,8 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=16, help="generated samples")
     ap.add_argument("--examples", type=int, default=4, help="held-out renders to reconstruct")
     ap.add_argument("--candidates", type=int, default=8, help="candidates per reconstruction")
+    ap.add_argument("--no-baselines", action="store_true", help="skip training the ablation baselines")
+    ap.add_argument("--eval-points", type=int, default=10_000, help="surface points per shape in the evaluation")
     args = ap.parse_args(argv)
     if args.n < 1:
         print("run_all: error: --n must be at least 1", file=sys.stderr)
@@ -95,8 +103,16 @@ def main(argv=None) -> int:
     generate(run, args.samples, run / "samples", steps=50)
     stage("held-out reconstructions")
     summary = reconstruct_heldout(run, data, run / "reconstructions", n=args.examples, candidates=args.candidates)
-    print(f"{summary['reconstructed']}/{summary['n']} held-out renders reconstructed into {run / 'reconstructions'} "
-          f"(in {time.time() - t_start:.0f} s)")
+    print(f"{summary['reconstructed']}/{summary['n']} held-out renders reconstructed into {run / 'reconstructions'}")
+    from img2cadseq.eval.baselines import BASELINES, train_baselines
+    from img2cadseq.eval.evaluate import evaluate_run
+    if not args.no_baselines:
+        stage("baselines: Model 1 (flat codebook), Model 3 (no point-cloud bridge)")
+        train_baselines(run, data, args.profile, args.max_steps or None)
+    stage("evaluation (image, points, unconditional; baselines beside the full model)")
+    evaluate_run(run, data, candidates=args.candidates, samples=args.samples, n_points=args.eval_points,
+                 baselines=("retrieval",) if args.no_baselines else BASELINES)
+    print(f"report: {run / 'eval' / 'report.md'} (in {time.time() - t_start:.0f} s)")
     print(f"run folder {run}: try `img2cadseq reconstruct IMAGE --checkpoint {run} -o out.step` "
           f"or `img2cadseq generate --checkpoint {run} --n 16 -o samples`")
     return 0

@@ -564,7 +564,7 @@ def geometry_key(points_or_shape, digits: int = 3, bits: int = 6) -> Hashable:
 
 def repeated_subset_protocol(gen: Sequence, ref: Sequence, subset_size: int = 1000, repeats: int = 10,
                              seed: int = 0, gen_subset_size: int | None = None, squared: bool = True,
-                             resolution: int = JSD_RESOLUTION, workers: int = 1) -> dict:
+                             resolution: int = JSD_RESOLUTION, workers: int = 1, pairwise=None) -> dict:
     """MMD, COV and JSD averaged over random reference subsets (appendix A, after
     BrepGen: 3,000 valid generated models against 1,000 test shapes drawn 10 times).
 
@@ -575,7 +575,9 @@ def repeated_subset_protocol(gen: Sequence, ref: Sequence, subset_size: int = 10
     computed once, against the union of the drawn reference clouds, and sliced.
     Returns {"mean": {mmd, cov, jsd}, "std": {...}, "runs": [per-repeat dicts]}; std is
     the sample standard deviation (ddof=1; 0 for one repeat). Pass clouds already in
-    the evaluation frame (`fit_unit_cube`, 2,000 points each).
+    the evaluation frame (`fit_unit_cube`, 2,000 points each). `pairwise(gen, ref)` computes
+    the Chamfer matrix (default `pairwise_chamfer` with `squared` and `workers`; the
+    evaluation job passes a Ray-parallel one).
     """
     gen, ref = _clouds(gen, "gen"), _clouds(ref, "ref")
     if not 0 < subset_size <= len(ref):
@@ -594,7 +596,8 @@ def repeated_subset_protocol(gen: Sequence, ref: Sequence, subset_size: int = 10
     used = np.unique(np.concatenate([r for _, r in draws]))
     column = np.full(len(ref), -1)
     column[used] = np.arange(len(used))
-    full = pairwise_chamfer(gen, [ref[k] for k in used], squared, workers=workers)
+    full = (pairwise(gen, [ref[k] for k in used]) if pairwise is not None
+            else pairwise_chamfer(gen, [ref[k] for k in used], squared, workers=workers))
     runs = []
     for g, r in draws:
         d = full[np.ix_(g, column[r])]

@@ -7,7 +7,9 @@ writes `<run>/diffusion/model.pt`.
 With condition "points" (the default once <run>/align/condition_bank.npz exists) each
 sequence is trained with one of its model's point embeddings z_P from the bank, and a
 share cond_drop_prob of rows with the learned null condition, so the one model samples
-image-, point- and unconditionally. With "none" every row uses the null condition.
+image-, point- and unconditionally. With "none" every row uses the null condition. A bank
+holding a `condition` entry names what its embeddings are, and the export records it
+(the no-bridge baseline's bank holds image features: `eval.baselines`).
 """
 from __future__ import annotations
 
@@ -122,9 +124,12 @@ def train_diffusion(cfg: DiffusionStageConfig, log=print) -> dict:
         raise ConfigError(f"{run}/tokens: no training sequences")
     condition, bank = resolve_condition(cfg, run)
     model_cfg = dataclasses.replace(cfg.model, vocab_size=layout.vocab_size, seq_len=layout.seq_len)
+    label = condition
     if bank is not None:
         with np.load(bank) as b:
             model_cfg = dataclasses.replace(model_cfg, cond_dim=int(b["z"].shape[-1]))
+            # a bank may say what its embeddings are (the no-bridge baseline's are image features)
+            label = str(b["condition"]) if "condition" in b.files else condition
     stage_dir = run / "diffusion"
     loop_config = {"tokens": str(run / "tokens" / "tokens.npz"), "stage_dir": str(stage_dir),
                    "condition": condition, "bank": str(bank) if bank else None,
@@ -136,8 +141,8 @@ def train_diffusion(cfg: DiffusionStageConfig, log=print) -> dict:
     state, result = fit_stage(train_loop_per_worker, loop_config, stage_dir, cfg.resources)
     model = VQDiffusion(model_cfg)
     DiffusionLoss(model).load_state_dict(state["model"])
-    metrics = {"steps": state["step"], "train_seconds": round(time.time() - t0, 1), "condition": condition,
+    metrics = {"steps": state["step"], "train_seconds": round(time.time() - t0, 1), "condition": label,
                **{k: v for k, v in result.metrics.items() if k in ("loss", "vlb", "aux", "samples_per_s")}}
-    torch.save(export_diffusion(model, layout, metrics, condition), stage_dir / "model.pt")
+    torch.save(export_diffusion(model, layout, metrics, label), stage_dir / "model.pt")
     log(f"diffusion: done, {metrics}")
     return metrics

@@ -1,0 +1,54 @@
+"""`img2cadseq evaluate` / `python jobs/evaluate.py`: a trained run on its held-out split."""
+from __future__ import annotations
+
+import argparse
+
+from .baselines import BASELINES
+from .evaluate import SETTINGS
+
+
+def add_evaluate_parser(top) -> None:
+    p = top.add_parser("evaluate", help="the paper's metrics on a run's held-out split, baselines beside it")
+    p.add_argument("--run", required=True, help="a trained run folder (jobs/run_all.py makes one)")
+    p.add_argument("--data", help="the prepared data (default RUN/data)")
+    p.add_argument("--setting", default="all", choices=(*SETTINGS, "all"))
+    p.add_argument("-o", "--output", help="output folder (default RUN/eval)")
+    p.add_argument("--candidates", type=int, default=8, help="samples per input, best kept (default 8)")
+    p.add_argument("--samples", type=int, default=0,
+                   help="unconditional samples per method (default 3 x the held-out models)")
+    p.add_argument("--max-models", type=int, default=0, help="evaluate this many held-out models (0: all)")
+    p.add_argument("--points", type=int, default=10_000, help="surface points per shape (default 10,000)")
+    p.add_argument("--steps", type=int, default=50, help="diffusion sampling steps (default 50)")
+    p.add_argument("--repeats", type=int, default=10, help="reference subsets drawn for MMD/COV/JSD (default 10)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--baselines", default=",".join(BASELINES),
+                   help=f"comma-separated, or none (default {','.join(BASELINES)})")
+    p.add_argument("--train-baselines", action="store_true",
+                   help="train the missing generative baselines first (flat_codebook, no_bridge)")
+    p.add_argument("--profile", default="cpu", choices=("paper", "cpu", "tiny"),
+                   help="training profile for --train-baselines")
+    p.add_argument("--max-steps", type=int, default=0, help="optimiser steps per baseline stage (0: the profile's)")
+    p.set_defaults(func=run_evaluate)
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+    from .baselines import is_trained, train_baselines
+    from .evaluate import evaluate_run
+    from ..config import ConfigError
+    names = [] if args.baselines == "none" else [b.strip() for b in args.baselines.split(",") if b.strip()]
+    unknown = [b for b in names if b not in BASELINES]
+    if unknown:
+        raise ConfigError(f"--baselines: unknown {unknown[0]!r}; known: {', '.join(BASELINES)}, none")
+    if not (Path(args.run) / "diffusion" / "model.pt").is_file():
+        raise ConfigError(f"{args.run}: not a trained run (no diffusion/model.pt; jobs/run_all.py trains one)")
+    data = args.data or str(Path(args.run) / "data")
+    if args.train_baselines:
+        todo = [b for b in names if b != "retrieval" and not is_trained(args.run, b)]
+        if todo:
+            train_baselines(args.run, data, args.profile, args.max_steps or None, todo)
+    settings = SETTINGS if args.setting == "all" else (args.setting,)
+    evaluate_run(args.run, data, settings, args.output, candidates=args.candidates, samples=args.samples,
+                 max_models=args.max_models, seed=args.seed, steps=args.steps, n_points=args.points,
+                 baselines=names, repeats=args.repeats)
+    return 0

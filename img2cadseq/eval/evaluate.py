@@ -1,0 +1,259 @@
+"""Evaluate a trained run on its held-out split, in the paper's three settings, with the
+baselines beside the full model (`jobs/evaluate.py`).
+
+- image: each held-out model's view-0 render -> the method's prediction; the pair
+  (prediction, ground truth) is scored by `metrics.reconstruction_metrics` (10,000
+  surface points each): CD, HF, Seg Acc (and Acc/Comp Err, precision/recall, reported
+  under the image setting too).
+- points: the model's ground-truth cloud (the prepared points) as the input; scored the
+  same way, reported as the paper's Tab. 2 (Acc Err, Comp Err, Precision, Recall).
+- unconditional: `samples` sequences with the null condition (default 3 x the held-out
+  models, as BrepGen's protocol) -> IR, and for the valid ones MMD, COV, JSD against the
+  held-out shapes (2,000 points each, `fit_unit_cube`d, the repeated-subset protocol),
+  Novelty against the training shapes and Uniqueness within the batch (both by
+  `metrics.geometry_key`; the token-sequence versions are reported beside them).
+
+Generation runs in the driver (the models are loaded once); compiling, sampling and
+scoring run on Ray tasks, submitted as soon as each prediction exists. A prediction that
+fails (no valid candidate) is excluded from the means, as the paper does, and counted with
+its reason; so is a model whose ground truth does not compile. Per-model seeds are
+seed + index, the same for every method.
+"""
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from ..config import ConfigError
+from . import metrics as M
+from .baselines import BASELINE_SETTINGS, BASELINES, NoBridgeReconstructor, Retrieval, baseline_dir, is_trained
+from .dataset import EvalData
+
+SETTINGS = ("image", "points", "unconditional")
+PAIR_KEYS = ("cd", "cd_squared", "hf", "seg_acc", "acc_err", "comp_err", "precision", "recall")
+PAIR_CHUNK = 4
+
+
+def _best_program(cands) -> dict:
+    best = cands[0] if cands and cands[0].valid else None
+    if best is not None:
+        return {"program": best.program, "valid_candidates": sum(c.valid for c in cands)}
+    reasons = Counter(c.reason.split(":")[0] for c in cands)
+    return {"program": None, "valid_candidates": 0,
+            "reason": "no valid candidate (" + ", ".join(f"{n} {r}" for r, n in reasons.most_common()) + ")"}
+
+
+class Methods:
+    """The full model and whichever baselines are trained, loaded once."""
+
+    def __init__(self, run: Path, programs: dict, baselines, steps, log):
+        from ..pipeline import Reconstructor
+        self.full = Reconstructor(run, steps=steps)
+        self.missing = {}
+        self.retrieval = self.flat = self.no_bridge = None
+        for name in baselines:
+            if not is_trained(run, name):
+                self.missing[name] = (f"not trained: python jobs/evaluate.py --run {run} --train-baselines "
+                                      f"(or jobs/run_all.py trains them)")
+                continue
+            if name == "retrieval":
+                self.retrieval = Retrieval(self.full, programs)
+            elif name == "flat_codebook":
+                self.flat = Reconstructor(baseline_dir(run, name), steps=steps)
+            elif name == "no_bridge":
+                self.no_bridge = NoBridgeReconstructor(run, steps=steps)
+        for name, why in self.missing.items():
+            log(f"baseline {name}: {why}")
+
+    def image(self, image: np.ndarray, k: int, seed: int) -> dict:
+        """{method: prediction dict} for one render."""
+        r = self.full.reconstruct_image(image, k, seed)
+        out = {"full": _best_program(r.candidates)}
+        if self.retrieval is not None:
+            out["retrieval"] = self.retrieval.predict(r.coarse_points, seed)
+        if self.flat is not None:
+            out["flat_codebook"] = _best_program(self.flat.reconstruct_image(image, k, seed).candidates)
+        if self.no_bridge is not None:
+            out["no_bridge"] = _best_program(self.no_bridge.reconstruct_image(image, k, seed))
+        return out
+
+    def points(self, cloud: np.ndarray, k: int, seed: int) -> dict:
+        out = {"full": _best_program(self.full.reconstruct_cloud(cloud, k, seed, kind="points").candidates)}
+        if self.retrieval is not None:
+            out["retrieval"] = self.retrieval.predict(cloud, seed)
+        if self.flat is not None:
+            out["flat_codebook"] = _best_program(self.flat.reconstruct_cloud(cloud, k, seed, kind="points").candidates)
+        return out
+
+    def samplers(self) -> dict:
+        """{method: CandidateSampler} of the generative methods."""
+        out = {"full": self.full.sampler}
+        if self.flat is not None:
+            out["flat_codebook"] = self.flat.sampler
+        if self.no_bridge is not None:
+            out["no_bridge"] = self.no_bridge.sampler
+        return out
+
+
+def _summarise_pairs(rows: list[dict], n_models: int) -> dict:
+    """Means over the scored pairs, plus medians and the failures with their reasons."""
+    ok = [r for r in rows if "metrics" in r]
+    out = {k: (float(np.mean([r["metrics"][k] for r in ok])) if ok else None) for k in PAIR_KEYS}
+    out["median"] = {k: (float(np.median([r["metrics"][k] for r in ok])) if ok else None) for k in PAIR_KEYS}
+    out.update(models=n_models, scored=len(ok), failed=len(rows) - len(ok),
+               failures=dict(Counter(r["error"].split(" (")[0] for r in rows if "error" in r)))
+    return out
+
+
+def _pair_setting(setting: str, methods: Methods, ds: EvalData, rows: list[int], k: int, seed: int,
+                  n_points: int, render_rows: int, render_size: int, log) -> tuple[dict, list]:
+    """Predict for every held-out model, score on Ray; ({method: summary}, per-model records)."""
+    from .tasks import pair_chunk
+    import ray
+    remote = ray.remote(num_cpus=1, max_retries=1)(pair_chunk)
+    pending, records = [], []
+    t0 = time.time()
+    for n, row in enumerate(rows):
+        item = ds.item(row)
+        seed_i = seed + n
+        preds = methods.image(item["image"], k, seed_i) if setting == "image" else \
+            methods.points(item["points"], k, seed_i)
+        truth = ds.programs[item["id"]]
+        render = n < render_rows
+        for method, p in preds.items():
+            fut = remote.remote([(p["program"], truth, seed_i, render)], n_points, render_size)
+            pending.append(fut)
+            records.append({"id": item["id"], "method": method, "seed": seed_i,
+                            **{key: v for key, v in p.items() if key != "program"},
+                            "input_image": item["image"] if render and setting == "image" else None})
+        if (n + 1) % 10 == 0 or n + 1 == len(rows):
+            log(f"{setting}: {n + 1}/{len(rows)} models predicted ({time.time() - t0:.0f} s)")
+    results = [r for part in ray.get(pending) for r in part]
+    for rec, res in zip(records, results):
+        rec.update(res)
+        if res.get("error") and not rec.get("reason"):
+            rec["reason"] = res["error"]
+    by_method = {}
+    for rec in records:
+        by_method.setdefault(rec["method"], []).append(rec)
+    return {m: _summarise_pairs(rs, len(rows)) for m, rs in by_method.items()}, records
+
+
+def _clouds(items: list[tuple], n_points: int, cloud: bool = True) -> list[dict]:
+    from .tasks import cloud_chunk, run_chunks
+    return run_chunks(cloud_chunk, items, 8, n_points, cloud)
+
+
+def _unconditional(methods: Methods, ds: EvalData, rows: list[int], run: Path, n_samples: int, seed: int,
+                   repeats: int, truncation: float, log) -> tuple[dict, dict]:
+    """({method: metrics}, {method: per-sample nearest-reference distances})."""
+    from ..generation import sample_tokens
+    from .tasks import pairwise_chamfer_on_ray
+    held_ids = [ds.images.ids[r] for r in rows]
+    ref = [r for r in _clouds([(ds.programs[m], seed + i) for i, m in enumerate(held_ids)], M.UNCONDITIONAL_POINTS)
+           if r["valid"]]
+    train_ids = ds.ids("train")
+    train_keys = {r["key"] for r in _clouds([(ds.programs[m], 0) for m in train_ids], 1, cloud=False) if r["valid"]}
+    if len(ref) < 1:
+        raise ConfigError("unconditional: no held-out ground truth compiles")
+    ref_clouds = [r["cloud"] for r in ref]
+    out, nearest = {}, {}
+    for method, sampler in methods.samplers().items():
+        t0 = time.time()
+        tokens = sample_tokens(sampler.diffusion, n_samples, 64, sampler.steps, truncation, seed,
+                               next(sampler.diffusion.parameters()).device)
+        programs = sampler.tokenizer.decode(tokens, name_prefix="sample")
+        shapes = _clouds([(p, seed + i) for i, p in enumerate(programs)], M.UNCONDITIONAL_POINTS)
+        valid = [s for s in shapes if s["valid"]]
+        folder = run if method == "full" else baseline_dir(run, method)
+        from ..train.tokens_stage import load_tokens
+        arrays, _ = load_tokens(folder)
+        train_tokens = {tuple(t) for t in arrays["tokens"][arrays["splits"] == "train"].tolist()}
+        res = {"samples": n_samples, "valid": len(valid), "ir": M.invalid_rate([s["valid"] for s in shapes]),
+               "failures": dict(Counter(s["error"].split(":")[0] for s in shapes if not s["valid"])),
+               "novelty_tokens": M.novelty([tuple(t) for t in tokens.tolist()], train_tokens),
+               "uniqueness_tokens": M.uniqueness([tuple(t) for t in tokens.tolist()])}
+        if valid:
+            gen = [s["cloud"] for s in valid]
+            size = min(1000, len(ref_clouds))
+            protocol = M.repeated_subset_protocol(
+                gen, ref_clouds, subset_size=size, repeats=repeats, seed=seed,
+                gen_subset_size=min(len(gen), 3 * size), pairwise=pairwise_chamfer_on_ray)
+            keys = [s["key"] for s in valid]
+            res.update(mmd=protocol["mean"]["mmd"], cov=protocol["mean"]["cov"], jsd=protocol["mean"]["jsd"],
+                       std=protocol["std"], novelty=M.novelty(keys, train_keys), uniqueness=M.uniqueness(keys),
+                       reference_shapes=len(ref_clouds), subset_size=size, repeats=repeats)
+            nearest[method] = pairwise_chamfer_on_ray(gen, ref_clouds).min(axis=1).tolist()
+        else:
+            res.update(mmd=None, cov=None, jsd=None, novelty=None, uniqueness=None)
+        res["seconds"] = round(time.time() - t0, 1)
+        log(f"unconditional {method}: {len(valid)}/{n_samples} valid"
+            + (f", MMD {res['mmd']:.4f}, COV {res['cov']:.3f}, JSD {res['jsd']:.4f}" if valid else ""))
+        out[method] = res
+    return out, nearest
+
+
+def evaluate_run(run: str | Path, data: str | Path | None = None, settings=SETTINGS, out: str | Path | None = None,
+                 candidates: int = 8, samples: int = 0, max_models: int = 0, seed: int = 0, steps: int | None = 50,
+                 n_points: int = M.IMAGE_POINTS, baselines=BASELINES, repeats: int = 10, truncation: float = 0.8,
+                 grid_rows: int = 8, render_size: int = 128, log=print) -> dict:
+    """Evaluate `run` (see the module docstring); writes OUT/metrics.json, OUT/per_model.json,
+    OUT/report.md and the figures, and returns the metrics. OUT defaults to <run>/eval."""
+    from ..ray_session import ray_session
+    from .report import write_report
+    run = Path(run)
+    if not (run / "diffusion" / "model.pt").is_file():
+        raise ConfigError(f"{run}: not a trained run (no diffusion/model.pt; jobs/run_all.py trains one)")
+    data = Path(data) if data else run / "data"
+    out = Path(out) if out else run / "eval"
+    bad = [s for s in settings if s not in SETTINGS]
+    if bad or not settings:
+        raise ConfigError(f"unknown setting {bad[0] if bad else ''!r}; known: {', '.join(SETTINGS)}, all")
+    unknown = [b for b in baselines if b not in BASELINES]
+    if unknown:
+        raise ConfigError(f"unknown baseline {unknown[0]!r}; known: {', '.join(BASELINES)}")
+    if candidates < 1 or n_points < 16 or samples < 0 or max_models < 0 or repeats < 1:
+        raise ConfigError("--candidates and --repeats must be at least 1, --points at least 16, "
+                          "--samples and --max-models not negative")
+    ds = EvalData(data)
+    split, rows = ds.heldout_rows()
+    if max_models:
+        rows = rows[::max(1, len(rows) // max_models)][:max_models]  # spread over the split
+    t_start = time.time()
+    metrics = {"run": str(run), "data": str(data), "split": split, "models": len(rows), "settings": list(settings),
+               "candidates": candidates, "points_per_shape": n_points, "seed": seed, "steps": steps,
+               "paper_scale": M.PAPER_SCALE, "baselines": {}}
+    records, nearest = {}, {}
+    with ray_session():
+        methods = Methods(run, ds.programs, baselines, steps, log)
+        for setting in settings:
+            t0 = time.time()
+            if setting == "unconditional":
+                n = samples or 3 * len(rows)
+                per, nearest = _unconditional(methods, ds, rows, run, n, seed, repeats, truncation, log)
+            else:
+                per, records[setting] = _pair_setting(setting, methods, ds, rows, candidates, seed, n_points,
+                                                      grid_rows if setting == "image" else 0, render_size, log)
+            for method, values in per.items():
+                values["seconds"] = values.get("seconds", round(time.time() - t0, 1))
+                if method == "full":
+                    metrics[setting] = values
+                else:
+                    metrics["baselines"].setdefault(method, {})[setting] = values
+            for name in baselines:
+                if name in methods.missing and setting in BASELINE_SETTINGS[name]:
+                    metrics["baselines"].setdefault(name, {})[setting] = {"missing": methods.missing[name]}
+            log(f"== {setting}: done in {time.time() - t0:.0f} s")
+    metrics["seconds"] = round(time.time() - t_start, 1)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    per_model = {s: [{k: v for k, v in r.items() if not k.endswith("image")} for r in rs] for s, rs in records.items()}
+    (out / "per_model.json").write_text(json.dumps({"pairs": per_model, "unconditional_nearest": nearest}, indent=1))
+    write_report(metrics, records, nearest, out)
+    log(f"evaluation of {run} written to {out} (metrics.json, report.md, grid.png, distributions.png) "
+        f"in {metrics['seconds']:.0f} s")
+    return metrics

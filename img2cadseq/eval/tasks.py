@@ -1,0 +1,106 @@
+"""The per-shape work of an evaluation, as plain functions that Ray runs in its worker
+processes (spawned, so OpenCascade never runs in a forked child): compile, sample, score.
+
+A program is passed as a `CADProgram`, a DeepCAD JSON string, or the Exception that
+stood in the way of decoding it; every function returns a dict per item and never
+raises for a bad shape: the reason goes into "error" and the batch goes on.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from . import metrics as M
+
+
+def _compile(program):
+    """program -> (shape, None), or (None, reason)."""
+    from ..cad import kernel
+    from ..cad.deepcad_json import program_from_deepcad
+    from ..cad.errors import CADError
+    if program is None:
+        return None, "no prediction"
+    if isinstance(program, Exception):
+        return None, f"{type(program).__name__}: {program}"
+    try:
+        if isinstance(program, str):
+            program = program_from_deepcad(json.loads(program))
+        return kernel.compile_valid(program)[0], None
+    except (CADError, ValueError, RuntimeError, KeyError) as e:
+        return None, f"{type(e).__name__}: {e}"
+
+
+def _render(shape, size: int):
+    from ..train.compile_check import render_shape
+    try:
+        return render_shape(shape, size)
+    except Exception:  # a figure tile, never a reason to lose the metrics
+        return None
+
+
+def pair_metrics(pred, truth, n_points: int, seed: int, render_size: int = 0) -> dict:
+    """{"metrics": reconstruction_metrics(...)} or {"error": reason}; with render_size also
+    "pred_image" / "truth_image" (render_size^2 x 3 uint8, None when there is no solid)."""
+    out = {}
+    pred_shape, reason = _compile(pred)
+    truth_shape, truth_reason = _compile(truth)
+    if render_size:
+        out["pred_image"] = _render(pred_shape, render_size) if pred_shape is not None else None
+        out["truth_image"] = _render(truth_shape, render_size) if truth_shape is not None else None
+    if truth_shape is None:
+        return {**out, "error": f"ground truth: {truth_reason}"}
+    if pred_shape is None:
+        return {**out, "error": reason}
+    try:
+        out["metrics"] = M.reconstruction_metrics(pred_shape, truth_shape, n_points, seed)
+    except (ValueError, RuntimeError) as e:
+        out["error"] = f"{type(e).__name__}: {e}"
+    return out
+
+
+def shape_cloud(program, n_points: int, seed: int, cloud: bool = True) -> dict:
+    """{"valid", "error", "key" (`geometry_key`), "cloud" (n_points, 3) in the unconditional
+    metrics' frame (`fit_unit_cube`, centroid at 0, max |coord| 1) or None}."""
+    shape, reason = _compile(program)
+    if shape is None:
+        return {"valid": False, "error": reason, "key": None, "cloud": None}
+    try:
+        key = M.geometry_key(shape)
+        pts = M.fit_unit_cube(M.surface_points(shape, n_points, seed).points) if cloud else None
+    except (ValueError, RuntimeError) as e:
+        return {"valid": False, "error": f"{type(e).__name__}: {e}", "key": None, "cloud": None}
+    return {"valid": True, "error": None, "key": key, "cloud": None if pts is None else pts.astype(np.float32)}
+
+
+def pair_chunk(items: list[tuple], n_points: int, render_size: int) -> list[dict]:
+    """pair_metrics over [(pred, truth, seed, render)]."""
+    return [pair_metrics(p, t, n_points, s, render_size if r else 0) for p, t, s, r in items]
+
+
+def cloud_chunk(items: list[tuple], n_points: int, cloud: bool) -> list[dict]:
+    """shape_cloud over [(program, seed)]."""
+    return [shape_cloud(p, n_points, s, cloud) for p, s in items]
+
+
+def chamfer_rows(gen: list[np.ndarray], ref: list[np.ndarray]) -> np.ndarray:
+    return M.pairwise_chamfer(gen, ref)
+
+
+def run_chunks(fn, items: list, chunk: int, *args, cpus: float = 1.0) -> list:
+    """fn(items[a:a+chunk], *args) on Ray tasks, results in order; Ray must be up."""
+    import ray
+    remote = ray.remote(num_cpus=cpus, max_retries=1)(fn)
+    futures = [remote.remote(items[a:a + chunk], *args) for a in range(0, len(items), chunk)]
+    return [r for part in ray.get(futures) for r in part]
+
+
+def pairwise_chamfer_on_ray(gen: list[np.ndarray], ref: list[np.ndarray], rows_per_task: int = 32) -> np.ndarray:
+    """`metrics.pairwise_chamfer(gen, ref)` (squared), its rows split over Ray tasks."""
+    import ray
+    if not gen or not ref:
+        raise ValueError("pairwise Chamfer of an empty set")
+    ref_ref = ray.put(ref)
+    remote = ray.remote(num_cpus=1, max_retries=1)(chamfer_rows)
+    futures = [remote.remote(gen[a:a + rows_per_task], ref_ref) for a in range(0, len(gen), rows_per_task)]
+    return np.concatenate(ray.get(futures), axis=0)
