@@ -153,13 +153,20 @@ class ImagePointDataset(PreparedDataset):
                 "normals": torch.from_numpy(np.array(r["normals"], np.float32))}
 
 
-def load_program_features(root: str | Path, split: str | None = None) -> list[dict]:
+def load_program_features(root: str | Path, split: str | None = None,
+                          encoding: str = "hierarchical") -> list[dict]:
     """Every program of a prepared folder (optionally one split) in memory, read column by
     column: [{"id", "split", "program_json", "eb", "sp", "sp_block", "cc", "cc_loop"}].
 
     The features are small (tens of rows per model), so the codebook stages hold them all
-    instead of reading a row group per item.
+    instead of reading a row group per item. "hierarchical" reads the features stored at
+    preparation time; any other encoding (`encoding.flat.ENCODINGS`) computes them from
+    each model's program_json.
     """
+    from ..encoding.flat import check_encoding
+    check_encoding(encoding)
+    stored = encoding == "hierarchical"
+    columns = list(ProgramDataset.columns) if stored else ["id", "program_json"]
     root = Path(root)
     manifest_path = root / "manifest.json"
     if not manifest_path.is_file():
@@ -171,9 +178,27 @@ def load_program_features(root: str | Path, split: str | None = None) -> list[di
                   if has and (split is None or s == split)]
         if not wanted:
             continue
-        cols = ShardFile(root / shard["file"]).read_columns(list(ProgramDataset.columns))
+        cols = ShardFile(root / shard["file"]).read_columns(columns)
         for r in wanted:
-            item = {k: cols[k][r] for k in ProgramDataset.columns}
+            item = {k: cols[k][r] for k in columns}
             item["split"] = shard["splits"][r]
+            if not stored:
+                item.update(program_features(item["program_json"], encoding, item["id"]))
             out.append(item)
     return out
+
+
+def program_features(program_json: str, encoding: str, model_id: str = "") -> dict:
+    """{"eb", "sp", "sp_block", "cc", "cc_loop"} of a DeepCAD program JSON in an encoding,
+    with the dtypes of the stored columns (float32 rows, int32 indices)."""
+    from ..cad.deepcad_json import program_from_deepcad
+    from ..cad.errors import CADError
+    from ..encoding.flat import encoder_for
+    try:
+        feats = encoder_for(encoding)(program_from_deepcad(json.loads(program_json), model_id))
+    except (CADError, ValueError) as e:
+        raise ValueError(f"model {model_id}: its program_json cannot be encoded ({encoding}): "
+                         f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+    return {"eb": feats.eb.astype(np.float32), "sp": feats.sp.astype(np.float32),
+            "sp_block": feats.sp_block.astype(np.int32), "cc": feats.cc.astype(np.float32),
+            "cc_loop": feats.cc_loop.astype(np.int32)}

@@ -4,8 +4,9 @@
 - sp: one sequence per program (its loops), with the block index of each loop as group;
 - cc: one sequence per loop (its curves and the closing EOS row).
 
-`LevelDataset` turns them into network inputs with a fitted `FeatureCodec`;
-`collate_level` pads a batch.
+The rows are those of either encoding (`encoding.flat.ENCODINGS`): the cut is the same,
+the codec's spec says how to read them. `LevelDataset` turns them into network inputs
+with a fitted `FeatureCodec`; `collate_level` pads a batch.
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..models.levels import CC_ARC_CLASS, LEVELS, FeatureCodec
+from ..models.levels import CC_ARC_CLASS, CC_EOS_CLASS, FeatureCodec, level_spec
 
 
 def level_sequences(level: str, programs: list[dict]) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
@@ -36,9 +37,19 @@ def level_sequences(level: str, programs: list[dict]) -> tuple[list[np.ndarray],
     return rows, groups
 
 
-def fit_codec(level: str, programs: list[dict]) -> FeatureCodec:
+def fit_codec(level: str, programs: list[dict], encoding: str = "hierarchical") -> FeatureCodec:
+    """The level's codec fitted on programs whose features are in `encoding`."""
     rows, _ = level_sequences(level, programs)
-    return FeatureCodec.fit(LEVELS[level], np.concatenate(rows))
+    return FeatureCodec.fit(level_spec(level, encoding), np.concatenate(rows))
+
+
+def circle_rows(codec: FeatureCodec, rows: np.ndarray, cls: np.ndarray) -> np.ndarray:
+    """(N,) bool: the full circles among one loop's CC rows (whose sweep the closure loss
+    cannot read from a chord). Hierarchical: Arc/Circle rows of zero length; flat: the
+    Arc/Circle row of a one-curve loop."""
+    if codec.spec.encoding == "flat":
+        return (cls == CC_ARC_CLASS) & (np.sum(cls != CC_EOS_CLASS) == 1)
+    return (cls == CC_ARC_CLASS) & (np.abs(rows[:, 0]) < 1e-12)
 
 
 def network_input(codec: FeatureCodec, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -67,8 +78,7 @@ class LevelDataset(Dataset):
         rows = self.rows[i]
         x, cont, cls = network_input(self.codec, rows)
         groups = self.groups[i] if self.groups[i] is not None else np.zeros(len(rows), np.int64)
-        circle = (cls == CC_ARC_CLASS) & (np.abs(rows[:, 0]) < 1e-12) if self.level == "cc" else \
-            np.zeros(len(rows), bool)
+        circle = circle_rows(self.codec, rows, cls) if self.level == "cc" else np.zeros(len(rows), bool)
         return {"x": torch.from_numpy(x), "cont": torch.from_numpy(cont), "cls": torch.from_numpy(cls),
                 "groups": torch.from_numpy(groups), "circle": torch.from_numpy(circle)}
 

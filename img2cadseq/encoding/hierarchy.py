@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -136,30 +137,49 @@ def _cc_row(c: Curve, heading: float) -> tuple[list[float], float]:
     return [math.hypot(ex, ey), dtheta, c.curvature, dx, dy, 0.0, 1.0, 0.0], theta + c.sweep
 
 
+EOS_ROW = (0.0,) * 7 + (1.0,)  # the CC row that ends a loop
+
+
+def loop_start(loop: Loop) -> tuple[float, float, float]:
+    """(x_0, y_0, theta_0): the start point of a loop's first curve and its start tangent."""
+    first = loop.curves[0]
+    return first.start[0], first.start[1], float(_wrap(first.start_tangent()))
+
+
 def encode_loop(loop: Loop, cfg: HierarchyConfig) -> tuple[list[float], list[list[float]]]:
     """(SP row, CC rows with the closing EOS) of a canonical loop."""
-    first = loop.curves[0]
-    theta0 = float(_wrap(first.start_tangent()))
+    x0, y0, theta0 = loop_start(loop)
     heading = theta0
     rows = []
     for c in loop.curves:
         row, heading = _cc_row(c, heading)
         rows.append(row)
-    rows.append([0.0] * 7 + [1.0])
-    sp = [loop_score(loop, cfg.alpha, cfg.beta), first.start[0], first.start[1], theta0]
+    rows.append(list(EOS_ROW))
+    sp = [loop_score(loop, cfg.alpha, cfg.beta), x0, y0, theta0]
     return sp, rows
 
 
-def encode_program(program: CADProgram, cfg: HierarchyConfig = HierarchyConfig()) -> ProgramFeatures:
+def encode_block(ext: Extrude) -> tuple[list[float], list[Loop]]:
+    """The 10-d EB row of an extrude and its loops, canonicalised, in the canonical frame
+    (in the extrude's own order)."""
+    plane, loops, depth = block_in_frame(ext)
+    onehot = [1.0 if ext.operation is op else 0.0 for op in _OPS]
+    return [*plane.normal, *plane.origin, depth, *onehot], [canonicalize_loop(lp) for lp in loops]
+
+
+LoopEncoder = Callable[[Loop], tuple[list[float], list[list[float]]]]
+
+
+def encode_blocks(program: CADProgram, loop_encoder: LoopEncoder,
+                  loop_order: Callable[[list[Loop]], list[Loop]] = list) -> ProgramFeatures:
+    """Features of a program: EB rows from `encode_block`, and per block the loops in
+    `loop_order`, each turned into (SP row, CC rows) by `loop_encoder`."""
     eb, sp, sp_block, cc, cc_loop = [], [], [], [], []
     for b, ext in enumerate(program.extrudes):
-        plane, loops, depth = block_in_frame(ext)
-        onehot = [1.0 if ext.operation is op else 0.0 for op in _OPS]
-        eb.append([*plane.normal, *plane.origin, depth, *onehot])
-        loops = [canonicalize_loop(lp) for lp in loops]
-        loops.sort(key=lambda lp: -loop_score(lp, cfg.alpha, cfg.beta))
-        for lp in loops:
-            sp_row, cc_rows = encode_loop(lp, cfg)
+        eb_row, loops = encode_block(ext)
+        eb.append(eb_row)
+        for lp in loop_order(loops):
+            sp_row, cc_rows = loop_encoder(lp)
             cc_loop += [len(sp)] * len(cc_rows)
             sp.append(sp_row)
             sp_block.append(b)
@@ -169,9 +189,15 @@ def encode_program(program: CADProgram, cfg: HierarchyConfig = HierarchyConfig()
                            np.asarray(cc_loop, np.int64))
 
 
+def encode_program(program: CADProgram, cfg: HierarchyConfig = HierarchyConfig()) -> ProgramFeatures:
+    def by_descending_score(loops: list[Loop]) -> list[Loop]:
+        return sorted(loops, key=lambda lp: -loop_score(lp, cfg.alpha, cfg.beta))
+    return encode_blocks(program, lambda lp: encode_loop(lp, cfg), by_descending_score)
+
+
 # --- decoding ---------------------------------------------------------------------------
 
-def _snap_angle(a: float, cfg: HierarchyConfig) -> float:
+def snap_angle(a: float, cfg: HierarchyConfig) -> float:
     """a moved onto the nearest multiple of cfg.angle_grid_deg when within cfg.angle_snap_deg."""
     if cfg.angle_snap_deg <= 0:
         return a
@@ -190,10 +216,10 @@ def decode_loop(sp_row, cc_rows, cfg: HierarchyConfig = HierarchyConfig()) -> Lo
     `snap_tolerance` x its size is closed by spreading the gap over all its vertices.
     """
     p = (float(sp_row[1]), float(sp_row[2]))
-    heading = _snap_angle(float(sp_row[3]), cfg)
+    heading = snap_angle(float(sp_row[3]), cfg)
     curves: list[Curve] = []
     rows = list(cc_rows)
-    n_curves = next((k for k, r in enumerate(rows) if int(np.argmax(r[5:8])) == EOS), len(rows))
+    n_curves = n_curve_rows(rows)
     # a full circle is a loop of its own: in a longer loop an Arc/Circle row is an arc
     circle_ratio = cfg.circle_chord_ratio if n_curves == 1 else 0.0
     for row in rows:
@@ -201,7 +227,7 @@ def decode_loop(sp_row, cc_rows, cfg: HierarchyConfig = HierarchyConfig()) -> Lo
         if kind == EOS:
             break
         dtheta, kappa, dx, dy = (float(v) for v in row[1:5])  # the chord length is |(dx, dy)|
-        theta = _snap_angle(heading + dtheta, cfg)
+        theta = snap_angle(heading + dtheta, cfg)
         ct, st = math.cos(theta), math.sin(theta)
         if kind == LINE:
             if cfg.angle_snap_deg > 0:  # a lossy line runs along its (snapped) tangent
@@ -216,7 +242,7 @@ def decode_loop(sp_row, cc_rows, cfg: HierarchyConfig = HierarchyConfig()) -> Lo
             heading = theta
             end = p
         else:
-            sweep = _snap_angle(2.0 * math.atan2(dy, dx), cfg)
+            sweep = snap_angle(2.0 * math.atan2(dy, dx), cfg)
             chord = math.hypot(dx, dy)
             if cfg.angle_snap_deg > 0:  # the chord leaves at half the sweep from the tangent
                 dx, dy = chord * math.cos(sweep / 2), chord * math.sin(sweep / 2)
@@ -227,12 +253,23 @@ def decode_loop(sp_row, cc_rows, cfg: HierarchyConfig = HierarchyConfig()) -> Lo
                 curves.append(Arc(p, end, sweep))
             heading = theta + sweep
         p = end
+    return Loop(tuple(close_near_gap(curves, cfg)))
+
+
+def n_curve_rows(rows) -> int:
+    """How many rows of a loop's CC rows come before its first EOS row (all when none)."""
+    return next((k for k, r in enumerate(rows) if int(np.argmax(r[5:8])) == EOS), len(rows))
+
+
+def close_near_gap(curves: list[Curve], cfg: HierarchyConfig) -> list[Curve]:
+    """The curves of a decoded path, closed (`_close_path`) when its end misses its start
+    by less than `cfg.snap_tolerance` x its bounding-box diagonal; a full circle as is."""
     if len(curves) > 1 or (curves and not isinstance(curves[0], Circle)):
         x0, y0, x1, y1 = g2.merge_bboxes(g2.curve_bbox(c) for c in curves)
         gap = np.subtract(curves[0].start, curves[-1].end)
         if 0 < math.hypot(*gap) <= cfg.snap_tolerance * math.hypot(x1 - x0, y1 - y0):
             curves = _close_path(curves, gap)
-    return Loop(tuple(curves))
+    return curves
 
 
 def _close_path(curves: list[Curve], gap) -> list[Curve]:
@@ -248,21 +285,35 @@ def _close_path(curves: list[Curve], gap) -> list[Curve]:
     return out
 
 
-def decode_program(feats: ProgramFeatures, cfg: HierarchyConfig = HierarchyConfig(),
-                   name: str = "") -> CADProgram:
+def decode_block(row, loops: list[Loop], index: int) -> Extrude:
+    """The one-sided extrude of an EB row (block `index`, 0-based) over decoded loops; loops
+    are regrouped into profiles by nesting and empty ones left out."""
+    row = np.asarray(row, float)
+    n = row[0:3] / np.linalg.norm(row[0:3])
+    cx, cy = canonical_frame(n)
+    plane = SketchPlane(tuple(row[3:6].tolist()), tuple(cx.tolist()), tuple(cy.tolist()), tuple(n.tolist()))
+    onehot = row[7:10]
+    op = _OPS[int(np.argmax(onehot))] if onehot.max() >= 0.5 else Operation.INTERSECT
+    profiles = tuple(g2.loops_to_profiles([lp for lp in loops if lp.curves]))
+    return Extrude(plane, profiles, Extent(ExtentType.ONE_SIDE, float(row[6])), op, f"Extrude {index + 1}")
+
+
+LoopDecoder = Callable[[np.ndarray, np.ndarray, HierarchyConfig], Loop]
+
+
+def decode_blocks(feats: ProgramFeatures, loop_decoder: LoopDecoder, cfg: HierarchyConfig,
+                  name: str = "") -> CADProgram:
+    """Features -> program: each block's loops rebuilt by loop_decoder(SP row, CC rows, cfg)."""
     extrudes = []
     for b, row in enumerate(np.asarray(feats.eb, float)):
-        n = row[0:3] / np.linalg.norm(row[0:3])
-        cx, cy = canonical_frame(n)
-        plane = SketchPlane(tuple(row[3:6].tolist()), tuple(cx.tolist()), tuple(cy.tolist()), tuple(n.tolist()))
-        onehot = row[7:10]
-        op = _OPS[int(np.argmax(onehot))] if onehot.max() >= 0.5 else Operation.INTERSECT
-        loops = [decode_loop(feats.sp[i], feats.loop_rows(i), cfg) for i in np.flatnonzero(feats.sp_block == b)]
-        loops = [lp for lp in loops if lp.curves]
-        profiles = tuple(g2.loops_to_profiles(loops))
-        extrudes.append(Extrude(plane, profiles, Extent(ExtentType.ONE_SIDE, float(row[6])), op,
-                                f"Extrude {b + 1}"))
+        loops = [loop_decoder(feats.sp[i], feats.loop_rows(i), cfg) for i in np.flatnonzero(feats.sp_block == b)]
+        extrudes.append(decode_block(row, loops, b))
     return CADProgram(tuple(extrudes), name)
+
+
+def decode_program(feats: ProgramFeatures, cfg: HierarchyConfig = HierarchyConfig(),
+                   name: str = "") -> CADProgram:
+    return decode_blocks(feats, decode_loop, cfg, name)
 
 
 # --- losses -----------------------------------------------------------------------------

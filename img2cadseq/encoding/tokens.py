@@ -18,7 +18,9 @@ layout was built from, plus END.
 `HierarchicalTokenizer` holds the three trained VQ-VAEs (`models.vqvae`) and turns
 program features into sequences (`encode`) and sequences into features and programs
 (`decode`); decoding is lenient where a lossy code makes a program almost valid (loops
-snapped closed, near-zero chords read as circles) and reports what it cannot read.
+snapped closed, near-zero chords read as circles) and reports what it cannot read. The
+tokenizer's `encoding` ("hierarchical", or the ablation's "flat", `encoding.flat`) is
+the one its codecs were trained on; it picks the decoder.
 """
 from __future__ import annotations
 
@@ -30,7 +32,9 @@ import torch
 
 from ..cad.errors import CADError
 from ..cad.program import CADProgram
-from .hierarchy import HierarchyConfig, ProgramFeatures, decode_program
+from ..config import ConfigError
+from .flat import decoder_for
+from .hierarchy import HierarchyConfig, ProgramFeatures
 
 PAD, END = 0, 1
 N_SPECIAL = 2
@@ -190,11 +194,13 @@ def _pad_batch(seqs: list[np.ndarray], value=0) -> tuple[torch.Tensor, torch.Ten
 class HierarchicalTokenizer:
     """Program features <-> token sequences through the three level VQ-VAEs.
 
-    models: {"eb"|"sp"|"cc": (LevelVQVAE, FeatureCodec)}; layout defaults to the models'
-    codebook sizes and `seq_len` (set it with `fit_length`).
+    models: {"eb"|"sp"|"cc": (LevelVQVAE, FeatureCodec)}, all three on one encoding
+    (ConfigError otherwise); layout defaults to the models' codebook sizes and `seq_len`
+    (set it with `fit_length`).
     """
 
     def __init__(self, models: dict, seq_len: int = 0, device: str | torch.device = "cpu", batch_size: int = 512):
+        self.encoding = shared_encoding({k: c for k, (_, c) in models.items()})
         self.models = {k: (m.eval().to(device), c) for k, (m, c) in models.items()}
         sizes = {k: m.cfg.codebook_size for k, (m, _) in self.models.items()}
         self.layout = TokenLayout(sizes["eb"], sizes["sp"], sizes["cc"], seq_len)
@@ -301,7 +307,7 @@ class HierarchicalTokenizer:
                 out.append(p)
                 continue
             try:
-                out.append(features_to_program(next(feats), f"{name_prefix}_{i:05d}"))
+                out.append(features_to_program(next(feats), f"{name_prefix}_{i:05d}", encoding=self.encoding))
             except (CADError, ValueError, ZeroDivisionError) as e:
                 out.append(e)
         return out
@@ -313,13 +319,25 @@ class HierarchicalTokenizer:
                 raise TokenError(f"{level}: more than {limit} rows in one sequence")
 
 
-def features_to_program(feats: ProgramFeatures, name: str = "", cfg: HierarchyConfig = LENIENT) -> CADProgram:
-    """Decoded (lossy) features -> program: normals renormalised, depths made positive."""
+def shared_encoding(codecs: dict) -> str:
+    """The one encoding of a tokenizer's codecs ({level: FeatureCodec}); ConfigError on a mix."""
+    found = {level: codec.spec.encoding for level, codec in codecs.items()}
+    if len(set(found.values())) != 1:
+        raise ConfigError("the VQ-VAE levels were trained on different encodings: "
+                          + ", ".join(f"{level} {enc}" for level, enc in sorted(found.items())))
+    return next(iter(found.values()))
+
+
+def features_to_program(feats: ProgramFeatures, name: str = "", cfg: HierarchyConfig = LENIENT,
+                        encoding: str = "hierarchical") -> CADProgram:
+    """Decoded (lossy) features -> program with the encoding's decoder: normals
+    renormalised, depths made positive."""
+    decode = decoder_for(encoding)
     eb = np.array(feats.eb, float)
     if np.any(np.linalg.norm(eb[:, 0:3], axis=1) < 1e-6):
         raise ValueError("a sketch normal is zero")
     eb[:, 6] = np.maximum(np.abs(eb[:, 6]), 1e-3)
-    program = decode_program(ProgramFeatures(eb, feats.sp, feats.sp_block, feats.cc, feats.cc_loop), cfg, name)
+    program = decode(ProgramFeatures(eb, feats.sp, feats.sp_block, feats.cc, feats.cc_loop), cfg, name)
     if not program.extrudes or any(not e.profiles for e in program.extrudes):
         raise ValueError("an extrude has no closed profile")
     return program

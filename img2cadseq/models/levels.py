@@ -20,15 +20,29 @@ with phi = atan2(dy, dx) the chord's direction in the curve's frame (half the sw
 an arc, 0 for a line). asinh keeps a roughly uniform relative precision on lengths and
 radii; (cos phi, sin phi) carries the sweep independently of the size. Back in raw
 units (dx, dy) = l * (cos phi, sin phi) / |(cos phi, sin phi)|.
+
+The ablation's flat encoding (`encoding.flat`) has its own specs, `LEVELS["<level>_flat"]`
+(`level_spec(level, "flat")`), with the same shapes so the same networks read them:
+EB and SP are the hierarchical specs (the SP row's column 0 is a size term there, not
+S_m); CC (8) is [x, y, x_m, y_m, sweep] + the same type one-hot, absolute coordinates
+standardised directly (no "curve" transform). Its sweep is not an angle column: it is
+not periodic (a circle's 2*pi is not an arc's 0). A codec's state names its level and
+encoding, so `FeatureCodec.from_state_dict` restores either.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 
+from ..encoding.flat import check_encoding
 from ..encoding.hierarchy import CC_DIM, EB_DIM, SP_DIM
+
+
+def spec_key(level: str, encoding: str) -> str:
+    """A spec's key in LEVELS: the level name, with "_<encoding>" for the non-default encodings."""
+    return level if encoding == "hierarchical" else f"{level}_{encoding}"
 
 
 @dataclass(frozen=True)
@@ -41,6 +55,11 @@ class LevelSpec:
     transform: str = "none"              # "curve": the CC level's scale-free form (module docstring)
     group_ids: bool = False              # rows carry a group index (SP: the block of each loop)
     angles: tuple[int, ...] = ()         # raw columns that are angles (compared on the circle)
+    encoding: str = "hierarchical"       # which row encoding the level reads (`encoding.flat.ENCODINGS`)
+
+    @property
+    def key(self) -> str:
+        return spec_key(self.name, self.encoding)
 
     @property
     def input_dim(self) -> int:
@@ -57,14 +76,28 @@ class LevelSpec:
         return cls.astype(np.int64)
 
 
-LEVELS: dict[str, LevelSpec] = {
-    "eb": LevelSpec("eb", EB_DIM, (0, 1, 2, 3, 4, 5, 6), (7, 8, 9), 4),
-    "sp": LevelSpec("sp", SP_DIM, (0, 1, 2, 3), (), 0, group_ids=True, angles=(3,)),
-    "cc": LevelSpec("cc", CC_DIM, (0, 1, 2, 3, 4), (5, 6, 7), 3, transform="curve", angles=(1,)),
-}
+_HIERARCHICAL = (
+    LevelSpec("eb", EB_DIM, (0, 1, 2, 3, 4, 5, 6), (7, 8, 9), 4),
+    LevelSpec("sp", SP_DIM, (0, 1, 2, 3), (), 0, group_ids=True, angles=(3,)),
+    LevelSpec("cc", CC_DIM, (0, 1, 2, 3, 4), (5, 6, 7), 3, transform="curve", angles=(1,)),
+)
+_FLAT = (
+    replace(_HIERARCHICAL[0], encoding="flat"),
+    replace(_HIERARCHICAL[1], encoding="flat"),
+    LevelSpec("cc", CC_DIM, (0, 1, 2, 3, 4), (5, 6, 7), 3, encoding="flat"),
+)
+LEVELS: dict[str, LevelSpec] = {spec.key: spec for spec in (*_HIERARCHICAL, *_FLAT)}
 CC_EOS_CLASS = 2
 CC_ARC_CLASS = 1
 LENGTH_SCALE = 0.01  # normalised units: lengths well above it are compared relatively
+
+
+def level_spec(level: str, encoding: str = "hierarchical") -> LevelSpec:
+    """The spec of level "eb" | "sp" | "cc" under an encoding ("hierarchical" | "flat")."""
+    key = spec_key(level, check_encoding(encoding))
+    if key not in LEVELS:
+        raise ValueError(f"unknown level {level!r}; known: eb, sp, cc")
+    return LEVELS[key]
 
 
 def _to_net(spec: LevelSpec, cont, xp):
@@ -135,9 +168,11 @@ class FeatureCodec:
         return eta * (self.hi - self.lo) / levels
 
     def state_dict(self) -> dict:
-        return {"level": self.spec.name, "mean": self.mean.tolist(), "std": self.std.tolist(),
-                "lo": self.lo.tolist(), "hi": self.hi.tolist()}
+        return {"level": self.spec.name, "encoding": self.spec.encoding, "mean": self.mean.tolist(),
+                "std": self.std.tolist(), "lo": self.lo.tolist(), "hi": self.hi.tolist()}
 
     @classmethod
     def from_state_dict(cls, state: dict) -> "FeatureCodec":
-        return cls(LEVELS[state["level"]], state["mean"], state["std"], state["lo"], state["hi"])
+        """Also reads states written before codecs recorded their encoding (hierarchical)."""
+        spec = level_spec(state["level"], state.get("encoding", "hierarchical"))
+        return cls(spec, state["mean"], state["std"], state["lo"], state["hi"])

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 
 from ..config import ConfigError, read_config_file
+from ..encoding.flat import ENCODINGS
 from .config import PROFILES, apply_overrides
 
 LEVELS = ("eb", "sp", "cc")
@@ -65,11 +66,12 @@ def run_vqvae(args) -> int:
     from .vqvae_stage import train_vqvae
     levels = LEVELS if args.level == "all" else (args.level,)
     profile = args.profile or _default_profile()
+    extra = {"encoding": args.encoding} if args.encoding else {}
     cfgs = []
     for level in levels:
         cfg = vqvae_profile(profile, level)
         cfg = apply_overrides(cfg, _file_overrides(args), args.config or "config")
-        cfgs.append(apply_overrides(cfg, {**_overrides(args), "level": level}))
+        cfgs.append(apply_overrides(cfg, {**_overrides(args), **extra, "level": level}))
     train_vqvae(cfgs)
     if args.level == "all":
         evaluate_autoencoding(args.run, args.data)
@@ -130,6 +132,8 @@ def add_train_parsers(top) -> None:
     p = train.add_parser("vqvae", help="the three codebooks (then tokens and the autoencoding check with --level all)")
     p.add_argument("--level", choices=(*LEVELS, "all"), default="all")
     p.add_argument("--data", required=True, help="prepared data folder")
+    p.add_argument("--encoding", choices=tuple(ENCODINGS),
+                   help="hierarchical (default: the paper's) | flat (the ablation's HNC-CAD-like encoding)")
     add_common_arguments(p)
     p.set_defaults(func=run_vqvae)
     p = train.add_parser("diffusion", help="the VQ-Diffusion model on <run>/tokens (conditioned on z_P "

@@ -60,6 +60,14 @@ class VQVAEStageConfig:
     resources: TrainResources = field(default_factory=TrainResources)
     restart_every: int = 100       # steps between dead-code restarts
     amp: bool = True               # bf16 autocast on CUDA (ignored on CPU)
+    # "hierarchical": the paper's encoding (the features stored at preparation time);
+    # "flat": the ablation's HNC-CAD-like encoding (`encoding.flat`), computed from each
+    # model's program_json. Recorded in every exported model.pt (its codec state).
+    encoding: str = "hierarchical"
+
+    def __post_init__(self):
+        from ..encoding.flat import check_encoding
+        check_encoding(self.encoding)
 
 
 @dataclass

@@ -3,7 +3,9 @@ VQ-VAEs (`<run>/tokens/`), and measure how well the codebooks autoencode held-ou
 programs (`<run>/vqvae/autoencode.json`).
 
 `<run>/tokens/tokens.npz`: ids (N,), splits (N,), tokens (N, seq_len) int32, padded with
-PAD after END; `<run>/tokens/layout.json`: the `TokenLayout` plus where the data came from.
+PAD after END; `<run>/tokens/layout.json`: the `TokenLayout` plus where the data came from
+and the encoding. Both stages read the program features in the encoding the run's
+VQ-VAEs were trained on (recorded in `<run>/vqvae/*/model.pt`).
 """
 from __future__ import annotations
 
@@ -23,7 +25,7 @@ from .vqvae_stage import heldout_split
 def encode_tokens(run: str | Path, data: str | Path, log=print) -> dict:
     run, data = Path(run).resolve(), Path(data).resolve()
     tokenizer = HierarchicalTokenizer.load(run / "vqvae")
-    programs = load_program_features(data)
+    programs = load_program_features(data, encoding=tokenizer.encoding)
     codes = tokenizer.encode_codes(programs)
     unpadded = [assemble(c, tokenizer.layout, pad=False) for c in codes]
     tokenizer.fit_length(unpadded)
@@ -35,7 +37,8 @@ def encode_tokens(run: str | Path, data: str | Path, log=print) -> dict:
                         splits=np.array([p["split"] for p in programs]), tokens=tokens)
     lengths = np.array([len(s) for s in unpadded])
     summary = {"layout": layout.to_dict(), "vocab_size": layout.vocab_size, "data": str(data),
-               "programs": len(programs), "length_mean": float(lengths.mean()), "length_max": int(lengths.max())}
+               "encoding": tokenizer.encoding, "programs": len(programs), "length_mean": float(lengths.mean()),
+               "length_max": int(lengths.max())}
     (out / "layout.json").write_text(json.dumps(summary, indent=1))
     log(f"tokens: {len(programs)} programs, seq_len {layout.seq_len}, vocab {layout.vocab_size}, in {out}")
     return summary
@@ -57,7 +60,7 @@ def evaluate_autoencoding(run: str | Path, data: str | Path, log=print) -> dict:
     and how many come back with the same structure (blocks, loops, curves per loop)."""
     run, data = Path(run).resolve(), Path(data).resolve()
     tokenizer = HierarchicalTokenizer.load(run / "vqvae")
-    programs = load_program_features(data)
+    programs = load_program_features(data, encoding=tokenizer.encoding)
     split = heldout_split(programs)
     held = [p for p in programs if p["split"] == split]
     if not held:

@@ -3,6 +3,10 @@
 `train_vqvae(cfg)` (driver): fits the level's feature codec on the train split, runs
 `train_loop_per_worker` on a TorchTrainer, measures DeepCAD's autoencoding accuracies on
 the held-out split and writes `<run>/vqvae/<level>/model.pt`.
+
+`VQVAEStageConfig.encoding` picks the row encoding ("hierarchical", or the ablation's
+"flat", `encoding.flat`); each level's codec records it, so the workers, the exported
+model.pt and the token stage read the same features without being told.
 """
 from __future__ import annotations
 
@@ -59,7 +63,8 @@ def _train_level(level_config: dict, config: dict, current: dict | None, done: d
     if rank == 0:
         log.dir.mkdir(parents=True, exist_ok=True)
     codec = FeatureCodec.from_state_dict(level_config["codec"])
-    dataset = LevelDataset(model_cfg.level, load_program_features(config["data"], "train"), codec, model_cfg.max_len)
+    programs = load_program_features(config["data"], "train", codec.spec.encoding)
+    dataset = LevelDataset(model_cfg.level, programs, codec, model_cfg.max_len)
     loader = DataLoader(dataset, batch_size=sched["batch_size"], shuffle=True, collate_fn=collate_level,
                         drop_last=len(dataset) >= 2 * sched["batch_size"] * world)
     loader = ray.train.torch.prepare_data_loader(loader, move_to_device=False)
@@ -133,40 +138,50 @@ def evaluate_level(model: LevelVQVAE, codec: FeatureCodec, programs: list[dict],
             "codes_used": len(used), "codebook_size": model.cfg.codebook_size}
 
 
+def level_model_config(cfg: VQVAEStageConfig, longest: int) -> VQVAEConfig:
+    """The level's network config: max_len covers the longest sequence; the flat CC level
+    has no loop-closure loss (it reads relative rows, see `encoding.flat`)."""
+    closure = {"lambda_closure": 0.0} if cfg.encoding != "hierarchical" and cfg.level == "cc" else {}
+    return dataclasses.replace(cfg.model, level=cfg.level, max_len=max(cfg.model.max_len, longest), **closure)
+
+
 def train_vqvae(cfgs: list[VQVAEStageConfig], log=print) -> dict:
     """Train the given levels (one worker group, one after the other), then evaluate
     each on the held-out split and export `<run>/vqvae/<level>/model.pt`.
 
-    Schedule and resources come from the first config (they must agree); the Ray run is
-    named after the levels, so rerunning the same levels into the same run folder
-    resumes an interrupted run.
+    Schedule, resources and encoding come from the first config (they must agree); the
+    Ray run is named after the levels (and a non-default encoding), so rerunning the
+    same levels into the same run folder resumes an interrupted run.
     """
     first = cfgs[0]
     for cfg in cfgs:
         if cfg.level not in ("eb", "sp", "cc"):
             raise ConfigError(f"unknown level {cfg.level!r}; known: eb, sp, cc")
-        if (cfg.run, cfg.data, cfg.resources, cfg.schedule) != (first.run, first.data, first.resources, first.schedule):
-            raise ConfigError("levels trained together need the same run, data, schedule and resources")
+        if (cfg.run, cfg.data, cfg.resources, cfg.schedule, cfg.encoding) != \
+                (first.run, first.data, first.resources, first.schedule, first.encoding):
+            raise ConfigError("levels trained together need the same run, data, schedule, resources and encoding")
     data, run = Path(first.data).resolve(), Path(first.run).resolve()
-    programs = load_program_features(data)
+    programs = load_program_features(data, encoding=first.encoding)
     train = [p for p in programs if p["split"] == "train"]
     if not train:
         raise ConfigError(f"{data}: no training programs (prepare a dataset with programs first)")
     stage_dir = run / "vqvae"
     levels, codecs = [], {}
     for cfg in cfgs:
-        codecs[cfg.level] = fit_codec(cfg.level, train)
+        codecs[cfg.level] = fit_codec(cfg.level, train, cfg.encoding)
         longest = max(len(r) for r in level_sequences(cfg.level, programs)[0])
-        model_cfg = dataclasses.replace(cfg.model, level=cfg.level, max_len=max(cfg.model.max_len, longest))
+        model_cfg = level_model_config(cfg, longest)
         levels.append({"model": dataclasses.asdict(model_cfg), "codec": codecs[cfg.level].state_dict()})
-        log(f"vqvae {cfg.level}: {len(train)} training programs, longest sequence {longest}")
+        log(f"vqvae {cfg.level}: {len(train)} training programs, longest sequence {longest}"
+            + (f", {cfg.encoding} encoding" if cfg.encoding != "hierarchical" else ""))
     loop_config = {"data": str(data), "stage_dir": str(stage_dir), "levels": levels,
                    "schedule": dataclasses.asdict(first.schedule), "resources": dataclasses.asdict(first.resources),
                    "restart_every": first.restart_every, "amp": first.amp}
     log(f"vqvae: {first.resources.num_workers} worker(s), stage folder {stage_dir}")
     t0 = time.time()
+    suffix = "" if first.encoding == "hierarchical" else f"_{first.encoding}"
     state, _ = fit_stage(train_loop_per_worker, loop_config, stage_dir, first.resources,
-                         name="train_" + "_".join(cfg.level for cfg in cfgs))
+                         name="train_" + "_".join(cfg.level for cfg in cfgs) + suffix)
     split = heldout_split(programs)
     held = [p for p in programs if p["split"] == split]
     all_metrics = {}
