@@ -157,3 +157,55 @@ def test_reconstruct_without_a_trained_run_is_exit_2(tmp_path):
     r = subprocess.run([*CLI, "reconstruct", "--points", str(cloud), "-o", str(tmp_path / "o.step"), "--checkpoint",
                         str(tmp_path / "no-run")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "no diffusion/model.pt" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.slow
+def test_run_all_evaluates_every_setting_with_the_baselines_beside_the_full_model(demo_run):
+    out, _ = demo_run
+    import torch
+    assert torch.load(out / "baselines" / "no_bridge" / "diffusion" / "model.pt",
+                      weights_only=False)["condition"] == "image_features"
+    assert torch.load(out / "baselines" / "flat_codebook" / "vqvae" / "cc" / "model.pt",
+                      weights_only=False)["codec"]["encoding"] == "flat"
+    metrics = json.loads((out / "eval" / "metrics.json").read_text())
+    expected = {"image": ("cd", "hf", "seg_acc"), "points": ("acc_err", "comp_err", "precision", "recall"),
+                "unconditional": ("mmd", "cov", "jsd", "ir", "novelty", "uniqueness")}
+    for setting, keys in expected.items():
+        assert set(keys) <= set(metrics[setting]), setting  # None where no prediction was valid
+    for name, settings in {"retrieval": ("image", "points"), "flat_codebook": ("image", "points", "unconditional"),
+                           "no_bridge": ("image", "unconditional")}.items():
+        for setting in settings:
+            assert set(expected[setting]) <= set(metrics["baselines"][name][setting]), (name, setting)
+    # retrieval returns a training part, which always compiles: every held-out model is scored
+    retrieval = metrics["baselines"]["retrieval"]["image"]
+    assert retrieval["scored"] == retrieval["models"] == metrics["models"] and 0 <= retrieval["seg_acc"] <= 1
+    assert 0 <= metrics["unconditional"]["ir"] <= 1
+    report = (out / "eval" / "report.md").read_text()
+    assert "## Image-conditioned" in report and "this run: Model 1" in report and "paper: Model 3" in report
+    for figure in ("grid.png", "distributions.png"):
+        assert (out / "eval" / figure).stat().st_size > 1000
+
+
+@pytest.mark.slow
+def test_evaluate_job_alone_on_one_setting(demo_run, tmp_path):
+    run, _ = demo_run
+    r = subprocess.run([sys.executable, str(REPO / "jobs" / "evaluate.py"), "--run", str(run), "--setting", "points",
+                        "--baselines", "retrieval", "--points", "1000", "--candidates", "2", "--steps", "10",
+                        "-o", str(tmp_path / "ev")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    metrics = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    assert metrics["settings"] == ["points"] and "image" not in metrics and metrics["points_per_shape"] == 1000
+    assert set(metrics["baselines"]) == {"retrieval"}
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--run", "NO_RUN"], "not a trained run"),
+    (["--run", "NO_RUN", "--setting", "sketches"], "invalid choice"),
+    (["--run", "NO_RUN", "--baselines", "oracle"], "unknown 'oracle'"),
+])
+def test_evaluate_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
+    args = [str(tmp_path / "no-run") if a == "NO_RUN" else a for a in args]
+    r = subprocess.run([sys.executable, str(REPO / "jobs" / "evaluate.py"), *args], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert message in r.stderr and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
