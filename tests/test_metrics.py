@@ -232,6 +232,13 @@ def test_repeated_subset_protocol():
     assert single["mean"]["cov"] == pytest.approx(1 / 3) and single["std"]["cov"] == pytest.approx(0.0)
     with pytest.raises(ValueError):
         M.repeated_subset_protocol(ref, ref, subset_size=7, repeats=1)
+    # a precomputed full matrix (as the evaluation job passes) gives the same figures
+    gen = clouds(4, n=60, seed=5)
+    full = M.pairwise_chamfer(gen, ref)
+    assert M.repeated_subset_protocol(gen, ref, 3, 4, seed=2, distances=full) == \
+        M.repeated_subset_protocol(gen, ref, 3, 4, seed=2)
+    with pytest.raises(ValueError):
+        M.repeated_subset_protocol(gen, ref, 3, 4, distances=full[:, :2])
 
 
 def test_invalid_rate_and_program_validity():

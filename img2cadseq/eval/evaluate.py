@@ -8,8 +8,10 @@ baselines beside the full model (`jobs/evaluate.py`).
 - points: the model's ground-truth cloud (the prepared points) as the input; scored the
   same way, reported as the paper's Tab. 2 (Acc Err, Comp Err, Precision, Recall).
 - unconditional: `samples` sequences with the null condition (default 3 x the held-out
-  models, as BrepGen's protocol) -> IR, and for the valid ones MMD, COV, JSD against the
-  held-out shapes (2,000 points each, `fit_unit_cube`d, the repeated-subset protocol),
+  models, at most 3,000, as BrepGen's protocol) -> IR, and for the valid ones MMD, COV,
+  JSD against all the held-out shapes (`max_models` limits only the conditioned
+  settings; 2,000 points each, `fit_unit_cube`d, the repeated-subset protocol: draws of
+  min(1,000, held-out) references, so a split under 1,000 gives identical draws),
   Novelty against the training shapes and Uniqueness within the batch (both by
   `metrics.geometry_key`; the token-sequence versions are reported beside them).
 
@@ -35,7 +37,6 @@ from .dataset import EvalData
 
 SETTINGS = ("image", "points", "unconditional")
 PAIR_KEYS = ("cd", "cd_squared", "hf", "seg_acc", "acc_err", "comp_err", "precision", "recall")
-PAIR_CHUNK = 4
 
 
 def _best_program(cands) -> dict:
@@ -148,19 +149,19 @@ def _clouds(items: list[tuple], n_points: int, cloud: bool = True) -> list[dict]
     return run_chunks(cloud_chunk, items, 8, n_points, cloud)
 
 
-def _unconditional(methods: Methods, ds: EvalData, rows: list[int], run: Path, n_samples: int, seed: int,
+def _unconditional(methods: Methods, ds: EvalData, held_ids: list[str], run: Path, n_samples: int, seed: int,
                    repeats: int, truncation: float, log) -> tuple[dict, dict]:
-    """({method: metrics}, {method: per-sample nearest-reference distances})."""
+    """({method: metrics}, {method: per-sample squared Chamfer to the nearest held-out shape})."""
     from ..generation import sample_tokens
+    from ..train.tokens_stage import load_tokens
     from .tasks import pairwise_chamfer_on_ray
-    held_ids = [ds.images.ids[r] for r in rows]
-    ref = [r for r in _clouds([(ds.programs[m], seed + i) for i, m in enumerate(held_ids)], M.UNCONDITIONAL_POINTS)
-           if r["valid"]]
-    train_ids = ds.ids("train")
-    train_keys = {r["key"] for r in _clouds([(ds.programs[m], 0) for m in train_ids], 1, cloud=False) if r["valid"]}
-    if len(ref) < 1:
+    ref = [r["cloud"] for r in _clouds([(ds.programs[m], seed + i) for i, m in enumerate(held_ids)],
+                                       M.UNCONDITIONAL_POINTS) if r["valid"]]
+    if not ref:
         raise ConfigError("unconditional: no held-out ground truth compiles")
-    ref_clouds = [r["cloud"] for r in ref]
+    train_keys = {r["key"] for r in _clouds([(ds.programs[m], 0) for m in ds.ids("train")], 1, cloud=False)
+                  if r["valid"]}
+    size = min(1000, len(ref))
     out, nearest = {}, {}
     for method, sampler in methods.samplers().items():
         t0 = time.time()
@@ -169,27 +170,23 @@ def _unconditional(methods: Methods, ds: EvalData, rows: list[int], run: Path, n
         programs = sampler.tokenizer.decode(tokens, name_prefix="sample")
         shapes = _clouds([(p, seed + i) for i, p in enumerate(programs)], M.UNCONDITIONAL_POINTS)
         valid = [s for s in shapes if s["valid"]]
-        folder = run if method == "full" else baseline_dir(run, method)
-        from ..train.tokens_stage import load_tokens
-        arrays, _ = load_tokens(folder)
+        arrays, _ = load_tokens(run if method == "full" else baseline_dir(run, method))
         train_tokens = {tuple(t) for t in arrays["tokens"][arrays["splits"] == "train"].tolist()}
+        seqs = [tuple(t) for t in tokens.tolist()]
         res = {"samples": n_samples, "valid": len(valid), "ir": M.invalid_rate([s["valid"] for s in shapes]),
                "failures": dict(Counter(s["error"].split(":")[0] for s in shapes if not s["valid"])),
-               "novelty_tokens": M.novelty([tuple(t) for t in tokens.tolist()], train_tokens),
-               "uniqueness_tokens": M.uniqueness([tuple(t) for t in tokens.tolist()])}
+               "novelty_tokens": M.novelty(seqs, train_tokens), "uniqueness_tokens": M.uniqueness(seqs),
+               "reference_shapes": len(ref), "subset_size": size, "repeats": repeats,
+               "mmd": None, "cov": None, "jsd": None, "novelty": None, "uniqueness": None}
         if valid:
             gen = [s["cloud"] for s in valid]
-            size = min(1000, len(ref_clouds))
-            protocol = M.repeated_subset_protocol(
-                gen, ref_clouds, subset_size=size, repeats=repeats, seed=seed,
-                gen_subset_size=min(len(gen), 3 * size), pairwise=pairwise_chamfer_on_ray)
+            full = pairwise_chamfer_on_ray(gen, ref)  # once; the protocol's draws slice it
+            protocol = M.repeated_subset_protocol(gen, ref, subset_size=size, repeats=repeats, seed=seed,
+                                                  gen_subset_size=min(len(gen), 3 * size), distances=full)
             keys = [s["key"] for s in valid]
             res.update(mmd=protocol["mean"]["mmd"], cov=protocol["mean"]["cov"], jsd=protocol["mean"]["jsd"],
-                       std=protocol["std"], novelty=M.novelty(keys, train_keys), uniqueness=M.uniqueness(keys),
-                       reference_shapes=len(ref_clouds), subset_size=size, repeats=repeats)
-            nearest[method] = pairwise_chamfer_on_ray(gen, ref_clouds).min(axis=1).tolist()
-        else:
-            res.update(mmd=None, cov=None, jsd=None, novelty=None, uniqueness=None)
+                       std=protocol["std"], novelty=M.novelty(keys, train_keys), uniqueness=M.uniqueness(keys))
+            nearest[method] = full.min(axis=1).tolist()
         res["seconds"] = round(time.time() - t0, 1)
         log(f"unconditional {method}: {len(valid)}/{n_samples} valid"
             + (f", MMD {res['mmd']:.4f}, COV {res['cov']:.3f}, JSD {res['jsd']:.4f}" if valid else ""))
@@ -221,6 +218,7 @@ def evaluate_run(run: str | Path, data: str | Path | None = None, settings=SETTI
                           "--samples and --max-models not negative")
     ds = EvalData(data)
     split, rows = ds.heldout_rows()
+    held_ids = [ds.images.ids[r] for r in rows]  # the unconditional reference: the whole split
     if max_models:
         rows = rows[::max(1, len(rows) // max_models)][:max_models]  # spread over the split
     t_start = time.time()
@@ -233,8 +231,8 @@ def evaluate_run(run: str | Path, data: str | Path | None = None, settings=SETTI
         for setting in settings:
             t0 = time.time()
             if setting == "unconditional":
-                n = samples or 3 * len(rows)
-                per, nearest = _unconditional(methods, ds, rows, run, n, seed, repeats, truncation, log)
+                n = samples or 3 * min(1000, len(held_ids))
+                per, nearest = _unconditional(methods, ds, held_ids, run, n, seed, repeats, truncation, log)
             else:
                 per, records[setting] = _pair_setting(setting, methods, ds, rows, candidates, seed, n_points,
                                                       grid_rows if setting == "image" else 0, render_size, log)

@@ -564,7 +564,7 @@ def geometry_key(points_or_shape, digits: int = 3, bits: int = 6) -> Hashable:
 
 def repeated_subset_protocol(gen: Sequence, ref: Sequence, subset_size: int = 1000, repeats: int = 10,
                              seed: int = 0, gen_subset_size: int | None = None, squared: bool = True,
-                             resolution: int = JSD_RESOLUTION, workers: int = 1, pairwise=None) -> dict:
+                             resolution: int = JSD_RESOLUTION, workers: int = 1, distances=None) -> dict:
     """MMD, COV and JSD averaged over random reference subsets (appendix A, after
     BrepGen: 3,000 valid generated models against 1,000 test shapes drawn 10 times).
 
@@ -575,9 +575,9 @@ def repeated_subset_protocol(gen: Sequence, ref: Sequence, subset_size: int = 10
     computed once, against the union of the drawn reference clouds, and sliced.
     Returns {"mean": {mmd, cov, jsd}, "std": {...}, "runs": [per-repeat dicts]}; std is
     the sample standard deviation (ddof=1; 0 for one repeat). Pass clouds already in
-    the evaluation frame (`fit_unit_cube`, 2,000 points each). `pairwise(gen, ref)` computes
-    the Chamfer matrix (default `pairwise_chamfer` with `squared` and `workers`; the
-    evaluation job passes a Ray-parallel one).
+    the evaluation frame (`fit_unit_cube`, 2,000 points each). `distances`: the full
+    (len gen, len ref) Chamfer matrix when the caller has it (the evaluation job computes
+    it on Ray); otherwise it is computed here with `pairwise_chamfer(squared, workers)`.
     """
     gen, ref = _clouds(gen, "gen"), _clouds(ref, "ref")
     if not 0 < subset_size <= len(ref):
@@ -593,11 +593,16 @@ def repeated_subset_protocol(gen: Sequence, ref: Sequence, subset_size: int = 10
         g = (np.arange(len(gen)) if gen_subset_size is None
              else np.sort(rng.choice(len(gen), gen_subset_size, replace=False)))
         draws.append((g, r))
-    used = np.unique(np.concatenate([r for _, r in draws]))
-    column = np.full(len(ref), -1)
-    column[used] = np.arange(len(used))
-    full = (pairwise(gen, [ref[k] for k in used]) if pairwise is not None
-            else pairwise_chamfer(gen, [ref[k] for k in used], squared, workers=workers))
+    if distances is not None:
+        full = np.asarray(distances, dtype=np.float64)
+        if full.shape != (len(gen), len(ref)):
+            raise ValueError(f"distances must be ({len(gen)}, {len(ref)}), not {full.shape}")
+        column = np.arange(len(ref))
+    else:
+        used = np.unique(np.concatenate([r for _, r in draws]))
+        column = np.full(len(ref), -1)
+        column[used] = np.arange(len(used))
+        full = pairwise_chamfer(gen, [ref[k] for k in used], squared, workers=workers)
     runs = []
     for g, r in draws:
         d = full[np.ix_(g, column[r])]
