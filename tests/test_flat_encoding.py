@@ -21,7 +21,7 @@ from img2cadseq.data.level_datasets import LevelDataset, fit_codec, level_sequen
 from img2cadseq.encoding.flat import (decode_loop_flat, decode_program_flat, encode_loop_flat,
                                       encode_program_flat)
 from img2cadseq.encoding.hierarchy import canonicalize_loop, encode_program
-from img2cadseq.encoding.tokens import HierarchicalTokenizer, features_to_program
+from img2cadseq.encoding.tokens import LENIENT, HierarchicalTokenizer, features_to_program
 from img2cadseq.models.levels import LEVELS, FeatureCodec, level_spec
 from img2cadseq.models.vqvae import LevelVQVAE, VQVAEConfig
 
@@ -161,6 +161,17 @@ def test_lenient_decoding_closes_a_slightly_open_loop():
         kernel.compile_program(decode_program_flat(feats))  # the exact decoder leaves it open
     fixed = features_to_program(feats, encoding="flat")
     assert kernel.solid_info(kernel.compile_program(fixed)).valid
+
+
+def test_a_decoded_one_curve_loop_is_a_circle_however_far_its_end_lands():
+    # a hole of radius 0.05 whose decoded end misses its start by 0.03 (well over the 0.2 x
+    # radius chord ratio): as an arc it would be closed onto itself, a zero-length arc
+    sp, rows = encode_loop_flat(canonicalize_loop(Loop((Circle((0.3, 0.2), 0.05),))))
+    rows[0][0] += 0.03
+    loop = decode_loop_flat(sp, rows, LENIENT)
+    (circle,) = loop.curves
+    assert isinstance(circle, Circle) and circle.radius == pytest.approx(0.05)
+    assert circle.center == pytest.approx((0.3, 0.2))
 
 
 # --- specs, codecs, config ---------------------------------------------------------------

@@ -27,8 +27,9 @@ Curve-Cluster (CC), one 8-d row per curve, each loop ended by an EOS row:
     centre and radius.
   - sweep: signed turning angle (0 for a line, in (-2pi, 2pi) for an arc, +-2pi for a
     circle). Arcs are decoded from (start, end, sweep), exactly; a circle is a one-curve
-    loop whose Arc/Circle row has a zero chord, centred halfway between start and mid
-    point, counter-clockwise when sweep >= 0.
+    loop (its Arc/Circle row has a zero chord when exact; a decoded one is a circle
+    whatever its chord, since an arc alone cannot close), centred halfway between start
+    and mid point, counter-clockwise when sweep >= 0.
   - Loops are canonicalised first as in the hierarchical encoding (counter-clockwise,
     starting at the lowest-left vertex), so the two encodings describe the same curves
     and differ only in order and coordinates.
@@ -45,8 +46,7 @@ Decoding uses the same `HierarchyConfig`; its lenient options mean here: loops w
 misses the start by less than `snap_tolerance` x their size are closed (the gap spread
 over the vertices), arc sweeps within `angle_snap_deg` of the grid snap to it (absolute
 points are not snapped: errors do not accumulate along the path), arcs sweeping at most
-`min_arc_sweep` (a zero sweep, by default) become lines, a one-curve loop's Arc/Circle
-row whose chord is at most `circle_chord_ratio` x its radius is a circle.
+`min_arc_sweep` (a zero sweep, by default) become lines.
 
 `decode_program_flat(encode_program_flat(p))` compiles to the same solid as p.
 `ENCODINGS` names both encodings for the training and token stages.
@@ -118,7 +118,9 @@ def decode_loop_flat(sp_row, cc_rows, cfg: HierarchyConfig = HierarchyConfig()) 
         end, mid, sweep = (float(row[0]), float(row[1])), (float(row[2]), float(row[3])), float(row[4])
         if kind == LINE:
             curves.append(Line(p, end))
-        elif n_curves == 1 and math.dist(p, end) <= cfg.circle_chord_ratio * 0.5 * math.dist(p, mid):
+        elif n_curves == 1:
+            # an arc alone never closes a loop: a one-curve Arc/Circle loop is a circle, however
+            # far its decoded end is from its start
             curves.append(_circle_on_diameter(p, mid, sweep))
             end = p
         else:
