@@ -100,8 +100,10 @@ def report_markdown(metrics: dict) -> str:
     parts += ["## How each figure is computed", "",
               "- CD: unsquared Chamfer distance, the sum of the two mean nearest distances, between 10,000 points "
               "sampled on each surface, both shapes normalised (box centred, largest half-extent 0.75).",
-              "- HF: share of the predicted solid's faces with an edge no other face shares; Seg Acc: share of "
-              "predicted points whose primitive type matches the nearest ground-truth point's.",
+              "- HF: share of the predicted solid's faces with an edge no other face shares. Only candidates that "
+              "pass BRepCheck are kept as predictions, so HF is 0 unless a valid solid has free edges; failures "
+              "show in the scored count instead. Seg Acc: share of predicted points whose primitive type matches "
+              "the nearest ground-truth point's.",
               "- Acc/Comp Err: the two one-way mean distances; precision/recall: faces matched one to one "
               "(same type, face-to-face Chamfer <= 0.1).",
               "- MMD/COV: squared Chamfer on 2,000 points per shape, clouds centred and scaled to max |coord| 1 "
