@@ -53,3 +53,12 @@ def ray_session(num_cpus: int | None = None, dashboard: bool = False):
         yield
     finally:
         ray.shutdown()
+
+
+def run_chunks(fn, items: list, chunk: int, *args, cpus: float = 1.0) -> list:
+    """fn(items[a:a+chunk], *args) (a list per chunk) on Ray tasks of `cpus` CPUs each,
+    the results flattened in order. Ray must be up. A task is retried once."""
+    import ray
+    remote = ray.remote(num_cpus=cpus, max_retries=1)(fn)
+    futures = [remote.remote(items[a:a + chunk], *args) for a in range(0, len(items), chunk)]
+    return [r for part in ray.get(futures) for r in part]

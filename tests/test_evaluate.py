@@ -84,12 +84,12 @@ def test_report_prints_this_run_scaled_as_the_paper_prints_it():
 
 
 def test_pairwise_chamfer_on_ray_equals_the_single_process_matrix():
-    from img2cadseq.ray_session import ray_session
+    from img2cadseq.ray_session import ray_session, run_chunks
     rng = np.random.default_rng(0)
     gen = [rng.normal(size=(200, 3)) for _ in range(5)]
     ref = [rng.normal(size=(150, 3)) for _ in range(3)]
     with ray_session(num_cpus=2):
         d = tasks.pairwise_chamfer_on_ray(gen, ref, rows_per_task=2)
-        clouds = tasks.run_chunks(tasks.cloud_chunk, [(shapes.box(), 0), (ValueError("x"), 0)], 1, 100, True)
+        clouds = run_chunks(tasks.cloud_chunk, [(shapes.box(), 0), (ValueError("x"), 0)], 1, 100, True)
     assert np.allclose(d, M.pairwise_chamfer(gen, ref))
     assert [c["valid"] for c in clouds] == [True, False]

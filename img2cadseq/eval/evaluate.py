@@ -145,7 +145,8 @@ def _pair_setting(setting: str, methods: Methods, ds: EvalData, rows: list[int],
 
 
 def _clouds(items: list[tuple], n_points: int, cloud: bool = True) -> list[dict]:
-    from .tasks import cloud_chunk, run_chunks
+    from ..ray_session import run_chunks
+    from .tasks import cloud_chunk
     return run_chunks(cloud_chunk, items, 8, n_points, cloud)
 
 

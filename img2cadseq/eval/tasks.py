@@ -87,14 +87,6 @@ def chamfer_rows(gen: list[np.ndarray], ref: list[np.ndarray]) -> np.ndarray:
     return M.pairwise_chamfer(gen, ref)
 
 
-def run_chunks(fn, items: list, chunk: int, *args, cpus: float = 1.0) -> list:
-    """fn(items[a:a+chunk], *args) on Ray tasks, results in order; Ray must be up."""
-    import ray
-    remote = ray.remote(num_cpus=cpus, max_retries=1)(fn)
-    futures = [remote.remote(items[a:a + chunk], *args) for a in range(0, len(items), chunk)]
-    return [r for part in ray.get(futures) for r in part]
-
-
 def pairwise_chamfer_on_ray(gen: list[np.ndarray], ref: list[np.ndarray], rows_per_task: int = 32) -> np.ndarray:
     """`metrics.pairwise_chamfer(gen, ref)` (squared), its rows split over Ray tasks."""
     import ray

@@ -65,11 +65,8 @@ def check_programs(programs: list, out_dir: str | Path | None = None, render_siz
                    chunk_size: int = 8, cpus_per_task: float = 1.0) -> list[dict]:
     """check_program over `programs` (CADProgram or the Exception that stood in its way)
     on Ray tasks, in order; Ray must be initialised."""
-    import ray
+    from ..ray_session import run_chunks
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         out_dir = str(Path(out_dir).resolve())
-    remote = ray.remote(num_cpus=cpus_per_task, max_retries=1)(_check_chunk)
-    futures = [remote.remote(programs[a:a + chunk_size], out_dir, render_size)
-               for a in range(0, len(programs), chunk_size)]
-    return [r for chunk in ray.get(futures) for r in chunk]
+    return run_chunks(_check_chunk, programs, chunk_size, out_dir, render_size, cpus=cpus_per_task)
