@@ -266,7 +266,8 @@ class Reconstructor:
         """(H, W, 3) uint8 -> (N, 3) coarse cloud in the normalised frame."""
         if self.image2points is None:
             raise ConfigError(f"{self.run}: no image -> points model (train jobs/train_image2points.py)")
-        return self.image2points(image_tensor(image).to(self.device))[0].float().cpu().numpy()
+        from .data.datasets import image_tensor
+        return self.image2points(image_tensor(image)[None].to(self.device))[0].float().cpu().numpy()
 
     def reconstruct_image(self, image: np.ndarray, candidates: int = 8, seed: int = 0) -> Reconstruction:
         """image: (S, S, 3) uint8 (`load_image`); resized to the model's input size."""
@@ -301,11 +302,6 @@ class Reconstructor:
         scores = np.zeros(len(coarse), np.float32)
         scores[idx[0].cpu().numpy()] = out["scores"][0].float().cpu().numpy()
         return Reconstruction(cands, coarse, out["refined"][0].float().cpu().numpy(), scores, kind)
-
-
-def image_tensor(image: np.ndarray) -> torch.Tensor:
-    """(H, W, 3) uint8 -> (1, 3, H, W) float in [0, 1], the image models' input."""
-    return torch.from_numpy(np.array(image, np.uint8)).permute(2, 0, 1).float().div(255.0)[None]
 
 
 def write_reconstruction(rec: Reconstruction, out_step: str | Path, all_candidates: bool = False) -> dict:

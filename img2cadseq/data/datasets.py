@@ -25,6 +25,11 @@ from torch.utils.data import Dataset
 from .shards import ShardFile
 
 
+def image_tensor(image: np.ndarray) -> torch.Tensor:
+    """(H, W, 3) uint8 -> (3, H, W) float in [0, 1], the image models' input."""
+    return torch.from_numpy(np.array(image, np.uint8)).permute(2, 0, 1).float() / 255.0
+
+
 class PreparedDataset(Dataset):
     """Rows of a prepared folder, optionally one split ("train", "val", "test")."""
     columns: tuple[str, ...] = ("id",)
@@ -145,7 +150,7 @@ class ImagePointDataset(PreparedDataset):
             v = int(self.view)
             if not r["view_mask"][v]:
                 raise IndexError(f"model {r['id']} has no view {v}")
-        image = torch.from_numpy(np.array(r["images"][v])).permute(2, 0, 1).float() / 255.0
+        image = image_tensor(r["images"][v])
         return {"id": r["id"], "image": image, "view": v,
                 "intrinsics": torch.from_numpy(r["camera_intrinsics"][v].astype(np.float32)),
                 "extrinsics": torch.from_numpy(r["camera_extrinsics"][v].astype(np.float32)),

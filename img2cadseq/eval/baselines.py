@@ -115,7 +115,7 @@ def build_image_feature_bank(run: str | Path, data: str | Path, out: str | Path,
     """Like `align_stage.build_condition_bank`, with the ViT features of every rendered
     view of every model with tokens instead of point embeddings: out (ids, splits,
     z (n, V, C), sources ["view0", ...], condition "image_features")."""
-    from ..data.datasets import ImagePointDataset
+    from ..data.datasets import ImagePointDataset, image_tensor
     from ..models.image2points import load_checkpoint
     from ..train.image2points_stage import latest_image2points
     run = Path(run)
@@ -137,8 +137,7 @@ def build_image_feature_bank(run: str | Path, data: str | Path, out: str | Path,
         views = [images.row(i) for i in rows[a:a + batch]]
         per_view = []
         for v in range(n_views):
-            img = torch.stack([torch.from_numpy(np.array(r["images"][v])).permute(2, 0, 1).float() / 255.0
-                               for r in views])
+            img = torch.stack([image_tensor(r["images"][v]) for r in views])
             per_view.append(image_features(i2p, img))
         feats = torch.stack(per_view, 1)  # (b, V, C)
         # a model without some view repeats its first real one there
@@ -179,9 +178,10 @@ class NoBridgeReconstructor:
     @torch.no_grad()
     def reconstruct_image(self, image: np.ndarray, k: int = 8, seed: int = 0) -> list:
         """(S, S, 3) uint8 -> candidates, valid first in sampling order (`pipeline.Candidate`)."""
-        from ..pipeline import image_tensor, resize_square
+        from ..data.datasets import image_tensor
+        from ..pipeline import resize_square
         gen = torch.Generator(device=self.device).manual_seed(seed)
-        x = image_tensor(resize_square(image, self.image2points.cfg.image_size)).to(self.device)
+        x = image_tensor(resize_square(image, self.image2points.cfg.image_size))[None].to(self.device)
         return self.sampler.candidates(image_features(self.image2points, x).float(), k, gen, seed)
 
 

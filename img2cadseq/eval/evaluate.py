@@ -58,8 +58,9 @@ class Methods:
         self.retrieval = self.flat = self.no_bridge = None
         for name in baselines:
             if not is_trained(run, name):
-                self.missing[name] = (f"not trained: python jobs/evaluate.py --run {run} --train-baselines "
-                                      f"(or jobs/run_all.py trains them)")
+                self.missing[name] = ("no align/condition_bank.npz (jobs/train_align.py builds it)" if name == "retrieval"
+                                      else f"not trained: python jobs/evaluate.py --run {run} --train-baselines "
+                                           f"(or jobs/run_all.py trains them)")
                 continue
             if name == "retrieval":
                 self.retrieval = Retrieval(self.full, programs)
@@ -113,9 +114,9 @@ def _summarise_pairs(rows: list[dict], n_models: int) -> dict:
 def _pair_setting(setting: str, methods: Methods, ds: EvalData, rows: list[int], k: int, seed: int,
                   n_points: int, render_rows: int, render_size: int, log) -> tuple[dict, list]:
     """Predict for every held-out model, score on Ray; ({method: summary}, per-model records)."""
-    from .tasks import pair_chunk
+    from .tasks import pair_metrics
     import ray
-    remote = ray.remote(num_cpus=1, max_retries=1)(pair_chunk)
+    remote = ray.remote(num_cpus=1, max_retries=1)(pair_metrics)
     pending, records = [], []
     t0 = time.time()
     for n, row in enumerate(rows):
@@ -126,15 +127,13 @@ def _pair_setting(setting: str, methods: Methods, ds: EvalData, rows: list[int],
         truth = ds.programs[item["id"]]
         render = n < render_rows
         for method, p in preds.items():
-            fut = remote.remote([(p["program"], truth, seed_i, render)], n_points, render_size)
-            pending.append(fut)
+            pending.append(remote.remote(p["program"], truth, n_points, seed_i, render_size if render else 0))
             records.append({"id": item["id"], "method": method, "seed": seed_i,
                             **{key: v for key, v in p.items() if key != "program"},
                             "input_image": item["image"] if render and setting == "image" else None})
         if (n + 1) % 10 == 0 or n + 1 == len(rows):
             log(f"{setting}: {n + 1}/{len(rows)} models predicted ({time.time() - t0:.0f} s)")
-    results = [r for part in ray.get(pending) for r in part]
-    for rec, res in zip(records, results):
+    for rec, res in zip(records, ray.get(pending)):
         rec.update(res)
         if res.get("error") and not rec.get("reason"):
             rec["reason"] = res["error"]

@@ -73,18 +73,9 @@ def shape_cloud(program, n_points: int, seed: int, cloud: bool = True) -> dict:
     return {"valid": True, "error": None, "key": key, "cloud": None if pts is None else pts.astype(np.float32)}
 
 
-def pair_chunk(items: list[tuple], n_points: int, render_size: int) -> list[dict]:
-    """pair_metrics over [(pred, truth, seed, render)]."""
-    return [pair_metrics(p, t, n_points, s, render_size if r else 0) for p, t, s, r in items]
-
-
 def cloud_chunk(items: list[tuple], n_points: int, cloud: bool) -> list[dict]:
     """shape_cloud over [(program, seed)]."""
     return [shape_cloud(p, n_points, s, cloud) for p, s in items]
-
-
-def chamfer_rows(gen: list[np.ndarray], ref: list[np.ndarray]) -> np.ndarray:
-    return M.pairwise_chamfer(gen, ref)
 
 
 def pairwise_chamfer_on_ray(gen: list[np.ndarray], ref: list[np.ndarray], rows_per_task: int = 32) -> np.ndarray:
@@ -93,6 +84,6 @@ def pairwise_chamfer_on_ray(gen: list[np.ndarray], ref: list[np.ndarray], rows_p
     if not gen or not ref:
         raise ValueError("pairwise Chamfer of an empty set")
     ref_ref = ray.put(ref)
-    remote = ray.remote(num_cpus=1, max_retries=1)(chamfer_rows)
+    remote = ray.remote(num_cpus=1, max_retries=1)(M.pairwise_chamfer)
     futures = [remote.remote(gen[a:a + rows_per_task], ref_ref) for a in range(0, len(gen), rows_per_task)]
     return np.concatenate(ray.get(futures), axis=0)

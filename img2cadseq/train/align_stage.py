@@ -27,7 +27,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from ..config import ConfigError
-from ..data.datasets import ImagePointDataset, PointDataset
+from ..data.datasets import ImagePointDataset, PointDataset, image_tensor
 from ..models.contrastive import CADSequenceEncoder, ContrastiveConfig, LearnableTemperature, info_nce, retrieval_accuracy
 from ..models.uadgcnn import UADGCNN, UADGCNNConfig, importance_loss, importance_target
 from .common import StageLog, fit_module, fit_stage, worker_setup
@@ -240,8 +240,7 @@ def build_condition_bank(run: str | Path, data: str | Path, draws: int = 2, batc
                              else [points[i]["points"] for i in chunk])
         per_model = [embed_cloud(model, clouds, gen) for _ in range(draws)]
         for v in range(n_views):
-            img = torch.stack([torch.from_numpy(np.array(r["images"][v])).permute(2, 0, 1).float() / 255.0
-                               for r in views])
+            img = torch.stack([image_tensor(r["images"][v]) for r in views])
             z = embed_cloud(model, i2p(img), gen)
             # a model without this view keeps a ground-truth draw in its place
             mask = torch.tensor([bool(r["view_mask"][v]) for r in views])
