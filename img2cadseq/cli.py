@@ -12,6 +12,7 @@
     img2cadseq generate --checkpoint RUN --n N -o DIR [--steps S] [--truncation R]
     img2cadseq reconstruct IMAGE|POINTS --checkpoint RUN -o OUT.step [--candidates K]
     img2cadseq evaluate --run RUN [--setting image|points|unconditional|all] [--train-baselines]
+    img2cadseq serve [--checkpoint RUN] [--config serve/config.yaml] [--port P]
 
 Exit status: 0 on success, 2 on bad input (one line on stderr, no traceback).
 Lengths are reported in millimetres: DeepCAD JSON is read as metres.
@@ -179,8 +180,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=run_prepare)
     from .train.cli import add_train_parsers
     add_train_parsers(top)
+    from .reconstruct_cli import add_reconstruct_parsers
+    add_reconstruct_parsers(top)
     from .eval.cli import add_evaluate_parser
-    add_evaluate_parser(top)
+    from .train.baselines import train_baselines
+    add_evaluate_parser(top, train_baselines)
     return parser
 
 

@@ -27,15 +27,6 @@ from .encoding.tokens import HierarchicalTokenizer
 from .ray_session import ray_session
 
 
-def _run_files(run: Path) -> tuple[Path, Path]:
-    model = run / "diffusion" / "model.pt"
-    if not model.is_file():
-        raise ConfigError(f"{run}: no diffusion/model.pt (train it with jobs/train_diffusion.py --run {run})")
-    if not (run / "vqvae").is_dir():
-        raise ConfigError(f"{run}: no vqvae/ folder (train the codebooks with jobs/train_vqvae.py --level all)")
-    return model, run / "vqvae"
-
-
 def _reads_strictly(seq, layout) -> bool:
     """Whether a sequence is a program without leaving any token out."""
     from .encoding.tokens import TokenError, parse
@@ -77,19 +68,15 @@ def contact_sheet(images: list[np.ndarray | None], labels: list[str], tile: int)
 def generate(run: str | Path, n: int, out: str | Path, steps: int | None = None, truncation: float = 0.8,
              seed: int = 0, batch_size: int = 64, render_size: int = 128, log=print) -> dict:
     """Sample n programs from a run; returns the summary (also written to out/summary.json)."""
-    from .train.compile_check import check_programs
-    from .train.diffusion_stage import load_diffusion
-    from .train.tokens_stage import load_tokens
+    from .compile_check import check_programs
+    from .runs import load_generator, load_tokens
     if n < 1:
         raise ConfigError("--n must be at least 1")
     if not 0 < truncation <= 1:
         raise ConfigError("--truncation must be in (0, 1]")
     run, out = Path(run), Path(out)
-    model_path, vqvae_dir = _run_files(run)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    model, meta = load_diffusion(model_path)
-    model.to(device)
-    tokenizer = HierarchicalTokenizer.load(vqvae_dir, seq_len=meta["layout"]["seq_len"], device=device)
+    model, tokenizer, _ = load_generator(run, device)
     t0 = time.time()
     tokens = sample_tokens(model, n, batch_size, steps, truncation, seed, device)
     t_sample = time.time() - t0

@@ -75,7 +75,7 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
     from .eval.dataset import EvalData
     from .eval.metrics import chamfer_distance
     from .pipeline import Reconstructor, surface_points, write_reconstruction
-    from .train.compile_check import render_shape
+    from .compile_check import render_shape
     run, out = Path(run), Path(out)
     ds = EvalData(data)
     _, rows = ds.heldout_rows()

@@ -29,7 +29,7 @@ from .config import ConfigError
 MAX_IMAGE_PIXELS = 40_000_000      # a larger "photo" is refused (decompression bombs, mistakes)
 MIN_IMAGE_SIDE = 8
 MIN_POINTS = 16
-IMAGE_UNIT_MM = 100.0              # as train.compile_check.UNIT_MM
+IMAGE_UNIT_MM = 100.0              # as compile_check.UNIT_MM
 POINT_FILE_SUFFIXES = (".ply", ".xyz", ".txt", ".csv", ".npy", ".pts", ".obj", ".off")
 
 
@@ -37,22 +37,24 @@ class InputError(ConfigError):
     """An input the reconstructor cannot use (one-line reason; exit code 2 in the CLI)."""
 
 
-def load_image(path: str | Path, size: int | None = None) -> np.ndarray:
+def load_image(path: str | Path, size: int | None = None, max_pixels: int | None = None) -> np.ndarray:
     """(S, S, 3) uint8: the image padded to a square with its border colour, then resized
-    to size x size (kept at its own size when size is None; see `resize_square`)."""
+    to size x size (kept at its own size when size is None; see `resize_square`). An
+    image of more than max_pixels (default MAX_IMAGE_PIXELS) is refused before decoding."""
     from PIL import Image, UnidentifiedImageError
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such file")
-    Image.MAX_IMAGE_PIXELS = MAX_IMAGE_PIXELS
+    max_pixels = max_pixels or MAX_IMAGE_PIXELS
+    Image.MAX_IMAGE_PIXELS = max(MAX_IMAGE_PIXELS, max_pixels)
     try:
         with warnings.catch_warnings():  # PIL warns past the limit; the check below says why in one line
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             im = Image.open(path)
         with im:
             w, h = im.size
-            if w * h > MAX_IMAGE_PIXELS:
-                raise InputError(f"{path}: {w}x{h} pixels is more than the {MAX_IMAGE_PIXELS:,} accepted")
+            if w * h > max_pixels:
+                raise InputError(f"{path}: {w}x{h} pixels is more than the {max_pixels:,} accepted")
             if min(w, h) < MIN_IMAGE_SIDE:
                 raise InputError(f"{path}: {w}x{h} pixels is too small (at least {MIN_IMAGE_SIDE} a side)")
             if im.mode in ("RGBA", "LA", "PA") or "transparency" in im.info:
@@ -63,7 +65,9 @@ def load_image(path: str | Path, size: int | None = None) -> np.ndarray:
             else:
                 im = im.convert("RGB")
             im.load()
-    except (UnidentifiedImageError, Image.DecompressionBombError) as e:
+    except Image.DecompressionBombError:  # PIL's own limit (2 x ours) stops it before it reads the size out
+        raise InputError(f"{path}: more than the {max_pixels:,} pixels accepted") from None
+    except UnidentifiedImageError as e:
         raise InputError(f"{path}: not a readable image ({type(e).__name__})") from None
     except OSError as e:
         raise InputError(f"{path}: not a readable image ({e})") from None
@@ -180,7 +184,8 @@ class CandidateSampler:
     """A diffusion model and its tokenizer: k token sequences for one condition, decoded
     to programs, compiled, and ranked valid first, then by the Chamfer distance of each
     valid solid to `target` (a cloud in the normalised frame; without one, valid ones keep
-    their sampling order). Used by the reconstructor and by the evaluation baselines."""
+    their sampling order). Used by the reconstructor, the evaluation baselines and, one
+    step at a time (`sample_tokens`, `decode`, `evaluate`, `rank`), by the server."""
 
     def __init__(self, diffusion, tokenizer, steps: int | None = 50, truncation: float = 0.8,
                  guidance_scale: float = 1.0, rank_points: int = 2048):
@@ -190,70 +195,97 @@ class CandidateSampler:
 
     @classmethod
     def load(cls, run: str | Path, device: torch.device, **options) -> tuple["CandidateSampler", dict]:
-        """From <run>/diffusion/model.pt and <run>/vqvae; also returns the export's metadata."""
-        from .encoding.tokens import HierarchicalTokenizer
-        from .train.diffusion_stage import load_diffusion
-        run = Path(run)
-        path = run / "diffusion" / "model.pt"
-        if not path.is_file():
-            raise ConfigError(f"{run}: no diffusion/model.pt (train the stages first: jobs/run_all.py)")
-        diffusion, meta = load_diffusion(path)
-        tokenizer = HierarchicalTokenizer.load(run / "vqvae", seq_len=meta["layout"]["seq_len"], device=device)
-        return cls(diffusion.to(device), tokenizer, **options), meta
+        """From the run's diffusion export and codebooks; also returns the export's metadata."""
+        from .runs import load_generator
+        diffusion, tokenizer, meta = load_generator(run, device)
+        return cls(diffusion, tokenizer, **options), meta
+
+    @torch.no_grad()
+    def sample_tokens(self, cond: torch.Tensor | None, k: int, generator, steps: int | None = None) -> np.ndarray:
+        """(k, L) int tokens. cond: (1, D) (repeated for the k samples), (k, D), or None
+        for the null condition. generator: one torch.Generator, or [(generator, rows), ...]
+        giving each group of rows its own stream (several requests in one call)."""
+        if k < 1:
+            raise ConfigError("--candidates must be at least 1")
+        if cond is not None and cond.shape[0] == 1:
+            cond = cond.expand(k, -1)
+        return self.diffusion.sample(k, cond=cond, steps=steps or self.steps, truncation=self.truncation,
+                                     guidance_scale=self.guidance_scale, generator=generator).cpu().numpy()
+
+    def decode(self, tokens: np.ndarray) -> list:
+        """(k, L) tokens -> k programs (CADProgram, or the Exception that stood in the way)."""
+        return self.tokenizer.decode(tokens, name_prefix="candidate")
+
+    def evaluate(self, index: int, seq: list[int], program, target: np.ndarray | None, seed: int) -> Candidate:
+        """Compile one decoded candidate and, with a target cloud, its Chamfer distance to it
+        (surface points drawn from a stream of its own: `seed` and its sampling index)."""
+        return evaluate_candidate(index, seq, program, target, seed, self.rank_points)
+
+    @staticmethod
+    def rank(cands: list[Candidate]) -> list[Candidate]:
+        """Valid first, then by Chamfer, then in sampling order; sets each rank."""
+        cands = sorted(cands, key=lambda c: (not c.valid, c.chamfer if c.chamfer is not None else float("inf"), c.sample))
+        for r, c in enumerate(cands):
+            c.rank = r
+        return cands
 
     @torch.no_grad()
     def candidates(self, cond: torch.Tensor | None, k: int, generator: torch.Generator, seed: int,
                    target: np.ndarray | None = None) -> list[Candidate]:
         """cond: (1, D) (repeated for the k samples) or None for the null condition."""
-        if k < 1:
-            raise ConfigError("--candidates must be at least 1")
-        tokens = self.diffusion.sample(k, cond=None if cond is None else cond.expand(k, -1), steps=self.steps,
-                                       truncation=self.truncation, guidance_scale=self.guidance_scale,
-                                       generator=generator).cpu().numpy()
-        programs = self.tokenizer.decode(tokens, name_prefix="candidate")
-        rng = np.random.default_rng(seed)
-        cands = [self._candidate(i, seq, prog, target, rng) for i, (seq, prog) in enumerate(zip(tokens.tolist(), programs))]
-        cands.sort(key=lambda c: (not c.valid, c.chamfer if c.chamfer is not None else float("inf"), c.sample))
-        for r, c in enumerate(cands):
-            c.rank = r
-        return cands
+        tokens = self.sample_tokens(cond, k, generator)
+        programs = self.decode(tokens)
+        return self.rank([self.evaluate(i, seq, prog, target, seed)
+                          for i, (seq, prog) in enumerate(zip(tokens.tolist(), programs))])
 
-    def _candidate(self, index: int, seq, program, target: np.ndarray | None, rng) -> Candidate:
-        from .cad import kernel
-        from .cad.errors import CADError
-        from .eval.metrics import chamfer_distance
-        if isinstance(program, Exception):
-            return Candidate(0, index, seq, False, f"{type(program).__name__}: {program}")
-        try:
-            shape, info = kernel.compile_valid(program)
-            pts = surface_points(shape, self.rank_points, rng) if target is not None else None
-        except (CADError, ValueError, RuntimeError) as e:
-            return Candidate(0, index, seq, False, f"{type(e).__name__}: {e}", program=program)
-        cd = float(chamfer_distance(pts, target, squared=False)) if target is not None else None
-        return Candidate(0, index, seq, True, "", cd, info.faces, program, shape)
+
+def evaluate_candidate(index: int, seq: list[int], program, target: np.ndarray | None, seed: int,
+                       rank_points: int = 2048) -> Candidate:
+    """See `CandidateSampler.evaluate`; program is a CADProgram or an Exception."""
+    from .cad import kernel
+    from .cad.errors import CADError
+    from .eval.metrics import chamfer_distance
+    if isinstance(program, Exception):
+        return Candidate(0, index, seq, False, f"{type(program).__name__}: {program}")
+    try:
+        shape, info = kernel.compile_valid(program)
+        pts = surface_points(shape, rank_points, np.random.default_rng([seed, index])) if target is not None else None
+    except (CADError, ValueError, RuntimeError) as e:
+        return Candidate(0, index, seq, False, f"{type(e).__name__}: {e}", program=program)
+    cd = float(chamfer_distance(pts, target, squared=False)) if target is not None else None
+    return Candidate(0, index, seq, True, "", cd, info.faces, program, shape)
+
+
+@torch.no_grad()
+def predict_points(image2points, images: np.ndarray) -> np.ndarray:
+    """(B, S, S, 3) uint8 images at the model's input size -> (B, N, 3) coarse clouds in
+    the normalised frame, on the model's device."""
+    from .data.datasets import image_tensor
+    device = next(image2points.parameters()).device
+    x = torch.stack([image_tensor(im) for im in np.asarray(images)]).to(device)
+    return image2points(x).float().cpu().numpy()
 
 
 class Reconstructor:
     """The trained stages of a run folder, loaded once; see the module docstring."""
 
     def __init__(self, run: str | Path, device: str | torch.device | None = None, steps: int | None = 50,
-                 truncation: float = 0.8, guidance_scale: float = 1.0, rank_points: int = 2048):
-        from .models.image2points import load_checkpoint
-        from .train.align_stage import load_alignment
-        from .train.image2points_stage import latest_image2points
+                 truncation: float = 0.8, guidance_scale: float = 1.0, rank_points: int = 2048,
+                 image2points: bool = True):
+        from .runs import RunLayout, load_alignment, load_image2points
         run = Path(run)
         self.run = run
+        layout = RunLayout(run)
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-        self.sampler, meta = CandidateSampler.load(run, self.device, steps=steps, truncation=truncation,
-                                                   guidance_scale=guidance_scale, rank_points=rank_points)
-        if meta.get("condition") != "points":
-            raise ConfigError(f"{run / 'diffusion' / 'model.pt'}: trained without the point condition "
+        self.sampler, self.meta = CandidateSampler.load(run, self.device, steps=steps, truncation=truncation,
+                                                        guidance_scale=guidance_scale, rank_points=rank_points)
+        if self.meta.get("condition") != "points":
+            raise ConfigError(f"{layout.diffusion_model}: trained without the point condition "
                               f"(retrain it after jobs/train_align.py)")
         self.diffusion, self.tokenizer = self.sampler.diffusion, self.sampler.tokenizer
-        self.align, _ = load_alignment(run / "align" / "model.pt")
+        self.align, _ = load_alignment(layout.align_model)
         self.align.to(self.device)
-        i2p = latest_image2points(run)
-        self.image2points = load_checkpoint(i2p)[0].eval().to(self.device) if i2p else None
+        self.image2points = load_image2points(run, self.device, required=False) if image2points else None
 
     @property
     def image_size(self) -> int:
@@ -261,13 +293,11 @@ class Reconstructor:
             raise ConfigError(f"{self.run}: no image -> points model (train jobs/train_image2points.py)")
         return self.image2points.cfg.image_size
 
-    @torch.no_grad()
     def predict_points(self, image: np.ndarray) -> np.ndarray:
-        """(H, W, 3) uint8 -> (N, 3) coarse cloud in the normalised frame."""
+        """(S, S, 3) uint8 at `image_size` -> (N, 3) coarse cloud in the normalised frame."""
         if self.image2points is None:
             raise ConfigError(f"{self.run}: no image -> points model (train jobs/train_image2points.py)")
-        from .data.datasets import image_tensor
-        return self.image2points(image_tensor(image)[None].to(self.device))[0].float().cpu().numpy()
+        return predict_points(self.image2points, image[None])[0]
 
     def reconstruct_image(self, image: np.ndarray, candidates: int = 8, seed: int = 0) -> Reconstruction:
         """image: (S, S, 3) uint8 (`load_image`); resized to the model's input size."""
@@ -284,10 +314,16 @@ class Reconstructor:
     def embed(self, coarse: np.ndarray, generator: torch.Generator) -> tuple[dict, torch.Tensor]:
         """(N, 3) normalised cloud -> (UA-DGCNN outputs for a bootstrap of it, the bootstrap's
         indices (1, M)), as in training; out["z"] (1, D) is z_P."""
-        from .train.align_stage import bootstrap_indices
+        from .models.alignment import embed_points
         cloud = torch.from_numpy(np.asarray(coarse, np.float32)).to(self.device)[None]
-        idx = bootstrap_indices(1, cloud.shape[1], self.align.bootstrap_points, self.device, generator)
-        return self.align.point(cloud.gather(1, idx[..., None].expand(-1, -1, 3)), generator=generator), idx
+        return embed_points(self.align, cloud, generator)
+
+    @staticmethod
+    def importance(coarse: np.ndarray, out: dict, idx: torch.Tensor) -> np.ndarray:
+        """(N,) importance of each coarse point (0 where the bootstrap left it out)."""
+        scores = np.zeros(len(coarse), np.float32)
+        scores[idx[0].cpu().numpy()] = out["scores"][0].float().cpu().numpy()
+        return scores
 
     @torch.no_grad()
     def reconstruct_cloud(self, coarse: np.ndarray, k: int, seed: int = 0, conditional: bool = True,
@@ -299,46 +335,78 @@ class Reconstructor:
         gen = torch.Generator(device=self.device).manual_seed(seed)
         out, idx = self.embed(coarse, gen)
         cands = self.sampler.candidates(out["z"].float() if conditional else None, k, gen, seed, coarse)
-        scores = np.zeros(len(coarse), np.float32)
-        scores[idx[0].cpu().numpy()] = out["scores"][0].float().cpu().numpy()
-        return Reconstruction(cands, coarse, out["refined"][0].float().cpu().numpy(), scores, kind)
+        return Reconstruction(cands, coarse, out["refined"][0].float().cpu().numpy(),
+                              self.importance(coarse, out, idx), kind)
 
 
-def write_reconstruction(rec: Reconstruction, out_step: str | Path, all_candidates: bool = False) -> dict:
-    """Write the best candidate as OUT.step, OUT.json (DeepCAD), OUT.py (CadQuery) and
-    OUT.report.json (every candidate's rank, validity, reason, Chamfer); with
-    all_candidates also OUT_candidates/candidate_<rank>.{step,json,py}. Returns the report."""
+def with_extension(base: Path, ext: str) -> Path:
+    """base + ext, keeping every dot of the name ("part.v2" -> "part.v2.step")."""
+    return base.parent / (base.name + ext)
+
+
+def output_frame(program, shape, input_kind: str, scale: float = 1.0, translate=None,
+                 size_mm: float | None = None):
+    """(program, shape, to_mm) in the frame a candidate is written in: a point file's own
+    frame and units (taken as mm; the inverse of `normalize_points`), or for an image 1
+    unit = 100 mm; with size_mm the part is scaled so that its longest side is that."""
+    from .cad import kernel
+    from .cad.normalize import transform_program
+    to_mm = IMAGE_UNIT_MM
+    if input_kind == "points":
+        inv, shift = 1.0 / scale, -np.asarray(translate if translate is not None else np.zeros(3)) / scale
+        program, shape, to_mm = transform_program(program, inv, shift), kernel.affine_shape(shape, inv, shift), 1.0
+    if size_mm:
+        lo, hi = np.array(kernel.bounding_box(shape)).reshape(2, 3)
+        factor = float(size_mm) / (float((hi - lo).max()) * to_mm)
+        program, shape = transform_program(program, factor, np.zeros(3)), kernel.affine_shape(shape, factor, np.zeros(3))
+    return program, shape, to_mm
+
+
+def write_candidate(program, shape, base: str | Path, input_kind: str, scale: float = 1.0, translate=None,
+                    size_mm: float | None = None) -> dict:
+    """BASE.step, BASE.json (DeepCAD) and BASE.py (CadQuery) of one candidate given in the
+    normalised frame, written in the frame of `output_frame`. Returns their paths."""
     from .cad import kernel
     from .cad.cq_script import program_to_cadquery_script
     from .cad.deepcad_json import write_deepcad_json
-    from .cad.normalize import transform_program
+    base = Path(base)
+    program, shape, to_mm = output_frame(program, shape, input_kind, scale, translate, size_mm)
+    paths = {"step": with_extension(base, ".step"), "json": with_extension(base, ".json"),
+             "cadquery": with_extension(base, ".py")}
+    kernel.export_step(shape, paths["step"], to_mm=to_mm)
+    write_deepcad_json(program, paths["json"])
+    paths["cadquery"].write_text(program_to_cadquery_script(program, to_mm=to_mm))
+    return {k: str(v) for k, v in paths.items()}
+
+
+def units_note(input_kind: str, size_mm: float | None = None) -> str:
+    if size_mm:
+        return f"mm, scaled so that the longest side is {size_mm:g} mm"
+    return "input units (mm)" if input_kind == "points" else f"1 unit = {IMAGE_UNIT_MM:g} mm"
+
+
+def write_reconstruction(rec: Reconstruction, out_step: str | Path, all_candidates: bool = False,
+                         size_mm: float | None = None) -> dict:
+    """Write the best candidate as OUT.step, OUT.json (DeepCAD), OUT.py (CadQuery) and
+    OUT.report.json (every candidate's rank, validity, reason, Chamfer); with
+    all_candidates also OUT_candidates/candidate_<rank>.{step,json,py}. OUT keeps every
+    dot of the name given (part.v2.step -> part.v2.json). Returns the report."""
     out_step = Path(out_step)
     out_step.parent.mkdir(parents=True, exist_ok=True)
     stem = out_step.with_suffix("")
 
     def write(c: Candidate, base: Path) -> dict:
-        program, shape, to_mm = c.program, c.shape, IMAGE_UNIT_MM
-        if rec.input_kind == "points":
-            # back into the point file's frame, the inverse of normalize_points
-            inv, shift = 1.0 / rec.scale, -np.asarray(rec.translate) / rec.scale
-            program = transform_program(c.program, inv, shift)
-            shape, to_mm = kernel.affine_shape(c.shape, inv, shift), 1.0
-        kernel.export_step(shape, base.with_suffix(".step"), to_mm=to_mm)
-        write_deepcad_json(program, base.with_suffix(".json"))
-        base.with_suffix(".py").write_text(program_to_cadquery_script(program, to_mm=to_mm))
-        return {"step": str(base.with_suffix(".step")), "json": str(base.with_suffix(".json")),
-                "cadquery": str(base.with_suffix(".py"))}
+        return write_candidate(c.program, c.shape, base, rec.input_kind, rec.scale, rec.translate, size_mm)
 
     report = {"input": rec.input_kind, "candidates": [c.summary() for c in rec.candidates],
-              "units": "input units (mm)" if rec.input_kind == "points" else f"1 unit = {IMAGE_UNIT_MM:g} mm",
-              "best": None}
+              "units": units_note(rec.input_kind, size_mm), "best": None}
     if rec.best is not None:
         report["best"] = {"rank": 0, "chamfer": rec.best.chamfer, **write(rec.best, stem)}
     if all_candidates:
-        folder = Path(f"{stem}_candidates")
+        folder = with_extension(stem, "_candidates")
         folder.mkdir(exist_ok=True)
         for c in rec.candidates:
             if c.valid:
                 report["candidates"][c.rank].update(write(c, folder / f"candidate_{c.rank:02d}"))
-    Path(f"{stem}.report.json").write_text(json.dumps(report, indent=1))
+    with_extension(stem, ".report.json").write_text(json.dumps(report, indent=1))
     return report

@@ -54,6 +54,11 @@ def main(argv=None) -> int:
         print("run_all: error: --n must be at least 1", file=sys.stderr)
         return 2
     t_start = time.time()
+    run = Path(args.out)
+    run.mkdir(parents=True, exist_ok=True)
+    # what the run was trained with, for `img2cadseq serve`'s /v1/model and anyone reading the folder
+    (run / "run.json").write_text(json.dumps({"job": "run_all", "profile": args.profile, "max_steps": args.max_steps,
+                                              "n": args.n, "seed": args.seed}, indent=1))
 
     def stage(name):
         print(f"\n== [{time.time() - t_start:5.0f} s] {name}", flush=True)
@@ -104,8 +109,9 @@ def main(argv=None) -> int:
     stage("held-out reconstructions")
     summary = reconstruct_heldout(run, data, run / "reconstructions", n=args.examples, candidates=args.candidates)
     print(f"{summary['reconstructed']}/{summary['n']} held-out renders reconstructed into {run / 'reconstructions'}")
-    from img2cadseq.eval.baselines import BASELINES, train_baselines
+    from img2cadseq.eval.baselines import BASELINES
     from img2cadseq.eval.evaluate import evaluate_run
+    from img2cadseq.train.baselines import train_baselines
     if not args.no_baselines:
         stage("baselines: Model 1 (flat codebook), Model 3 (no point-cloud bridge)")
         train_baselines(run, data, args.profile, args.max_steps or None)

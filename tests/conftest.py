@@ -55,3 +55,20 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="session")
+def demo_run(tmp_path_factory):
+    """The main job on a tiny config (6 parts, tiny profile): a trained run folder, shared
+    by the tests of the job itself and of the serving endpoint. -> (run folder, process)."""
+    import subprocess
+    import sys
+    reuse = os.environ.get("IMG2CADSEQ_TEST_DEMO_RUN")  # a folder this same command made, to iterate on tests
+    if reuse and (Path(reuse) / "diffusion" / "model.pt").is_file():
+        return Path(reuse), subprocess.CompletedProcess([], 0, "", "")
+    out = tmp_path_factory.mktemp("demo")
+    r = subprocess.run([sys.executable, str(REPO / "jobs" / "run_all.py"), "--out", str(out), "--n", "6",
+                        "--profile", "tiny", "--max-steps", "0", "--samples", "3", "--examples", "2",
+                        "--candidates", "3"], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return out, r

@@ -371,3 +371,21 @@ def test_bf16_autocast_loss_and_sampling_are_finite():
     assert all(v.dtype == torch.float32 and torch.isfinite(v) for v in out.values())
     out["loss"].backward()
     assert ((samples >= 0) & (samples < 6)).all()
+
+
+@pytest.mark.parametrize("guidance_scale", [1.0, 2.0])
+def test_rows_of_several_requests_sampled_together_get_what_each_gets_alone(guidance_scale):
+    """The server batches the candidates of several requests into one sampler call, each
+    request drawing from its own generator: every request must get its solo tokens."""
+    torch.manual_seed(0)
+    model = VQDiffusion(DiffusionConfig(vocab_size=7, seq_len=9, num_timesteps=20, **TINY)).eval()
+    conds = [torch.randn(1, 4), torch.randn(1, 4), torch.randn(1, 4)]
+    ks, seeds = [3, 1, 2], [5, 9, 5]
+    alone = [model.sample(k, cond=c.expand(k, -1), steps=10, guidance_scale=guidance_scale,
+                          generator=torch.Generator().manual_seed(s)) for c, k, s in zip(conds, ks, seeds)]
+    streams = [(torch.Generator().manual_seed(s), k) for k, s in zip(ks, seeds)]
+    together = model.sample(sum(ks), cond=torch.cat([c.expand(k, -1) for c, k in zip(conds, ks)]), steps=10,
+                            guidance_scale=guidance_scale, generator=streams)
+    assert torch.equal(together, torch.cat(alone))
+    with pytest.raises(ValueError, match="cover 5 rows, expected 6"):
+        model.sample(6, cond=torch.randn(6, 4), steps=2, generator=[(torch.Generator(), 5)])

@@ -6,7 +6,7 @@ import torch
 from PIL import Image
 
 from img2cadseq.pipeline import InputError, load_image, load_points, normalize_points, resize_square
-from img2cadseq.train.align_stage import bootstrap_indices
+from img2cadseq.models.alignment import bootstrap_indices
 from img2cadseq.train.diffusion_stage import condition_lookup
 from img2cadseq.train.image2points_stage import subsample
 
@@ -111,3 +111,47 @@ def test_condition_lookup_orders_rows_by_id_and_flags_missing_ones(tmp_path):
     np.testing.assert_array_equal(out[0].numpy(), z[2])
     np.testing.assert_array_equal(out[2].numpy(), z[0])
     assert not out[1].any()
+
+
+def _reconstruction(kind="image", scale=1.0, translate=(0.0, 0.0, 0.0)):
+    """A Reconstruction whose best candidate is a box of 0.04 x 0.03 x 0.01 (normalised frame)."""
+    from img2cadseq.cad import kernel
+    from img2cadseq.pipeline import Candidate, Reconstruction
+    from shapes import box
+    program = box()
+    shape, info = kernel.compile_valid(program)
+    cand = Candidate(0, 0, [1, 2], True, "", 0.01, info.faces, program, shape)
+    return Reconstruction([cand], np.zeros((4, 3)), np.zeros((4, 3)), np.zeros(4), kind, scale, np.asarray(translate))
+
+
+def _box_mm(step):
+    from img2cadseq.cad import kernel
+    lo, hi = np.array(kernel.bounding_box(kernel.read_step(step))).reshape(2, 3)
+    return sorted(hi - lo)
+
+
+def test_every_output_keeps_the_whole_stem_given(tmp_path):
+    from img2cadseq.pipeline import write_reconstruction
+    report = write_reconstruction(_reconstruction(), tmp_path / "part.v2.step", all_candidates=True)
+    for name in ("part.v2.step", "part.v2.json", "part.v2.py", "part.v2.report.json",
+                 "part.v2_candidates/candidate_00.step"):
+        assert (tmp_path / name).is_file(), name
+    assert not (tmp_path / "part.step").exists() and report["best"]["step"] == str(tmp_path / "part.v2.step")
+    # an image has no scale: 1 unit = 100 mm
+    np.testing.assert_allclose(_box_mm(tmp_path / "part.v2.step"), [1.0, 3.0, 4.0], rtol=1e-6)
+
+
+def test_size_mm_fixes_the_scale_of_every_file(tmp_path):
+    import subprocess
+    import sys
+    from img2cadseq.pipeline import write_reconstruction
+    report = write_reconstruction(_reconstruction(), tmp_path / "p.step", size_mm=80.0)
+    assert report["units"].startswith("mm") and "80" in report["units"]
+    np.testing.assert_allclose(_box_mm(tmp_path / "p.step"), [20.0, 60.0, 80.0], rtol=1e-6)
+    # a point file's frame (scale 2, so its units are half the normalised ones), then 50 mm
+    write_reconstruction(_reconstruction("points", 2.0, (0.1, 0, 0)), tmp_path / "q.step", size_mm=50.0)
+    np.testing.assert_allclose(_box_mm(tmp_path / "q.step"), [12.5, 37.5, 50.0], rtol=1e-6)
+    r = subprocess.run([sys.executable, "-c", "import runpy; b = runpy.run_path('p.py')['result'].val().BoundingBox();"
+                        "print(b.xlen, b.ylen, b.zlen)"], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert r.returncode == 0, r.stderr[-1000:]
+    np.testing.assert_allclose(sorted(map(float, r.stdout.split())), [20.0, 60.0, 80.0], rtol=1e-4)

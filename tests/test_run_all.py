@@ -11,16 +11,6 @@ from conftest import REPO
 CLI = [sys.executable, "-m", "img2cadseq.cli"]
 
 
-@pytest.fixture(scope="module")
-def demo_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("demo")
-    r = subprocess.run([sys.executable, str(REPO / "jobs" / "run_all.py"), "--out", str(out), "--n", "6",
-                        "--profile", "tiny", "--max-steps", "0", "--samples", "3", "--examples", "2",
-                        "--candidates", "3"], capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0, r.stderr[-3000:]
-    return out, r
-
-
 @pytest.mark.slow
 def test_run_all_writes_parts_data_models_samples_and_reconstructions(demo_run):
     out, r = demo_run

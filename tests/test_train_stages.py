@@ -20,7 +20,8 @@ from img2cadseq.encoding.tokens import parse
 from img2cadseq.generation import generate
 from img2cadseq.train.config import apply_overrides, diffusion_profile, vqvae_profile
 from img2cadseq.train.diffusion_stage import train_diffusion
-from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding, load_tokens
+from img2cadseq.runs import load_tokens
+from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
 from img2cadseq.train.vqvae_stage import train_vqvae
 
 pytestmark = pytest.mark.slow

@@ -7,7 +7,9 @@ from .baselines import BASELINES
 from .evaluate import SETTINGS
 
 
-def add_evaluate_parser(top) -> None:
+def add_evaluate_parser(top, train_baselines=None) -> None:
+    """train_baselines(run, data, profile, max_steps, names): what --train-baselines calls
+    (the caller passes `train.baselines.train_baselines`; evaluation never imports train/)."""
     p = top.add_parser("evaluate", help="the paper's metrics on a run's held-out split, baselines beside it")
     p.add_argument("--run", required=True, help="a trained run folder (jobs/run_all.py makes one)")
     p.add_argument("--data", help="the prepared data (default RUN/data)")
@@ -28,22 +30,23 @@ def add_evaluate_parser(top) -> None:
     p.add_argument("--profile", default="cpu", choices=("paper", "cpu", "tiny"),
                    help="training profile for --train-baselines")
     p.add_argument("--max-steps", type=int, default=0, help="optimiser steps per baseline stage (0: the profile's)")
-    p.set_defaults(func=run_evaluate)
+    p.set_defaults(func=lambda args: run_evaluate(args, train_baselines))
 
 
-def run_evaluate(args: argparse.Namespace) -> int:
-    from pathlib import Path
-    from .baselines import is_trained, train_baselines
+def run_evaluate(args: argparse.Namespace, train_baselines=None) -> int:
+    from .baselines import is_trained
     from .evaluate import evaluate_run
     from ..config import ConfigError
+    from ..runs import RunLayout
     names = [] if args.baselines == "none" else [b.strip() for b in args.baselines.split(",") if b.strip()]
     unknown = [b for b in names if b not in BASELINES]
     if unknown:
         raise ConfigError(f"--baselines: unknown {unknown[0]!r}; known: {', '.join(BASELINES)}, none")
-    if not (Path(args.run) / "diffusion" / "model.pt").is_file():
-        raise ConfigError(f"{args.run}: not a trained run (no diffusion/model.pt; jobs/run_all.py trains one)")
-    data = args.data or str(Path(args.run) / "data")
+    RunLayout(args.run).require_trained()
+    data = args.data or str(RunLayout(args.run).root / "data")
     if args.train_baselines:
+        if train_baselines is None:
+            raise ConfigError("--train-baselines: training is not available here (use img2cadseq evaluate)")
         todo = [b for b in names if b != "retrieval" and not is_trained(args.run, b)]
         if todo:
             train_baselines(args.run, data, args.profile, args.max_steps or None, todo)

@@ -33,6 +33,7 @@ import numpy as np
 from ..config import ConfigError
 from . import metrics as M
 from .baselines import BASELINE_SETTINGS, BASELINES, NoBridgeReconstructor, Retrieval, baseline_dir, is_trained
+from ..runs import RunLayout
 from .dataset import EvalData
 
 SETTINGS = ("image", "points", "unconditional")
@@ -153,7 +154,7 @@ def _unconditional(methods: Methods, ds: EvalData, held_ids: list[str], run: Pat
                    repeats: int, truncation: float, log) -> tuple[dict, dict]:
     """({method: metrics}, {method: per-sample squared Chamfer to the nearest held-out shape})."""
     from ..generation import sample_tokens
-    from ..train.tokens_stage import load_tokens
+    from ..runs import load_tokens
     from .tasks import pairwise_chamfer_on_ray
     ref = [r["cloud"] for r in _clouds([(ds.programs[m], seed + i) for i, m in enumerate(held_ids)],
                                        M.UNCONDITIONAL_POINTS) if r["valid"]]
@@ -203,8 +204,7 @@ def evaluate_run(run: str | Path, data: str | Path | None = None, settings=SETTI
     from ..ray_session import ray_session
     from .report import write_report
     run = Path(run)
-    if not (run / "diffusion" / "model.pt").is_file():
-        raise ConfigError(f"{run}: not a trained run (no diffusion/model.pt; jobs/run_all.py trains one)")
+    RunLayout(run).require_trained()
     data = Path(data) if data else run / "data"
     out = Path(out) if out else run / "eval"
     bad = [s for s in settings if s not in SETTINGS]

@@ -32,7 +32,7 @@ def _compile(program):
 
 
 def _render(shape, size: int):
-    from ..train.compile_check import render_shape
+    from ..compile_check import render_shape
     try:
         return render_shape(shape, size)
     except Exception:  # a figure tile, never a reason to lose the metrics

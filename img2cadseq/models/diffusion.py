@@ -66,9 +66,21 @@ def _one_hot_log(x: torch.Tensor, num_classes: int) -> torch.Tensor:
     return torch.where(hot, 0.0, LOG_ZERO).float()
 
 
-def _sample_categorical(log_probs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-    """Gumbel-max draw from (..., C) log-probabilities -> (...,) long."""
-    u = torch.rand(log_probs.shape, generator=generator, device=log_probs.device, dtype=torch.float32)
+def _uniform(shape: torch.Size, generator, device) -> torch.Tensor:
+    """U[0, 1) of `shape`. generator: a torch.Generator (or None), or [(generator, rows), ...]
+    drawing each group of leading rows from its own stream, so that rows batched from
+    several requests get exactly the draws each would get alone."""
+    if generator is None or isinstance(generator, torch.Generator):
+        return torch.rand(shape, generator=generator, device=device, dtype=torch.float32)
+    if sum(rows for _, rows in generator) != shape[0]:
+        raise ValueError(f"generator groups cover {sum(r for _, r in generator)} rows, expected {shape[0]}")
+    return torch.cat([torch.rand((rows, *shape[1:]), generator=g, device=device, dtype=torch.float32)
+                      for g, rows in generator])
+
+
+def _sample_categorical(log_probs: torch.Tensor, generator=None) -> torch.Tensor:
+    """Gumbel-max draw from (..., C) log-probabilities -> (...,) long (generator: see `_uniform`)."""
+    u = _uniform(log_probs.shape, generator, log_probs.device)
     gumbel = -torch.log(-torch.log(u.clamp(min=1e-20)))
     return (log_probs.float() + gumbel).argmax(-1)
 
@@ -168,8 +180,7 @@ class AbsorbingSchedule:
         self.timesteps = [(T * (n - i) * 2 + n) // (2 * n) for i in range(n)]
         return self.timesteps
 
-    def step(self, log_p_x0: torch.Tensor, t: int, s: int, x_t: torch.Tensor,
-             generator: torch.Generator | None = None) -> torch.Tensor:
+    def step(self, log_p_x0: torch.Tensor, t: int, s: int, x_t: torch.Tensor, generator=None) -> torch.Tensor:
         """One reverse step: draw x_s (B, L) from p(x_s | x_t); s = 0 unmasks every position."""
         B = x_t.shape[0]
         tt = torch.full((B,), t, dtype=torch.long, device=x_t.device)
@@ -340,14 +351,16 @@ class VQDiffusion(nn.Module):
     @torch.no_grad()
     def sample(self, n: int, cond: torch.Tensor | None = None, steps: int | None = None,
                truncation: float = 1.0, guidance_scale: float = 1.0, temperature: float = 1.0,
-               generator: torch.Generator | None = None) -> torch.Tensor:
+               generator=None) -> torch.Tensor:
         """Generate (n, L) long tokens in [0, K) from all-mask, on the parameters' device.
 
         cond: (n, ...) or (1, ...) (broadcast), or None (unconditional). steps: number of
         reverse steps (default T). With cond and guidance_scale != 1 the prediction is
         log p_u + w * (log p_c - log p_u), renormalised; then temperature divides the log-
         probabilities and truncation keeps the top classes reaching cumulative mass r.
-        A generator must live on the parameters' device. Call .eval() first when using dropout.
+        generator: one torch.Generator, or [(generator, rows), ...] giving each group of
+        rows its own stream (see `_uniform`). A generator must live on the parameters'
+        device. Call .eval() first when using dropout.
         """
         device = next(self.parameters()).device
         L, K = self.cfg.seq_len, self.cfg.vocab_size

@@ -379,6 +379,13 @@ def load_checkpoint(path: str | Path, map_location="cpu", backbone: nn.Module | 
     return model.eval(), cfg, lora, ckpt["extra"]
 
 
+@torch.no_grad()
+def image_features(image2points: ImageToPoints, images: torch.Tensor) -> torch.Tensor:
+    """(B, 3, H, W) in [0, 1] -> (B, C): the mean of the image backbone's tokens (what the
+    no-bridge baseline is conditioned on)."""
+    return image2points.backbone(images).mean(1)
+
+
 def load_base_for_finetune(path: str | Path, lora: LoRAConfig, backbone: nn.Module | None = None) -> ImageToPoints:
     """Load a base checkpoint and add fresh LoRA adapters (a LoRA checkpoint is merged first).
 
@@ -392,4 +399,4 @@ def load_base_for_finetune(path: str | Path, lora: LoRAConfig, backbone: nn.Modu
 
 __all__ = ["ImageToPointsConfig", "LoRAConfig", "ImageEncoder", "PointDecoder", "ImageToPoints", "point_loss",
            "add_lora", "has_lora", "merge_lora", "lora_state_dict", "trainable_parameter_names",
-           "save_checkpoint", "load_checkpoint", "load_base_for_finetune"]
+           "save_checkpoint", "load_checkpoint", "load_base_for_finetune", "image_features"]

@@ -28,11 +28,13 @@ from torch.utils.data import DataLoader, Dataset
 
 from ..config import ConfigError
 from ..data.datasets import ImagePointDataset, PointDataset, image_tensor
-from ..models.contrastive import CADSequenceEncoder, ContrastiveConfig, LearnableTemperature, info_nce, retrieval_accuracy
-from ..models.uadgcnn import UADGCNN, UADGCNNConfig, importance_loss, importance_target
+from ..models.alignment import AlignmentModel, embed_cloud
+from ..models.contrastive import ContrastiveConfig, retrieval_accuracy
+from ..models.uadgcnn import UADGCNNConfig
+from ..runs import RunLayout, load_alignment, load_tokens
 from .common import StageLog, fit_module, fit_stage, worker_setup
 from .config import AlignStageConfig
-from .tokens_stage import encode_tokens, load_tokens
+from .tokens_stage import encode_tokens
 
 
 class PointTokenDataset(Dataset):
@@ -57,47 +59,6 @@ class PointTokenDataset(Dataset):
 
 def collate(rows: list[dict]) -> dict:
     return {k: torch.stack([r[k] for r in rows]) for k in rows[0]}
-
-
-def bootstrap_indices(batch: int, n_points: int, n: int, device, generator=None) -> torch.Tensor:
-    """(batch, min(n, n_points)) long: a random subset of point indices per cloud."""
-    keys = torch.rand(batch, n_points, generator=generator, device=device)
-    return keys.argsort(1)[:, :min(n, n_points)]
-
-
-class AlignmentModel(torch.nn.Module):
-    """UA-DGCNN + CAD sequence encoder + learnable temperature, one module for DDP.
-
-    forward(tokens (B, L) long, points (B, N, 3), sharp (B, N)) -> {"loss", "nce",
-    "importance", "tau", "retrieval"} (scalars).
-    """
-
-    def __init__(self, point_cfg: UADGCNNConfig, seq_cfg: ContrastiveConfig, importance_weight: float = 1.0,
-                 jitter: float = 0.0):
-        super().__init__()
-        self.point = UADGCNN(point_cfg)
-        self.sequence = CADSequenceEncoder(seq_cfg)
-        self.temperature = LearnableTemperature(seq_cfg.init_temperature, seq_cfg.min_temperature)
-        self.bootstrap_points = seq_cfg.bootstrap_points
-        self.importance_weight = importance_weight
-        self.jitter = jitter
-        self.sigma = point_cfg.sigma
-
-    def forward(self, tokens, points, sharp):
-        idx = bootstrap_indices(points.shape[0], points.shape[1], self.bootstrap_points, points.device)
-        points = points.gather(1, idx[..., None].expand(-1, -1, 3))
-        sharp = sharp.gather(1, idx)
-        if self.training and self.jitter:
-            points = points + self.jitter * torch.randn_like(points)
-        out = self.point(points)
-        z_s = self.sequence(tokens)
-        tau = self.temperature()
-        nce, _ = info_nce(z_s.float(), out["z"].float(), tau)
-        imp = importance_loss(out["logits"].float(), importance_target(sharp, self.sigma))
-        with torch.no_grad():
-            acc = torch.tensor(retrieval_accuracy(z_s.float(), out["z"].float()))
-        return {"loss": nce + self.importance_weight * imp, "nce": nce.detach(), "importance": imp.detach(),
-                "tau": tau.detach(), "retrieval": acc}
 
 
 def _model(config: dict) -> AlignmentModel:
@@ -126,19 +87,6 @@ def train_loop_per_worker(config: dict) -> None:
 def export_alignment(model: AlignmentModel, config: dict, metrics: dict) -> dict:
     return {"kind": "align", "point_config": config["point"], "sequence_config": config["sequence"],
             "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}, "metrics": metrics}
-
-
-def load_alignment(path: str | Path) -> tuple[AlignmentModel, dict]:
-    """(model in eval mode, the exported dict without weights) from <run>/align/model.pt."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: no alignment model (train it with jobs/train_align.py)")
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(state, dict) or state.get("kind") != "align":
-        raise ConfigError(f"{path}: not an alignment model export")
-    model = AlignmentModel(UADGCNNConfig(**state["point_config"]), ContrastiveConfig(**state["sequence_config"]))
-    model.load_state_dict(state.pop("state_dict"))
-    return model.eval(), state
 
 
 @torch.no_grad()
@@ -171,18 +119,19 @@ def train_alignment(cfg: AlignStageConfig, log=print) -> dict:
     run = Path(cfg.run).resolve()
     if not (Path(cfg.data) / "manifest.json").is_file():
         raise ConfigError(f"{cfg.data}: no manifest.json (prepare the data first: img2cadseq data prepare)")
-    if not (run / "tokens" / "tokens.npz").is_file():
-        if not (run / "vqvae").is_dir():
+    paths = RunLayout(run)
+    if not paths.tokens_npz.is_file():
+        if not paths.vqvae.is_dir():
             raise ConfigError(f"{run}: no tokens and no trained VQ-VAEs (run jobs/train_vqvae.py --level all first)")
         encode_tokens(run, cfg.data, log)
     _, layout = load_tokens(run)
-    tokens_npz = run / "tokens" / "tokens.npz"
+    tokens_npz = paths.tokens_npz
     n_train = len(PointTokenDataset(cfg.data, "train", tokens_npz))
     if n_train < 2:
         raise ConfigError(f"{cfg.data}: {n_train} training models with both points and tokens; InfoNCE needs 2")
     seq_cfg = dataclasses.replace(cfg.sequence, vocab_size=layout.vocab_size, seq_len=layout.seq_len,
                                   embed_dim=cfg.point.out_dim)
-    stage_dir = run / "align"
+    stage_dir = paths.align
     loop_config = {"data": str(Path(cfg.data).resolve()), "tokens": str(tokens_npz), "stage_dir": str(stage_dir),
                    "point": dataclasses.asdict(cfg.point), "sequence": dataclasses.asdict(seq_cfg),
                    "importance_weight": cfg.importance_weight, "jitter": cfg.jitter,
@@ -196,16 +145,10 @@ def train_alignment(cfg: AlignStageConfig, log=print) -> dict:
     metrics = {"steps": state["step"], "train_seconds": round(time.time() - t0, 1),
                **{k: result.metrics.get(k) for k in ("loss", "nce", "importance", "tau", "retrieval", "samples_per_s")},
                "heldout": heldout_retrieval(model, cfg.data, tokens_npz)}
-    torch.save(export_alignment(model, loop_config, metrics), stage_dir / "model.pt")
+    torch.save(export_alignment(model, loop_config, metrics), paths.align_model)
     (stage_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
     log(f"align: done, {metrics}")
     return metrics
-
-
-def embed_cloud(model: AlignmentModel, clouds: torch.Tensor, generator=None) -> torch.Tensor:
-    """(B, N, 3) clouds -> z_P (B, D) as in training: bootstrap, importance, resample, encode."""
-    idx = bootstrap_indices(len(clouds), clouds.shape[1], model.bootstrap_points, clouds.device, generator)
-    return model.point(clouds.gather(1, idx[..., None].expand(-1, -1, 3)), generator=generator)["z"]
 
 
 @torch.no_grad()
@@ -213,15 +156,12 @@ def build_condition_bank(run: str | Path, data: str | Path, draws: int = 2, batc
                          log=print) -> Path:
     """Embed every model with tokens (all splits) into <run>/align/condition_bank.npz;
     see the module docstring. Returns the path."""
-    from .image2points_stage import latest_image2points
-    from ..models.image2points import load_checkpoint
-    run = Path(run)
-    model, _ = load_alignment(run / "align" / "model.pt")
-    tokens_npz = run / "tokens" / "tokens.npz"
-    with np.load(tokens_npz) as z:
+    from ..runs import load_image2points
+    paths = RunLayout(run)
+    model, _ = load_alignment(paths.align_model)
+    with np.load(paths.tokens_npz) as z:
         wanted = dict(zip(z["ids"].tolist(), z["splits"].tolist()))
-    i2p_path = latest_image2points(run)
-    i2p = load_checkpoint(i2p_path)[0].eval() if i2p_path else None
+    i2p = load_image2points(run, required=False)
     images = ImagePointDataset(data) if i2p is not None else None
     points = PointDataset(data)
     rows = [i for i, m in enumerate(points.ids) if m in wanted]
@@ -249,7 +189,7 @@ def build_condition_bank(run: str | Path, data: str | Path, draws: int = 2, batc
     z = torch.cat(zs).numpy().astype(np.float32) if zs else np.zeros((0, draws + n_views, model.point.cfg.out_dim))
     ids = [points.ids[i] for i in rows]
     sources = ["points"] * draws + [f"view{v}" for v in range(n_views)]
-    path = run / "align" / "condition_bank.npz"
+    path = paths.condition_bank
     np.savez(path, ids=np.array(ids), splits=np.array([wanted[m] for m in ids]), z=z, sources=np.array(sources))
     log(f"condition bank: {len(ids)} models x {len(sources)} embeddings ({', '.join(sources)}) in "
         f"{time.time() - t0:.0f} s -> {path}")

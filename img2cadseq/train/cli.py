@@ -1,5 +1,5 @@
-"""`img2cadseq train vqvae|tokens|image2points|align|diffusion`, `img2cadseq generate` and
-`img2cadseq reconstruct`, also behind jobs/train_*.py and jobs/encode_tokens.py.
+"""`img2cadseq train vqvae|tokens|image2points|align|diffusion` and `img2cadseq generate`,
+also behind jobs/train_*.py and jobs/encode_tokens.py.
 
 A stage config is built from a profile (`--profile paper|cpu|tiny`; default `paper`
 when CUDA is present, `cpu` otherwise), then a config file (`--config`, JSON or YAML
@@ -173,54 +173,3 @@ def add_train_parsers(top) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch-size", type=int, default=64)
     p.set_defaults(func=run_generate)
-
-    p = top.add_parser("reconstruct", help="an image (or a point cloud) -> STEP, DeepCAD JSON and CadQuery script")
-    p.add_argument("image", nargs="?", help="a photo or render of one part")
-    p.add_argument("--points", help="a point cloud instead (.ply, .xyz, .txt, .csv, .npy, ...)")
-    p.add_argument("-o", "--output", required=True, help="OUT.step (OUT.json, OUT.py, OUT.report.json beside it)")
-    p.add_argument("--checkpoint", default="runs/demo", help="run folder with every stage trained (default runs/demo)")
-    p.add_argument("--candidates", type=int, default=8, help="token sequences sampled and ranked (default 8)")
-    p.add_argument("--all-candidates", action="store_true", help="also write every valid candidate")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=50, help="diffusion sampling steps (default 50)")
-    p.add_argument("--truncation", type=float, default=0.8)
-    p.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance scale (1 = none)")
-    p.set_defaults(func=run_reconstruct)
-
-
-def run_reconstruct(args) -> int:
-    import sys
-    from ..pipeline import InputError, Reconstructor, load_image, load_points, write_reconstruction
-    if bool(args.image) == bool(args.points):
-        raise InputError("give either an IMAGE or --points CLOUD (one of them)")
-    if args.candidates < 1:
-        raise InputError("--candidates must be at least 1")
-    if not 0 < args.truncation <= 1:
-        raise InputError("--truncation must be in (0, 1]")
-    if not args.output.lower().endswith((".step", ".stp")):
-        raise InputError(f"{args.output}: the output must be a .step file")
-    # read the input before loading models, so a bad file fails fast
-    points = load_points(args.points) if args.points else None
-    image = load_image(args.image) if args.image else None
-    rec = Reconstructor(args.checkpoint, steps=args.steps, truncation=args.truncation,
-                        guidance_scale=args.guidance)
-    if points is not None:
-        result = rec.reconstruct_points(points, args.candidates, args.seed)
-    else:
-        result = rec.reconstruct_image(image, args.candidates, args.seed)
-    report = write_reconstruction(result, args.output, args.all_candidates)
-    valid = sum(c.valid for c in result.candidates)
-    if report["best"] is None:
-        reasons = sorted({c.reason.split(":")[0] for c in result.candidates})
-        print(f"img2cadseq: no valid candidate among {args.candidates} ({', '.join(reasons)}); "
-              f"see {report_path(args.output)}", file=sys.stderr)
-        return 1
-    print(f"{args.output}: best of {args.candidates} candidates ({valid} valid), Chamfer "
-          f"{report['best']['chamfer']:.4f} to the {'predicted' if args.image else 'given'} cloud; "
-          f"program in {report['best']['json']} and {report['best']['cadquery']}")
-    return 0
-
-
-def report_path(output: str) -> str:
-    from pathlib import Path
-    return str(Path(output).with_suffix("")) + ".report.json"

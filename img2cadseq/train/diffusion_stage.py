@@ -25,7 +25,8 @@ from ..config import ConfigError
 from ..models.diffusion import DiffusionConfig, VQDiffusion
 from .common import StageLog, fit_module, fit_stage, worker_setup
 from .config import DiffusionStageConfig
-from .tokens_stage import encode_tokens, load_tokens
+from ..runs import RunLayout, load_tokens
+from .tokens_stage import encode_tokens
 
 
 class DiffusionLoss(torch.nn.Module):
@@ -91,18 +92,8 @@ def export_diffusion(model: VQDiffusion, layout, metrics: dict, condition: str =
             "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}, "metrics": metrics}
 
 
-def load_diffusion(path: str | Path) -> tuple[VQDiffusion, dict]:
-    """(model in eval mode, the exported dict without weights) from a model.pt."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    if state.get("kind") != "diffusion":
-        raise ConfigError(f"{path}: not a diffusion model export")
-    model = VQDiffusion(DiffusionConfig(**state["config"]))
-    model.load_state_dict(state.pop("state_dict"))
-    return model.eval(), state
-
-
 def resolve_condition(cfg: DiffusionStageConfig, run: Path) -> tuple[str, Path | None]:
-    bank = run / "align" / "condition_bank.npz"
+    bank = RunLayout(run).condition_bank
     if cfg.condition not in ("auto", "points", "none"):
         raise ConfigError(f"condition must be auto, points or none, not {cfg.condition!r}")
     if cfg.condition == "none" or (cfg.condition == "auto" and not bank.is_file()):
@@ -114,8 +105,9 @@ def resolve_condition(cfg: DiffusionStageConfig, run: Path) -> tuple[str, Path |
 
 def train_diffusion(cfg: DiffusionStageConfig, log=print) -> dict:
     run = Path(cfg.run).resolve()
-    if not (run / "tokens" / "tokens.npz").is_file():
-        if not (run / "vqvae").is_dir():
+    paths = RunLayout(run)
+    if not paths.tokens_npz.is_file():
+        if not paths.vqvae.is_dir():
             raise ConfigError(f"{run}: no tokens and no trained VQ-VAEs (run jobs/train_vqvae.py --level all first)")
         encode_tokens(run, cfg.data, log)
     arrays, layout = load_tokens(run)
@@ -130,8 +122,8 @@ def train_diffusion(cfg: DiffusionStageConfig, log=print) -> dict:
             model_cfg = dataclasses.replace(model_cfg, cond_dim=int(b["z"].shape[-1]))
             # a bank may say what its embeddings are (the no-bridge baseline's are image features)
             label = str(b["condition"]) if "condition" in b.files else condition
-    stage_dir = run / "diffusion"
-    loop_config = {"tokens": str(run / "tokens" / "tokens.npz"), "stage_dir": str(stage_dir),
+    stage_dir = paths.diffusion
+    loop_config = {"tokens": str(paths.tokens_npz), "stage_dir": str(stage_dir),
                    "condition": condition, "bank": str(bank) if bank else None,
                    "model": dataclasses.asdict(model_cfg), "schedule": dataclasses.asdict(cfg.schedule),
                    "resources": dataclasses.asdict(cfg.resources), "amp": cfg.amp}
@@ -143,6 +135,6 @@ def train_diffusion(cfg: DiffusionStageConfig, log=print) -> dict:
     DiffusionLoss(model).load_state_dict(state["model"])
     metrics = {"steps": state["step"], "train_seconds": round(time.time() - t0, 1), "condition": label,
                **{k: v for k, v in result.metrics.items() if k in ("loss", "vlb", "aux", "samples_per_s")}}
-    torch.save(export_diffusion(model, layout, metrics, label), stage_dir / "model.pt")
+    torch.save(export_diffusion(model, layout, metrics, label), paths.diffusion_model)
     log(f"diffusion: done, {metrics}")
     return metrics

@@ -27,12 +27,9 @@ from ..data.datasets import ImagePointDataset
 from ..models.image2points import (ImageToPoints, ImageToPointsConfig, LoRAConfig, load_base_for_finetune,
                                    load_checkpoint, point_loss, save_checkpoint, trainable_parameter_names)
 from ..models.point_ops import chamfer_distance
+from ..runs import RunLayout
 from .common import StageLog, fit_module, fit_stage, worker_setup
 from .config import ImageToPointsStageConfig
-
-
-def stage_dir_for(run: Path, mode: str) -> Path:
-    return run / ("image2points_base" if mode == "base" else "image2points")
 
 
 def subsample(points: torch.Tensor, n: int) -> torch.Tensor:
@@ -105,11 +102,11 @@ def train_image2points(cfg: ImageToPointsStageConfig, log=print) -> dict:
     if not len(ImagePointDataset(cfg.data, "train")):
         raise ConfigError(f"{cfg.data}: no training models")
     if cfg.mode == "lora":
-        base = cfg.base_checkpoint or str(stage_dir_for(run, "base") / "model.pt")
+        base = cfg.base_checkpoint or str(RunLayout(run).image2points_model("base"))
         if not Path(base).is_file():
             raise ConfigError(f"{base}: no base checkpoint (train mode base first, or give --base-checkpoint)")
         cfg = dataclasses.replace(cfg, base_checkpoint=str(Path(base).resolve()))
-    stage_dir = stage_dir_for(run, cfg.mode)
+    stage_dir = RunLayout(run).image2points(cfg.mode)
     loop_config = {"mode": cfg.mode, "data": str(Path(cfg.data).resolve()), "stage_dir": str(stage_dir),
                    "base_checkpoint": cfg.base_checkpoint, "model": dataclasses.asdict(cfg.model),
                    "lora": dataclasses.asdict(cfg.lora), "target_points": cfg.target_points,
@@ -131,16 +128,8 @@ def train_image2points(cfg: ImageToPointsStageConfig, log=print) -> dict:
                "val_chamfer_before": before, "val_chamfer": after,
                "trainable_parameters": len(trainable_parameter_names(model)),
                "base_checkpoint": cfg.base_checkpoint or None}
-    save_checkpoint(stage_dir / "model.pt", model, model_cfg, lora, extra={"metrics": metrics})
+    save_checkpoint(RunLayout(run).image2points_model(cfg.mode), model, model_cfg, lora, extra={"metrics": metrics})
     (stage_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
     log(f"image2points ({cfg.mode}): done, {metrics}")
     return metrics
 
-
-def latest_image2points(run: str | Path) -> Path | None:
-    """The fine-tuned model when there is one, else the base model, else None."""
-    for mode in ("lora", "base"):
-        path = stage_dir_for(Path(run), mode) / "model.pt"
-        if path.is_file():
-            return path
-    return None

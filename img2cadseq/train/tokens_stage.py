@@ -16,22 +16,23 @@ from pathlib import Path
 import numpy as np
 
 from ..data.datasets import load_program_features
-from ..encoding.tokens import HierarchicalTokenizer, TokenLayout, assemble, parse
+from ..encoding.tokens import HierarchicalTokenizer, assemble, parse
 from ..ray_session import ray_session
-from .compile_check import check_programs
+from ..compile_check import check_programs
+from ..runs import RunLayout
 from .vqvae_stage import heldout_split
 
 
 def encode_tokens(run: str | Path, data: str | Path, log=print) -> dict:
     run, data = Path(run).resolve(), Path(data).resolve()
-    tokenizer = HierarchicalTokenizer.load(run / "vqvae")
+    tokenizer = HierarchicalTokenizer.load(RunLayout(run).vqvae)
     programs = load_program_features(data, encoding=tokenizer.encoding)
     codes = tokenizer.encode_codes(programs)
     unpadded = [assemble(c, tokenizer.layout, pad=False) for c in codes]
     tokenizer.fit_length(unpadded)
     layout = tokenizer.layout
     tokens = np.array([s + [0] * (layout.seq_len - len(s)) for s in unpadded], np.int32)
-    out = run / "tokens"
+    out = RunLayout(run).tokens
     out.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out / "tokens.npz", ids=np.array([p["id"] for p in programs]),
                         splits=np.array([p["split"] for p in programs]), tokens=tokens)
@@ -44,22 +45,11 @@ def encode_tokens(run: str | Path, data: str | Path, log=print) -> dict:
     return summary
 
 
-def load_tokens(run: str | Path) -> tuple[dict, TokenLayout]:
-    """(npz arrays {"ids", "splits", "tokens"}, layout) of a run's tokens folder."""
-    folder = Path(run) / "tokens"
-    if not (folder / "tokens.npz").is_file():
-        raise FileNotFoundError(f"{folder}: no tokens.npz (run jobs/encode_tokens.py or train the VQ-VAEs first)")
-    meta = json.loads((folder / "layout.json").read_text())
-    with np.load(folder / "tokens.npz") as z:
-        arrays = {k: z[k] for k in z.files}
-    return arrays, TokenLayout(**meta["layout"])
-
-
 def evaluate_autoencoding(run: str | Path, data: str | Path, log=print) -> dict:
     """Held-out programs -> tokens -> programs -> OpenCascade: the share that compiles,
     and how many come back with the same structure (blocks, loops, curves per loop)."""
     run, data = Path(run).resolve(), Path(data).resolve()
-    tokenizer = HierarchicalTokenizer.load(run / "vqvae")
+    tokenizer = HierarchicalTokenizer.load(RunLayout(run).vqvae)
     programs = load_program_features(data, encoding=tokenizer.encoding)
     split = heldout_split(programs)
     held = [p for p in programs if p["split"] == split]
@@ -88,7 +78,7 @@ def evaluate_autoencoding(run: str | Path, data: str | Path, log=print) -> dict:
               "same_structure": same_structure / max(1, len(held)), "failures": reasons,
               "seconds": round(time.time() - t0, 1),
               "levels": {lv: _level_metrics(run, lv) for lv in ("eb", "sp", "cc")}}
-    (run / "vqvae" / "autoencode.json").write_text(json.dumps(result, indent=1))
+    (RunLayout(run).vqvae / "autoencode.json").write_text(json.dumps(result, indent=1))
     log(f"autoencoding on {split}: {valid}/{len(held)} compile ({100 * result['compile_rate']:.1f}%), "
         f"same structure {100 * result['same_structure']:.1f}%, failures {reasons}")
     return result
@@ -96,4 +86,4 @@ def evaluate_autoencoding(run: str | Path, data: str | Path, log=print) -> dict:
 
 def _level_metrics(run: Path, level: str) -> dict:
     import torch
-    return torch.load(run / "vqvae" / level / "model.pt", map_location="cpu", weights_only=False)["metrics"]
+    return torch.load(RunLayout(run).vqvae_model(level), map_location="cpu", weights_only=False)["metrics"]

@@ -23,6 +23,7 @@ from ..data.datasets import load_program_features
 from ..data.level_datasets import LevelDataset, collate_level, fit_codec, level_sequences
 from ..models.levels import FeatureCodec
 from ..models.vqvae import LevelVQVAE, VQVAEConfig, export_state, reconstruction_counts, vqvae_loss
+from ..runs import RunLayout
 from .common import (StageLog, fit_stage, loader_total_steps, optimise, resume_state, unwrap,
                      worker_setup)
 from .config import VQVAEStageConfig
@@ -165,7 +166,7 @@ def train_vqvae(cfgs: list[VQVAEStageConfig], log=print) -> dict:
     train = [p for p in programs if p["split"] == "train"]
     if not train:
         raise ConfigError(f"{data}: no training programs (prepare a dataset with programs first)")
-    stage_dir = run / "vqvae"
+    stage_dir = RunLayout(run).vqvae
     levels, codecs = [], {}
     for cfg in cfgs:
         codecs[cfg.level] = fit_codec(cfg.level, train, cfg.encoding)
@@ -192,7 +193,7 @@ def train_vqvae(cfgs: list[VQVAEStageConfig], log=print) -> dict:
         metrics = {"level": model_cfg.level, "split": split, "train_seconds": round(time.time() - t0, 1),
                    **evaluate_level(model, codecs[model_cfg.level], held)}
         (stage_dir / model_cfg.level).mkdir(parents=True, exist_ok=True)
-        torch.save(export_state(model, codecs[model_cfg.level], metrics), stage_dir / model_cfg.level / "model.pt")
+        torch.save(export_state(model, codecs[model_cfg.level], metrics), RunLayout(run).vqvae_model(model_cfg.level))
         log(f"vqvae {model_cfg.level}: " + ", ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}"
                                                    for k, v in metrics.items()))
         all_metrics[model_cfg.level] = metrics

@@ -1,0 +1,74 @@
+"""`img2cadseq reconstruct` (also `python jobs/reconstruct.py`) and `img2cadseq serve`."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+
+def add_reconstruct_parsers(top) -> None:
+    p = top.add_parser("reconstruct", help="an image (or a point cloud) -> STEP, DeepCAD JSON and CadQuery script")
+    p.add_argument("image", nargs="?", help="a photo or render of one part")
+    p.add_argument("--points", help="a point cloud instead (.ply, .xyz, .txt, .csv, .npy, ...)")
+    p.add_argument("-o", "--output", required=True, help="OUT.step (OUT.json, OUT.py, OUT.report.json beside it)")
+    p.add_argument("--checkpoint", default="runs/demo", help="run folder with every stage trained (default runs/demo)")
+    p.add_argument("--candidates", type=int, default=8, help="token sequences sampled and ranked (default 8)")
+    p.add_argument("--all-candidates", action="store_true", help="also write every valid candidate")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=50, help="diffusion sampling steps (default 50)")
+    p.add_argument("--truncation", type=float, default=0.8)
+    p.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance scale (1 = none)")
+    p.add_argument("--size-mm", type=float,
+                   help="the part's longest side in mm (fixes an image's scale; default 1 unit = 100 mm)")
+    p.set_defaults(func=run_reconstruct)
+
+
+
+    p = top.add_parser("serve", help="the batch-reconstruction HTTP endpoint (Ray Serve), as serve/config.yaml")
+    p.add_argument("--checkpoint", help="run folder to serve (default: the config's, runs/demo)")
+    p.add_argument("--config", help="a Serve config file (default: serve/config.yaml of the package)")
+    p.add_argument("--host", help="address to bind (default: the config's, 127.0.0.1)")
+    p.add_argument("--port", type=int, help="port (default: the config's, 8000)")
+    p.set_defaults(func=run_serve)
+
+
+def run_reconstruct(args) -> int:
+    from .pipeline import InputError, Reconstructor, load_image, load_points, write_reconstruction
+    if bool(args.image) == bool(args.points):
+        raise InputError("give either an IMAGE or --points CLOUD (one of them)")
+    if args.candidates < 1:
+        raise InputError("--candidates must be at least 1")
+    if not 0 < args.truncation <= 1:
+        raise InputError("--truncation must be in (0, 1]")
+    if args.size_mm is not None and not args.size_mm > 0:
+        raise InputError("--size-mm must be a positive length in mm")
+    if not args.output.lower().endswith((".step", ".stp")):
+        raise InputError(f"{args.output}: the output must be a .step file")
+    # read the input before loading models, so a bad file fails fast
+    points = load_points(args.points) if args.points else None
+    image = load_image(args.image) if args.image else None
+    rec = Reconstructor(args.checkpoint, steps=args.steps, truncation=args.truncation,
+                        guidance_scale=args.guidance)
+    if points is not None:
+        result = rec.reconstruct_points(points, args.candidates, args.seed)
+    else:
+        result = rec.reconstruct_image(image, args.candidates, args.seed)
+    report = write_reconstruction(result, args.output, args.all_candidates, size_mm=args.size_mm)
+    valid = sum(c.valid for c in result.candidates)
+    if report["best"] is None:
+        reasons = sorted({c.reason.split(":")[0] for c in result.candidates})
+        print(f"img2cadseq: no valid candidate among {args.candidates} ({', '.join(reasons)}); "
+              f"see {report_path(args.output)}", file=sys.stderr)
+        return 1
+    print(f"{args.output}: best of {args.candidates} candidates ({valid} valid), Chamfer "
+          f"{report['best']['chamfer']:.4f} to the {'predicted' if args.image else 'given'} cloud; "
+          f"program in {report['best']['json']} and {report['best']['cadquery']}")
+    return 0
+
+
+def report_path(output: str) -> str:
+    return str(Path(output).with_suffix("")) + ".report.json"
+
+
+def run_serve(args) -> int:
+    from serve.app import serve_forever
+    return serve_forever(config=args.config, run=args.checkpoint, host=args.host, port=args.port)

@@ -1,0 +1,189 @@
+"""A run folder's layout, and loading each trained stage of it for inference.
+
+    <run>/vqvae/{eb,sp,cc}/model.pt        the three codebooks (the tokenizer)
+    <run>/tokens/tokens.npz, layout.json   every model's token sequence
+    <run>/image2points_base/model.pt       image -> points, base model
+    <run>/image2points/model.pt            ... the same with LoRA on its q/v
+    <run>/align/model.pt                   UA-DGCNN + sequence encoder (InfoNCE)
+    <run>/align/condition_bank.npz         z_P of every model, what diffusion trains on
+    <run>/diffusion/model.pt               VQ-Diffusion export (+ its token layout)
+    <run>/baselines/<name>/                a baseline, itself laid out as a run
+
+Training writes through `RunLayout`; the pipeline, generation, evaluation and serving
+read through it and the loaders below, so nothing at inference imports `train/`.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .config import ConfigError
+
+# what a condition bank holds when it is not point embeddings (the no-bridge baseline's)
+IMAGE_FEATURES = "image_features"
+
+
+class RunLayout:
+    """Paths of one run folder (nothing is created or checked here)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    def __repr__(self) -> str:
+        return f"RunLayout({str(self.root)!r})"
+
+    @property
+    def vqvae(self) -> Path:
+        return self.root / "vqvae"
+
+    def vqvae_model(self, level: str) -> Path:
+        return self.vqvae / level / "model.pt"
+
+    @property
+    def tokens(self) -> Path:
+        return self.root / "tokens"
+
+    @property
+    def tokens_npz(self) -> Path:
+        return self.tokens / "tokens.npz"
+
+    def image2points(self, mode: str) -> Path:
+        """The stage folder of image -> points: mode "base" or "lora"."""
+        return self.root / ("image2points_base" if mode == "base" else "image2points")
+
+    def image2points_model(self, mode: str) -> Path:
+        return self.image2points(mode) / "model.pt"
+
+    @property
+    def align(self) -> Path:
+        return self.root / "align"
+
+    @property
+    def align_model(self) -> Path:
+        return self.align / "model.pt"
+
+    @property
+    def condition_bank(self) -> Path:
+        return self.align / "condition_bank.npz"
+
+    @property
+    def diffusion(self) -> Path:
+        return self.root / "diffusion"
+
+    @property
+    def diffusion_model(self) -> Path:
+        return self.diffusion / "model.pt"
+
+    def baseline(self, name: str) -> "RunLayout":
+        return RunLayout(self.root / "baselines" / name)
+
+    def latest_image2points(self) -> Path | None:
+        """The fine-tuned model when there is one, else the base model, else None."""
+        for mode in ("lora", "base"):
+            path = self.image2points_model(mode)
+            if path.is_file():
+                return path
+        return None
+
+    def require_trained(self) -> None:
+        if not self.diffusion_model.is_file():
+            raise ConfigError(f"{self.root}: not a trained run (no diffusion/model.pt; jobs/run_all.py trains one)")
+
+
+def _load_export(path: Path, kind: str, what: str) -> dict:
+    if not path.is_file():
+        raise ConfigError(f"{path}: no {what}")
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(state, dict) or state.get("kind") != kind:
+        raise ConfigError(f"{path}: not a {what} export")
+    return state
+
+
+def load_diffusion(path: str | Path):
+    """(VQDiffusion in eval mode, the exported dict without weights) from a model.pt."""
+    from .models.diffusion import DiffusionConfig, VQDiffusion
+    state = _load_export(Path(path), "diffusion", "diffusion model (train it with jobs/train_diffusion.py)")
+    model = VQDiffusion(DiffusionConfig(**state["config"]))
+    model.load_state_dict(state.pop("state_dict"))
+    return model.eval(), state
+
+
+def load_alignment(path: str | Path):
+    """(AlignmentModel in eval mode, the exported dict without weights) from <run>/align/model.pt."""
+    from .models.alignment import AlignmentModel
+    from .models.contrastive import ContrastiveConfig
+    from .models.uadgcnn import UADGCNNConfig
+    state = _load_export(Path(path), "align", "alignment model (train it with jobs/train_align.py)")
+    model = AlignmentModel(UADGCNNConfig(**state["point_config"]), ContrastiveConfig(**state["sequence_config"]))
+    model.load_state_dict(state.pop("state_dict"))
+    return model.eval(), state
+
+
+def load_tokenizer(run: str | Path, seq_len: int = 0, device: str | torch.device = "cpu"):
+    """The run's three codebooks as a `HierarchicalTokenizer`."""
+    from .encoding.tokens import HierarchicalTokenizer
+    layout = RunLayout(run)
+    if not layout.vqvae.is_dir():
+        raise ConfigError(f"{run}: no vqvae/ folder (train the codebooks with jobs/train_vqvae.py --level all)")
+    return HierarchicalTokenizer.load(layout.vqvae, seq_len=seq_len, device=device)
+
+
+def load_tokens(run: str | Path):
+    """(npz arrays {"ids", "splits", "tokens"}, TokenLayout) of a run's tokens folder."""
+    from .encoding.tokens import TokenLayout
+    layout = RunLayout(run)
+    if not layout.tokens_npz.is_file():
+        raise FileNotFoundError(f"{layout.tokens}: no tokens.npz (run jobs/encode_tokens.py or train the VQ-VAEs first)")
+    meta = json.loads((layout.tokens / "layout.json").read_text())
+    with np.load(layout.tokens_npz) as z:
+        arrays = {k: z[k] for k in z.files}
+    return arrays, TokenLayout(**meta["layout"])
+
+
+def load_image2points(run: str | Path, device: str | torch.device = "cpu", required: bool = True):
+    """The run's latest image -> points model in eval mode on `device` (None when the run
+    has none and not `required`)."""
+    from .models.image2points import load_checkpoint
+    path = RunLayout(run).latest_image2points()
+    if path is None:
+        if required:
+            raise ConfigError(f"{run}: no image -> points model (train jobs/train_image2points.py)")
+        return None
+    return load_checkpoint(path)[0].eval().to(device)
+
+
+def load_generator(run: str | Path, device: str | torch.device = "cpu"):
+    """(diffusion model on device, its tokenizer, the export's metadata): what samples
+    token sequences and decodes them to programs."""
+    layout = RunLayout(run)
+    if not layout.diffusion_model.is_file():
+        raise ConfigError(f"{run}: no diffusion/model.pt (train the stages first: jobs/run_all.py)")
+    diffusion, meta = load_diffusion(layout.diffusion_model)
+    tokenizer = load_tokenizer(run, seq_len=meta["layout"]["seq_len"], device=device)
+    return diffusion.to(device), tokenizer, meta
+
+
+def describe(run: str | Path) -> dict:
+    """Each trained stage's metadata (no weights) and the run's profile, as plain data."""
+    layout = RunLayout(run)
+    out: dict = {"run": str(layout.root.resolve()), "stages": {}}
+    for name, path in (("diffusion", layout.diffusion_model), ("align", layout.align_model)):
+        if path.is_file():
+            state = torch.load(path, map_location="cpu", weights_only=False)
+            state.pop("state_dict", None)
+            out["stages"][name] = state
+    i2p = layout.latest_image2points()
+    if i2p is not None:
+        ckpt = torch.load(i2p, map_location="cpu", weights_only=True)
+        out["stages"]["image2points"] = {"path": str(i2p), "config": ckpt.get("config"), "lora": ckpt.get("lora")}
+    metrics = layout.root / "run.json"
+    if metrics.is_file():
+        out["job"] = json.loads(metrics.read_text())
+    if layout.tokens.joinpath("layout.json").is_file():
+        out["tokens"] = json.loads(layout.tokens.joinpath("layout.json").read_text())
+    baselines = layout.root / "baselines"
+    out["baselines"] = sorted(p.name for p in baselines.iterdir() if p.is_dir()) if baselines.is_dir() else []
+    return out

@@ -1,0 +1,396 @@
+"""The batch-reconstruction endpoint: a FastAPI ingress in front of the chained
+deployments of serve/deployments.py.
+
+    POST /v1/reconstruct          multipart `file` (+ candidates, seed, steps, size_mm)
+    POST /v1/reconstruct/batch    multipart `files` (repeated, up to max_batch_files)
+    GET  /v1/results/<id>/<name>  model.step | model.json | model.py | model.stl |
+                                  preview.png | candidates.png | sample_NN.png | input.png
+    GET  /v1/model                the run served, each stage's metadata, package versions
+    GET  /healthz
+    GET  /                        a page to upload photos and download the results
+
+Errors are JSON {"error": "<one line>"}: 4xx for bad input, 429 (Retry-After) when the
+queue is full, 503 (Retry-After) when a stage is down or the request ran out of time,
+500 only for our own faults. `build_app(args)` is the `import_path` of serve/config.yaml;
+`serve_forever` is `img2cadseq serve`.
+"""
+# no `from __future__ import annotations`: FastAPI must see the Request annotation itself
+# through Serve's class-based ingress
+
+import asyncio
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse
+from ray import serve
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from img2cadseq.config import ConfigError
+from serve.deployments import CompileRank, ImageToPoints, Sampler
+from serve.settings import ServeSettings, parse_settings, read_config
+
+STATIC = Path(__file__).with_name("static")
+OPTION_FIELDS = ("candidates", "seed", "steps", "size_mm")
+MAX_SEED = 2 ** 63 - 1
+log = logging.getLogger("ray.serve")
+
+
+class BadRequest(Exception):
+    def __init__(self, message: str, status: int = 400, retry_after: int | None = None):
+        super().__init__(message)
+        self.status, self.retry_after = status, retry_after
+
+
+def error(message: str, status: int, retry_after: int | None = None) -> JSONResponse:
+    headers = {"Retry-After": str(retry_after)} if retry_after else None
+    return JSONResponse({"error": " ".join(str(message).split())[:500]}, status_code=status, headers=headers)
+
+
+app = FastAPI(title="Img2CADSeq", docs_url=None, redoc_url=None)
+
+
+@app.exception_handler(StarletteHTTPException)
+async def _http_error(request, exc):
+    return error(exc.detail if isinstance(exc.detail, str) else "bad request", exc.status_code)
+
+
+@app.exception_handler(RequestValidationError)
+async def _validation_error(request, exc):
+    return error("bad request: " + "; ".join(str(e.get("msg", e)) for e in exc.errors())[:300], 400)
+
+
+@app.exception_handler(Exception)
+async def _internal_error(request, exc):
+    log.exception("internal error")
+    return error(f"internal error ({type(exc).__name__})", 500)
+
+
+def _int_field(form, name: str, default: int, low: int, high: int) -> int:
+    raw = form.get(name)
+    if raw is None or raw == "":
+        return default
+    if not isinstance(raw, str):
+        raise BadRequest(f"{name}: expected a number, not a file")
+    try:
+        value = int(raw.strip())
+    except ValueError:
+        raise BadRequest(f"{name}: expected an integer, got {raw[:40]!r}") from None
+    if not low <= value <= high:
+        raise BadRequest(f"{name}: must be between {low} and {high}, got {value}")
+    return value
+
+
+def _size_field(form) -> float | None:
+    raw = form.get("size_mm")
+    if raw is None or raw == "":
+        return None
+    if not isinstance(raw, str):
+        raise BadRequest("size_mm: expected a number, not a file")
+    try:
+        value = float(raw.strip())
+    except ValueError:
+        raise BadRequest(f"size_mm: expected a length in mm, got {raw[:40]!r}") from None
+    if not 0 < value <= 1e6:
+        raise BadRequest(f"size_mm: must be a positive length in mm (at most 1e6), got {raw[:40]}")
+    return value
+
+
+def describe_served(settings: ServeSettings) -> dict:
+    import importlib.metadata as md
+
+    from img2cadseq.runs import describe
+    out = describe(settings.run)
+    out["profile"] = (out.get("job") or {}).get("profile")
+    out["sampler"] = settings.to_dict()["sampler"]
+    out["limits"] = settings.to_dict()["limits"]
+    out["versions"] = {p: md.version(p) for p in ("img2cadseq", "ray", "torch", "cadquery", "numpy", "fastapi")}
+    return json.loads(json.dumps(out, default=str))
+
+
+@serve.deployment
+@serve.ingress(app)
+class Ingress:
+    def __init__(self, image2points, sampler, compiler, settings: ServeSettings):
+        from serve.results import ResultStore
+        self.i2p, self.sampler, self.compiler = image2points, sampler, compiler
+        self.settings = settings
+        self.limits = self.settings.limits
+        res = self.settings.results
+        self.store = ResultStore(res.dir, res.max_age_s, res.max_bytes)
+        self.inflight = 0
+        self._image_size = None
+        self._model_info = None
+        self._pruned_at = 0.0
+
+    # --- plumbing ----------------------------------------------------------------------
+
+    async def _call(self, method, *args):
+        """A downstream call; a replica that died mid-call is retried once, then 503."""
+        import ray.exceptions as rex
+        for attempt in (0, 1):
+            try:
+                return await method.remote(*args)
+            except (rex.RayActorError, rex.ActorUnavailableError) as e:
+                if attempt:
+                    raise BadRequest(f"a serving stage is unavailable ({type(e).__name__}); retry shortly",
+                                     503, retry_after=2) from None
+                await asyncio.sleep(0.5)
+
+    async def image_size(self) -> int | None:
+        if self._image_size is None:
+            self._image_size = await self._call(self.i2p.image_size) or 0
+        return self._image_size or None
+
+    async def _form(self, request: Request):
+        ctype = request.headers.get("content-type", "")
+        if not ctype.startswith("multipart/form-data"):
+            raise BadRequest("expected a multipart/form-data body (the file under 'file' or 'files')")
+        length = request.headers.get("content-length")
+        if length is not None and (not length.isdigit() or int(length) > self.limits.max_body_bytes):
+            raise BadRequest(f"the request is larger than the {self.limits.max_body_bytes:,} bytes accepted", 413)
+        try:
+            return await request.form(max_files=self.limits.max_batch_files + 1, max_fields=len(OPTION_FIELDS) + 2,
+                                      max_part_size=64 * 1024)
+        except Exception as e:  # starlette's parser: MultiPartException, HTTPException, ...
+            raise BadRequest(f"malformed multipart body ({getattr(e, 'detail', None) or e})") from None
+
+    def _options(self, form, file_field: str) -> dict:
+        unknown = [k for k in form.keys() if k not in (file_field, *OPTION_FIELDS)]
+        if unknown:
+            raise BadRequest(f"unknown field {unknown[0]!r}; send the file as {file_field!r} and options among "
+                             f"{', '.join(OPTION_FIELDS)}")
+        lim = self.limits
+        return {"candidates": _int_field(form, "candidates", lim.default_candidates, 1, lim.max_candidates),
+                "seed": _int_field(form, "seed", 0, 0, MAX_SEED),
+                "steps": _int_field(form, "steps", self.settings.sampler.steps, 1, lim.max_steps),
+                "size_mm": _size_field(form)}
+
+    async def _read(self, upload) -> tuple[str, bytes]:
+        if isinstance(upload, str) or not hasattr(upload, "read"):
+            raise BadRequest("the file field must be a file upload (multipart filename), not text")
+        content = await upload.read(self.limits.max_upload_bytes + 1)
+        name = upload.filename or "upload"
+        if len(content) > self.limits.max_upload_bytes:
+            raise BadRequest(f"{name}: larger than the {self.limits.max_upload_bytes:,} bytes accepted", 413)
+        return name, content
+
+    def _admit(self, n: int) -> None:
+        if self.inflight + n > self.limits.max_inflight:
+            raise BadRequest(f"busy: {self.inflight} requests in progress (limit {self.limits.max_inflight}); "
+                             f"retry shortly", 429, retry_after=1)
+        self.inflight += n
+
+    def _prune(self) -> None:
+        if time.time() - self._pruned_at > 10:
+            self._pruned_at = time.time()
+            self.store.prune()
+
+    # --- one reconstruction --------------------------------------------------------------
+
+    async def _reconstruct(self, name: str, content: bytes, opts: dict) -> dict:
+        from img2cadseq.pipeline import normalize_points, resize_square, units_note
+        from serve.inputs import read_upload
+        from img2cadseq.pipeline import InputError
+        try:
+            upload = await asyncio.to_thread(read_upload, content, name, self.limits.max_pixels)
+        except InputError as e:
+            raise BadRequest(str(e)) from None
+        rid, folder = self.store.new()
+        scale, translate = 1.0, np.zeros(3)
+        if upload.kind == "image":
+            size = await self.image_size()
+            if size is None:
+                raise BadRequest("this run has no image -> points model: send a point file", 422)
+            image = resize_square(upload.data, size)
+            from PIL import Image
+            Image.fromarray(upload.data).save(folder / "input.png")
+            cloud = await self._call(self.i2p.predict, image)
+        else:
+            normalised, scale, translate = normalize_points(upload.data)
+            cloud = normalised.astype(np.float32)
+        k, seed = opts["candidates"], opts["seed"]
+        sampled = await self._call(self.sampler.sample, {"cloud": cloud, "k": k, "seed": seed, "steps": opts["steps"]})
+        jobs = [{"index": i, "tokens": sampled["tokens"][i], "program": sampled["programs"][i], "target": cloud,
+                 "seed": seed, "preview": str(folder / f"sample_{i:02d}.png")} for i in range(k)]
+        cands = await asyncio.gather(*(self._call(self.compiler.evaluate, job) for job in jobs))
+        ranked = sorted(cands, key=lambda c: (not c["valid"], c["chamfer"] if c["chamfer"] is not None else float("inf"),
+                                              c["sample"]))
+        base = f"/v1/results/{rid}"
+        for rank, c in enumerate(ranked):
+            c["rank"] = rank
+            c["preview"] = f"{base}/sample_{c['sample']:02d}.png" if c["valid"] else None
+        result = {"id": rid, "filename": name, "input": upload.kind, "format": upload.format,
+                  "options": opts, "units": units_note(upload.kind, opts["size_mm"]),
+                  "candidates": [{key: c[key] for key in ("rank", "sample", "valid", "reason", "chamfer", "faces",
+                                                          "preview")} for c in ranked],
+                  "best": None, "files": {}}
+        if upload.kind == "image":
+            result["files"]["input"] = f"{base}/input.png"
+        best = ranked[0] if ranked and ranked[0]["valid"] else None
+        if best is not None:
+            sheet = [(str(folder / f"sample_{c['sample']:02d}.png") if c["valid"] else None,
+                      f"#{c['rank']} " + (f"CD {c['chamfer']:.3f}" if c["valid"] else "invalid")) for c in ranked]
+            exported = await self._call(self.compiler.export, {
+                "program": sampled["programs"][best["sample"]], "folder": str(folder), "input_kind": upload.kind,
+                "scale": scale, "translate": np.asarray(translate).tolist(), "size_mm": opts["size_mm"],
+                "sheet": sheet})
+            if "error" in exported:
+                result["export_error"] = exported["error"]
+            else:
+                result["best"] = {"rank": 0, "sample": best["sample"], "chamfer": best["chamfer"], "faces": best["faces"]}
+                result["files"].update({"step": f"{base}/model.step", "json": f"{base}/model.json",
+                                        "cadquery": f"{base}/model.py", "preview": f"{base}/preview.png",
+                                        "sheet": f"{base}/candidates.png", "mesh": f"{base}/model.stl"})
+        (folder / "result.json").write_text(json.dumps(result, indent=1))
+        return result
+
+    async def _timed(self, name: str, content: bytes, opts: dict) -> dict:
+        try:
+            return await asyncio.wait_for(self._reconstruct(name, content, opts), self.limits.request_timeout_s)
+        except asyncio.TimeoutError:
+            raise BadRequest(f"{name}: not finished in {self.limits.request_timeout_s:g} s; retry later", 503,
+                             retry_after=5) from None
+
+    # --- routes ----------------------------------------------------------------------------
+
+    @app.post("/v1/reconstruct")
+    async def reconstruct(self, request: Request):
+        try:
+            form = await self._form(request)
+            if "file" not in form:
+                raise BadRequest("no 'file' field: send the image or point file as multipart field 'file'")
+            if len(form.getlist("file")) != 1:
+                raise BadRequest("send exactly one 'file' (use /v1/reconstruct/batch with 'files' for several)")
+            opts = self._options(form, "file")
+            name, content = await self._read(form["file"])
+            self._admit(1)
+            try:
+                self._prune()
+                return await self._timed(name, content, opts)
+            finally:
+                self.inflight -= 1
+        except BadRequest as e:
+            return error(str(e), e.status, e.retry_after)
+
+    @app.post("/v1/reconstruct/batch")
+    async def reconstruct_batch(self, request: Request):
+        try:
+            form = await self._form(request)
+            files = form.getlist("files")
+            if not files:
+                raise BadRequest("no 'files' field: send each image or point file as a multipart field 'files'")
+            if len(files) > self.limits.max_batch_files:
+                raise BadRequest(f"{len(files)} files; at most {self.limits.max_batch_files} per batch")
+            opts = self._options(form, "files")
+            self._admit(len(files))
+        except BadRequest as e:
+            return error(str(e), e.status, e.retry_after)
+        try:
+            self._prune()
+
+            async def one(upload):
+                name = getattr(upload, "filename", None) or "upload"
+                try:
+                    name, content = await self._read(upload)
+                    return await self._timed(name, content, opts)
+                except BadRequest as e:
+                    return {"filename": name, "error": " ".join(str(e).split())[:500], "status": e.status}
+                except Exception as e:  # our fault, but it costs this item only
+                    log.exception("batch item failed")
+                    return {"filename": name, "error": f"internal error ({type(e).__name__})", "status": 500}
+
+            items = await asyncio.gather(*(one(u) for u in files))
+            return {"items": items, "ok": sum("error" not in i for i in items), "failed": sum("error" in i for i in items)}
+        finally:
+            self.inflight -= len(files)
+
+    @app.get("/v1/results/{rid}/{name}")
+    async def result_file(self, rid: str, name: str):
+        from serve.results import MEDIA_TYPES
+        path = self.store.path(rid, name)
+        if path is None:
+            return error(f"no result file {name!r} for id {rid[:40]!r}", 404)
+        return FileResponse(path, media_type=MEDIA_TYPES.get(path.suffix, "application/octet-stream"),
+                            filename=path.name if path.suffix in (".step", ".json", ".py", ".stl") else None)
+
+    @app.get("/healthz")
+    async def healthz(self):
+        return {"status": "ok", "inflight": self.inflight}
+
+    @app.get("/v1/model")
+    async def model(self):
+        if self._model_info is None:  # read once: the run does not change under a replica
+            self._model_info = await asyncio.to_thread(describe_served, self.settings)
+        return self._model_info
+
+    @app.get("/")
+    async def page(self):
+        return FileResponse(STATIC / "index.html", media_type="text/html")
+
+    @app.get("/static/{name}")
+    async def static(self, name: str):
+        path = STATIC / name
+        if "/" in name or name.startswith(".") or not path.is_file():
+            return error(f"no static file {name!r}", 404)
+        media = {".js": "text/javascript", ".css": "text/css", ".html": "text/html"}.get(path.suffix)
+        return FileResponse(path, media_type=media)
+
+
+def build_app(args: dict | None = None):
+    """The Serve application for the `args` of serve/config.yaml (see serve/settings.py)."""
+    from img2cadseq.runs import RunLayout
+    settings = parse_settings(args)
+    run = Path(settings.run).resolve()
+    RunLayout(run).require_trained()
+    settings.run = str(run)
+    settings.results.dir = str(Path(settings.results.dir).resolve())
+    d = settings.deployment
+    s, lim = settings.sampler, settings.limits
+    i2p = ImageToPoints.options(**d("ImageToPoints").options()).bind(
+        str(run), d("ImageToPoints").max_batch_size, d("ImageToPoints").batch_wait_timeout_s,
+        d("ImageToPoints").torch_threads)
+    sampler = Sampler.options(**d("Sampler").options()).bind(
+        str(run), s.steps, s.truncation, s.guidance, d("Sampler").max_batch_size, d("Sampler").batch_wait_timeout_s,
+        d("Sampler").torch_threads)
+    compiler = CompileRank.options(**d("CompileRank").options()).bind(lim.compile_timeout_s, s.rank_points)
+    return Ingress.options(**d("Ingress").options()).bind(i2p, sampler, compiler, settings)
+
+
+def serve_forever(config: str | None = None, run: str | None = None, host: str | None = None,
+                  port: int | None = None) -> int:
+    """`img2cadseq serve`: the application of a config file (default serve/config.yaml),
+    with the run, host and port overridden when given; runs until interrupted."""
+    import os
+
+    import ray
+    whole, entry = read_config(config)
+    args = dict(entry.get("args") or {})
+    if run:
+        args["run"] = run
+    http = dict(whole.get("http_options") or {})
+    http["host"] = host or http.get("host", "127.0.0.1")
+    http["port"] = port or http.get("port", 8000)
+    application = build_app(args)  # checks the settings and the run before Ray starts
+    if not ray.is_initialized():
+        if os.environ.get("RAY_ADDRESS"):
+            ray.init()
+        else:
+            ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False)
+    serve.start(http_options=http)
+    serve.run(application, name=entry.get("name", "img2cadseq"), route_prefix=entry.get("route_prefix", "/"))
+    print(f"serving {args.get('run', 'runs/demo')} on http://{http['host']}:{http['port']}/ (Ctrl-C to stop)",
+          flush=True)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        serve.shutdown()
+    return 0
+
+
+__all__ = ["build_app", "serve_forever", "app", "Ingress", "ConfigError"]

@@ -1,0 +1,96 @@
+"""What the compile-and-rank replicas run in their isolated child process (OpenCascade,
+VTK): plain data in, plain data out, files written under a request's result folder.
+
+A program travels as DeepCAD JSON (a dict), or as {"error": "<reason>"} when it did not
+decode. `IMG2CADSEQ_TEST_HANG_SEED=<seed>` makes the compile of candidate 0 of every
+request with that seed hang for good: a test hook for the per-part timeout (a program
+that really hangs), never set in production.
+"""
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+PREVIEW_SIZE = 256
+
+
+def _program(program: dict, name: str):
+    from img2cadseq.cad.deepcad_json import program_from_deepcad
+    return program_from_deepcad(program, name=name)
+
+
+def _hang_hook(index: int, seed: int) -> None:
+    if index == 0 and os.environ.get("IMG2CADSEQ_TEST_HANG_SEED") == str(seed):
+        time.sleep(10 ** 6)
+
+
+def evaluate(job: dict) -> dict:
+    """job: {"index", "tokens", "program", "target" (N, 3) float32 or None, "seed",
+    "rank_points", "preview" (a path or None)} -> the candidate's summary
+    {"sample", "valid", "reason", "chamfer", "faces"}; a valid one's render goes to
+    job["preview"]."""
+    from img2cadseq.pipeline import evaluate_candidate
+    index, program = job["index"], job["program"]
+    _hang_hook(index, job["seed"])
+    if "error" in program:  # it did not decode: nothing to compile
+        return {"sample": index, "valid": False, "reason": program["error"], "chamfer": None, "faces": 0}
+    cand = evaluate_candidate(index, job["tokens"], _program(program, f"candidate_{index:02d}"), job["target"],
+                              job["seed"], job["rank_points"])
+    out = {"sample": index, "valid": cand.valid, "reason": cand.reason, "chamfer": cand.chamfer, "faces": cand.faces}
+    if cand.valid and job.get("preview"):
+        _save_png(_render(cand.shape, PREVIEW_SIZE), job["preview"])
+    return out
+
+
+def export(job: dict) -> dict:
+    """job: {"program" (normalised frame), "folder", "input_kind", "scale", "translate",
+    "size_mm", "sheet": [(png path or None, label), ...]} -> the names written in folder:
+    model.step/.json/.py (`pipeline.write_candidate`), model.stl (a mesh for the 3D
+    view), preview.png (the best candidate) and candidates.png (every candidate)."""
+    from img2cadseq.cad import kernel
+    from img2cadseq.pipeline import output_frame, write_candidate
+    folder = Path(job["folder"])
+    program = _program(job["program"], "model")
+    shape, _ = kernel.compile_valid(program)
+    write_candidate(program, shape, folder / "model", job["input_kind"], job["scale"], job["translate"],
+                    job["size_mm"])
+    _, framed, to_mm = output_frame(program, shape, job["input_kind"], job["scale"], job["translate"], job["size_mm"])
+    lo, hi = np.array(kernel.bounding_box(framed)).reshape(2, 3)
+    # as coarse as the ranking mesh: 0.005 of a normalised part (1.5 across)
+    tess = kernel.tessellate(framed, linear=0.005 * float((hi - lo).max()) / 1.5, angular=0.3)
+    _write_stl(tess.vertices * to_mm, tess.triangles, folder / "model.stl")
+    _save_png(_render(shape, PREVIEW_SIZE), folder / "preview.png")
+    _write_sheet(job["sheet"], folder / "candidates.png")
+    return {"files": ["model.step", "model.json", "model.py", "model.stl", "preview.png", "candidates.png"]}
+
+
+def _render(shape, size: int) -> np.ndarray:
+    from img2cadseq.compile_check import render_shape
+    return render_shape(shape, size)
+
+
+def _save_png(image: np.ndarray, path) -> None:
+    from PIL import Image
+    Image.fromarray(image).save(path)
+
+
+def _write_sheet(tiles: list, path) -> None:
+    from PIL import Image
+
+    from img2cadseq.generation import contact_sheet
+    images = []
+    for png, _ in tiles:
+        if png and Path(png).is_file():
+            with Image.open(png) as im:
+                images.append(np.asarray(im.convert("RGB").resize((160, 160))))
+        else:
+            images.append(None)
+    contact_sheet(images, [label for _, label in tiles], 160).save(path)
+
+
+def _write_stl(vertices: np.ndarray, triangles: np.ndarray, path) -> None:
+    import trimesh
+    trimesh.Trimesh(vertices=vertices, faces=triangles, process=False).export(path)

@@ -1,0 +1,299 @@
+"""The serving endpoint on a real local Ray Serve (started and shut down here), over
+HTTP, on the tiny trained run of the main job (`demo_run`, shared with test_run_all)."""
+import concurrent.futures as cf
+import io
+import json
+import time
+
+import numpy as np
+import pytest
+import requests
+
+from img2cadseq.ray_session import free_port
+
+pytestmark = pytest.mark.slow
+
+HANG_SEED = 4242  # serve.work's test hook: candidate 0 of a request with this seed hangs
+COMPILE_TIMEOUT_S = 4
+
+
+@pytest.fixture(scope="module")
+def server(ray_local, demo_run, tmp_path_factory):
+    from ray import serve
+
+    from serve.app import build_app
+    from serve.settings import read_config
+    run, _ = demo_run
+    args = read_config()[1]["args"]
+    args = {**args, "run": str(run),
+            "results": {"dir": str(tmp_path_factory.mktemp("results")), "max_age_s": 3600, "max_bytes": 10 ** 9},
+            "limits": {**args["limits"], "compile_timeout_s": COMPILE_TIMEOUT_S, "request_timeout_s": 90,
+                       "max_inflight": 48, "max_upload_bytes": 2_000_000, "max_body_bytes": 8_000_000}}
+    args["deployments"] = {**args["deployments"],
+                           "CompileRank": {**args["deployments"]["CompileRank"],
+                                           "env": {"IMG2CADSEQ_TEST_HANG_SEED": str(HANG_SEED)}}}
+    port = free_port(18000, 18999)
+    serve.start(http_options={"host": "127.0.0.1", "port": port})
+    serve.run(build_app(args), name="img2cadseq", route_prefix="/")
+    url = f"http://127.0.0.1:{port}"
+    yield url, run
+    serve.shutdown()
+
+
+def _render(run, view=1, index=0) -> bytes:
+    from PIL import Image
+
+    from img2cadseq.data.datasets import ImagePointDataset
+    item = ImagePointDataset(run / "data", view=view)[index]
+    buf = io.BytesIO()
+    Image.fromarray((item["image"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)).save(buf, "PNG")
+    return buf.getvalue()
+
+
+def _post(url, content=b"", name="part.png", timeout=120, **fields):
+    files = {"file": (name, content, "application/octet-stream")}
+    return requests.post(f"{url}/v1/reconstruct", files=files, data={k: str(v) for k, v in fields.items()},
+                         timeout=timeout)
+
+
+def test_health_and_model(server):
+    url, run = server
+    assert requests.get(f"{url}/healthz", timeout=10).json()["status"] == "ok"
+    info = requests.get(f"{url}/v1/model", timeout=30).json()
+    assert info["run"] == str(run.resolve()) and info["profile"] == "tiny"
+    assert {"diffusion", "align", "image2points"} <= set(info["stages"]) and info["versions"]["ray"] == "2.61.0"
+    assert info["stages"]["diffusion"]["condition"] == "points"
+
+
+def test_one_image_gives_the_clis_candidates_and_a_valid_step(server, tmp_path):
+    url, run = server
+    from img2cadseq.cad import kernel
+    from img2cadseq.pipeline import Reconstructor, load_image
+    png = _render(run)
+    r = _post(url, png, candidates=8, seed=3, steps=20)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["input"] == "image" and len(body["candidates"]) == 8
+    assert [c["rank"] for c in body["candidates"]] == list(range(8))
+    # the CLI's reconstructor, same image, seed and steps: the same candidates, ranked the same
+    (tmp_path / "in.png").write_bytes(png)
+    cli = Reconstructor(run, steps=20).reconstruct_image(load_image(tmp_path / "in.png"), 8, 3)
+    assert [(c.sample, c.valid) for c in cli.candidates] == [(c["sample"], c["valid"]) for c in body["candidates"]]
+    for mine, theirs in zip(cli.candidates, body["candidates"]):
+        assert (mine.chamfer is None and theirs["chamfer"] is None) or mine.chamfer == pytest.approx(theirs["chamfer"])
+    assert body["best"] is not None, f"no valid candidate: {[c['reason'] for c in body['candidates']]}"
+    step = requests.get(url + body["files"]["step"], timeout=30)
+    assert step.status_code == 200 and step.content.startswith(b"ISO-10303-21")
+    (tmp_path / "best.step").write_bytes(step.content)
+    assert kernel.solid_info(kernel.read_step(tmp_path / "best.step")).valid
+    for key in ("json", "cadquery", "preview", "sheet", "mesh", "input"):
+        got = requests.get(url + body["files"][key], timeout=30)
+        assert got.status_code == 200 and len(got.content) > 50, key
+    assert "cadquery" in requests.get(url + body["files"]["cadquery"], timeout=30).text
+    valid = [c for c in body["candidates"] if c["valid"]]
+    assert all(requests.get(url + c["preview"], timeout=30).status_code == 200 for c in valid)
+
+
+def test_size_mm_and_a_point_file(server, tmp_path):
+    url, run = server
+    from img2cadseq.cad import kernel
+    from img2cadseq.data.datasets import PointDataset
+    pts = PointDataset(run / "data")[0]["points"].numpy() * 40.0 + 5.0
+    text = "\n".join(" ".join(f"{v:.5f}" for v in p) for p in pts).encode()
+    r = _post(url, text, name="cloud.xyz", candidates=8, seed=1, steps=10, size_mm=120)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["input"] == "points" and body["format"] == "xyz" and "input" not in body["files"]
+    if body["best"] is not None:
+        (tmp_path / "p.step").write_bytes(requests.get(url + body["files"]["step"], timeout=30).content)
+        lo, hi = np.array(kernel.bounding_box(kernel.read_step(tmp_path / "p.step"))).reshape(2, 3)
+        assert (hi - lo).max() == pytest.approx(120.0, rel=1e-3)
+
+
+def test_a_batch_keeps_its_order_and_bad_items_do_not_fail_it(server):
+    url, run = server
+    good = [_render(run, view=v) for v in (0, 1, 2)]
+    files = [("files", ("a.png", good[0])), ("files", ("bad1.png", b"this is text, not a picture")),
+             ("files", ("b.png", good[1])), ("files", ("bad2.png", good[2][:60])), ("files", ("c.png", good[2]))]
+    r = requests.post(f"{url}/v1/reconstruct/batch", files=files, data={"candidates": "2", "steps": "5"}, timeout=300)
+    assert r.status_code == 200, r.text
+    items = r.json()["items"]
+    assert [i["filename"] for i in items] == ["a.png", "bad1.png", "b.png", "bad2.png", "c.png"]
+    assert ["error" in i for i in items] == [False, True, False, True, False]
+    assert "not a readable point file" in items[1]["error"] and "not a readable image" in items[3]["error"]
+    assert all(len(i["candidates"]) == 2 for i in items if "error" not in i)
+
+
+def _malformed(url, png: bytes):
+    """(description, requests.Request) pairs: each must be answered 4xx with a JSON error."""
+    big_header = bytes.fromhex("89504e470d0a1a0a0000000d49484452") + (50_000).to_bytes(4, "big") * 2 + \
+        bytes.fromhex("0802000000") + b"\x00" * 4
+    rq = []
+    post = f"{url}/v1/reconstruct"
+    rq.append(("empty body", dict(method="POST", url=post, data=b"")))
+    rq.append(("json body", dict(method="POST", url=post, json={"file": "x"})))
+    rq.append(("not multipart", dict(method="POST", url=post, data=b"abc", headers={"Content-Type": "text/plain"})))
+    rq.append(("broken multipart", dict(method="POST", url=post, data=b"--xx\r\nbroken",
+                                        headers={"Content-Type": "multipart/form-data; boundary=xx"})))
+    rq.append(("truncated png", dict(method="POST", url=post, files={"file": ("t.png", png[:100])})))
+    rq.append(("text as png", dict(method="POST", url=post, files={"file": ("t.png", b"hello world\n")})))
+    rq.append(("50k x 50k header", dict(method="POST", url=post, files={"file": ("bomb.png", big_header)})))
+    rq.append(("wrong field", dict(method="POST", url=post, files={"image": ("a.png", png)})))
+    rq.append(("two files", dict(method="POST", url=post, files=[("file", ("a.png", png)), ("file", ("b.png", png))])))
+    rq.append(("file as text", dict(method="POST", url=post, data={"file": "just a string"})))
+    rq.append(("nan points", dict(method="POST", url=post, files={"file": ("c.xyz", b"0 0 0\n1 nan 1\n" * 20)})))
+    rq.append(("oversized body", dict(method="POST", url=post, files={"file": ("big.png", b"\x89PNG" + b"0" * 9_000_000)})))
+    rq.append(("oversized file", dict(method="POST", url=post, files={"file": ("big.png", b"\x89PNG" + b"0" * 2_500_000)})))
+    rq.append(("batch without files", dict(method="POST", url=f"{url}/v1/reconstruct/batch", files={"file": ("a.png", png)})))
+    rq.append(("batch of 65", dict(method="POST", url=f"{url}/v1/reconstruct/batch",
+                                   files=[("files", (f"{i}.png", b"x")) for i in range(65)])))
+    rq.append(("unknown route", dict(method="GET", url=f"{url}/v1/nothing")))
+    rq.append(("wrong method", dict(method="GET", url=post)))
+    rq.append(("result traversal", dict(method="GET", url=f"{url}/v1/results/..%2F..%2Fetc/passwd")))
+    rq.append(("no such result", dict(method="GET", url=f"{url}/v1/results/{'0' * 32}/model.step")))
+    for field, values in {"candidates": ["0", "17", "100000", "-1", "four", "1e3", ""],
+                          "steps": ["0", "101", "x", "2.5"], "seed": ["-5", "x", str(2 ** 70)],
+                          "size_mm": ["0", "-3", "wide", "inf", "nan", "1e9"], "colour": ["red"]}.items():
+        for v in values:
+            if v == "":
+                continue
+            rq.append((f"{field}={v}", dict(method="POST", url=post, files={"file": ("a.png", png)}, data={field: v})))
+    rng = np.random.default_rng(0)
+    kinds = [b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff", b"RIFF\x00\x00\x00\x00WEBP", b"\x93NUMPY", b"ply\n", b"OFF\n", b""]
+    while len(rq) < 210:  # random garbage behind each known header, and mutated PNGs
+        i = len(rq)
+        if i % 2:
+            body = kinds[i % len(kinds)] + rng.integers(0, 256, int(rng.integers(0, 400)), dtype=np.uint8).tobytes()
+        else:
+            body = bytearray(png[:int(rng.integers(8, len(png) // 2))])
+            for j in rng.integers(8, len(body), 5):
+                body[j] = int(rng.integers(0, 256))
+            body = bytes(body)
+        rq.append((f"garbage {i}", dict(method="POST", url=post, files={"file": (f"g{i}.png", body)})))
+    return rq
+
+
+def test_200_malformed_requests_are_4xx_json_and_the_server_still_answers(server):
+    url, run = server
+    png = _render(run)
+    cases = _malformed(url, png)
+    assert len(cases) >= 200
+    statuses = {}
+
+    def send(case):
+        name, kw = case
+        r = requests.request(timeout=60, **kw)
+        return name, r.status_code, r.headers.get("content-type", ""), r.text
+
+    with cf.ThreadPoolExecutor(8) as pool:
+        for name, status, ctype, text in pool.map(send, cases):
+            statuses[name] = status
+            assert 400 <= status < 500, (name, status, text[:300])
+            assert ctype.startswith("application/json"), (name, ctype)
+            message = json.loads(text)["error"]
+            assert message and "\n" not in message and "Traceback" not in message, (name, message)
+    assert statuses["oversized body"] == 413 and statuses["50k x 50k header"] == 400
+    assert statuses["unknown route"] == 404 and statuses["wrong method"] == 405
+    r = _post(url, png, candidates=2, steps=5)
+    assert r.status_code == 200, r.text
+
+
+def test_32_concurrent_requests_all_answered(server):
+    url, run = server
+    png = _render(run)
+    with cf.ThreadPoolExecutor(32) as pool:
+        results = list(pool.map(lambda i: _post(url, png, candidates=1, steps=5, seed=i, timeout=180), range(32)))
+    assert [r.status_code for r in results] == [200] * 32, [r.text[:200] for r in results if r.status_code != 200]
+    assert len({r.json()["id"] for r in results}) == 32
+
+
+def test_a_full_queue_is_429_with_retry_after(server):
+    url, run = server
+    png = _render(run)
+    with cf.ThreadPoolExecutor(60) as pool:
+        results = list(pool.map(lambda i: _post(url, png, candidates=1, steps=5, seed=i, timeout=300), range(60)))
+    codes = [r.status_code for r in results]
+    assert set(codes) <= {200, 429} and codes.count(429) >= 1, codes
+    busy = next(r for r in results if r.status_code == 429)
+    assert int(busy.headers["Retry-After"]) >= 1 and "busy" in busy.json()["error"]
+
+
+def test_a_hung_compile_is_killed_and_recorded_as_a_timeout(server):
+    url, run = server
+    t0 = time.time()
+    r = _post(url, _render(run), candidates=3, steps=5, seed=HANG_SEED)
+    assert r.status_code == 200, r.text
+    cands = {c["sample"]: c for c in r.json()["candidates"]}
+    assert not cands[0]["valid"] and cands[0]["reason"].startswith("Timeout"), cands[0]
+    assert all(not c["reason"].startswith("Timeout") for s, c in cands.items() if s != 0)
+    assert time.time() - t0 < 60
+    assert _post(url, _render(run), candidates=2, steps=5, seed=1).status_code == 200  # the pool recovered
+
+
+def test_a_replica_killed_under_load_leaves_no_request_unanswered(server):
+    import ray
+    url, run = server
+    png = _render(run)
+    replicas = [a for a in ray.util.list_named_actors(all_namespaces=True)
+                if "#Sampler#" in a["name"] or "#CompileRank#" in a["name"]]
+    assert replicas
+
+    def one(i):
+        try:
+            return _post(url, png, candidates=2, steps=5, seed=i, timeout=150)
+        except requests.Timeout:
+            return None
+
+    with cf.ThreadPoolExecutor(12) as pool:
+        futures = [pool.submit(one, i) for i in range(24)]
+        time.sleep(1.5)
+        for a in replicas:
+            ray.kill(ray.get_actor(a["name"], namespace=a["namespace"]), no_restart=False)
+        results = [f.result() for f in futures]
+    assert all(r is not None for r in results), "a request hung"
+    for r in results:
+        assert r.status_code == 200 or (r.status_code == 503 and int(r.headers["Retry-After"]) >= 1), r.text[:300]
+    # Serve replaces the replicas: the endpoint answers again
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if _post(url, png, candidates=1, steps=5).status_code == 200:
+            break
+        time.sleep(2)
+    else:
+        pytest.fail("the endpoint did not recover after the replicas were killed")
+
+
+def test_the_page_uploads_a_render_shows_candidates_and_downloads_the_step(server, tmp_path):
+    import shutil
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("Debian's chromium is not installed (.ci/run installs it)")
+    from playwright.sync_api import sync_playwright
+    url, run = server
+    (tmp_path / "render.png").write_bytes(_render(run))
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=chromium, headless=True, args=[
+            "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+            "--disable-sync", "--no-first-run"])
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.goto(url + "/")
+            page.fill("#candidates", "8")  # as the CLI comparison above: a valid best
+            page.fill("#seed", "3")
+            page.fill("#steps", "20")
+            page.set_input_files("#files", str(tmp_path / "render.png"))
+            page.click("#submit")
+            page.wait_for_selector(".result .cand", timeout=120_000)
+            assert page.locator(".result .cand").count() == 8
+            page.wait_for_function("document.querySelectorAll('.result .cand img').length > 0 &&"
+                                   " [...document.querySelectorAll('.result img')].every(i => i.complete)",
+                                   timeout=60_000)
+            page.screenshot(path=str(tmp_path / "page.png"), full_page=True)
+            assert (tmp_path / "page.png").stat().st_size > 10_000
+            with page.expect_download(timeout=60_000) as download:
+                page.click(".result a.step")
+            saved = tmp_path / "from-page.step"
+            download.value.save_as(saved)
+            assert saved.read_bytes().startswith(b"ISO-10303-21")
+        finally:
+            browser.close()
