@@ -107,7 +107,10 @@ def _plain_program(program) -> dict:
 class CompileRank:
     def __init__(self, compile_timeout_s: float = 20.0, rank_points: int = 2048):
         self.timeout, self.rank_points = compile_timeout_s, rank_points
-        self.worker = IsolatedWorker(preload=("serve.work",))
+        # every import up front, so that no part's time limit pays for cadquery's or VTK's
+        self.worker = IsolatedWorker(preload=("serve.work", "img2cadseq.pipeline", "img2cadseq.cad.kernel",
+                                              "img2cadseq.eval.metrics", "img2cadseq.compile_check",
+                                              "img2cadseq.geometry.render", "img2cadseq.generation", "trimesh"))
         self.worker.warm_up()
 
     async def _call(self, target: str, job: dict):

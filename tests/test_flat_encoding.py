@@ -288,7 +288,7 @@ def test_load_program_features_computes_flat_features_from_the_program_json(tiny
 def test_flat_vqvaes_train_tokenize_and_decode(tiny_data, tmp_path, ray_local):
     from img2cadseq.train.config import apply_overrides, vqvae_profile
     from img2cadseq.runs import load_tokens
-from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
+    from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
     from img2cadseq.train.vqvae_stage import train_vqvae
     run = tmp_path / "run"
     overrides = {"run": str(run), "data": str(tiny_data), "encoding": "flat",

@@ -78,7 +78,8 @@ def test_one_image_gives_the_clis_candidates_and_a_valid_step(server, tmp_path):
     # the CLI's reconstructor, same image, seed and steps: the same candidates, ranked the same
     (tmp_path / "in.png").write_bytes(png)
     cli = Reconstructor(run, steps=20).reconstruct_image(load_image(tmp_path / "in.png"), 8, 3)
-    assert [(c.sample, c.valid) for c in cli.candidates] == [(c["sample"], c["valid"]) for c in body["candidates"]]
+    assert [(c.sample, c.valid) for c in cli.candidates] == [(c["sample"], c["valid"]) for c in body["candidates"]], \
+        ([c.reason for c in cli.candidates], [c["reason"] for c in body["candidates"]])
     for mine, theirs in zip(cli.candidates, body["candidates"]):
         assert (mine.chamfer is None and theirs["chamfer"] is None) or mine.chamfer == pytest.approx(theirs["chamfer"])
     assert body["best"] is not None, f"no valid candidate: {[c['reason'] for c in body['candidates']]}"
