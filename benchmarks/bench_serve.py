@@ -27,20 +27,30 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def heldout_renders(run: Path, n: int) -> list[tuple[str, bytes, np.ndarray]]:
-    """(id, PNG bytes of view 0, ground-truth points) of n held-out models."""
+    """(id/view, PNG bytes, ground-truth points) of up to n held-out renders: every view
+    of the test models, then of the val models (a small demo run holds out only a few)."""
     from PIL import Image
 
-    from img2cadseq.eval.dataset import EvalData
-    ds = EvalData(run / "data")
-    _, rows = ds.heldout_rows()
-    rows = rows[::max(1, len(rows) // n)][:n]
+    from img2cadseq.data.datasets import ImagePointDataset
     out = []
-    for i in rows:
-        item = ds.item(i)
-        buf = io.BytesIO()
-        Image.fromarray(item["image"]).save(buf, "PNG")
-        out.append((item["id"], buf.getvalue(), np.asarray(item["points"])))
-    return out
+    for split in ("test", "val"):
+        for view in range(4):
+            try:
+                ds = ImagePointDataset(run / "data", split, view=view)
+            except (ValueError, FileNotFoundError):
+                continue
+            for i in range(len(ds)):
+                try:
+                    item = ds[i]
+                except IndexError:  # a model without this view
+                    continue
+                buf = io.BytesIO()
+                img = (item["image"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+                Image.fromarray(img).save(buf, "PNG")
+                out.append((f"{item['id']}/view{view}", buf.getvalue(), item["points"].numpy()))
+    ids = sorted({r[0].split("/")[0] for r in out})
+    print(f"{len(out)} held-out renders of {len(ids)} models", flush=True)
+    return out[::max(1, len(out) // n)][:n]
 
 
 def load(url: str, images: list[bytes], concurrency: int, n_requests: int, candidates: int) -> dict:
@@ -116,8 +126,8 @@ def steps_sweep(run: Path, renders: list, candidates: int, steps_list=(100, 50, 
     out = {"models": len(renders), "candidates": candidates, "by_steps": {}}
     with tempfile.TemporaryDirectory() as tmp:
         images = []
-        for model_id, png, _ in renders:
-            path = Path(tmp) / f"{model_id}.png"
+        for k, (_, png, _) in enumerate(renders):
+            path = Path(tmp) / f"{k}.png"
             path.write_bytes(png)
             images.append(load_image(path))
     for steps in steps_list:
@@ -148,7 +158,7 @@ def main() -> int:
     ap.add_argument("--requests", type=int, default=32, help="requests per load level (concurrency 4 and 16)")
     ap.add_argument("--repeats", type=int, default=10, help="sequential requests for the warm latency")
     ap.add_argument("--candidates", type=int, default=4)
-    ap.add_argument("--heldout", type=int, default=12, help="held-out renders for the steps sweep")
+    ap.add_argument("--heldout", type=int, default=32, help="held-out renders for the steps sweep")
     ap.add_argument("--skip-serving", action="store_true")
     ap.add_argument("--skip-steps", action="store_true")
     ap.add_argument("-o", "--output", help="write the figures as JSON here")

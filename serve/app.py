@@ -202,6 +202,13 @@ class Ingress:
             raise BadRequest(str(e)) from None
         rid, folder = self.store.new()
         scale, translate = 1.0, np.zeros(3)
+        clock, timings = time.perf_counter(), {}
+
+        def lap(name):
+            nonlocal clock
+            now = time.perf_counter()
+            timings[name] = round(now - clock, 3)
+            clock = now
         if upload.kind == "image":
             size = await self.image_size()
             if size is None:
@@ -210,14 +217,17 @@ class Ingress:
             from PIL import Image
             Image.fromarray(upload.data).save(folder / "input.png")
             cloud = await self._call(self.i2p.predict, image)
+            lap("image_to_points_s")
         else:
             normalised, scale, translate = normalize_points(upload.data)
             cloud = normalised.astype(np.float32)
         k, seed = opts["candidates"], opts["seed"]
         sampled = await self._call(self.sampler.sample, {"cloud": cloud, "k": k, "seed": seed, "steps": opts["steps"]})
+        lap("sample_s")
         jobs = [{"index": i, "tokens": sampled["tokens"][i], "program": sampled["programs"][i], "target": cloud,
                  "seed": seed, "preview": str(folder / f"sample_{i:02d}.png")} for i in range(k)]
         cands = await asyncio.gather(*(self._call(self.compiler.evaluate, job) for job in jobs))
+        lap("compile_rank_s")
         ranked = sorted(cands, key=lambda c: (not c["valid"], c["chamfer"] if c["chamfer"] is not None else float("inf"),
                                               c["sample"]))
         base = f"/v1/results/{rid}"
@@ -246,6 +256,8 @@ class Ingress:
                 result["files"].update({"step": f"{base}/model.step", "json": f"{base}/model.json",
                                         "cadquery": f"{base}/model.py", "preview": f"{base}/preview.png",
                                         "sheet": f"{base}/candidates.png", "mesh": f"{base}/model.stl"})
+            lap("export_s")
+        result["timings"] = timings
         (folder / "result.json").write_text(json.dumps(result, indent=1))
         return result
 

@@ -389,3 +389,21 @@ def test_rows_of_several_requests_sampled_together_get_what_each_gets_alone(guid
     assert torch.equal(together, torch.cat(alone))
     with pytest.raises(ValueError, match="cover 5 rows, expected 6"):
         model.sample(6, cond=torch.randn(6, 4), steps=2, generator=[(torch.Generator(), 5)])
+
+
+def test_truncation_through_the_top_classes_equals_the_full_sort():
+    """truncate_log_probs looks at the top 64 classes first: the same classes must be kept
+    as by sorting all of them, for peaked rows (covered) and flat ones (the fallback)."""
+    g = torch.Generator().manual_seed(0)
+    peaked = F.log_softmax(torch.randn(6, 9, 500, generator=g) * 4.0, dim=-1)
+    flat = F.log_softmax(torch.randn(2, 9, 500, generator=g) * 0.01, dim=-1)
+    log_p = torch.cat([peaked, flat])
+    for r in (0.3, 0.8, 0.99):
+        sorted_log_p, order = log_p.sort(dim=-1, descending=True)
+        before = sorted_log_p.exp().cumsum(-1) - sorted_log_p.exp()
+        keep_sorted = before < r
+        keep_sorted[..., 0] = True
+        expected = torch.zeros_like(keep_sorted).scatter(-1, order, keep_sorted)
+        got = truncate_log_probs(log_p, r) > -50.0  # dropped classes sit at LOG_ZERO (-70)
+        assert torch.equal(got, expected), r
+    assert (truncate_log_probs(flat, 0.8) > -50.0).sum(-1).min() > 64  # the flat rows really fell back

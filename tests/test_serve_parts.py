@@ -128,3 +128,22 @@ def test_the_isolated_worker_kills_a_hung_call_and_replaces_its_process():
         assert e.value.type_name == "ValueError"
     finally:
         worker.close()
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--checkpoint", "NO_RUN"], "not a trained run"),
+    (["--config", "NO_FILE"], "no such config file"),
+    (["--config", "BAD_KEY"], "args.limits.colour: unknown key"),
+])
+def test_serve_command_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
+    import subprocess
+    import sys
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("applications:\n  - name: x\n    import_path: serve.app:build_app\n    args:\n"
+                   "      limits: {colour: 3}\n")
+    args = [{"NO_RUN": str(tmp_path / "no-run"), "NO_FILE": str(tmp_path / "none.yaml"), "BAD_KEY": str(bad)}.get(a, a)
+            for a in args]
+    r = subprocess.run([sys.executable, "-m", "img2cadseq.cli", "serve", *args], capture_output=True, text=True,
+                       timeout=120, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert message in r.stderr and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
