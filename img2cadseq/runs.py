@@ -93,10 +93,24 @@ class RunLayout:
             raise ConfigError(f"{self.root}: not a trained run (no diffusion/model.pt; jobs/run_all.py trains one)")
 
 
+def load_plain(path: str | Path) -> dict:
+    """A torch file of tensors and plain data only (weights_only=True: a pickled object in
+    it is refused with one line, and never runs)."""
+    import warnings
+    try:
+        with warnings.catch_warnings():  # torch warns about a foreign pickle protocol: the error says enough
+            warnings.simplefilter("ignore")
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises UnpicklingError, RuntimeError, EOFError, ... for what it refuses
+        reason = " ".join(str(e).split())[:160]
+        raise ConfigError(f"{path}: not a plain torch export (loaded with weights_only=True, so only tensors "
+                          f"and plain data are accepted: {type(e).__name__}: {reason})") from None
+
+
 def _load_export(path: Path, kind: str, what: str) -> dict:
     if not path.is_file():
         raise ConfigError(f"{path}: no {what}")
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    state = load_plain(path)
     if not isinstance(state, dict) or state.get("kind") != kind:
         raise ConfigError(f"{path}: not a {what} export")
     return state
@@ -172,12 +186,12 @@ def describe(run: str | Path) -> dict:
     out: dict = {"run": str(layout.root.resolve()), "stages": {}}
     for name, path in (("diffusion", layout.diffusion_model), ("align", layout.align_model)):
         if path.is_file():
-            state = torch.load(path, map_location="cpu", weights_only=False)
+            state = load_plain(path)
             state.pop("state_dict", None)
             out["stages"][name] = state
     i2p = layout.latest_image2points()
     if i2p is not None:
-        ckpt = torch.load(i2p, map_location="cpu", weights_only=True)
+        ckpt = load_plain(i2p)
         out["stages"]["image2points"] = {"path": str(i2p), "config": ckpt.get("config"), "lora": ckpt.get("lora")}
     metrics = layout.root / "run.json"
     if metrics.is_file():

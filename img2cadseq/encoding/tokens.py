@@ -215,7 +215,12 @@ class HierarchicalTokenizer:
             path = Path(vqvae_dir) / level / "model.pt"
             if not path.is_file():
                 raise FileNotFoundError(f"{path}: no trained {level} VQ-VAE (run jobs/train_vqvae.py --level {level})")
-            models[level] = load_state(torch.load(path, map_location="cpu", weights_only=False))
+            try:  # tensors and plain data only: a pickled object in a shared run folder never runs
+                state = torch.load(path, map_location="cpu", weights_only=True)
+            except Exception as e:
+                raise ConfigError(f"{path}: not a plain torch export (loaded with weights_only=True: "
+                                 f"{type(e).__name__})") from None
+            models[level] = load_state(state)
         return cls(models, seq_len, device)
 
     # --- per level, batched -------------------------------------------------------------
