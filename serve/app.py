@@ -30,7 +30,6 @@ from fastapi.responses import FileResponse, JSONResponse
 from ray import serve
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from img2cadseq.config import ConfigError
 from serve.deployments import CompileRank, ImageToPoints, Sampler
 from serve.settings import ServeSettings, parse_settings, read_config
 
@@ -193,9 +192,8 @@ class Ingress:
     # --- one reconstruction --------------------------------------------------------------
 
     async def _reconstruct(self, name: str, content: bytes, opts: dict) -> dict:
-        from img2cadseq.pipeline import normalize_points, resize_square, units_note
+        from img2cadseq.pipeline import InputError, normalize_points, resize_square, units_note
         from serve.inputs import read_upload
-        from img2cadseq.pipeline import InputError
         try:
             upload = await asyncio.to_thread(read_upload, content, name, self.limits.max_pixels)
         except InputError as e:
@@ -405,4 +403,4 @@ def serve_forever(config: str | None = None, run: str | None = None, host: str |
     return 0
 
 
-__all__ = ["build_app", "serve_forever", "app", "Ingress", "ConfigError"]
+__all__ = ["build_app", "serve_forever", "app", "Ingress"]
