@@ -80,7 +80,8 @@ def serving(run: Path, images: list[bytes], n_requests: int, repeats: int, candi
     from img2cadseq.ray_session import free_port
     from serve.app import build_app
     from serve.settings import read_config
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    # a free port for Ray's own HTTP head, never a `ray start` cluster's 8265
+    ray.init(address="local", num_cpus=2, include_dashboard=False, dashboard_port=free_port(), log_to_driver=False)
     port = free_port(18000, 18999)
     serve.start(http_options={"host": "127.0.0.1", "port": port})
     url = f"http://127.0.0.1:{port}"

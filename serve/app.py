@@ -390,7 +390,9 @@ def serve_forever(config: str | None = None, run: str | None = None, host: str |
         if os.environ.get("RAY_ADDRESS"):
             ray.init()
         else:
-            ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False)
+            from img2cadseq.ray_session import free_port
+            # Ray's HTTP head on a free port, never a `ray start` cluster's 8265
+            ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, dashboard_port=free_port())
     serve.start(http_options=http)
     serve.run(application, name=entry.get("name", "img2cadseq"), route_prefix=entry.get("route_prefix", "/"))
     print(f"serving {args.get('run', 'runs/demo')} on http://{http['host']}:{http['port']}/ (Ctrl-C to stop)",
