@@ -14,7 +14,8 @@ def add_reconstruct_parsers(top) -> None:
     p.add_argument("--candidates", type=int, default=8, help="token sequences sampled and ranked (default 8)")
     p.add_argument("--all-candidates", action="store_true", help="also write every valid candidate")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=50, help="diffusion sampling steps (default 50)")
+    p.add_argument("--steps", type=int, default=10,
+                   help="diffusion sampling steps (default 10, as the server: benchmarks/bench_serve.py)")
     p.add_argument("--truncation", type=float, default=0.8)
     p.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance scale (1 = none)")
     p.add_argument("--size-mm", type=float,

@@ -16,7 +16,7 @@ applications:
     args:
       run: runs/demo       # the trained run folder served (relative to where `serve run` starts)
       sampler:
-        steps: 20           # reverse diffusion steps (benchmarks/bench_serve.py --steps-sweep chose it)
+        steps: 10           # reverse diffusion steps: the fewest within 5% of 100 steps' mean Chamfer (bench_serve.py)
         truncation: 0.8
         guidance: 1.0
         rank_points: 2048

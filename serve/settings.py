@@ -16,7 +16,7 @@ DEPLOYMENTS = ("Ingress", "ImageToPoints", "Sampler", "CompileRank")
 
 @dataclass
 class SamplerSettings:
-    steps: int = 20
+    steps: int = 10
     truncation: float = 0.8
     guidance: float = 1.0
     rank_points: int = 2048
