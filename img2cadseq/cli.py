@@ -13,6 +13,7 @@
     img2cadseq reconstruct IMAGE|POINTS --checkpoint RUN -o OUT.step [--candidates K]
     img2cadseq evaluate --run RUN [--setting image|points|unconditional|all] [--train-baselines]
     img2cadseq serve [--checkpoint RUN] [--config serve/config.yaml] [--port P]
+    img2cadseq sweep --run RUN --data DATA --num-samples N [--stage align|sampler] [--resume]
 
 Exit status: 0 on success, 2 on bad input (one line on stderr, no traceback).
 Lengths are reported in millimetres: DeepCAD JSON is read as metres.
@@ -185,6 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
     from .eval.cli import add_evaluate_parser
     from .train.baselines import train_baselines
     add_evaluate_parser(top, train_baselines)
+    from .sweep.cli import add_sweep_parser
+    add_sweep_parser(top)
     return parser
 
 

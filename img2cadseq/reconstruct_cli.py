@@ -1,8 +1,46 @@
 """`img2cadseq reconstruct` (also `python jobs/reconstruct.py`) and `img2cadseq serve`."""
 from __future__ import annotations
 
+import dataclasses
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+
+from .config import ConfigError
+
+
+@dataclass
+class ReconstructOptions:
+    """The sampler options of `reconstruct`, also the keys of its --config file (a sampler
+    sweep's best.json) and the parameters of a sampler sweep."""
+    candidates: int = 8      # token sequences sampled and ranked
+    steps: int = 10          # diffusion sampling steps (as the server: benchmarks/bench_serve.py)
+    truncation: float = 0.8
+    guidance: float = 1.0    # classifier-free guidance scale (1 = none)
+
+    @classmethod
+    def build(cls, values: dict, where: str) -> "ReconstructOptions":
+        """From a mapping (unknown keys, wrong types and out-of-range values: ConfigError)."""
+        fields = {f.name: f.type for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - set(fields))
+        if unknown:
+            raise ConfigError(f"{where}: unknown key {unknown[0]!r}; known: {', '.join(fields)}")
+        out = {}
+        for key, value in values.items():
+            integer = fields[key] in (int, "int")
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and value != int(value)):
+                raise ConfigError(f"{where}: {key}: expected {'an integer' if integer else 'a number'}, got {value!r}")
+            out[key] = int(value) if integer else float(value)
+        opts = cls(**out)
+        if opts.candidates < 1:
+            raise ConfigError(f"{where}: candidates must be at least 1")
+        if opts.steps < 1:
+            raise ConfigError(f"{where}: steps must be at least 1")
+        if not 0 < opts.truncation <= 1:
+            raise ConfigError(f"{where}: truncation must be in (0, 1]")
+        if not opts.guidance > 0:
+            raise ConfigError(f"{where}: guidance must be positive")
+        return opts
 
 
 def add_reconstruct_parsers(top) -> None:
@@ -11,13 +49,15 @@ def add_reconstruct_parsers(top) -> None:
     p.add_argument("--points", help="a point cloud instead (.ply, .xyz, .txt, .csv, .npy, ...)")
     p.add_argument("-o", "--output", required=True, help="OUT.step (OUT.json, OUT.py, OUT.report.json beside it)")
     p.add_argument("--checkpoint", default="runs/demo", help="run folder with every stage trained (default runs/demo)")
-    p.add_argument("--candidates", type=int, default=8, help="token sequences sampled and ranked (default 8)")
+    p.add_argument("--candidates", type=int, help="token sequences sampled and ranked (default 8)")
     p.add_argument("--all-candidates", action="store_true", help="also write every valid candidate")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=10,
+    p.add_argument("--steps", type=int,
                    help="diffusion sampling steps (default 10, as the server: benchmarks/bench_serve.py)")
-    p.add_argument("--truncation", type=float, default=0.8)
-    p.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance scale (1 = none)")
+    p.add_argument("--truncation", type=float, help="kept probability mass (default 0.8; 1 = none)")
+    p.add_argument("--guidance", type=float, help="classifier-free guidance scale (default 1 = none)")
+    p.add_argument("--config", help="JSON/YAML with candidates, steps, truncation, guidance (a sampler "
+                                    "sweep's best.json); options given here win")
     p.add_argument("--size-mm", type=float,
                    help="the part's longest side in mm (fixes an image's scale; default 1 unit = 100 mm)")
     p.set_defaults(func=run_reconstruct)
@@ -36,10 +76,7 @@ def run_reconstruct(args) -> int:
     from .pipeline import InputError, Reconstructor, load_image, load_points, write_reconstruction
     if bool(args.image) == bool(args.points):
         raise InputError("give either an IMAGE or --points CLOUD (one of them)")
-    if args.candidates < 1:
-        raise InputError("--candidates must be at least 1")
-    if not 0 < args.truncation <= 1:
-        raise InputError("--truncation must be in (0, 1]")
+    opts = reconstruct_options(args)
     if args.size_mm is not None and not args.size_mm > 0:
         raise InputError("--size-mm must be a positive length in mm")
     if not args.output.lower().endswith((".step", ".stp")):
@@ -47,23 +84,41 @@ def run_reconstruct(args) -> int:
     # read the input before loading models, so a bad file fails fast
     points = load_points(args.points) if args.points else None
     image = load_image(args.image) if args.image else None
-    rec = Reconstructor(args.checkpoint, steps=args.steps, truncation=args.truncation,
-                        guidance_scale=args.guidance)
+    rec = Reconstructor(args.checkpoint, steps=opts.steps, truncation=opts.truncation,
+                        guidance_scale=opts.guidance)
     if points is not None:
-        result = rec.reconstruct_points(points, args.candidates, args.seed)
+        result = rec.reconstruct_points(points, opts.candidates, args.seed)
     else:
-        result = rec.reconstruct_image(image, args.candidates, args.seed)
+        result = rec.reconstruct_image(image, opts.candidates, args.seed)
     report = write_reconstruction(result, args.output, args.all_candidates, size_mm=args.size_mm)
     valid = sum(c.valid for c in result.candidates)
     if report["best"] is None:
         reasons = sorted({c.reason.split(":")[0] for c in result.candidates})
-        print(f"img2cadseq: no valid candidate among {args.candidates} ({', '.join(reasons)}); "
+        print(f"img2cadseq: no valid candidate among {opts.candidates} ({', '.join(reasons)}); "
               f"see {report_path(args.output)}", file=sys.stderr)
         return 1
-    print(f"{args.output}: best of {args.candidates} candidates ({valid} valid), Chamfer "
+    print(f"{args.output}: best of {opts.candidates} candidates ({valid} valid), Chamfer "
           f"{report['best']['chamfer']:.4f} to the {'predicted' if args.image else 'given'} cloud; "
           f"program in {report['best']['json']} and {report['best']['cadquery']}")
     return 0
+
+
+def reconstruct_options(args) -> ReconstructOptions:
+    """The defaults, then --config, then the options given on the command line."""
+    from .config import read_config_file
+    from .pipeline import InputError
+    values = {}
+    if args.config:
+        data = read_config_file(args.config)
+        if not isinstance(data, dict):
+            raise InputError(f"{args.config}: expected a mapping at the top level")
+        values.update(data)
+    values.update({k: getattr(args, k) for k in ("candidates", "steps", "truncation", "guidance")
+                   if getattr(args, k) is not None})
+    try:
+        return ReconstructOptions.build(values, args.config or "options")
+    except ConfigError as e:
+        raise InputError(str(e).replace("options: ", "--", 1)) from None
 
 
 def report_path(output: str) -> str:

@@ -18,7 +18,7 @@ def bootstrap_indices(batch: int, n_points: int, n: int, device, generator=None)
 
 
 class AlignmentModel(torch.nn.Module):
-    """UA-DGCNN + CAD sequence encoder + learnable temperature, one module for DDP.
+    """UA-DGCNN + CAD sequence encoder + temperature (learnable or fixed), one module for DDP.
 
     forward(tokens (B, L) long, points (B, N, 3), sharp (B, N)) -> {"loss", "nce",
     "importance", "tau", "retrieval"} (scalars).
@@ -29,7 +29,8 @@ class AlignmentModel(torch.nn.Module):
         super().__init__()
         self.point = UADGCNN(point_cfg)
         self.sequence = CADSequenceEncoder(seq_cfg)
-        self.temperature = LearnableTemperature(seq_cfg.init_temperature, seq_cfg.min_temperature)
+        self.temperature = LearnableTemperature(seq_cfg.init_temperature, seq_cfg.min_temperature,
+                                                seq_cfg.learnable_temperature)
         self.bootstrap_points = seq_cfg.bootstrap_points
         self.importance_weight = importance_weight
         self.jitter = jitter

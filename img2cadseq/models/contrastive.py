@@ -41,6 +41,7 @@ class ContrastiveConfig:
     dropout: float = 0.0
     init_temperature: float = 0.07
     min_temperature: float = 0.01
+    learnable_temperature: bool = True  # False: tau stays at init_temperature
     bootstrap_points: int = 2048  # training: points drawn from each cloud per forward pass
     pad_id: int = 0
     end_id: int = 1
@@ -136,15 +137,16 @@ class LearnableTemperature(nn.Module):
     """forward() -> tau, a scalar tensor >= min_temperature.
 
     Holds log(1/tau) (CLIP's logit scale) as the parameter `log_scale`; tau is clamped at
-    min_temperature, where its gradient is zero.
+    min_temperature, where its gradient is zero. learnable=False freezes it at `init`
+    (the parameter stays, so exports keep one layout).
     """
 
-    def __init__(self, init: float = 0.07, min: float = 0.01):
+    def __init__(self, init: float = 0.07, min: float = 0.01, learnable: bool = True):
         super().__init__()
         if not 0.0 < min <= init:
             raise ValueError(f"need 0 < min <= init, got init={init}, min={min}")
         self.max_log_scale = math.log(1.0 / min)
-        self.log_scale = nn.Parameter(torch.tensor(math.log(1.0 / init)))
+        self.log_scale = nn.Parameter(torch.tensor(math.log(1.0 / init)), requires_grad=learnable)
 
     def forward(self) -> torch.Tensor:
         return torch.exp(-self.log_scale.clamp(max=self.max_log_scale))
@@ -207,7 +209,8 @@ class ContrastiveAligner(nn.Module):
         self.cfg = cfg
         self.sequence_encoder = CADSequenceEncoder(cfg)
         self.point_encoder = point_encoder
-        self.temperature = LearnableTemperature(cfg.init_temperature, cfg.min_temperature)
+        self.temperature = LearnableTemperature(cfg.init_temperature, cfg.min_temperature,
+                                                cfg.learnable_temperature)
 
     def encode_points(self, points: torch.Tensor) -> torch.Tensor:
         """points (B, M, 3) -> z_P (B, embed_dim)."""

@@ -32,7 +32,7 @@ from ..models.alignment import AlignmentModel, embed_cloud
 from ..models.contrastive import ContrastiveConfig, retrieval_accuracy
 from ..models.uadgcnn import UADGCNNConfig
 from ..runs import RunLayout, load_alignment, load_tokens
-from .common import StageLog, fit_module, fit_stage, worker_setup
+from .common import StageLog, fit_module, fit_stage, unwrap, worker_setup
 from .config import AlignStageConfig
 from .tokens_stage import encode_tokens
 
@@ -81,7 +81,19 @@ def train_loop_per_worker(config: dict) -> None:
         b = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
         return net(b["tokens"], b["points"], b["sharp_distance"]), len(b["tokens"])
 
-    fit_module(config, _model(config), loader, loss_fn, rank=rank, world=world, device=device, log=log)
+    heldout = None
+    if config["heldout_split"] and rank == 0:
+        heldout = PointTokenDataset(config["data"], config["heldout_split"], config["tokens"])
+
+    def heldout_metrics(net, step, total):
+        # only at the steps that report (a barrier), so every report carries it
+        if heldout is None or not (step % sched["checkpoint_every"] == 0 or step >= total):
+            return {}
+        r = heldout_retrieval(unwrap(net), dataset=heldout)
+        return {"heldout_retrieval": r.get("retrieval_accuracy", float("nan"))}
+
+    fit_module(config, _model(config), loader, loss_fn, rank=rank, world=world, device=device, log=log,
+               after_step=heldout_metrics)
 
 
 def export_alignment(model: AlignmentModel, config: dict, metrics: dict) -> dict:
@@ -90,18 +102,22 @@ def export_alignment(model: AlignmentModel, config: dict, metrics: dict) -> dict
 
 
 @torch.no_grad()
-def heldout_retrieval(model: AlignmentModel, data: str | Path, tokens_npz: Path, split: str = "val",
-                      batch: int = 32, seed: int = 0) -> dict:
+def heldout_retrieval(model: AlignmentModel, data: str | Path | None = None, tokens_npz: Path | None = None,
+                      split: str = "val", batch: int = 32, seed: int = 0,
+                      dataset: PointTokenDataset | None = None) -> dict:
     """Retrieval accuracy of z_P among the z_S of `batch` held-out models (and back), and
-    the mean cosine of matched against unmatched pairs; the chance level is 1/batch."""
-    ds = PointTokenDataset(data, split, tokens_npz)
+    the mean cosine of matched against unmatched pairs; the chance level is 1/batch.
+    The models are `dataset`, or the `split` of `data` with tokens from `tokens_npz`."""
+    ds = dataset if dataset is not None else PointTokenDataset(data, split, tokens_npz)
     if len(ds) < 2:
         return {}
-    gen = torch.Generator().manual_seed(seed)
+    device = next(model.parameters()).device
+    gen = torch.Generator(device=device).manual_seed(seed)
+    was_training = model.training
     model.eval()
     accs, matched, unmatched, n = [], [], [], 0
     for a in range(0, len(ds) - 1, batch):
-        rows = collate([ds[i] for i in range(a, min(len(ds), a + batch))])
+        rows = {k: v.to(device) for k, v in collate([ds[i] for i in range(a, min(len(ds), a + batch))]).items()}
         if len(rows["tokens"]) < 2:
             break
         z_p = torch.nn.functional.normalize(embed_cloud(model, rows["points"], gen), dim=-1)
@@ -111,11 +127,14 @@ def heldout_retrieval(model: AlignmentModel, data: str | Path, tokens_npz: Path,
         matched.append(sim.diag().sum())
         unmatched.append((sim.sum() - sim.diag().sum()) / max(1, len(sim) - 1))
         n += len(sim)
+    model.train(was_training)
     return {"split": split, "models": n, "batch": batch, "retrieval_accuracy": float(sum(accs) / n),
             "mean_cos_matched": float(sum(matched) / n), "mean_cos_unmatched": float(sum(unmatched) / n)}
 
 
-def train_alignment(cfg: AlignStageConfig, log=print) -> dict:
+def train_alignment(cfg: AlignStageConfig, log=print, callbacks=()) -> dict:
+    """Train, export <run>/align/model.pt and metrics.json; returns the metrics. callbacks:
+    Ray Train callbacks (a sweep trial forwards the reports to Tune)."""
     run = Path(cfg.run).resolve()
     if not (Path(cfg.data) / "manifest.json").is_file():
         raise ConfigError(f"{cfg.data}: no manifest.json (prepare the data first: img2cadseq data prepare)")
@@ -135,16 +154,17 @@ def train_alignment(cfg: AlignStageConfig, log=print) -> dict:
     loop_config = {"data": str(Path(cfg.data).resolve()), "tokens": str(tokens_npz), "stage_dir": str(stage_dir),
                    "point": dataclasses.asdict(cfg.point), "sequence": dataclasses.asdict(seq_cfg),
                    "importance_weight": cfg.importance_weight, "jitter": cfg.jitter,
+                   "heldout_split": cfg.heldout_split,
                    "schedule": dataclasses.asdict(cfg.schedule), "resources": dataclasses.asdict(cfg.resources),
                    "amp": cfg.amp}
     log(f"align: {n_train} training pairs, {cfg.resources.num_workers} worker(s), stage folder {stage_dir}")
     t0 = time.time()
-    state, result = fit_stage(train_loop_per_worker, loop_config, stage_dir, cfg.resources)
+    state, result = fit_stage(train_loop_per_worker, loop_config, stage_dir, cfg.resources, callbacks=callbacks)
     model = _model(loop_config)
     model.load_state_dict(state["model"])
     metrics = {"steps": state["step"], "train_seconds": round(time.time() - t0, 1),
                **{k: result.metrics.get(k) for k in ("loss", "nce", "importance", "tau", "retrieval", "samples_per_s")},
-               "heldout": heldout_retrieval(model, cfg.data, tokens_npz)}
+               "heldout": heldout_retrieval(model, cfg.data, tokens_npz, cfg.heldout_split or "val")}
     torch.save(export_alignment(model, loop_config, metrics), paths.align_model)
     (stage_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
     log(f"align: done, {metrics}")

@@ -118,8 +118,9 @@ def unwrap(model: torch.nn.Module) -> torch.nn.Module:
     return model.module if hasattr(model, "module") else model
 
 
-def run_trainer(loop, loop_config: dict, stage_dir: Path, resources, name: str = "ray"):
+def run_trainer(loop, loop_config: dict, stage_dir: Path, resources, name: str = "ray", callbacks=()):
     """Fit a TorchTrainer (DDP: gloo on CPU, NCCL on GPU) whose storage is `stage_dir/ray`.
+    callbacks: Ray Train callbacks (a sweep's TuneReportCallback forwards every report).
 
     Returns the Ray Train Result; raises RuntimeError with the workers' error when the
     run failed after its restarts.
@@ -135,19 +136,22 @@ def run_trainer(loop, loop_config: dict, stage_dir: Path, resources, name: str =
                                      resources_per_worker={"CPU": resources.cpus_per_worker}),
         run_config=RunConfig(name=name, storage_path=str((stage_dir / "ray").resolve()),
                              checkpoint_config=CheckpointConfig(num_to_keep=2),
-                             failure_config=FailureConfig(max_failures=resources.max_failures)))
+                             failure_config=FailureConfig(max_failures=resources.max_failures),
+                             callbacks=list(callbacks)))
     result = trainer.fit()
     if result.error is not None:
         raise RuntimeError(f"training failed: {result.error}")
     return result
 
 
-def fit_stage(loop, loop_config: dict, stage_dir: Path, resources, name: str = "ray") -> tuple[dict, object]:
+def fit_stage(loop, loop_config: dict, stage_dir: Path, resources, name: str = "ray",
+              callbacks=()) -> tuple[dict, object]:
     """Run a stage's train loop in its own Ray session (dashboard on: Ray Train's State API
-    wants it); returns (the last checkpoint's state, the Ray Train Result)."""
+    wants it; inside a running one, such as a sweep's trial, in that one); returns (the last
+    checkpoint's state, the Ray Train Result)."""
     from ..ray_session import ray_session
     with ray_session(dashboard=True):
-        result = run_trainer(loop, loop_config, stage_dir, resources, name)
+        result = run_trainer(loop, loop_config, stage_dir, resources, name, callbacks)
     return result_state(result), result
 
 
@@ -226,13 +230,14 @@ def optimise(net, opt, loader, *, step: int, epoch: int, total: int, sched: dict
 
 
 def fit_module(config: dict, module: torch.nn.Module, loader, loss_fn, *, rank: int, world: int, device,
-               log: StageLog, extra_state=None, find_unused: bool = False) -> torch.nn.Module:
+               log: StageLog, extra_state=None, find_unused: bool = False, after_step=None) -> torch.nn.Module:
     """The body of a one-model stage's train loop: resume, DDP, AdamW over the trainable
     parameters, the shared step loop, checkpoints; returns the trained module (unwrapped).
 
     loss_fn(net, batch) -> (terms with a "loss" entry, samples in the batch), where net is
     the DDP-wrapped module (call it, not `module`, so gradients are synchronised);
-    extra_state() -> more entries for the checkpoint.
+    extra_state() -> more entries for the checkpoint; after_step(net, step, total) -> extra
+    metrics for the step's row and report.
     """
     import ray.train.torch
     sched = config["schedule"]
@@ -258,7 +263,8 @@ def fit_module(config: dict, module: torch.nn.Module, loader, loss_fn, *, rank: 
 
     step = optimise(net, opt, loader, step=step, epoch=epoch, total=total, sched=sched, device=device,
                     amp=config["amp"], loss_fn=lambda batch: loss_fn(net, batch), log=log, rank=rank, world=world,
-                    checkpoint=checkpoint)
+                    checkpoint=checkpoint,
+                    after_step=(lambda s: after_step(net, s, total)) if after_step else None)
     log.event("end", step=step)
     return unwrap(net)
 

@@ -79,6 +79,9 @@ class DiffusionStageConfig:
         epochs=10**6, max_steps=50_000, batch_size=256, lr=1e-4, warmup_steps=5000, checkpoint_every=2000))
     resources: TrainResources = field(default_factory=TrainResources)
     amp: bool = True
+    # a diffusion export (model.pt) of the same shape whose weights start the training
+    # (a sweep trial adapts its run's model to the trial's new point embedding)
+    init_from: str = ""
     # "points": condition on the aligned point embedding z_P (<run>/align/condition_bank.npz,
     # with the null condition for a share cond_drop_prob of rows, so the same model also
     # samples unconditionally); "none": unconditional only; "auto": points when the bank exists
@@ -119,6 +122,9 @@ class AlignStageConfig:
     importance_weight: float = 1.0
     jitter: float = 0.005          # Gaussian noise on the training clouds (predicted clouds are noisy)
     bank_draws: int = 2            # condition bank: resampled draws per ground-truth cloud (+ one per view)
+    # retrieval top-1 on this split at every checkpoint, reported as heldout_retrieval
+    # ("" = only once, after training); a sweep's early stopping ranks trials by it
+    heldout_split: str = ""
     schedule: TrainSchedule = field(default_factory=lambda: TrainSchedule(
         epochs=300, batch_size=64, lr=1e-3, warmup_steps=500, checkpoint_every=2000))
     resources: TrainResources = field(default_factory=TrainResources)

@@ -25,7 +25,7 @@ from ..config import ConfigError
 from ..models.diffusion import DiffusionConfig, VQDiffusion
 from .common import StageLog, fit_module, fit_stage, worker_setup
 from .config import DiffusionStageConfig
-from ..runs import RunLayout, load_tokens
+from ..runs import RunLayout, load_plain, load_tokens
 from .tokens_stage import encode_tokens
 
 
@@ -68,8 +68,11 @@ def train_loop_per_worker(config: dict) -> None:
             cond = bank[row, pick].to(device, non_blocking=True)
         return net(x0, cond), len(x0)
 
+    model = VQDiffusion(DiffusionConfig(**config["model"]))
+    if config["init_from"]:  # a resumed run's checkpoint replaces these weights in fit_module
+        model.load_state_dict(load_plain(config["init_from"])["state_dict"])
     # the condition projection gets no gradient in a batch trained only with the null condition
-    fit_module(config, DiffusionLoss(VQDiffusion(DiffusionConfig(**config["model"]))), loader, loss_fn,
+    fit_module(config, DiffusionLoss(model), loader, loss_fn,
                rank=rank, world=world, device=device, log=log, find_unused=True)
 
 
@@ -103,6 +106,18 @@ def resolve_condition(cfg: DiffusionStageConfig, run: Path) -> tuple[str, Path |
     return "points", bank
 
 
+def check_init(path: str, model_cfg: DiffusionConfig) -> str:
+    """The absolute path of a diffusion export whose weights fit `model_cfg` (else ConfigError)."""
+    state = load_plain(path) if Path(path).is_file() else None
+    if not isinstance(state, dict) or state.get("kind") != "diffusion":
+        raise ConfigError(f"init_from {path}: not a diffusion export (a <run>/diffusion/model.pt)")
+    theirs, ours = state["config"], dataclasses.asdict(model_cfg)
+    differ = sorted(k for k in ours if theirs.get(k) != ours[k])
+    if differ:
+        raise ConfigError(f"init_from {path}: its model differs in {', '.join(f'{k} ({theirs.get(k)} != {ours[k]})' for k in differ)}")
+    return str(Path(path).resolve())
+
+
 def train_diffusion(cfg: DiffusionStageConfig, log=print) -> dict:
     run = Path(cfg.run).resolve()
     paths = RunLayout(run)
@@ -122,8 +137,9 @@ def train_diffusion(cfg: DiffusionStageConfig, log=print) -> dict:
             model_cfg = dataclasses.replace(model_cfg, cond_dim=int(b["z"].shape[-1]))
             # a bank may say what its embeddings are (the no-bridge baseline's are image features)
             label = str(b["condition"]) if "condition" in b.files else condition
+    init_from = check_init(cfg.init_from, model_cfg) if cfg.init_from else ""
     stage_dir = paths.diffusion
-    loop_config = {"tokens": str(paths.tokens_npz), "stage_dir": str(stage_dir),
+    loop_config = {"tokens": str(paths.tokens_npz), "stage_dir": str(stage_dir), "init_from": init_from,
                    "condition": condition, "bank": str(bank) if bank else None,
                    "model": dataclasses.asdict(model_cfg), "schedule": dataclasses.asdict(cfg.schedule),
                    "resources": dataclasses.asdict(cfg.resources), "amp": cfg.amp}

@@ -1,0 +1,49 @@
+"""The objective of a sweep trial: the point-conditioned Chamfer of a small held-out set,
+run through the whole chain (UA-DGCNN embedding -> diffusion sampler -> decode -> compile
+-> rank), the same for every trial (same clouds, same seeds)."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..config import ConfigError
+
+
+def heldout_split(data: str | Path, wanted: str) -> str:
+    """`wanted` when it holds at least 2 models with a program, else test, val, then train
+    (a tiny dataset may hold out almost nothing)."""
+    from ..eval.dataset import EvalData
+    ds = EvalData(data)
+    for split in dict.fromkeys((wanted, "test", "val", "train")):
+        if len(ds.rows(split)) >= 2:
+            return split
+    raise ConfigError(f"{data}: fewer than 2 models with a program in every split; a sweep needs a held-out set")
+
+
+def heldout_clouds(data: str | Path, split: str, n: int) -> tuple[list[str], list[np.ndarray]]:
+    """(ids, ground-truth clouds (N, 3) float32) of the first `n` models of `split`."""
+    from ..eval.dataset import EvalData
+    ds = EvalData(data)
+    rows = ds.rows(split)[:n]
+    items = [ds.images.row(r) for r in rows]
+    return [ds.images.ids[r] for r in rows], [np.asarray(it["points"], np.float32) for it in items]
+
+
+def heldout_chamfer(reconstructor, clouds: list[np.ndarray], candidates: int, invalid_chamfer: float,
+                    seed: int = 0) -> dict:
+    """{"chamfer": mean over the clouds of the best valid candidate's Chamfer to its cloud
+    (a cloud with no valid candidate counts as invalid_chamfer), "valid_rate", "chamfer_valid"
+    (the mean over the clouds that got a valid candidate), "heldout_models", "seconds_per_model"}."""
+    t0 = time.time()
+    cds, valid = [], []
+    for i, cloud in enumerate(clouds):
+        best = reconstructor.reconstruct_points(cloud, candidates, seed + i).best
+        if best is not None:
+            valid.append(best.chamfer)
+        cds.append(best.chamfer if best is not None else invalid_chamfer)
+    n = max(1, len(clouds))
+    return {"chamfer": float(np.mean(cds)), "valid_rate": len(valid) / n,
+            "chamfer_valid": float(np.mean(valid)) if valid else None, "heldout_models": len(clouds),
+            "seconds_per_model": (time.time() - t0) / n}
