@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -19,6 +20,7 @@ from img2cadseq.sweep.space import align_overrides, load_space
 
 REPO = Path(__file__).resolve().parents[1]
 TINY_SETTINGS = {"max_concurrent_trials": 2, "reports": 2, "heldout_models": 2, "objective_candidates": 2,
+                 "objective_seeds": 1,
                  "objective_steps": 4}
 
 
@@ -177,7 +179,8 @@ def test_sampler_sweep_writes_a_reconstruct_config(tiny_run, tmp_path, ray_local
                         str(tmp_path / "p.step"), "--checkpoint", str(tiny_run), "--config", str(out / "best.json")],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode in (0, 1), r.stderr
-    assert f"of {best['candidates']} candidates" in (r.stdout + r.stderr)
+    # "best of K candidates" or "no valid candidate among K": K from best.json
+    assert re.search(rf"(of|among) {best['candidates']}\b", r.stdout + r.stderr), r.stdout + r.stderr
 
 
 @pytest.mark.slow

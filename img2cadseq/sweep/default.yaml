@@ -31,6 +31,7 @@ settings:
   heldout_split: val          # its split (and the retrieval's); test, then train, when it holds < 2
   objective_candidates: 4     # candidates per held-out model when a training trial is scored
   objective_steps: 10         # sampler steps then
+  objective_seeds: 2          # independent draws of candidates per held-out model (all trials: the same)
   invalid_chamfer: 1.0        # the Chamfer a held-out model without a valid candidate counts as
   diffusion_steps: -1         # steps adapting the run's diffusion model to a trial's embedding
                               # (-1: as many as the profile's diffusion stage, capped by --max-steps;

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..config import ConfigError
-from .outputs import OBJECTIVES, trial_rows, write_outputs
+from .outputs import OBJECTIVES, saved_statuses, trial_rows, write_outputs
 from .space import SweepSpace, load_space
 
 
@@ -138,10 +138,10 @@ def run_sweep(req: SweepRequest, log=print) -> dict:
         import ray
         _check_fits(space, ray.cluster_resources().get("CPU", 0))
         results = _fit(req, space, out, split, clouds, default)
-    rows = trial_rows(results, space, default)
+    rows = trial_rows(results, space, default, saved_statuses(tune_dir))
     summary = write_outputs(out, rows, space, req.objective,
                             {"heldout_split": split, "heldout_models": len(ids), "seconds": round(time.time() - t0, 1),
-                             "profile": req.profile, "max_steps": req.max_steps})
+                             "profile": req.profile, "max_steps": req.max_steps}, expected=space.trials(req.num_samples))
     best = summary["best"]
     key = summary["objective_key"]
     if summary["unfinished"]:
@@ -175,10 +175,11 @@ def _fit(req: SweepRequest, space: SweepSpace, out: Path, split: str, clouds: li
         # iterations are reports: `reports` during training, then the final one
         scheduler = ASHAScheduler(metric="heldout_retrieval", mode="max", time_attr="training_iteration",
                                   max_t=s.reports + 1, grace_period=s.grace_period, reduction_factor=s.reduction_factor)
-    search = BasicVariantGenerator(points_to_evaluate=[default] if default else None, random_state=s.seed)
+    # the generator's own max_concurrent: TuneConfig's max_concurrent_trials is ignored beside a search_alg
+    search = BasicVariantGenerator(points_to_evaluate=[default] if default else None, random_state=s.seed,
+                                   max_concurrent=s.max_concurrent_trials)
     tuner = tune.Tuner(trainable, param_space=space.param_space(),
-                       tune_config=tune.TuneConfig(num_samples=req.num_samples, scheduler=scheduler, search_alg=search,
-                                                   max_concurrent_trials=s.max_concurrent_trials),
+                       tune_config=tune.TuneConfig(num_samples=req.num_samples, scheduler=scheduler, search_alg=search),
                        run_config=tune.RunConfig(name="tune", storage_path=str(out),
                                                  failure_config=tune.FailureConfig(max_failures=0), verbose=1))
     return tuner.fit()

@@ -32,18 +32,20 @@ def heldout_clouds(data: str | Path, split: str, n: int) -> tuple[list[str], lis
 
 
 def heldout_chamfer(reconstructor, clouds: list[np.ndarray], candidates: int, invalid_chamfer: float,
-                    seed: int = 0) -> dict:
-    """{"chamfer": mean over the clouds of the best valid candidate's Chamfer to its cloud
-    (a cloud with no valid candidate counts as invalid_chamfer), "valid_rate", "chamfer_valid"
-    (the mean over the clouds that got a valid candidate), "heldout_models", "seconds_per_model"}."""
+                    seed: int = 0, seeds: int = 1) -> dict:
+    """{"chamfer": mean over the clouds (and `seeds` independent draws of candidates each)
+    of the best valid candidate's Chamfer to its cloud, where a draw with no valid candidate
+    counts as invalid_chamfer; "valid_rate" (the share of draws with a valid candidate),
+    "chamfer_valid" (the mean over those), "heldout_models", "seconds_per_model"}."""
     t0 = time.time()
     cds, valid = [], []
     for i, cloud in enumerate(clouds):
-        best = reconstructor.reconstruct_points(cloud, candidates, seed + i).best
-        if best is not None:
-            valid.append(best.chamfer)
-        cds.append(best.chamfer if best is not None else invalid_chamfer)
-    n = max(1, len(clouds))
+        for j in range(seeds):
+            best = reconstructor.reconstruct_points(cloud, candidates, seed + 1000 * j + i).best
+            if best is not None:
+                valid.append(best.chamfer)
+            cds.append(best.chamfer if best is not None else invalid_chamfer)
+    n = max(1, len(cds))
     return {"chamfer": float(np.mean(cds)), "valid_rate": len(valid) / n,
             "chamfer_valid": float(np.mean(valid)) if valid else None, "heldout_models": len(clouds),
-            "seconds_per_model": (time.time() - t0) / n}
+            "seconds_per_model": (time.time() - t0) / max(1, len(clouds))}

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from .space import SweepSpace, align_overrides
 
-METRICS = ("heldout_retrieval", "chamfer", "chamfer_valid", "valid_rate", "steps", "diffusion_steps", "tau",
+METRICS = ("heldout_retrieval", "chamfer", "chamfer_valid", "valid_rate", "train_steps", "diffusion_steps", "tau",
            "seconds_per_model")
 OBJECTIVES = {"chamfer": "min", "retrieval": "max"}
 OBJECTIVE_KEYS = {"chamfer": "chamfer", "retrieval": "heldout_retrieval"}
@@ -29,19 +29,22 @@ def _one_line(error) -> str:
     return (lines[-1] if lines else type(error).__name__)[:300]
 
 
-def _tune_statuses(results) -> dict:
-    """{trial id: Tune's status (TERMINATED, ERROR, PENDING, ...)}. ResultGrid has no public
-    status; without it a trial that did not finish would look stopped early."""
-    analysis = getattr(results, "_experiment_analysis", None)
-    return {t.trial_id: t.status for t in getattr(analysis, "trials", [])}
+def saved_statuses(tune_dir: Path) -> dict:
+    """{trial id: status (TERMINATED, ERROR, PENDING, ...)} as Tune saved them, which is
+    what a resume goes by. The ResultGrid of an interrupted fit shows a stopped trial as
+    TERMINATED, like one ASHA stopped, so read the saved state."""
+    import logging
+
+    from ray.tune import ExperimentAnalysis
+    logging.getLogger("ray.tune.analysis.experiment_analysis").setLevel(logging.ERROR)
+    return {t.trial_id: t.status for t in ExperimentAnalysis(str(tune_dir)).trials}
 
 
-def trial_rows(results, space: SweepSpace, default: dict | None) -> list[dict]:
+def trial_rows(results, space: SweepSpace, default: dict | None, statuses: dict) -> list[dict]:
     """One dict per trial of a ResultGrid, in trial order. status: completed (it reported
     its final metrics), stopped early (by ASHA), error, or unfinished (the sweep was
-    interrupted before it ended: --resume runs it)."""
+    interrupted before it ended: --resume runs it). statuses: `saved_statuses`."""
     rows = []
-    statuses = _tune_statuses(results)
     for r in results:
         metrics = r.metrics or {}
         config = r.config or {}
@@ -84,8 +87,10 @@ def best_config(space: SweepSpace, row: dict) -> dict:
     return align_overrides(params) if space.stage == "align" else params
 
 
-def write_outputs(out: Path, rows: list[dict], space: SweepSpace, objective: str, extra: dict) -> dict:
-    """results.csv, best.json (when a trial completed), summary.json, objective.png; returns the summary."""
+def write_outputs(out: Path, rows: list[dict], space: SweepSpace, objective: str, extra: dict,
+                  expected: int) -> dict:
+    """results.csv, best.json (when a trial completed), summary.json, objective.png; returns
+    the summary. expected: the trials the sweep makes in all (fewer rows: it was interrupted)."""
     out.mkdir(parents=True, exist_ok=True)
     keys = list(rows[0]) if rows else ["trial", *space.params, *METRICS, "status", "seconds", "error", "default"]
     with open(out / "results.csv", "w", newline="") as f:
@@ -98,6 +103,7 @@ def write_outputs(out: Path, rows: list[dict], space: SweepSpace, objective: str
         (out / "best.json").write_text(json.dumps(best_config(space, best), indent=1) + "\n")
     default = next((r for r in rows if r["default"]), None)
     counts = {s: sum(r["status"] == s for r in rows) for s in ("completed", "stopped early", "error", "unfinished")}
+    counts["unfinished"] += max(0, expected - len(rows))  # trials not yet started
     summary = {"stage": space.stage, "objective": objective, "objective_key": key, "mode": OBJECTIVES[objective],
                "trials": len(rows), **{k.replace(" ", "_"): v for k, v in counts.items()},
                "best": best, "default": default, **extra}

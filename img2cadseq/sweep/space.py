@@ -57,6 +57,7 @@ class SweepSettings:
     heldout_split: str = "val"
     objective_candidates: int = 4
     objective_steps: int = 10
+    objective_seeds: int = 2
     invalid_chamfer: float = 1.0
     diffusion_steps: int = -1
     include_default: bool = True
@@ -64,7 +65,7 @@ class SweepSettings:
 
     def check(self) -> None:
         positive = ("max_concurrent_trials", "reports", "grace_period", "heldout_models", "objective_candidates",
-                    "objective_steps")
+                    "objective_steps", "objective_seeds")
         for key in positive:
             if getattr(self, key) < 1:
                 raise ConfigError(f"settings.{key}: must be at least 1, not {getattr(self, key)}")
@@ -86,6 +87,13 @@ class SweepSpace:
 
     def param_space(self) -> dict:
         return {name: d.to_tune() for name, d in self.params.items()}
+
+    def trials(self, num_samples: int) -> int:
+        """How many trials a sweep of num_samples makes: each sample crosses every grid value."""
+        n = num_samples
+        for d in self.params.values():
+            n *= len(d.values) if d.kind == "grid" else 1
+        return n
 
     @property
     def has_grid(self) -> bool:

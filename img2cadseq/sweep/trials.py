@@ -106,9 +106,10 @@ def align_trial(config: dict, ctx: TrialContext) -> None:
                                       "schedule": {"max_steps": adapt, "checkpoint_every": adapt}})
         train_diffusion(dcfg)
     rec = Reconstructor(folder, device="cpu", steps=s["objective_steps"])
-    score = heldout_chamfer(rec, ctx.clouds, s["objective_candidates"], s["invalid_chamfer"], s["seed"])
+    score = heldout_chamfer(rec, ctx.clouds, s["objective_candidates"], s["invalid_chamfer"], s["seed"],
+                            s["objective_seeds"])
     _finish(folder, {"heldout_retrieval": metrics["heldout"].get("retrieval_accuracy", float("nan")),
-                     "steps": metrics["steps"], "tau": metrics.get("tau"), "diffusion_steps": adapt,
+                     "train_steps": metrics["steps"], "tau": metrics.get("tau"), "diffusion_steps": adapt,
                      **score, "trial_seconds": time.time() - t0})
 
 
@@ -132,7 +133,7 @@ def sampler_trial(config: dict, ctx: TrialContext) -> None:
     opts = ReconstructOptions.build(config, "trial")
     rec = Reconstructor(ctx.run, device="cpu", steps=opts.steps, truncation=opts.truncation,
                         guidance_scale=opts.guidance)
-    score = heldout_chamfer(rec, ctx.clouds, opts.candidates, s["invalid_chamfer"], s["seed"])
+    score = heldout_chamfer(rec, ctx.clouds, opts.candidates, s["invalid_chamfer"], s["seed"], s["objective_seeds"])
     _finish(folder, {**score, "trial_seconds": time.time() - t0})
 
 
