@@ -112,11 +112,12 @@ def reconstruct_options(args) -> ReconstructOptions:
         data = read_config_file(args.config)
         if not isinstance(data, dict):
             raise InputError(f"{args.config}: expected a mapping at the top level")
+        ReconstructOptions.build(data, args.config)  # the file's own mistakes name the file
         values.update(data)
     values.update({k: getattr(args, k) for k in ("candidates", "steps", "truncation", "guidance")
                    if getattr(args, k) is not None})
     try:
-        return ReconstructOptions.build(values, args.config or "options")
+        return ReconstructOptions.build(values, "options")
     except ConfigError as e:
         raise InputError(str(e).replace("options: ", "--", 1)) from None
 

@@ -92,6 +92,21 @@ def test_missing_run_or_data_exits_2(tmp_path):
     assert "Traceback" not in r.stderr
 
 
+@pytest.mark.parametrize("config, options, message", [
+    ({"candidate": 3}, [], "unknown key 'candidate'; known: candidates, steps, truncation, guidance"),
+    ({"steps": 2.5}, [], "steps: expected an integer"),
+    ({"truncation": 0.9}, ["--candidates", "0"], "--candidates must be at least 1"),
+    ({}, ["--truncation", "1.5"], "--truncation must be in (0, 1]"),
+])
+def test_reconstruct_config_is_checked_before_anything_loads(tmp_path, config, options, message):
+    path = tmp_path / "best.json"
+    path.write_text(json.dumps(config))
+    r = subprocess.run([sys.executable, "-m", "img2cadseq.cli", "reconstruct", "--points", str(tmp_path / "x.ply"),
+                        "-o", str(tmp_path / "x.step"), "--config", str(path), *options],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and message in r.stderr and r.stderr.count("\n") == 1, r.stderr
+
+
 # --- real sweeps on the tiny demo run ----------------------------------------------
 
 @pytest.fixture(scope="module")
