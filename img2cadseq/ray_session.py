@@ -8,7 +8,9 @@ An instance that is already up (a test's, a notebook's) is used as it is.
 Training stages ask for the dashboard: Ray Train's placement-group cleaner polls the
 State API, which the dashboard serves (without it the cleaner logs a warning every
 second). The private dashboard takes a free port, so it never shadows a `ray start`
-cluster's job server on 8265. Every instance also runs a dashboard agent on port 52365
+cluster's job server on 8265, and Ray's own processes are told its address
+(`state_api_pinned`), so that they never confuse it with another instance on the same
+machine. Every instance also runs a dashboard agent on port 52365
 (dashboard or not; ray.init cannot move it): a `ray start` cluster started on the same
 machine while a private instance is up needs `--dashboard-agent-listen-port` elsewhere
 (cluster/local.sh takes RAY_AGENT_PORT), or it never accepts jobs.
@@ -38,6 +40,28 @@ def free_port(low: int | None = None, high: int | None = None) -> int:
 
 
 @contextlib.contextmanager
+def state_api_pinned(port: int):
+    """RAY_API_SERVER_ADDRESS -> this instance's dashboard while it starts and runs.
+
+    Ray's processes inherit it, so that Ray Train's placement-group cleaner (which asks
+    the State API whether a stopped run's controller is dead) finds this instance. Without
+    it, the cleaner fails with "Found multiple active Ray instances" whenever another Ray
+    instance runs on the machine, the placement group of a run stopped from outside (a
+    sweep's early-stopped trial) is never released, and the next run waits forever.
+    """
+    key = "RAY_API_SERVER_ADDRESS"
+    before = os.environ.get(key)
+    os.environ[key] = f"http://127.0.0.1:{port}"
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = before
+
+
+@contextlib.contextmanager
 def ray_session(num_cpus: int | None = None, dashboard: bool = False):
     import ray
     if ray.is_initialized():
@@ -45,14 +69,21 @@ def ray_session(num_cpus: int | None = None, dashboard: bool = False):
         return
     if os.environ.get("RAY_ADDRESS"):
         ray.init()
-    else:
-        extra = {"dashboard_port": free_port(), "dashboard_host": "127.0.0.1"} if dashboard else {}
+        try:
+            yield
+        finally:
+            ray.shutdown()
+        return
+    port = free_port()
+    # the State API is the dashboard: without one there is nothing to pin
+    with state_api_pinned(port) if dashboard else contextlib.nullcontext():
+        extra = {"dashboard_port": port, "dashboard_host": "127.0.0.1"} if dashboard else {}
         ray.init(address="local", num_cpus=num_cpus or os.cpu_count(), include_dashboard=dashboard,
                  log_to_driver=True, **extra)
-    try:
-        yield
-    finally:
-        ray.shutdown()
+        try:
+            yield
+        finally:
+            ray.shutdown()
 
 
 def run_chunks(fn, items: list, chunk: int, *args, cpus: float = 1.0) -> list:

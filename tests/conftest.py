@@ -39,11 +39,13 @@ def ray_local():
     dashboard on a free port (Ray Train's State API queries need one)."""
     import ray
 
-    from img2cadseq.ray_session import free_port
-    ray.init(address="local", num_cpus=2, include_dashboard=True, dashboard_host="127.0.0.1",
-             dashboard_port=free_port(), log_to_driver=False)
-    yield ray
-    ray.shutdown()
+    from img2cadseq.ray_session import free_port, state_api_pinned
+    port = free_port()
+    with state_api_pinned(port):
+        ray.init(address="local", num_cpus=2, include_dashboard=True, dashboard_host="127.0.0.1",
+                 dashboard_port=port, log_to_driver=False)
+        yield ray
+        ray.shutdown()
 
 
 @pytest.fixture(scope="module")

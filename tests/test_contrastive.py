@@ -95,6 +95,16 @@ def test_info_nce_rejects_bad_shapes():
 
 # 2. temperature -------------------------------------------------------------------------
 
+def test_a_fixed_temperature_gets_no_gradient_and_keeps_the_export_layout():
+    fixed = LearnableTemperature(init=0.05, min=0.01, learnable=False)
+    z = torch.eye(4, requires_grad=True)
+    loss, _ = info_nce(z, z, fixed())
+    loss.backward()
+    assert fixed.log_scale.grad is None and not fixed.log_scale.requires_grad
+    assert fixed().item() == pytest.approx(0.05, rel=1e-6)
+    assert set(fixed.state_dict()) == set(LearnableTemperature().state_dict())
+
+
 def test_temperature_is_learnable_and_bounded():
     temp = LearnableTemperature(init=0.07, min=0.01)
     assert temp().item() == pytest.approx(0.07, rel=1e-6)

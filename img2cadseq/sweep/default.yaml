@@ -10,7 +10,7 @@
 align:                                      # --stage align: trained, one Ray Train run per trial
   lam: {uniform: [0.2, 0.9]}                # resampling mix lambda (saliency share); default 0.5
   beta: {loguniform: [1.0, 20.0]}           # importance sharpness beta; default 5
-  temperature: {loguniform: [0.03, 0.2]}    # InfoNCE temperature init; default 0.07 (CLIP's)
+  temperature: {loguniform: [0.01, 0.2]}    # InfoNCE temperature init; default 0.07 (CLIP's), cpu 0.03
   learnable_temperature: {choice: [true, false]}
   importance_weight: {loguniform: [0.3, 3.0]}   # optional; default 1
 
@@ -25,7 +25,7 @@ settings:
   trial_cpus: 0.05            # each trial's own process (it builds the bank and scores the trial)
   cpus_per_worker: 0.95       # a training trial's one Ray Train worker (sampler trials: trial_cpus + this)
   reports: 4                  # held-out retrieval reports per training trial: ASHA's rungs
-  grace_period: 1             # ASHA: reports before a trial can be stopped
+  grace_period: 2             # ASHA: reports before a trial can be stopped (1 stops on a few steps' noise)
   reduction_factor: 2         # ASHA: keep the best 1/reduction_factor at each rung
   heldout_models: 8           # the held-out set of the Chamfer objective
   heldout_split: val          # its split (and the retrieval's); test, then train, when it holds < 2

@@ -119,6 +119,7 @@ def plot_objective(path: Path, rows: list[dict], space: SweepSpace, key: str, be
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
     names = list(space.params)
     fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names), 3.0), squeeze=False)
     done = [r for r in rows if r["status"] == "completed" and _finite(r.get(key))]
@@ -131,6 +132,10 @@ def plot_objective(path: Path, rows: list[dict], space: SweepSpace, key: str, be
                 ax.scatter([float(r[name])], [r[key]], s=90, marker=marker, color=color, label=label, zorder=3)
         if space.params[name].log_scale:
             ax.set_xscale("log")
+            ax.xaxis.set_minor_formatter(NullFormatter())  # the minor labels overlap
+        if all(isinstance(v, bool) for v in space.params[name].values):
+            ax.set_xticks([0, 1], ["False", "True"])
+            ax.set_xlim(-0.5, 1.5)
         ax.set_xlabel(name)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel(key)

@@ -51,7 +51,7 @@ class SweepSettings:
     trial_cpus: float = 0.05
     cpus_per_worker: float = 0.95
     reports: int = 4
-    grace_period: int = 1
+    grace_period: int = 2
     reduction_factor: int = 2
     heldout_models: int = 8
     heldout_split: str = "val"

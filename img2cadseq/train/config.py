@@ -216,8 +216,10 @@ def align_profile(name: str) -> AlignStageConfig:
             # layers give about 40 samples/s on 2 CPUs (1,024 points and k 16: 9)
             point=UADGCNNConfig(k=10, edge_dims=(16, 16, 32, 32), encoder_edge_dims=(32, 32, 64, 64),
                                 embed_dim=256, out_dim=128, n_out=256),
+            # init_temperature 0.03, not CLIP's 0.07: the cpu sweep on runs/demo (README, Sweeps)
+            # found the two best held-out Chamfers at 0.030 and 0.032 and the worst at 0.07
             sequence=ContrastiveConfig(vocab_size=0, seq_len=0, width=128, depth=2, heads=4, embed_dim=128,
-                                       bootstrap_points=512),
+                                       bootstrap_points=512, init_temperature=0.03),
             schedule=TrainSchedule(epochs=10**6, max_steps=800, batch_size=32, lr=1e-3, warmup_steps=100,
                                    checkpoint_every=500, log_every=50),
             resources=TrainResources(**_CPU_RESOURCES))
