@@ -186,7 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .eval.cli import add_evaluate_parser
     from .train.baselines import train_baselines
     add_evaluate_parser(top, train_baselines)
-    from .sweep.cli import add_sweep_parser
+    from .train.sweep.cli import add_sweep_parser
     add_sweep_parser(top)
     return parser
 

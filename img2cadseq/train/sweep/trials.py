@@ -71,11 +71,11 @@ def align_trial(config: dict, ctx: TrialContext) -> None:
     """Tune trainable: config = {lam, beta, temperature, ...} (the sampled parameters)."""
     from ray.tune.integration.ray_train import TuneReportCallback
 
-    from ..pipeline import Reconstructor
-    from ..runs import RunLayout, load_plain
-    from ..train.align_stage import build_condition_bank, train_alignment
-    from ..train.config import align_profile, apply_overrides, diffusion_profile
-    from ..train.diffusion_stage import train_diffusion
+    from ...pipeline import Reconstructor
+    from ...runs import RunLayout, load_plain
+    from ..align_stage import build_condition_bank, train_alignment
+    from ..config import align_profile, apply_overrides, diffusion_profile
+    from ..diffusion_stage import train_diffusion
     t0 = time.time()
     s = ctx.settings
     folder = trial_folder(ctx)
@@ -97,7 +97,7 @@ def align_trial(config: dict, ctx: TrialContext) -> None:
         if not layout.diffusion.exists():
             layout.diffusion.symlink_to((base / "diffusion").resolve(), target_is_directory=True)
     else:
-        from ..models.diffusion import DiffusionConfig
+        from ...models.diffusion import DiffusionConfig
         base_model = RunLayout(base).diffusion_model
         model_cfg = DiffusionConfig(**load_plain(base_model)["config"])
         dcfg = diffusion_profile(ctx.profile)
@@ -117,15 +117,15 @@ def diffusion_steps(setting: int, profile: str, max_steps: int) -> int:
     """settings.diffusion_steps resolved: -1 is the profile's diffusion steps, capped by --max-steps."""
     if setting >= 0:
         return setting
-    from ..train.config import diffusion_profile
+    from ..config import diffusion_profile
     steps = diffusion_profile(profile).schedule.max_steps
     return min(steps, max_steps) if max_steps else steps
 
 
 def sampler_trial(config: dict, ctx: TrialContext) -> None:
     """Tune trainable: config = {guidance, truncation, steps, candidates} (some of them)."""
-    from ..pipeline import Reconstructor
-    from ..reconstruct_cli import ReconstructOptions
+    from ...pipeline import Reconstructor
+    from ...reconstruct_cli import ReconstructOptions
     t0 = time.time()
     s = ctx.settings
     folder = trial_folder(ctx)

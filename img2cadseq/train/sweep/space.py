@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..config import ConfigError, read_config_file
+from ...config import ConfigError, read_config_file
 
 DEFAULT_CONFIG = Path(__file__).with_name("default.yaml")
 STAGES = ("align", "sampler")

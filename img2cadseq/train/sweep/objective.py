@@ -8,27 +8,20 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import ConfigError
+from ...config import ConfigError
 
 
-def heldout_split(data: str | Path, wanted: str) -> str:
-    """`wanted` when it holds at least 2 models with a program, else test, val, then train
-    (a tiny dataset may hold out almost nothing)."""
-    from ..eval.dataset import EvalData
+def heldout_set(data: str | Path, wanted: str, n: int) -> tuple[str, list[str], list[np.ndarray]]:
+    """(split, ids, ground-truth clouds (N, 3) float32) of the first `n` models of the
+    held-out split: `wanted` when it holds at least 2 models with a program, else test, val,
+    then train (a tiny dataset may hold out almost nothing)."""
+    from ...eval.dataset import EvalData
     ds = EvalData(data)
-    for split in dict.fromkeys((wanted, "test", "val", "train")):
-        if len(ds.rows(split)) >= 2:
-            return split
-    raise ConfigError(f"{data}: fewer than 2 models with a program in every split; a sweep needs a held-out set")
-
-
-def heldout_clouds(data: str | Path, split: str, n: int) -> tuple[list[str], list[np.ndarray]]:
-    """(ids, ground-truth clouds (N, 3) float32) of the first `n` models of `split`."""
-    from ..eval.dataset import EvalData
-    ds = EvalData(data)
+    split = next((s for s in dict.fromkeys((wanted, "test", "val", "train")) if len(ds.rows(s)) >= 2), None)
+    if split is None:
+        raise ConfigError(f"{data}: fewer than 2 models with a program in every split; a sweep needs a held-out set")
     rows = ds.rows(split)[:n]
-    items = [ds.images.row(r) for r in rows]
-    return [ds.images.ids[r] for r in rows], [np.asarray(it["points"], np.float32) for it in items]
+    return split, [ds.images.ids[r] for r in rows], [np.asarray(ds.images.row(r)["points"], np.float32) for r in rows]
 
 
 def heldout_chamfer(reconstructor, clouds: list[np.ndarray], candidates: int, invalid_chamfer: float,

@@ -23,7 +23,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..config import ConfigError
+from ...config import ConfigError
 from .outputs import OBJECTIVES, saved_statuses, trial_rows, write_outputs
 from .space import SweepSpace, load_space
 
@@ -47,8 +47,8 @@ def sweep_dir(req: SweepRequest) -> Path:
 
 
 def check_request(req: SweepRequest) -> SweepSpace:
-    from ..runs import RunLayout
-    from ..train.config import PROFILES
+    from ...runs import RunLayout
+    from ..config import PROFILES
     run = RunLayout(req.run)
     if not run.root.is_dir():
         raise ConfigError(f"{req.run}: no such run folder")
@@ -75,13 +75,13 @@ def default_point(space: SweepSpace, profile: str) -> dict | None:
     if not space.settings.include_default or space.has_grid:
         return None
     if space.stage == "align":
-        from ..train.config import align_profile
+        from ..config import align_profile
         cfg = align_profile(profile)
         values = {"lam": cfg.point.lam, "beta": cfg.point.beta, "temperature": cfg.sequence.init_temperature,
                   "learnable_temperature": cfg.sequence.learnable_temperature,
                   "importance_weight": cfg.importance_weight}
     else:
-        from ..reconstruct_cli import ReconstructOptions
+        from ...reconstruct_cli import ReconstructOptions
         values = dataclasses.asdict(ReconstructOptions())
     return {k: values[k] for k in space.params}
 
@@ -117,9 +117,8 @@ def run_sweep(req: SweepRequest, log=print) -> dict:
     elif tune_dir.exists():
         raise ConfigError(f"{out}: already holds a sweep; --resume finishes it, or give another --name")
     space = check_request(req)
-    from .objective import heldout_clouds, heldout_split
-    split = heldout_split(req.data, space.settings.heldout_split)
-    ids, clouds = heldout_clouds(req.data, split, space.settings.heldout_models)
+    from .objective import heldout_set
+    split, ids, clouds = heldout_set(req.data, space.settings.heldout_split, space.settings.heldout_models)
     default = default_point(space, req.profile)
     if not req.resume:
         out.mkdir(parents=True, exist_ok=True)
@@ -132,7 +131,7 @@ def run_sweep(req: SweepRequest, log=print) -> dict:
                                                     "heldout_ids": ids, "default": default}, indent=1))
     log(f"sweep {space.stage}: {req.num_samples} sample(s) of {', '.join(space.params)}; held-out set: {len(ids)} "
         f"{split} models; objective {req.objective}; into {out}")
-    from ..ray_session import ray_session
+    from ...ray_session import ray_session
     t0 = time.time()
     with ray_session(dashboard=True):
         import ray

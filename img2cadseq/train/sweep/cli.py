@@ -6,7 +6,7 @@ from .space import STAGES
 
 
 def add_sweep_parser(top) -> None:
-    from ..train.config import PROFILES
+    from ..config import PROFILES
     p = top.add_parser("sweep", help="a Ray Tune sweep: the alignment's lambda/beta/temperature, or the sampler's "
                                      "options; results.csv, best.json and a plot in RUN/sweep/NAME")
     p.add_argument("--run", required=True, help="a trained run folder (its codebooks, tokens, diffusion model)")
@@ -16,7 +16,7 @@ def add_sweep_parser(top) -> None:
                    help="align (default): train a trial per sample | sampler: inference only")
     p.add_argument("--profile", choices=PROFILES, default="cpu", help="training profile of the trials (default cpu)")
     p.add_argument("--max-steps", type=int, default=0, help="optimiser steps per training trial (default: the profile's)")
-    p.add_argument("--config", help="JSON/YAML over the defaults (img2cadseq/sweep/default.yaml): ranges and settings")
+    p.add_argument("--config", help="JSON/YAML over the defaults (img2cadseq/train/sweep/default.yaml): ranges and settings")
     p.add_argument("--name", default="", help="the sweep's folder under RUN/sweep (default: the stage)")
     p.add_argument("--objective", choices=tuple(OBJECTIVES), default="chamfer",
                    help="what ranks the trials: chamfer (default; held-out, point-conditioned) | retrieval")
