@@ -23,7 +23,12 @@ OUT is then a run folder for `img2cadseq reconstruct IMAGE --checkpoint OUT -o X
 and `img2cadseq generate --checkpoint OUT`.
 
     python jobs/run_all.py --out runs/demo [--n 48] [--seed 0] [--profile cpu] [--max-steps 150]
-        [--no-baselines] [--eval-points 10000]
+        [--stage-steps align=500,diffusion=2500] [--baselines flat_codebook,no_bridge | --no-baselines]
+        [--no-eval] [--eval-points 10000]
+
+--stage-steps caps single stages (vqvae, image2points_base, image2points, align,
+diffusion) and wins over --max-steps for those; the baselines' VQ-VAEs and diffusion
+models get the same caps as the full model's.
 """
 from __future__ import annotations
 
@@ -34,6 +39,24 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable from a clone without install
+
+from img2cadseq.train.baselines import TRAINED_BASELINES  # noqa: E402
+
+
+STAGES = ("vqvae", "image2points_base", "image2points", "align", "diffusion")
+
+
+def stage_caps(max_steps: int, spec: str) -> dict:
+    """{stage: step cap (0: the profile's)} from --max-steps and "stage=n,..." (ValueError names the bad part)."""
+    caps = {name: max_steps for name in STAGES}
+    for part in filter(None, (p.strip() for p in spec.split(","))):
+        name, _, value = part.partition("=")
+        if name not in STAGES:
+            raise ValueError(f"--stage-steps: unknown stage {name!r}; known: {', '.join(STAGES)}")
+        if not value.isdigit():
+            raise ValueError(f"--stage-steps: {part!r} needs a step count (stage=n, n >= 0)")
+        caps[name] = int(value)
+    return caps
 
 
 def main(argv=None) -> int:
@@ -47,18 +70,34 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=16, help="generated samples")
     ap.add_argument("--examples", type=int, default=4, help="held-out renders to reconstruct")
     ap.add_argument("--candidates", type=int, default=8, help="candidates per reconstruction")
+    ap.add_argument("--stage-steps", default="", metavar="STAGE=N,...",
+                    help=f"per-stage step caps ({', '.join(STAGES)}); 0 keeps the profile's")
+    ap.add_argument("--baselines", default=",".join(TRAINED_BASELINES),
+                    help="trained baselines, comma-separated (default: all)")
     ap.add_argument("--no-baselines", action="store_true", help="skip training the ablation baselines")
+    ap.add_argument("--no-eval", action="store_true", help="stop after training (evaluate later: jobs/evaluate.py)")
     ap.add_argument("--eval-points", type=int, default=10_000, help="surface points per shape in the evaluation")
     args = ap.parse_args(argv)
     if args.n < 1:
         print("run_all: error: --n must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        caps = stage_caps(args.max_steps, args.stage_steps)
+        baselines = [] if args.no_baselines else [b for b in args.baselines.split(",") if b]
+        unknown = [b for b in baselines if b not in TRAINED_BASELINES]
+        if unknown:
+            raise ValueError(f"--baselines: unknown {unknown[0]!r}; known: {', '.join(TRAINED_BASELINES)}")
+    except ValueError as e:
+        print(f"run_all: error: {e}", file=sys.stderr)
         return 2
     t_start = time.time()
     run = Path(args.out)
     run.mkdir(parents=True, exist_ok=True)
     # what the run was trained with, for `img2cadseq serve`'s /v1/model and anyone reading the folder
     (run / "run.json").write_text(json.dumps({"job": "run_all", "profile": args.profile, "max_steps": args.max_steps,
-                                              "n": args.n, "seed": args.seed}, indent=1))
+                                              "stage_steps": caps, "n": args.n, "seed": args.seed,
+                                              "command": "python jobs/run_all.py " + " ".join(argv or sys.argv[1:])},
+                                             indent=1))
 
     def stage(name):
         print(f"\n== [{time.time() - t_start:5.0f} s] {name}", flush=True)
@@ -88,36 +127,42 @@ def main(argv=None) -> int:
     from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
     from img2cadseq.train.vqvae_stage import train_vqvae
     run = Path(args.out)
-    steps = {"schedule": {"max_steps": args.max_steps}} if args.max_steps else {}
+
+    def steps(name: str) -> dict:
+        return {"schedule": {"max_steps": caps[name]}} if caps.get(name) else {}
     stage("VQ-VAEs (EB, SP, CC), tokens")
-    train_vqvae([apply_overrides(vqvae_profile(args.profile, level), {"run": str(run), "data": str(data), **steps})
+    train_vqvae([apply_overrides(vqvae_profile(args.profile, level), {"run": str(run), "data": str(data), **steps("vqvae")})
                  for level in ("eb", "sp", "cc")])
     evaluate_autoencoding(run, data)
     encode_tokens(run, data)
     stage("image -> points (base, then LoRA on q/v)")
     for mode in ("base", "lora"):
         train_image2points(apply_overrides(image2points_profile(args.profile, mode),
-                                           {"run": str(run), "data": str(data), **steps}))
+                                           {"run": str(run), "data": str(data),
+                                            **steps("image2points_base" if mode == "base" else "image2points")}))
     stage("UA-DGCNN + contrastive alignment, condition bank")
-    align = apply_overrides(align_profile(args.profile), {"run": str(run), "data": str(data), **steps})
+    align = apply_overrides(align_profile(args.profile), {"run": str(run), "data": str(data), **steps("align")})
     train_alignment(align)
     build_condition_bank(run, data, draws=align.bank_draws)
     stage("conditional VQ-Diffusion")
-    train_diffusion(apply_overrides(diffusion_profile(args.profile), {"run": str(run), **steps}))
+    train_diffusion(apply_overrides(diffusion_profile(args.profile), {"run": str(run), **steps("diffusion")}))
     stage("unconditional samples")
     generate(run, args.samples, run / "samples", steps=50)
     stage("held-out reconstructions")
     summary = reconstruct_heldout(run, data, run / "reconstructions", n=args.examples, candidates=args.candidates)
     print(f"{summary['reconstructed']}/{summary['n']} held-out renders reconstructed into {run / 'reconstructions'}")
-    from img2cadseq.eval.baselines import BASELINES
     from img2cadseq.eval.evaluate import evaluate_run
     from img2cadseq.train.baselines import train_baselines
-    if not args.no_baselines:
-        stage("baselines: Model 1 (flat codebook), Model 3 (no point-cloud bridge)")
-        train_baselines(run, data, args.profile, args.max_steps or None)
+    if baselines:
+        stage("baselines: " + ", ".join(baselines))
+        train_baselines(run, data, args.profile, {k: caps[k] for k in ("vqvae", "diffusion")}, names=baselines)
+    if args.no_eval:
+        print(f"trained in {time.time() - t_start:.0f} s; evaluate with "
+              f"`python jobs/evaluate.py --run {run} --data {data}`")
+        return 0
     stage("evaluation (image, points, unconditional; baselines beside the full model)")
     evaluate_run(run, data, candidates=args.candidates, samples=args.samples, n_points=args.eval_points,
-                 baselines=("retrieval",) if args.no_baselines else BASELINES)
+                 baselines=("retrieval", *baselines))
     print(f"report: {run / 'eval' / 'report.md'} (in {time.time() - t_start:.0f} s)")
     print(f"run folder {run}: try `img2cadseq reconstruct IMAGE --checkpoint {run} -o out.step` "
           f"or `img2cadseq generate --checkpoint {run} --n 16 -o samples`")

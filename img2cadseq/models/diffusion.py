@@ -54,6 +54,17 @@ class DiffusionConfig:
     dropout: float = 0.0
     lambda_aux: float = 1.0    # weight of the auxiliary x0 cross-entropy
     cond_drop_prob: float = 0.1  # training: P(null condition) per row, for classifier-free guidance
+    # how the condition reaches the denoiser: one condition vector becomes `cond_tokens`
+    # cross-attention tokens (attending to a single token is only a per-layer bias, the
+    # same at every position), and with cond_adaln it also shifts the timestep embedding
+    # that drives every block's adaptive LayerNorm (DiT's adaLN conditioning). The defaults
+    # are the layout of exports written before these options existed.
+    cond_tokens: int = 1
+    cond_adaln: bool = False
+
+    def __post_init__(self):
+        if self.cond_tokens < 1:
+            raise ValueError(f"cond_tokens must be at least 1, got {self.cond_tokens}")
 
 
 def _log(x: torch.Tensor) -> torch.Tensor:
@@ -278,10 +289,11 @@ class Block(nn.Module):
 class DenoisingTransformer(nn.Module):
     """x_t (B, L) long in [0, K] (K = mask), t (B,) long, cond -> logits (B, L, K) over x_0.
 
-    cond: (B, Lc, cond_dim) condition tokens, (B, cond_dim) one condition vector, or None.
-    None, or the rows of `drop` (B,) bool that are True, use the learned null condition
-    (one token of width C) instead. The head has exactly K outputs: the mask is never
-    predicted.
+    cond: (B, Lc, cond_dim) condition tokens, (B, cond_dim) one condition vector (split
+    into cfg.cond_tokens tokens of width C), or None. None, or the rows of `drop` (B,) bool
+    that are True, use the learned null condition (one token of width C) instead. With
+    cfg.cond_adaln the mean condition token, projected, is added to the timestep embedding.
+    The head has exactly K outputs: the mask is never predicted.
     """
 
     def __init__(self, cfg: DiffusionConfig):
@@ -291,8 +303,10 @@ class DenoisingTransformer(nn.Module):
         self.tok_emb = nn.Embedding(cfg.vocab_size + 1, C)
         self.pos_emb = nn.Parameter(torch.zeros(1, cfg.seq_len, C))
         self.time_mlp = nn.Sequential(nn.Linear(C, C), nn.SiLU(), nn.Linear(C, C))
-        self.cond_proj = nn.Linear(cfg.cond_dim, C)
+        self.cond_proj = nn.Linear(cfg.cond_dim, C * cfg.cond_tokens)
+        self.cond_pos = nn.Parameter(torch.zeros(1, cfg.cond_tokens, C)) if cfg.cond_tokens > 1 else None
         self.null_cond = nn.Parameter(torch.zeros(1, 1, C))
+        self.cond_to_temb = nn.Linear(C, C) if cfg.cond_adaln else None
         self.drop = nn.Dropout(cfg.dropout)
         self.blocks = nn.ModuleList([Block(cfg) for _ in range(cfg.depth)])
         self.ln_f = nn.LayerNorm(C)
@@ -300,6 +314,8 @@ class DenoisingTransformer(nn.Module):
         self.apply(init_weights)
         nn.init.normal_(self.pos_emb, std=0.02)
         nn.init.normal_(self.null_cond, std=0.02)
+        if self.cond_pos is not None:
+            nn.init.normal_(self.cond_pos, std=0.02)
         for block in self.blocks:
             # adaLN starts as the identity modulation: every block is a plain pre-norm block at init
             nn.init.zeros_(block.ada[-1].weight)
@@ -310,8 +326,14 @@ class DenoisingTransformer(nn.Module):
         if cond is None:
             return self.null_cond.expand(batch, 1, -1)
         if cond.dim() == 2:
-            cond = cond[:, None]
-        c = self.cond_proj(cond)
+            c = self.cond_proj(cond).unflatten(-1, (self.cfg.cond_tokens, self.cfg.width))
+            if self.cond_pos is not None:
+                c = c + self.cond_pos.to(c.dtype)
+        else:
+            if self.cfg.cond_tokens > 1:
+                raise ValueError(f"cond_tokens {self.cfg.cond_tokens} splits one condition vector (B, "
+                                 f"cond_dim); got condition tokens {tuple(cond.shape)}")
+            c = self.cond_proj(cond)
         if drop is not None:
             # Lc copies of the null token attend exactly like one
             c = torch.where(drop.to(c.device)[:, None, None], self.null_cond.to(c.dtype).expand_as(c), c)
@@ -324,6 +346,8 @@ class DenoisingTransformer(nn.Module):
             raise ValueError(f"sequence length {L} > seq_len {self.cfg.seq_len}")
         c = self.condition(cond, drop, B)
         temb = self.time_mlp(timestep_embedding(t, self.cfg.width))
+        if self.cond_to_temb is not None:
+            temb = temb + self.cond_to_temb(c.mean(1))
         x = self.drop(self.tok_emb(x_t) + self.pos_emb[:, :L])
         for block in self.blocks:
             x = block(x, c, temb)

@@ -76,7 +76,7 @@ def build_image_feature_bank(run: str | Path, data: str | Path, out: str | Path,
     return out
 
 
-def train_no_bridge(run: Path, data: Path, profile: str, steps: dict, log=print) -> dict:
+def train_no_bridge(run: Path, data: Path, profile: str, max_steps, log=print) -> dict:
     from .config import apply_overrides, diffusion_profile
     from .diffusion_stage import train_diffusion
     folder = _baseline_dir(run, "no_bridge")
@@ -85,10 +85,10 @@ def train_no_bridge(run: Path, data: Path, profile: str, steps: dict, log=print)
         _link(run, folder, name)
     build_image_feature_bank(run, data, folder / "align" / "condition_bank.npz", log=log)
     return train_diffusion(apply_overrides(diffusion_profile(profile), {"run": str(folder), "data": str(data),
-                                                                       "condition": "points", **steps}), log)
+                                                                       "condition": "points", **_steps(max_steps, "diffusion")}), log)
 
 
-def train_flat_codebook(run: Path, data: Path, profile: str, steps: dict, log=print) -> dict:
+def train_flat_codebook(run: Path, data: Path, profile: str, max_steps, log=print) -> dict:
     from .config import apply_overrides, diffusion_profile, vqvae_profile
     from .diffusion_stage import train_diffusion
     from .tokens_stage import encode_tokens, evaluate_autoencoding
@@ -98,28 +98,34 @@ def train_flat_codebook(run: Path, data: Path, profile: str, steps: dict, log=pr
     for name in ("align", "image2points", "image2points_base"):
         _link(run, folder, name)
     train_vqvae([apply_overrides(vqvae_profile(profile, level), {"run": str(folder), "data": str(data),
-                                                                 "encoding": "flat", **steps})
+                                                                 "encoding": "flat", **_steps(max_steps, "vqvae")})
                  for level in ("eb", "sp", "cc")], log)
     evaluate_autoencoding(folder, data, log)
     encode_tokens(folder, data, log)
     return train_diffusion(apply_overrides(diffusion_profile(profile), {"run": str(folder), "data": str(data),
-                                                                       "condition": "points", **steps}), log)
+                                                                       "condition": "points", **_steps(max_steps, "diffusion")}), log)
 
 
-def train_baselines(run: str | Path, data: str | Path, profile: str = "cpu", max_steps: int | None = None,
+def _steps(max_steps, stage: str) -> dict:
+    cap = max_steps.get(stage) if isinstance(max_steps, dict) else max_steps
+    return {"schedule": {"max_steps": cap}} if cap else {}
+
+
+def train_baselines(run: str | Path, data: str | Path, profile: str = "cpu", max_steps: int | dict | None = None,
                     names=TRAINED_BASELINES, log=print) -> dict:
     """Train the generative baselines into <run>/baselines/ (retrieval needs no training).
-    max_steps caps every stage's optimiser steps (None: the profile's)."""
+    max_steps caps every stage's optimiser steps (None: the profile's), or is a mapping
+    {"vqvae": n, "diffusion": m} per stage (a stage left out keeps the profile's), so that
+    a baseline gets the same budget as the full model's stages."""
     run, data = Path(run).resolve(), Path(data).resolve()
     for need in ("tokens/tokens.npz", "align/condition_bank.npz", "vqvae"):
         if not (run / need).exists():
             raise ConfigError(f"{run}: no {need} (train the full model first: jobs/run_all.py)")
-    steps = {"schedule": {"max_steps": max_steps}} if max_steps else {}
     trainers = {"flat_codebook": train_flat_codebook, "no_bridge": train_no_bridge}
     results = {}
     for name in names:
         if name not in trainers:
             raise ConfigError(f"unknown trained baseline {name!r}; known: {', '.join(trainers)}")
         log(f"baseline {name}: training into {_baseline_dir(run, name)}")
-        results[name] = trainers[name](run, data, profile, steps, log)
+        results[name] = trainers[name](run, data, profile, max_steps, log)
     return results
