@@ -106,7 +106,7 @@ def test_bootstrap_indices_and_subsample_draw_distinct_points():
 def test_condition_lookup_orders_rows_by_id_and_flags_missing_ones(tmp_path):
     z = np.arange(3 * 2 * 4, dtype=np.float32).reshape(3, 2, 4)
     np.savez(tmp_path / "bank.npz", ids=np.array(["a", "b", "c"]), z=z)
-    out, has = condition_lookup(tmp_path / "bank.npz", ["c", "x", "a"])
+    out, has, _ = condition_lookup(tmp_path / "bank.npz", ["c", "x", "a"])
     assert has.tolist() == [True, False, True]
     np.testing.assert_array_equal(out[0].numpy(), z[2])
     np.testing.assert_array_equal(out[2].numpy(), z[0])

@@ -86,6 +86,15 @@ class DiffusionStageConfig:
     # with the null condition for a share cond_drop_prob of rows, so the same model also
     # samples unconditionally); "none": unconditional only; "auto": points when the bank exists
     condition: str = "auto"
+    # with the point condition: the share of training rows conditioned on one of the bank's
+    # ground-truth draws (the rest on a predicted view's embedding); None draws uniformly
+    # over all the bank's embeddings (2 ground-truth draws against 4 views by default, so
+    # two rows in three saw a blurred cloud's embedding)
+    truth_share: float | None = None
+
+    def __post_init__(self):
+        if self.truth_share is not None and not 0.0 <= self.truth_share <= 1.0:
+            raise ConfigError(f"diffusion: truth_share must be in [0, 1] or null, got {self.truth_share}")
 
 
 IMAGE2POINTS_MODES = ("base", "lora")
@@ -171,6 +180,7 @@ def diffusion_profile(name: str) -> DiffusionStageConfig:
             # the point-conditioned samples landed far from their clouds)
             model=DiffusionConfig(vocab_size=0, seq_len=0, width=128, depth=3, heads=4, cond_dim=128,
                                   cond_tokens=4, cond_adaln=True),
+            truth_share=0.5,
             schedule=TrainSchedule(epochs=10**6, max_steps=2500, batch_size=32, lr=1e-3, warmup_steps=200,
                                    checkpoint_every=500, log_every=50),
             resources=TrainResources(**_CPU_RESOURCES))

@@ -52,8 +52,13 @@ def train_loop_per_worker(config: dict) -> None:
         ids = z["ids"][keep].tolist()
     bank = None
     if config["condition"] == "points":
-        bank, has = condition_lookup(config["bank"], ids)
+        bank, has, sources = condition_lookup(config["bank"], ids)
         train, bank = train[has], bank[has]
+        truth = torch.tensor([s == "points" for s in sources])
+        share = config.get("truth_share")
+        if share is not None and not (truth.any() and (~truth).any()):
+            share = None  # a bank of one kind only: nothing to weigh
+        truth_cols, other_cols = truth.nonzero()[:, 0], (~truth).nonzero()[:, 0]
     rows = torch.arange(len(train))
     loader = DataLoader(TensorDataset(train, rows), batch_size=sched["batch_size"], shuffle=True,
                         drop_last=len(train) >= 2 * sched["batch_size"] * world)
@@ -64,7 +69,12 @@ def train_loop_per_worker(config: dict) -> None:
         cond = None
         if bank is not None:
             # one of the model's bank embeddings (ground-truth draws or predicted views) at random
-            pick = torch.randint(bank.shape[1], (len(row),))
+            if share is None:
+                pick = torch.randint(bank.shape[1], (len(row),))
+            else:
+                from_truth = torch.rand(len(row)) < share
+                pick = torch.where(from_truth, truth_cols[torch.randint(len(truth_cols), (len(row),))],
+                                   other_cols[torch.randint(len(other_cols), (len(row),))])
             cond = bank[row, pick].to(device, non_blocking=True)
         return net(x0, cond), len(x0)
 
@@ -76,17 +86,18 @@ def train_loop_per_worker(config: dict) -> None:
                rank=rank, world=world, device=device, log=log, find_unused=True)
 
 
-def condition_lookup(bank_path: str | Path, ids: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-    """(z (len(ids), A, D) float, has (len(ids),) bool) from a condition bank; rows of ids
-    missing from the bank are zero and has=False."""
+def condition_lookup(bank_path: str | Path, ids: list[str]) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
+    """(z (len(ids), A, D) float, has (len(ids),) bool, the A embeddings' sources) from a
+    condition bank; rows of ids missing from the bank are zero and has=False."""
     with np.load(bank_path) as b:
         index = {m: i for i, m in enumerate(b["ids"].tolist())}
         z = torch.from_numpy(b["z"].astype(np.float32))
+        sources = b["sources"].tolist() if "sources" in b.files else ["points"] * z.shape[1]
     has = torch.tensor([m in index for m in ids], dtype=torch.bool)
     out = torch.zeros(len(ids), *z.shape[1:])
     rows = [index[m] for m in ids if m in index]
     out[has] = z[rows]
-    return out, has
+    return out, has, sources
 
 
 def export_diffusion(model: VQDiffusion, layout, metrics: dict, condition: str = "none") -> dict:
@@ -140,7 +151,7 @@ def train_diffusion(cfg: DiffusionStageConfig, log=print) -> dict:
     init_from = check_init(cfg.init_from, model_cfg) if cfg.init_from else ""
     stage_dir = paths.diffusion
     loop_config = {"tokens": str(paths.tokens_npz), "stage_dir": str(stage_dir), "init_from": init_from,
-                   "condition": condition, "bank": str(bank) if bank else None,
+                   "condition": condition, "bank": str(bank) if bank else None, "truth_share": cfg.truth_share,
                    "model": dataclasses.asdict(model_cfg), "schedule": dataclasses.asdict(cfg.schedule),
                    "resources": dataclasses.asdict(cfg.resources), "amp": cfg.amp}
     log(f"diffusion: {n_train} training sequences of {layout.seq_len} tokens (vocab {layout.vocab_size}), "
