@@ -195,6 +195,18 @@ def _unconditional(methods: Methods, ds: EvalData, held_ids: list[str], run: Pat
     return out, nearest
 
 
+def add_intervals(metrics: dict, records: dict) -> None:
+    """metrics["intervals"] (95% bootstrap interval of each method's mean, per pair
+    setting), metrics["orderings"] (paired full - baseline differences and their verdicts)
+    and each unconditional method's "ir_ci" (Wilson)."""
+    from .intervals import orderings, pair_intervals, wilson_interval
+    metrics["intervals"] = {s: pair_intervals(rs, PAIR_KEYS) for s, rs in records.items()}
+    metrics["orderings"] = orderings(records)
+    for values in [metrics.get("unconditional"), *(b.get("unconditional") for b in metrics["baselines"].values())]:
+        if values and "samples" in values:
+            values["ir_ci"] = wilson_interval(values["samples"] - values["valid"], values["samples"])
+
+
 def evaluate_run(run: str | Path, data: str | Path | None = None, settings=SETTINGS, out: str | Path | None = None,
                  candidates: int = 8, samples: int = 0, max_models: int = 0, seed: int = 0, steps: int | None = 50,
                  n_points: int = M.IMAGE_POINTS, baselines=BASELINES, repeats: int = 10, truncation: float = 0.8,
@@ -246,6 +258,7 @@ def evaluate_run(run: str | Path, data: str | Path | None = None, settings=SETTI
                 if name in methods.missing and setting in BASELINE_SETTINGS[name]:
                     metrics["baselines"].setdefault(name, {})[setting] = {"missing": methods.missing[name]}
             log(f"== {setting}: done in {time.time() - t0:.0f} s")
+    add_intervals(metrics, records)
     metrics["seconds"] = round(time.time() - t_start, 1)
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))

@@ -97,6 +97,7 @@ def report_markdown(metrics: dict) -> str:
                       f"{_fmt(100 * m['uniqueness_tokens'], 1)}% (full model). MMD/COV/JSD: "
                       f"{m.get('repeats', '-')} draws of {m.get('subset_size', '-')} of the "
                       f"{m.get('reference_shapes', '-')} held-out shapes against up to 3x as many valid samples.", ""]
+    parts += intervals_section(metrics)
     parts += ["## How each figure is computed", "",
               "- CD: unsquared Chamfer distance, the sum of the two mean nearest distances, between 10,000 points "
               "sampled on each surface, both shapes normalised (box centred, largest half-extent 0.75).",
@@ -112,6 +113,61 @@ def report_markdown(metrics: dict) -> str:
               "- Baselines: `img2cadseq/eval/baselines.py` says what each one is.",
               "", "Figures: `grid.png` (input, each method's reconstruction, ground truth), `distributions.png`.", ""]
     return "\n".join(parts)
+
+
+VERDICTS = {"holds": "full model better", "reversed": "baseline better", "unresolved": "not resolved"}
+GOALS = {"ir": ("at most", 0.10), "cov": ("at least", 0.50)}
+
+
+def _interval(ci, key: str) -> str:
+    return "-" if ci is None else f"[{_fmt(ci[0] * PAPER_SCALE[key])}, {_fmt(ci[1] * PAPER_SCALE[key])}]"
+
+
+def intervals_section(metrics: dict) -> list[str]:
+    """95% bootstrap intervals per method, the paired orderings, and the unconditional goals."""
+    from .intervals import LEVEL, RESAMPLES
+    lines = []
+    intervals = metrics.get("intervals") or {}
+    for setting, per_method in intervals.items():
+        keys = [k for k, _, _, _ in COLUMNS[setting]] + (["cd"] if setting == "points" else [])
+        if not lines:
+            lines += [f"## {LEVEL:.0%} intervals and orderings", "",
+                      f"Intervals: percentile bootstrap of each mean over the scored models ({RESAMPLES} "
+                      "resamples). An ordering compares the full model with a baseline model by model, over "
+                      "the models both scored: it holds when the interval of the mean difference lies wholly "
+                      "on the better side of 0.", ""]
+        lines += [f"**{setting}** (scaled as the tables)", "",
+                  "| method | " + " | ".join(k for k in keys) + " |", "|---|" + "---|" * len(keys)]
+        for method, cis in per_method.items():
+            label = METHOD_LABELS.get(method, method).replace("this run: ", "")
+            lines.append(f"| {label} | " + " | ".join(_interval(cis.get(k), k) for k in keys) + " |")
+        lines.append("")
+    rows = metrics.get("orderings") or []
+    if rows:
+        lines += ["| setting | metric | full - baseline | models | mean difference | interval | verdict |",
+                  "|---|---|---|---|---|---|---|"]
+        for o in rows:
+            k = o["metric"]
+            mean = "-" if o["mean"] is None else _fmt(o["mean"] * PAPER_SCALE[k])
+            lines.append(f"| {o['setting']} | {k} ({o['better']} is better) | {o['baseline']} | {o['n']} | {mean} "
+                         f"| {_interval(o['ci'], k)} | {VERDICTS[o['verdict']]} |")
+        lines.append("")
+    u = metrics.get("unconditional")
+    if u and u.get("samples"):
+        ir_ci = u.get("ir_ci")
+        goal_lines = []
+        for key, (how, target) in GOALS.items():
+            v = u.get(key)
+            if v is None:
+                continue
+            ok = v <= target if how == "at most" else v >= target
+            extra = f", interval [{100 * ir_ci[0]:.1f}, {100 * ir_ci[1]:.1f}]%" if key == "ir" and ir_ci else \
+                f", +- {100 * u['std'][key]:.1f} over the draws" if key == "cov" and u.get("std") else ""
+            goal_lines.append(f"- {key.upper()} {100 * v:.1f}%{extra}: goal {how} {100 * target:.0f}%, "
+                              f"{'met' if ok else 'not met'}")
+        if goal_lines:
+            lines += ["**Unconditional goals** (full model)", "", *goal_lines, ""]
+    return lines
 
 
 def _scaled(values: dict, key: str):
