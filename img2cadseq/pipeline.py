@@ -256,6 +256,22 @@ def evaluate_candidate(index: int, seq: list[int], program, target: np.ndarray |
     return Candidate(0, index, seq, True, "", cd, info.faces, program, shape)
 
 
+def fuse_views(clouds: list[np.ndarray], n: int, seed: int = 0) -> np.ndarray:
+    """The clouds predicted from several views of one part, each (N_i, 3) in the
+    normalised frame (the model predicts the part's own frame whatever the camera) ->
+    (n, 3) float32: an equal share of points from each view, drawn without replacement
+    from its own stream (`seed`), so that no view dominates. One cloud of n points comes
+    back unchanged."""
+    clouds = [np.asarray(c, np.float32) for c in clouds]
+    if not clouds:
+        raise ValueError("fuse_views: no clouds")
+    if len(clouds) == 1 and len(clouds[0]) == n:
+        return clouds[0]
+    rng = np.random.default_rng([seed, len(clouds)])
+    shares = [n // len(clouds) + (v < n % len(clouds)) for v in range(len(clouds))]
+    return np.concatenate([c[rng.choice(len(c), k, replace=k > len(c))] for c, k in zip(clouds, shares)])
+
+
 @torch.no_grad()
 def predict_points(image2points, images: np.ndarray) -> np.ndarray:
     """(B, S, S, 3) uint8 images at the model's input size -> (B, N, 3) coarse clouds in
@@ -301,8 +317,20 @@ class Reconstructor:
 
     def reconstruct_image(self, image: np.ndarray, candidates: int = 8, seed: int = 0) -> Reconstruction:
         """image: (S, S, 3) uint8 (`load_image`); resized to the model's input size."""
-        image = resize_square(image, self.image_size)
-        return self.reconstruct_cloud(self.predict_points(image), candidates, seed)
+        return self.reconstruct_views([image], candidates, seed)
+
+    def predict_views(self, images: list[np.ndarray], seed: int = 0) -> np.ndarray:
+        """Several photos of one part, each (S_i, S_i, 3) uint8 -> one fused (N, 3) cloud
+        (`fuse_views`); one image gives its own predicted cloud."""
+        if self.image2points is None:
+            raise ConfigError(f"{self.run}: no image -> points model (train jobs/train_image2points.py)")
+        batch = np.stack([resize_square(im, self.image_size) for im in images])
+        clouds = predict_points(self.image2points, batch)
+        return fuse_views(list(clouds), clouds.shape[1], seed)
+
+    def reconstruct_views(self, images: list[np.ndarray], candidates: int = 8, seed: int = 0) -> Reconstruction:
+        """One part from one or several photos (views); ranked against the fused cloud."""
+        return self.reconstruct_cloud(self.predict_views(images, seed), candidates, seed)
 
     def reconstruct_points(self, points: np.ndarray, candidates: int = 8, seed: int = 0) -> Reconstruction:
         normalised, scale, translate = normalize_points(np.asarray(points, np.float64))

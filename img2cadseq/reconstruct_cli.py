@@ -45,10 +45,12 @@ class ReconstructOptions:
 
 def add_reconstruct_parsers(top) -> None:
     p = top.add_parser("reconstruct", help="an image (or a point cloud) -> STEP, DeepCAD JSON and CadQuery script")
-    p.add_argument("image", nargs="?", help="a photo or render of one part")
+    p.add_argument("image", nargs="*", help="a photo or render of one part; several: views of the same part, "
+                                            "fused into one cloud")
     p.add_argument("--points", help="a point cloud instead (.ply, .xyz, .txt, .csv, .npy, ...)")
     p.add_argument("-o", "--output", required=True, help="OUT.step (OUT.json, OUT.py, OUT.report.json beside it)")
-    p.add_argument("--checkpoint", default="runs/demo", help="run folder with every stage trained (default runs/demo)")
+    p.add_argument("--checkpoint", help="run folder with every stage trained (default: the model shipped in "
+                                        "img2cadseq/pretrained/cpu)")
     p.add_argument("--candidates", type=int, help="token sequences sampled and ranked (default 8)")
     p.add_argument("--all-candidates", action="store_true", help="also write every valid candidate")
     p.add_argument("--seed", type=int, default=0)
@@ -65,7 +67,7 @@ def add_reconstruct_parsers(top) -> None:
 
 
     p = top.add_parser("serve", help="the batch-reconstruction HTTP endpoint (Ray Serve), as serve/config.yaml")
-    p.add_argument("--checkpoint", help="run folder to serve (default: the config's, runs/demo)")
+    p.add_argument("--checkpoint", help="run folder to serve (default: the config's; none there: the shipped model)")
     p.add_argument("--config", help="a Serve config file (default: serve/config.yaml of the package)")
     p.add_argument("--host", help="address to bind (default: the config's, 127.0.0.1)")
     p.add_argument("--port", type=int, help="port (default: the config's, 8000)")
@@ -74,8 +76,9 @@ def add_reconstruct_parsers(top) -> None:
 
 def run_reconstruct(args) -> int:
     from .pipeline import InputError, Reconstructor, load_image, load_points, write_reconstruction
+    from .runs import resolve_run
     if bool(args.image) == bool(args.points):
-        raise InputError("give either an IMAGE or --points CLOUD (one of them)")
+        raise InputError("give either IMAGE (one or several views of one part) or --points CLOUD")
     opts = reconstruct_options(args)
     if args.size_mm is not None and not args.size_mm > 0:
         raise InputError("--size-mm must be a positive length in mm")
@@ -83,13 +86,13 @@ def run_reconstruct(args) -> int:
         raise InputError(f"{args.output}: the output must be a .step file")
     # read the input before loading models, so a bad file fails fast
     points = load_points(args.points) if args.points else None
-    image = load_image(args.image) if args.image else None
-    rec = Reconstructor(args.checkpoint, steps=opts.steps, truncation=opts.truncation,
+    images = [load_image(path) for path in args.image]
+    rec = Reconstructor(resolve_run(args.checkpoint), steps=opts.steps, truncation=opts.truncation,
                         guidance_scale=opts.guidance)
     if points is not None:
         result = rec.reconstruct_points(points, opts.candidates, args.seed)
     else:
-        result = rec.reconstruct_image(image, opts.candidates, args.seed)
+        result = rec.reconstruct_views(images, opts.candidates, args.seed)
     report = write_reconstruction(result, args.output, args.all_candidates, size_mm=args.size_mm)
     valid = sum(c.valid for c in result.candidates)
     if report["best"] is None:
@@ -98,9 +101,15 @@ def run_reconstruct(args) -> int:
               f"see {report_path(args.output)}", file=sys.stderr)
         return 1
     print(f"{args.output}: best of {opts.candidates} candidates ({valid} valid), Chamfer "
-          f"{report['best']['chamfer']:.4f} to the {'predicted' if args.image else 'given'} cloud; "
+          f"{report['best']['chamfer']:.4f} to the {cloud_name(args)} cloud; "
           f"program in {report['best']['json']} and {report['best']['cadquery']}")
     return 0
+
+
+def cloud_name(args) -> str:
+    if args.points:
+        return "given"
+    return "predicted" if len(args.image) == 1 else f"fused {len(args.image)}-view"
 
 
 def reconstruct_options(args) -> ReconstructOptions:

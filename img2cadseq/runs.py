@@ -25,6 +25,13 @@ from .config import ConfigError
 # what a condition bank holds when it is not point embeddings (the no-bridge baseline's)
 IMAGE_FEATURES = "image_features"
 
+# The trained model shipped with the package (`jobs/export_model.py` writes it from a run):
+# what `reconstruct` and the server use when no run folder is given. Weights and metadata
+# only, each file loadable with weights_only=True; its eval/ holds the evaluation report.
+SHIPPED_RUN = Path(__file__).resolve().parent / "pretrained" / "cpu"
+SHIPPED_FILES = ("run.json", "tokens/layout.json", "vqvae/eb/model.pt", "vqvae/sp/model.pt", "vqvae/cc/model.pt",
+                 "image2points/model.pt", "align/model.pt", "diffusion/model.pt")
+
 
 class RunLayout:
     """Paths of one run folder (nothing is created or checked here)."""
@@ -91,6 +98,16 @@ class RunLayout:
     def require_trained(self) -> None:
         if not self.diffusion_model.is_file():
             raise ConfigError(f"{self.root}: not a trained run (no diffusion/model.pt; jobs/run_all.py trains one)")
+
+
+def resolve_run(run: str | Path | None) -> Path:
+    """`run`, or with none given the trained model shipped with the package (SHIPPED_RUN)."""
+    if run:
+        return Path(run)
+    if not (SHIPPED_RUN / "diffusion" / "model.pt").is_file():
+        raise ConfigError(f"no --checkpoint given, and no trained model is shipped in {SHIPPED_RUN} "
+                          f"(train one: jobs/run_all.py, then jobs/export_model.py)")
+    return SHIPPED_RUN
 
 
 def load_plain(path: str | Path) -> dict:

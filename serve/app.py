@@ -1,7 +1,8 @@
 """The batch-reconstruction endpoint: a FastAPI ingress in front of the chained
 deployments of serve/deployments.py.
 
-    POST /v1/reconstruct          multipart `file` (+ candidates, seed, steps, size_mm)
+    POST /v1/reconstruct          multipart `file` (+ candidates, seed, steps, size_mm); several
+                                  `file` images: views of one part, fused into one cloud
     POST /v1/reconstruct/batch    multipart `files` (repeated, up to max_batch_files)
     GET  /v1/results/<id>/<name>  model.step | model.json | model.py | model.stl |
                                   preview.png | candidates.png | sample_NN.png | input.png
@@ -36,6 +37,7 @@ from serve.settings import ServeSettings, parse_settings, read_config
 STATIC = Path(__file__).with_name("static")
 OPTION_FIELDS = ("candidates", "seed", "steps", "size_mm")
 MAX_SEED = 2 ** 63 - 1
+MAX_VIEWS = 8
 log = logging.getLogger("ray.serve")
 
 
@@ -191,13 +193,19 @@ class Ingress:
 
     # --- one reconstruction --------------------------------------------------------------
 
-    async def _reconstruct(self, name: str, content: bytes, opts: dict) -> dict:
-        from img2cadseq.pipeline import InputError, normalize_points, resize_square, units_note
+    async def _reconstruct(self, files: list[tuple[str, bytes]], opts: dict) -> dict:
+        """files: one (name, content), or several images: views of one part."""
+        from img2cadseq.pipeline import InputError, fuse_views, normalize_points, resize_square, units_note
         from serve.inputs import read_upload
-        try:
-            upload = await asyncio.to_thread(read_upload, content, name, self.limits.max_pixels)
-        except InputError as e:
-            raise BadRequest(str(e)) from None
+        uploads = []
+        for name, content in files:
+            try:
+                uploads.append(await asyncio.to_thread(read_upload, content, name, self.limits.max_pixels))
+            except InputError as e:
+                raise BadRequest(str(e) if len(files) == 1 else f"{name}: {e}") from None
+        if len(uploads) > 1 and any(u.kind != "image" for u in uploads):
+            raise BadRequest("several files are views of one part: send images only (one point file at most)")
+        upload, name = uploads[0], files[0][0]
         rid, folder = self.store.new()
         scale, translate = 1.0, np.zeros(3)
         clock, timings = time.perf_counter(), {}
@@ -211,10 +219,11 @@ class Ingress:
             size = await self.image_size()
             if size is None:
                 raise BadRequest("this run has no image -> points model: send a point file", 422)
-            image = resize_square(upload.data, size)
             from PIL import Image
             Image.fromarray(upload.data).save(folder / "input.png")
-            cloud = await self._call(self.i2p.predict, image)
+            clouds = await asyncio.gather(*(self._call(self.i2p.predict, resize_square(u.data, size))
+                                            for u in uploads))
+            cloud = fuse_views(clouds, len(clouds[0]), opts["seed"])
             lap("image_to_points_s")
         else:
             normalised, scale, translate = normalize_points(upload.data)
@@ -232,7 +241,7 @@ class Ingress:
         for rank, c in enumerate(ranked):
             c["rank"] = rank
             c["preview"] = f"{base}/sample_{c['sample']:02d}.png" if c["valid"] else None
-        result = {"id": rid, "filename": name, "input": upload.kind, "format": upload.format,
+        result = {"id": rid, "filename": name, "input": upload.kind, "format": upload.format, "views": len(uploads),
                   "options": opts, "units": units_note(upload.kind, opts["size_mm"]),
                   "candidates": [{key: c[key] for key in ("rank", "sample", "valid", "reason", "chamfer", "faces",
                                                           "preview")} for c in ranked],
@@ -259,11 +268,11 @@ class Ingress:
         (folder / "result.json").write_text(json.dumps(result, indent=1))
         return result
 
-    async def _timed(self, name: str, content: bytes, opts: dict) -> dict:
+    async def _timed(self, files: list[tuple[str, bytes]], opts: dict) -> dict:
         try:
-            return await asyncio.wait_for(self._reconstruct(name, content, opts), self.limits.request_timeout_s)
+            return await asyncio.wait_for(self._reconstruct(files, opts), self.limits.request_timeout_s)
         except asyncio.TimeoutError:
-            raise BadRequest(f"{name}: not finished in {self.limits.request_timeout_s:g} s; retry later", 503,
+            raise BadRequest(f"{files[0][0]}: not finished in {self.limits.request_timeout_s:g} s; retry later", 503,
                              retry_after=5) from None
 
     # --- routes ----------------------------------------------------------------------------
@@ -274,14 +283,16 @@ class Ingress:
             form = await self._form(request)
             if "file" not in form:
                 raise BadRequest("no 'file' field: send the image or point file as multipart field 'file'")
-            if len(form.getlist("file")) != 1:
-                raise BadRequest("send exactly one 'file' (use /v1/reconstruct/batch with 'files' for several)")
+            views = form.getlist("file")
+            if len(views) > MAX_VIEWS:
+                raise BadRequest(f"{len(views)} 'file' fields: at most {MAX_VIEWS} views of one part "
+                                 "(use /v1/reconstruct/batch with 'files' for several parts)")
             opts = self._options(form, "file")
-            name, content = await self._read(form["file"])
+            files = [await self._read(v) for v in views]
             self._admit(1)
             try:
                 self._prune()
-                return await self._timed(name, content, opts)
+                return await self._timed(files, opts)
             finally:
                 self.inflight -= 1
         except BadRequest as e:
@@ -307,7 +318,7 @@ class Ingress:
                 name = getattr(upload, "filename", None) or "upload"
                 try:
                     name, content = await self._read(upload)
-                    return await self._timed(name, content, opts)
+                    return await self._timed([(name, content)], opts)
                 except BadRequest as e:
                     return {"filename": name, "error": " ".join(str(e).split())[:500], "status": e.status}
                 except Exception as e:  # our fault, but it costs this item only
@@ -353,9 +364,9 @@ class Ingress:
 
 def build_app(args: dict | None = None):
     """The Serve application for the `args` of serve/config.yaml (see serve/settings.py)."""
-    from img2cadseq.runs import RunLayout
+    from img2cadseq.runs import RunLayout, resolve_run
     settings = parse_settings(args)
-    run = Path(settings.run).resolve()
+    run = resolve_run(settings.run).resolve()
     RunLayout(run).require_trained()
     settings.run = str(run)
     settings.results.dir = str(Path(settings.results.dir).resolve())
@@ -395,7 +406,7 @@ def serve_forever(config: str | None = None, run: str | None = None, host: str |
             ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, dashboard_port=free_port())
     serve.start(http_options=http)
     serve.run(application, name=entry.get("name", "img2cadseq"), route_prefix=entry.get("route_prefix", "/"))
-    print(f"serving {args.get('run', 'runs/demo')} on http://{http['host']}:{http['port']}/ (Ctrl-C to stop)",
+    print(f"serving {args.get('run') or 'the shipped model'} on http://{http['host']}:{http['port']}/ (Ctrl-C to stop)",
           flush=True)
     try:
         while True:

@@ -14,7 +14,8 @@ applications:
     route_prefix: /
     import_path: serve.app:build_app
     args:
-      run: runs/demo       # the trained run folder served (relative to where `serve run` starts)
+      run: ""              # the trained run folder served (relative to where `serve run` starts);
+                           # "": the model shipped in img2cadseq/pretrained/cpu
       sampler:
         steps: 10           # reverse diffusion steps: the fewest within 5% of 100 steps' mean Chamfer (bench_serve.py)
         truncation: 0.8

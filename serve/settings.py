@@ -72,7 +72,7 @@ class DeploymentSettings:
 
 @dataclass
 class ServeSettings:
-    run: str = "runs/demo"
+    run: str = ""                  # "": the model shipped with the package (runs.SHIPPED_RUN)
     sampler: SamplerSettings = field(default_factory=SamplerSettings)
     limits: Limits = field(default_factory=Limits)
     results: ResultSettings = field(default_factory=ResultSettings)
@@ -121,7 +121,7 @@ def parse_settings(args: dict | None) -> ServeSettings:
         if key not in known:
             raise ConfigError(f"args.{key}: unknown key; known: {', '.join(sorted(known))}")
     settings = ServeSettings(
-        run=_check(args.get("run", "runs/demo"), "", "args.run"),
+        run=_check(args.get("run", ""), "", "args.run"),
         sampler=_build(SamplerSettings, args.get("sampler", {}), "args.sampler"),
         limits=_build(Limits, args.get("limits", {}), "args.limits"),
         results=_build(ResultSettings, args.get("results", {}), "args.results"))

@@ -1,0 +1,56 @@
+"""Export a trained run's inference files into a folder that ships: weights and
+metadata only (`runs.SHIPPED_FILES`), no optimiser state, no Ray checkpoints, no data.
+
+Every model file is loaded with weights_only=True and written again holding only its
+exported keys, so what ships is plain data whatever the run folder held. The evaluation
+report (eval/report.md, metrics.json, grid.png) comes along when the run has one, and
+MANIFEST.json lists each file's size and sha256.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import torch
+
+from .config import ConfigError
+from .runs import SHIPPED_FILES, load_plain
+
+# the keys each export may hold (anything else, an optimiser's state for one, stays behind)
+EXPORT_KEYS = {"kind", "config", "codec", "state_dict", "metrics", "condition", "layout", "point_config",
+               "sequence_config", "lora", "model", "extra"}
+REPORT_FILES = ("eval/report.md", "eval/metrics.json", "eval/grid.png", "eval/distributions.png")
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def export_run(run: str | Path, out: str | Path, extra: dict | None = None) -> dict:
+    """Copy `run`'s inference files (and its evaluation report) into `out`; returns the manifest."""
+    run, out = Path(run), Path(out)
+    missing = [name for name in SHIPPED_FILES if not (run / name).is_file()]
+    if missing:
+        raise ConfigError(f"{run}: not a fully trained run (missing {', '.join(missing)})")
+    if out.exists():
+        shutil.rmtree(out)
+    files = {}
+    for name in SHIPPED_FILES + tuple(n for n in REPORT_FILES if (run / n).is_file()):
+        src, dst = run / name, out / name
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if name.endswith(".pt"):
+            state = load_plain(src)
+            torch.save({k: v for k, v in state.items() if k in EXPORT_KEYS}, dst)
+        else:
+            shutil.copyfile(src, dst)
+        files[name] = {"bytes": dst.stat().st_size, "sha256": _sha256(dst)}
+    manifest = {"source_run": str(run.resolve()), "files": files,
+                "total_bytes": sum(f["bytes"] for f in files.values()), **(extra or {})}
+    (out / "MANIFEST.json").write_text(json.dumps(manifest, indent=1))
+    return manifest

@@ -1,0 +1,30 @@
+"""Export a trained run as the shipped model: `python jobs/export_model.py --run RUN
+[--out img2cadseq/pretrained/cpu]` (weights and metadata only; see img2cadseq/export.py).
+`img2cadseq reconstruct` and the server use that folder when no --checkpoint is given."""
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from img2cadseq.config import ConfigError  # noqa: E402
+from img2cadseq.export import export_run  # noqa: E402
+from img2cadseq.runs import SHIPPED_RUN  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", required=True, help="a trained run folder (jobs/run_all.py)")
+    ap.add_argument("--out", default=str(SHIPPED_RUN), help=f"destination (default {SHIPPED_RUN})")
+    args = ap.parse_args(argv)
+    try:
+        manifest = export_run(args.run, args.out)
+    except ConfigError as e:
+        print(f"export_model: error: {e}", file=sys.stderr)
+        return 2
+    print(f"{len(manifest['files'])} files, {manifest['total_bytes'] / 1e6:.1f} MB in {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
