@@ -202,7 +202,7 @@ class Ingress:
             try:
                 uploads.append(await asyncio.to_thread(read_upload, content, name, self.limits.max_pixels))
             except InputError as e:
-                raise BadRequest(str(e) if len(files) == 1 else f"{name}: {e}") from None
+                raise BadRequest(str(e)) from None
         if len(uploads) > 1 and any(u.kind != "image" for u in uploads):
             raise BadRequest("several files are views of one part: send images only (one point file at most)")
         upload, name = uploads[0], files[0][0]

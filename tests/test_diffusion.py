@@ -322,16 +322,47 @@ def test_guidance_formula():
     assert torch.allclose(guided_log_probs(c, u, 3.0).exp().sum(-1), torch.ones(3), atol=1e-6)
 
 
-@pytest.fixture(scope="module")
-def conditional_model():
-    """Tiny model where condition e_0 -> SEQ_A and e_1 -> SEQ_B, trained with condition dropout."""
-    cfg = DiffusionConfig(vocab_size=8, seq_len=8, num_timesteps=20, cond_drop_prob=0.2, **TINY)
+@pytest.fixture(scope="module", params=["one token", "4 tokens + adaLN"])
+def conditional_model(request):
+    """Tiny model where condition e_0 -> SEQ_A and e_1 -> SEQ_B, trained with condition
+    dropout; the condition as one cross-attention token, or split into 4 and in adaLN."""
+    extra = {} if request.param == "one token" else {"cond_tokens": 4, "cond_adaln": True}
+    cfg = DiffusionConfig(vocab_size=8, seq_len=8, num_timesteps=20, cond_drop_prob=0.2, **TINY, **extra)
     torch.manual_seed(0)
     model = VQDiffusion(cfg)
     seqs = torch.tensor([SEQ_A, SEQ_B])
     conds = torch.eye(2, 4)
-    train(model, seqs, conds[:, None, :], steps=300)
+    train(model, seqs, conds if extra else conds[:, None, :], steps=300)
     return model, seqs, conds
+
+
+def test_condition_tokens_and_adaln():
+    cfg = DiffusionConfig(vocab_size=9, seq_len=6, num_timesteps=10, cond_tokens=3, cond_adaln=True, **TINY)
+    torch.manual_seed(0)
+    net = VQDiffusion(cfg).eval().denoiser
+    x_t, t = torch.randint(0, 10, (2, 6)), torch.tensor([3, 10])
+    cond = torch.randn(2, 4)
+    assert net.condition(cond, None, 2).shape == (2, 3, 32)
+    both = net(x_t, t, cond, drop=torch.tensor([True, False]))
+    assert torch.allclose(both[0], net(x_t, t, None)[0], atol=1e-5)
+    assert torch.allclose(both[1], net(x_t, t, cond)[1], atol=1e-5)
+    assert not torch.allclose(net(x_t, t, cond), net(x_t, t, cond.flip(0)).flip(0), atol=1e-5)
+    # adaLN: the condition reaches the modulation even with every cross-attention output zeroed
+    for block in net.blocks:
+        torch.nn.init.normal_(block.ada[-1].weight, std=0.1)
+        block.xattn.forward = lambda x, c: torch.zeros_like(x)
+    assert not torch.allclose(net(x_t, t, cond)[0], net(x_t, t, cond[[1, 0]])[0], atol=1e-5)
+    with pytest.raises(ValueError, match="cond_tokens 3 splits one condition vector"):
+        net(x_t, t, torch.randn(2, 5, 4))
+    with pytest.raises(ValueError, match="cond_tokens"):
+        DiffusionConfig(vocab_size=9, seq_len=6, cond_tokens=0)
+
+
+def test_the_default_condition_layout_is_that_of_older_exports():
+    """Exports written before cond_tokens/cond_adaln load with the defaults: the same keys and shapes."""
+    net = VQDiffusion(DiffusionConfig(vocab_size=9, seq_len=6, num_timesteps=10, **TINY)).denoiser
+    keys = {k: tuple(v.shape) for k, v in net.state_dict().items() if "cond" in k}
+    assert keys == {"cond_proj.weight": (32, 4), "cond_proj.bias": (32,), "null_cond": (1, 1, 32)}
 
 
 @pytest.mark.parametrize("guidance_scale", [1.0, 3.0])

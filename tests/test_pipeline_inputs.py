@@ -5,7 +5,7 @@ import pytest
 import torch
 from PIL import Image
 
-from img2cadseq.pipeline import InputError, load_image, load_points, normalize_points, resize_square
+from img2cadseq.pipeline import InputError, fuse_views, load_image, load_points, normalize_points, resize_square
 from img2cadseq.models.alignment import bootstrap_indices
 from img2cadseq.train.diffusion_stage import condition_lookup
 from img2cadseq.train.image2points_stage import subsample
@@ -155,3 +155,18 @@ def test_size_mm_fixes_the_scale_of_every_file(tmp_path):
                         "print(b.xlen, b.ylen, b.zlen)"], capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert r.returncode == 0, r.stderr[-1000:]
     np.testing.assert_allclose(sorted(map(float, r.stdout.split())), [20.0, 60.0, 80.0], rtol=1e-4)
+
+
+def test_fuse_views_takes_an_equal_share_of_each_view():
+    a, b, c = (np.full((10, 3), v, np.float32) for v in (1.0, 2.0, 3.0))
+    one = np.arange(30, dtype=np.float32).reshape(10, 3)
+    assert fuse_views([one], 10) is not None and np.array_equal(fuse_views([one], 10), one)
+    fused = fuse_views([a, b, c], 10, seed=4)
+    assert fused.shape == (10, 3) and fused.dtype == np.float32
+    assert sorted(np.unique(fused[:, 0], return_counts=True)[1].tolist()) == [3, 3, 4]
+    assert np.array_equal(fused, fuse_views([a, b, c], 10, seed=4))
+    # a view's points are drawn without replacement: all distinct when it has enough
+    ramp = [np.arange(30, dtype=np.float32).reshape(10, 3) + 100 * v for v in range(2)]
+    assert len(np.unique(fuse_views(ramp, 10)[:, 0])) == 10
+    with pytest.raises(ValueError):
+        fuse_views([], 10)

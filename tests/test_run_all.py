@@ -50,10 +50,25 @@ def test_run_all_writes_parts_data_models_samples_and_reconstructions(demo_run):
         assert model["random_training_part"] > 0 and model["predicted_cloud"] > 0  # another part, never itself
 
 
-def test_run_all_rejects_bad_n(tmp_path):
-    r = subprocess.run([sys.executable, str(REPO / "jobs" / "run_all.py"), "--out", str(tmp_path), "--n", "0"],
+@pytest.mark.parametrize("args, message", [
+    (["--n", "0"], "--n must be at least 1"),
+    (["--stage-steps", "diffusion=100,decoder=5"], "unknown stage 'decoder'"),
+    (["--stage-steps", "align=many"], "needs a step count"),
+    (["--baselines", "flat_codebook,oracle"], "unknown 'oracle'"),
+])
+def test_run_all_rejects_bad_options_in_one_line(tmp_path, args, message):
+    r = subprocess.run([sys.executable, str(REPO / "jobs" / "run_all.py"), "--out", str(tmp_path), *args],
                        capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_stage_caps():
+    sys.path.insert(0, str(REPO / "jobs"))
+    from run_all import STAGES, stage_caps
+    assert stage_caps(150, "") == {s: 150 for s in STAGES}
+    caps = stage_caps(0, "align=400, diffusion=2000")
+    assert caps["align"] == 400 and caps["diffusion"] == 2000 and caps["vqvae"] == 0
 
 
 def _reconstruct(run, *args, timeout=300):

@@ -43,3 +43,45 @@ def test_plain_exports_load(tmp_path):
     path = tmp_path / "x.pt"
     torch.save({"kind": "x", "config": {"a": 1, "b": [1.5, "s"]}, "state_dict": {"w": torch.ones(2)}}, path)
     assert load_plain(path)["config"] == {"a": 1, "b": [1.5, "s"]}
+
+
+def test_export_ships_weights_and_metadata_only(demo_run, tmp_path):
+    """jobs/export_model.py: the inference files only, each plain; an optimiser's state in
+    a run's model.pt stays behind; the export reconstructs like the run."""
+    import hashlib
+    import json
+    import shutil
+
+    import numpy as np
+
+    from img2cadseq.export import export_run
+    from img2cadseq.pipeline import Reconstructor
+    from img2cadseq.runs import SHIPPED_FILES
+    run, _ = demo_run
+    src = tmp_path / "run"
+    for name in SHIPPED_FILES:
+        (src / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(run / name, src / name)
+    state = load_plain(src / "diffusion" / "model.pt")
+    torch.save({**state, "optimizer": {"exp_avg": torch.zeros(3)}}, src / "diffusion" / "model.pt")
+    manifest = export_run(src, tmp_path / "shipped")
+    out = tmp_path / "shipped"
+    assert set(manifest["files"]) == set(SHIPPED_FILES)
+    assert "optimizer" not in load_plain(out / "diffusion" / "model.pt")
+    on_disk = json.loads((out / "MANIFEST.json").read_text())
+    for name, entry in on_disk["files"].items():
+        assert hashlib.sha256((out / name).read_bytes()).hexdigest() == entry["sha256"]
+    assert not (out / "tokens" / "tokens.npz").exists() and not list(out.rglob("checkpoint*"))
+    cloud = np.random.default_rng(0).normal(size=(256, 3)).astype(np.float32) * 0.3
+    a = Reconstructor(src, steps=3).reconstruct_cloud(cloud, 2, seed=1)
+    b = Reconstructor(out, steps=3).reconstruct_cloud(cloud, 2, seed=1)
+    assert [c.tokens for c in a.candidates] == [c.tokens for c in b.candidates]
+    with pytest.raises(ConfigError, match="not a fully trained run"):
+        export_run(tmp_path / "nothing", tmp_path / "x")
+
+
+def test_a_diffusion_truth_share_outside_0_1_names_the_key():
+    from img2cadseq.train.config import apply_overrides, diffusion_profile
+    with pytest.raises(ConfigError, match="truth_share must be in"):
+        apply_overrides(diffusion_profile("cpu"), {"truth_share": 1.5})
+    assert apply_overrides(diffusion_profile("cpu"), {"truth_share": None}).truth_share is None

@@ -95,6 +95,29 @@ def test_one_image_gives_the_clis_candidates_and_a_valid_step(server, tmp_path):
     assert all(requests.get(url + c["preview"], timeout=30).status_code == 200 for c in valid)
 
 
+def test_several_views_of_one_part_give_the_clis_fused_candidates(server, tmp_path):
+    url, run = server
+    from img2cadseq.pipeline import Reconstructor, load_image
+    views = [_render(run, view=v) for v in (0, 1, 2)]
+    files = [("file", (f"v{v}.png", png, "image/png")) for v, png in enumerate(views)]
+    r = requests.post(f"{url}/v1/reconstruct", files=files, data={"candidates": "4", "seed": "5", "steps": "10"},
+                      timeout=120)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["views"] == 3 and len(body["candidates"]) == 4
+    for v, png in enumerate(views):
+        (tmp_path / f"v{v}.png").write_bytes(png)
+    cli = Reconstructor(run, steps=10).reconstruct_views([load_image(tmp_path / f"v{v}.png") for v in range(3)], 4, 5)
+    assert [(c.sample, c.valid) for c in cli.candidates] == [(c["sample"], c["valid"]) for c in body["candidates"]]
+    # views are images: a point file among them is refused in one line
+    pts = "\n".join(f"{x:.4f} {y:.4f} {z:.4f}" for x, y, z in np.random.default_rng(0).normal(size=(40, 3))).encode()
+    mixed = files[:1] + [("file", ("c.xyz", pts, "text/plain"))]
+    bad = requests.post(f"{url}/v1/reconstruct", files=mixed, timeout=60)
+    assert bad.status_code == 400 and "images only" in bad.json()["error"]
+    many = requests.post(f"{url}/v1/reconstruct", files=files * 3, timeout=60)
+    assert many.status_code == 400 and "at most 8 views" in many.json()["error"]
+
+
 def test_size_mm_and_a_point_file(server, tmp_path):
     url, run = server
     from img2cadseq.cad import kernel

@@ -325,6 +325,8 @@ class DenoisingTransformer(nn.Module):
         """cond (B, Lc, cond_dim) | (B, cond_dim) | None, drop (B,) bool | None -> (B, Lc, C)."""
         if cond is None:
             return self.null_cond.expand(batch, 1, -1)
+        if cond.dim() == 3 and cond.shape[1] == 1:
+            cond = cond[:, 0]  # one condition token is one condition vector
         if cond.dim() == 2:
             c = self.cond_proj(cond).unflatten(-1, (self.cfg.cond_tokens, self.cfg.width))
             if self.cond_pos is not None:
