@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import REPO
+from conftest import REPO, compilable_deepcad_files, deepcad_files, needs_deepcad
 
 CLI = [sys.executable, "-m", "img2cadseq.cli"]
 
@@ -214,3 +214,21 @@ def test_evaluate_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
                        timeout=120)
     assert r.returncode == 2, r.stderr
     assert message in r.stderr and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
+@needs_deepcad
+def test_real_parts_job_reports_every_part(demo_run, tmp_path):
+    """jobs/eval_real_parts.py: the real DeepCAD samples rendered, reconstructed from view 0
+    and from their clouds; every part is a row, the two with empty profiles say why."""
+    run, _ = demo_run
+    out = tmp_path / "real"
+    r = subprocess.run([sys.executable, str(REPO / "jobs" / "eval_real_parts.py"), "--run", str(run), "--out", str(out),
+                        "--candidates", "2", "--steps", "5"], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    table = (out / "real_parts.md").read_text()
+    rows = [line for line in table.splitlines() if line.startswith("| 0")]
+    assert len(rows) == len(deepcad_files())
+    assert sum("not prepared: EmptyProfileError" in line for line in rows) == len(deepcad_files()) - len(
+        compilable_deepcad_files())
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["split"] == "all" and metrics["models"] == len(compilable_deepcad_files())

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 
 from .baselines import BASELINES
+from .dataset import EVAL_SPLITS
 from .evaluate import SETTINGS
 
 
@@ -14,6 +15,8 @@ def add_evaluate_parser(top, train_baselines=None) -> None:
     p.add_argument("--run", required=True, help="a trained run folder (jobs/run_all.py makes one)")
     p.add_argument("--data", help="the prepared data (default RUN/data)")
     p.add_argument("--setting", default="all", choices=(*SETTINGS, "all"))
+    p.add_argument("--split", default="auto", choices=EVAL_SPLITS,
+                   help="models evaluated: auto (test, else val, else train), one split, or all")
     p.add_argument("-o", "--output", help="output folder (default RUN/eval)")
     p.add_argument("--candidates", type=int, default=8, help="samples per input, best kept (default 8)")
     p.add_argument("--samples", type=int, default=0,
@@ -53,5 +56,5 @@ def run_evaluate(args: argparse.Namespace, train_baselines=None) -> int:
     settings = SETTINGS if args.setting == "all" else (args.setting,)
     evaluate_run(args.run, data, settings, args.output, candidates=args.candidates, samples=args.samples,
                  max_models=args.max_models, seed=args.seed, steps=args.steps, n_points=args.points,
-                 baselines=names, repeats=args.repeats)
+                 baselines=names, repeats=args.repeats, split=args.split)
     return 0

@@ -9,6 +9,9 @@ import numpy as np
 from ..config import ConfigError
 
 
+EVAL_SPLITS = ("auto", "test", "val", "train", "all")
+
+
 class EvalData:
     """A prepared folder seen by model id.
 
@@ -33,13 +36,22 @@ class EvalData:
     def ids(self, split: str) -> list[str]:
         return [self.images.ids[i] for i in self.rows(split)]
 
-    def heldout_rows(self) -> tuple[str, list[int]]:
-        """(split, rows): the test split, else val, else train (a tiny set may hold out nothing)."""
-        for split in ("test", "val", "train"):
-            rows = self.rows(split)
+    def heldout_rows(self, split: str = "auto") -> tuple[str, list[int]]:
+        """(split, rows). "auto": the test split, else val, else train (a tiny set may hold
+        out nothing); "all": every model with a program (a folder of out-of-distribution
+        parts, say); or one named split."""
+        if split not in EVAL_SPLITS:
+            raise ConfigError(f"unknown split {split!r}; known: {', '.join(EVAL_SPLITS)}")
+        if split == "all":
+            rows = [i for i, m in enumerate(self.images.ids) if m in self.programs]
             if rows:
-                return split, rows
-        raise ConfigError(f"{self.root}: no models with a program to evaluate")
+                return "all", rows
+        for name in ("test", "val", "train") if split == "auto" else (split,) if split != "all" else ():
+            rows = self.rows(name)
+            if rows:
+                return name, rows
+        raise ConfigError(f"{self.root}: no models with a program to evaluate"
+                          + ("" if split in ("auto", "all") else f" in the {split} split"))
 
     def item(self, row: int) -> dict:
         """{"id", "image" (H, W, 3) uint8, "points" (N, 3) float32}."""

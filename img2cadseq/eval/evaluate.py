@@ -210,7 +210,7 @@ def add_intervals(metrics: dict, records: dict) -> None:
 def evaluate_run(run: str | Path, data: str | Path | None = None, settings=SETTINGS, out: str | Path | None = None,
                  candidates: int = 8, samples: int = 0, max_models: int = 0, seed: int = 0, steps: int | None = 50,
                  n_points: int = M.IMAGE_POINTS, baselines=BASELINES, repeats: int = 10, truncation: float = 0.8,
-                 grid_rows: int = 8, render_size: int = 128, log=print) -> dict:
+                 grid_rows: int = 8, render_size: int = 128, split: str = "auto", log=print) -> dict:
     """Evaluate `run` (see the module docstring); writes OUT/metrics.json, OUT/per_model.json,
     OUT/report.md and the figures, and returns the metrics. OUT defaults to <run>/eval."""
     from ..ray_session import ray_session
@@ -229,7 +229,7 @@ def evaluate_run(run: str | Path, data: str | Path | None = None, settings=SETTI
         raise ConfigError("--candidates and --repeats must be at least 1, --points at least 16, "
                           "--samples and --max-models not negative")
     ds = EvalData(data)
-    split, rows = ds.heldout_rows()
+    split, rows = ds.heldout_rows(split)
     held_ids = [ds.images.ids[r] for r in rows]  # the unconditional reference: the whole split
     if max_models:
         rows = rows[::max(1, len(rows) // max_models)][:max_models]  # spread over the split
