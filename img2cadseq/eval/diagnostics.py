@@ -1,0 +1,229 @@
+"""Why a run's reconstructions are as good as they are: the figures behind each stage
+(`jobs/diagnose.py`). Every figure is computed on a held-out split of the run's data.
+
+- condition: does the denoiser use z_P? The masked-token cross-entropy of held-out
+  sequences at fixed noise levels, with each sequence's own ground-truth z_P, with
+  another model's z_P (the rows shuffled) and with the null condition. The gap between
+  own and shuffled, in nats per masked token, is what the condition tells the model.
+- embedding: does z_P carry shape? Top-1 / top-5 retrieval among the held-out models,
+  by cosine: one ground-truth draw's z_P against another draw's (is z_P stable under
+  resampling?), and a predicted view's z_P against the ground-truth ones (what the
+  image side keeps).
+- codebooks: codes used per level by the training sequences, and the sequence lengths.
+- image: Chamfer distance (unsquared, normalised frame) of each view's predicted cloud,
+  and of the fused clouds of all views, to the ground-truth cloud.
+- guidance: best-of-k Chamfer to the given cloud (points setting) for a few guidance
+  scales, on models of the split (use val to choose a scale, then evaluate on test).
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..config import ConfigError
+from ..runs import RunLayout, load_alignment, load_diffusion, load_image2points, load_tokens
+
+
+def _bank(run: Path, ids: list[str]):
+    """(z (n, A, D) of `ids` in order, sources (A,)) from the run's condition bank."""
+    path = RunLayout(run).condition_bank
+    if not path.is_file():
+        raise ConfigError(f"{path}: no condition bank (jobs/train_align.py builds it)")
+    with np.load(path) as b:
+        index = {m: i for i, m in enumerate(b["ids"].tolist())}
+        missing = [m for m in ids if m not in index]
+        if missing:
+            raise ConfigError(f"{path}: no embedding for {len(missing)} of the models (first: {missing[0]})")
+        return b["z"][[index[m] for m in ids]].astype(np.float32), b["sources"].tolist()
+
+
+@torch.no_grad()
+def condition_usage(run: Path, ids: list[str], tokens: np.ndarray, noise_levels=(0.25, 0.5, 0.75, 1.0),
+                    seed: int = 0, batch: int = 64) -> dict:
+    """{"own", "shuffled", "null": masked-token cross-entropy (nats), "gain_over_shuffled",
+    "gain_over_null", "per_level": {t/T: {...}}} (module docstring)."""
+    model, _ = load_diffusion(RunLayout(run).diffusion_model)
+    z, sources = _bank(run, ids)
+    truth = [j for j, s in enumerate(sources) if s == "points"] or [0]
+    cond = torch.from_numpy(z[:, truth[0]])
+    x0 = torch.from_numpy(tokens.astype(np.int64))
+    # each row takes the condition of the next row along a random cycle: never its own
+    order = np.random.default_rng(seed).permutation(len(ids))
+    nxt = np.empty(len(ids), np.int64)
+    nxt[order] = np.roll(order, -1)
+    perm = torch.from_numpy(nxt)
+    T = model.cfg.num_timesteps
+    per_level = {}
+    for level in noise_levels:
+        t_val = max(1, min(T, round(level * T)))
+        g = torch.Generator().manual_seed(seed + t_val)
+        sums = {"own": 0.0, "shuffled": 0.0, "null": 0.0}
+        count = 0
+        for a in range(0, len(ids), batch):
+            x = x0[a:a + batch]
+            t = torch.full((len(x),), t_val)
+            x_t = model.schedule.add_noise(x, t, g)
+            masked = x_t == model.mask_id
+            for name, c in (("own", cond[a:a + batch]), ("shuffled", cond[perm[a:a + batch]]), ("null", None)):
+                log_p = model.log_p_x0(x_t, t, c)
+                nll = -log_p.gather(-1, x[..., None])[..., 0]
+                sums[name] += float((nll * masked).sum())
+            count += int(masked.sum())
+        per_level[f"{t_val / T:.2f}"] = {k: v / max(count, 1) for k, v in sums.items()}
+    mean = {k: float(np.mean([lv[k] for lv in per_level.values()])) for k in ("own", "shuffled", "null")}
+    return {**mean, "gain_over_shuffled": mean["shuffled"] - mean["own"], "gain_over_null": mean["null"] - mean["own"],
+            "per_level": per_level, "models": len(ids)}
+
+
+def _retrieval(query: np.ndarray, keys: np.ndarray) -> dict:
+    q = query / np.linalg.norm(query, axis=1, keepdims=True).clip(1e-12)
+    k = keys / np.linalg.norm(keys, axis=1, keepdims=True).clip(1e-12)
+    rank = (-(q @ k.T)).argsort(axis=1)
+    hit = rank == np.arange(len(q))[:, None]
+    return {"top1": float(hit[:, :1].any(1).mean()), "top5": float(hit[:, :5].any(1).mean()), "models": len(q)}
+
+
+def embedding_retrieval(run: Path, ids: list[str]) -> dict:
+    """Retrieval among `ids` by z_P (module docstring)."""
+    z, sources = _bank(run, ids)
+    truth = [j for j, s in enumerate(sources) if s == "points"]
+    views = [j for j, s in enumerate(sources) if s != "points"]
+    out = {}
+    if len(truth) >= 2:
+        out["truth_draw_vs_truth_draw"] = _retrieval(z[:, truth[1]], z[:, truth[0]])
+    if truth and views:
+        out["view0_vs_truth"] = _retrieval(z[:, views[0]], z[:, truth[0]])
+        out["views_mean_vs_truth"] = _retrieval(z[:, views].mean(1), z[:, truth[0]])
+    return out
+
+
+def codebook_usage(run: Path) -> dict:
+    """Codes used by the training sequences per level, and the sequence lengths."""
+    arrays, layout = load_tokens(run)
+    train = arrays["tokens"][arrays["splits"] == "train"]
+    out = {"seq_len": layout.seq_len, "vocab_size": layout.vocab_size}
+    offsets = layout.offsets
+    sizes = {"eb": layout.eb_size, "sp": layout.sp_size, "cc": layout.cc_size}
+    for level in ("eb", "sp", "cc"):
+        lo = offsets[level]
+        used = np.unique(train[(train >= lo) & (train < lo + sizes[level])])
+        out[level] = {"codebook_size": sizes[level], "used": int(len(used)), "share_used": len(used) / sizes[level]}
+    special = train < min(offsets.values())
+    out["length"] = {"mean_real_tokens": float((~special).sum(1).mean()), "max_real_tokens": int((~special).sum(1).max())}
+    return out
+
+
+@torch.no_grad()
+def image_clouds(run: Path, data: Path, ids: list[str], n_views: int = 4) -> dict:
+    """Chamfer of each view's predicted cloud, and of all views fused, to the ground truth."""
+    from ..data.datasets import ImagePointDataset
+    from ..eval.metrics import chamfer_distance
+    from ..pipeline import fuse_views, predict_points, resize_square
+    i2p = load_image2points(run)
+    images = ImagePointDataset(data)
+    index = {m: i for i, m in enumerate(images.ids)}
+    per_view, fused, averaged = [[] for _ in range(n_views)], [], []
+    for m in ids:
+        row = images.row(index[m])
+        mask = np.asarray(row["view_mask"], bool)
+        gt = np.asarray(row["points"], np.float32)
+        batch = np.stack([resize_square(np.asarray(row["images"][v]), i2p.cfg.image_size) for v in range(n_views)])
+        clouds = predict_points(i2p, batch)
+        for v in range(n_views):
+            if mask[v]:
+                per_view[v].append(float(chamfer_distance(clouds[v], gt, squared=False)))
+        real = [clouds[v] for v in range(n_views) if mask[v]]
+        fused.append(float(chamfer_distance(fuse_views(real, clouds.shape[1]), gt, squared=False)))
+        # the alternative fusion: point i of every view's cloud comes from the same decoder query
+        averaged.append(float(chamfer_distance(np.mean(real, axis=0), gt, squared=False)))
+    return {"per_view": [float(np.mean(v)) if v else None for v in per_view], "fused": float(np.mean(fused)),
+            "averaged": float(np.mean(averaged)), "models": len(ids)}
+
+
+def guidance_sweep(run: Path, data: Path, ids: list[str], scales=(1.0, 2.0, 3.0), k: int = 4, steps: int = 20,
+                   seed: int = 0) -> dict:
+    """{scale: {"mean_cd", "valid_share"}}: best-of-k Chamfer to the given cloud."""
+    from ..eval.dataset import EvalData
+    from ..pipeline import Reconstructor
+    ds = EvalData(data)
+    index = {m: i for i, m in enumerate(ds.images.ids)}
+    clouds = [ds.item(index[m])["points"] for m in ids]
+    out = {}
+    for scale in scales:
+        rec = Reconstructor(run, steps=steps, guidance_scale=scale, image2points=False)
+        cds, valid = [], 0
+        for i, cloud in enumerate(clouds):
+            best = rec.reconstruct_cloud(cloud, k, seed + i, kind="points").best
+            if best is not None:
+                cds.append(best.chamfer)
+                valid += 1
+        out[f"{scale:g}"] = {"mean_cd": float(np.mean(cds)) if cds else None, "valid_share": valid / len(clouds)}
+    return out
+
+
+def diagnose(run: str | Path, data: str | Path | None = None, split: str = "test", max_models: int = 0,
+             guidance_models: int = 40, log=print) -> dict:
+    """Every figure of the module docstring on `split` (at most max_models; 0: all)."""
+    from ..eval.dataset import EvalData
+    run = Path(run)
+    data = Path(data) if data else run / "data"
+    arrays, _ = load_tokens(run)
+    split_ids = [m for m, s in zip(arrays["ids"].tolist(), arrays["splits"].tolist()) if s == split]
+    if not split_ids:
+        raise ConfigError(f"{run}/tokens: no {split} models")
+    if max_models:
+        split_ids = split_ids[:max_models]
+    ds = EvalData(data)
+    on_disk = set(ds.images.ids)
+    ids = [m for m in split_ids if m in on_disk]
+    tok_index = {m: i for i, m in enumerate(arrays["ids"].tolist())}
+    out = {"run": str(run), "split": split, "models": len(ids)}
+    for name, fn in (("condition", lambda: condition_usage(run, ids, arrays["tokens"][[tok_index[m] for m in ids]])),
+                     ("embedding", lambda: embedding_retrieval(run, ids)),
+                     ("codebooks", lambda: codebook_usage(run)),
+                     ("image", lambda: image_clouds(run, data, ids)),
+                     ("guidance", lambda: guidance_sweep(run, data, ids[:guidance_models]))):
+        t0 = time.time()
+        out[name] = fn()
+        log(f"diagnostics: {name} in {time.time() - t0:.0f} s: {out[name]}")
+    return out
+
+
+def diagnostics_markdown(d: dict) -> str:
+    c, e, cb, im, gd = (d.get(k, {}) for k in ("condition", "embedding", "codebooks", "image", "guidance"))
+    lines = [f"# Diagnostics of `{d['run']}` ({d['split']} split, {d['models']} models)", ""]
+    if c:
+        lines += ["## Does the denoiser use z_P?", "",
+                  "Masked-token cross-entropy (nats per masked token), mean over noise levels "
+                  f"{', '.join(c['per_level'])} of T:", "",
+                  "| condition | cross-entropy |", "|---|---|",
+                  f"| own z_P | {c['own']:.3f} |", f"| another model's z_P | {c['shuffled']:.3f} |",
+                  f"| null | {c['null']:.3f} |", "",
+                  f"Information from the condition: {c['gain_over_shuffled']:.3f} nats per masked token over a "
+                  f"wrong z_P, {c['gain_over_null']:.3f} over none.", ""]
+    if e:
+        lines += ["## Does z_P carry shape?", "", "| query -> keys | top-1 | top-5 |", "|---|---|---|"]
+        lines += [f"| {k.replace('_', ' ')} | {v['top1']:.3f} | {v['top5']:.3f} |" for k, v in e.items()]
+        lines.append("")
+    if cb:
+        lines += ["## Codebooks and sequences", "", "| level | codes used | of |", "|---|---|---|"]
+        lines += [f"| {lv} | {cb[lv]['used']} | {cb[lv]['codebook_size']} |" for lv in ("eb", "sp", "cc")]
+        lines += ["", f"Sequence length {cb['seq_len']} (mean {cb['length']['mean_real_tokens']:.1f} real tokens, "
+                      f"max {cb['length']['max_real_tokens']}).", ""]
+    if im:
+        views = ", ".join("-" if v is None else f"{100 * v:.2f}" for v in im["per_view"])
+        lines += ["## The image side", "", f"Chamfer x10^2 of the predicted cloud to the ground truth, per view: "
+                                           f"{views}; all views fused (`fuse_views`, an equal share of each view's points): "
+                                           f"{100 * im['fused']:.2f}; all views averaged point by point: "
+                                           f"{100 * im['averaged']:.2f}.", ""]
+    if gd:
+        lines += ["## Guidance scale (points setting, best of 4, 20 steps)", "",
+                  "| scale | mean CD x10^2 | valid share |", "|---|---|---|"]
+        for scale, v in gd.items():
+            cd = "-" if v["mean_cd"] is None else f"{100 * v['mean_cd']:.2f}"
+            lines.append(f"| {scale} | {cd} | {v['valid_share']:.2f} |")
+        lines.append("")
+    return "\n".join(lines)
