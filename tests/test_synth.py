@@ -161,3 +161,10 @@ def test_unknown_family_raises_value_error():
         synth.generate(3, families=["flange", "sprocket"])
     with pytest.raises(ValueError):
         synth.generate(3, families=[])
+
+
+def test_family_of_reads_a_generated_parts_name():
+    from img2cadseq.cad.synth import FAMILIES, family_of, part_name
+    for i in range(len(FAMILIES)):
+        assert family_of(part_name(i, seed=7)) == FAMILIES[i]
+    assert family_of("00000007") is None and family_of("flange_x_00001") is None and family_of("gear_0_00001") is None

@@ -840,6 +840,13 @@ def part_name(index: int, seed: int = 0, families: Sequence[str] | None = None) 
     return f"{families[index % len(families)]}_{seed}_{index:05d}"
 
 
+def family_of(name: str) -> str | None:
+    """The family of a generated part's name (`part_name`), None for any other id."""
+    head, _, rest = name.rpartition("_")
+    family, _, seed = head.rpartition("_")
+    return family if family in _BUILDERS and seed.isdigit() and rest.isdigit() else None
+
+
 def generate_part(index: int, seed: int = 0, families: Sequence[str] | None = None) -> CADProgram:
     """Part `index` of the batch `generate(n, seed, families)`, for any n > index."""
     families = _checked_families(families)

@@ -72,7 +72,7 @@ def setting_table(metrics: dict, setting: str) -> str:
     return "\n".join(lines)
 
 
-def report_markdown(metrics: dict) -> str:
+def report_markdown(metrics: dict, records: dict | None = None) -> str:
     parts = [f"# Evaluation of `{metrics['run']}`", "",
              f"Data `{metrics['data']}`, {metrics['split']} split: {metrics['models']} models; "
              f"{metrics['candidates']} candidates per input, {metrics['steps']} sampling steps, "
@@ -98,6 +98,7 @@ def report_markdown(metrics: dict) -> str:
                       f"{m.get('repeats', '-')} draws of {m.get('subset_size', '-')} of the "
                       f"{m.get('reference_shapes', '-')} held-out shapes against up to 3x as many valid samples.", ""]
     parts += intervals_section(metrics)
+    parts += family_section(records or {})
     parts += ["## How each figure is computed", "",
               "- CD: unsquared Chamfer distance, the sum of the two mean nearest distances, between 10,000 points "
               "sampled on each surface, both shapes normalised (box centred, largest half-extent 0.75).",
@@ -167,6 +168,40 @@ def intervals_section(metrics: dict) -> list[str]:
                               f"{'met' if ok else 'not met'}")
         if goal_lines:
             lines += ["**Unconditional goals** (full model)", "", *goal_lines, ""]
+    return lines
+
+
+FAMILY_METRICS = {"image": ("cd", "seg_acc"), "points": ("cd", "acc_err", "comp_err")}
+
+
+def family_section(records: dict) -> list[str]:
+    """Per generated-part family, each method's mean of the main metrics (models whose id
+    is not a generated part's are left out; nothing when none is)."""
+    from ..cad.synth import family_of
+    lines = []
+    for setting, keys in FAMILY_METRICS.items():
+        table: dict = {}
+        for r in records.get(setting, []):
+            family = family_of(r["id"])
+            if family is not None and "metrics" in r:
+                table.setdefault(family, {}).setdefault(r["method"], []).append(r["metrics"])
+        if not table:
+            continue
+        methods = list(dict.fromkeys(m for fam in table.values() for m in fam))
+        if not lines:
+            lines += ["## By part family", "", "Means over each family's scored models (count in brackets), "
+                      "scaled as the tables.", ""]
+        head = " | ".join(f"{m}: {k}" for m in methods for k in keys)
+        lines += [f"**{setting}**", "", f"| family | {head} |", "|---|" + "---|" * (len(methods) * len(keys))]
+        for family in sorted(table):
+            cells = []
+            for m in methods:
+                rows = table[family].get(m, [])
+                for k in keys:
+                    cells.append(f"{_fmt(np.mean([x[k] for x in rows]) * PAPER_SCALE[k])} ({len(rows)})" if rows
+                                 else "-")
+            lines.append(f"| {family} | " + " | ".join(cells) + " |")
+        lines.append("")
     return lines
 
 
@@ -242,6 +277,6 @@ def distributions_figure(records: dict, nearest: dict, path: Path) -> bool:
 
 def write_report(metrics: dict, records: dict, nearest: dict, out: Path, tile: int = 128) -> None:
     out = Path(out)
-    (out / "report.md").write_text(report_markdown(metrics))
+    (out / "report.md").write_text(report_markdown(metrics, records))
     grid_figure(records.get("image", []), out / "grid.png", tile)
     distributions_figure(records, nearest, out / "distributions.png")
