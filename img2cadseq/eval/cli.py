@@ -24,6 +24,8 @@ def add_evaluate_parser(top, train_baselines=None) -> None:
     p.add_argument("--max-models", type=int, default=0, help="evaluate this many held-out models (0: all)")
     p.add_argument("--points", type=int, default=10_000, help="surface points per shape (default 10,000)")
     p.add_argument("--steps", type=int, default=50, help="diffusion sampling steps (default 50)")
+    p.add_argument("--guidance", type=float, default=1.0,
+                   help="classifier-free guidance scale of every generative method (default 1 = none)")
     p.add_argument("--repeats", type=int, default=10, help="reference subsets drawn for MMD/COV/JSD (default 10)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--baselines", default=",".join(BASELINES),
@@ -56,5 +58,6 @@ def run_evaluate(args: argparse.Namespace, train_baselines=None) -> int:
     settings = SETTINGS if args.setting == "all" else (args.setting,)
     evaluate_run(args.run, data, settings, args.output, candidates=args.candidates, samples=args.samples,
                  max_models=args.max_models, seed=args.seed, steps=args.steps, n_points=args.points,
-                 baselines=names, repeats=args.repeats, split=args.split)
+                 baselines=names, repeats=args.repeats, split=args.split,
+                 guidance=args.guidance)
     return 0

@@ -52,9 +52,9 @@ def _best_program(cands) -> dict:
 class Methods:
     """The full model and whichever baselines are trained, loaded once."""
 
-    def __init__(self, run: Path, programs: dict, baselines, steps, log):
+    def __init__(self, run: Path, programs: dict, baselines, steps, log, guidance: float = 1.0):
         from ..pipeline import Reconstructor
-        self.full = Reconstructor(run, steps=steps)
+        self.full = Reconstructor(run, steps=steps, guidance_scale=guidance)
         self.missing = {}
         self.retrieval = self.flat = self.no_bridge = None
         for name in baselines:
@@ -66,9 +66,9 @@ class Methods:
             if name == "retrieval":
                 self.retrieval = Retrieval(self.full, programs)
             elif name == "flat_codebook":
-                self.flat = Reconstructor(baseline_dir(run, name), steps=steps)
+                self.flat = Reconstructor(baseline_dir(run, name), steps=steps, guidance_scale=guidance)
             elif name == "no_bridge":
-                self.no_bridge = NoBridgeReconstructor(run, steps=steps)
+                self.no_bridge = NoBridgeReconstructor(run, steps=steps, guidance_scale=guidance)
         for name, why in self.missing.items():
             log(f"baseline {name}: {why}")
 
@@ -210,7 +210,8 @@ def add_intervals(metrics: dict, records: dict) -> None:
 def evaluate_run(run: str | Path, data: str | Path | None = None, settings=SETTINGS, out: str | Path | None = None,
                  candidates: int = 8, samples: int = 0, max_models: int = 0, seed: int = 0, steps: int | None = 50,
                  n_points: int = M.IMAGE_POINTS, baselines=BASELINES, repeats: int = 10, truncation: float = 0.8,
-                 grid_rows: int = 8, render_size: int = 128, split: str = "auto", log=print) -> dict:
+                 grid_rows: int = 8, render_size: int = 128, split: str = "auto", guidance: float = 1.0,
+                 log=print) -> dict:
     """Evaluate `run` (see the module docstring); writes OUT/metrics.json, OUT/per_model.json,
     OUT/report.md and the figures, and returns the metrics. OUT defaults to <run>/eval."""
     from ..ray_session import ray_session
@@ -225,6 +226,8 @@ def evaluate_run(run: str | Path, data: str | Path | None = None, settings=SETTI
     unknown = [b for b in baselines if b not in BASELINES]
     if unknown:
         raise ConfigError(f"unknown baseline {unknown[0]!r}; known: {', '.join(BASELINES)}")
+    if not guidance > 0:
+        raise ConfigError(f"--guidance must be positive, got {guidance}")
     if candidates < 1 or n_points < 16 or samples < 0 or max_models < 0 or repeats < 1:
         raise ConfigError("--candidates and --repeats must be at least 1, --points at least 16, "
                           "--samples and --max-models not negative")
@@ -236,10 +239,11 @@ def evaluate_run(run: str | Path, data: str | Path | None = None, settings=SETTI
     t_start = time.time()
     metrics = {"run": str(run), "data": str(data), "split": split, "models": len(rows), "settings": list(settings),
                "candidates": candidates, "points_per_shape": n_points, "seed": seed, "steps": steps,
+               "guidance": guidance,
                "paper_scale": M.PAPER_SCALE, "baselines": {}}
     records, nearest = {}, {}
     with ray_session():
-        methods = Methods(run, ds.programs, baselines, steps, log)
+        methods = Methods(run, ds.programs, baselines, steps, log, guidance)
         for setting in settings:
             t0 = time.time()
             if setting == "unconditional":

@@ -75,7 +75,8 @@ def setting_table(metrics: dict, setting: str) -> str:
 def report_markdown(metrics: dict, records: dict | None = None) -> str:
     parts = [f"# Evaluation of `{metrics['run']}`", "",
              f"Data `{metrics['data']}`, {metrics['split']} split: {metrics['models']} models; "
-             f"{metrics['candidates']} candidates per input, {metrics['steps']} sampling steps, "
+             f"{metrics['candidates']} candidates per input, {metrics['steps']} sampling steps, guidance "
+             f"{metrics.get('guidance', 1.0):g}, "
              f"{metrics['points_per_shape']:,} surface points per shape for the conditioned metrics, seed "
              f"{metrics['seed']}. {metrics['seconds']:.0f} s in all.", "",
              "Paper rows are the paper's printed figures (DeepCAD/ABC test sets, full-size models); this run's "
