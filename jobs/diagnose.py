@@ -19,7 +19,7 @@ def main(argv=None) -> int:
     ap.add_argument("--data", help="the prepared data (default RUN/data)")
     ap.add_argument("--split", default="test", choices=("train", "val", "test"))
     ap.add_argument("--max-models", type=int, default=0, help="at most this many models (0: the whole split)")
-    ap.add_argument("--guidance-models", type=int, default=40, help="models in the guidance sweep")
+    ap.add_argument("--guidance-models", type=int, default=40, help="models in the guidance sweep (0: no sweep)")
     ap.add_argument("--out", help="output folder (default RUN/diagnostics)")
     args = ap.parse_args(argv)
     from img2cadseq.eval.diagnostics import diagnose, diagnostics_markdown

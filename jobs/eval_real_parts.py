@@ -55,6 +55,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", help="output folder")
     ap.add_argument("--candidates", type=int, default=8)
     ap.add_argument("--steps", type=int, default=50)
+    ap.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance scale (default 1)")
     args = ap.parse_args(argv)
     from img2cadseq.data.prepare import prepare
     from img2cadseq.eval.evaluate import evaluate_run
@@ -67,7 +68,7 @@ def main(argv=None) -> int:
             raise ConfigError(f"{args.input}: no such folder of DeepCAD JSON files")
         manifest = prepare(PrepareConfig(source="deepcad", input=args.input, output=str(out / "data")))
         evaluate_run(run, out / "data", settings=("image", "points"), out=out, candidates=args.candidates,
-                     steps=args.steps, baselines=(), split="all")
+                     steps=args.steps, baselines=(), split="all", guidance=args.guidance)
     except ConfigError as e:
         print(f"eval_real_parts: error: {e}", file=sys.stderr)
         return 2
@@ -78,7 +79,7 @@ def main(argv=None) -> int:
         if errors.is_file() else {}
     table = per_part_table(per_model, failed)
     (out / "real_parts.md").write_text(f"# Real DeepCAD parts through `{run}`\n\nInput `{args.input}`, "
-                                       f"{args.candidates} candidates, {args.steps} steps, view-0 renders of the "
+                                       f"{args.candidates} candidates, {args.steps} steps, guidance {args.guidance:g}, view-0 renders of the "
                                        f"project's renderer; CD scaled as the paper's tables.\n\n{table}\n")
     print(table)
     return 0

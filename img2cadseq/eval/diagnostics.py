@@ -181,11 +181,13 @@ def diagnose(run: str | Path, data: str | Path | None = None, split: str = "test
     ids = [m for m in split_ids if m in on_disk]
     tok_index = {m: i for i, m in enumerate(arrays["ids"].tolist())}
     out = {"run": str(run), "split": split, "models": len(ids)}
-    for name, fn in (("condition", lambda: condition_usage(run, ids, arrays["tokens"][[tok_index[m] for m in ids]])),
-                     ("embedding", lambda: embedding_retrieval(run, ids)),
-                     ("codebooks", lambda: codebook_usage(run)),
-                     ("image", lambda: image_clouds(run, data, ids)),
-                     ("guidance", lambda: guidance_sweep(run, data, ids[:guidance_models]))):
+    steps = [("condition", lambda: condition_usage(run, ids, arrays["tokens"][[tok_index[m] for m in ids]])),
+             ("embedding", lambda: embedding_retrieval(run, ids)),
+             ("codebooks", lambda: codebook_usage(run)),
+             ("image", lambda: image_clouds(run, data, ids))]
+    if guidance_models:
+        steps.append(("guidance", lambda: guidance_sweep(run, data, ids[:guidance_models])))
+    for name, fn in steps:
         t0 = time.time()
         out[name] = fn()
         log(f"diagnostics: {name} in {time.time() - t0:.0f} s: {out[name]}")
