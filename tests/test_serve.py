@@ -319,5 +319,14 @@ def test_the_page_uploads_a_render_shows_candidates_and_downloads_the_step(serve
             saved = tmp_path / "from-page.step"
             download.value.save_as(saved)
             assert saved.read_bytes().startswith(b"ISO-10303-21")
+            # three views of one part: one result, from the fused cloud
+            for v in (0, 2):
+                (tmp_path / f"view{v}.png").write_bytes(_render(run, view=v))
+            page.fill("#candidates", "2")
+            page.set_input_files("#files", [str(tmp_path / n) for n in ("view0.png", "render.png", "view2.png")])
+            page.check("#views")
+            page.click("#submit")
+            page.wait_for_selector("text=input (1 of 3 views)", timeout=120_000)
+            assert page.locator(".result").count() == 1 and page.locator(".result .cand").count() == 2
         finally:
             browser.close()

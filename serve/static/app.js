@@ -33,7 +33,7 @@ function showResult(item, file) {
   const input = el("div", { class: "input" });
   if (item.files.input) input.append(el("img", { src: item.files.input, alt: "input" }));
   else input.append(el("div", { class: "cand" }, `point file (${item.format})`));
-  input.append(el("div", {}, "input"));
+  input.append(el("div", {}, item.views > 1 ? `input (1 of ${item.views} views)` : "input"));
   row.append(input);
   for (const c of item.candidates) {
     const cell = el("div", { class: "cand" + (c.rank === 0 && c.valid ? " best" : ""), "data-rank": c.rank });
@@ -63,10 +63,12 @@ async function submit(event) {
   const files = Array.from($("files").files);
   if (!files.length) { $("status").textContent = "choose at least one file"; return; }
   const form = options();
-  const batch = files.length > 1;
+  const views = $("views").checked && files.length > 1;  // one part seen from several sides
+  const batch = files.length > 1 && !views;
   for (const f of files) form.append(batch ? "files" : "file", f, f.name);
   $("submit").disabled = true;
-  $("status").textContent = `reconstructing ${files.length} file(s)...`;
+  $("status").textContent = views ? `reconstructing one part from ${files.length} views...`
+                                  : `reconstructing ${files.length} file(s)...`;
   const t0 = performance.now();
   try {
     const response = await fetch(batch ? "/v1/reconstruct/batch" : "/v1/reconstruct", { method: "POST", body: form });
