@@ -17,7 +17,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", required=True)
     ap.add_argument("--data", help="the prepared data (default RUN/data)")
-    ap.add_argument("--split", default="test", choices=("train", "val", "test"))
+    ap.add_argument("--split", default="test", choices=("train", "val", "test", "heldout"),
+                    help="heldout: val and test")
     ap.add_argument("--max-models", type=int, default=0, help="at most this many models (0: the whole split)")
     ap.add_argument("--guidance-models", type=int, default=40, help="models in the guidance sweep (0: no sweep)")
     ap.add_argument("--out", help="output folder (default RUN/diagnostics)")

@@ -29,7 +29,8 @@ def test_diagnose_job_on_the_tiny_run(demo_run, tmp_path):
     assert d["codebooks"] == codebook_usage(run)
     assert set(d["guidance"]) == {"1", "2", "3"} and len(d["image"]["per_view"]) == 4
     md = (tmp_path / "diagnostics.md").read_text()
-    for title in ("Does the denoiser use z_P?", "Does z_P carry shape?", "Codebooks", "The image side", "Guidance"):
+    for title in ("Does the denoiser use z_P?", "Does z_P carry shape?", "Codebooks", "ceiling", "The image side",
+                  "Guidance"):
         assert title in md
     bad = subprocess.run([sys.executable, str(REPO / "jobs" / "diagnose.py"), "--run", str(tmp_path / "none")],
                          capture_output=True, text=True, timeout=120)

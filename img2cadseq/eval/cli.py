@@ -16,7 +16,7 @@ def add_evaluate_parser(top, train_baselines=None) -> None:
     p.add_argument("--data", help="the prepared data (default RUN/data)")
     p.add_argument("--setting", default="all", choices=(*SETTINGS, "all"))
     p.add_argument("--split", default="auto", choices=EVAL_SPLITS,
-                   help="models evaluated: auto (test, else val, else train), one split, or all")
+                   help="models evaluated: auto (test, else val, else train), one split, heldout (val + test) or all")
     p.add_argument("-o", "--output", help="output folder (default RUN/eval)")
     p.add_argument("--candidates", type=int, default=8, help="samples per input, best kept (default 8)")
     p.add_argument("--samples", type=int, default=0,

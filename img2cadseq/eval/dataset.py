@@ -9,7 +9,9 @@ import numpy as np
 from ..config import ConfigError
 
 
-EVAL_SPLITS = ("auto", "test", "val", "train", "all")
+SPLITS = ("train", "val", "test")
+# auto: test, else val, else train; heldout: val and test together; all: every model
+EVAL_SPLITS = ("auto", "test", "val", "train", "heldout", "all")
 
 
 class EvalData:
@@ -38,20 +40,21 @@ class EvalData:
 
     def heldout_rows(self, split: str = "auto") -> tuple[str, list[int]]:
         """(split, rows). "auto": the test split, else val, else train (a tiny set may hold
-        out nothing); "all": every model with a program (a folder of out-of-distribution
-        parts, say); or one named split."""
+        out nothing); "heldout": val and test; "all": every model with a program (a folder
+        of out-of-distribution parts, say); or one named split."""
         if split not in EVAL_SPLITS:
             raise ConfigError(f"unknown split {split!r}; known: {', '.join(EVAL_SPLITS)}")
-        if split == "all":
-            rows = [i for i, m in enumerate(self.images.ids) if m in self.programs]
+        if split in ("all", "heldout"):
+            keep = ("val", "test") if split == "heldout" else SPLITS
+            rows = [i for i, m in enumerate(self.images.ids) if m in self.programs and self.split_of[m] in keep]
             if rows:
-                return "all", rows
-        for name in ("test", "val", "train") if split == "auto" else (split,) if split != "all" else ():
+                return split, rows
+        for name in ("test", "val", "train") if split == "auto" else (split,) if split in SPLITS else ():
             rows = self.rows(name)
             if rows:
                 return name, rows
         raise ConfigError(f"{self.root}: no models with a program to evaluate"
-                          + ("" if split in ("auto", "all") else f" in the {split} split"))
+                          + ("" if split == "auto" else f" in the {split} split"))
 
     def item(self, row: int) -> dict:
         """{"id", "image" (H, W, 3) uint8, "points" (N, 3) float32}."""

@@ -10,6 +10,9 @@
   resampling?), and a predicted view's z_P against the ground-truth ones (what the
   image side keeps).
 - codebooks: codes used per level by the training sequences, and the sequence lengths.
+- ceiling: each held-out model's own token sequence decoded by the codebooks and
+  compiled, against its ground truth: the best the generator could do with perfect
+  tokens (compile rate, CD). A low ceiling caps every reconstruction.
 - image: Chamfer distance (unsquared, normalised frame) of each view's predicted cloud,
   and of the fused clouds of all views, to the ground-truth cloud.
 - guidance: best-of-k Chamfer to the given cloud (points setting) for a few guidance
@@ -116,6 +119,26 @@ def codebook_usage(run: Path) -> dict:
     return out
 
 
+def tokenizer_ceiling(run: Path, data: Path, ids: list[str], n_points: int = 2000) -> dict:
+    """{"models", "compiled", "mean_cd", "median_cd"}: the held-out models' own tokens
+    through the decoders (module docstring), scored like the evaluation (fewer points)."""
+    from ..eval.dataset import EvalData
+    from ..eval.tasks import pair_metrics
+    from ..runs import load_tokenizer
+    arrays, layout = load_tokens(run)
+    index = {m: i for i, m in enumerate(arrays["ids"].tolist())}
+    programs = load_tokenizer(run, seq_len=layout.seq_len).decode(arrays["tokens"][[index[m] for m in ids]],
+                                                                 name_prefix="ceiling")
+    truth = EvalData(data).programs
+    cds = []
+    for i, (m, prog) in enumerate(zip(ids, programs)):
+        r = pair_metrics(prog, truth[m], n_points, i)
+        if "metrics" in r:
+            cds.append(r["metrics"]["cd"])
+    return {"models": len(ids), "compiled": len(cds) / max(len(ids), 1),
+            "mean_cd": float(np.mean(cds)) if cds else None, "median_cd": float(np.median(cds)) if cds else None}
+
+
 @torch.no_grad()
 def image_clouds(run: Path, data: Path, ids: list[str], n_views: int = 4) -> dict:
     """Chamfer of each view's predicted cloud, and of all views fused, to the ground truth."""
@@ -171,11 +194,12 @@ def diagnose(run: str | Path, data: str | Path | None = None, split: str = "test
     run = Path(run)
     data = Path(data) if data else run / "data"
     arrays, _ = load_tokens(run)
-    split_ids = [m for m, s in zip(arrays["ids"].tolist(), arrays["splits"].tolist()) if s == split]
+    wanted = ("val", "test") if split == "heldout" else (split,)
+    split_ids = [m for m, s in zip(arrays["ids"].tolist(), arrays["splits"].tolist()) if s in wanted]
     if not split_ids:
         raise ConfigError(f"{run}/tokens: no {split} models")
-    if max_models:
-        split_ids = split_ids[:max_models]
+    if max_models:  # spread over the split, as the evaluation's --max-models
+        split_ids = split_ids[::max(1, len(split_ids) // max_models)][:max_models]
     ds = EvalData(data)
     on_disk = set(ds.images.ids)
     ids = [m for m in split_ids if m in on_disk]
@@ -184,6 +208,7 @@ def diagnose(run: str | Path, data: str | Path | None = None, split: str = "test
     steps = [("condition", lambda: condition_usage(run, ids, arrays["tokens"][[tok_index[m] for m in ids]])),
              ("embedding", lambda: embedding_retrieval(run, ids)),
              ("codebooks", lambda: codebook_usage(run)),
+             ("ceiling", lambda: tokenizer_ceiling(run, data, ids)),
              ("image", lambda: image_clouds(run, data, ids))]
     if guidance_models:
         steps.append(("guidance", lambda: guidance_sweep(run, data, ids[:guidance_models])))
@@ -195,7 +220,8 @@ def diagnose(run: str | Path, data: str | Path | None = None, split: str = "test
 
 
 def diagnostics_markdown(d: dict) -> str:
-    c, e, cb, im, gd = (d.get(k, {}) for k in ("condition", "embedding", "codebooks", "image", "guidance"))
+    c, e, cb, im, gd, ce = (d.get(k, {}) for k in ("condition", "embedding", "codebooks", "image", "guidance",
+                                                     "ceiling"))
     lines = [f"# Diagnostics of `{d['run']}` ({d['split']} split, {d['models']} models)", ""]
     if c:
         lines += ["## Does the denoiser use z_P?", "",
@@ -215,6 +241,10 @@ def diagnostics_markdown(d: dict) -> str:
         lines += [f"| {lv} | {cb[lv]['used']} | {cb[lv]['codebook_size']} |" for lv in ("eb", "sp", "cc")]
         lines += ["", f"Sequence length {cb['seq_len']} (mean {cb['length']['mean_real_tokens']:.1f} real tokens, "
                       f"max {cb['length']['max_real_tokens']}).", ""]
+    if ce:
+        cd = "-" if ce["mean_cd"] is None else f"{100 * ce['mean_cd']:.2f} (median {100 * ce['median_cd']:.2f})"
+        lines += ["## The tokenizer's ceiling", "", f"Each held-out model's own tokens, decoded and compiled: "
+                  f"{100 * ce['compiled']:.1f}% compile, CD x10^2 {cd} to the ground truth (2,000 points).", ""]
     if im:
         views = ", ".join("-" if v is None else f"{100 * v:.2f}" for v in im["per_view"])
         lines += ["## The image side", "", f"Chamfer x10^2 of the predicted cloud to the ground truth, per view: "
