@@ -256,20 +256,20 @@ def evaluate_candidate(index: int, seq: list[int], program, target: np.ndarray |
     return Candidate(0, index, seq, True, "", cd, info.faces, program, shape)
 
 
-def fuse_views(clouds: list[np.ndarray], n: int, seed: int = 0) -> np.ndarray:
-    """The clouds predicted from several views of one part, each (N_i, 3) in the
-    normalised frame (the model predicts the part's own frame whatever the camera) ->
-    (n, 3) float32: an equal share of points from each view, drawn without replacement
-    from its own stream (`seed`), so that no view dominates. One cloud of n points comes
-    back unchanged."""
+def fuse_views(clouds: list[np.ndarray]) -> np.ndarray:
+    """The clouds predicted from several views of one part, each (N, 3) in the normalised
+    frame (the model predicts the part's own frame whatever the camera) -> (N, 3) float32,
+    averaged point by point: point i of every view comes from the same decoder query.
+    Measured on 150 held-out models of the cpu run (`jobs/diagnose.py`, the image side):
+    Chamfer x10^2 to the ground truth 17.7-18.1 from one view, 17.4 averaged over four,
+    18.8 for an equal share of each view's points (a union blurs). One cloud comes back
+    unchanged."""
     clouds = [np.asarray(c, np.float32) for c in clouds]
     if not clouds:
         raise ValueError("fuse_views: no clouds")
-    if len(clouds) == 1 and len(clouds[0]) == n:
-        return clouds[0]
-    rng = np.random.default_rng([seed, len(clouds)])
-    shares = [n // len(clouds) + (v < n % len(clouds)) for v in range(len(clouds))]
-    return np.concatenate([c[rng.choice(len(c), k, replace=k > len(c))] for c, k in zip(clouds, shares)])
+    if len({c.shape for c in clouds}) != 1:
+        raise ValueError(f"fuse_views: clouds of different shapes {sorted({c.shape for c in clouds})}")
+    return clouds[0] if len(clouds) == 1 else np.mean(clouds, axis=0).astype(np.float32)
 
 
 @torch.no_grad()
@@ -319,18 +319,18 @@ class Reconstructor:
         """image: (S, S, 3) uint8 (`load_image`); resized to the model's input size."""
         return self.reconstruct_views([image], candidates, seed)
 
-    def predict_views(self, images: list[np.ndarray], seed: int = 0) -> np.ndarray:
+    def predict_views(self, images: list[np.ndarray]) -> np.ndarray:
         """Several photos of one part, each (S_i, S_i, 3) uint8 -> one fused (N, 3) cloud
         (`fuse_views`); one image gives its own predicted cloud."""
         if self.image2points is None:
             raise ConfigError(f"{self.run}: no image -> points model (train jobs/train_image2points.py)")
         batch = np.stack([resize_square(im, self.image_size) for im in images])
         clouds = predict_points(self.image2points, batch)
-        return fuse_views(list(clouds), clouds.shape[1], seed)
+        return fuse_views(list(clouds))
 
     def reconstruct_views(self, images: list[np.ndarray], candidates: int = 8, seed: int = 0) -> Reconstruction:
         """One part from one or several photos (views); ranked against the fused cloud."""
-        return self.reconstruct_cloud(self.predict_views(images, seed), candidates, seed)
+        return self.reconstruct_cloud(self.predict_views(images), candidates, seed)
 
     def reconstruct_points(self, points: np.ndarray, candidates: int = 8, seed: int = 0) -> Reconstruction:
         normalised, scale, translate = normalize_points(np.asarray(points, np.float64))

@@ -223,7 +223,7 @@ class Ingress:
             Image.fromarray(upload.data).save(folder / "input.png")
             clouds = await asyncio.gather(*(self._call(self.i2p.predict, resize_square(u.data, size))
                                             for u in uploads))
-            cloud = fuse_views(clouds, len(clouds[0]), opts["seed"])
+            cloud = fuse_views(clouds)
             lap("image_to_points_s")
         else:
             normalised, scale, translate = normalize_points(upload.data)

@@ -157,16 +157,13 @@ def test_size_mm_fixes_the_scale_of_every_file(tmp_path):
     np.testing.assert_allclose(sorted(map(float, r.stdout.split())), [20.0, 60.0, 80.0], rtol=1e-4)
 
 
-def test_fuse_views_takes_an_equal_share_of_each_view():
-    a, b, c = (np.full((10, 3), v, np.float32) for v in (1.0, 2.0, 3.0))
+def test_fuse_views_averages_point_by_point():
+    a, b, c = (np.full((10, 3), v, np.float32) for v in (1.0, 2.0, 6.0))
     one = np.arange(30, dtype=np.float32).reshape(10, 3)
-    assert fuse_views([one], 10) is not None and np.array_equal(fuse_views([one], 10), one)
-    fused = fuse_views([a, b, c], 10, seed=4)
-    assert fused.shape == (10, 3) and fused.dtype == np.float32
-    assert sorted(np.unique(fused[:, 0], return_counts=True)[1].tolist()) == [3, 3, 4]
-    assert np.array_equal(fused, fuse_views([a, b, c], 10, seed=4))
-    # a view's points are drawn without replacement: all distinct when it has enough
-    ramp = [np.arange(30, dtype=np.float32).reshape(10, 3) + 100 * v for v in range(2)]
-    assert len(np.unique(fuse_views(ramp, 10)[:, 0])) == 10
-    with pytest.raises(ValueError):
-        fuse_views([], 10)
+    assert np.array_equal(fuse_views([one]), one)
+    fused = fuse_views([a, b, c])
+    assert fused.shape == (10, 3) and fused.dtype == np.float32 and np.allclose(fused, 3.0)
+    with pytest.raises(ValueError, match="no clouds"):
+        fuse_views([])
+    with pytest.raises(ValueError, match="different shapes"):
+        fuse_views([a, one[:5]])

@@ -159,9 +159,10 @@ def image_clouds(run: Path, data: Path, ids: list[str], n_views: int = 4) -> dic
             if mask[v]:
                 per_view[v].append(float(chamfer_distance(clouds[v], gt, squared=False)))
         real = [clouds[v] for v in range(n_views) if mask[v]]
-        fused.append(float(chamfer_distance(fuse_views(real, clouds.shape[1]), gt, squared=False)))
-        # the alternative fusion: point i of every view's cloud comes from the same decoder query
-        averaged.append(float(chamfer_distance(np.mean(real, axis=0), gt, squared=False)))
+        averaged.append(float(chamfer_distance(fuse_views(real), gt, squared=False)))
+        # the alternative fusion: an equal share of each view's points (their union, thinned)
+        union = np.concatenate([c[v::len(real)] for v, c in enumerate(real)])
+        fused.append(float(chamfer_distance(union, gt, squared=False)))
     return {"per_view": [float(np.mean(v)) if v else None for v in per_view], "fused": float(np.mean(fused)),
             "averaged": float(np.mean(averaged)), "models": len(ids)}
 
@@ -248,9 +249,9 @@ def diagnostics_markdown(d: dict) -> str:
     if im:
         views = ", ".join("-" if v is None else f"{100 * v:.2f}" for v in im["per_view"])
         lines += ["## The image side", "", f"Chamfer x10^2 of the predicted cloud to the ground truth, per view: "
-                                           f"{views}; all views fused (`fuse_views`, an equal share of each view's points): "
-                                           f"{100 * im['fused']:.2f}; all views averaged point by point: "
-                                           f"{100 * im['averaged']:.2f}.", ""]
+                                           f"{views}; all views averaged point by point (`fuse_views`): "
+                                           f"{100 * im['averaged']:.2f}; an equal share of each view's points: "
+                                           f"{100 * im['fused']:.2f}.", ""]
     if gd:
         lines += ["## Guidance scale (points setting, best of 4, 20 steps)", "",
                   "| scale | mean CD x10^2 | valid share |", "|---|---|---|"]
