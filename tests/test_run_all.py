@@ -142,7 +142,7 @@ def test_reconstruct_a_point_cloud_file(demo_run, tmp_path):
     (lambda p: p.write_bytes(b""), ["IMG"], "not a readable image"),
     (None, ["missing.png"], "no such file"),
     (lambda p: p.write_text("0 0 0\n1 nan 1\n" * 20), ["--points", "IMG"], "NaN"),
-    (None, [], "give either an IMAGE or --points"),
+    (None, [], "give either IMAGE (one or several views of one part) or --points"),
 ])
 def test_reconstruct_bad_input_is_one_line_and_exit_2(tmp_path, make, args, message):
     path = tmp_path / ("cloud.xyz" if "--points" in args else "photo.png")

@@ -163,7 +163,9 @@ def _malformed(url, png: bytes):
     rq.append(("text as png", dict(method="POST", url=post, files={"file": ("t.png", b"hello world\n")})))
     rq.append(("50k x 50k header", dict(method="POST", url=post, files={"file": ("bomb.png", big_header)})))
     rq.append(("wrong field", dict(method="POST", url=post, files={"image": ("a.png", png)})))
-    rq.append(("two files", dict(method="POST", url=post, files=[("file", ("a.png", png)), ("file", ("b.png", png))])))
+    rq.append(("nine views", dict(method="POST", url=post, files=[("file", (f"{i}.png", png)) for i in range(9)])))
+    rq.append(("views with a point file", dict(method="POST", url=post, files=[
+        ("file", ("a.png", png)), ("file", ("c.xyz", b"0 0 0\n1 2 3\n" * 20))])))
     rq.append(("file as text", dict(method="POST", url=post, data={"file": "just a string"})))
     rq.append(("nan points", dict(method="POST", url=post, files={"file": ("c.xyz", b"0 0 0\n1 nan 1\n" * 20)})))
     rq.append(("oversized body", dict(method="POST", url=post, files={"file": ("big.png", b"\x89PNG" + b"0" * 9_000_000)})))

@@ -176,8 +176,8 @@ def diffusion_profile(name: str) -> DiffusionStageConfig:
         return DiffusionStageConfig()
     if name == "cpu":
         return DiffusionStageConfig(
-            # the condition as 4 cross-attention tokens and in adaLN (issue 14: with one token,
-            # the point-conditioned samples landed far from their clouds)
+            # the condition as 4 cross-attention tokens and in adaLN: on the cpu run's held-out
+            # models it is worth 0.31 nats per masked token (jobs/diagnose.py; README)
             model=DiffusionConfig(vocab_size=0, seq_len=0, width=128, depth=3, heads=4, cond_dim=128,
                                   cond_tokens=4, cond_adaln=True),
             truth_share=0.5,
@@ -185,8 +185,9 @@ def diffusion_profile(name: str) -> DiffusionStageConfig:
                                    checkpoint_every=500, log_every=50),
             resources=TrainResources(**_CPU_RESOURCES))
     return DiffusionStageConfig(
-        model=DiffusionConfig(vocab_size=0, seq_len=0, width=32, depth=1, heads=2, cond_dim=32,
-                              cond_tokens=2, cond_adaln=True),
+        # one condition token: in 40 steps the tiny model with 2 tokens + adaLN learned the
+        # sequences' structure less well (most samples of the test run were not programs)
+        model=DiffusionConfig(vocab_size=0, seq_len=0, width=32, depth=1, heads=2, cond_dim=32),
         schedule=TrainSchedule(epochs=10**6, max_steps=40, batch_size=16, lr=2e-3, warmup_steps=5,
                                checkpoint_every=20, log_every=10),
         resources=TrainResources(num_workers=1, cpus_per_worker=1.0, use_gpu=False, max_failures=1))
