@@ -3,7 +3,8 @@ metadata only (`runs.SHIPPED_FILES`), no optimiser state, no Ray checkpoints, no
 
 Every model file is loaded with weights_only=True and written again holding only its
 exported keys, so what ships is plain data whatever the run folder held. The evaluation
-report (eval/report.md, metrics.json, grid.png) comes along when the run has one, and
+report (eval/: report.md, metrics.json, grid.png), the diagnostics (jobs/diagnose.py) and
+the real parts' table (jobs/eval_real_parts.py) come along when the run has them, and
 MANIFEST.json lists each file's size and sha256.
 """
 from __future__ import annotations
@@ -21,7 +22,9 @@ from .runs import SHIPPED_FILES, load_plain
 # the keys each export may hold (anything else, an optimiser's state for one, stays behind)
 EXPORT_KEYS = {"kind", "config", "codec", "state_dict", "metrics", "condition", "layout", "point_config",
                "sequence_config", "lora", "model", "extra"}
-REPORT_FILES = ("eval/report.md", "eval/metrics.json", "eval/grid.png", "eval/distributions.png")
+REPORT_FILES = ("eval/report.md", "eval/metrics.json", "eval/grid.png", "eval/distributions.png",
+                "diagnostics/diagnostics.md", "diagnostics/diagnostics.json", "diagnostics_flat/diagnostics.md",
+                "eval_real_parts/real_parts.md", "eval_real_parts/metrics.json")
 
 
 def _sha256(path: Path) -> str:
