@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from ..config import ConfigError
-from ..runs import RunLayout, load_alignment, load_diffusion, load_image2points, load_tokens
+from ..runs import RunLayout, load_diffusion, load_image2points, load_tokens
 
 
 def _bank(run: Path, ids: list[str]):
@@ -119,17 +119,17 @@ def codebook_usage(run: Path) -> dict:
     return out
 
 
-def tokenizer_ceiling(run: Path, data: Path, ids: list[str], n_points: int = 2000) -> dict:
+def tokenizer_ceiling(run: Path, ds, ids: list[str], n_points: int = 2000) -> dict:
     """{"models", "compiled", "mean_cd", "median_cd"}: the held-out models' own tokens
-    through the decoders (module docstring), scored like the evaluation (fewer points)."""
-    from ..eval.dataset import EvalData
+    through the decoders (module docstring), scored like the evaluation (fewer points).
+    ds: the run's data as an `EvalData`."""
     from ..eval.tasks import pair_metrics
     from ..runs import load_tokenizer
     arrays, layout = load_tokens(run)
     index = {m: i for i, m in enumerate(arrays["ids"].tolist())}
     programs = load_tokenizer(run, seq_len=layout.seq_len).decode(arrays["tokens"][[index[m] for m in ids]],
                                                                  name_prefix="ceiling")
-    truth = EvalData(data).programs
+    truth = ds.programs
     cds = []
     for i, (m, prog) in enumerate(zip(ids, programs)):
         r = pair_metrics(prog, truth[m], n_points, i)
@@ -167,12 +167,10 @@ def image_clouds(run: Path, data: Path, ids: list[str], n_views: int = 4) -> dic
             "averaged": float(np.mean(averaged)), "models": len(ids)}
 
 
-def guidance_sweep(run: Path, data: Path, ids: list[str], scales=(1.0, 2.0, 3.0), k: int = 4, steps: int = 20,
+def guidance_sweep(run: Path, ds, ids: list[str], scales=(1.0, 2.0, 3.0), k: int = 4, steps: int = 20,
                    seed: int = 0) -> dict:
-    """{scale: {"mean_cd", "valid_share"}}: best-of-k Chamfer to the given cloud."""
-    from ..eval.dataset import EvalData
+    """{scale: {"mean_cd", "valid_share"}}: best-of-k Chamfer to the given cloud (ds: `EvalData`)."""
     from ..pipeline import Reconstructor
-    ds = EvalData(data)
     index = {m: i for i, m in enumerate(ds.images.ids)}
     clouds = [ds.item(index[m])["points"] for m in ids]
     out = {}
@@ -209,10 +207,10 @@ def diagnose(run: str | Path, data: str | Path | None = None, split: str = "test
     steps = [("condition", lambda: condition_usage(run, ids, arrays["tokens"][[tok_index[m] for m in ids]])),
              ("embedding", lambda: embedding_retrieval(run, ids)),
              ("codebooks", lambda: codebook_usage(run)),
-             ("ceiling", lambda: tokenizer_ceiling(run, data, ids)),
+             ("ceiling", lambda: tokenizer_ceiling(run, ds, ids)),
              ("image", lambda: image_clouds(run, data, ids))]
     if guidance_models:
-        steps.append(("guidance", lambda: guidance_sweep(run, data, ids[:guidance_models])))
+        steps.append(("guidance", lambda: guidance_sweep(run, ds, ids[:guidance_models])))
     for name, fn in steps:
         t0 = time.time()
         out[name] = fn()
