@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -41,8 +42,23 @@ def export_run(run: str | Path, out: str | Path, extra: dict | None = None) -> d
     missing = [name for name in SHIPPED_FILES if not (run / name).is_file()]
     if missing:
         raise ConfigError(f"{run}: not a fully trained run (missing {', '.join(missing)})")
-    if out.exists():
-        shutil.rmtree(out)
+    # built beside `out` and swapped in at the end: an export killed midway (or a full disk)
+    # leaves the previous one whole, never a folder that looks complete and is not
+    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        manifest = _write_export(run, tmp, extra)
+        old = out.with_name(f".{out.name}.old{os.getpid()}")
+        if out.exists():
+            os.replace(out, old)
+        os.replace(tmp, out)
+        shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return manifest
+
+
+def _write_export(run: Path, out: Path, extra: dict | None) -> dict:
     files = {}
     for name in SHIPPED_FILES + tuple(n for n in REPORT_FILES if (run / n).is_file()):
         src, dst = run / name, out / name

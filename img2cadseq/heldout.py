@@ -99,7 +99,7 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
         def cd(c):
             if c is None or not c.valid:
                 return None
-            return float(chamfer_distance(surface_points(c.shape, len(gt), rng), gt, squared=False))
+            return float(chamfer_distance(surface_points(c.solid(), len(gt), rng), gt, squared=False))
 
         others = [j for j in train_rows if j != i]  # never the model itself (tiny sets hold out nothing)
         other = ds.item(int(rng.choice(others)))["points"] if others else None
@@ -115,7 +115,7 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
             truth = render_shape(kernel.compile_program(program), sheet_size)
         except Exception as e:  # the sheet shows a crossed tile; the scores above do not need it
             log(f"{model_id}: no ground-truth render ({type(e).__name__})")
-        recon_img = render_shape(r.best.shape, sheet_size) if r.best is not None else None
+        recon_img = render_shape(r.best.solid(), sheet_size) if r.best is not None else None
         example_sheet([image, points_image(r.coarse_points, r.scores, sheet_size), recon_img, truth],
                       ["input", "predicted points", "reconstruction", "ground truth"], sheet_size).save(
             out / f"{model_id}.png")

@@ -15,6 +15,11 @@ import multiprocessing
 import threading
 import time
 
+# what the OpenCascade work of the evaluation and the reconstructor imports, loaded by the
+# child before its first call so that no model's time limit pays for cadquery's imports
+OCC_PRELOAD = ("img2cadseq.cad.kernel", "img2cadseq.cad.deepcad_json", "img2cadseq.eval.metrics",
+               "img2cadseq.pipeline")
+
 
 class WorkerTimeout(Exception):
     """The call ran past its time limit; the child that ran it was killed."""
@@ -112,3 +117,29 @@ class IsolatedWorker:
                 if self._proc.is_alive():
                     self._proc.kill()
                 self._proc = self._conn = None
+
+
+def failure_reason(e: Exception) -> str:
+    """An error row's reason for a limited call that failed: "Timeout: ...",
+    "WorkerCrashed: ...", or the function's own exception type and message."""
+    if isinstance(e, WorkerTimeout):
+        return f"Timeout: {e}"
+    if isinstance(e, WorkerCrashed):
+        return f"WorkerCrashed: {e}"
+    if isinstance(e, WorkerError):
+        return f"{e.type_name}: {e}"
+    return f"{type(e).__name__}: {e}"
+
+
+_PROCESS_WORKERS: dict[tuple[str, ...], IsolatedWorker] = {}
+_PROCESS_LOCK = threading.Lock()
+
+
+def process_worker(preload: tuple[str, ...] = OCC_PRELOAD) -> IsolatedWorker:
+    """This process's IsolatedWorker for `preload`, created on first use: a Ray worker
+    process keeps its child from one task to the next."""
+    with _PROCESS_LOCK:
+        worker = _PROCESS_WORKERS.get(tuple(preload))
+        if worker is None:
+            worker = _PROCESS_WORKERS[tuple(preload)] = IsolatedWorker(preload)
+        return worker

@@ -29,6 +29,9 @@ from .config import ConfigError
 MAX_IMAGE_PIXELS = 40_000_000      # a larger "photo" is refused (decompression bombs, mistakes)
 MIN_IMAGE_SIDE = 8
 MIN_POINTS = 16
+# a candidate's compile (and its Chamfer points) past this is a Timeout; the slowest valid
+# programs measured compile in well under a second (perf-notes), so 20 s is only ever a hang
+COMPILE_TIMEOUT_S = 20.0
 IMAGE_UNIT_MM = 100.0              # as compile_check.UNIT_MM
 POINT_FILE_SUFFIXES = (".ply", ".xyz", ".txt", ".csv", ".npy", ".pts", ".obj", ".off")
 
@@ -106,9 +109,9 @@ def load_points(path: str | Path) -> np.ndarray:
             pts = np.asarray(trimesh.load(path, process=False).vertices)
         else:
             pts = np.loadtxt(path, delimiter="," if suffix == ".csv" else None, ndmin=2)[:, :3]
+        pts = np.asarray(pts, dtype=np.float64)  # an .npy of strings or records fails here
     except Exception as e:  # every reader has its own error types
         raise InputError(f"{path}: not a readable point file ({type(e).__name__}: {str(e)[:120]})") from None
-    pts = np.asarray(pts, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise InputError(f"{path}: expected N x 3 coordinates, got shape {pts.shape}")
     pts = pts[:, :3]
@@ -154,7 +157,16 @@ class Candidate:
     chamfer: float | None = None          # to the condition cloud, normalised frame
     faces: int = 0
     program: object = None                 # CADProgram (normalised frame) when it decoded
-    shape: object = None                   # TopoDS_Shape when valid
+    shape: object = None                   # TopoDS_Shape when valid and compiled here (see solid())
+
+    def solid(self):
+        """The valid candidate's TopoDS_Shape; one checked in a child process under the time
+        limit is compiled again here on first use (it finished there, and compiling is
+        deterministic)."""
+        if self.shape is None and self.valid:
+            from .cad import kernel
+            self.shape = kernel.compile_valid(self.program)[0]
+        return self.shape
 
     def summary(self) -> dict:
         return {"rank": self.rank, "sample": self.sample, "valid": self.valid, "reason": self.reason, "chamfer": self.chamfer,
@@ -185,13 +197,20 @@ class CandidateSampler:
     to programs, compiled, and ranked valid first, then by the Chamfer distance of each
     valid solid to `target` (a cloud in the normalised frame; without one, valid ones keep
     their sampling order). Used by the reconstructor, the evaluation baselines and, one
-    step at a time (`sample_tokens`, `decode`, `evaluate`, `rank`), by the server."""
+    step at a time (`sample_tokens`, `decode`, `evaluate`, `rank`), by the server.
+
+    With `compile_timeout_s`, each candidate compiles in a child process of its own
+    (`isolated.process_worker`) under that limit: one that OpenCascade never finishes is
+    an invalid candidate with reason Timeout, and the child is replaced. None compiles
+    in this process, with no limit.
+    """
 
     def __init__(self, diffusion, tokenizer, steps: int | None = 50, truncation: float = 0.8,
-                 guidance_scale: float = 1.0, rank_points: int = 2048):
+                 guidance_scale: float = 1.0, rank_points: int = 2048,
+                 compile_timeout_s: float | None = COMPILE_TIMEOUT_S):
         self.diffusion, self.tokenizer = diffusion, tokenizer
         self.steps, self.truncation, self.guidance_scale = steps, truncation, guidance_scale
-        self.rank_points = rank_points
+        self.rank_points, self.compile_timeout_s = rank_points, compile_timeout_s
 
     @classmethod
     def load(cls, run: str | Path, device: torch.device, **options) -> tuple["CandidateSampler", dict]:
@@ -219,7 +238,16 @@ class CandidateSampler:
     def evaluate(self, index: int, seq: list[int], program, target: np.ndarray | None, seed: int) -> Candidate:
         """Compile one decoded candidate and, with a target cloud, its Chamfer distance to it
         (surface points drawn from a stream of its own: `seed` and its sampling index)."""
-        return evaluate_candidate(index, seq, program, target, seed, self.rank_points)
+        if self.compile_timeout_s is None or isinstance(program, Exception):
+            return evaluate_candidate(index, seq, program, target, seed, self.rank_points)
+        from .isolated import failure_reason, process_worker
+        try:
+            valid, reason, chamfer, faces = process_worker().call(
+                "img2cadseq.pipeline:_evaluate_in_child", index, program, target, seed, self.rank_points,
+                timeout=self.compile_timeout_s)
+        except Exception as e:  # Timeout, a crashed child, or what the function raised
+            valid, reason, chamfer, faces = False, failure_reason(e), None, 0
+        return Candidate(0, index, seq, valid, reason, chamfer, faces, program)
 
     @staticmethod
     def rank(cands: list[Candidate]) -> list[Candidate]:
@@ -256,6 +284,13 @@ def evaluate_candidate(index: int, seq: list[int], program, target: np.ndarray |
     return Candidate(0, index, seq, True, "", cd, info.faces, program, shape)
 
 
+def _evaluate_in_child(index: int, program, target: np.ndarray | None, seed: int, rank_points: int) -> tuple:
+    """evaluate_candidate as plain data (valid, reason, chamfer, faces): a shape does not
+    cross processes."""
+    c = evaluate_candidate(index, [], program, target, seed, rank_points)
+    return c.valid, c.reason, c.chamfer, c.faces
+
+
 def fuse_views(clouds: list[np.ndarray]) -> np.ndarray:
     """The clouds predicted from several views of one part, each (N, 3) in the normalised
     frame (the model predicts the part's own frame whatever the camera) -> (N, 3) float32,
@@ -287,14 +322,15 @@ class Reconstructor:
 
     def __init__(self, run: str | Path, device: str | torch.device | None = None, steps: int | None = 50,
                  truncation: float = 0.8, guidance_scale: float = 1.0, rank_points: int = 2048,
-                 image2points: bool = True):
+                 image2points: bool = True, compile_timeout_s: float | None = COMPILE_TIMEOUT_S):
         from .runs import RunLayout, load_alignment, load_image2points
         run = Path(run)
         self.run = run
         layout = RunLayout(run)
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.sampler, self.meta = CandidateSampler.load(run, self.device, steps=steps, truncation=truncation,
-                                                        guidance_scale=guidance_scale, rank_points=rank_points)
+                                                        guidance_scale=guidance_scale, rank_points=rank_points,
+                                                        compile_timeout_s=compile_timeout_s)
         if self.meta.get("condition") != "points":
             raise ConfigError(f"{layout.diffusion_model}: trained without the point condition "
                               f"(retrain it after jobs/train_align.py)")
@@ -424,7 +460,7 @@ def write_reconstruction(rec: Reconstruction, out_step: str | Path, all_candidat
     stem = out_step.with_suffix("")
 
     def write(c: Candidate, base: Path) -> dict:
-        return write_candidate(c.program, c.shape, base, rec.input_kind, rec.scale, rec.translate, size_mm)
+        return write_candidate(c.program, c.solid(), base, rec.input_kind, rec.scale, rec.translate, size_mm)
 
     report = {"input": rec.input_kind, "candidates": [c.summary() for c in rec.candidates],
               "units": units_note(rec.input_kind, size_mm), "best": None}

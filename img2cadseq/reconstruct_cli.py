@@ -62,9 +62,10 @@ def add_reconstruct_parsers(top) -> None:
                                     "sweep's best.json); options given here win")
     p.add_argument("--size-mm", type=float,
                    help="the part's longest side in mm (fixes an image's scale; default 1 unit = 100 mm)")
+    p.add_argument("--compile-timeout", type=float, default=None,
+                   help="seconds one candidate may take to compile before it counts as invalid with reason "
+                        "Timeout (default 20)")
     p.set_defaults(func=run_reconstruct)
-
-
 
     p = top.add_parser("serve", help="the batch-reconstruction HTTP endpoint (Ray Serve), as serve/config.yaml")
     p.add_argument("--checkpoint", help="run folder to serve (default: the config's; none there: the shipped model)")
@@ -75,20 +76,22 @@ def add_reconstruct_parsers(top) -> None:
 
 
 def run_reconstruct(args) -> int:
-    from .pipeline import InputError, Reconstructor, load_image, load_points, write_reconstruction
+    from .pipeline import COMPILE_TIMEOUT_S, InputError, Reconstructor, load_image, load_points, write_reconstruction
     from .runs import resolve_run
     if bool(args.image) == bool(args.points):
         raise InputError("give either IMAGE (one or several views of one part) or --points CLOUD")
     opts = reconstruct_options(args)
     if args.size_mm is not None and not args.size_mm > 0:
         raise InputError("--size-mm must be a positive length in mm")
+    if args.compile_timeout is not None and not args.compile_timeout > 0:
+        raise InputError("--compile-timeout must be a positive number of seconds")
     if not args.output.lower().endswith((".step", ".stp")):
         raise InputError(f"{args.output}: the output must be a .step file")
     # read the input before loading models, so a bad file fails fast
     points = load_points(args.points) if args.points else None
     images = [load_image(path) for path in args.image]
     rec = Reconstructor(resolve_run(args.checkpoint), steps=opts.steps, truncation=opts.truncation,
-                        guidance_scale=opts.guidance)
+                        guidance_scale=opts.guidance, compile_timeout_s=args.compile_timeout or COMPILE_TIMEOUT_S)
     if points is not None:
         result = rec.reconstruct_points(points, opts.candidates, args.seed)
     else:

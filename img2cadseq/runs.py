@@ -15,6 +15,7 @@ read through it and the loaders below, so nothing at inference imports `train/`.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -110,6 +111,28 @@ def resolve_run(run: str | Path | None) -> Path:
     return SHIPPED_RUN
 
 
+def save_plain(obj: dict, path: str | Path) -> None:
+    """torch.save to a temporary name beside `path`, then rename: a writer killed mid-write
+    (or a full disk) leaves the previous file, never a truncated one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _load_failure(e: Exception) -> str:
+    """The informative part of torch's refusal (its message is mostly advice to load with
+    weights_only=False, which is wrong advice for a file from someone else)."""
+    text = " ".join(str(e).split())
+    if "WeightsUnpickler error:" in text:
+        text = "a pickled object or instruction: " + text.split("WeightsUnpickler error:", 1)[1].split(" Check the")[0]
+    return f"{type(e).__name__}: {text.strip()[:160]}"
+
+
 def load_plain(path: str | Path) -> dict:
     """A torch file of tensors and plain data only (weights_only=True: a pickled object in
     it is refused with one line, and never runs)."""
@@ -119,9 +142,9 @@ def load_plain(path: str | Path) -> dict:
             warnings.simplefilter("ignore")
             return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises UnpicklingError, RuntimeError, EOFError, ... for what it refuses
-        reason = " ".join(str(e).split())[:160]
+        reason = _load_failure(e)
         raise ConfigError(f"{path}: not a plain torch export (loaded with weights_only=True, so only tensors "
-                          f"and plain data are accepted: {type(e).__name__}: {reason})") from None
+                          f"and plain data are accepted; refused {reason})") from None
 
 
 def _load_export(path: Path, kind: str, what: str) -> dict:

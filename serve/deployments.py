@@ -18,7 +18,7 @@ import asyncio
 import numpy as np
 from ray import serve
 
-from img2cadseq.isolated import IsolatedWorker, WorkerCrashed, WorkerError, WorkerTimeout
+from img2cadseq.isolated import IsolatedWorker, WorkerCrashed, WorkerError, WorkerTimeout, failure_reason
 
 
 def _torch_threads(n: int) -> None:
@@ -122,10 +122,8 @@ class CompileRank:
         job = {**job, "rank_points": self.rank_points}
         try:
             return await self._call("serve.work:evaluate", job)
-        except (WorkerTimeout, WorkerCrashed) as e:
-            reason = f"{'Timeout' if isinstance(e, WorkerTimeout) else 'WorkerCrashed'}: {e}"
-        except WorkerError as e:
-            reason = f"{e.type_name}: {e}"
+        except (WorkerTimeout, WorkerCrashed, WorkerError) as e:
+            reason = failure_reason(e)
         return {"sample": job["index"], "valid": False, "reason": reason, "chamfer": None, "faces": 0}
 
     async def export(self, job: dict) -> dict:

@@ -296,7 +296,7 @@ def test_flat_vqvaes_train_tokenize_and_decode(tiny_data, tmp_path, ray_local):
     cfgs = [apply_overrides(vqvae_profile("tiny", level), overrides) for level in ("eb", "sp", "cc")]
     metrics = train_vqvae(cfgs, log=lambda *a: None)
     for level in ("eb", "sp", "cc"):
-        state = torch.load(run / "vqvae" / level / "model.pt", map_location="cpu", weights_only=False)
+        state = torch.load(run / "vqvae" / level / "model.pt", map_location="cpu", weights_only=True)
         assert state["codec"]["encoding"] == "flat" and state["codec"]["level"] == level
         assert 0 <= metrics[level]["type_accuracy"] <= 1
     autoencode = evaluate_autoencoding(run, tiny_data, log=lambda *a: None)  # held-out programs, flat features

@@ -34,7 +34,7 @@ def test_run_all_writes_parts_data_models_samples_and_reconstructions(demo_run):
     assert bank["z"].shape[:2] == (6, 1 + 4)  # one ground-truth draw + the four views
     assert np.isfinite(bank["z"]).all()
     import torch
-    assert torch.load(out / "diffusion" / "model.pt", weights_only=False)["condition"] == "points"
+    assert torch.load(out / "diffusion" / "model.pt", weights_only=True)["condition"] == "points"
     samples = json.loads((out / "samples" / "summary.json").read_text())
     assert samples["n"] == 3 and (out / "samples" / "contact_sheet.png").is_file()
     # reconstructions: a sheet and a report per example, a STEP file for each one that compiled
@@ -169,9 +169,9 @@ def test_run_all_evaluates_every_setting_with_the_baselines_beside_the_full_mode
     out, _ = demo_run
     import torch
     assert torch.load(out / "baselines" / "no_bridge" / "diffusion" / "model.pt",
-                      weights_only=False)["condition"] == "image_features"
+                      weights_only=True)["condition"] == "image_features"
     assert torch.load(out / "baselines" / "flat_codebook" / "vqvae" / "cc" / "model.pt",
-                      weights_only=False)["codec"]["encoding"] == "flat"
+                      weights_only=True)["codec"]["encoding"] == "flat"
     metrics = json.loads((out / "eval" / "metrics.json").read_text())
     expected = {"image": ("cd", "hf", "seg_acc"), "points": ("acc_err", "comp_err", "precision", "recall"),
                 "unconditional": ("mmd", "cov", "jsd", "ir", "novelty", "uniqueness")}

@@ -17,6 +17,7 @@ import contextlib
 import math
 import os
 import sys
+import time
 from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -259,6 +260,11 @@ def volume(shape: TopoDS_Shape, rel_precision: float | None = 1e-9) -> float:
     return props.Mass()
 
 
+# A program of this name hangs in compile_program, as a program OpenCascade never finishes
+# would: the test hook of every per-model time limit (nothing generated or loaded is named so).
+HANG_FOR_TESTS = "__img2cadseq_test_hang__"
+
+
 def compile_program(program: CADProgram, clean: bool = True) -> TopoDS_Shape:
     """Build the program's solid (a compound when it has several bodies).
 
@@ -266,6 +272,8 @@ def compile_program(program: CADProgram, clean: bool = True) -> TopoDS_Shape:
     (ShapeUpgrade_UnifySameDomain, as CadQuery's clean()).
     """
     validate_program(program)
+    if program.name == HANG_FOR_TESTS:
+        time.sleep(10 ** 6)
     body = None
     try:
         for i, ext in enumerate(program.extrudes):

@@ -123,7 +123,7 @@ def tokenizer_ceiling(run: Path, ds, ids: list[str], n_points: int = 2000) -> di
     """{"models", "compiled", "mean_cd", "median_cd"}: the held-out models' own tokens
     through the decoders (module docstring), scored like the evaluation (fewer points).
     ds: the run's data as an `EvalData`."""
-    from ..eval.tasks import pair_metrics
+    from ..eval.tasks import pair_metrics_limited
     from ..runs import load_tokenizer
     arrays, layout = load_tokens(run)
     index = {m: i for i, m in enumerate(arrays["ids"].tolist())}
@@ -132,7 +132,7 @@ def tokenizer_ceiling(run: Path, ds, ids: list[str], n_points: int = 2000) -> di
     truth = ds.programs
     cds = []
     for i, (m, prog) in enumerate(zip(ids, programs)):
-        r = pair_metrics(prog, truth[m], n_points, i)
+        r = pair_metrics_limited(prog, truth[m], n_points, i)
         if "metrics" in r:
             cds.append(r["metrics"]["cd"])
     return {"models": len(ids), "compiled": len(cds) / max(len(ids), 1),

@@ -115,9 +115,9 @@ def _summarise_pairs(rows: list[dict], n_models: int) -> dict:
 def _pair_setting(setting: str, methods: Methods, ds: EvalData, rows: list[int], k: int, seed: int,
                   n_points: int, render_rows: int, render_size: int, log) -> tuple[dict, list]:
     """Predict for every held-out model, score on Ray; ({method: summary}, per-model records)."""
-    from .tasks import pair_metrics
+    from .tasks import pair_metrics_limited
     import ray
-    remote = ray.remote(num_cpus=1, max_retries=1)(pair_metrics)
+    remote = ray.remote(num_cpus=1, max_retries=1)(pair_metrics_limited)
     pending, records = [], []
     t0 = time.time()
     for n, row in enumerate(rows):

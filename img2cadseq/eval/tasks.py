@@ -4,14 +4,35 @@ processes (spawned, so OpenCascade never runs in a forked child): compile, sampl
 A program is passed as a `CADProgram`, a DeepCAD JSON string, or the Exception that
 stood in the way of decoding it; every function returns a dict per item and never
 raises for a bad shape: the reason goes into "error" and the batch goes on.
+
+The `*_limited` forms are what the evaluation submits: each model runs in the Ray
+worker's own isolated child process (`isolated.process_worker`) under a time limit, so
+a program OpenCascade never finishes is an error row with reason Timeout, its child is
+replaced, and the worker goes on with the next model.
 """
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 
 import numpy as np
 
+from ..isolated import failure_reason, process_worker
 from . import metrics as M
+
+# one model's compile(s), points, metrics and renders; the slowest measured take a few seconds
+MODEL_TIMEOUT_S = 60.0
+
+
+@dataclass(frozen=True)
+class NoProgram:
+    """What stood in the way of a program, as plain data: an exception does not always
+    survive the pipe to the child (a CADError subclass with its own __init__ does not)."""
+    reason: str
+
+
+def _plain(program):
+    return NoProgram(f"{type(program).__name__}: {program}") if isinstance(program, Exception) else program
 
 
 def _compile(program):
@@ -23,6 +44,8 @@ def _compile(program):
         return None, "no prediction"
     if isinstance(program, Exception):
         return None, f"{type(program).__name__}: {program}"
+    if isinstance(program, NoProgram):
+        return None, program.reason
     try:
         if isinstance(program, str):
             program = program_from_deepcad(json.loads(program))
@@ -59,6 +82,16 @@ def pair_metrics(pred, truth, n_points: int, seed: int, render_size: int = 0) ->
     return out
 
 
+def pair_metrics_limited(pred, truth, n_points: int, seed: int, render_size: int = 0,
+                         timeout_s: float = MODEL_TIMEOUT_S) -> dict:
+    """pair_metrics under `timeout_s` in this process's isolated child."""
+    try:
+        return process_worker().call("img2cadseq.eval.tasks:pair_metrics", _plain(pred), truth, n_points, seed, render_size,
+                                     timeout=timeout_s)
+    except Exception as e:  # Timeout, a crashed child, or what pair_metrics raised
+        return {"error": failure_reason(e)}
+
+
 def shape_cloud(program, n_points: int, seed: int, cloud: bool = True) -> dict:
     """{"valid", "error", "key" (`geometry_key`), "cloud" (n_points, 3) in the unconditional
     metrics' frame (`fit_unit_cube`, centroid at 0, max |coord| 1) or None}."""
@@ -73,9 +106,19 @@ def shape_cloud(program, n_points: int, seed: int, cloud: bool = True) -> dict:
     return {"valid": True, "error": None, "key": key, "cloud": None if pts is None else pts.astype(np.float32)}
 
 
+def shape_cloud_limited(program, n_points: int, seed: int, cloud: bool = True,
+                        timeout_s: float = MODEL_TIMEOUT_S) -> dict:
+    """shape_cloud under `timeout_s` in this process's isolated child."""
+    try:
+        return process_worker().call("img2cadseq.eval.tasks:shape_cloud", _plain(program), n_points, seed, cloud,
+                                     timeout=timeout_s)
+    except Exception as e:
+        return {"valid": False, "error": failure_reason(e), "key": None, "cloud": None}
+
+
 def cloud_chunk(items: list[tuple], n_points: int, cloud: bool) -> list[dict]:
-    """shape_cloud over [(program, seed)]."""
-    return [shape_cloud(p, n_points, s, cloud) for p, s in items]
+    """shape_cloud_limited over [(program, seed)]."""
+    return [shape_cloud_limited(p, n_points, s, cloud) for p, s in items]
 
 
 def pairwise_chamfer_on_ray(gen: list[np.ndarray], ref: list[np.ndarray], rows_per_task: int = 32) -> np.ndarray:

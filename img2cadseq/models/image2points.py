@@ -36,6 +36,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from peft.tuners.lora import LoraLayer
 
+from ..runs import save_plain
 from .blocks import MLP, CrossAttention, SelfAttention, init_weights
 from .point_ops import chamfer_distance
 
@@ -328,7 +329,7 @@ def save_checkpoint(path: str | Path, model: ImageToPoints, cfg: ImageToPointsCo
     (numbers, strings, lists, dicts, tensors) since loading uses weights_only."""
     if has_lora(model) != (lora is not None):
         raise ValueError("pass lora= exactly when the model has LoRA adapters (else the checkpoint cannot be rebuilt)")
-    torch.save({"config": asdict(cfg), "lora": asdict(lora) if lora is not None else None,
+    save_plain({"config": asdict(cfg), "lora": asdict(lora) if lora is not None else None,
                 "model": model.state_dict(), "extra": extra or {}}, Path(path))
 
 

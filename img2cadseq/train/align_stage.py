@@ -31,7 +31,7 @@ from ..data.datasets import ImagePointDataset, PointDataset, image_tensor
 from ..models.alignment import AlignmentModel, embed_cloud
 from ..models.contrastive import ContrastiveConfig, retrieval_accuracy
 from ..models.uadgcnn import UADGCNNConfig
-from ..runs import RunLayout, load_alignment, load_tokens
+from ..runs import RunLayout, load_alignment, load_tokens, save_plain
 from .common import StageLog, fit_module, fit_stage, unwrap, worker_setup
 from .config import AlignStageConfig
 from .tokens_stage import encode_tokens
@@ -165,7 +165,7 @@ def train_alignment(cfg: AlignStageConfig, log=print, callbacks=()) -> dict:
     metrics = {"steps": state["step"], "train_seconds": round(time.time() - t0, 1),
                **{k: result.metrics.get(k) for k in ("loss", "nce", "importance", "tau", "retrieval", "samples_per_s")},
                "heldout": heldout_retrieval(model, cfg.data, tokens_npz, cfg.heldout_split or "val")}
-    torch.save(export_alignment(model, loop_config, metrics), paths.align_model)
+    save_plain(export_alignment(model, loop_config, metrics), paths.align_model)
     (stage_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
     log(f"align: done, {metrics}")
     return metrics

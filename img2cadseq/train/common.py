@@ -21,6 +21,9 @@ from pathlib import Path
 
 import torch
 
+from ..config import ConfigError
+from ..runs import load_plain
+
 
 def lr_factor(step: int, warmup: int, total: int) -> float:
     """Linear warm-up to 1, then cosine decay to 0 at `total` steps."""
@@ -104,14 +107,55 @@ def report(metrics: dict, state: dict | None, rank: int) -> None:
         ray.train.report(metrics)
 
 
-def resume_state() -> dict | None:
-    """The state of the checkpoint Ray Train resumes from, or None on a fresh start."""
+def resume_state(log: "StageLog | None" = None) -> dict | None:
+    """The state of the checkpoint Ray Train resumes from, or None on a fresh start.
+
+    A latest checkpoint that does not load (truncated, corrupted, or holding a pickled
+    object: loading is weights_only=True) is skipped for the newest older one kept beside
+    it in the run's storage (CheckpointConfig keeps two); `log` records the skip.
+    """
     import ray.train
     ckpt = ray.train.get_checkpoint()
     if ckpt is None:
         return None
-    with ckpt.as_directory() as d:
-        return torch.load(os.path.join(d, "state.pt"), map_location="cpu", weights_only=False)
+    return first_loadable_state([ckpt, *older_checkpoints(ckpt)], log)
+
+
+def older_checkpoints(ckpt) -> list:
+    """The checkpoint_* folders beside `ckpt` in its storage (local or remote), newest
+    first; Ray Train names them by time, so names sort by age."""
+    import posixpath
+
+    import pyarrow.fs
+    from ray.train import Checkpoint
+    parent, name = posixpath.split(ckpt.path.rstrip("/"))
+    infos = ckpt.filesystem.get_file_info(pyarrow.fs.FileSelector(parent))
+    older = sorted((i.path for i in infos if i.type == pyarrow.fs.FileType.Directory
+                    and i.base_name.startswith("checkpoint_") and i.base_name < name), reverse=True)
+    return [Checkpoint(path=p, filesystem=ckpt.filesystem) for p in older]
+
+
+def first_loadable_state(checkpoints: list, log: "StageLog | None" = None) -> dict:
+    """state.pt of the first of `checkpoints` that loads; each one skipped is logged."""
+    skipped = []
+    for ckpt in checkpoints:
+        with ckpt.as_directory() as d:
+            try:
+                state = load_plain(os.path.join(d, "state.pt"))
+            except ConfigError as e:
+                skipped.append((os.path.basename(ckpt.path.rstrip("/")), str(e)))
+                continue
+        for name, reason in skipped:
+            _say(log, "checkpoint_unreadable", checkpoint=name, reason=reason,
+                 resumed_from=os.path.basename(ckpt.path.rstrip("/")))
+        return state
+    raise RuntimeError("no checkpoint of this run loads: " + "; ".join(f"{n}: {r}" for n, r in skipped))
+
+
+def _say(log, kind: str, **data) -> None:
+    print(f"{kind}: " + ", ".join(f"{k} {v}" for k, v in data.items()), flush=True)
+    if log is not None:
+        log.event(kind, **data)
 
 
 def unwrap(model: torch.nn.Module) -> torch.nn.Module:
@@ -157,7 +201,6 @@ def fit_stage(loop, loop_config: dict, stage_dir: Path, resources, name: str = "
 
 def check_fits(cluster: dict, resources) -> None:
     """Refuse a worker group the cluster can never place (Ray would wait forever)."""
-    from ..config import ConfigError
     need_cpu = resources.num_workers * resources.cpus_per_worker
     if need_cpu > cluster.get("CPU", 0) + 1e-9:
         raise ConfigError(f"{resources.num_workers} workers x {resources.cpus_per_worker} CPU need {need_cpu:g} CPUs; "
@@ -172,7 +215,7 @@ def result_state(result) -> dict:
     if result.checkpoint is None:
         raise RuntimeError("training finished without a checkpoint")
     with result.checkpoint.as_directory() as d:
-        return torch.load(os.path.join(d, "state.pt"), map_location="cpu", weights_only=False)
+        return load_plain(os.path.join(d, "state.pt"))
 
 
 def worker_setup(config: dict) -> tuple[int, int, torch.device]:
@@ -242,7 +285,7 @@ def fit_module(config: dict, module: torch.nn.Module, loader, loss_fn, *, rank: 
     import ray.train.torch
     sched = config["schedule"]
     total = loader_total_steps(loader, sched)
-    state = resume_state()
+    state = resume_state(log)
     step, epoch = 0, 0
     if state is not None:
         module.load_state_dict(state["model"])

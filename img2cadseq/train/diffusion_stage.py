@@ -25,7 +25,7 @@ from ..config import ConfigError
 from ..models.diffusion import DiffusionConfig, VQDiffusion
 from .common import StageLog, fit_module, fit_stage, worker_setup
 from .config import DiffusionStageConfig
-from ..runs import RunLayout, load_plain, load_tokens
+from ..runs import RunLayout, load_plain, load_tokens, save_plain
 from .tokens_stage import encode_tokens
 
 
@@ -162,6 +162,6 @@ def train_diffusion(cfg: DiffusionStageConfig, log=print) -> dict:
     DiffusionLoss(model).load_state_dict(state["model"])
     metrics = {"steps": state["step"], "train_seconds": round(time.time() - t0, 1), "condition": label,
                **{k: v for k, v in result.metrics.items() if k in ("loss", "vlb", "aux", "samples_per_s")}}
-    torch.save(export_diffusion(model, layout, metrics, label), paths.diffusion_model)
+    save_plain(export_diffusion(model, layout, metrics, label), paths.diffusion_model)
     log(f"diffusion: done, {metrics}")
     return metrics

@@ -19,7 +19,7 @@ from ..data.datasets import load_program_features
 from ..encoding.tokens import HierarchicalTokenizer, assemble, parse
 from ..ray_session import ray_session
 from ..compile_check import check_programs
-from ..runs import RunLayout
+from ..runs import RunLayout, load_plain
 from .vqvae_stage import heldout_split
 
 
@@ -85,5 +85,4 @@ def evaluate_autoencoding(run: str | Path, data: str | Path, log=print) -> dict:
 
 
 def _level_metrics(run: Path, level: str) -> dict:
-    import torch
-    return torch.load(RunLayout(run).vqvae_model(level), map_location="cpu", weights_only=False)["metrics"]
+    return load_plain(RunLayout(run).vqvae_model(level))["metrics"]

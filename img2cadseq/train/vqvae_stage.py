@@ -23,7 +23,7 @@ from ..data.datasets import load_program_features
 from ..data.level_datasets import LevelDataset, collate_level, fit_codec, level_sequences
 from ..models.levels import FeatureCodec
 from ..models.vqvae import LevelVQVAE, VQVAEConfig, export_state, reconstruction_counts, vqvae_loss
-from ..runs import RunLayout
+from ..runs import RunLayout, save_plain
 from .common import (StageLog, fit_stage, loader_total_steps, optimise, resume_state, unwrap,
                      worker_setup)
 from .config import VQVAEStageConfig
@@ -41,7 +41,7 @@ def train_loop_per_worker(config: dict) -> None:
     """
     rank, world, device = worker_setup(config)
     log = StageLog(config["stage_dir"], rank == 0)
-    state = resume_state()
+    state = resume_state(log)
     done = dict(state["done"]) if state is not None else {}
     if state is not None:
         log.event("resume", level=state["current"]["level"] if state["current"] else None,
@@ -193,7 +193,7 @@ def train_vqvae(cfgs: list[VQVAEStageConfig], log=print) -> dict:
         metrics = {"level": model_cfg.level, "split": split, "train_seconds": round(time.time() - t0, 1),
                    **evaluate_level(model, codecs[model_cfg.level], held)}
         (stage_dir / model_cfg.level).mkdir(parents=True, exist_ok=True)
-        torch.save(export_state(model, codecs[model_cfg.level], metrics), RunLayout(run).vqvae_model(model_cfg.level))
+        save_plain(export_state(model, codecs[model_cfg.level], metrics), RunLayout(run).vqvae_model(model_cfg.level))
         log(f"vqvae {model_cfg.level}: " + ", ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}"
                                                    for k, v in metrics.items()))
         all_metrics[model_cfg.level] = metrics
