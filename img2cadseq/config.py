@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
@@ -27,7 +28,7 @@ class RecordConfig:
     linear_deflection: float = 0.001   # in normalised units
     angular_deflection: float = 0.1    # radians
     sharp_angle_deg: float = 30.0      # faces meeting at more than this form a sharp edge
-    elevation_range: tuple = (-20.0, 60.0)
+    elevation_range: tuple[float, float] = (-20.0, 60.0)
     camera_distance: float = 3.0       # with the 45 degree view, a 1.15-radius sphere fits the frame
     view_angle_deg: float = 45.0
     render: bool = True
@@ -37,8 +38,8 @@ class RecordConfig:
 @dataclass
 class CurationConfig:
     """CAD-220K: ABC models binned by face count, then downsampled per tier."""
-    tier_edges: tuple = (10, 50, 100)  # tiers 1-10, 11-50, 51-100, >100 faces
-    tier_targets: tuple = (40_000, 120_000, 30_000, 30_000)
+    tier_edges: tuple[int, ...] = (10, 50, 100)  # tiers 1-10, 11-50, 51-100, >100 faces
+    tier_targets: tuple[int, ...] = (40_000, 120_000, 30_000, 30_000)
     total: int | None = None           # default: min(sum(targets), models that read)
     seed: int = 0
 
@@ -51,6 +52,7 @@ class DataResources:
     cpus_per_worker: float = 0.5       # < 1 leaves CPU slots for Ray Data's own tasks
     batches_in_flight: int = 2         # ray_data: shards queued per actor (1 leaves gaps)
     executor: str = "ray_data"         # ray_data | actors (plain actors: less start-up, see README)
+    model_timeout_s: float | None = 60.0  # per model (a record takes ~0.2 s); past it: a Timeout error row. None: no limit
 
 
 @dataclass
@@ -83,11 +85,67 @@ def from_dict(cls, data: dict[str, Any], where: str = "config"):
         hint = hints[key]
         if dataclasses.is_dataclass(hint):
             values[key] = from_dict(hint, value, f"{where}.{key}")
-        elif isinstance(value, list):
-            values[key] = tuple(value)
         else:
-            values[key] = value
+            values[key] = checked_value(hint, value, f"{where}.{key}")
     return cls(**values)
+
+
+def checked_value(hint, value, where: str):
+    """`value` as the field's type `hint` wants it, or ConfigError naming `where`.
+
+    int: an integer (2.0 is 2); float: a number (a YAML "1e-4", which PyYAML reads as a
+    string, too); bool, str: exactly; `X | None`: None or X; tuple: a list or tuple (its
+    items checked when the hint says their type). A scalar number must not be negative:
+    every count, size, rate and time in these configs is >= 0.
+    """
+    args = typing.get_args(hint)
+    if type(None) in args:
+        if value is None:
+            return None
+        rest = [a for a in args if a is not type(None)]
+        hint = rest[0] if len(rest) == 1 else hint
+    origin = typing.get_origin(hint) or hint
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        items = [a for a in typing.get_args(hint) if a is not Ellipsis]
+        if not items:
+            return tuple(value)
+        if Ellipsis not in typing.get_args(hint) and len(value) != len(items):
+            raise ConfigError(f"{where}: expected {len(items)} values, got {len(value)}")
+        return tuple(_scalar(items[min(i, len(items) - 1)], v, f"{where}[{i}]", signed=True)
+                     for i, v in enumerate(value))
+    if hint in (int, float, str, bool):
+        return _scalar(hint, value, where)
+    return value
+
+
+def _scalar(hint, value, where: str, signed: bool = False):
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    number = value
+    if hint is float and isinstance(value, str):
+        try:
+            number = float(value)
+        except ValueError:
+            pass
+    if isinstance(number, bool) or not isinstance(number, (int, float)) or number != number:
+        raise ConfigError(f"{where}: expected {'an integer' if hint is int else 'a number'}, got {value!r}")
+    if hint is int:
+        if number != int(number):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        number = int(number)
+    else:
+        number = float(number)
+    if not signed and number < 0:
+        raise ConfigError(f"{where}: must not be negative, got {value!r}")
+    return number
 
 
 def to_dict(config) -> dict:

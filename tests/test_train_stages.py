@@ -85,53 +85,70 @@ def test_diffusion_trains_and_generate_writes_steps_json_and_contact_sheet(tiny_
         assert im.width >= 128 and im.height >= 128
 
 
-def test_training_resumes_from_the_last_checkpoint_after_a_worker_is_killed(tiny_run, tmp_path):
-    """Two DDP workers; rank 1 is SIGKILLed after the first checkpoint; Ray Train restarts
-    the group, which resumes from that checkpoint and finishes."""
+def test_training_resumes_after_a_worker_is_killed_twice_and_skips_a_corrupted_checkpoint(tiny_run, tmp_path):
+    """Two DDP workers. Rank 1 is SIGKILLed after the first checkpoint; Ray Train restarts
+    the group, which resumes from it. Once the restarted group has registered a newer
+    checkpoint, that latest checkpoint's state.pt is truncated and the new rank 1 is killed
+    too: the second restart (max_failures=2) skips the corrupted checkpoint for the one
+    before it, says so in events.jsonl, and the run finishes with every step logged once."""
     src = tiny_run[0]
     run = tmp_path / "run"
     (run / "tokens").mkdir(parents=True)
     for name in ("tokens.npz", "layout.json"):
         (run / "tokens" / name).write_bytes((src / "tokens" / name).read_bytes())
     cfg = apply_overrides(diffusion_profile("tiny"), {
-        "run": str(run), "schedule": {"max_steps": 1500, "checkpoint_every": 100, "log_every": 50, "batch_size": 8},
+        "run": str(run), "schedule": {"max_steps": 2000, "checkpoint_every": 100, "log_every": 50, "batch_size": 8},
         "resources": {"num_workers": 2, "cpus_per_worker": 0.5, "max_failures": 2}})
     stage = run / "diffusion"
-    killed = {}
+    kills = []
 
-    def registered_checkpoint_steps() -> list[int]:
+    def registered_checkpoints() -> list[tuple[int, str]]:
         # Ray Train records a checkpoint in this snapshot only once its controller has polled
         # every worker's report (every 2 s); the folder on disk appears earlier, and a worker
         # killed in between would restart the group from scratch
-        steps = []
+        found = []
         for snap in stage.glob("ray/*/checkpoint_manager_snapshot.json"):
             try:
                 results = json.loads(snap.read_text()).get("checkpoint_results", [])
             except (OSError, json.JSONDecodeError):  # caught while being rewritten
                 continue
-            steps += [r["metrics"]["step"] for r in results]
-        return steps
+            found += [(r["metrics"]["step"], str(snap.parent / r["checkpoint_dir_name"])) for r in results]
+        return sorted(found)
 
-    def kill_after_first_checkpoint():
-        deadline = time.time() + 300
-        while time.time() < deadline:
-            steps = _csv_steps(stage / "metrics.csv") if (stage / "metrics.csv").is_file() else [0]
-            if registered_checkpoint_steps() and (stage / "workers" / "rank1.pid").is_file():
-                pid = int((stage / "workers" / "rank1.pid").read_text())
+    def rank1_pid() -> int | None:
+        try:
+            return int((stage / "workers" / "rank1.pid").read_text())
+        except (OSError, ValueError):
+            return None
+
+    def kill_twice():
+        deadline = time.time() + 600
+        while time.time() < deadline and len(kills) < 2:
+            ckpts, pid = registered_checkpoints(), rank1_pid()
+            if not kills and ckpts and pid:
                 os.kill(pid, signal.SIGKILL)
-                killed.update(pid=pid, step=steps[-1])
-                return
-            time.sleep(0.1)
+                kills.append({"pid": pid, "step": ckpts[-1][0]})
+            elif kills and pid and pid != kills[0]["pid"] and len(ckpts) >= 2 and ckpts[-1][0] > kills[0]["step"]:
+                (step, latest), (previous_step, previous) = ckpts[-1], ckpts[-2]
+                state = Path(latest) / "state.pt"
+                state.write_bytes(state.read_bytes()[: state.stat().st_size // 2])
+                os.kill(pid, signal.SIGKILL)
+                kills.append({"pid": pid, "step": step, "corrupted": Path(latest).name,
+                              "previous": Path(previous).name, "previous_step": previous_step})
+            time.sleep(0.05)
 
-    watcher = threading.Thread(target=kill_after_first_checkpoint, daemon=True)
+    watcher = threading.Thread(target=kill_twice, daemon=True)
     watcher.start()
     metrics = train_diffusion(cfg, log=lambda *a: None)
     watcher.join(5)
-    assert killed and killed["step"] < 1500, "the worker was not killed mid-run"
+    assert len(kills) == 2, f"the workers were not killed twice mid-run: {kills}"
     events = [json.loads(line) for line in (stage / "events.jsonl").read_text().splitlines()]
     resumes = [e for e in events if e["event"] == "resume"]
-    assert resumes and resumes[0]["step"] >= 100 and resumes[0]["step"] % 100 == 0
-    assert int((stage / "workers" / "rank1.pid").read_text()) != killed["pid"]  # a new worker took over
-    assert metrics["steps"] == 1500
+    assert len(resumes) == 2 and resumes[0]["step"] == kills[0]["step"]
+    (skipped,) = [e for e in events if e["event"] == "checkpoint_unreadable"]
+    assert skipped["checkpoint"] == kills[1]["corrupted"] and skipped["resumed_from"] == kills[1]["previous"]
+    assert resumes[1]["step"] == kills[1]["previous_step"]
+    assert rank1_pid() not in (kills[0]["pid"], kills[1]["pid"])  # a new worker took over each time
+    assert metrics["steps"] == 2000
     steps = _csv_steps(stage / "metrics.csv")
-    assert steps == sorted(set(steps)) and steps[-1] == 1500  # rows after the checkpoint were redone once
+    assert steps == sorted(set(steps)) and steps[-1] == 2000  # rows after each checkpoint were redone once

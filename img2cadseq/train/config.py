@@ -18,9 +18,10 @@ command-line options override its fields.
 from __future__ import annotations
 
 import dataclasses
+import typing
 from dataclasses import dataclass, field
 
-from ..config import ConfigError, from_dict
+from ..config import ConfigError, checked_value, from_dict
 from ..models.contrastive import ContrastiveConfig
 from ..models.diffusion import DiffusionConfig
 from ..models.image2points import ImageToPointsConfig, LoRAConfig
@@ -258,10 +259,12 @@ def apply_overrides(cfg, overrides: dict, where: str = "config"):
         if key not in fields:
             raise ConfigError(f"{where}: unknown key {key!r}; known: {', '.join(sorted(fields))}")
         current = getattr(cfg, key)
-        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}.{key}: expected a mapping, got {value!r}")
             updates[key] = apply_overrides(current, value, f"{where}.{key}")
         else:
-            updates[key] = value
+            updates[key] = checked_value(typing.get_type_hints(type(cfg))[key], value, f"{where}.{key}")
     return dataclasses.replace(cfg, **updates)
 
 
