@@ -2,18 +2,32 @@
 process of its own, under a time limit.
 
 `IsolatedWorker.call("module:function", *args, timeout=s)` runs the function in a
-persistent spawned child (never forked: forking after OCC has run deadlocks) and returns
-its result. A call that runs past `timeout` kills the child and raises `WorkerTimeout`;
-a child that dies raises `WorkerCrashed`. Either way the next call gets a fresh child,
-so one stuck model costs its own call and nothing else. Arguments and results cross a
-pipe between our own two processes: plain data (dicts, lists, numpy arrays).
+persistent child process and returns its result. A call that runs past `timeout` kills
+the child and raises `WorkerTimeout`; a child that dies raises `WorkerCrashed`. Either
+way the next call gets a fresh child, so one stuck model costs its own call and nothing
+else. Arguments and results cross a socket between our own two processes (pickled:
+plain data, dicts, lists, numpy arrays, our dataclasses).
+
+The child is a fresh interpreter (`python -c`), neither forked (forking after OCC has
+run deadlocks) nor multiprocessing-spawned: spawn re-runs the caller's main script in
+the child, which breaks any user script without an `if __name__ == "__main__"` guard.
+It dies with its parent (PR_SET_PDEATHSIG on Linux), and its address space is capped
+(`memory_limit_bytes`, RLIMIT_AS), so a program whose boolean balloons fails with an
+error in the child instead of swapping the machine.
 """
 from __future__ import annotations
 
+import ctypes
 import importlib
-import multiprocessing
+import os
+import resource
+import signal
+import socket
+import subprocess
+import sys
 import threading
 import time
+from multiprocessing.connection import Connection
 
 # what the OpenCascade work of the evaluation and the reconstructor imports, loaded by the
 # child before its first call so that no model's time limit pays for cadquery's imports
@@ -37,6 +51,25 @@ class WorkerError(Exception):
         self.type_name = type_name
 
 
+# address space of one child: its imports (torch, cadquery) map about 1.4 GB; the rest
+# is room for one model's geometry, far above what any valid part needs
+MEMORY_LIMIT_BYTES = 6 * 1024 ** 3
+
+_CHILD_MAIN = "import sys; from img2cadseq.isolated import child_main; child_main(sys.argv[1:])"
+
+
+def child_main(argv: list[str]) -> None:
+    """The child's entry: argv = [socket fd, address-space limit in bytes (0: none), *preload]."""
+    fd, limit, preload = int(argv[0]), int(argv[1]), tuple(argv[2:])
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG: die with the parent
+        if os.getppid() == 1:  # the parent died before prctl took effect
+            return
+    if limit:
+        resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+    _child(Connection(fd), preload)
+
+
 def _child(conn, preload: tuple[str, ...]) -> None:
     for module in preload:
         importlib.import_module(module)
@@ -52,38 +85,50 @@ def _child(conn, preload: tuple[str, ...]) -> None:
                 module, name = target.split(":")
                 fn = functions[target] = getattr(importlib.import_module(module), name)
             conn.send(("ok", fn(*args)))
-        except Exception as e:  # every failure goes back to the caller as a typed result
+        except (Exception, MemoryError) as e:  # every failure goes back to the caller as a typed result
             conn.send(("error", type(e).__name__, str(e)))
 
 
-class IsolatedWorker:
-    """One spawned child process; calls are serialised (one at a time, thread-safe)."""
+def _child_env() -> dict:
+    """The parent's environment, with its sys.path as PYTHONPATH (as multiprocessing's
+    spawn passes it): a module the parent imports from a path it added imports there too."""
+    paths = [p for p in sys.path if p and os.path.isdir(p)]
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(paths)}
 
-    def __init__(self, preload: tuple[str, ...] = ()):
+
+class IsolatedWorker:
+    """One child process (PR_SET_PDEATHSIG ties it to the thread that started it: a
+    child whose thread ended is restarted before the next call); calls are serialised (one at a time, thread-safe)."""
+
+    def __init__(self, preload: tuple[str, ...] = (), memory_limit_bytes: int | None = MEMORY_LIMIT_BYTES):
         self.preload = tuple(preload)
-        self._ctx = multiprocessing.get_context("spawn")
+        self.memory_limit_bytes = memory_limit_bytes
         self._lock = threading.Lock()
         self._proc = self._conn = None
         self.restarts = 0
 
     def _start(self) -> None:
-        parent, child = self._ctx.Pipe()
-        self._proc = self._ctx.Process(target=_child, args=(child, self.preload), daemon=True)
-        self._proc.start()
-        child.close()
-        self._conn = parent
+        parent, child = socket.socketpair()
+        with child:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", _CHILD_MAIN, str(child.fileno()), str(self.memory_limit_bytes or 0),
+                 *self.preload], pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL, env=_child_env())
+        self._conn = Connection(parent.detach())
+
+    def _alive(self) -> bool:
+        return self._proc is not None and self._proc.poll() is None
 
     def _kill(self) -> None:
         if self._proc is not None:
             self._proc.kill()
-            self._proc.join(5)
+            self._proc.wait(5)
             self._conn.close()
         self._proc = self._conn = None
         self.restarts += 1
 
     def call(self, target: str, *args, timeout: float):
         with self._lock:
-            if self._proc is None or not self._proc.is_alive():
+            if not self._alive():
                 self._start()
             t0 = time.monotonic()
             try:
@@ -113,9 +158,11 @@ class IsolatedWorker:
         with self._lock:
             if self._proc is not None:
                 self._conn.close()
-                self._proc.join(2)
-                if self._proc.is_alive():
+                try:
+                    self._proc.wait(2)
+                except subprocess.TimeoutExpired:
                     self._proc.kill()
+                    self._proc.wait(5)
                 self._proc = self._conn = None
 
 

@@ -78,3 +78,55 @@ def test_reconstruct_refuses_a_non_positive_compile_timeout(tmp_path):
                        timeout=120)
     assert r.returncode == 2 and r.stderr.strip() == \
         "img2cadseq: error: --compile-timeout must be a positive number of seconds"
+
+
+_UNGUARDED_SCRIPT = """
+from img2cadseq.isolated import IsolatedWorker
+import os
+w = IsolatedWorker()
+print("child", w.call("os:getpid", timeout=60) != os.getpid())
+"""
+
+
+def test_a_script_without_a_main_guard_can_use_a_worker(tmp_path):
+    """The child is a fresh interpreter: a user's script is not run again inside it (as
+    multiprocessing's spawn would), so it needs no `if __name__ == "__main__"`."""
+    script = tmp_path / "user_script.py"
+    script.write_text(_UNGUARDED_SCRIPT)
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines() == ["child True"]  # printed once: the script ran once
+
+
+def test_a_call_that_balloons_fails_in_the_child_and_the_worker_goes_on():
+    from img2cadseq.isolated import IsolatedWorker, WorkerError
+    worker = IsolatedWorker(memory_limit_bytes=2 * 1024 ** 3)
+    try:
+        with pytest.raises(WorkerError) as e:
+            worker.call("builtins:bytearray", 4 * 1024 ** 3, timeout=60)
+        assert e.value.type_name == "MemoryError"
+        assert worker.call("builtins:len", [1, 2, 3], timeout=60) == 3
+    finally:
+        worker.close()
+
+
+def test_the_child_dies_with_its_parent(tmp_path):
+    script = tmp_path / "parent.py"
+    script.write_text("from img2cadseq.isolated import IsolatedWorker\nimport time\n"
+                      "w = IsolatedWorker()\nprint(w.call('os:getpid', timeout=60), flush=True)\ntime.sleep(600)\n")
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    child = int(proc.stdout.readline())
+    proc.kill()
+    proc.wait(30)
+    deadline = time.time() + 30
+    while time.time() < deadline and _running(child):
+        time.sleep(0.1)
+    assert not _running(child)
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
