@@ -44,6 +44,7 @@ from typing import Callable
 import numpy as np
 
 from ..cad import geometry2d as g2
+from ..cad.errors import DegenerateCurveError, InvalidProgramError
 from ..cad.frames import block_in_frame, canonical_frame
 from ..cad.program import (Arc, CADProgram, Circle, Curve, Extent, ExtentType, Extrude, Line, Loop,
                            Operation, SketchPlane)
@@ -51,6 +52,10 @@ from ..cad.program import (Arc, CADProgram, Circle, Curve, Extent, ExtentType, E
 EB_DIM, SP_DIM, CC_DIM = 10, 4, 8
 LINE, ARC, EOS = 0, 1, 2  # curve-type one-hot positions (columns 5, 6, 7 of a CC row)
 _OPS = (Operation.NEW, Operation.JOIN, Operation.CUT)
+# Decoded features and curves past this are no part: the kernel takes coordinates within
+# +-1e6 and arcs sweeping over 1e-9 rad (radii under ~3e15). Below it, sums, squares and
+# windings of the decoded geometry stay finite.
+MAX_DECODED = 1e18
 
 
 @dataclass(frozen=True)
@@ -301,12 +306,38 @@ def decode_block(row, loops: list[Loop], index: int) -> Extrude:
 LoopDecoder = Callable[[np.ndarray, np.ndarray, HierarchyConfig], Loop]
 
 
+def check_features(feats: ProgramFeatures) -> None:
+    """InvalidProgramError unless every feature is a finite number within MAX_DECODED."""
+    for level in ("eb", "sp", "cc"):
+        values = np.asarray(getattr(feats, level), float)
+        bad = ~(np.abs(values) <= MAX_DECODED)  # NaN too
+        if bad.any():
+            raise InvalidProgramError(f"decoded {level} features hold {float(values[bad][0]):g}, "
+                                      f"not a finite number within +-{MAX_DECODED:g}")
+
+
+def _checked_loop(loop_decoder: LoopDecoder, sp_row, cc_rows, cfg: HierarchyConfig, where: str) -> Loop:
+    """loop_decoder's loop, or a typed error when its rows make no finite curves."""
+    try:
+        loop = loop_decoder(sp_row, cc_rows, cfg)
+    except ZeroDivisionError:  # an arc whose half sweep is 0.0 has no centre
+        raise DegenerateCurveError(f"{where}: an arc row sweeps 0 rad") from None
+    for k, c in enumerate(loop.curves, 1):
+        values = (*c.start, *c.end) if isinstance(c, Line) else (*c.start, *c.end, *c.center, c.radius)
+        if not all(abs(v) <= MAX_DECODED for v in values):
+            raise InvalidProgramError(f"{where}, curve {k}: a coordinate or radius decodes past +-{MAX_DECODED:g}")
+    return loop
+
+
 def decode_blocks(feats: ProgramFeatures, loop_decoder: LoopDecoder, cfg: HierarchyConfig,
                   name: str = "") -> CADProgram:
-    """Features -> program: each block's loops rebuilt by loop_decoder(SP row, CC rows, cfg)."""
+    """Features -> program: each block's loops rebuilt by loop_decoder(SP row, CC rows, cfg).
+    Features or curves that are not finite numbers (MAX_DECODED) raise InvalidProgramError."""
+    check_features(feats)
     extrudes = []
     for b, row in enumerate(np.asarray(feats.eb, float)):
-        loops = [loop_decoder(feats.sp[i], feats.loop_rows(i), cfg) for i in np.flatnonzero(feats.sp_block == b)]
+        loops = [_checked_loop(loop_decoder, feats.sp[i], feats.loop_rows(i), cfg, f"Extrude {b + 1}, loop {k}")
+                 for k, i in enumerate(np.flatnonzero(feats.sp_block == b), 1)]
         extrudes.append(decode_block(row, loops, b))
     return CADProgram(tuple(extrudes), name)
 

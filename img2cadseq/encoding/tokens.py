@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..cad.errors import CADError
+from ..cad.errors import CADError, InvalidProgramError
 from ..cad.program import CADProgram
 from ..config import ConfigError
 from .flat import decoder_for
@@ -340,9 +340,9 @@ def features_to_program(feats: ProgramFeatures, name: str = "", cfg: HierarchyCo
     decode = decoder_for(encoding)
     eb = np.array(feats.eb, float)
     if np.any(np.linalg.norm(eb[:, 0:3], axis=1) < 1e-6):
-        raise ValueError("a sketch normal is zero")
+        raise InvalidProgramError("a sketch normal is zero")
     eb[:, 6] = np.maximum(np.abs(eb[:, 6]), 1e-3)
     program = decode(ProgramFeatures(eb, feats.sp, feats.sp_block, feats.cc, feats.cc_loop), cfg, name)
     if not program.extrudes or any(not e.profiles for e in program.extrudes):
-        raise ValueError("an extrude has no closed profile")
+        raise InvalidProgramError("an extrude has no closed profile")
     return program
