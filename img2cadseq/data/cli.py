@@ -6,6 +6,7 @@ first; command-line options override it.
 from __future__ import annotations
 
 import argparse
+import sys
 
 from ..config import ConfigError, PrepareConfig, from_dict, read_config_file
 
@@ -18,6 +19,7 @@ _OVERRIDES = {
     "image_size": (("record", "image_size"), int),
     "workers": (("resources", "workers"), int), "cpus_per_worker": (("resources", "cpus_per_worker"), float),
     "num_cpus": (("resources", "num_cpus"), int), "executor": (("resources", "executor"), str), "curation_total": (("curation", "total"), int),
+    "model_timeout": (("resources", "model_timeout_s"), float),
 }
 
 
@@ -42,6 +44,8 @@ def add_prepare_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-cpus", type=int, help="CPUs of the private local Ray instance (default: all)")
     p.add_argument("--executor", choices=("ray_data", "actors"),
                    help="ray_data (default): a Ray Data actor pool; actors: plain Ray actors (less start-up)")
+    p.add_argument("--model-timeout", type=float, metavar="SECONDS",
+                   help="time limit per model (default 60): past it the model is a Timeout error row")
 
 
 def config_from_args(args: argparse.Namespace) -> PrepareConfig:
@@ -78,10 +82,24 @@ def _check(cfg: PrepareConfig) -> None:
         raise ConfigError("resources.cpus_per_worker must be > 0")
     if cfg.source == "synth" and cfg.synth_n < 1:
         raise ConfigError("synth_n must be at least 1")
+    from .prepare import check_model_timeout
+    check_model_timeout(cfg)
+
+
+EXIT_JOB_FAILED = 1  # the job stopped (a full disk) or left shards unfinished; a rerun resumes
 
 
 def run_prepare(args: argparse.Namespace) -> int:
-    from .prepare import prepare
-    prepare(config_from_args(args))
+    from .prepare import PrepareError, prepare
+    try:
+        manifest = prepare(config_from_args(args))
+    except PrepareError as e:
+        print(f"img2cadseq: error: {e}", file=sys.stderr)
+        return EXIT_JOB_FAILED
+    unfinished = manifest["failures_by_reason"].get("ShardNotFinished", 0)
+    if unfinished:
+        print(f"img2cadseq: error: {unfinished} models are in shards that did not finish (ShardNotFinished in "
+              f"{manifest['errors_table']}): rerun the same command to resume", file=sys.stderr)
+        return EXIT_JOB_FAILED
     return 0
 

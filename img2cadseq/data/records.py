@@ -14,10 +14,15 @@ it into a *record* (a flat dict of numbers and arrays, one parquet row):
 
 Items: {"id", "source": "synth", "index", "seed"} | {"id", "source": "deepcad", "path"} |
 {"id", "source": "abc", "path", "tier"?} | {"id", "source": "printcad", "path", "photos"}.
+
+`IMG2CADSEQ_TEST_HANG_IDS=<id>,<id>,...` makes the compile of those models hang for good:
+a test hook for the per-model time limit (a model that really hangs), never set in
+production.
 """
 from __future__ import annotations
 
 import json
+import os
 import time
 import zlib
 from contextlib import contextmanager
@@ -72,6 +77,12 @@ def load_item(item: dict):
     return program, None, scale, translate
 
 
+def _hang_hook(model_id: str) -> None:
+    hang = os.environ.get("IMG2CADSEQ_TEST_HANG_IDS")
+    if hang and model_id in hang.split(","):
+        time.sleep(10 ** 6)
+
+
 def build_record(item: dict, cfg: RecordConfig, renderer=None) -> dict:
     """The record of one item; raises CADError (or ValueError) when the model is unusable.
 
@@ -82,6 +93,7 @@ def build_record(item: dict, cfg: RecordConfig, renderer=None) -> dict:
     with timer("load"):
         program, shape, scale, translate = load_item(item)
     with timer("compile"):
+        _hang_hook(item["id"])
         if shape is None:
             shape = kernel.compile_program(program)
     with timer("tessellate"):

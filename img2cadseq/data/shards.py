@@ -61,12 +61,41 @@ def records_to_table(rows: list[dict], cfg: RecordConfig) -> pa.Table:
     return pa.table(columns).replace_schema_metadata(meta)
 
 
+def temporary_path(path: Path) -> Path:
+    """Where `path` is written before it is renamed into place: a hidden `.tmp` beside it
+    (`.shard-00003.parquet.<pid>.tmp`), which neither a `*.parquet` glob nor pyarrow's
+    dataset discovery (it skips names starting with ".") takes for a finished file."""
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+
+
+def temporary_leftovers(folder: Path, name: str) -> list[Path]:
+    """The temporaries of `folder/name` that writers killed mid-write left behind."""
+    return sorted(folder.glob(f".{name}.*.tmp"))
+
+
 def write_atomically(table: pa.Table, path: Path, row_group_size: int | None = None) -> None:
-    """Write to a temporary name and rename, so a shard on disk is always complete."""
+    """Write to a temporary name and rename, so a file on disk under its own name is
+    always complete: a writer killed mid-write leaves only its temporary, and one that
+    fails (a full disk) removes it."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    pq.write_table(table, tmp, row_group_size=row_group_size, compression="zstd", compression_level=1)
-    os.replace(tmp, path)
+    tmp = temporary_path(path)
+    try:
+        pq.write_table(table, tmp, row_group_size=row_group_size, compression="zstd", compression_level=1)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_text_atomically(text: str, path: Path) -> None:
+    """`write_atomically` for a small text file (the JSON markers, plan and manifest)."""
+    tmp = temporary_path(path)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def write_shard(rows: list[dict], path: Path, cfg: RecordConfig) -> None:
