@@ -19,7 +19,7 @@ def test_the_shipped_model_is_complete_plain_and_matches_its_manifest():
         if name.endswith(".pt"):
             assert not {"optimizer", "scheduler"} & set(load_plain(path)), name
     assert manifest["total_bytes"] < 60e6
-    assert (SHIPPED_RUN / "diagnostics" / "diagnostics.md").is_file()
+    assert (SHIPPED_RUN / "eval" / "report.md").is_file() and (SHIPPED_RUN / "eval" / "grid.png").is_file()
     assert resolve_run(None) == SHIPPED_RUN and resolve_run("elsewhere").name == "elsewhere"
 
 
