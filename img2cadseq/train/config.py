@@ -260,9 +260,12 @@ def apply_overrides(cfg, overrides: dict, where: str = "config"):
             raise ConfigError(f"{where}: unknown key {key!r}; known: {', '.join(sorted(fields))}")
         current = getattr(cfg, key)
         if dataclasses.is_dataclass(current):
-            if not isinstance(value, dict):
+            if isinstance(value, type(current)):  # code handing over a whole built config
+                updates[key] = value
+            elif isinstance(value, dict):
+                updates[key] = apply_overrides(current, value, f"{where}.{key}")
+            else:
                 raise ConfigError(f"{where}.{key}: expected a mapping, got {value!r}")
-            updates[key] = apply_overrides(current, value, f"{where}.{key}")
         else:
             updates[key] = checked_value(typing.get_type_hints(type(cfg))[key], value, f"{where}.{key}")
     return dataclasses.replace(cfg, **updates)
