@@ -8,6 +8,7 @@ so a reader can fetch one model without decoding the whole shard.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -73,29 +74,31 @@ def temporary_leftovers(folder: Path, name: str) -> list[Path]:
     return sorted(folder.glob(f".{name}.*.tmp"))
 
 
-def write_atomically(table: pa.Table, path: Path, row_group_size: int | None = None) -> None:
-    """Write to a temporary name and rename, so a file on disk under its own name is
-    always complete: a writer killed mid-write leaves only its temporary, and one that
-    fails (a full disk) removes it."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+@contextlib.contextmanager
+def _replacing(path: Path):
+    """Yield `temporary_path(path)` to write; rename it into place when the block ends,
+    remove it when the block fails (a full disk), so a file on disk under its own name is
+    always complete and a writer killed mid-write leaves only its temporary."""
     tmp = temporary_path(path)
     try:
-        pq.write_table(table, tmp, row_group_size=row_group_size, compression="zstd", compression_level=1)
+        yield tmp
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def write_atomically(table: pa.Table, path: Path, row_group_size: int | None = None) -> None:
+    """A parquet file written through `_replacing` (its folder made first)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with _replacing(path) as tmp:
+        pq.write_table(table, tmp, row_group_size=row_group_size, compression="zstd", compression_level=1)
 
 
 def write_text_atomically(text: str, path: Path) -> None:
-    """`write_atomically` for a small text file (the JSON markers, plan and manifest)."""
-    tmp = temporary_path(path)
-    try:
+    """A small text file (the JSON markers, plan and manifest) written through `_replacing`."""
+    with _replacing(path) as tmp:
         tmp.write_text(text)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def write_shard(rows: list[dict], path: Path, cfg: RecordConfig) -> None:
