@@ -152,3 +152,23 @@ def test_training_resumes_after_a_worker_is_killed_twice_and_skips_a_corrupted_c
     assert metrics["steps"] == 2000
     steps = _csv_steps(stage / "metrics.csv")
     assert steps == sorted(set(steps)) and steps[-1] == 2000  # rows after each checkpoint were redone once
+
+
+def test_a_storage_root_holds_the_checkpoints_and_accumulation_widens_the_global_batch(tiny_run, tmp_path):
+    src = tiny_run[0]
+    run = tmp_path / "run"
+    (run / "tokens").mkdir(parents=True)
+    for name in ("tokens.npz", "layout.json"):
+        (run / "tokens" / name).write_bytes((src / "tokens" / name).read_bytes())
+    store = tmp_path / "store"
+    cfg = apply_overrides(diffusion_profile("tiny"), {
+        "run": str(run), "schedule": {"max_steps": 6, "checkpoint_every": 3, "accumulate": 2, "batch_size": 4},
+        "resources": {"storage_path": str(store)}})
+    metrics = train_diffusion(cfg, log=lambda *a: None)
+    assert metrics["steps"] == 6 and (run / "diffusion" / "model.pt").is_file()
+    assert not (run / "diffusion" / "ray").exists()
+    [folder] = store.iterdir()  # <run name>-<hash of the stage folder>/<stage>
+    assert folder.name.startswith("run-") and list((folder / "diffusion").glob("*/checkpoint_*"))
+    start = json.loads((run / "diffusion" / "events.jsonl").read_text().splitlines()[0])
+    assert start["event"] == "start" and start["global_batch"] == 4 * 1 * 2
+    assert _csv_steps(run / "diffusion" / "metrics.csv")[-1] == 6

@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import torch
 
-from .contrastive import CADSequenceEncoder, ContrastiveConfig, LearnableTemperature, info_nce, retrieval_accuracy
+from .contrastive import (CADSequenceEncoder, ContrastiveConfig, LearnableTemperature, gather_rows, info_nce,
+                          retrieval_accuracy)
 from .uadgcnn import UADGCNN, UADGCNNConfig, importance_loss, importance_target
 
 
@@ -21,11 +22,12 @@ class AlignmentModel(torch.nn.Module):
     """UA-DGCNN + CAD sequence encoder + temperature (learnable or fixed), one module for DDP.
 
     forward(tokens (B, L) long, points (B, N, 3), sharp (B, N)) -> {"loss", "nce",
-    "importance", "tau", "retrieval"} (scalars).
+    "importance", "tau", "retrieval"} (scalars). With global_negatives, under DDP the
+    InfoNCE and the retrieval accuracy run over all ranks' pairs (`gather_rows`).
     """
 
     def __init__(self, point_cfg: UADGCNNConfig, seq_cfg: ContrastiveConfig, importance_weight: float = 1.0,
-                 jitter: float = 0.0):
+                 jitter: float = 0.0, global_negatives: bool = False):
         super().__init__()
         self.point = UADGCNN(point_cfg)
         self.sequence = CADSequenceEncoder(seq_cfg)
@@ -35,6 +37,7 @@ class AlignmentModel(torch.nn.Module):
         self.importance_weight = importance_weight
         self.jitter = jitter
         self.sigma = point_cfg.sigma
+        self.global_negatives = global_negatives
 
     def forward(self, tokens, points, sharp):
         idx = bootstrap_indices(points.shape[0], points.shape[1], self.bootstrap_points, points.device)
@@ -45,10 +48,13 @@ class AlignmentModel(torch.nn.Module):
         out = self.point(points)
         z_s = self.sequence(tokens)
         tau = self.temperature()
-        nce, _ = info_nce(z_s.float(), out["z"].float(), tau)
+        z_s, z_p = z_s.float(), out["z"].float()
+        if self.global_negatives:
+            z_s, z_p = gather_rows(z_s), gather_rows(z_p)
+        nce, _ = info_nce(z_s, z_p, tau)
         imp = importance_loss(out["logits"].float(), importance_target(sharp, self.sigma))
         with torch.no_grad():
-            acc = torch.tensor(retrieval_accuracy(z_s.float(), out["z"].float()))
+            acc = torch.tensor(retrieval_accuracy(z_s, z_p))
         return {"loss": nce + self.importance_weight * imp, "nce": nce.detach(), "importance": imp.detach(),
                 "tau": tau.detach(), "retrieval": acc}
 

@@ -16,6 +16,10 @@ denominator holds the 2B-1 others (its positive and the 2(B-1) negatives), i.e.
 
 the mean of the paper's L_NCE with z_S as anchors and with z_P as anchors.
 
+Across DDP ranks (`gather_rows`) the batch is the global one: every rank compares its
+pairs with all ranks' embeddings (2(WB-1) negatives for W ranks of B pairs, as in the
+paper's global batch), and gradients reach each rank's embeddings through its own rows.
+
 Training bootstraps each cloud: a fresh random subset of `bootstrap_points` points per
 forward pass (2,048 of the dense 4,096 in the paper).
 """
@@ -172,6 +176,35 @@ def info_nce(z_s: torch.Tensor, z_p: torch.Tensor, tau: torch.Tensor | float) ->
     pos = (idx + B) % (2 * B)                                         # S_i <-> P_i
     loss = -log_p[idx, pos].mean()
     return loss, sim[:B, B:]
+
+
+class _GatherRows(torch.autograd.Function):
+    """all_gather along dim 0. Backward returns world x the gradient of this rank's own
+    rows: every rank computes the same loss on the gathered batch, so the sum over ranks
+    of each rank's gradient of its own rows is world x dL/d(own rows), and DDP's gradient
+    averaging (/ world) then leaves exactly the single-process gradient."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        import torch.distributed as dist
+        ctx.world, ctx.rank, ctx.n = dist.get_world_size(), dist.get_rank(), x.shape[0]
+        parts = [torch.empty_like(x) for _ in range(ctx.world)]
+        dist.all_gather(parts, x.contiguous())
+        return torch.cat(parts)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        return grad[ctx.rank * ctx.n:(ctx.rank + 1) * ctx.n] * ctx.world
+
+
+def gather_rows(x: torch.Tensor) -> torch.Tensor:
+    """x (B, D) on each of W DDP ranks -> (W*B, D), rank order, gradients to the own rows
+    (see `_GatherRows`); x itself outside a process group of more than one rank. Every
+    rank must hold the same B (DistributedSampler gives each rank equal shares)."""
+    import torch.distributed as dist
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+        return x
+    return _GatherRows.apply(x)
 
 
 @torch.no_grad()

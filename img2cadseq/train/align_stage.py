@@ -6,8 +6,10 @@ random `sequence.bootstrap_points` of its points), jittered, scored by the impor
 net (BCE against exp(-(d/sigma)^2) of the stored sharp-edge distance d), resampled by
 the saliency/coverage mixture and embedded to z_P; the token sequence goes through the
 causal encoder to z_S; the loss is the symmetric InfoNCE (learnable temperature, the
-other 2(B-1) in-batch embeddings as negatives) plus importance_weight x the BCE.
-Negatives are per rank (no all-gather across DDP ranks).
+other in-batch embeddings as negatives) plus importance_weight x the BCE. With
+`global_negatives` (the default) the batch is the global one across DDP ranks: W ranks of
+B pairs give each anchor 2(WB-1) negatives, as the paper's global batch does; gradient
+accumulation does not add negatives (each micro-batch is its own InfoNCE).
 
 `build_condition_bank(run, data)` then embeds, for every model with tokens, `bank_draws`
 resamplings of its ground-truth cloud and, when the run has an image -> points model,
@@ -63,7 +65,7 @@ def collate(rows: list[dict]) -> dict:
 
 def _model(config: dict) -> AlignmentModel:
     return AlignmentModel(UADGCNNConfig(**config["point"]), ContrastiveConfig(**config["sequence"]),
-                          config["importance_weight"], config["jitter"])
+                          config["importance_weight"], config["jitter"], config.get("global_negatives", False))
 
 
 def train_loop_per_worker(config: dict) -> None:
@@ -154,6 +156,7 @@ def train_alignment(cfg: AlignStageConfig, log=print, callbacks=()) -> dict:
     loop_config = {"data": str(Path(cfg.data).resolve()), "tokens": str(tokens_npz), "stage_dir": str(stage_dir),
                    "point": dataclasses.asdict(cfg.point), "sequence": dataclasses.asdict(seq_cfg),
                    "importance_weight": cfg.importance_weight, "jitter": cfg.jitter,
+                   "global_negatives": cfg.global_negatives,
                    "heldout_split": cfg.heldout_split,
                    "schedule": dataclasses.asdict(cfg.schedule), "resources": dataclasses.asdict(cfg.resources),
                    "amp": cfg.amp}

@@ -27,12 +27,16 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="JSON or YAML file with the stage config's keys")
     p.add_argument("--max-steps", type=int, help="stop after this many optimiser steps")
     p.add_argument("--epochs", type=int)
-    p.add_argument("--batch-size", type=int, help="per worker")
+    p.add_argument("--batch-size", type=int, help="per worker and micro-batch")
+    p.add_argument("--accumulate", type=int, help="micro-batches per optimiser step (global batch = "
+                                                  "batch size x workers x accumulate)")
     p.add_argument("--lr", type=float)
     p.add_argument("--checkpoint-every", type=int, help="steps between checkpoints")
     p.add_argument("--workers", type=int, help="Ray Train workers (DDP ranks)")
     p.add_argument("--cpus-per-worker", type=float)
     p.add_argument("--max-failures", type=int, help="worker-group restarts from the last checkpoint")
+    p.add_argument("--storage", help="root for Ray Train's checkpoints: an s3:// URI or a path every node mounts "
+                                     "(default: $IMG2CADSEQ_STORAGE, else <run>/<stage>/ray)")
     device = p.add_mutually_exclusive_group()
     device.add_argument("--gpu", dest="use_gpu", action="store_true", default=None, help="one GPU per worker")
     device.add_argument("--cpu", dest="use_gpu", action="store_false", help="CPU workers (gloo)")
@@ -41,9 +45,10 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
 def _overrides(args) -> dict:
     sched = {k: getattr(args, a) for k, a in (("max_steps", "max_steps"), ("epochs", "epochs"),
                                               ("batch_size", "batch_size"), ("lr", "lr"),
-                                              ("checkpoint_every", "checkpoint_every"))}
+                                              ("checkpoint_every", "checkpoint_every"), ("accumulate", "accumulate"))}
     res = {k: getattr(args, a) for k, a in (("num_workers", "workers"), ("cpus_per_worker", "cpus_per_worker"),
-                                            ("max_failures", "max_failures"), ("use_gpu", "use_gpu"))}
+                                            ("max_failures", "max_failures"), ("use_gpu", "use_gpu"),
+                                            ("storage_path", "storage"))}
     out = {"schedule": {k: v for k, v in sched.items() if v is not None},
            "resources": {k: v for k, v in res.items() if v is not None}, "run": args.run}
     if getattr(args, "data", None):

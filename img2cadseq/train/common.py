@@ -2,7 +2,8 @@
 schedule, mixed precision and the per-run metrics file.
 
 A stage folder (`<run>/<stage>/`) holds:
-- `ray/`            Ray Train's storage (checkpoints; a rerun with the same folder resumes);
+- `ray/`            Ray Train's storage (checkpoints; a rerun with the same folder resumes),
+                    unless a storage root puts it elsewhere (`train_storage`);
 - `metrics.csv`     one row per logged step (rank 0), for plotting;
 - `events.jsonl`    starts, resumes and the end, one JSON object per line;
 - `workers/`        the pid of each training worker of the current attempt;
@@ -178,7 +179,7 @@ def run_trainer(loop, loop_config: dict, stage_dir: Path, resources, name: str =
         loop, train_loop_config=loop_config,
         scaling_config=ScalingConfig(num_workers=resources.num_workers, use_gpu=resources.use_gpu,
                                      resources_per_worker={"CPU": resources.cpus_per_worker}),
-        run_config=RunConfig(name=name, storage_path=str((stage_dir / "ray").resolve()),
+        run_config=RunConfig(name=name, storage_path=train_storage(stage_dir, resources.storage_path),
                              checkpoint_config=CheckpointConfig(num_to_keep=2),
                              failure_config=FailureConfig(max_failures=resources.max_failures),
                              callbacks=list(callbacks)))
@@ -186,6 +187,28 @@ def run_trainer(loop, loop_config: dict, stage_dir: Path, resources, name: str =
     if result.error is not None:
         raise RuntimeError(f"training failed: {result.error}")
     return result
+
+
+STORAGE_ENV = "IMG2CADSEQ_STORAGE"
+
+
+def train_storage(stage_dir: Path, root: str = "") -> str:
+    """Ray Train's storage_path for a stage: `<stage_dir>/ray`, or, with a storage root
+    (`root`, else the IMG2CADSEQ_STORAGE variable: an s3:// or other pyarrow URI, or a
+    path), `<root>/<run name>-<hash>/<stage>`. The hash of the stage folder's absolute
+    path keeps two runs of one name apart (a shared name would silently resume the other
+    run's checkpoints) and stays the same for a rerun, which then resumes.
+    """
+    import hashlib
+    stage_dir = Path(stage_dir).resolve()
+    root = root or os.environ.get(STORAGE_ENV, "")
+    if not root:
+        return str(stage_dir / "ray")
+    tag = hashlib.sha1(str(stage_dir).encode()).hexdigest()[:8]
+    sub = f"{stage_dir.parent.name}-{tag}/{stage_dir.name}"
+    if "://" in root:
+        return f"{root.rstrip('/')}/{sub}"
+    return str(Path(root).expanduser().resolve() / sub)
 
 
 def fit_stage(loop, loop_config: dict, stage_dir: Path, resources, name: str = "ray",
@@ -231,6 +254,27 @@ def worker_setup(config: dict) -> tuple[int, int, torch.device]:
     return rank, world, ray.train.torch.get_device()
 
 
+def accumulate_gradients(net, batches: list, loss_fn, device, amp: bool) -> tuple[dict, int]:
+    """Forward and backward each of `batches` (one optimiser step's micro-batches) into the
+    parameters' .grad; returns (the mean of each loss term over them, samples seen).
+
+    Each loss is divided by the number of micro-batches, so the gradients add up to the
+    mean over all their samples; under DDP only the last backward all-reduces (the others
+    run under `no_sync`).
+    """
+    sums, seen, k = {}, 0, len(batches)
+    for i, batch in enumerate(batches):
+        local = i < k - 1 and hasattr(net, "no_sync")
+        with net.no_sync() if local else contextlib.nullcontext():
+            with autocast(device, amp):
+                terms, n = loss_fn(batch)
+            (terms["loss"] / k if k > 1 else terms["loss"]).backward()
+        seen += n
+        for name, v in terms.items():
+            sums[name] = sums.get(name, 0.0) + v.detach()
+    return {name: v / k for name, v in sums.items()}, seen
+
+
 def optimise(net, opt, loader, *, step: int, epoch: int, total: int, sched: dict, device, amp: bool,
              loss_fn, log: StageLog, rank: int, world: int, checkpoint, after_step=None, tags: dict | None = None) -> int:
     """The step loop every stage shares; returns the last step.
@@ -239,20 +283,24 @@ def optimise(net, opt, loader, *, step: int, epoch: int, total: int, sched: dict
     -> extra metrics (run after each optimiser step); checkpoint(step, epoch, last) ->
     the state to save. Warm-up + cosine learning rate, gradient clipping, a metrics row
     every log_every steps, a checkpoint (and a Ray Train report, a barrier) every
-    checkpoint_every steps and at the end.
+    checkpoint_every steps and at the end. An optimiser step takes sched["accumulate"]
+    micro-batches (`accumulate_gradients`; they may span an epoch's end).
     """
-    t0, seen = time.time(), 0
+    accumulate = max(1, int(sched.get("accumulate", 1)))
+    t0, seen, pending = time.time(), 0, []
     while step < total:
         if hasattr(loader.sampler, "set_epoch"):
             loader.sampler.set_epoch(epoch)
         for batch in loader:
+            pending.append(batch)
+            if len(pending) < accumulate:
+                continue
             for g in opt.param_groups:
                 g["lr"] = sched["lr"] * lr_factor(step, sched["warmup_steps"], total)
             net.train()
-            with autocast(device, amp):
-                terms, n = loss_fn(batch)
             opt.zero_grad(set_to_none=True)
-            terms["loss"].backward()
+            terms, n = accumulate_gradients(net, pending, loss_fn, device, amp)
+            pending = []
             torch.nn.utils.clip_grad_norm_(net.parameters(), sched["grad_clip"])
             opt.step()
             step += 1
@@ -261,7 +309,7 @@ def optimise(net, opt, loader, *, step: int, epoch: int, total: int, sched: dict
             last = step >= total
             if step % sched["log_every"] == 0 or last or step % sched["checkpoint_every"] == 0:
                 metrics = {**(tags or {}), "step": step, "epoch": epoch, "lr": opt.param_groups[0]["lr"],
-                           **{k: float(v.detach()) for k, v in terms.items()}, **extra,
+                           **{k: float(v) for k, v in terms.items()}, **extra,
                            "samples_per_s": seen / max(1e-9, time.time() - t0)}
                 log.row(metrics)
                 if step % sched["checkpoint_every"] == 0 or last:
@@ -293,7 +341,7 @@ def fit_module(config: dict, module: torch.nn.Module, loader, loss_fn, *, rank: 
         log.truncate_after(step)
         log.event("resume", step=step, epoch=epoch, world_size=world)
     else:
-        log.event("start", world_size=world, total_steps=total, device=str(device))
+        log.event("start", world_size=world, total_steps=total, device=str(device), global_batch=global_batch(sched, world))
     net = ray.train.torch.prepare_model(module, parallel_strategy_kwargs={"find_unused_parameters": find_unused})
     params = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=sched["lr"], weight_decay=sched["weight_decay"])
@@ -312,7 +360,13 @@ def fit_module(config: dict, module: torch.nn.Module, loader, loss_fn, *, rank: 
     return unwrap(net)
 
 
+def global_batch(sched: dict, world: int) -> int:
+    """Samples per optimiser step over all ranks: batch_size x world x accumulate."""
+    return sched["batch_size"] * world * max(1, int(sched.get("accumulate", 1)))
+
+
 def loader_total_steps(loader, sched: dict) -> int:
-    """max_steps when set, capped by epochs x batches per epoch."""
-    per_epoch = sched["epochs"] * len(loader)
+    """Optimiser steps: max_steps when set, capped by the steps in `epochs` passes over
+    the loader (batches / accumulate; at least 1)."""
+    per_epoch = max(1, sched["epochs"] * len(loader) // max(1, int(sched.get("accumulate", 1))))
     return min(sched["max_steps"] or per_epoch, per_epoch)

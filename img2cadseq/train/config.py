@@ -33,7 +33,10 @@ from ..models.vqvae import VQVAEConfig
 class TrainSchedule:
     epochs: int = 200
     max_steps: int = 0             # 0: no limit besides epochs
-    batch_size: int = 128          # per worker
+    batch_size: int = 128          # per worker and micro-batch
+    # micro-batches per optimiser step: the global batch is batch_size x num_workers x
+    # accumulate (2 GPUs x 128 x 4 reach the paper's 1,024 of 8 GPUs x 128)
+    accumulate: int = 1
     lr: float = 1e-4
     warmup_steps: int = 1000
     weight_decay: float = 0.01
@@ -42,13 +45,23 @@ class TrainSchedule:
     log_every: int = 50            # steps
     seed: int = 0
 
+    def __post_init__(self):
+        if self.accumulate < 1:
+            raise ConfigError(f"schedule: accumulate must be at least 1, got {self.accumulate}")
+
 
 @dataclass
 class TrainResources:
+    """Where and how wide a stage trains. On a multi-node cluster the run folder must be
+    on storage every node mounts (rank 0 writes metrics.csv there), and storage_path may
+    put the checkpoints on an object store."""
     num_workers: int = 8
     cpus_per_worker: float = 1.0
     use_gpu: bool = True
     max_failures: int = 2          # worker-group restarts from the last checkpoint
+    # Ray Train's checkpoints: "" puts them in <run>/<stage>/ray, else under this root (an
+    # s3:// URI or a path every node mounts; default: the IMG2CADSEQ_STORAGE variable)
+    storage_path: str = ""
 
 
 @dataclass
@@ -131,6 +144,8 @@ class AlignStageConfig:
     sequence: ContrastiveConfig = field(default_factory=lambda: ContrastiveConfig(vocab_size=0, seq_len=0))
     importance_weight: float = 1.0
     jitter: float = 0.005          # Gaussian noise on the training clouds (predicted clouds are noisy)
+    # InfoNCE over all DDP ranks' pairs (all-gathered); False: each rank's own batch only
+    global_negatives: bool = True
     bank_draws: int = 2            # condition bank: resampled draws per ground-truth cloud (+ one per view)
     # retrieval top-1 on this split at every checkpoint, reported as heldout_retrieval
     # ("" = only once, after training); a sweep's early stopping ranks trials by it

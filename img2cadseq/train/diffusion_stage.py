@@ -81,9 +81,27 @@ def train_loop_per_worker(config: dict) -> None:
     model = VQDiffusion(DiffusionConfig(**config["model"]))
     if config["init_from"]:  # a resumed run's checkpoint replaces these weights in fit_module
         model.load_state_dict(load_plain(config["init_from"])["state_dict"])
-    # the condition projection gets no gradient in a batch trained only with the null condition
-    fit_module(config, DiffusionLoss(model), loader, loss_fn,
-               rank=rank, world=world, device=device, log=log, find_unused=True)
+    freeze_unreached(model, conditional=bank is not None)
+    fit_module(config, DiffusionLoss(model), loader, loss_fn, rank=rank, world=world, device=device, log=log)
+
+
+def freeze_unreached(model: VQDiffusion, conditional: bool) -> list[str]:
+    """Stop training the parameters no batch of this run reaches; returns their names.
+
+    Unconditional training never uses the condition projection (nor its token positions),
+    and conditional training without condition dropout never uses the null condition. A
+    trainable parameter that gets no gradient would make DDP wait for it forever unless
+    find_unused_parameters searched the graph on every step; frozen, DDP ignores it.
+    """
+    d = model.denoiser
+    unreached = {"cond_proj": d.cond_proj, "cond_pos": d.cond_pos} if not conditional else \
+        ({"null_cond": d.null_cond} if model.cfg.cond_drop_prob == 0 else {})
+    names = []
+    for name, part in unreached.items():
+        for p in ([part] if isinstance(part, torch.nn.Parameter) else part.parameters() if part is not None else []):
+            p.requires_grad_(False)
+            names.append(name)
+    return sorted(set(names))
 
 
 def condition_lookup(bank_path: str | Path, ids: list[str]) -> tuple[torch.Tensor, torch.Tensor, list[str]]:

@@ -24,7 +24,7 @@ from ..data.level_datasets import LevelDataset, collate_level, fit_codec, level_
 from ..models.levels import FeatureCodec
 from ..models.vqvae import LevelVQVAE, VQVAEConfig, export_state, reconstruction_counts, vqvae_loss
 from ..runs import RunLayout, save_plain
-from .common import (StageLog, fit_stage, loader_total_steps, optimise, resume_state, unwrap,
+from .common import (StageLog, fit_stage, global_batch, loader_total_steps, optimise, resume_state, unwrap,
                      worker_setup)
 from .config import VQVAEStageConfig
 
@@ -78,7 +78,7 @@ def _train_level(level_config: dict, config: dict, current: dict | None, done: d
         step, epoch = current["step"], current["epoch"]
         log.truncate_after(step)
     log.event("start" if current is None else "resume", step=step, world_size=world, total_steps=total,
-              device=str(device))
+              device=str(device), global_batch=global_batch(sched, world))
     model = ray.train.torch.prepare_model(model)
     opt = torch.optim.AdamW(model.parameters(), lr=sched["lr"], weight_decay=sched["weight_decay"])
     if current is not None:
