@@ -146,8 +146,11 @@ def test_training_resumes_after_a_worker_is_killed_twice_and_skips_a_corrupted_c
     resumes = [e for e in events if e["event"] == "resume"]
     assert len(resumes) == 2 and resumes[0]["step"] == kills[0]["step"]
     (skipped,) = [e for e in events if e["event"] == "checkpoint_unreadable"]
-    assert skipped["checkpoint"] == kills[1]["corrupted"] and skipped["resumed_from"] == kills[1]["previous"]
-    assert resumes[1]["step"] == kills[1]["previous_step"]
+    # resumed from the newest older checkpoint on disk: the one registered before the
+    # corrupted one, or one written after the watcher read the registry (names sort by time)
+    assert skipped["checkpoint"] == kills[1]["corrupted"]
+    assert kills[1]["previous"] <= skipped["resumed_from"] < kills[1]["corrupted"]
+    assert kills[1]["previous_step"] <= resumes[1]["step"] < kills[1]["step"]
     assert rank1_pid() not in (kills[0]["pid"], kills[1]["pid"])  # a new worker took over each time
     assert metrics["steps"] == 2000
     steps = _csv_steps(stage / "metrics.csv")
