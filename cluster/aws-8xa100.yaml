@@ -1,7 +1,7 @@
 # Img2CADSeq on AWS with the Ray cluster launcher: Ray Train DDP on one 8xA100 node
 # (p4d.24xlarge), Ray Data dataset preparation (CAD-220K) on autoscaled CPU nodes.
 #
-#   ray up -y cluster/aws-8xa100.yaml        # then see cluster/README.md
+#   ray up -y cluster/aws-8xa100.yaml        # then see README.md, "On a cluster"
 #
 # Site-specific values (set them before `ray up`; tests/test_cluster_configs.py checks
 # that the image and storage URI match cluster/kuberay/*.yaml):

@@ -1,5 +1,5 @@
 """The cluster configs (cluster/aws-8xa100.yaml, cluster/kuberay/*.yaml, Dockerfile,
-cluster/README.md), checked offline: no Ray started, no cloud, no Docker daemon.
+README.md's "On a cluster"), checked offline: no Ray started, no cloud, no Docker daemon.
 
 - the launcher YAML against the JSON schema inside the installed ray package and against
   Ray's own validator (what `ray up` runs before it touches AWS);
@@ -7,7 +7,7 @@ cluster/README.md), checked offline: no Ray started, no cloud, no Docker daemon.
   version, GPU counts that disagree, CPU/memory requests != limits != num-cpus, pods
   bigger than their instance type, a missing storage variable or /shared volume, site
   values (registry, bucket, EFS id, region) that differ between files, and job commands
-  (the RayJob's entrypoint, every command in cluster/README.md) whose options the job
+  (the RayJob's entrypoint, every command in README.md's "On a cluster") whose options the job
   scripts would reject.
 
 No kubectl check: `kubectl apply|create --dry-run=client` (kubectl 1.32) still asks an API
@@ -35,7 +35,17 @@ from conftest import REPO
 LAUNCHER = REPO / "cluster" / "aws-8xa100.yaml"
 KUBERAY = REPO / "cluster" / "kuberay"
 DOCKERFILE = REPO / "Dockerfile"
-CLUSTER_README = REPO / "cluster" / "README.md"
+README = REPO / "README.md"
+
+
+def cluster_section() -> str:
+    """README.md's "On a cluster" section (up to the next top-level heading)."""
+    text = README.read_text()
+    start = text.index("## On a cluster")
+    end = text.find("\n## ", start + 1)
+    return text[start:end if end != -1 else len(text)]
+
+
 STORAGE_ENV = "IMG2CADSEQ_STORAGE"
 SHARED = "/shared"
 
@@ -348,7 +358,7 @@ def test_site_values_agree(launcher, storage):
     assert role.startswith(f"arn:aws:iam::{account}:role/"), role
 
 
-# --- job commands: the RayJob's entrypoint and cluster/README.md ---------------------
+# --- job commands: the RayJob's entrypoint and README.md ("On a cluster") ---------------------
 
 @pytest.fixture(scope="module")
 def cli_parser():
@@ -406,9 +416,9 @@ def test_rayjob_entrypoint_parses(cli_parser, rayjob, launcher):
 
 
 def _readme_commands() -> list[str]:
-    """The logical lines (backslash continuations joined) of cluster/README.md's code blocks."""
+    """The logical lines (backslash continuations joined) of the code blocks of README.md's "On a cluster"."""
     lines, block, buf = [], False, ""
-    for line in CLUSTER_README.read_text().splitlines():
+    for line in cluster_section().splitlines():
         if line.startswith("```"):
             block = not block
             continue
@@ -429,16 +439,16 @@ def test_readme_job_commands_parse(cli_parser):
         for i, w in enumerate(words):
             if w == "python" and i + 1 < len(words) and "jobs/" in words[i + 1]:
                 end = next((j for j in range(i, len(words)) if words[j] in ("&&", "||", "|", ";", "&")), len(words))
-                _parse_job(cli_parser, words[i:end], f"cluster/README.md: {line.strip()[:60]}")
+                _parse_job(cli_parser, words[i:end], f"README.md, On a cluster: {line.strip()[:60]}")
                 jobs += 1
                 if "submit" in words[:i]:
                     assert "--address" in words[:i], line
                     if not words[i + 1].startswith("/"):
                         assert "--working-dir" in words[:i], f"a relative job path needs --working-dir: {line}"
-    assert jobs >= 5, f"found {jobs} job commands in {CLUSTER_README}"
+    assert jobs >= 5, f"found {jobs} job commands in the README's On a cluster section"
 
 
 def test_readme_names_the_real_files():
-    text = CLUSTER_README.read_text()
+    text = cluster_section()
     for ref in set(re.findall(r"cluster/[\w./-]+\.ya?ml", text)):
         assert (REPO / ref).is_file(), ref

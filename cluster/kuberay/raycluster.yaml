@@ -1,7 +1,7 @@
 # A long-lived Img2CADSeq cluster on Kubernetes (KubeRay >= 1.5.1, for authOptions):
 # head + one 8xA100 pod for Ray Train DDP + autoscaled CPU pods for Ray Data preparation.
 #   kubectl apply -f cluster/kuberay/storage.yaml -f cluster/kuberay/raycluster.yaml
-# then `ray job submit` through a port-forward of the head's dashboard (cluster/README.md).
+# then `ray job submit` through a port-forward of the head's dashboard (README.md, "On a cluster").
 # Sizes assume EKS nodes p4d.24xlarge (GPU) and c6i.16xlarge (CPU); requests = limits,
 # below each node's allocatable, so each pod gets a node to itself.
 apiVersion: ray.io/v1
@@ -12,7 +12,7 @@ spec:
   rayVersion: "2.61.0"
   # Ray 2.61 needs a token: KubeRay makes a Secret and gives it to every Ray container.
   # `ray job submit` needs it too: `kubectl exec <head pod> -- ray get-auth-token` prints
-  # it (cluster/README.md).
+  # it (README.md, "On a cluster").
   authOptions:
     mode: token
   # The CPU group scales 0..4 on Ray Data's demand; the GPU group is pinned (min = max).

@@ -6,7 +6,7 @@
 #   kubectl get rayjob img2cadseq-diffusion-paper1 -w
 # The diffusion stage reads <run>/tokens (encoded from --data when missing) and, when it
 # exists, <run>/align/condition_bank.npz: train the earlier stages into the same run
-# folder first (cluster/README.md). Edit the run name in metadata.name and --run together.
+# folder first (README.md, "On a cluster"). Edit the run name in metadata.name and --run together.
 apiVersion: ray.io/v1
 kind: RayJob
 metadata:
