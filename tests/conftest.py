@@ -33,17 +33,24 @@ needs_deepcad = pytest.mark.skipif(not DEEPCAD.is_dir(), reason=f"real DeepCAD s
 needs_abc = pytest.mark.skipif(not ABC.is_dir(), reason=f"real ABC samples not found at {ABC}")
 
 
+def start_private_ray(port: int) -> None:
+    """The tests' private local Ray instance (2 CPUs), with its dashboard on `port` (Ray
+    Train's State API queries need one: pin them to it, ray_session.state_api_pinned)."""
+    import ray
+    ray.init(address="local", num_cpus=2, include_dashboard=True, dashboard_host="127.0.0.1",
+             dashboard_port=port, log_to_driver=False)
+
+
 @pytest.fixture(scope="session")
 def ray_local():
-    """One private local Ray instance (2 CPUs) for the tests that need Ray, with its
-    dashboard on a free port (Ray Train's State API queries need one)."""
+    """One private local Ray instance for the tests that need Ray (tests/test_multinode.py,
+    which needs a cluster of its own, ends it and starts it again)."""
     import ray
 
     from img2cadseq.ray_session import free_port, state_api_pinned
     port = free_port()
     with state_api_pinned(port):
-        ray.init(address="local", num_cpus=2, include_dashboard=True, dashboard_host="127.0.0.1",
-                 dashboard_port=port, log_to_driver=False)
+        start_private_ray(port)
         yield ray
         ray.shutdown()
 

@@ -55,3 +55,18 @@ def test_nested_keys_are_named_in_full():
         from_dict(PrepareConfig, {"resources": {"cpus_per_worker": -1}})
     with pytest.raises(ConfigError, match=r"^f\.yaml\.model\.depth: expected an integer"):
         apply_overrides(diffusion_profile("tiny"), {"model": {"depth": "deep"}}, "f.yaml")
+
+
+def test_the_placement_strategy_is_one_of_ray_trains():
+    import argparse
+
+    from img2cadseq.train.cli import _overrides, add_common_arguments
+    assert apply_overrides(diffusion_profile("tiny"), {}).resources.placement_strategy == "PACK"
+    cfg = apply_overrides(diffusion_profile("tiny"), {"resources": {"placement_strategy": "SPREAD"}})
+    assert cfg.resources.placement_strategy == "SPREAD"
+    with pytest.raises(ConfigError, match="placement_strategy must be one of PACK, SPREAD"):
+        apply_overrides(diffusion_profile("tiny"), {"resources": {"placement_strategy": "spread"}})
+    p = argparse.ArgumentParser()
+    add_common_arguments(p)
+    args = p.parse_args(["--run", "r", "--placement-strategy", "SPREAD"])
+    assert _overrides(args)["resources"] == {"placement_strategy": "SPREAD"}

@@ -4,7 +4,7 @@ Output folder:
 
     plan.json              the items, their splits and their shard (fixed on the first run)
     shards/shard-00000.parquet       records (see data/shards.py)
-    shards/shard-00000.done.json     written last: ids built, errors, timings
+    shards/shard-00000.done.json     written last: ids built, errors, timings, host and Ray node
     errors.parquet         one row per failed model: id, source, path, error_type, reason
     manifest.json          counts, failures by reason, splits, config, package versions
     curation.json          (abc with curate) the CAD-220K tiers and the chosen ids
@@ -25,6 +25,9 @@ Faults:
 - a worker that dies on every try of a shard (native code crashing the worker itself):
   the shard is left unfinished (`ShardNotFinished` error rows; the CLI exits 1) and a
   rerun builds it;
+- a node lost mid-job (a machine that crashes or is preempted: its workers cannot be
+  reached): its shards are built again on the other nodes, within the same run (the
+  actors executor resubmits each one, Ray Data gets one more pass over what it lost);
 - a writer killed mid-write leaves only a hidden `.tmp` beside the shard (shards.py),
   never a file under the shard's name; a rerun removes it and rebuilds the shard;
 - a shard that cannot be written (a full disk) stops the job with one line
@@ -63,6 +66,7 @@ from .sources import SPLIT_FILE_NAME, list_items
 PLAN_FILE, MANIFEST_FILE, ERRORS_FILE = "plan.json", "manifest.json", "errors.parquet"
 SHARD_DIR = "shards"
 SHARD_RETRIES = 2  # reruns of a shard whose worker died, before it is left for a rerun
+NODE_LOSS_PASSES = 1  # ray_data: extra passes over the shards lost with a node
 CHILD_START_TIMEOUT_S = 300.0  # a fresh model child's imports (cadquery, VTK: 2-3 s idle)
 TEST_ENV_PREFIX = "IMG2CADSEQ_TEST_"
 
@@ -115,7 +119,7 @@ def build_shard(k: int, items: list[dict], cfg: RecordConfig, out: Path, rendere
               "splits": [r["split"] for r in rows], "has_program": [bool(r["program_json"]) for r in rows],
               "errors": errors,
               "timing_ms": {key: round(v, 2) for key, v in timing.items()},
-              "seconds": round(time.perf_counter() - t0, 3)}
+              "seconds": round(time.perf_counter() - t0, 3), **_where()}
     path = out / file if file else marker_path(out, k)
     try:
         _test_hook_before_write()
@@ -127,6 +131,14 @@ def build_shard(k: int, items: list[dict], cfg: RecordConfig, out: Path, rendere
     except OSError as e:
         raise ShardWriteError(f"shard {k}: cannot write {path}: {_os_error(e)}") from None
     return marker
+
+
+def _where() -> dict:
+    """The machine that built a shard: host name and Ray node id (None outside Ray)."""
+    import socket
+    ray = sys.modules.get("ray")  # a Ray worker has it imported; the driver need not
+    node = ray.get_runtime_context().get_node_id() if ray is not None and ray.is_initialized() else None
+    return {"host": socket.gethostname(), "node_id": node}
 
 
 def _os_error(e: OSError) -> str:
@@ -350,13 +362,29 @@ def _write_failed(error: str) -> PrepareError:
                         "free disk space and rerun the same command to resume")
 
 
+def lost_with_node(e: BaseException) -> bool:
+    """A worker's error that says its node went away (crashed, preempted, cut off), not
+    that its own process died: Ray could not reach the actor (ActorUnavailableError: a
+    crashed node's workers refuse connections until the cluster declares it dead, some
+    seconds later, so retries on the same actor fail at once), or the actor died with
+    its node. Such a shard is no suspect: it is built again elsewhere."""
+    from ray.exceptions import ActorDiedError, ActorUnavailableError
+    if isinstance(e, ActorUnavailableError):
+        return True
+    return isinstance(e, ActorDiedError) and (e.preempted or "because its node has died" in str(e))
+
+
 class _OneLineBlockErrors(logging.Filter):
     """Ray Data logs a skipped block (a shard whose worker died on every try) with the
-    whole traceback; keep its line and the exception's first line."""
+    whole traceback; keep its line and the exception's first line. `lost_with_node`:
+    how many of them were lost with their node (the log is where Ray Data reports them)."""
+
+    lost_with_node = 0
 
     def filter(self, record: logging.LogRecord) -> bool:
         if record.exc_info and "was raised from a task of operator" in str(record.msg):
             e = record.exc_info[1]
+            self.lost_with_node += lost_with_node(e)
             first = str(e).strip().splitlines()[0] if str(e).strip() else ""
             record.msg, record.args = f"{record.getMessage()} ({type(e).__name__}: {first})", None
             record.exc_info = record.exc_text = None
@@ -369,7 +397,7 @@ def _one_line_block_errors():
     f = _OneLineBlockErrors()
     log.addFilter(f)
     try:
-        yield
+        yield f
     finally:
         log.removeFilter(f)
 
@@ -394,8 +422,14 @@ def _shard_rows(plan: dict, pending: list[int]) -> list[dict]:
     return [{"shard": k, "items": json.dumps(plan["shards"][k])} for k in pending]
 
 
-def run_shards_on_ray_data(plan: dict, pending: list[int], cfg: PrepareConfig, out: Path, log=_log) -> None:
-    """Ray Data: one row per shard, mapped by a fixed pool of ShardBuilder actors."""
+def run_shards_on_ray_data(plan: dict, pending: list[int], cfg: PrepareConfig, out: Path, log=_log,
+                           node_loss_passes: int = NODE_LOSS_PASSES) -> None:
+    """Ray Data: one row per shard, mapped by a fixed pool of ShardBuilder actors.
+
+    Ray Data restarts a dead actor and retries its shard, but the retries of a shard whose
+    node crashed are spent in a second, before the cluster declares the node dead and
+    restarts the actor elsewhere; so when a shard was lost with its node, the shards left
+    unfinished get one more pass (`node_loss_passes`) on a new pool."""
     import ray
     from ray.data import ActorPoolStrategy, DataContext
     res = cfg.resources
@@ -417,15 +451,13 @@ def run_shards_on_ray_data(plan: dict, pending: list[int], cfg: PrepareConfig, o
             compute=ActorPoolStrategy(size=max(1, min(res.workers, len(rows))),
                                       max_tasks_in_flight_per_actor=res.batches_in_flight))
     progress = _Progress(len(rows), log)
-    finished = set()
     threads_before = set(threading.enumerate())
-    with _one_line_block_errors():
+    with _one_line_block_errors() as block_errors:
         rows_out = iter(ds.iter_rows())
         try:
             for row in rows_out:
                 if row["error"]:
                     raise _write_failed(row["error"])
-                finished.add(row["shard"])
                 progress.shard_done(row["shard"], row["ok"], row["failed"])
         except BaseException:
             close = getattr(rows_out, "close", None)
@@ -439,23 +471,30 @@ def run_shards_on_ray_data(plan: dict, pending: list[int], cfg: PrepareConfig, o
                 if t.daemon:
                     t.join(max(0.0, deadline - time.monotonic()))
             raise
-    for k in pending:
-        if k not in finished:
-            log(f"  shard {k:5d} lost: its task failed every try (a worker that dies is retried "
-                f"{SHARD_RETRIES} times); left for a rerun")
+    # by the markers, not the rows: a shard written just before its node went is finished, row or not
+    unfinished = [k for k in pending if not marker_path(out, k).is_file()]
+    if unfinished and block_errors.lost_with_node and node_loss_passes > 0:
+        log(f"  {len(unfinished)} shard(s) lost with a node that went away: one more pass on the nodes left")
+        return run_shards_on_ray_data(plan, unfinished, cfg, out, log, node_loss_passes - 1)
+    for k in unfinished:
+        log(f"  shard {k:5d} lost: its task failed every try (a worker that dies is retried "
+            f"{SHARD_RETRIES} times); left for a rerun")
 
 
 def run_shards_on_actors(plan: dict, pending: list[int], cfg: PrepareConfig, out: Path, log=_log) -> None:
     """Plain Ray actors fed one shard at a time with `ray.wait`: none of Ray Data's
     start-up (its stats, autoscaling and location actors) and no queued tail, which
     matters on a small machine. A dead actor (a crash in native code) is replaced and
-    its shard left unfinished, so the manifest lists it and a rerun retries it."""
+    its shard left unfinished, so the manifest lists it and a rerun retries it; a shard
+    whose actor was lost with its node (`lost_with_node`) goes back to the queue, for a
+    new actor on a node that is up (SHARD_RETRIES times)."""
     import ray
     from ray.exceptions import RayActorError, RayTaskError
     res = cfg.resources
     builder = ray.remote(num_cpus=res.cpus_per_worker, max_restarts=0, **_worker_options())(ShardBuilder)
     kwargs = _builder_args(cfg, out)
     queue = _shard_rows(plan, pending)
+    node_losses: Counter = Counter()  # per shard
     running: dict = {}
     progress = _Progress(len(queue), log)
 
@@ -474,7 +513,14 @@ def run_shards_on_actors(plan: dict, pending: list[int], cfg: PrepareConfig, out
             try:
                 result = ray.get(ref)
             except RayActorError as e:
-                log(f"  shard {row['shard']:5d} lost: its worker died ({type(e).__name__}); left for a rerun")
+                k = row["shard"]
+                if lost_with_node(e) and node_losses[k] < SHARD_RETRIES:
+                    node_losses[k] += 1
+                    queue.insert(0, row)
+                    log(f"  shard {k:5d}: its worker was lost with its node ({type(e).__name__}); "
+                        f"building it again on a new worker (try {node_losses[k] + 1})")
+                else:
+                    log(f"  shard {k:5d} lost: its worker died ({type(e).__name__}); left for a rerun")
                 ray.kill(actor)
                 actor = builder.remote(**kwargs)
                 actors.append(actor)

@@ -11,7 +11,7 @@ import argparse
 
 from ..config import ConfigError, read_config_file
 from ..encoding.flat import ENCODINGS
-from .config import PROFILES, apply_overrides
+from .config import PLACEMENT_STRATEGIES, PROFILES, apply_overrides
 
 LEVELS = ("eb", "sp", "cc")
 
@@ -33,6 +33,8 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, help="Ray Train workers (DDP ranks)")
     p.add_argument("--cpus-per-worker", type=float)
     p.add_argument("--max-failures", type=int, help="worker-group restarts from the last checkpoint")
+    p.add_argument("--placement-strategy", choices=PLACEMENT_STRATEGIES,
+                   help="the worker group's placement: PACK (default: fewest nodes) or SPREAD (one worker a node)")
     device = p.add_mutually_exclusive_group()
     device.add_argument("--gpu", dest="use_gpu", action="store_true", default=None, help="one GPU per worker")
     device.add_argument("--cpu", dest="use_gpu", action="store_false", help="CPU workers (gloo)")
@@ -43,7 +45,8 @@ def _overrides(args) -> dict:
                                               ("batch_size", "batch_size"), ("lr", "lr"),
                                               ("checkpoint_every", "checkpoint_every"))}
     res = {k: getattr(args, a) for k, a in (("num_workers", "workers"), ("cpus_per_worker", "cpus_per_worker"),
-                                            ("max_failures", "max_failures"), ("use_gpu", "use_gpu"))}
+                                            ("max_failures", "max_failures"), ("use_gpu", "use_gpu"),
+                                            ("placement_strategy", "placement_strategy"))}
     out = {"schedule": {k: v for k, v in sched.items() if v is not None},
            "resources": {k: v for k, v in res.items() if v is not None}, "run": args.run}
     if getattr(args, "data", None):

@@ -5,7 +5,8 @@ A stage folder (`<run>/<stage>/`) holds:
 - `ray/`            Ray Train's storage (checkpoints; a rerun with the same folder resumes);
 - `metrics.csv`     one row per logged step (rank 0), for plotting;
 - `events.jsonl`    starts, resumes and the end, one JSON object per line;
-- `workers/`        the pid of each training worker of the current attempt;
+- `workers/`        each training worker of the current attempt: rank<N>.pid, and
+                    rank<N>.json with its pid, host and Ray node id;
 - `model.pt`        the exported model once training has finished.
 """
 from __future__ import annotations
@@ -90,9 +91,19 @@ class StageLog:
 
 
 def write_worker_pid(stage_dir: str | Path, rank: int) -> None:
+    """workers/rank<N>.pid (the pid alone) and workers/rank<N>.json: pid, host and Ray node
+    id of this attempt's worker of rank N (which machine a rank runs on, in a multi-node run)."""
+    import socket
+
+    import ray
     d = Path(stage_dir) / "workers"
     d.mkdir(parents=True, exist_ok=True)
     (d / f"rank{rank}.pid").write_text(str(os.getpid()))
+    node = ray.get_runtime_context().get_node_id() if ray.is_initialized() else None
+    info = {"rank": rank, "pid": os.getpid(), "host": socket.gethostname(), "node_id": node, "time": time.time()}
+    tmp = d / f".rank{rank}.json.tmp"
+    tmp.write_text(json.dumps(info))
+    tmp.replace(d / f"rank{rank}.json")  # whole or absent: another process may be reading it
 
 
 def report(metrics: dict, state: dict | None, rank: int) -> None:
@@ -177,7 +188,8 @@ def run_trainer(loop, loop_config: dict, stage_dir: Path, resources, name: str =
     trainer = TorchTrainer(
         loop, train_loop_config=loop_config,
         scaling_config=ScalingConfig(num_workers=resources.num_workers, use_gpu=resources.use_gpu,
-                                     resources_per_worker={"CPU": resources.cpus_per_worker}),
+                                     resources_per_worker={"CPU": resources.cpus_per_worker},
+                                     placement_strategy=resources.placement_strategy),
         run_config=RunConfig(name=name, storage_path=str((stage_dir / "ray").resolve()),
                              checkpoint_config=CheckpointConfig(num_to_keep=2),
                              failure_config=FailureConfig(max_failures=resources.max_failures),

@@ -43,12 +43,24 @@ class TrainSchedule:
     seed: int = 0
 
 
+PLACEMENT_STRATEGIES = ("PACK", "SPREAD", "STRICT_PACK", "STRICT_SPREAD")
+
+
 @dataclass
 class TrainResources:
     num_workers: int = 8
     cpus_per_worker: float = 1.0
     use_gpu: bool = True
     max_failures: int = 2          # worker-group restarts from the last checkpoint
+    # the worker group's placement group: PACK (as few nodes as possible) or SPREAD (one
+    # worker per node where it can: a lost node costs fewer workers); STRICT_* fail to place
+    # rather than bend
+    placement_strategy: str = "PACK"
+
+    def __post_init__(self):
+        if self.placement_strategy not in PLACEMENT_STRATEGIES:
+            raise ConfigError(f"resources.placement_strategy must be one of {', '.join(PLACEMENT_STRATEGIES)}, "
+                              f"got {self.placement_strategy!r}")
 
 
 @dataclass
