@@ -273,7 +273,10 @@ def test_training_resumes_from_its_checkpoint_when_the_node_of_rank_1_crashes(mu
     assert kills, "the node of rank 1 was not crashed mid-run"
     assert metrics["steps"] == 150 and (stage / "model.pt").is_file()
     events = _events(stage)
-    assert [e["event"] for e in events] == ["start", "resume", "end"]
+    # one resume as a rule; a second one would be a group placed on the crashed node in the
+    # seconds before the cluster declared it dead (max_failures=2 allows for it)
+    kinds = [e["event"] for e in events]
+    assert kinds[0] == "start" and kinds[-1] == "end" and set(kinds[1:-1]) == {"resume"} and len(kinds) <= 4, kinds
     resume = events[1]
     assert resume["step"] >= kills[0]["step"] > 0 and resume["world_size"] == 2
     # the new group: two new processes on two nodes that are up, neither the crashed one
