@@ -50,6 +50,9 @@ class TrainSchedule:
             raise ConfigError(f"schedule: accumulate must be at least 1, got {self.accumulate}")
 
 
+PLACEMENT_STRATEGIES = ("PACK", "SPREAD", "STRICT_PACK", "STRICT_SPREAD")
+
+
 @dataclass
 class TrainResources:
     """Where and how wide a stage trains. On a multi-node cluster the run folder must be
@@ -62,6 +65,15 @@ class TrainResources:
     # Ray Train's checkpoints: "" puts them in <run>/<stage>/ray, else under this root (an
     # s3:// URI or a path every node mounts; default: the IMG2CADSEQ_STORAGE variable)
     storage_path: str = ""
+    # the worker group's placement group: PACK (as few nodes as possible) or SPREAD (one
+    # worker per node where it can: a lost node costs fewer workers); STRICT_* fail to place
+    # rather than bend
+    placement_strategy: str = "PACK"
+
+    def __post_init__(self):
+        if self.placement_strategy not in PLACEMENT_STRATEGIES:
+            raise ConfigError(f"resources.placement_strategy must be one of {', '.join(PLACEMENT_STRATEGIES)}, "
+                              f"got {self.placement_strategy!r}")
 
 
 @dataclass
