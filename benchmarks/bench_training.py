@@ -163,14 +163,15 @@ def time_stage(stage: str, profile: str, batch: int, steps: int, device) -> dict
 # --- projection to the paper's sizes on 8xA100 (not measured) -----------------------------
 
 A100_BF16_FLOPS = 312e12   # dense peak per GPU
-CAD220K_TRAIN = 198_000    # 90% of CAD-220K's models in the training split
+DEEPCAD_TRAIN = 161_240    # DeepCAD's training split: the VQ-VAEs and the alignment train on it
+CAD220K = 220_000          # the image -> points fine-tuning set (4 rendered views a model)
 # assumed model FLOP utilisation: transformers reach 0.3-0.4 of peak at these widths; the
 # DGCNN's k-NN graphs and gathers are memory-bound, so far less (and its FLOPs are a floor)
 ASSUMED_MFU = {"vqvae_cc": 0.35, "image2points": 0.35, "align": 0.10, "diffusion": 0.35}
 # samples each stage trains on at the paper's schedule (section 4.2; train.config `paper`)
-PAPER_SAMPLES = {"vqvae_cc": 3 * 200 * CAD220K_TRAIN,      # three levels, 200 epochs (each level priced as CC)
-                 "image2points": 100 * CAD220K_TRAIN,      # 100 epochs, one view per model per epoch
-                 "align": 300 * CAD220K_TRAIN,             # 300 epochs
+PAPER_SAMPLES = {"vqvae_cc": 3 * 200 * DEEPCAD_TRAIN,      # three levels, 200 epochs (each level priced as CC)
+                 "image2points": 100 * CAD220K,            # our profile's 100 epochs (the paper gives none)
+                 "align": 300 * DEEPCAD_TRAIN,             # 300 epochs, global batch 512
                  "diffusion": 50_000 * 2048}               # 50,000 iterations x global batch 2,048
 
 
