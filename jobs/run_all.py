@@ -119,7 +119,8 @@ def main(argv=None) -> int:
 
     from img2cadseq.generation import generate
     from img2cadseq.heldout import reconstruct_heldout
-    from img2cadseq.train.align_stage import build_condition_bank, train_alignment
+    from img2cadseq.train.align_stage import train_alignment
+    from img2cadseq.train.condition_bank import build_condition_bank
     from img2cadseq.train.config import (align_profile, apply_overrides, diffusion_profile, image2points_profile,
                                          vqvae_profile)
     from img2cadseq.train.image2points_stage import train_image2points
@@ -143,7 +144,7 @@ def main(argv=None) -> int:
     stage("UA-DGCNN + contrastive alignment, condition bank")
     align = apply_overrides(align_profile(args.profile), {"run": str(run), "data": str(data), **steps("align")})
     train_alignment(align)
-    build_condition_bank(run, data, draws=align.bank_draws)
+    build_condition_bank(run, data, draws=align.bank_draws, resources=align.bank)
     stage("conditional VQ-Diffusion")
     train_diffusion(apply_overrides(diffusion_profile(args.profile), {"run": str(run), **steps("diffusion")}))
     stage("unconditional samples")

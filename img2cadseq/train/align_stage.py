@@ -9,11 +9,10 @@ causal encoder to z_S; the loss is the symmetric InfoNCE (learnable temperature,
 other 2(B-1) in-batch embeddings as negatives) plus importance_weight x the BCE.
 Negatives are per rank (no all-gather across DDP ranks).
 
-`build_condition_bank(run, data)` then embeds, for every model with tokens, `bank_draws`
-resamplings of its ground-truth cloud and, when the run has an image -> points model,
-the predicted cloud of each of its views: <run>/align/condition_bank.npz
-(ids, splits, z (n, A, D), sources (A,)). Training the diffusion model on the predicted
-clouds too is what lets a photo's cloud, noisier than a sampled one, steer it.
+`build_condition_bank(run, data)` (train/condition_bank.py, re-exported here) then embeds
+every model with tokens into <run>/align/condition_bank.npz on a Ray Data actor pool:
+`bank_draws` resamplings of its ground-truth cloud and, when the run has an image ->
+points model, the predicted cloud of each of its views.
 """
 from __future__ import annotations
 
@@ -27,11 +26,11 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from ..config import ConfigError
-from ..data.datasets import ImagePointDataset, PointDataset, image_tensor
+from ..data.datasets import PointDataset
 from ..models.alignment import AlignmentModel, embed_cloud
 from ..models.contrastive import ContrastiveConfig, retrieval_accuracy
 from ..models.uadgcnn import UADGCNNConfig
-from ..runs import RunLayout, load_alignment, load_tokens, save_plain
+from ..runs import RunLayout, load_tokens, save_plain
 from .common import StageLog, fit_module, fit_stage, unwrap, worker_setup
 from .config import AlignStageConfig
 from .tokens_stage import encode_tokens
@@ -171,46 +170,5 @@ def train_alignment(cfg: AlignStageConfig, log=print, callbacks=()) -> dict:
     return metrics
 
 
-@torch.no_grad()
-def build_condition_bank(run: str | Path, data: str | Path, draws: int = 2, batch: int = 32, seed: int = 0,
-                         log=print) -> Path:
-    """Embed every model with tokens (all splits) into <run>/align/condition_bank.npz;
-    see the module docstring. Returns the path."""
-    from ..runs import load_image2points
-    paths = RunLayout(run)
-    model, _ = load_alignment(paths.align_model)
-    with np.load(paths.tokens_npz) as z:
-        wanted = dict(zip(z["ids"].tolist(), z["splits"].tolist()))
-    i2p = load_image2points(run, required=False)
-    images = ImagePointDataset(data) if i2p is not None else None
-    points = PointDataset(data)
-    rows = [i for i, m in enumerate(points.ids) if m in wanted]
-    n_views = 0
-    if images is not None and rows:
-        first_mask = images.row(rows[0])["view_mask"]
-        n_views = int(first_mask.shape[0]) if first_mask.any() else 0
-    gen = torch.Generator().manual_seed(seed)
-    t0 = time.time()
-    zs = []
-    for a in range(0, len(rows), batch):
-        chunk = rows[a:a + batch]
-        # one read per model: an image row carries its points too
-        views = [images.row(i) for i in chunk] if n_views else []
-        clouds = torch.stack([torch.from_numpy(np.array(r["points"], np.float32)) for r in views] if views
-                             else [points[i]["points"] for i in chunk])
-        per_model = [embed_cloud(model, clouds, gen) for _ in range(draws)]
-        for v in range(n_views):
-            img = torch.stack([image_tensor(r["images"][v]) for r in views])
-            z = embed_cloud(model, i2p(img), gen)
-            # a model without this view keeps a ground-truth draw in its place
-            mask = torch.tensor([bool(r["view_mask"][v]) for r in views])
-            per_model.append(torch.where(mask[:, None], z, per_model[0]))
-        zs.append(torch.stack(per_model, 1))
-    z = torch.cat(zs).numpy().astype(np.float32) if zs else np.zeros((0, draws + n_views, model.point.cfg.out_dim))
-    ids = [points.ids[i] for i in rows]
-    sources = ["points"] * draws + [f"view{v}" for v in range(n_views)]
-    path = paths.condition_bank
-    np.savez(path, ids=np.array(ids), splits=np.array([wanted[m] for m in ids]), z=z, sources=np.array(sources))
-    log(f"condition bank: {len(ids)} models x {len(sources)} embeddings ({', '.join(sources)}) in "
-        f"{time.time() - t0:.0f} s -> {path}")
-    return path
+# the bank is built on Ray Data in its own module; kept importable from here
+from .condition_bank import build_condition_bank  # noqa: E402,F401

@@ -100,7 +100,8 @@ def run_image2points(args) -> int:
 
 
 def run_align(args) -> int:
-    from .align_stage import build_condition_bank, train_alignment
+    from .align_stage import train_alignment
+    from .condition_bank import build_condition_bank
     from .config import align_profile
     cfg = align_profile(args.profile or _default_profile())
     cfg = apply_overrides(cfg, _file_overrides(args), args.config or "config")
@@ -108,7 +109,7 @@ def run_align(args) -> int:
     seq = {"init_temperature": args.temperature} if args.temperature is not None else {}
     cfg = apply_overrides(cfg, {**_overrides(args), "point": point, "sequence": seq})
     train_alignment(cfg)
-    build_condition_bank(cfg.run, cfg.data, draws=cfg.bank_draws)
+    build_condition_bank(cfg.run, cfg.data, draws=cfg.bank_draws, resources=cfg.bank)
     return 0
 
 

@@ -52,6 +52,22 @@ class TrainResources:
 
 
 @dataclass
+class BankResources:
+    """The condition bank's Ray Data actor pool (`train/condition_bank.py`); the defaults
+    fit a 2-CPU machine. Fractional CPUs: actors holding every slot starve Ray Data's own
+    tasks. On a cluster: workers ~ its CPUs / cpus_per_worker, less a slot or two."""
+    workers: int = 2               # actors, each with the alignment and image -> points models loaded once
+    cpus_per_worker: float = 0.5   # Ray slots per actor; torch threads = max(1, round(cpus_per_worker))
+    batch: int = 16                # models per actor call (~0.2 s each at the cpu profile)
+
+    def __post_init__(self):
+        if self.workers < 1 or self.batch < 1:
+            raise ConfigError(f"bank: workers and batch must be >= 1, got {self.workers} and {self.batch}")
+        if not self.cpus_per_worker > 0:
+            raise ConfigError(f"bank: cpus_per_worker must be positive, got {self.cpus_per_worker}")
+
+
+@dataclass
 class VQVAEStageConfig:
     level: str = "cc"
     data: str = "data/prepared"    # a prepared folder (jobs/prepare_data.py)
@@ -132,6 +148,7 @@ class AlignStageConfig:
     importance_weight: float = 1.0
     jitter: float = 0.005          # Gaussian noise on the training clouds (predicted clouds are noisy)
     bank_draws: int = 2            # condition bank: resampled draws per ground-truth cloud (+ one per view)
+    bank: BankResources = field(default_factory=BankResources)
     # retrieval top-1 on this split at every checkpoint, reported as heldout_retrieval
     # ("" = only once, after training); a sweep's early stopping ranks trials by it
     heldout_split: str = ""
@@ -271,6 +288,6 @@ def apply_overrides(cfg, overrides: dict, where: str = "config"):
     return dataclasses.replace(cfg, **updates)
 
 
-__all__ = ["TrainSchedule", "TrainResources", "VQVAEStageConfig", "DiffusionStageConfig",
+__all__ = ["TrainSchedule", "TrainResources", "BankResources", "VQVAEStageConfig", "DiffusionStageConfig",
            "ImageToPointsStageConfig", "AlignStageConfig", "vqvae_profile", "diffusion_profile",
            "image2points_profile", "align_profile", "apply_overrides", "PROFILES", "from_dict"]

@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from .objective import heldout_chamfer
@@ -73,7 +73,8 @@ def align_trial(config: dict, ctx: TrialContext) -> None:
 
     from ...pipeline import Reconstructor
     from ...runs import RunLayout, load_plain
-    from ..align_stage import build_condition_bank, train_alignment
+    from ..align_stage import train_alignment
+    from ..condition_bank import build_condition_bank
     from ..config import align_profile, apply_overrides, diffusion_profile
     from ..diffusion_stage import train_diffusion
     t0 = time.time()
@@ -90,7 +91,9 @@ def align_trial(config: dict, ctx: TrialContext) -> None:
         "schedule": {"max_steps": steps, "checkpoint_every": max(1, -(-steps // s["reports"]))},
         **align_overrides(config)})
     metrics = train_alignment(cfg, callbacks=[TuneReportCallback()])
-    build_condition_bank(folder, ctx.data, draws=cfg.bank_draws)
+    # one actor in the CPU share the trial's finished Train worker held: concurrent trials fit
+    bank = replace(cfg.bank, workers=1, cpus_per_worker=s["cpus_per_worker"])
+    build_condition_bank(folder, ctx.data, draws=cfg.bank_draws, resources=bank)
     adapt = diffusion_steps(s["diffusion_steps"], ctx.profile, ctx.max_steps)
     layout = RunLayout(folder)
     if adapt == 0:
