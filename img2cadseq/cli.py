@@ -5,6 +5,7 @@
     img2cadseq cad roundtrip IN.json [--json]
     img2cadseq cad synth --n N --seed S -o DIR
     img2cadseq cad script IN.json -o OUT.py
+    img2cadseq cad import-script PART.py -o PART.json [--json]
     img2cadseq data prepare --source synth|deepcad|abc|printcad [--input DIR] -o OUT [options]
     img2cadseq train vqvae --data DIR --run RUN [--level eb|sp|cc|all] [--profile paper|cpu|tiny]
     img2cadseq train diffusion --run RUN [--profile ...]
@@ -129,6 +130,25 @@ def cmd_script(args) -> int:
     return 0
 
 
+def cmd_import_script(args) -> int:
+    from .cad import kernel
+    from .cad.deepcad_json import write_deepcad_json
+    from .cad.script_import import read_cadquery_script
+    out = Path(args.output)
+    if out.suffix.lower() != ".json":
+        raise UsageError(f"{out}: output must end in .json")
+    program = read_cadquery_script(args.input)
+    kernel.validate_program(program)
+    _ensure_parent(out)
+    write_deepcad_json(program, out)
+    if args.json:
+        print(json.dumps({"output": str(out), "extrudes": len(program.extrudes),
+                          "loops": sum(len(e.loops) for e in program.extrudes), "curves": program.num_curves}))
+    else:
+        print(f"wrote {out}")
+    return 0
+
+
 def _ensure_parent(path: Path) -> None:
     if not path.parent.exists():
         raise UsageError(f"{path.parent}: no such directory")
@@ -173,6 +193,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("input")
     p.add_argument("-o", "--output", required=True)
     p.set_defaults(func=cmd_script)
+
+    p = cad.add_parser("import-script", help="read an (edited) script from 'cad script' back as DeepCAD JSON")
+    p.add_argument("input")
+    p.add_argument("-o", "--output", required=True)
+    p.add_argument("--json", action="store_true", help="print a one-line JSON summary")
+    p.set_defaults(func=cmd_import_script)
 
     from .data.cli import add_prepare_arguments, run_prepare
     data = top.add_parser("data", help="prepared datasets (Ray Data)").add_subparsers(dest="command", required=True)
