@@ -33,7 +33,8 @@ Beyond the code, two kinds of comment written by `cq_script.py` are read:
   `union` in CadQuery; a comment that disagrees with the code's combine is ignored), and
   its extent type. The code's plane and depth are the truth: for "symmetric" the plane
   moves to the middle of the depth, for "one side" a negative S flips the extent's sign,
-  and for "two sides" S fixes the distance against the normal (d2 = -S). D is not read.
+  and for "two sides" S fixes the distance against the normal (d2 = -S). D, and the
+  name of its shared variable after it (`depth 10 mm (depth_1)`), are not read.
   Without the comment an extrude is one-sided from its plane.
 
 The program's loops come back outer loop first (the order the script draws them), and
@@ -57,7 +58,7 @@ DEFAULT_MM_PER_UNIT = 1000.0
 
 _UNITS = re.compile(r"#\s*img2cadseq:\s*1 program unit\s*=\s*(\S+)\s*mm\s*$")
 _EXTRUDE = re.compile(r"#\s*Extrude\s+\d+\s+\((?P<name>.*)\):\s*(?P<op>New|Join|Cut|Intersect),\s*"
-                      r"(?P<type>one side|symmetric|two sides),\s*depth\s+\S+\s+mm\s+starting\s+"
+                      r"(?P<type>one side|symmetric|two sides),\s*depth\s+\S+\s+mm(?:\s+\(\w+\))?\s+starting\s+"
                       r"(?P<start>\S+)\s+mm along the normal\s*$")
 _TYPES = {"one side": ExtentType.ONE_SIDE, "symmetric": ExtentType.SYMMETRIC, "two sides": ExtentType.TWO_SIDES}
 _COMBINES = {"union": (Operation.JOIN, Operation.NEW), "cut": (Operation.CUT,),
