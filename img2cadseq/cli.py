@@ -6,6 +6,7 @@
     img2cadseq cad synth --n N --seed S -o DIR
     img2cadseq cad script IN.json -o OUT.py
     img2cadseq cad import-script PART.py -o PART.json [--json]
+    img2cadseq cad snap IN.json -o OUT.json [--tolerance REL] [--angle-tolerance DEG] [--size-mm MM] [--json]
     img2cadseq data prepare --source synth|deepcad|abc|printcad [--input DIR] -o OUT [options]
     img2cadseq train vqvae --data DIR --run RUN [--level eb|sp|cc|all] [--profile paper|cpu|tiny]
     img2cadseq train diffusion --run RUN [--profile ...]
@@ -149,6 +150,35 @@ def cmd_import_script(args) -> int:
     return 0
 
 
+def cmd_snap(args) -> int:
+    from .cad import kernel
+    from .cad.deepcad_json import write_deepcad_json
+    from .cad.snap import COMPILE_TIMEOUT_S, checked_problem, snap_program
+    out = Path(args.output)
+    if out.suffix.lower() != ".json":
+        raise UsageError(f"{out}: output must end in .json")
+    if not (args.tolerance > 0 and args.angle_tolerance > 0) or (args.size_mm is not None and not args.size_mm > 0):
+        raise UsageError("--tolerance, --angle-tolerance and --size-mm must be positive")
+    _ensure_parent(out)
+    program = _load_program(args.input)
+    kernel.validate_program(program)
+    snapped, report = snap_program(program, args.tolerance, args.angle_tolerance, args.size_mm)
+    problem = report.get("problem") if report["valid"] is False else (
+        checked_problem(program, COMPILE_TIMEOUT_S) if not report["snaps"] else None)
+    if problem:
+        raise UsageError(f"{args.input}: the program does not compile to a valid solid ({problem})")
+    write_deepcad_json(snapped, out)
+    if args.json:
+        print(json.dumps({"output": str(out), **report}))
+    else:
+        for s in report["snaps"]:
+            print(f"{s['relation']}: {'; '.join(s['entities'])}")
+        for g, why in report["dropped"].items():
+            print(f"dropped {g} (the solid would not be valid: {why})")
+        print(f"wrote {out} ({len(report['snaps'])} snaps)")
+    return 0
+
+
 def _ensure_parent(path: Path) -> None:
     if not path.parent.exists():
         raise UsageError(f"{path.parent}: no such directory")
@@ -199,6 +229,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--json", action="store_true", help="print a one-line JSON summary")
     p.set_defaults(func=cmd_import_script)
+
+    p = cad.add_parser("snap", help="make near-relations exact: parallel, equal radii, concentric, coplanar, ...")
+    p.add_argument("input")
+    p.add_argument("-o", "--output", required=True)
+    p.add_argument("--tolerance", type=float, default=0.005,
+                   help="length tolerance as a fraction of the bounding-box diagonal (default 0.005)")
+    p.add_argument("--angle-tolerance", type=float, default=0.5, help="in degrees (default 0.5)")
+    p.add_argument("--size-mm", type=float, default=None,
+                   help="the part's largest extent in mm: round values in mm (default: 1/100 of the box)")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    p.set_defaults(func=cmd_snap)
 
     from .data.cli import add_prepare_arguments, run_prepare
     data = top.add_parser("data", help="prepared datasets (Ray Data)").add_subparsers(dest="command", required=True)

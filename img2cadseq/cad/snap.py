@@ -1,0 +1,626 @@
+"""Snapping: make the design intent of a decoded program exact (issue 17).
+
+A decoded program comes out with small numeric errors: a line 0.3 degrees off
+horizontal, two holes of radii 4.98 and 5.02, a boss 0.01 off the centre of its flange.
+`snap_program` finds such near-relations within a tolerance and makes them exact:
+
+- lines: horizontal / vertical in the sketch frame, and parallel / perpendicular to each
+  other (directions within `angle_tolerance_deg`, per sketch). A snapped line turns about
+  its midpoint; each vertex is recomputed as the intersection of its two (snapped) lines,
+  or projected onto the line where a line meets an arc, so loops stay closed and arcs stay
+  attached (an arc keeps its sweep; its endpoints follow the lines);
+- equal radii of full circles (over the whole program);
+- concentric circles: circles whose sketch normals are parallel and whose axes lie within
+  the tolerance share one axis (a boss on its flange, a bore through a hub);
+- coplanar sketch planes: planes with parallel normals whose offsets along the normal
+  are within the tolerance get one offset (the origin moves along the normal only);
+- equal extents: extrude distances within the tolerance become equal.
+
+Clustered values go to their mean. When the part's real size is known (`size_mm`: its
+largest bounding-box extent in millimetres), radii, extents and plane offsets then go to
+a whole millimetre where one is within 0.1 mm (and the tolerance); distinct clusters never
+round onto one value. Without `size_mm` nothing is rounded: a grid of 1/100 of the box
+was tried and dropped, as it moved exact values (a 10 mm extent on a 40 mm part became
+10.026 mm, the box itself being what is noisy).
+
+The length tolerance is `tolerance` (default 0.005) times the diagonal of the part's
+bounding box (`normalize.program_bbox`); radii and extents must also agree within 2 % of
+their value, so small holes of different standard sizes (or a 3 mm plate and a 3.5 mm
+pocket) are not merged on a large part. `round_values=False` skips the rounding.
+
+Every snap is recorded in the report (relation, entities, before, after). The snapped
+program is compiled (`kernel.compile_valid`, in an isolated child process under a time
+limit by default: a program can hang OpenCascade); if its solid is not valid, the snap
+groups are applied one at a time and a group that breaks validity is dropped (the report
+says which and why). Not snapped (yet): arcs' radii and centres, tangency, symmetry.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from .normalize import program_bbox
+from .program import Arc, CADProgram, Circle, Extent, Extrude, Line, Loop, Profile
+
+DEFAULT_TOLERANCE = 0.005
+DEFAULT_ANGLE_TOLERANCE_DEG = 0.5
+RADIUS_REL_TOLERANCE = 0.02
+COMPILE_TIMEOUT_S = 60.0
+GROUPS = ("lines", "radii", "centres", "planes", "extents")
+# changes smaller than this (times the part size, or in radians) are no change at all
+_EPS = 1e-12
+_QUARTER = 0.5 * math.pi
+
+
+def _label(program: CADProgram, i: int, j: int | None = None, k: int | None = None, m: int | None = None) -> str:
+    ext = program.extrudes[i]
+    s = f"extrude {i + 1}" + (f" '{ext.name}'" if ext.name else "")
+    for word, v in (("profile", j), ("loop", k), ("curve", m)):
+        if v is not None:
+            s += f", {word} {v + 1}"
+    return s
+
+
+def _clusters_1d(values: list[float], tol_fn) -> list[list[int]]:
+    """Indices grouped by single linkage on sorted values (gap <= tol_fn(a, b))."""
+    order = sorted(range(len(values)), key=lambda i: values[i])
+    groups: list[list[int]] = []
+    for i in order:
+        if groups and values[i] - values[groups[-1][-1]] <= tol_fn(values[groups[-1][-1]], values[i]):
+            groups[-1].append(i)
+        else:
+            groups.append([i])
+    return groups
+
+
+def _clusters_points(points: list[np.ndarray], tol: float) -> list[list[int]]:
+    """Single-linkage groups of points closer than tol (small n: quadratic is fine)."""
+    parent = list(range(len(points)))
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+    for a in range(len(points)):
+        for b in range(a + 1, len(points)):
+            if np.linalg.norm(points[a] - points[b]) <= tol:
+                parent[find(a)] = find(b)
+    out: dict[int, list[int]] = {}
+    for a in range(len(points)):
+        out.setdefault(find(a), []).append(a)
+    return list(out.values())
+
+
+class _Rounder:
+    """Round values on a grid where one is close; never two clusters onto one value."""
+
+    def __init__(self, grid: float, tol: float):
+        self.grid, self.reach = grid, min(0.1 * grid, tol)
+
+    def round_all(self, values: list[float]) -> list[float]:
+        rounded = []
+        for v in values:
+            r = round(v / self.grid) * self.grid
+            r = float(round(r, 12)) if abs(r) > 0 else 0.0
+            rounded.append(r if abs(r - v) <= self.reach and abs(v) > self.reach else v)
+        seen: dict[float, int] = {}
+        for i, r in enumerate(rounded):
+            if r != values[i]:
+                seen[r] = seen.get(r, 0) + 1
+        collide = {r for r, n in seen.items() if n > 1} | {v for v in values if v in seen}
+        return [values[i] if rounded[i] in collide else rounded[i] for i in range(len(values))]
+
+
+# --- lines ------------------------------------------------------------------------
+
+def _mod_quarter(a: float) -> float:
+    return a % _QUARTER
+
+
+def _diff_quarter(a: float, b: float) -> float:
+    """a - b wrapped into [-pi/4, pi/4)."""
+    return (a - b + 0.25 * math.pi) % _QUARTER - 0.25 * math.pi
+
+
+def _unit(angle: float) -> tuple[float, float]:
+    """Exact unit vectors for multiples of pi/2, so axis-aligned lines come out exact."""
+    q = angle / _QUARTER
+    if abs(q - round(q)) < 1e-12:
+        return [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)][int(round(q)) % 4]
+    return (math.cos(angle), math.sin(angle))
+
+
+def _intersect(p, u, q, w):
+    """Intersection of the lines p + t u and q + s w (None when parallel); exact in the
+    coordinates an axis-aligned line fixes."""
+    cross = u[0] * w[1] - u[1] * w[0]
+    if abs(cross) < 1e-9:
+        return None
+    if u[1] == 0.0 or w[1] == 0.0 or u[0] == 0.0 or w[0] == 0.0:
+        x = y = None
+        for (pt, d) in ((p, u), (q, w)):
+            if d[1] == 0.0:
+                y = pt[1]
+            if d[0] == 0.0:
+                x = pt[0]
+        if x is not None and y is not None:
+            return (x, y)
+        if y is not None:  # a horizontal one: x on the other line
+            pt, d = (q, w) if u[1] == 0.0 else (p, u)
+            return (pt[0] + (y - pt[1]) * d[0] / d[1], y)
+        pt, d = (q, w) if u[0] == 0.0 else (p, u)
+        return (x, pt[1] + (x - pt[0]) * d[1] / d[0])
+    t = ((q[0] - p[0]) * w[1] - (q[1] - p[1]) * w[0]) / cross
+    return (p[0] + t * u[0], p[1] + t * u[1])
+
+
+def _project(v, p, u):
+    if u[1] == 0.0:
+        return (v[0], p[1])
+    if u[0] == 0.0:
+        return (p[0], v[1])
+    t = (v[0] - p[0]) * u[0] + (v[1] - p[1]) * u[1]
+    return (p[0] + t * u[0], p[1] + t * u[1])
+
+
+def _snap_lines(program: CADProgram, ang_tol: float, records: list) -> CADProgram:
+    out = []
+    for i, ext in enumerate(program.extrudes):
+        lines = []  # (j, k, m, angle, length)
+        for j, prof in enumerate(ext.profiles):
+            for k, loop in enumerate(prof.loops):
+                for m, c in enumerate(loop.curves):
+                    if isinstance(c, Line):
+                        lines.append((j, k, m, c.start_tangent(), c.length))
+        if not lines:
+            out.append(ext)
+            continue
+        mods = [_mod_quarter(a) for *_, a, _ in lines]
+        groups = _clusters_1d(mods, lambda a, b: ang_tol)
+        if len(groups) > 1:  # the period wraps: the last group may join the first
+            first, last = groups[0], groups[-1]
+            if mods[first[0]] + _QUARTER - mods[last[-1]] <= ang_tol:
+                groups = [last + first] + groups[1:-1]
+        new_angle: dict[tuple, float] = {}
+        for g in groups:
+            ref = mods[g[0]]
+            offs = [_diff_quarter(mods[n], ref) for n in g]
+            if any(abs(_diff_quarter(mods[n], 0.0)) <= ang_tol for n in g):
+                target = 0.0
+            else:
+                wts = [lines[n][4] for n in g]
+                target = ref + sum(o * w for o, w in zip(offs, wts)) / sum(wts)
+            moved = []
+            for n in g:
+                j, k, m, a, _ = lines[n]
+                d = _diff_quarter(target, mods[n])
+                if abs(d) > _EPS:
+                    new = a + d
+                    q = new / _QUARTER
+                    if abs(q - round(q)) < 1e-9:
+                        new = round(q) * _QUARTER
+                    new_angle[(j, k, m)] = new
+                    moved.append((n, a, new))
+            if not moved:
+                continue
+            if target == 0.0:
+                for n, a, new in moved:
+                    j, k, m, *_ = lines[n]
+                    rel = "horizontal" if round(new / _QUARTER) % 2 == 0 else "vertical"
+                    records.append({"group": "lines", "relation": rel, "entities": [_label(program, i, j, k, m)],
+                                    "before": math.degrees(a), "after": math.degrees(new)})
+            elif len(g) > 1:
+                records.append({"group": "lines", "relation": "parallel/perpendicular",
+                                "entities": [_label(program, i, *lines[n][:3]) for n in g],
+                                "before": [math.degrees(lines[n][3]) for n in g],
+                                "after": [math.degrees(new_angle.get(lines[n][:3], lines[n][3])) for n in g]})
+        if not new_angle:
+            out.append(ext)
+            continue
+        profiles = []
+        for j, prof in enumerate(ext.profiles):
+            loops = []
+            for k, loop in enumerate(prof.loops):
+                if not any((j, k, m) in new_angle for m in range(len(loop.curves))):
+                    loops.append(loop)
+                    continue
+                loops.append(_rebuild_loop(loop, {m: new_angle[(j, k, m)] for m in range(len(loop.curves))
+                                                  if (j, k, m) in new_angle}))
+            profiles.append(Profile(tuple(loops)))
+        out.append(replace(ext, profiles=tuple(profiles)))
+    return program.with_extrudes(out)
+
+
+def _rebuild_loop(loop: Loop, angles: dict[int, float]) -> Loop:
+    curves = loop.curves
+    n = len(curves)
+    # each line as (anchor, direction, changed)
+    infos = {}
+    for m, c in enumerate(curves):
+        if isinstance(c, Line):
+            if m in angles:
+                mid = ((c.start[0] + c.end[0]) * 0.5, (c.start[1] + c.end[1]) * 0.5)
+                infos[m] = (mid, _unit(angles[m]), True)
+            else:
+                d = (c.end[0] - c.start[0], c.end[1] - c.start[1])
+                L = math.hypot(*d)
+                infos[m] = (c.start, (d[0] / L, d[1] / L), False)
+    verts = []
+    for m in range(n):  # vertex m: end of curve m-1, start of curve m
+        v = curves[m].start
+        a, b = infos.get((m - 1) % n), infos.get(m)
+        if a and b and (a[2] or b[2]):
+            x = _intersect(a[0], a[1], b[0], b[1])
+            if x is None:  # consecutive parallel lines: keep to the unchanged one
+                x = _project(v, *b[:2]) if not b[2] else _project(v, *a[:2])
+            v = x
+        elif a and a[2]:
+            v = _project(v, *a[:2])
+        elif b and b[2]:
+            v = _project(v, *b[:2])
+        verts.append((float(v[0]), float(v[1])))
+    new = []
+    for m, c in enumerate(curves):
+        s, e = verts[m], verts[(m + 1) % n]
+        new.append(Line(s, e) if isinstance(c, Line) else Arc(s, e, c.sweep))
+    return Loop(tuple(new))
+
+
+# --- circles ----------------------------------------------------------------------
+
+def _circles(program: CADProgram):
+    for i, ext in enumerate(program.extrudes):
+        for j, prof in enumerate(ext.profiles):
+            for k, loop in enumerate(prof.loops):
+                if len(loop.curves) == 1 and isinstance(loop.curves[0], Circle):
+                    yield i, j, k, loop.curves[0]
+
+
+def _replace_circles(program: CADProgram, changes: dict) -> CADProgram:
+    out = []
+    for i, ext in enumerate(program.extrudes):
+        profiles = []
+        for j, prof in enumerate(ext.profiles):
+            loops = tuple(Loop((changes[(i, j, k)],)) if (i, j, k) in changes else loop
+                          for k, loop in enumerate(prof.loops))
+            profiles.append(Profile(loops))
+        out.append(replace(ext, profiles=tuple(profiles)))
+    return program.with_extrudes(out)
+
+
+def _snap_radii(program, tol, rounder, records) -> CADProgram:
+    circles = list(_circles(program))
+    if not circles:
+        return program
+    radii = [c.radius for *_, c in circles]
+    groups = _clusters_1d(radii, lambda a, b: min(tol, RADIUS_REL_TOLERANCE * b))
+    means = [sum(radii[n] for n in g) / len(g) for g in groups]
+    targets = rounder.round_all(means)
+    changes = {}
+    for g, t in zip(groups, targets):
+        if all(abs(radii[n] - t) <= _EPS * tol for n in g):
+            continue
+        for n in g:
+            i, j, k, c = circles[n]
+            changes[(i, j, k)] = replace(c, radius=t)
+        records.append({"group": "radii", "relation": "equal radius" if len(g) > 1 else "round radius",
+                        "entities": [_label(program, *circles[n][:3]) for n in g],
+                        "before": [radii[n] for n in g], "after": t})
+    return _replace_circles(program, changes)
+
+
+def _normal_groups(normals: list[np.ndarray]) -> list[tuple[np.ndarray, list[tuple[int, float]]]]:
+    """[(reference normal, [(index, sign)])] for normals parallel (or anti-parallel)."""
+    groups = []
+    for n, v in enumerate(normals):
+        for ref, members in groups:
+            dot = float(ref @ v)
+            if abs(abs(dot) - 1.0) < 1e-9:
+                members.append((n, math.copysign(1.0, dot)))
+                break
+        else:
+            groups.append((v, [(n, 1.0)]))
+    return groups
+
+
+def _snap_centres(program, tol, records) -> CADProgram:
+    circles = list(_circles(program))
+    if len(circles) < 2:
+        return program
+    planes = [program.extrudes[i].plane for i, *_ in circles]
+    normals = [np.asarray(p.normal, float) for p in planes]
+    changes = {}
+    for ref, members in _normal_groups(normals):
+        if len(members) < 2:
+            continue
+        # each circle's axis, as its point on the plane through the world origin
+        axis_pts = []
+        for n, _ in members:
+            w = np.asarray(planes[n].to_world(circles[n][3].center), float)
+            axis_pts.append(w - (w @ ref) * ref)
+        for g in _clusters_points(axis_pts, tol):
+            if len(g) < 2:
+                continue
+            mean = sum(axis_pts[q] for q in g) / len(g)
+            moved, before = [], []
+            for q in g:
+                n = members[q][0]
+                i, j, k, c = circles[n]
+                p = planes[n]
+                rel = mean - np.asarray(p.origin, float)
+                centre = (float(rel @ np.asarray(p.x_axis)), float(rel @ np.asarray(p.y_axis)))
+                if math.dist(centre, c.center) > _EPS * tol:
+                    changes[(i, j, k)] = replace(c, center=centre)
+                    moved.append(q)
+                before.append(list(c.center))
+            if moved:
+                records.append({"group": "centres", "relation": "concentric",
+                                "entities": [_label(program, *circles[members[q][0]][:3]) for q in g],
+                                "before": before,
+                                "after": [list(changes.get(tuple(circles[members[q][0]][:3]),
+                                                           circles[members[q][0]][3]).center) for q in g]})
+    if not changes:
+        return program
+    # a radius change from the radii group must survive: rebuild from the current circles
+    current = {(i, j, k): c for i, j, k, c in circles}
+    merged = {key: replace(current[key], center=c.center) for key, c in changes.items()}
+    return _replace_circles(program, merged)
+
+
+# --- planes and extents -------------------------------------------------------------
+
+def _snap_planes(program, tol, rounder, records) -> CADProgram:
+    exts = program.extrudes
+    normals = [np.asarray(e.plane.normal, float) for e in exts]
+    new_origin = {}
+    for ref, members in _normal_groups(normals):
+        offs = [float(np.asarray(exts[n].plane.origin, float) @ ref) for n, _ in members]
+        groups = _clusters_1d(offs, lambda a, b: tol)
+        means = [sum(offs[q] for q in g) / len(g) for g in groups]
+        targets = rounder.round_all(means)
+        for g, t in zip(groups, targets):
+            if all(abs(offs[q] - t) <= _EPS * tol for q in g):
+                continue
+            for q in g:
+                n = members[q][0]
+                o = np.asarray(exts[n].plane.origin, float)
+                new_origin[n] = tuple(float(v) for v in o + (t - offs[q]) * ref)
+            records.append({"group": "planes", "relation": "coplanar" if len(g) > 1 else "round offset",
+                            "entities": [_label(program, members[q][0]) for q in g],
+                            "before": [offs[q] for q in g], "after": t})
+    if not new_origin:
+        return program
+    return program.with_extrudes(replace(e, plane=replace(e.plane, origin=new_origin[n])) if n in new_origin else e
+                                 for n, e in enumerate(exts))
+
+
+def _snap_extents(program, tol, rounder, records) -> CADProgram:
+    values, where = [], []
+    for i, e in enumerate(program.extrudes):
+        for slot, d in enumerate((e.extent.distance_one, e.extent.distance_two)):
+            if d != 0.0:
+                values.append(abs(d))
+                where.append((i, slot, math.copysign(1.0, d)))
+    if not values:
+        return program
+    groups = _clusters_1d(values, lambda a, b: min(tol, RADIUS_REL_TOLERANCE * b))
+    means = [sum(values[q] for q in g) / len(g) for g in groups]
+    targets = rounder.round_all(means)
+    dist = {(i, s): None for i, s, _ in where}
+    for g, t in zip(groups, targets):
+        if all(abs(values[q] - t) <= _EPS * tol for q in g):
+            continue
+        for q in g:
+            i, s, sign = where[q]
+            dist[(i, s)] = sign * t
+        records.append({"group": "extents", "relation": "equal extent" if len(g) > 1 else "round extent",
+                        "entities": [f"{_label(program, where[q][0])}, distance {where[q][1] + 1}" for q in g],
+                        "before": [values[q] for q in g], "after": t})
+    out = []
+    for i, e in enumerate(program.extrudes):
+        d1 = dist.get((i, 0)) if dist.get((i, 0)) is not None else e.extent.distance_one
+        d2 = dist.get((i, 1)) if dist.get((i, 1)) is not None else e.extent.distance_two
+        out.append(replace(e, extent=Extent(e.extent.type, d1, d2)) if (d1, d2) != (
+            e.extent.distance_one, e.extent.distance_two) else e)
+    return program.with_extrudes(out)
+
+
+# --- validity -----------------------------------------------------------------------
+
+def solid_problem(program: CADProgram) -> str | None:
+    """None when the program compiles to a valid solid, else the reason (runs OCC)."""
+    from . import kernel
+    from .errors import CADError
+    try:
+        kernel.compile_valid(program)
+    except CADError as e:
+        return f"{type(e).__name__}: {e}"
+    return None
+
+
+def _checker(timeout_s: float | None):
+    if timeout_s is None:
+        return solid_problem
+    from ..isolated import failure_reason, process_worker
+
+    def check(program):
+        try:
+            return process_worker(("img2cadseq.cad.kernel",)).call(
+                "img2cadseq.cad.snap:solid_problem", program, timeout=timeout_s)
+        except Exception as e:  # Timeout, a crashed child
+            return failure_reason(e)
+    return check
+
+
+def checked_problem(program: CADProgram, timeout_s: float | None = COMPILE_TIMEOUT_S) -> str | None:
+    """`solid_problem` under a time limit in an isolated child (None: in this process)."""
+    return _checker(timeout_s)(program)
+
+
+# --- the whole ----------------------------------------------------------------------
+
+def part_size(program: CADProgram) -> tuple[float, float]:
+    """(bounding-box diagonal, largest extent) of the part, in program units."""
+    lo, hi = program_bbox(program)
+    span = [b - a for a, b in zip(lo, hi)]
+    return math.hypot(*span), max(span)
+
+
+def _apply(program, groups, tol, ang_tol, rounder, records) -> CADProgram:
+    for g in GROUPS:
+        if g not in groups:
+            continue
+        if g == "lines":
+            program = _snap_lines(program, ang_tol, records)
+        elif g == "radii":
+            program = _snap_radii(program, tol, rounder, records)
+        elif g == "centres":
+            program = _snap_centres(program, tol, records)
+        elif g == "planes":
+            program = _snap_planes(program, tol, rounder, records)
+        else:
+            program = _snap_extents(program, tol, rounder, records)
+    return program
+
+
+def snap_program(program: CADProgram, tolerance: float = DEFAULT_TOLERANCE,
+                 angle_tolerance_deg: float = DEFAULT_ANGLE_TOLERANCE_DEG, size_mm: float | None = None,
+                 validate: bool = True, compile_timeout_s: float | None = COMPILE_TIMEOUT_S,
+                 groups=GROUPS, round_values: bool = True) -> tuple[CADProgram, dict]:
+    """(snapped program, report). The report: tolerance figures, "snaps" (one record per
+    snap: group, relation, entities, before, after), "dropped" ({group: reason} of the
+    groups left out to keep the solid valid), "valid" (None when not checked), "changed".
+
+    `compile_timeout_s=None` compiles in this process (no time limit)."""
+    if not tolerance > 0 or not angle_tolerance_deg > 0:
+        raise ValueError("the tolerances must be positive")
+    diag, largest = part_size(program)
+    tol = tolerance * diag
+    grid = largest / size_mm if size_mm else None
+    rounder = _Rounder(grid or 1.0, tol if (round_values and grid) else 0.0)
+    ang_tol = math.radians(angle_tolerance_deg)
+    report = {"tolerance": tolerance, "abs_tolerance": tol, "angle_tolerance_deg": angle_tolerance_deg,
+              "round_grid": grid, "size_mm": size_mm, "snaps": [], "dropped": {}, "valid": None,
+              "changed": False}
+    records: list = []
+    snapped = _apply(program, groups, tol, ang_tol, rounder, records)
+    if not records:
+        return program, report
+    if validate:
+        check = _checker(compile_timeout_s)
+        problem = check(snapped)
+        if problem is not None:  # one group at a time, keeping those that keep the solid valid
+            kept, records, snapped = [], [], program
+            for g in groups:
+                trial_records: list = []
+                trial = _apply(program, kept + [g], tol, ang_tol, rounder, trial_records)
+                if len(trial_records) == len(records):
+                    continue  # this group snaps nothing
+                reason = check(trial)
+                if reason is None:
+                    kept.append(g)
+                    records, snapped = trial_records, trial
+                else:
+                    report["dropped"][g] = reason
+            if not records:
+                original = check(program)
+                report["valid"] = original is None
+                if original is not None:
+                    report["problem"] = original
+            else:
+                report["valid"] = True
+        else:
+            report["valid"] = True
+    report["snaps"] = records
+    report["changed"] = bool(records)
+    return snapped, report
+
+
+# --- measurement: the relations a program holds exactly, and consistent noise -------------
+
+def relations(program: CADProgram, rel_eps: float = 1e-9) -> dict[str, set]:
+    """The relations of the kinds snapped that hold within rel_eps (times the part size,
+    or radians): {"axis": {line}, "parallel": {(line, line)} (parallel or perpendicular,
+    lines of one sketch, neither axis-aligned), "radius": {(circle, circle)},
+    "concentric": {(circle, circle)}, "coplanar": {(extrude, extrude)},
+    "extent": {((extrude, slot), (extrude, slot))}}."""
+    diag, _ = part_size(program)
+    eps = rel_eps * diag
+    out: dict[str, set] = {k: set() for k in ("axis", "parallel", "radius", "concentric", "coplanar", "extent")}
+    for i, ext in enumerate(program.extrudes):
+        lines = [((i, j, k, m), c.start_tangent()) for j, p in enumerate(ext.profiles)
+                 for k, lp in enumerate(p.loops) for m, c in enumerate(lp.curves) if isinstance(c, Line)]
+        free = []
+        for key, a in lines:
+            if abs(_diff_quarter(a, 0.0)) <= rel_eps:
+                out["axis"].add(key)
+            else:
+                free.append((key, a))
+        for x in range(len(free)):
+            for y in range(x + 1, len(free)):
+                if abs(_diff_quarter(free[x][1], free[y][1])) <= rel_eps:
+                    out["parallel"].add((free[x][0], free[y][0]))
+    circles = list(_circles(program))
+    for x in range(len(circles)):
+        for y in range(x + 1, len(circles)):
+            (i1, *r1, c1), (i2, *r2, c2) = circles[x], circles[y]
+            a, b = (i1, *r1), (i2, *r2)
+            if abs(c1.radius - c2.radius) <= eps:
+                out["radius"].add((a, b))
+            p1, p2 = program.extrudes[i1].plane, program.extrudes[i2].plane
+            n1, n2 = np.asarray(p1.normal, float), np.asarray(p2.normal, float)
+            if abs(abs(float(n1 @ n2)) - 1.0) < 1e-9:
+                d = np.asarray(p1.to_world(c1.center)) - np.asarray(p2.to_world(c2.center))
+                if np.linalg.norm(d - (d @ n1) * n1) <= eps:
+                    out["concentric"].add((a, b))
+    exts = program.extrudes
+    for x in range(len(exts)):
+        for y in range(x + 1, len(exts)):
+            n1, n2 = np.asarray(exts[x].plane.normal, float), np.asarray(exts[y].plane.normal, float)
+            if abs(abs(float(n1 @ n2)) - 1.0) < 1e-9 and abs(
+                    float(np.asarray(exts[x].plane.origin) @ n1 - np.asarray(exts[y].plane.origin) @ n1)) <= eps:
+                out["coplanar"].add((x, y))
+    dists = [((i, s), abs(d)) for i, e in enumerate(exts)
+             for s, d in enumerate((e.extent.distance_one, e.extent.distance_two)) if d != 0.0]
+    for x in range(len(dists)):
+        for y in range(x + 1, len(dists)):
+            if abs(dists[x][1] - dists[y][1]) <= eps:
+                out["extent"].add((dists[x][0], dists[y][0]))
+    return out
+
+
+def perturb_consistently(program: CADProgram, noise, seed: int = 0) -> CADProgram:
+    """Every distinct length (a coordinate of a sketch point, a radius, an extent
+    distance, a plane origin coordinate) moved by its own random amount, equal values by
+    the same amount: `noise(value, rng) -> new value`. Sweeps and axes are left alone."""
+    rng = np.random.default_rng(seed)
+    table: dict[float, float] = {}
+
+    def f(v: float) -> float:
+        key = float(np.float64(v).round(12))
+        if key not in table:
+            table[key] = float(noise(key, rng))
+        return table[key]
+
+    def pt(p):
+        return (f(p[0]), f(p[1]))
+
+    def curve(c):
+        if isinstance(c, Circle):
+            return Circle(pt(c.center), abs(f(c.radius)), c.ccw)
+        if isinstance(c, Arc):
+            return Arc(pt(c.start), pt(c.end), c.sweep)
+        return Line(pt(c.start), pt(c.end))
+    out = []
+    for e in program.extrudes:
+        profiles = tuple(Profile(tuple(Loop(tuple(curve(c) for c in lp.curves)) for lp in p.loops))
+                         for p in e.profiles)
+        plane = replace(e.plane, origin=tuple(f(v) for v in e.plane.origin))
+        extent = Extent(e.extent.type, math.copysign(abs(f(abs(e.extent.distance_one))), e.extent.distance_one),
+                        math.copysign(abs(f(abs(e.extent.distance_two))), e.extent.distance_two)
+                        if e.extent.distance_two else 0.0)
+        out.append(replace(e, plane=plane, profiles=profiles, extent=extent))
+    return program.with_extrudes(out)
