@@ -207,10 +207,16 @@ def test_resume_after_an_interruption_runs_only_the_remaining_trials(tiny_run, t
                              str(tiny_run / "data"), "--num-samples", "3", "--profile", "tiny", "--max-steps", "4",
                              "--config", cfg, "--name", "resume"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    def running_after_a_finished_one() -> bool:
+        # interrupt while a trial runs: one has finished (trial.json) and another has started
+        started = {p.parent for p in trials.glob("*/starts.jsonl")}
+        finished = {p.parent for p in trials.glob("*/trial.json")}
+        return bool(finished) and bool(started - finished)
+
     deadline = time.time() + 600
-    while time.time() < deadline and not list(trials.glob("*/trial.json")):
+    while time.time() < deadline and not running_after_a_finished_one():
         assert proc.poll() is None, proc.stdout.read()[-3000:]
-        time.sleep(0.5)
+        time.sleep(0.2)
     os.kill(proc.pid, signal.SIGINT)  # what Ctrl-C sends: Tune saves its state and stops the trials
     log, _ = proc.communicate(timeout=300)
     finished_before = {p.parent.name for p in trials.glob("*/trial.json")}
