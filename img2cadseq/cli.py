@@ -131,13 +131,19 @@ def cmd_script(args) -> int:
     return 0
 
 
+def _json_output(path: str) -> Path:
+    """A DeepCAD JSON output path (`cad import-script`, `cad snap`); else a usage error."""
+    out = Path(path)
+    if out.suffix.lower() != ".json":
+        raise UsageError(f"{out}: output must end in .json")
+    return out
+
+
 def cmd_import_script(args) -> int:
     from .cad import kernel
     from .cad.deepcad_json import write_deepcad_json
     from .cad.script_import import read_cadquery_script
-    out = Path(args.output)
-    if out.suffix.lower() != ".json":
-        raise UsageError(f"{out}: output must end in .json")
+    out = _json_output(args.output)
     program = read_cadquery_script(args.input)
     kernel.validate_program(program)
     _ensure_parent(out)
@@ -154,9 +160,7 @@ def cmd_snap(args) -> int:
     from .cad import kernel
     from .cad.deepcad_json import write_deepcad_json
     from .cad.snap import COMPILE_TIMEOUT_S, checked_problem, snap_program
-    out = Path(args.output)
-    if out.suffix.lower() != ".json":
-        raise UsageError(f"{out}: output must end in .json")
+    out = _json_output(args.output)
     if not (args.tolerance > 0 and args.angle_tolerance > 0) or (args.size_mm is not None and not args.size_mm > 0):
         raise UsageError("--tolerance, --angle-tolerance and --size-mm must be positive")
     _ensure_parent(out)

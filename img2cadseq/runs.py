@@ -15,12 +15,12 @@ read through it and the loaders below, so nothing at inference imports `train/`.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from .atomic import replacing
 from .config import ConfigError
 
 # what a condition bank holds when it is not point embeddings (the no-bridge baseline's)
@@ -116,12 +116,8 @@ def save_plain(obj: dict, path: str | Path) -> None:
     (or a full disk) leaves the previous file, never a truncated one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
+    with replacing(path) as tmp:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _load_failure(e: Exception) -> str:

@@ -80,7 +80,7 @@ def test_an_export_writer_killed_mid_write_leaves_the_previous_file_whole(tmp_pa
     # a 400 MB tensor takes long enough to write that the SIGKILL lands mid-write
     proc = subprocess.Popen([sys.executable, "-c", _WRITER % (100_000_000,), str(path)])
     deadline = time.time() + 60
-    while time.time() < deadline and not any(p.name.startswith(".model.pt.tmp") for p in tmp_path.iterdir()):
+    while time.time() < deadline and not (tmp_path / f".model.pt.{proc.pid}.tmp").exists():
         time.sleep(0.01)
     time.sleep(0.2)
     proc.send_signal(signal.SIGKILL)

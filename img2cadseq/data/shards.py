@@ -8,15 +8,14 @@ so a reader can fetch one model without decoding the whole shard.
 """
 from __future__ import annotations
 
-import contextlib
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..atomic import replacing
 from ..config import RecordConfig
 
 STRING_COLUMNS = ("id", "source", "split", "tier", "program_json")
@@ -62,42 +61,21 @@ def records_to_table(rows: list[dict], cfg: RecordConfig) -> pa.Table:
     return pa.table(columns).replace_schema_metadata(meta)
 
 
-def temporary_path(path: Path) -> Path:
-    """Where `path` is written before it is renamed into place: a hidden `.tmp` beside it
-    (`.shard-00003.parquet.<pid>.tmp`), which neither a `*.parquet` glob nor pyarrow's
-    dataset discovery (it skips names starting with ".") takes for a finished file."""
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
-
-
 def temporary_leftovers(folder: Path, name: str) -> list[Path]:
     """The temporaries of `folder/name` that writers killed mid-write left behind."""
     return sorted(folder.glob(f".{name}.*.tmp"))
 
 
-@contextlib.contextmanager
-def _replacing(path: Path):
-    """Yield `temporary_path(path)` to write; rename it into place when the block ends,
-    remove it when the block fails (a full disk), so a file on disk under its own name is
-    always complete and a writer killed mid-write leaves only its temporary."""
-    tmp = temporary_path(path)
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def write_atomically(table: pa.Table, path: Path, row_group_size: int | None = None) -> None:
-    """A parquet file written through `_replacing` (its folder made first)."""
+    """A parquet file written through `replacing` (its folder made first)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    with _replacing(path) as tmp:
+    with replacing(path) as tmp:
         pq.write_table(table, tmp, row_group_size=row_group_size, compression="zstd", compression_level=1)
 
 
 def write_text_atomically(text: str, path: Path) -> None:
-    """A small text file (the JSON markers, plan and manifest) written through `_replacing`."""
-    with _replacing(path) as tmp:
+    """A small text file (the JSON markers, plan and manifest) written through `replacing`."""
+    with replacing(path) as tmp:
         tmp.write_text(text)
 
 

@@ -43,7 +43,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import hashlib
-import os
 import time
 import warnings
 from pathlib import Path
@@ -51,6 +50,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..atomic import replacing
 from ..config import ConfigError
 from ..data.datasets import PreparedDataset, image_tensor
 from ..models.alignment import AlignmentModel, embed_cloud
@@ -148,13 +148,8 @@ class BankEmbedder:
 def _write_npz(path: Path, **arrays) -> None:
     """np.savez to a temporary name beside `path`, then rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:  # a file object: savez appends no suffix
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with replacing(path) as tmp, open(tmp, "wb") as f:  # a file object: savez appends no suffix
+        np.savez(f, **arrays)
 
 
 @contextlib.contextmanager
