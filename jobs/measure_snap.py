@@ -1,41 +1,112 @@
-"""Measure `cad snap` on generated parts: perturb every distinct length consistently (equal
-values stay equal) by `--noise` of the part's bounding-box diagonal (random sign), snap
-(no compile), and score per relation type against the ground truth.
+"""Measure `cad snap` on generated parts against their exact design intent, per relation type.
 
-    python jobs/measure_snap.py --n 200 --noise 0.005
+    python jobs/measure_snap.py --n 200 --noise 0.005            # consistent perturbation
+    python jobs/measure_snap.py --n 200 --source vqvae --run runs/cpu1500
+
+--source noise (default): every distinct length of the part (a sketch coordinate, a radius,
+an extent, a plane-origin coordinate) moves by `--noise` times the bounding-box diagonal,
+with a random sign, equal values by the same amount (so equal values stay equal; derived
+relations, such as directions, tangency, symmetry and axes across planes, break).
+--source vqvae: the part (normalised) goes through the run's three VQ-VAEs and back; the
+reference is the same program decoded from its exact features (same loop order), and only
+the parts that come back with the same structure (curve kinds per loop) are scored.
+Snapping runs without compiling (`validate=False`).
 
 "all": precision / recall over every relation the snapped program holds (to 1e-9).
-"broken": only the relations the perturbation broke (recall) or the snap created (precision).
+"new / broken": only the relations the snap created (precision) or those the perturbation
+broke (recall). "P(res.)": precision counting as right a relation whose two values differ
+in the reference by less than the perturbation itself (a difference no tolerance can tell
+from noise, such as two bosses sunk 0.3 mm and 0.32 mm into a plate); reported beside, not
+instead of, the exact figure.
 """
 import argparse
+import json
 import sys
 
-from img2cadseq.cad.snap import part_size, perturb_consistently, relations, snap_program
+
+from img2cadseq.cad.snap import part_size, perturb_consistently, near_relations, relations, snap_program
 from img2cadseq.cad.synth import generate_part
 
 
+def noisy_pairs(n: int, noise: float, seed: int):
+    """(reference, perturbed, amplitude) for generated parts 0..n-1."""
+    for i in range(n):
+        truth = generate_part(i, seed)
+        amp = noise * part_size(truth)[0]
+        yield truth, perturb_consistently(truth, lambda v, rng: v + amp * rng.choice((-1.0, 1.0)), seed=i), amp
+
+
+def _structure(program) -> list:
+    return [[[type(c).__name__ for c in lp.curves] for p in e.profiles for lp in p.loops] for e in program.extrudes]
+
+
+def vqvae_pairs(n: int, seed: int, run: str, skipped: dict):
+    """(exact decode, VQ-VAE round trip, median |coordinate change|) for generated parts
+    with the same structure both ways; the rest counted in `skipped` by reason."""
+    from img2cadseq.cad.normalize import normalize
+    from img2cadseq.encoding.hierarchy import HierarchyConfig, decode_program, encode_program
+    from img2cadseq.runs import load_tokenizer
+    tokenizer = load_tokenizer(run)
+    for i in range(n):
+        norm, _, _ = normalize(generate_part(i, seed))
+        feats = encode_program(norm)
+        ref = decode_program(feats, HierarchyConfig())
+        row = {"eb": feats.eb, "sp": feats.sp, "sp_block": feats.sp_block, "cc": feats.cc, "cc_loop": feats.cc_loop}
+        try:
+            got = tokenizer.decode(tokenizer.encode([row], pad=False))[0]
+        except Exception as e:  # a part the codebooks cannot encode is skipped, with its reason
+            got = e
+        if isinstance(got, Exception):
+            skipped[type(got).__name__] = skipped.get(type(got).__name__, 0) + 1
+            continue
+        if _structure(got) != _structure(ref):
+            skipped["other structure"] = skipped.get("other structure", 0) + 1
+            continue
+        yield ref, got, None
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=200)
-    ap.add_argument("--noise", type=float, default=0.005)
+    ap.add_argument("--noise", type=float, default=0.005, help="of the bounding-box diagonal (--source noise)")
+    ap.add_argument("--source", choices=("noise", "vqvae"), default="noise")
+    ap.add_argument("--run", default="runs/cpu1500", help="run folder with vqvae/ (--source vqvae)")
+    ap.add_argument("--tolerance", type=float, default=None, help="snap tolerance (default: snap's own)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", help="also write the table here")
     args = ap.parse_args(argv)
-    tally = {}
-    for i in range(args.n):
-        truth = generate_part(i, args.seed)
-        amp = args.noise * part_size(truth)[0]
-        noisy = perturb_consistently(truth, lambda v, rng: v + amp * rng.choice((-1.0, 1.0)), seed=i)
-        snapped, _ = snap_program(noisy, validate=False)
+    skipped: dict = {}
+    pairs = (noisy_pairs(args.n, args.noise, args.seed) if args.source == "noise"
+             else vqvae_pairs(args.n, args.seed, args.run, skipped))
+    kw = {} if args.tolerance is None else {"tolerance": args.tolerance}
+    tally, scored, snaps = {}, 0, 0
+    for truth, noisy, amp in pairs:
+        scored += 1
+        snapped, report = snap_program(noisy, validate=False, **kw)
+        snaps += len(report["snaps"])
         T, N, S = relations(truth), relations(noisy), relations(snapped)
+        close = near_relations(truth, amp if amp is not None else report["abs_tolerance"])
         for k in T:
-            t = tally.setdefault(k, [0] * 6)
+            t = tally.setdefault(k, [0] * 7)
             t[0] += len(S[k] & T[k]); t[1] += len(S[k]); t[2] += len(T[k])
             t[3] += len((S[k] - N[k]) & T[k]); t[4] += len(S[k] - N[k]); t[5] += len(T[k] - N[k])
+            t[6] += len((S[k] - T[k]) & close.get(k, set()))
     f = lambda a, b: f"{a / b:.3f}" if b else "  -  "
-    print(f"{args.n} parts, noise {args.noise} of the diagonal")
-    print(f"{'relation':12s} {'P(all)':>7s} {'R(all)':>7s} {'truth':>6s} | {'P(new)':>7s} {'R(broken)':>9s} {'broken':>6s}")
-    for k, (tp, p, t, ntp, np_, nt) in tally.items():
-        print(f"{k:12s} {f(tp, p):>7s} {f(tp, t):>7s} {t:6d} | {f(ntp, np_):>7s} {f(ntp, nt):>9s} {nt:6d}")
+    what = f"noise {args.noise} of the diagonal" if args.source == "noise" else f"VQ-VAE round trip ({args.run})"
+    print(f"{scored} of {args.n} parts scored, {what}, {snaps / max(1, scored):.1f} snaps per part"
+          + (f"; skipped: {skipped}" if skipped else ""))
+    print(f"{'relation':11s} {'P(all)':>7s} {'P(res.)':>7s} {'R(all)':>7s} {'truth':>6s} | "
+          f"{'P(new)':>7s} {'R(broken)':>9s} {'broken':>6s}")
+    rows = {}
+    for k, (tp, p, t, ntp, np_, nt, amb) in tally.items():
+        print(f"{k:11s} {f(tp, p):>7s} {f(tp + amb, p):>7s} {f(tp, t):>7s} {t:6d} | "
+              f"{f(ntp, np_):>7s} {f(ntp, nt):>9s} {nt:6d}")
+        rows[k] = {"precision": tp / p if p else None, "precision_resolvable": (tp + amb) / p if p else None,
+                   "recall": tp / t if t else None, "truth": t, "precision_new": ntp / np_ if np_ else None,
+                   "recall_broken": ntp / nt if nt else None, "broken": nt}
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"args": vars(args), "scored": scored, "skipped": skipped, "relations": rows}, fh, indent=1)
     return 0
 
 

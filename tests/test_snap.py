@@ -6,11 +6,13 @@ import math
 import pytest
 
 from img2cadseq.cad.deepcad_json import read_deepcad_json, write_deepcad_json
-from img2cadseq.cad.program import (XY_PLANE, CADProgram, Circle, Extent, ExtentType, Extrude, Line, Loop,
+from img2cadseq.cad.program import (CADProgram, Circle, Extent, ExtentType, Extrude, Line, Loop,
                                     Operation, Profile, SketchPlane)
 from img2cadseq.cad.snap import perturb_consistently, relations, snap_program
 from img2cadseq.cad.synth import generate_part, loop_through
 from img2cadseq.cli import main
+
+from conftest import compilable_deepcad_files, needs_deepcad
 
 MM = 1e-3
 
@@ -43,13 +45,12 @@ def test_rectangle_line_off_by_0_3_degrees_becomes_axis_aligned_and_closed():
 
 
 def test_two_holes_become_equal_and_boss_concentric():
-    plate = _ext([_circle(0.0, 0.0, 30 * MM), _circle(-15 * MM, 0.0, 4.98 * MM), _circle(15 * MM, 0.0, 5.02 * MM)])
-    boss = _ext([_circle(0.01 * MM, 0.0, 8 * MM)], d=5 * MM, op=Operation.JOIN, z=10 * MM - 0.5 * MM)
+    # off the sketch origin, so that symmetry about a sketch axis has no part in it
+    plate = _ext([_circle(40 * MM, 0.0, 30 * MM), _circle(25 * MM, 0.0, 4.98 * MM), _circle(55 * MM, 0.0, 5.02 * MM)])
+    boss = _ext([_circle(40.01 * MM, 0.0, 8 * MM)], d=5 * MM, op=Operation.JOIN, z=10 * MM - 0.5 * MM)
     snapped, report = snap_program(CADProgram((plate, boss)), validate=False)
     loops = snapped.extrudes[0].profiles[0].loops
     assert loops[1].curves[0].radius == loops[2].curves[0].radius == pytest.approx(5 * MM)
-    assert snapped.extrudes[1].profiles[0].loops[0].curves[0].center == (0.0, 0.0) or \
-        snapped.extrudes[1].profiles[0].loops[0].curves[0].center == loops[0].curves[0].center
     assert loops[0].curves[0].center == snapped.extrudes[1].profiles[0].loops[0].curves[0].center
     kinds = {s["relation"] for s in report["snaps"]}
     assert {"equal radius", "concentric"} <= kinds
@@ -120,3 +121,93 @@ def test_cli_snap_bad_input_exits_2_with_one_line(tmp_path, capsys, content):
     assert main(["cad", "snap", str(src), "-o", str(tmp_path / "out.json")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("img2cadseq: error:") and err.count("\n") == 1
+
+
+def _rounded_corner(off_deg: float):
+    """A 40 x 20 mm plate whose top-right corner is a 5 mm fillet meeting the top edge
+    `off_deg` off tangent (its sweep is short by twice that)."""
+    from img2cadseq.cad.program import Arc
+    r = 5 * MM
+    sweep = math.radians(90.0 - 2.0 * off_deg)
+    curves = (Line((0.0, 0.0), (40 * MM, 0.0)), Line((40 * MM, 0.0), (40 * MM, 20 * MM - r)),
+              Arc((40 * MM, 20 * MM - r), (40 * MM - r, 20 * MM), sweep), Line((40 * MM - r, 20 * MM), (0.0, 20 * MM)),
+              Line((0.0, 20 * MM), (0.0, 0.0)))
+    return CADProgram((_ext([Loop(curves)]),))
+
+
+def test_a_fillet_off_tangent_by_2_degrees_becomes_tangent_to_both_edges():
+    snapped, report = snap_program(_rounded_corner(2.0), validate=False)
+    curves = snapped.extrudes[0].profiles[0].loops[0].curves
+    arc = curves[2]
+    assert arc.start_tangent() == pytest.approx(math.pi / 2, abs=1e-12)
+    assert arc.end_tangent() == pytest.approx(math.pi, abs=1e-12)
+    for a, b in zip(curves, curves[1:] + curves[:1]):
+        assert a.end == b.start
+    assert [s["relation"] for s in report["snaps"]] == ["tangent"]
+    assert relations(snapped)["tangent"] == {((0, 0, 0, 2), (0, 0, 0, 1)), ((0, 0, 0, 2), (0, 0, 0, 3))}
+
+
+def test_a_profile_near_symmetric_about_the_sketch_y_axis_becomes_exactly_symmetric():
+    pts = [(-20 * MM, 0.0), (20.05 * MM, 0.0), (10 * MM, 15 * MM), (-9.96 * MM, 15.03 * MM)]
+    snapped, report = snap_program(CADProgram((_ext([loop_through(pts)]),)), validate=False)
+    xs = [c.start for c in snapped.extrudes[0].profiles[0].loops[0].curves]
+    assert xs[0] == (-xs[1][0], xs[1][1]) and xs[3] == (-xs[2][0], xs[2][1])
+    assert "symmetric about the sketch y axis" in {s["relation"] for s in report["snaps"]}
+    assert (0, 0, "y") in relations(snapped)["symmetric"]
+
+
+def test_a_short_rotated_rectangle_gets_exactly_parallel_and_perpendicular_sides():
+    """Sides of 6 x 3 mm on a 60 mm plate, each corner moved by up to 0.25 mm: a side turns
+    by up to 9 degrees, far beyond a fixed angle tolerance, but within what its length allows."""
+    from img2cadseq.cad.synth import rect_loop
+    plate = loop_through([(0.0, 0.0), (60 * MM, 0.0), (60 * MM, 40 * MM), (0.0, 40 * MM)])
+    slot = rect_loop(30 * MM, 20 * MM, 6 * MM, 3 * MM, angle=math.radians(25))
+    moved = [(x + dx * MM, y + dy * MM) for (x, y), (dx, dy) in
+             zip([c.start for c in slot.curves], [(0.2, -0.1), (-0.15, 0.2), (0.1, 0.15), (-0.2, -0.2)])]
+    truth = CADProgram((_ext([plate, slot]),))
+    snapped, _ = snap_program(CADProgram((_ext([plate, loop_through(moved)]),)), validate=False)
+    assert relations(snapped)["parallel"] >= relations(truth)["parallel"]
+
+
+def _tally(pairs):
+    out = {}
+    for truth, noisy in pairs:
+        snapped, _ = snap_program(noisy, validate=False)
+        T, S = relations(truth), relations(snapped)
+        for k in T:
+            t = out.setdefault(k, [0, 0, 0])
+            t[0] += len(S[k] & T[k]); t[1] += len(S[k]); t[2] += len(T[k])
+    return out
+
+
+def test_relations_recovered_on_generated_parts_at_half_a_percent():
+    """The measurement of jobs/measure_snap.py on 40 parts, as a floor: every distinct
+    length moved by 0.5% of the diagonal (equal values alike). The exact figures per
+    relation type are in the README; coplanar and equal-extent precision are left out,
+    as the generator's own near-coincidences (bosses sunk 0.3 and 0.32 mm) bound them."""
+    from img2cadseq.cad.snap import part_size
+
+    def pairs():
+        for i in range(40):
+            truth = generate_part(i)
+            amp = 0.005 * part_size(truth)[0]
+            yield truth, perturb_consistently(truth, lambda v, rng: v + amp * rng.choice((-1.0, 1.0)), seed=i)
+    for kind, (tp, found, true) in _tally(pairs()).items():
+        if found and kind not in ("coplanar", "extent"):
+            assert tp / found >= 0.9, (kind, tp, found)
+        if true:
+            assert tp / true >= 0.85, (kind, tp, true)
+
+
+@needs_deepcad
+def test_snapping_real_deepcad_parts_keeps_them_valid():
+    from img2cadseq.cad.snap import solid_problem
+    for path in compilable_deepcad_files():
+        program = read_deepcad_json(path)
+        if solid_problem(program) is not None:
+            continue
+        snapped, report = snap_program(program, compile_timeout_s=None)
+        assert report["valid"] in (True, None), (path.name, report)
+        if report["snaps"]:
+            assert solid_problem(snapped) is None, path.name
+            assert relations(snapped, 1e-6)["parallel"] >= relations(program, 1e-9)["parallel"], path.name

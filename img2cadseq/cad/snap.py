@@ -42,13 +42,19 @@ from dataclasses import replace
 import numpy as np
 
 from .normalize import program_bbox
-from .program import Arc, CADProgram, Circle, Extent, Extrude, Line, Loop, Profile
+from .program import Arc, CADProgram, Circle, Extent, Extrude, Line, Loop, Point2, Profile
 
 DEFAULT_TOLERANCE = 0.005
-DEFAULT_ANGLE_TOLERANCE_DEG = 0.5
+DEFAULT_ANGLE_TOLERANCE_DEG = 15.0
 RADIUS_REL_TOLERANCE = 0.02
 COMPILE_TIMEOUT_S = 60.0
-GROUPS = ("lines", "radii", "centres", "planes", "extents")
+# circles' axes are merged within this many tolerances (see _snap_centres)
+CONCENTRIC_REACH = 4.0
+# a line-arc join may turn by up to this (a short arc's tangent is poorly known)
+TANGENT_CAP_DEG = 40.0
+# profile points are paired with their mirror images within this many tolerances
+SYMMETRY_REACH = 3.0
+GROUPS = ("symmetry", "lines", "tangents", "radii", "centres", "planes", "extents")
 # changes smaller than this (times the part size, or in radians) are no change at all
 _EPS = 1e-12
 _QUARTER = 0.5 * math.pi
@@ -166,7 +172,57 @@ def _project(v, p, u):
     return (p[0] + t * u[0], p[1] + t * u[1])
 
 
-def _snap_lines(program: CADProgram, ang_tol: float, records: list) -> CADProgram:
+def _turn_bound(length: float, tol: float, cap: float) -> float:
+    """The most a line of this length may turn (about its midpoint): its endpoints move
+    at most 2 tol (each coordinate of each endpoint carries up to tol of error), and
+    never more than `cap` radians."""
+    return min(cap, 4.0 * tol / length) if length > 0 else 0.0
+
+
+def _direction_groups(mods: list[float], bounds: list[float], lengths: list[float]) -> list[tuple[float, list[int]]]:
+    """[(common direction, members)] of directions mod 90 degrees. The sketch axes seed
+    one group at 0; then lines join, longest first, the group whose direction is nearest
+    within their own bound, as long as the group's new direction (length^2-weighted mean)
+    stays within every member's bound; else they start a group. Longest first, so that
+    short lines (wide bounds) follow long ones instead of chaining groups together."""
+    # lines already exactly parallel move as one: a snap never breaks an exact relation
+    units: list[list[int]] = []
+    for n in sorted(range(len(mods)), key=lambda n: mods[n]):
+        if units and abs(_diff_quarter(mods[n], mods[units[-1][0]])) <= 1e-12:
+            units[-1].append(n)
+        else:
+            units.append([n])
+    if len(units) > 1 and abs(_diff_quarter(mods[units[0][0]], mods[units[-1][0]])) <= 1e-12:
+        units[0] += units.pop()
+    groups: list[list] = [[0.0, float("inf"), []]]  # [direction, weight, members]; the axes: fixed
+    for unit in sorted(units, key=lambda u: -max(lengths[n] for n in u)):
+        n = min(unit, key=lambda q: bounds[q])  # the unit's direction is as sure as its best line
+        w = sum(lengths[q] ** 2 for q in unit)
+        best = None
+        for g in groups:
+            d = abs(_diff_quarter(mods[n], g[0]))
+            if d > bounds[n] or (best is not None and d >= best[0]):
+                continue
+            if g[1] != float("inf"):
+                new = g[0] + _diff_quarter(mods[n], g[0]) * w / (g[1] + w)
+                if any(abs(_diff_quarter(new, mods[q])) > bounds[q] for q in g[2] + unit):
+                    continue
+            best = (d, g)
+        if best is None:
+            groups.append([mods[n], w, list(unit)])
+            continue
+        g = best[1]
+        if g[1] != float("inf"):
+            g[0] = (g[0] + _diff_quarter(mods[n], g[0]) * w / (g[1] + w)) % _QUARTER
+            g[1] += w
+        g[2] += unit
+    return [(g[0], g[2]) for g in groups]
+
+
+def _snap_lines(program: CADProgram, tol: float, cap: float, records: list) -> CADProgram:
+    """Per sketch: lines grouped by `_direction_groups` become exactly parallel /
+    perpendicular to their group's direction; those of the sketch axes' group become
+    horizontal / vertical."""
     out = []
     for i, ext in enumerate(program.extrudes):
         lines = []  # (j, k, m, angle, length)
@@ -179,59 +235,74 @@ def _snap_lines(program: CADProgram, ang_tol: float, records: list) -> CADProgra
             out.append(ext)
             continue
         mods = [_mod_quarter(a) for *_, a, _ in lines]
-        groups = _clusters_1d(mods, lambda a, b: ang_tol)
-        if len(groups) > 1:  # the period wraps: the last group may join the first
-            first, last = groups[0], groups[-1]
-            if mods[first[0]] + _QUARTER - mods[last[-1]] <= ang_tol:
-                groups = [last + first] + groups[1:-1]
+        bounds = [_turn_bound(L, tol, cap) for *_, L in lines]
         new_angle: dict[tuple, float] = {}
-        for g in groups:
-            ref = mods[g[0]]
-            offs = [_diff_quarter(mods[n], ref) for n in g]
-            if any(abs(_diff_quarter(mods[n], 0.0)) <= ang_tol for n in g):
-                target = 0.0
-            else:
-                wts = [lines[n][4] for n in g]
-                target = ref + sum(o * w for o, w in zip(offs, wts)) / sum(wts)
-            moved = []
-            for n in g:
+        plan = []  # (axes group?, kept members)
+        for index, (target, members) in enumerate(_direction_groups(mods, bounds, [L for *_, L in lines])):
+            kept = [n for n in members if abs(_diff_quarter(target, mods[n])) <= bounds[n] + _EPS]
+            if index and len(kept) < 2:  # group 0 is the sketch axes'
+                continue
+            plan.append((index == 0, kept))
+            for n in kept:
                 j, k, m, a, _ = lines[n]
                 d = _diff_quarter(target, mods[n])
                 if abs(d) > _EPS:
                     new = a + d
                     q = new / _QUARTER
-                    if abs(q - round(q)) < 1e-9:
-                        new = round(q) * _QUARTER
-                    new_angle[(j, k, m)] = new
-                    moved.append((n, a, new))
-            if not moved:
-                continue
-            if target == 0.0:
-                for n, a, new in moved:
-                    j, k, m, *_ = lines[n]
-                    rel = "horizontal" if round(new / _QUARTER) % 2 == 0 else "vertical"
-                    records.append({"group": "lines", "relation": rel, "entities": [_label(program, i, j, k, m)],
-                                    "before": math.degrees(a), "after": math.degrees(new)})
-            elif len(g) > 1:
-                records.append({"group": "lines", "relation": "parallel/perpendicular",
-                                "entities": [_label(program, i, *lines[n][:3]) for n in g],
-                                "before": [math.degrees(lines[n][3]) for n in g],
-                                "after": [math.degrees(new_angle.get(lines[n][:3], lines[n][3])) for n in g]})
-        if not new_angle:
+                    new_angle[(j, k, m)] = round(q) * _QUARTER if abs(q - round(q)) < 1e-9 else new
+        # exactly parallel lines are dropped together, so no drop breaks an exact relation
+        twins = {lines[n][:3]: {lines[q][:3] for q in range(len(lines))
+                                if abs(_diff_quarter(mods[q], mods[n])) <= 1e-12} for n in range(len(lines))}
+        ext_new = _rebuilt_within(ext, new_angle, tol, twins)
+        if ext_new is None:
             out.append(ext)
             continue
+        for axes, kept in plan:
+            moved = [n for n in kept if lines[n][:3] in new_angle]
+            if axes:
+                for n in moved:
+                    new = new_angle[lines[n][:3]]
+                    rel = "horizontal" if round(new / _QUARTER) % 2 == 0 else "vertical"
+                    records.append({"group": "lines", "relation": rel, "entities": [_label(program, i, *lines[n][:3])],
+                                    "before": math.degrees(lines[n][3]), "after": math.degrees(new)})
+            elif moved:
+                records.append({"group": "lines", "relation": "parallel/perpendicular",
+                                "entities": [_label(program, i, *lines[n][:3]) for n in kept],
+                                "before": [math.degrees(lines[n][3]) for n in kept],
+                                "after": [math.degrees(new_angle.get(lines[n][:3], lines[n][3])) for n in kept]})
+        out.append(ext_new)
+    return program.with_extrudes(out)
+
+
+def _rebuilt_within(ext: Extrude, new_angle: dict, tol: float, twins: dict) -> Extrude | None:
+    """The extrude with its lines turned to `new_angle` ({(profile, loop, curve): angle}),
+    dropping (from new_angle, in place) each turn that does not come out as asked (two
+    near-parallel neighbours meet far away) or moves a vertex more than 4 tol, with its
+    `twins` (the lines exactly parallel to it); None when no turn is left."""
+    for _ in range(8):
+        if not new_angle:
+            return None
+        bad = set()
         profiles = []
         for j, prof in enumerate(ext.profiles):
             loops = []
             for k, loop in enumerate(prof.loops):
-                if not any((j, k, m) in new_angle for m in range(len(loop.curves))):
+                turns = {m: new_angle[(j, k, m)] for m in range(len(loop.curves)) if (j, k, m) in new_angle}
+                if not turns:
                     loops.append(loop)
                     continue
-                loops.append(_rebuild_loop(loop, {m: new_angle[(j, k, m)] for m in range(len(loop.curves))
-                                                  if (j, k, m) in new_angle}))
+                new = _rebuild_loop(loop, turns)
+                for m, (c, d) in enumerate(zip(loop.curves, new.curves)):
+                    if math.dist(c.start, d.start) > 4.0 * tol or math.dist(c.end, d.end) > 4.0 * tol or (
+                            m in turns and abs(_wrap(d.start_tangent() - turns[m])) > 1e-9):
+                        bad |= {(j, k, q % len(loop.curves)) for q in (m - 1, m, m + 1)} & set(new_angle)
+                loops.append(new)
             profiles.append(Profile(tuple(loops)))
-        out.append(replace(ext, profiles=tuple(profiles)))
-    return program.with_extrudes(out)
+        if not bad:
+            return replace(ext, profiles=tuple(profiles))
+        for key in set().union(*(twins[b] for b in bad)):
+            new_angle.pop(key, None)
+    return None
 
 
 def _rebuild_loop(loop: Loop, angles: dict[int, float]) -> Loop:
@@ -267,6 +338,183 @@ def _rebuild_loop(loop: Loop, angles: dict[int, float]) -> Loop:
         s, e = verts[m], verts[(m + 1) % n]
         new.append(Line(s, e) if isinstance(c, Line) else Arc(s, e, c.sweep))
     return Loop(tuple(new))
+
+
+# --- symmetry -----------------------------------------------------------------------
+
+_MIRRORS = {"x": lambda p: (p[0], -p[1]), "y": lambda p: (-p[0], p[1])}  # about the sketch x / y axis
+
+
+def _profile_points(prof: Profile) -> list[tuple]:
+    """Every vertex (curve start) and circle centre of a profile, with radius (0 for a vertex)."""
+    return [(c.center, c.radius) if isinstance(c, Circle) else (c.start, 0.0)
+            for lp in prof.loops for c in lp.curves]
+
+
+def _mirror_pairs(points: list[tuple], mirror, reach: float) -> list[int] | None:
+    """partner[n]: the point nearest the mirror image of point n (and of its kind), when
+    every point has one within reach and the pairing is mutual; else None."""
+    partner = []
+    for p, r in points:
+        mp = mirror(p)
+        best = min(range(len(points)), key=lambda q: math.dist(mp, points[q][0]) + (0 if (points[q][1] > 0) == (r > 0) else 1e300))
+        if math.dist(mp, points[best][0]) > reach or (points[best][1] > 0) != (r > 0):
+            return None
+        partner.append(best)
+    return partner if all(partner[partner[n]] == n for n in range(len(points))) else None
+
+
+def _snap_symmetry(program: CADProgram, tol: float, records: list) -> CADProgram:
+    """A profile whose points all have mirror partners about the sketch x (or y) axis
+    within SYMMETRY_REACH tolerances becomes exactly symmetric: each point goes to the
+    mean of itself and its partner's mirror image (points on the axis onto it). Curves
+    keep their kind and sweep."""
+    out = []
+    for i, ext in enumerate(program.extrudes):
+        profiles = []
+        for j, prof in enumerate(ext.profiles):
+            points = _profile_points(prof)
+            for axis, mirror in _MIRRORS.items():
+                partner = _mirror_pairs(points, mirror, SYMMETRY_REACH * tol)
+                if partner is None:
+                    continue
+                new = []
+                for n, (p, _) in enumerate(points):
+                    q = mirror(points[partner[n]][0])
+                    new.append(tuple(0.0 if a == -b else float(0.5 * (a + b)) for a, b in zip(p, q)))
+                if all(math.dist(a[0], b) <= _EPS * tol for a, b in zip(points, new)):
+                    continue  # already symmetric
+                prof = _rebuild_profile(prof, new)
+                records.append({"group": "symmetry", "relation": f"symmetric about the sketch {axis} axis",
+                                "entities": [_label(program, i, j)],
+                                "before": [list(p) for p, _ in points], "after": [list(p) for p in new]})
+                points = _profile_points(prof)
+            profiles.append(prof)
+        out.append(replace(ext, profiles=tuple(profiles)))
+    return program.with_extrudes(out)
+
+
+def _rebuild_profile(prof: Profile, points: list[Point2]) -> Profile:
+    """The profile with its vertices and circle centres (in `_profile_points` order) moved."""
+    loops, n = [], 0
+    for lp in prof.loops:
+        starts = points[n:n + len(lp.curves)]
+        n += len(lp.curves)
+        curves = []
+        for m, c in enumerate(lp.curves):
+            if isinstance(c, Circle):
+                curves.append(replace(c, center=starts[m]))
+            else:
+                end = starts[(m + 1) % len(starts)]
+                curves.append(Line(starts[m], end) if isinstance(c, Line) else Arc(starts[m], end, c.sweep))
+        loops.append(Loop(tuple(curves)))
+    return Profile(tuple(loops))
+
+
+# --- tangents -----------------------------------------------------------------------
+
+def _wrap(a: float) -> float:
+    """a wrapped into [-pi, pi)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _direction(angle: float) -> tuple[float, float]:
+    return _unit(angle) if abs(_diff_quarter(angle, 0.0)) < 1e-15 else (math.cos(angle), math.sin(angle))
+
+
+def _tangent_to_both(arc: Arc, line_in: Line, line_out: Line):
+    """(start, end, sweep) of the arc tangent to both lines nearest the given one: it
+    turns from line_in's direction to line_out's, and its tangent points sit where they
+    move least (the same rule from either end, so a mirrored pair of joins stays
+    mirrored). None when the turn changes the arc's sense."""
+    t_in, t_out = line_in.start_tangent(), line_out.start_tangent()
+    sweep = arc.sweep + _wrap(t_out - t_in - arc.sweep)
+    if not (0.0 < abs(sweep) < 2.0 * math.pi and sweep * arc.sweep > 0):
+        return None
+    u, w = _direction(t_in), _direction(t_out)
+    corner = _intersect(line_in.end, u, line_out.start, w)
+    if corner is None:  # parallel lines (a slot's end): a half circle across them
+        if abs(abs(sweep) - math.pi) > 1e-9:
+            return None
+        s_a = (arc.start[0] - line_in.end[0]) * u[0] + (arc.start[1] - line_in.end[1]) * u[1]
+        s_b = (arc.end[0] - line_in.end[0]) * u[0] + (arc.end[1] - line_in.end[1]) * u[1]
+        t = 0.5 * (s_a + s_b)
+        start = (line_in.end[0] + t * u[0], line_in.end[1] + t * u[1])
+        end = _project(start, line_out.start, w)
+        return start, (float(end[0]), float(end[1])), math.copysign(math.pi, arc.sweep)
+    d_a = (corner[0] - arc.start[0]) * u[0] + (corner[1] - arc.start[1]) * u[1]
+    d_b = (arc.end[0] - corner[0]) * w[0] + (arc.end[1] - corner[1]) * w[1]
+    t = 0.5 * (d_a + d_b)
+    if t <= 0:
+        return None
+    start = (corner[0] - t * u[0], corner[1] - t * u[1])
+    end = (corner[0] + t * w[0], corner[1] + t * w[1])
+    return start, end, sweep
+
+
+def _tangent_arc(arc: Arc, line_in: Line | None, line_out: Line | None, tol: float, cap: float):
+    """(new arc, new end of line_in or None, new start of line_out or None, [errors
+    before, radians]) making the arc tangent to the lines it meets whose joins are within
+    their turn bounds; None when nothing is near-tangent. One join: the sweep changes, the
+    endpoints stay. Both joins: `_tangent_to_both`, the lines keep their directions."""
+    def near(line: Line | None, err: float) -> bool:
+        bound = min(cap, _turn_bound(line.length, tol, cap) + _turn_bound(arc.chord, tol, cap)) if line else 0.0
+        return line is not None and _EPS < abs(err) <= bound
+    e_s = _wrap(arc.start_tangent() - line_in.start_tangent()) if line_in else 0.0
+    e_e = _wrap(arc.end_tangent() - line_out.start_tangent()) if line_out else 0.0
+    if not (near(line_in, e_s) or near(line_out, e_e)):
+        return None
+    at_start = line_in is not None and (near(line_in, e_s) or abs(e_s) <= _EPS)
+    at_end = line_out is not None and (near(line_out, e_e) or abs(e_e) <= _EPS)
+    if at_start and at_end:
+        both = _tangent_to_both(arc, line_in, line_out)
+        # each end carries up to 2 tol of error
+        if both is not None and math.dist(both[0], arc.start) <= 4.0 * tol and math.dist(both[1], arc.end) <= 4.0 * tol:
+            return Arc(*both), both[0], both[1], [e_s, e_e]
+    # one join (or both could not be had): the nearer one
+    if near(line_in, e_s) and (not near(line_out, e_e) or abs(e_s) <= abs(e_e)):
+        sweep, errs = arc.sweep + 2.0 * e_s, [e_s]
+    else:
+        sweep, errs = arc.sweep - 2.0 * e_e, [e_e]
+    if not 0.0 < abs(sweep) < 2.0 * math.pi or sweep * arc.sweep <= 0:
+        return None
+    return Arc(arc.start, arc.end, sweep), None, None, errs
+
+
+def _snap_tangents(program: CADProgram, tol: float, cap: float, records: list) -> CADProgram:
+    """Line-arc joins within the turn bounds of the two become tangent (`_tangent_arc`)."""
+    out = []
+    for i, ext in enumerate(program.extrudes):
+        profiles = []
+        for j, prof in enumerate(ext.profiles):
+            loops = []
+            for k, loop in enumerate(prof.loops):
+                curves = list(loop.curves)
+                n = len(curves)
+                for m in range(n):
+                    arc = curves[m]
+                    if n < 2 or not isinstance(arc, Arc):
+                        continue
+                    before, after = curves[(m - 1) % n], curves[(m + 1) % n]
+                    if (m - 1) % n == (m + 1) % n:
+                        after = None  # a line and an arc: one join is all it can have
+                    done = _tangent_arc(arc, before if isinstance(before, Line) else None,
+                                        after if isinstance(after, Line) else None, tol, cap)
+                    if done is None:
+                        continue
+                    curves[m], new_in_end, new_out_start, errs = done
+                    if new_in_end is not None:
+                        curves[(m - 1) % n] = Line(curves[(m - 1) % n].start, new_in_end)
+                        curves[(m + 1) % n] = Line(new_out_start, curves[(m + 1) % n].end)
+                    records.append({"group": "tangents", "relation": "tangent",
+                                    "entities": [_label(program, i, j, k, m)] + [
+                                        _label(program, i, j, k, q % n) for q in (m - 1, m + 1)
+                                        if isinstance(curves[q % n], Line)],
+                                    "before": [math.degrees(e) for e in errs], "after": 0.0})
+                loops.append(Loop(tuple(curves)) if curves != list(loop.curves) else loop)
+            profiles.append(Profile(tuple(loops)))
+        out.append(replace(ext, profiles=tuple(profiles)))
+    return program.with_extrudes(out)
 
 
 # --- circles ----------------------------------------------------------------------
@@ -341,7 +589,8 @@ def _snap_centres(program, tol, records) -> CADProgram:
         for n, _ in members:
             w = np.asarray(planes[n].to_world(circles[n][3].center), float)
             axis_pts.append(w - (w @ ref) * ref)
-        for g in _clusters_points(axis_pts, tol):
+        # each axis point carries the errors of its plane's origin and of its centre
+        for g in _clusters_points(axis_pts, CONCENTRIC_REACH * tol):
             if len(g) < 2:
                 continue
             mean = sum(axis_pts[q] for q in g) / len(g)
@@ -473,8 +722,12 @@ def _apply(program, groups, tol, ang_tol, rounder, records) -> CADProgram:
     for g in GROUPS:
         if g not in groups:
             continue
-        if g == "lines":
-            program = _snap_lines(program, ang_tol, records)
+        if g == "symmetry":
+            program = _snap_symmetry(program, tol, records)
+        elif g == "lines":
+            program = _snap_lines(program, tol, ang_tol, records)
+        elif g == "tangents":
+            program = _snap_tangents(program, tol, math.radians(TANGENT_CAP_DEG), records)
         elif g == "radii":
             program = _snap_radii(program, tol, rounder, records)
         elif g == "centres":
@@ -544,25 +797,43 @@ def snap_program(program: CADProgram, tolerance: float = DEFAULT_TOLERANCE,
 def relations(program: CADProgram, rel_eps: float = 1e-9) -> dict[str, set]:
     """The relations of the kinds snapped that hold within rel_eps (times the part size,
     or radians): {"axis": {line}, "parallel": {(line, line)} (parallel or perpendicular,
-    lines of one sketch, neither axis-aligned), "radius": {(circle, circle)},
+    lines of one sketch, axis-aligned ones included), "tangent": {(arc, line)} (a line-arc join),
+    "symmetric": {(extrude, profile, "x" | "y")}, "radius": {(circle, circle)},
     "concentric": {(circle, circle)}, "coplanar": {(extrude, extrude)},
     "extent": {((extrude, slot), (extrude, slot))}}."""
     diag, _ = part_size(program)
     eps = rel_eps * diag
-    out: dict[str, set] = {k: set() for k in ("axis", "parallel", "radius", "concentric", "coplanar", "extent")}
+    out: dict[str, set] = {k: set() for k in ("axis", "parallel", "tangent", "symmetric", "radius", "concentric", "coplanar",
+                                              "extent")}
     for i, ext in enumerate(program.extrudes):
         lines = [((i, j, k, m), c.start_tangent()) for j, p in enumerate(ext.profiles)
                  for k, lp in enumerate(p.loops) for m, c in enumerate(lp.curves) if isinstance(c, Line)]
-        free = []
         for key, a in lines:
             if abs(_diff_quarter(a, 0.0)) <= rel_eps:
                 out["axis"].add(key)
-            else:
-                free.append((key, a))
-        for x in range(len(free)):
-            for y in range(x + 1, len(free)):
-                if abs(_diff_quarter(free[x][1], free[y][1])) <= rel_eps:
-                    out["parallel"].add((free[x][0], free[y][0]))
+        for x in range(len(lines)):
+            for y in range(x + 1, len(lines)):
+                if abs(_diff_quarter(lines[x][1], lines[y][1])) <= rel_eps:
+                    out["parallel"].add((lines[x][0], lines[y][0]))
+    for i, ext in enumerate(program.extrudes):
+        for j, p in enumerate(ext.profiles):
+            for k, lp in enumerate(p.loops):
+                cs, n = lp.curves, len(lp.curves)
+                for m, c in enumerate(cs):
+                    if not isinstance(c, Arc) or n < 2:
+                        continue
+                    for q, err in ((m - 1, lambda ln: c.start_tangent() - ln.start_tangent()),
+                                   (m + 1, lambda ln: c.end_tangent() - ln.start_tangent())):
+                        ln = cs[q % n]
+                        if isinstance(ln, Line) and abs(_wrap(err(ln))) <= rel_eps:
+                            out["tangent"].add(((i, j, k, m), (i, j, k, q % n)))
+    for i, ext in enumerate(program.extrudes):
+        for j, prof in enumerate(ext.profiles):
+            points = _profile_points(prof)
+            for axis, mirror in _MIRRORS.items():
+                partner = _mirror_pairs(points, mirror, eps)
+                if partner is not None:
+                    out["symmetric"].add((i, j, axis))
     circles = list(_circles(program))
     for x in range(len(circles)):
         for y in range(x + 1, len(circles)):
@@ -624,3 +895,11 @@ def perturb_consistently(program: CADProgram, noise, seed: int = 0) -> CADProgra
                         if e.extent.distance_two else 0.0)
         out.append(replace(e, plane=plane, profiles=profiles, extent=extent))
     return program.with_extrudes(out)
+
+
+def near_relations(program: CADProgram, amplitude: float) -> dict[str, set]:
+    """The length relations (radius, concentric, coplanar, extent) that hold to within
+    twice `amplitude` (absolute): pairs a perturbation of that amplitude can make equal,
+    which no tolerance can then tell from real ones (see jobs/measure_snap.py)."""
+    near = relations(program, rel_eps=2.0 * amplitude / part_size(program)[0])
+    return {k: near[k] for k in ("radius", "concentric", "coplanar", "extent")}
