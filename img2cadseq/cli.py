@@ -239,7 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--tolerance", type=float, default=0.005,
                    help="length tolerance as a fraction of the bounding-box diagonal (default 0.005)")
-    p.add_argument("--angle-tolerance", type=float, default=0.5, help="in degrees (default 0.5)")
+    p.add_argument("--angle-tolerance", type=float, default=15.0,
+                   help="the most a line turns, in degrees (default 15); a line of length L turns at most "
+                        "4 x tolerance x diagonal / L, so only short lines get near this")
     p.add_argument("--size-mm", type=float, default=None,
                    help="the part's largest extent in mm: round values in mm (default: 1/100 of the box)")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")

@@ -2,16 +2,21 @@
 
 A decoded program comes out with small numeric errors: a line 0.3 degrees off
 horizontal, two holes of radii 4.98 and 5.02, a boss 0.01 off the centre of its flange.
-`snap_program` finds such near-relations within a tolerance and makes them exact:
+`snap_program` finds such near-relations and makes them exact, in this order (GROUPS):
 
+- symmetry: a profile whose points (vertices, circle centres) all have a mirror partner
+  about the sketch x or y axis becomes exactly symmetric;
 - lines: horizontal / vertical in the sketch frame, and parallel / perpendicular to each
-  other (directions within `angle_tolerance_deg`, per sketch). A snapped line turns about
-  its midpoint; each vertex is recomputed as the intersection of its two (snapped) lines,
-  or projected onto the line where a line meets an arc, so loops stay closed and arcs stay
-  attached (an arc keeps its sweep; its endpoints follow the lines);
+  other, per sketch. A line of length L may turn (about its midpoint) by up to
+  4 tol / L, so that its endpoints move at most 2 tol, and never by more than
+  `angle_tolerance_deg`. Each vertex is recomputed as the intersection of its two lines,
+  or projected onto the line where a line meets an arc, so loops stay closed and arcs
+  stay attached; a turn that would move a vertex by more than 4 tol is dropped;
+- tangents: a line-arc join within the two curves' turn bounds (at most TANGENT_CAP_DEG)
+  becomes tangent;
 - equal radii of full circles (over the whole program);
 - concentric circles: circles whose sketch normals are parallel and whose axes lie within
-  the tolerance share one axis (a boss on its flange, a bore through a hub);
+  CONCENTRIC_REACH tolerances share one axis (a boss on its flange, a bore through a hub);
 - coplanar sketch planes: planes with parallel normals whose offsets along the normal
   are within the tolerance get one offset (the origin moves along the normal only);
 - equal extents: extrude distances within the tolerance become equal.
@@ -23,16 +28,17 @@ round onto one value. Without `size_mm` nothing is rounded: a grid of 1/100 of t
 was tried and dropped, as it moved exact values (a 10 mm extent on a 40 mm part became
 10.026 mm, the box itself being what is noisy).
 
-The length tolerance is `tolerance` (default 0.005) times the diagonal of the part's
-bounding box (`normalize.program_bbox`); radii and extents must also agree within 2 % of
-their value, so small holes of different standard sizes (or a 3 mm plate and a 3.5 mm
-pocket) are not merged on a large part. `round_values=False` skips the rounding.
+The length tolerance `tol` is `tolerance` (default 0.005) times the diagonal of the part's
+bounding box (`normalize.program_bbox`): the error one coordinate may carry. Radii and
+extents must also agree within 2 % of their value, so small holes of different standard
+sizes (or a 3 mm plate and a 3.5 mm pocket) are not merged on a large part.
+`round_values=False` skips the rounding.
 
 Every snap is recorded in the report (relation, entities, before, after). The snapped
 program is compiled (`kernel.compile_valid`, in an isolated child process under a time
 limit by default: a program can hang OpenCascade); if its solid is not valid, the snap
 groups are applied one at a time and a group that breaks validity is dropped (the report
-says which and why). Not snapped (yet): arcs' radii and centres, tangency, symmetry.
+says which and why). Not snapped: arcs' radii and centres, symmetry about other lines.
 """
 from __future__ import annotations
 
