@@ -6,7 +6,7 @@
     img2cadseq cad synth --n N --seed S -o DIR
     img2cadseq cad script IN.json -o OUT.py
     img2cadseq cad import-script PART.py -o PART.json [--json]
-    img2cadseq cad snap IN.json -o OUT.json [--tolerance REL] [--angle-tolerance DEG] [--size-mm MM] [--json]
+    img2cadseq cad snap IN.json -o OUT.json [--tolerance REL] [--angle-tolerance DEG] [--size-mm MM | --round-box] [--json]
     img2cadseq data prepare --source synth|deepcad|abc|printcad [--input DIR] -o OUT [options]
     img2cadseq train vqvae --data DIR --run RUN [--level eb|sp|cc|all] [--profile paper|cpu|tiny]
     img2cadseq train diffusion --run RUN [--profile ...]
@@ -166,7 +166,8 @@ def cmd_snap(args) -> int:
     _ensure_parent(out)
     program = _load_program(args.input)
     kernel.validate_program(program)
-    snapped, report = snap_program(program, args.tolerance, args.angle_tolerance, args.size_mm)
+    snapped, report = snap_program(program, args.tolerance, args.angle_tolerance, args.size_mm,
+                                   box_grid=args.round_box)
     problem = report.get("problem") if report["valid"] is False else (
         checked_problem(program, COMPILE_TIMEOUT_S) if not report["snaps"] else None)
     if problem:
@@ -239,6 +240,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--tolerance", type=float, default=0.005,
                    help="length tolerance as a fraction of the bounding-box diagonal (default 0.005)")
+    p.add_argument("--round-box", action="store_true",
+                   help="without --size-mm, round snapped values to 1/100 of the part's largest extent")
     p.add_argument("--angle-tolerance", type=float, default=15.0,
                    help="the most a line turns, in degrees (default 15); a line of length L turns at most "
                         "4 x tolerance x diagonal / L, so only short lines get near this")

@@ -211,3 +211,14 @@ def test_snapping_real_deepcad_parts_keeps_them_valid():
         if report["snaps"]:
             assert solid_problem(snapped) is None, path.name
             assert relations(snapped, 1e-6)["parallel"] >= relations(program, 1e-9)["parallel"], path.name
+
+
+def test_box_grid_rounds_to_a_hundredth_of_the_part_only_when_asked():
+    a = _ext([loop_through([(0, 0), (40 * MM, 0), (40 * MM, 20 * MM), (0, 20 * MM)])], d=9.99 * MM)
+    b = _ext([loop_through([(50 * MM, 0), (100 * MM, 0), (100 * MM, 20 * MM), (50 * MM, 20 * MM)])],
+             d=10.01 * MM, op=Operation.JOIN)
+    plain, _ = snap_program(CADProgram((a, b)), validate=False)
+    boxed, report = snap_program(CADProgram((a, b)), validate=False, box_grid=True)
+    assert report["round_grid"] == pytest.approx(1 * MM)  # 100 mm / 100
+    assert plain.extrudes[0].extent.distance_one == pytest.approx(10 * MM, abs=1e-12)
+    assert boxed.extrudes[0].extent.distance_one == boxed.extrudes[1].extent.distance_one == 0.01

@@ -25,8 +25,8 @@ Clustered values go to their mean. When the part's real size is known (`size_mm`
 largest bounding-box extent in millimetres), radii, extents and plane offsets then go to
 a whole millimetre where one is within 0.1 mm (and the tolerance); distinct clusters never
 round onto one value. Without `size_mm` nothing is rounded: a grid of 1/100 of the box
-was tried and dropped, as it moved exact values (a 10 mm extent on a 40 mm part became
-10.026 mm, the box itself being what is noisy).
+is only an option (`box_grid`), as it moves exact values (a 10 mm extent on a 40 mm part
+became 10.026 mm, the box itself being what is noisy).
 
 The length tolerance `tol` is `tolerance` (default 0.005) times the diagonal of the part's
 bounding box (`normalize.program_bbox`): the error one coordinate may carry. Radii and
@@ -748,8 +748,10 @@ def _apply(program, groups, tol, ang_tol, rounder, records) -> CADProgram:
 def snap_program(program: CADProgram, tolerance: float = DEFAULT_TOLERANCE,
                  angle_tolerance_deg: float = DEFAULT_ANGLE_TOLERANCE_DEG, size_mm: float | None = None,
                  validate: bool = True, compile_timeout_s: float | None = COMPILE_TIMEOUT_S,
-                 groups=GROUPS, round_values: bool = True) -> tuple[CADProgram, dict]:
-    """(snapped program, report). The report: tolerance figures, "snaps" (one record per
+                 groups=GROUPS, round_values: bool = True, box_grid: bool = False) -> tuple[CADProgram, dict]:
+    """(snapped program, report). `box_grid`: without `size_mm`, round to 1/100 of the
+    part's largest extent instead of not at all (off by default: an exact value within
+    0.1 of a grid step moves, by up to 0.1 % of the part). The report: The report: tolerance figures, "snaps" (one record per
     snap: group, relation, entities, before, after), "dropped" ({group: reason} of the
     groups left out to keep the solid valid), "valid" (None when not checked), "changed".
 
@@ -758,7 +760,7 @@ def snap_program(program: CADProgram, tolerance: float = DEFAULT_TOLERANCE,
         raise ValueError("the tolerances must be positive")
     diag, largest = part_size(program)
     tol = tolerance * diag
-    grid = largest / size_mm if size_mm else None
+    grid = largest / size_mm if size_mm else (largest / 100.0 if box_grid else None)
     rounder = _Rounder(grid or 1.0, tol if (round_values and grid) else 0.0)
     ang_tol = math.radians(angle_tolerance_deg)
     report = {"tolerance": tolerance, "abs_tolerance": tol, "angle_tolerance_deg": angle_tolerance_deg,
