@@ -123,7 +123,7 @@ def steps_sweep(run: Path, renders: list, candidates: int, steps_list=(100, 50, 
     from img2cadseq.eval.metrics import chamfer_distance
     from img2cadseq.pipeline import Reconstructor, load_image, surface_points
     import tempfile
-    rec = Reconstructor(run)
+    rec = Reconstructor(run, snap=False)  # the Chamfer of each step count, as measured before snapping
     out = {"models": len(renders), "candidates": candidates, "by_steps": {}}
     with tempfile.TemporaryDirectory() as tmp:
         images = []

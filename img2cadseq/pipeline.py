@@ -6,10 +6,15 @@
 
 Candidates are ranked valid first, then by the Chamfer distance between points sampled
 on the candidate's surface and the cloud the condition came from (the predicted cloud
-for an image, the given one for a point file). Everything lives in the normalised frame
-of the training data (centred, largest half-extent 0.75): a point file is normalised on
-the way in and its STEP file is written back in the file's own units (taken as mm); an
-image has no scale, so its STEP is written at 1 unit = 100 mm like generated samples.
+for an image, the given one for a point file). With snapping on (`SnapSettings`, the
+default of the reconstructor), each decoded program is snapped (`cad.snap.snap_program`:
+near-relations made exact) and the snapped one kept when its solid is valid and its
+Chamfer is at most `SNAP_CHAMFER_GUARD` times the unsnapped one's (`snap_candidate`).
+
+Everything lives in the normalised frame of the training data (centred, largest
+half-extent 0.75): a point file is normalised on the way in and its STEP file is written
+back in the file's own units (taken as mm); an image has no scale, so its STEP is written
+at 1 unit = 100 mm like generated samples.
 
 The same input with the same seed gives the same candidates (every random draw comes
 from one seeded generator, and the models run in eval mode).
@@ -24,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .cad.errors import CADError
 from .config import ConfigError
 
 MAX_IMAGE_PIXELS = 40_000_000      # a larger "photo" is refused (decompression bombs, mistakes)
@@ -32,7 +38,12 @@ MIN_POINTS = 16
 # a candidate's compile (and its Chamfer points) past this is a Timeout; the slowest valid
 # programs measured compile in well under a second (perf-notes), so 20 s is only ever a hang
 COMPILE_TIMEOUT_S = 20.0
+# what a candidate that does not compile to a valid solid raises (OCC, the kernel's checks)
+_FAILURES = (CADError, ValueError, RuntimeError)
 IMAGE_UNIT_MM = 100.0              # as compile_check.UNIT_MM
+# a snapped program is kept only if its Chamfer to the target is at most this times the
+# unsnapped one's: snapping is meant to make exact what is nearly so, not to move the part
+SNAP_CHAMFER_GUARD = 1.02
 POINT_FILE_SUFFIXES = (".ply", ".xyz", ".txt", ".csv", ".npy", ".pts", ".obj", ".off")
 
 
@@ -147,6 +158,26 @@ def surface_points(shape, n: int, rng: np.random.Generator) -> np.ndarray:
     return np.einsum("nk,nkd->nd", w, tess.vertices[tess.triangles[tri]])
 
 
+@dataclass(frozen=True)
+class SnapSettings:
+    """How the candidates are snapped (`snap_candidate`). The part's real size, for
+    rounding radii, extents and offsets to whole millimetres: `size_mm` (its longest side,
+    as --size-mm) or else `mm_per_unit` (a point file: 1 / its normalisation scale); with
+    neither (an image without --size-mm) nothing is rounded."""
+    tolerance: float = 0.005               # as cad.snap.DEFAULT_TOLERANCE (times the part's diagonal)
+    mm_per_unit: float | None = None
+    size_mm: float | None = None
+
+    def part_mm(self, program) -> float | None:
+        """The program's longest side in mm, or None when the scale is unknown."""
+        if self.size_mm:
+            return float(self.size_mm)
+        if self.mm_per_unit:
+            from .cad.snap import part_size
+            return part_size(program)[1] * float(self.mm_per_unit)
+        return None
+
+
 @dataclass
 class Candidate:
     rank: int                              # after ranking (0 = best)
@@ -158,6 +189,7 @@ class Candidate:
     faces: int = 0
     program: object = None                 # CADProgram (normalised frame) when it decoded
     shape: object = None                   # TopoDS_Shape when valid and compiled here (see solid())
+    snap: dict | None = None               # what snapping did (`snap_candidate`); None: not snapped
 
     def solid(self):
         """The valid candidate's TopoDS_Shape; one checked in a child process under the time
@@ -170,7 +202,7 @@ class Candidate:
 
     def summary(self) -> dict:
         return {"rank": self.rank, "sample": self.sample, "valid": self.valid, "reason": self.reason, "chamfer": self.chamfer,
-                "faces": self.faces, "tokens": self.tokens}
+                "faces": self.faces, "tokens": self.tokens, **({"snap": self.snap} if self.snap is not None else {})}
 
 
 @dataclass
@@ -202,15 +234,25 @@ class CandidateSampler:
     With `compile_timeout_s`, each candidate compiles in a child process of its own
     (`isolated.process_worker`) under that limit: one that OpenCascade never finishes is
     an invalid candidate with reason Timeout, and the child is replaced. None compiles
-    in this process, with no limit.
+    in this process, with no limit. The limit covers the candidate's snapping too.
+
+    With `snap`, every decoded program is snapped (`snap_candidate`, with
+    `snap_tolerance`); the evaluation passes snap=False so that its figures stay
+    comparable with those measured before snapping existed.
     """
 
     def __init__(self, diffusion, tokenizer, steps: int | None = 50, truncation: float = 0.8,
                  guidance_scale: float = 1.0, rank_points: int = 2048,
-                 compile_timeout_s: float | None = COMPILE_TIMEOUT_S):
+                 compile_timeout_s: float | None = COMPILE_TIMEOUT_S, snap: bool = True,
+                 snap_tolerance: float = SnapSettings.tolerance):
         self.diffusion, self.tokenizer = diffusion, tokenizer
         self.steps, self.truncation, self.guidance_scale = steps, truncation, guidance_scale
         self.rank_points, self.compile_timeout_s = rank_points, compile_timeout_s
+        self.snap, self.snap_tolerance = snap, snap_tolerance
+
+    def snap_settings(self, mm_per_unit: float | None = None, size_mm: float | None = None) -> SnapSettings | None:
+        """The candidates' `SnapSettings` for a part of that scale; None when snapping is off."""
+        return SnapSettings(self.snap_tolerance, mm_per_unit, size_mm) if self.snap else None
 
     @classmethod
     def load(cls, run: str | Path, device: torch.device, **options) -> tuple["CandidateSampler", dict]:
@@ -235,19 +277,23 @@ class CandidateSampler:
         """(k, L) tokens -> k programs (CADProgram, or the Exception that stood in the way)."""
         return self.tokenizer.decode(tokens, name_prefix="candidate")
 
-    def evaluate(self, index: int, seq: list[int], program, target: np.ndarray | None, seed: int) -> Candidate:
+    def evaluate(self, index: int, seq: list[int], program, target: np.ndarray | None, seed: int,
+                 mm_per_unit: float | None = None, size_mm: float | None = None) -> Candidate:
         """Compile one decoded candidate and, with a target cloud, its Chamfer distance to it
-        (surface points drawn from a stream of its own: `seed` and its sampling index)."""
+        (surface points drawn from a stream of its own: `seed` and its sampling index);
+        snapped first when snapping is on (mm_per_unit, size_mm: see `SnapSettings`)."""
+        snap = self.snap_settings(mm_per_unit, size_mm)
         if self.compile_timeout_s is None or isinstance(program, Exception):
-            return evaluate_candidate(index, seq, program, target, seed, self.rank_points)
+            return evaluate_candidate(index, seq, program, target, seed, self.rank_points, snap)
         from .isolated import failure_reason, process_worker
+        summary = None
         try:
-            valid, reason, chamfer, faces = process_worker().call(
-                "img2cadseq.pipeline:_evaluate_in_child", index, program, target, seed, self.rank_points,
+            valid, reason, chamfer, faces, program, summary = process_worker().call(
+                "img2cadseq.pipeline:_evaluate_in_child", index, program, target, seed, self.rank_points, snap,
                 timeout=self.compile_timeout_s)
         except Exception as e:  # Timeout, a crashed child, or what the function raised
             valid, reason, chamfer, faces = False, failure_reason(e), None, 0
-        return Candidate(0, index, seq, valid, reason, chamfer, faces, program)
+        return Candidate(0, index, seq, valid, reason, chamfer, faces, program, snap=summary)
 
     @staticmethod
     def rank(cands: list[Candidate]) -> list[Candidate]:
@@ -259,36 +305,108 @@ class CandidateSampler:
 
     @torch.no_grad()
     def candidates(self, cond: torch.Tensor | None, k: int, generator: torch.Generator, seed: int,
-                   target: np.ndarray | None = None) -> list[Candidate]:
+                   target: np.ndarray | None = None, mm_per_unit: float | None = None,
+                   size_mm: float | None = None) -> list[Candidate]:
         """cond: (1, D) (repeated for the k samples) or None for the null condition."""
         tokens = self.sample_tokens(cond, k, generator)
         programs = self.decode(tokens)
-        return self.rank([self.evaluate(i, seq, prog, target, seed)
+        return self.rank([self.evaluate(i, seq, prog, target, seed, mm_per_unit, size_mm)
                           for i, (seq, prog) in enumerate(zip(tokens.tolist(), programs))])
 
 
 def evaluate_candidate(index: int, seq: list[int], program, target: np.ndarray | None, seed: int,
-                       rank_points: int = 2048) -> Candidate:
-    """See `CandidateSampler.evaluate`; program is a CADProgram or an Exception."""
-    from .cad import kernel
-    from .cad.errors import CADError
-    from .eval.metrics import chamfer_distance
+                       rank_points: int = 2048, snap: SnapSettings | None = None) -> Candidate:
+    """See `CandidateSampler.evaluate`; program is a CADProgram or an Exception. With
+    `snap`, the candidate is snapped after it is measured (`snap_candidate`)."""
     if isinstance(program, Exception):
         return Candidate(0, index, seq, False, f"{type(program).__name__}: {program}")
+    cand = Candidate(0, index, seq, False, program=program)
     try:
-        shape, info = kernel.compile_valid(program)
-        pts = surface_points(shape, rank_points, np.random.default_rng([seed, index])) if target is not None else None
-    except (CADError, ValueError, RuntimeError) as e:
-        return Candidate(0, index, seq, False, f"{type(e).__name__}: {e}", program=program)
-    cd = float(chamfer_distance(pts, target, squared=False)) if target is not None else None
-    return Candidate(0, index, seq, True, "", cd, info.faces, program, shape)
+        cand.shape, cand.faces, cand.chamfer = _measure(program, target, seed, index, rank_points)
+        cand.valid = True
+    except _FAILURES as e:
+        cand.reason = f"{type(e).__name__}: {e}"
+    return snap_candidate(cand, target, seed, rank_points, snap) if snap is not None else cand
 
 
-def _evaluate_in_child(index: int, program, target: np.ndarray | None, seed: int, rank_points: int) -> tuple:
-    """evaluate_candidate as plain data (valid, reason, chamfer, faces): a shape does not
-    cross processes."""
-    c = evaluate_candidate(index, [], program, target, seed, rank_points)
-    return c.valid, c.reason, c.chamfer, c.faces
+def _measure(program, target: np.ndarray | None, seed: int, index: int, rank_points: int) -> tuple:
+    """(shape, faces, Chamfer to target or None) of a program; raises one of _FAILURES when
+    it does not compile to a valid solid (or has no surface). The surface points come from
+    the candidate's own stream, so a program and its snapped version are measured alike."""
+    from .cad import kernel
+    from .eval.metrics import chamfer_distance
+    shape, info = kernel.compile_valid(program)
+    if target is None:
+        return shape, info.faces, None
+    pts = surface_points(shape, rank_points, np.random.default_rng([seed, index]))
+    return shape, info.faces, float(chamfer_distance(pts, target, squared=False))
+
+
+def snap_candidate(cand: Candidate, target: np.ndarray | None, seed: int, rank_points: int,
+                   settings: SnapSettings) -> Candidate:
+    """The candidate snapped (`cad.snap.snap_program`, validated in this process) when the
+    snapped solid is valid and, with a target, its Chamfer is at most SNAP_CHAMFER_GUARD
+    times the unsnapped one's (an invalid candidate made valid is always kept); else the
+    candidate as it was. Either way `cand.snap` says what happened: applied, the number of
+    snaps and their relations, the Chamfer before and after, and why it was reverted."""
+    from .cad.snap import snap_program
+    summary = {"applied": False, "snaps": 0, "relations": [], "chamfer_before": cand.chamfer, "chamfer_after": None,
+               "reverted": None}
+    cand.snap = summary
+    try:
+        snapped, report = snap_program(cand.program, tolerance=settings.tolerance,
+                                       size_mm=settings.part_mm(cand.program), validate=True, compile_timeout_s=None)
+    except _FAILURES + (ArithmeticError,) as e:  # a degenerate program the snapper cannot read
+        summary["reverted"] = f"snap failed: {type(e).__name__}: {e}"
+        return cand
+    summary["snaps"] = len(report["snaps"])
+    summary["relations"] = [_short_record(r) for r in report["snaps"]]
+    if report["dropped"]:
+        summary["dropped"] = {g: reason[:200] for g, reason in report["dropped"].items()}
+    if not report["changed"]:
+        return cand
+    try:
+        shape, faces, chamfer = _measure(snapped, target, seed, cand.sample, rank_points)
+    except _FAILURES as e:
+        summary["reverted"] = f"invalid: {type(e).__name__}: {e}"[:300]
+        return cand
+    summary["chamfer_after"] = chamfer
+    summary["reverted"] = _guard(cand, chamfer)
+    if summary["reverted"] is None:
+        summary["applied"] = True
+        cand.program, cand.shape, cand.faces, cand.chamfer, cand.valid, cand.reason = \
+            snapped, shape, faces, chamfer, True, ""
+    return cand
+
+
+def _guard(cand: Candidate, chamfer_after: float | None) -> str | None:
+    """Why a valid snapped version must not replace the candidate (None: it may)."""
+    if not cand.valid or chamfer_after is None or cand.chamfer is None:
+        return None
+    if chamfer_after > SNAP_CHAMFER_GUARD * cand.chamfer:
+        change = 100.0 * (chamfer_after / cand.chamfer - 1.0) if cand.chamfer > 0 else float("inf")
+        return f"chamfer +{change:.1f}%"
+    return None
+
+
+def _short_record(record: dict) -> dict:
+    """A snap record of the report with its lists cut to 4 items and its values to 6
+    significant digits: group, relation, entities, before, after."""
+    def short(v):
+        if isinstance(v, (list, tuple)):
+            return [short(x) for x in v[:4]]
+        return float(f"{v:.6g}") if isinstance(v, float) else v
+    return {"group": record.get("group"), "relation": record.get("relation"),
+            "entities": short(record.get("entities")), "before": short(record.get("before")),
+            "after": short(record.get("after"))}
+
+
+def _evaluate_in_child(index: int, program, target: np.ndarray | None, seed: int, rank_points: int,
+                       snap: SnapSettings | None = None) -> tuple:
+    """evaluate_candidate as plain data (valid, reason, chamfer, faces, the program kept,
+    the snap summary): a shape does not cross processes."""
+    c = evaluate_candidate(index, [], program, target, seed, rank_points, snap)
+    return c.valid, c.reason, c.chamfer, c.faces, c.program, c.snap
 
 
 def fuse_views(clouds: list[np.ndarray]) -> np.ndarray:
@@ -318,11 +436,13 @@ def predict_points(image2points, images: np.ndarray) -> np.ndarray:
 
 
 class Reconstructor:
-    """The trained stages of a run folder, loaded once; see the module docstring."""
+    """The trained stages of a run folder, loaded once; see the module docstring. `snap`
+    and `snap_tolerance`: see `CandidateSampler` (on by default, as in `reconstruct`)."""
 
     def __init__(self, run: str | Path, device: str | torch.device | None = None, steps: int | None = 50,
                  truncation: float = 0.8, guidance_scale: float = 1.0, rank_points: int = 2048,
-                 image2points: bool = True, compile_timeout_s: float | None = COMPILE_TIMEOUT_S):
+                 image2points: bool = True, compile_timeout_s: float | None = COMPILE_TIMEOUT_S,
+                 snap: bool = True, snap_tolerance: float = SnapSettings.tolerance):
         from .runs import RunLayout, load_alignment, load_image2points
         run = Path(run)
         self.run = run
@@ -330,7 +450,8 @@ class Reconstructor:
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.sampler, self.meta = CandidateSampler.load(run, self.device, steps=steps, truncation=truncation,
                                                         guidance_scale=guidance_scale, rank_points=rank_points,
-                                                        compile_timeout_s=compile_timeout_s)
+                                                        compile_timeout_s=compile_timeout_s, snap=snap,
+                                                        snap_tolerance=snap_tolerance)
         if self.meta.get("condition") != "points":
             raise ConfigError(f"{layout.diffusion_model}: trained without the point condition "
                               f"(retrain it after jobs/train_align.py)")
@@ -351,9 +472,11 @@ class Reconstructor:
             raise ConfigError(f"{self.run}: no image -> points model (train jobs/train_image2points.py)")
         return predict_points(self.image2points, image[None])[0]
 
-    def reconstruct_image(self, image: np.ndarray, candidates: int = 8, seed: int = 0) -> Reconstruction:
-        """image: (S, S, 3) uint8 (`load_image`); resized to the model's input size."""
-        return self.reconstruct_views([image], candidates, seed)
+    def reconstruct_image(self, image: np.ndarray, candidates: int = 8, seed: int = 0,
+                          size_mm: float | None = None) -> Reconstruction:
+        """image: (S, S, 3) uint8 (`load_image`); resized to the model's input size.
+        size_mm: the part's longest side, when known (snapping rounds to whole mm)."""
+        return self.reconstruct_views([image], candidates, seed, size_mm)
 
     def predict_views(self, images: list[np.ndarray]) -> np.ndarray:
         """Several photos of one part, each (S_i, S_i, 3) uint8 -> one fused (N, 3) cloud
@@ -364,13 +487,17 @@ class Reconstructor:
         clouds = predict_points(self.image2points, batch)
         return fuse_views(list(clouds))
 
-    def reconstruct_views(self, images: list[np.ndarray], candidates: int = 8, seed: int = 0) -> Reconstruction:
+    def reconstruct_views(self, images: list[np.ndarray], candidates: int = 8, seed: int = 0,
+                          size_mm: float | None = None) -> Reconstruction:
         """One part from one or several photos (views); ranked against the fused cloud."""
-        return self.reconstruct_cloud(self.predict_views(images), candidates, seed)
+        return self.reconstruct_cloud(self.predict_views(images), candidates, seed, size_mm=size_mm)
 
-    def reconstruct_points(self, points: np.ndarray, candidates: int = 8, seed: int = 0) -> Reconstruction:
+    def reconstruct_points(self, points: np.ndarray, candidates: int = 8, seed: int = 0,
+                           size_mm: float | None = None) -> Reconstruction:
+        """points: (N, 3) in mm, any frame (normalised here, and written back in it)."""
         normalised, scale, translate = normalize_points(np.asarray(points, np.float64))
-        rec = self.reconstruct_cloud(normalised.astype(np.float32), candidates, seed, kind="points")
+        rec = self.reconstruct_cloud(normalised.astype(np.float32), candidates, seed, kind="points",
+                                     mm_per_unit=1.0 / scale, size_mm=size_mm)
         rec.scale, rec.translate = scale, translate
         return rec
 
@@ -391,14 +518,17 @@ class Reconstructor:
 
     @torch.no_grad()
     def reconstruct_cloud(self, coarse: np.ndarray, k: int, seed: int = 0, conditional: bool = True,
-                          kind: str = "image") -> Reconstruction:
+                          kind: str = "image", mm_per_unit: float | None = None,
+                          size_mm: float | None = None) -> Reconstruction:
         """Candidates for a cloud (N, 3) in the normalised frame; conditional=False samples
-        with the null condition (a baseline) but ranks the same way."""
+        with the null condition (a baseline) but ranks the same way. mm_per_unit, size_mm:
+        the part's scale for snapping (`SnapSettings`)."""
         if k < 1:
             raise ConfigError("--candidates must be at least 1")
         gen = torch.Generator(device=self.device).manual_seed(seed)
         out, idx = self.embed(coarse, gen)
-        cands = self.sampler.candidates(out["z"].float() if conditional else None, k, gen, seed, coarse)
+        cands = self.sampler.candidates(out["z"].float() if conditional else None, k, gen, seed, coarse,
+                                        mm_per_unit, size_mm)
         return Reconstruction(cands, coarse, out["refined"][0].float().cpu().numpy(),
                               self.importance(coarse, out, idx), kind)
 
@@ -452,7 +582,8 @@ def units_note(input_kind: str, size_mm: float | None = None) -> str:
 def write_reconstruction(rec: Reconstruction, out_step: str | Path, all_candidates: bool = False,
                          size_mm: float | None = None) -> dict:
     """Write the best candidate as OUT.step, OUT.json (DeepCAD), OUT.py (CadQuery) and
-    OUT.report.json (every candidate's rank, validity, reason, Chamfer); with
+    OUT.report.json (every candidate's rank, validity, reason, Chamfer, and what snapping
+    did to it when it was snapped); with
     all_candidates also OUT_candidates/candidate_<rank>.{step,json,py}. OUT keeps every
     dot of the name given (part.v2.step -> part.v2.json). Returns the report."""
     out_step = Path(out_step)
@@ -466,6 +597,8 @@ def write_reconstruction(rec: Reconstruction, out_step: str | Path, all_candidat
               "units": units_note(rec.input_kind, size_mm), "best": None}
     if rec.best is not None:
         report["best"] = {"rank": 0, "chamfer": rec.best.chamfer, **write(rec.best, stem)}
+        if rec.best.snap is not None:
+            report["best"]["snapped"] = rec.best.snap["applied"]
     if all_candidates:
         folder = with_extension(stem, "_candidates")
         folder.mkdir(exist_ok=True)

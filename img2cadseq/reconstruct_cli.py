@@ -17,6 +17,7 @@ class ReconstructOptions:
     steps: int = 10          # diffusion sampling steps (as the server: benchmarks/bench_serve.py)
     truncation: float = 0.8
     guidance: float = 1.0    # classifier-free guidance scale (1 = none)
+    snap: bool = True        # snap each candidate (pipeline.snap_candidate); --no-snap: off
 
     @classmethod
     def build(cls, values: dict, where: str) -> "ReconstructOptions":
@@ -27,6 +28,11 @@ class ReconstructOptions:
             raise ConfigError(f"{where}: unknown key {unknown[0]!r}; known: {', '.join(fields)}")
         out = {}
         for key, value in values.items():
+            if fields[key] in (bool, "bool"):
+                if not isinstance(value, bool):
+                    raise ConfigError(f"{where}: {key}: expected true or false, got {value!r}")
+                out[key] = value
+                continue
             integer = fields[key] in (int, "int")
             if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and value != int(value)):
                 raise ConfigError(f"{where}: {key}: expected {'an integer' if integer else 'a number'}, got {value!r}")
@@ -58,7 +64,10 @@ def add_reconstruct_parsers(top) -> None:
                    help="diffusion sampling steps (default 10, as the server: benchmarks/bench_serve.py)")
     p.add_argument("--truncation", type=float, help="kept probability mass (default 0.8; 1 = none)")
     p.add_argument("--guidance", type=float, help="classifier-free guidance scale (default 1 = none)")
-    p.add_argument("--config", help="JSON/YAML with candidates, steps, truncation, guidance (a sampler "
+    p.add_argument("--no-snap", dest="snap", action="store_false", default=None,
+                   help="keep the decoded programs as they are (default: snap near-relations exact, keeping a "
+                        "snapped candidate only if its solid is valid and its Chamfer at most 2%% worse)")
+    p.add_argument("--config", help="JSON/YAML with candidates, steps, truncation, guidance, snap (a sampler "
                                     "sweep's best.json); options given here win")
     p.add_argument("--size-mm", type=float,
                    help="the part's longest side in mm (fixes an image's scale; default 1 unit = 100 mm)")
@@ -91,11 +100,12 @@ def run_reconstruct(args) -> int:
     points = load_points(args.points) if args.points else None
     images = [load_image(path) for path in args.image]
     rec = Reconstructor(resolve_run(args.checkpoint), steps=opts.steps, truncation=opts.truncation,
-                        guidance_scale=opts.guidance, compile_timeout_s=args.compile_timeout or COMPILE_TIMEOUT_S)
+                        guidance_scale=opts.guidance, compile_timeout_s=args.compile_timeout or COMPILE_TIMEOUT_S,
+                        snap=opts.snap)
     if points is not None:
-        result = rec.reconstruct_points(points, opts.candidates, args.seed)
+        result = rec.reconstruct_points(points, opts.candidates, args.seed, size_mm=args.size_mm)
     else:
-        result = rec.reconstruct_views(images, opts.candidates, args.seed)
+        result = rec.reconstruct_views(images, opts.candidates, args.seed, size_mm=args.size_mm)
     report = write_reconstruction(result, args.output, args.all_candidates, size_mm=args.size_mm)
     valid = sum(c.valid for c in result.candidates)
     if report["best"] is None:
@@ -103,10 +113,16 @@ def run_reconstruct(args) -> int:
         print(f"img2cadseq: no valid candidate among {opts.candidates} ({', '.join(reasons)}); "
               f"see {report_path(args.output)}", file=sys.stderr)
         return 1
-    print(f"{args.output}: best of {opts.candidates} candidates ({valid} valid), Chamfer "
+    print(f"{args.output}: best of {opts.candidates} candidates ({valid} valid{snapped_note(result)}), Chamfer "
           f"{report['best']['chamfer']:.4f} to the {cloud_name(args)} cloud; "
           f"program in {report['best']['json']} and {report['best']['cadquery']}")
     return 0
+
+
+def snapped_note(result) -> str:
+    """", 3 snapped" (candidates whose snapped program was kept), "" without snapping."""
+    snapped = [c for c in result.candidates if c.snap is not None]
+    return f", {sum(c.snap['applied'] for c in snapped)} snapped" if snapped else ""
 
 
 def cloud_name(args) -> str:
@@ -126,8 +142,8 @@ def reconstruct_options(args) -> ReconstructOptions:
             raise InputError(f"{args.config}: expected a mapping at the top level")
         ReconstructOptions.build(data, args.config)  # the file's own mistakes name the file
         values.update(data)
-    values.update({k: getattr(args, k) for k in ("candidates", "steps", "truncation", "guidance")
-                   if getattr(args, k) is not None})
+    values.update({k: getattr(args, k) for k in ("candidates", "steps", "truncation", "guidance", "snap")
+                   if getattr(args, k, None) is not None})
     try:
         return ReconstructOptions.build(values, "options")
     except ConfigError as e:

@@ -1,11 +1,12 @@
-"""The reconstructor's input handling and the small helpers of the image-side stages
-(no trained models needed)."""
+"""The reconstructor's input handling, its snapping of a candidate, and the small helpers
+of the image-side stages (no trained models needed)."""
 import numpy as np
 import pytest
 import torch
 from PIL import Image
 
-from img2cadseq.pipeline import InputError, fuse_views, load_image, load_points, normalize_points, resize_square
+from img2cadseq.pipeline import (InputError, SnapSettings, fuse_views, load_image, load_points, normalize_points,
+                                 resize_square)
 from img2cadseq.models.alignment import bootstrap_indices
 from img2cadseq.train.diffusion_stage import condition_lookup
 from img2cadseq.train.image2points_stage import subsample
@@ -167,3 +168,46 @@ def test_fuse_views_averages_point_by_point():
         fuse_views([])
     with pytest.raises(ValueError, match="different shapes"):
         fuse_views([a, one[:5]])
+
+
+def _noisy_part(index: int):
+    """A generated part with every length moved by up to 0.2 % (equal values alike), and a
+    target cloud on its own surface."""
+    from img2cadseq.cad import kernel
+    from img2cadseq.cad.snap import perturb_consistently
+    from img2cadseq.cad.synth import generate_part
+    from img2cadseq.pipeline import surface_points
+    noisy = perturb_consistently(generate_part(index), lambda v, rng: v * (1 + rng.uniform(-2e-3, 2e-3)), seed=index)
+    return noisy, surface_points(kernel.compile_valid(noisy)[0], 1024, np.random.default_rng(1)).astype(np.float32)
+
+
+def test_a_snapped_candidate_is_kept_valid_with_its_summary():
+    from img2cadseq.pipeline import _evaluate_in_child, evaluate_candidate
+    noisy, target = _noisy_part(17)
+    plain = evaluate_candidate(0, [], noisy, target, 0, 512)
+    # in mm (the part's units are metres): an extent of 0.998 mm goes to 1 mm, a slanted pair becomes perpendicular
+    valid, reason, chamfer, faces, program, snap = _evaluate_in_child(0, noisy, target, 0, 512,
+                                                                      SnapSettings(mm_per_unit=1000.0))
+    assert valid and reason == "" and faces > 0 and program != noisy and plain.snap is None
+    assert snap["applied"] and snap["reverted"] is None and snap["snaps"] == len(snap["relations"]) >= 2
+    assert {r["relation"] for r in snap["relations"]} >= {"parallel/perpendicular", "round extent"}
+    assert snap["chamfer_before"] == plain.chamfer and snap["chamfer_after"] == chamfer
+    assert chamfer <= 1.02 * plain.chamfer
+
+
+def test_a_snap_that_moves_the_part_is_reverted_with_its_reason():
+    from img2cadseq.pipeline import evaluate_candidate
+    noisy, target = _noisy_part(15)
+    # a tolerance of 20 % of the diagonal makes two distinct sketch planes one
+    cand = evaluate_candidate(0, [], noisy, target, 0, 512, SnapSettings(tolerance=0.2))
+    assert cand.valid and cand.program is noisy and not cand.snap["applied"] and cand.snap["snaps"] >= 1
+    assert cand.snap["reverted"].startswith("chamfer +") and cand.snap["chamfer_after"] > 1.02 * cand.chamfer
+    assert cand.chamfer == cand.snap["chamfer_before"] and cand.summary()["snap"] == cand.snap
+
+
+def test_the_snap_option_of_reconstruct_and_its_config_file():
+    from img2cadseq.config import ConfigError
+    from img2cadseq.reconstruct_cli import ReconstructOptions
+    assert ReconstructOptions().snap is True and ReconstructOptions.build({"snap": False}, "f").snap is False
+    with pytest.raises(ConfigError, match="f: snap: expected true or false"):
+        ReconstructOptions.build({"snap": 0}, "f")

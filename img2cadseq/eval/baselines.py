@@ -98,7 +98,7 @@ class NoBridgeReconstructor:
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         folder = baseline_dir(run, "no_bridge")
         self.sampler, meta = CandidateSampler.load(folder, self.device, steps=steps, truncation=truncation,
-                                                   guidance_scale=guidance_scale)
+                                                   guidance_scale=guidance_scale, snap=False)
         if meta.get("condition") != IMAGE_FEATURES:
             raise ConfigError(f"{folder}/diffusion/model.pt: not conditioned on image features")
         self.image2points = load_image2points(run, self.device)

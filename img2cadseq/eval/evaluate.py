@@ -19,7 +19,8 @@ Generation runs in the driver (the models are loaded once); compiling, sampling 
 scoring run on Ray tasks, submitted as soon as each prediction exists. A prediction that
 fails (no valid candidate) is excluded from the means, as the paper does, and counted with
 its reason; so is a model whose ground truth does not compile. Per-model seeds are
-seed + index, the same for every method.
+seed + index, the same for every method. No method snaps its candidates (snap=False, unlike
+`reconstruct`): the figures stay comparable with those measured before snapping existed.
 """
 from __future__ import annotations
 
@@ -54,7 +55,7 @@ class Methods:
 
     def __init__(self, run: Path, programs: dict, baselines, steps, log, guidance: float = 1.0):
         from ..pipeline import Reconstructor
-        self.full = Reconstructor(run, steps=steps, guidance_scale=guidance)
+        self.full = Reconstructor(run, steps=steps, guidance_scale=guidance, snap=False)
         self.missing = {}
         self.retrieval = self.flat = self.no_bridge = None
         for name in baselines:
@@ -66,7 +67,7 @@ class Methods:
             if name == "retrieval":
                 self.retrieval = Retrieval(self.full, programs)
             elif name == "flat_codebook":
-                self.flat = Reconstructor(baseline_dir(run, name), steps=steps, guidance_scale=guidance)
+                self.flat = Reconstructor(baseline_dir(run, name), steps=steps, guidance_scale=guidance, snap=False)
             elif name == "no_bridge":
                 self.no_bridge = NoBridgeReconstructor(run, steps=steps, guidance_scale=guidance)
         for name, why in self.missing.items():
