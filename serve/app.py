@@ -1,7 +1,7 @@
 """The batch-reconstruction endpoint: a FastAPI ingress in front of the chained
 deployments of serve/deployments.py.
 
-    POST /v1/reconstruct          multipart `file` (+ candidates, seed, steps, size_mm); several
+    POST /v1/reconstruct          multipart `file` (+ candidates, seed, steps, size_mm, snap); several
                                   `file` images: views of one part, fused into one cloud
     POST /v1/reconstruct/batch    multipart `files` (repeated, up to max_batch_files)
     GET  /v1/results/<id>/<name>  model.step | model.json | model.py | model.stl |
@@ -35,7 +35,8 @@ from serve.deployments import CompileRank, ImageToPoints, Sampler
 from serve.settings import ServeSettings, parse_settings, read_config
 
 STATIC = Path(__file__).with_name("static")
-OPTION_FIELDS = ("candidates", "seed", "steps", "size_mm")
+OPTION_FIELDS = ("candidates", "seed", "steps", "size_mm", "snap")
+BOOLEANS = {"true": True, "1": True, "yes": True, "on": True, "false": False, "0": False, "no": False, "off": False}
 MAX_SEED = 2 ** 63 - 1
 MAX_VIEWS = 8
 log = logging.getLogger("ray.serve")
@@ -84,6 +85,17 @@ def _int_field(form, name: str, default: int, low: int, high: int) -> int:
     if not low <= value <= high:
         raise BadRequest(f"{name}: must be between {low} and {high}, got {value}")
     return value
+
+
+def _bool_field(form, name: str, default: bool) -> bool:
+    raw = form.get(name)
+    if raw is None or raw == "":
+        return default
+    if not isinstance(raw, str):
+        raise BadRequest(f"{name}: expected true or false, not a file")
+    if raw.strip().lower() not in BOOLEANS:
+        raise BadRequest(f"{name}: expected true or false, got {raw[:40]!r}")
+    return BOOLEANS[raw.strip().lower()]
 
 
 def _size_field(form) -> float | None:
@@ -169,7 +181,8 @@ class Ingress:
         return {"candidates": _int_field(form, "candidates", lim.default_candidates, 1, lim.max_candidates),
                 "seed": _int_field(form, "seed", 0, 0, MAX_SEED),
                 "steps": _int_field(form, "steps", self.settings.sampler.steps, 1, lim.max_steps),
-                "size_mm": _size_field(form)}
+                "size_mm": _size_field(form),
+                "snap": _bool_field(form, "snap", self.settings.sampler.snap)}
 
     async def _read(self, upload) -> tuple[str, bytes]:
         if isinstance(upload, str) or not hasattr(upload, "read"):
@@ -231,8 +244,9 @@ class Ingress:
         k, seed = opts["candidates"], opts["seed"]
         sampled = await self._call(self.sampler.sample, {"cloud": cloud, "k": k, "seed": seed, "steps": opts["steps"]})
         lap("sample_s")
+        snap = self._snap_settings(opts, upload.kind, scale)
         jobs = [{"index": i, "tokens": sampled["tokens"][i], "program": sampled["programs"][i], "target": cloud,
-                 "seed": seed, "preview": str(folder / f"sample_{i:02d}.png")} for i in range(k)]
+                 "seed": seed, "preview": str(folder / f"sample_{i:02d}.png"), "snap": snap} for i in range(k)]
         cands = await asyncio.gather(*(self._call(self.compiler.evaluate, job) for job in jobs))
         lap("compile_rank_s")
         ranked = sorted(cands, key=lambda c: (not c["valid"], c["chamfer"] if c["chamfer"] is not None else float("inf"),
@@ -243,8 +257,8 @@ class Ingress:
             c["preview"] = f"{base}/sample_{c['sample']:02d}.png" if c["valid"] else None
         result = {"id": rid, "filename": name, "input": upload.kind, "format": upload.format, "views": len(uploads),
                   "options": opts, "units": units_note(upload.kind, opts["size_mm"]),
-                  "candidates": [{key: c[key] for key in ("rank", "sample", "valid", "reason", "chamfer", "faces",
-                                                          "preview")} for c in ranked],
+                  "candidates": [{key: c.get(key) for key in ("rank", "sample", "valid", "reason", "chamfer", "faces",
+                                                              "preview", "snap")} for c in ranked],
                   "best": None, "files": {}}
         if upload.kind == "image":
             result["files"]["input"] = f"{base}/input.png"
@@ -253,13 +267,15 @@ class Ingress:
             sheet = [(str(folder / f"sample_{c['sample']:02d}.png") if c["valid"] else None,
                       f"#{c['rank']} " + (f"CD {c['chamfer']:.3f}" if c["valid"] else "invalid")) for c in ranked]
             exported = await self._call(self.compiler.export, {
-                "program": sampled["programs"][best["sample"]], "folder": str(folder), "input_kind": upload.kind,
+                "program": best.get("program") or sampled["programs"][best["sample"]], "folder": str(folder),
+                "input_kind": upload.kind,
                 "scale": scale, "translate": np.asarray(translate).tolist(), "size_mm": opts["size_mm"],
                 "sheet": sheet})
             if "error" in exported:
                 result["export_error"] = exported["error"]
             else:
-                result["best"] = {"rank": 0, "sample": best["sample"], "chamfer": best["chamfer"], "faces": best["faces"]}
+                result["best"] = {"rank": 0, "sample": best["sample"], "chamfer": best["chamfer"],
+                                  "faces": best["faces"], "snapped": bool(best.get("snap") and best["snap"]["applied"])}
                 result["files"].update({"step": f"{base}/model.step", "json": f"{base}/model.json",
                                         "cadquery": f"{base}/model.py", "preview": f"{base}/preview.png",
                                         "sheet": f"{base}/candidates.png", "mesh": f"{base}/model.stl"})
@@ -267,6 +283,14 @@ class Ingress:
         result["timings"] = timings
         (folder / "result.json").write_text(json.dumps(result, indent=1))
         return result
+
+    def _snap_settings(self, opts: dict, kind: str, scale: float) -> dict | None:
+        """The candidates' `pipeline.SnapSettings` fields (None: no snapping): a point file's
+        scale is known (its units are mm), an image's only with size_mm."""
+        if not opts["snap"]:
+            return None
+        return {"tolerance": self.settings.sampler.snap_tolerance, "size_mm": opts["size_mm"],
+                "mm_per_unit": 1.0 / scale if kind == "points" else None}
 
     async def _timed(self, files: list[tuple[str, bytes]], opts: dict) -> dict:
         try:

@@ -21,6 +21,8 @@ applications:
         truncation: 0.8
         guidance: 1.0
         rank_points: 2048
+        snap: true          # snap each candidate's near-relations exact (kept if valid and Chamfer <= 1.02x); a request's snap=false wins
+        snap_tolerance: 0.005
       limits:
         max_upload_bytes: 20000000      # per file
         max_body_bytes: 100000000       # per request (a batch of files)

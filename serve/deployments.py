@@ -5,7 +5,8 @@
                    the candidates of several requests go through one diffusion call, each
                    request drawing from its own seeded stream (`VQDiffusion.sample`), so a
                    request gets the same candidates whatever it is batched with
-    CompileRank    one candidate -> compiled, checked, Chamfer to the cloud, preview; and
+    CompileRank    one candidate -> compiled, checked, Chamfer to the cloud, snapped
+                   (`pipeline.snap_candidate`, unless the request turned it off), preview; and
                    the best one's files. OpenCascade runs in a child process per replica,
                    killed and replaced when a part runs past its time limit
 
@@ -124,7 +125,7 @@ class CompileRank:
             return await self._call("serve.work:evaluate", job)
         except (WorkerTimeout, WorkerCrashed, WorkerError) as e:
             reason = failure_reason(e)
-        return {"sample": job["index"], "valid": False, "reason": reason, "chamfer": None, "faces": 0}
+        return {"sample": job["index"], "valid": False, "reason": reason, "chamfer": None, "faces": 0, "snap": None}
 
     async def export(self, job: dict) -> dict:
         """The best candidate's files (see `serve.work.export`); {"error"} when it fails."""

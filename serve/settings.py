@@ -20,6 +20,8 @@ class SamplerSettings:
     truncation: float = 0.8
     guidance: float = 1.0
     rank_points: int = 2048
+    snap: bool = True              # snap each candidate (pipeline.snap_candidate); a request may say snap=false
+    snap_tolerance: float = 0.005  # times the part's bounding-box diagonal (cad.snap)
 
 
 @dataclass
@@ -99,6 +101,8 @@ def _build(cls, values, where: str):
 
 
 def _check(value, default, where: str):
+    if isinstance(default, bool) and not isinstance(value, bool):
+        raise ConfigError(f"{where}: expected true or false, got {value!r}")
     if isinstance(default, bool) or default is None or isinstance(default, (dict, str)):
         if isinstance(default, str) and not isinstance(value, str):
             raise ConfigError(f"{where}: expected a string, got {value!r}")
@@ -146,6 +150,8 @@ def parse_settings(args: dict | None) -> ServeSettings:
         raise ConfigError("args.sampler.steps: must be between 1 and limits.max_steps")
     if not 0 < settings.sampler.truncation <= 1:
         raise ConfigError("args.sampler.truncation: must be in (0, 1]")
+    if not settings.sampler.snap_tolerance > 0:
+        raise ConfigError("args.sampler.snap_tolerance: must be positive")
     return settings
 
 

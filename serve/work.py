@@ -29,20 +29,39 @@ def _hang_hook(index: int, seed: int) -> None:
 
 def evaluate(job: dict) -> dict:
     """job: {"index", "tokens", "program", "target" (N, 3) float32 or None, "seed",
-    "rank_points", "preview" (a path or None)} -> the candidate's summary
-    {"sample", "valid", "reason", "chamfer", "faces"}; a valid one's render goes to
-    job["preview"]."""
-    from img2cadseq.pipeline import evaluate_candidate
+    "rank_points", "preview" (a path or None), "snap" (`SnapSettings` fields, or None: no
+    snapping)} -> the candidate's summary {"sample", "valid", "reason", "chamfer",
+    "faces", "snap"} and, when its snapped version was kept, that "program" (DeepCAD
+    JSON: the one to export); a valid one's render goes to job["preview"]."""
+    from img2cadseq.pipeline import SnapSettings, evaluate_candidate
     index, program = job["index"], job["program"]
     _hang_hook(index, job["seed"])
     if "error" in program:  # it did not decode: nothing to compile
-        return {"sample": index, "valid": False, "reason": program["error"], "chamfer": None, "faces": 0}
-    cand = evaluate_candidate(index, job["tokens"], _program(program, f"candidate_{index:02d}"), job["target"],
-                              job["seed"], job["rank_points"])
-    out = {"sample": index, "valid": cand.valid, "reason": cand.reason, "chamfer": cand.chamfer, "faces": cand.faces}
+        return {"sample": index, "valid": False, "reason": program["error"], "chamfer": None, "faces": 0, "snap": None}
+    snap = SnapSettings(**job["snap"]) if job.get("snap") else None
+    decoded = _program(program, f"candidate_{index:02d}")
+    cand = evaluate_candidate(index, job["tokens"], decoded, job["target"], job["seed"], job["rank_points"], snap)
+    out = {"sample": index, "valid": cand.valid, "reason": cand.reason, "chamfer": cand.chamfer, "faces": cand.faces,
+           "snap": cand.snap}
+    if cand.snap is not None and cand.snap["applied"]:
+        plain = _plain_snapped(cand.program)
+        if plain is None:  # it cannot travel as DeepCAD JSON: keep the program as decoded
+            kept = evaluate({**job, "snap": None})
+            kept["snap"] = {**cand.snap, "applied": False, "reverted": "not writable as DeepCAD JSON"}
+            return kept
+        out["program"] = plain
     if cand.valid and job.get("preview"):
         _save_png(_render(cand.shape, PREVIEW_SIZE), job["preview"])
     return out
+
+
+def _plain_snapped(program) -> dict | None:
+    """A snapped program as DeepCAD JSON (None when it cannot be written)."""
+    from img2cadseq.cad.deepcad_json import program_to_deepcad
+    try:
+        return program_to_deepcad(program)
+    except (ValueError, ArithmeticError):
+        return None
 
 
 def export(job: dict) -> dict:

@@ -99,7 +99,7 @@ def test_the_result_store_drops_old_then_oldest_over_size(tmp_path):
 def test_the_shipped_config_parses_and_bad_keys_are_named():
     _, app = read_config()
     settings = parse_settings(app["args"])
-    assert settings.run == "" and settings.limits.max_candidates == 16
+    assert settings.run == "" and settings.limits.max_candidates == 16 and settings.sampler.snap is True
     opts = settings.deployment("CompileRank").options()
     assert "autoscaling_config" in opts and opts["ray_actor_options"]["num_cpus"] < 1
     total = sum(settings.deployment(n).num_cpus * (settings.deployment(n).num_replicas or 0) for n in
@@ -109,6 +109,8 @@ def test_the_shipped_config_parses_and_bad_keys_are_named():
                           ({"limits": {"colour": 1}}, "args.limits.colour: unknown key"),
                           ({"deployments": {"Nope": {}}}, "args.deployments.Nope: unknown deployment"),
                           ({"sampler": {"steps": -3}}, "args.sampler.steps: must not be negative"),
+                          ({"sampler": {"snap": "yes"}}, "args.sampler.snap: expected true or false"),
+                          ({"sampler": {"snap_tolerance": 0}}, "args.sampler.snap_tolerance: must be positive"),
                           ({"bogus": 1}, "args.bogus: unknown key")]:
         with pytest.raises(ConfigError, match=message):
             parse_settings(args)
