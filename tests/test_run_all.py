@@ -124,6 +124,16 @@ def test_reconstruct_a_point_cloud_file(demo_run, tmp_path):
     assert r.returncode in (0, 1), r.stderr[-2000:]
     report = json.loads((tmp_path / "p.report.json").read_text())
     assert report["input"] == "points" and len(report["candidates"]) == 4
+    # snapped by default; --no-snap gives the same candidates unsnapped, without snap records
+    r = _reconstruct(run, "--points", str(cloud), "-o", str(tmp_path / "raw.step"), "--candidates", "4",
+                     "--steps", "20", "--no-snap")
+    assert r.returncode in (0, 1), r.stderr[-2000:]
+    raw = {c["sample"]: c for c in json.loads((tmp_path / "raw.report.json").read_text())["candidates"]}
+    assert all("snap" not in c for c in raw.values())
+    assert all("snap" in c for c in report["candidates"] if c["valid"])  # the others: not decoded, or Timeout
+    for c in (c for c in report["candidates"] if "snap" in c):
+        assert c["snap"]["chamfer_before"] == raw[c["sample"]]["chamfer"]  # the same stream of surface points
+        assert c["chamfer"] == (c["snap"]["chamfer_after"] if c["snap"]["applied"] else raw[c["sample"]]["chamfer"])
     if report["best"] is not None:
         from img2cadseq.cad import kernel
         lo, hi = np.array(kernel.bounding_box(kernel.read_step(tmp_path / "p.step"))).reshape(2, 3)

@@ -128,6 +128,12 @@ def test_size_mm_and_a_point_file(server, tmp_path):
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["input"] == "points" and body["format"] == "xyz" and "input" not in body["files"]
+    # snapped by default: every valid candidate says what snapping did; the chamfer is the kept program's
+    assert body["options"]["snap"] is True
+    for c in body["candidates"]:
+        assert c["snap"] is None or {"applied", "snaps", "relations", "chamfer_before", "reverted"} <= set(c["snap"])
+        if c["valid"]:
+            assert c["chamfer"] == (c["snap"]["chamfer_after"] if c["snap"]["applied"] else c["snap"]["chamfer_before"])
     if body["best"] is not None:
         (tmp_path / "p.step").write_bytes(requests.get(url + body["files"]["step"], timeout=30).content)
         lo, hi = np.array(kernel.bounding_box(kernel.read_step(tmp_path / "p.step"))).reshape(2, 3)
@@ -179,7 +185,8 @@ def _malformed(url, png: bytes):
     rq.append(("no such result", dict(method="GET", url=f"{url}/v1/results/{'0' * 32}/model.step")))
     for field, values in {"candidates": ["0", "17", "100000", "-1", "four", "1e3", ""],
                           "steps": ["0", "101", "x", "2.5"], "seed": ["-5", "x", str(2 ** 70)],
-                          "size_mm": ["0", "-3", "wide", "inf", "nan", "1e9"], "colour": ["red"]}.items():
+                          "size_mm": ["0", "-3", "wide", "inf", "nan", "1e9"], "snap": ["maybe", "2"],
+                          "colour": ["red"]}.items():
         for v in values:
             if v == "":
                 continue
