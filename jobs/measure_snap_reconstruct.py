@@ -108,7 +108,7 @@ def table(s: dict) -> str:
              f"snaps per part: {s['snaps_per_part']:.2f} proposed, {s['kept_snaps_per_part']:.2f} kept; "
              f"{s['snapped_candidates']} candidates snapped, {s['reverted']} reverted {s['reverted_by_reason']}"]
     for rel, v in s["snaps_per_part_by_relation"].items():
-        lines.append(f"  {rel:28s} {v:.2f} proposed, {s['kept_snaps_per_part_by_relation'].get(rel, 0.0):.2f} kept")
+        lines.append(f"  {rel:34s} {v:.2f} proposed, {s['kept_snaps_per_part_by_relation'].get(rel, 0.0):.2f} kept")
     return "\n".join(lines)
 
 
