@@ -81,3 +81,20 @@ def demo_run(tmp_path_factory):
                         "--candidates", "3"], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     return out, r
+
+
+@pytest.fixture(scope="session")
+def seed0_parts():
+    """The 1,000 generated parts of seed 0, each with solid_info(compile_program(part)) or
+    the CADError compiling it raised: compiled once a session for the tests that need the
+    same parts compiled (test_synth's validity rate and sample, test_roundtrip_synth's
+    originals). -> [(program, SolidInfo | CADError)]."""
+    from img2cadseq.cad import kernel, synth
+    from img2cadseq.cad.errors import CADError
+    parts = []
+    for program in synth.generate(1000, seed=0):
+        try:
+            parts.append((program, kernel.solid_info(kernel.compile_program(program))))
+        except CADError as e:
+            parts.append((program, e))
+    return parts

@@ -1,15 +1,38 @@
 """Property test: the hierarchy round trip is exact on 1,000 generated parts."""
 import pytest
 
+from img2cadseq.cad import kernel
 from img2cadseq.cad.errors import CADError
 from img2cadseq.cad.synth import generate
 from img2cadseq.cli import roundtrip_report
 
 
+class _Compiled:
+    """Stands for an original part's solid, compiled once a session (conftest.seed0_parts)."""
+    def __init__(self, info):
+        self.info = info
+
+
 @pytest.mark.slow
-def test_roundtrip_is_exact_on_1000_generated_parts():
+def test_roundtrip_is_exact_on_1000_generated_parts(seed0_parts, monkeypatch):
+    assert [p for p, _ in seed0_parts] == generate(1000, seed=0)
+    # roundtrip_report compiles the original and the decoded program: the original's
+    # solid_info(compile_program(...)) is the one the session already computed
+    compile_program, solid_info = kernel.compile_program, kernel.solid_info
+    current = {}
+
+    def compiled(program, *args, **kwargs):
+        if program is current.get("program"):
+            if isinstance(current["info"], CADError):
+                raise current["info"]
+            return _Compiled(current["info"])
+        return compile_program(program, *args, **kwargs)
+
+    monkeypatch.setattr(kernel, "compile_program", compiled)
+    monkeypatch.setattr(kernel, "solid_info", lambda s: s.info if isinstance(s, _Compiled) else solid_info(s))
     failures, checked = [], 0
-    for program in generate(1000, seed=0):
+    for program, info in seed0_parts:
+        current.update(program=program, info=info)
         try:
             report = roundtrip_report(program)
         except CADError:

@@ -20,14 +20,6 @@ def _info(program):
     return kernel.solid_info(kernel.compile_program(program))
 
 
-def _one_valid_solid(program) -> bool:
-    try:
-        info = _info(program)
-    except CADError:
-        return False
-    return info.valid and info.solids == 1
-
-
 def _dims(info) -> list[float]:
     lo, hi = info.bbox
     return [b - a for a, b in zip(lo, hi)]
@@ -38,10 +30,16 @@ def _sig3(x: float) -> float:
 
 
 @pytest.fixture(scope="module")
-def sample():
-    """300 parts from seed 0 with their solid infos, compiled once for several tests."""
+def sample(seed0_parts):
+    """300 parts from seed 0 with their solid infos, compiled once for several tests (the
+    first 300 of the session's 1,000: conftest.seed0_parts)."""
     programs = synth.generate(300, seed=0)
-    return programs, [_info(p) for p in programs]
+    assert programs == [p for p, _ in seed0_parts[:300]]
+    infos = [info for _, info in seed0_parts[:300]]
+    for info in infos:
+        if isinstance(info, CADError):
+            raise info
+    return programs, infos
 
 
 def test_families_cover_the_required_set():
@@ -100,9 +98,10 @@ def test_generate_names_and_cycles_families():
 
 
 @pytest.mark.slow
-def test_validity_rate_over_1000_parts():
-    programs = synth.generate(1000, seed=0)
-    valid = sum(_one_valid_solid(p) for p in programs)
+def test_validity_rate_over_1000_parts(seed0_parts):
+    assert [p for p, _ in seed0_parts] == synth.generate(1000, seed=0)
+    # one valid solid each (a CADError counts as invalid), from the session's compiles (conftest.seed0_parts)
+    valid = sum(not isinstance(info, CADError) and info.valid and info.solids == 1 for _, info in seed0_parts)
     assert valid >= 980, f"only {valid}/1000 compile to one valid solid"
 
 
