@@ -98,3 +98,23 @@ def seed0_parts():
         except CADError as e:
             parts.append((program, e))
     return parts
+
+
+def main_in_process(main, argv: list[str], capsys) -> "subprocess.CompletedProcess":
+    """`main(argv)` of a command in this process, as `python -m ...` would run it: its exit
+    status (a SystemExit's, as the interpreter would report it) with what it wrote to
+    stdout and stderr. For the many bad-input checks of a command's message and exit
+    status, beside at least one true subprocess run of it: each Python start imports torch,
+    Ray and peft (3-7 s on 2 CPUs)."""
+    import subprocess
+    capsys.readouterr()
+    try:
+        code = main(argv)
+    except SystemExit as e:
+        code = e.code
+    out, err = capsys.readouterr()
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):  # sys.exit("message"): printed to stderr, status 1
+        err, code = err + f"{code}\n", 1
+    return subprocess.CompletedProcess(argv, code, out, err)

@@ -7,13 +7,14 @@ import sys
 import pytest
 
 import shapes
-from conftest import DEEPCAD, REPO, compilable_deepcad_files, needs_deepcad
+from conftest import DEEPCAD, REPO, compilable_deepcad_files, main_in_process, needs_deepcad
 from img2cadseq.cad import geometry2d as g2
 from img2cadseq.cad.cq_script import program_to_cadquery_script
 from img2cadseq.cad.deepcad_json import read_deepcad_json
 from img2cadseq.cad.program import Arc, Circle, Line
 from img2cadseq.cad.script_import import ScriptImportError, program_from_cadquery_script
 from img2cadseq.cad.synth import generate_part
+from img2cadseq.cli import main as cli_main
 from img2cadseq.encoding.hierarchy import encode_program
 
 TOL = 1e-9
@@ -216,7 +217,7 @@ def _assert_bad(result, start):
     assert lines[0].startswith(f"img2cadseq: error: {start}"), lines[0]
 
 
-def test_cli_bad_scripts_exit_2_with_one_line_naming_the_line(tmp_path):
+def test_cli_bad_scripts_exit_2_with_one_line_naming_the_line(tmp_path, capsys):
     part = tmp_path / "PART.py"
     out = tmp_path / "PART.json"
     cases = [
@@ -224,12 +225,15 @@ def test_cli_bad_scripts_exit_2_with_one_line_naming_the_line(tmp_path):
         (SHARED.replace(".extrude(t)", ".shell(1)"), f"{part}:19: unsupported construct: the method '.shell()'"),
         (SHARED.replace("t = 1e1", "t = (1e1"), f"{part}:7: not valid Python"),
     ]
-    for source, start in cases:
+    for i, (source, start) in enumerate(cases):
         part.write_text(source)
-        _assert_bad(_cli("cad", "import-script", part, "-o", out), start)
+        args = ["cad", "import-script", str(part), "-o", str(out)]
+        # the first as a user runs it; the others the same main() in this process (3-7 s less each)
+        _assert_bad(_cli(*args) if i == 0 else main_in_process(cli_main, args, capsys), start)
         assert not out.exists()
     missing = tmp_path / "missing.py"
-    _assert_bad(_cli("cad", "import-script", missing, "-o", out), f"{missing}: no such file")
+    _assert_bad(main_in_process(cli_main, ["cad", "import-script", str(missing), "-o", str(out)], capsys),
+                f"{missing}: no such file")
 
 
 def test_cli_writes_the_json_and_a_summary(tmp_path):

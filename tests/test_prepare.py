@@ -7,10 +7,11 @@ import sys
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import ABC, DEEPCAD, EMPTY_PROFILE_FILES, REPO, deepcad_files, needs_abc, needs_deepcad
+from conftest import ABC, DEEPCAD, EMPTY_PROFILE_FILES, REPO, deepcad_files, main_in_process, needs_abc, needs_deepcad
 
 from img2cadseq.cad import kernel
 from img2cadseq.cad.synth_batch import write_synth_batch
+from img2cadseq.cli import main as cli_main
 from img2cadseq.config import PrepareConfig, RecordConfig
 from img2cadseq.data.curate import scaled_targets, tier_names, tier_of
 from img2cadseq.data.prepare import prepare
@@ -114,7 +115,7 @@ def test_abc_curation_bins_by_face_count_and_prepares_the_choice(tmp_path, ray_l
     assert manifest["curation"]["chosen"] == len(chosen)
 
 
-def test_prepare_cli_bad_input_exits_2_with_one_line(tmp_path):
+def test_prepare_cli_bad_input_exits_2_with_one_line(tmp_path, capsys):
     env = dict(os.environ, PYTHONPATH=str(REPO))
     cases = [["--source", "deepcad", "--input", str(tmp_path / "missing")],
              ["--source", "abc"],
@@ -123,9 +124,12 @@ def test_prepare_cli_bad_input_exits_2_with_one_line(tmp_path):
              ["--executor", "threads"]]
     (tmp_path / "bad.json").write_text(json.dumps({"record": {"n_pionts": 3}}))
     cases.append(["--config", str(tmp_path / "bad.json")])
-    for args in cases:
-        proc = subprocess.run([sys.executable, str(REPO / "jobs" / "prepare_data.py"), *args, "-o", str(tmp_path / "o")],
-                              capture_output=True, text=True, env=env, timeout=120)
+    for i, args in enumerate(cases):
+        if i == 0:  # the job as a user runs it
+            proc = subprocess.run([sys.executable, str(REPO / "jobs" / "prepare_data.py"), *args, "-o",
+                                   str(tmp_path / "o")], capture_output=True, text=True, env=env, timeout=120)
+        else:  # what jobs/prepare_data.py runs, in this process (a Python start per case costs 3-7 s)
+            proc = main_in_process(cli_main, ["data", "prepare", *args, "-o", str(tmp_path / "o")], capsys)
         assert proc.returncode == 2, (args, proc.stderr)
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("img2cadseq") and ": error: " in lines[0], (args, proc.stderr)
