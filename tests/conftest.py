@@ -118,3 +118,16 @@ def main_in_process(main, argv: list[str], capsys) -> "subprocess.CompletedProce
     elif not isinstance(code, int):  # sys.exit("message"): printed to stderr, status 1
         err, code = err + f"{code}\n", 1
     return subprocess.CompletedProcess(argv, code, out, err)
+
+
+def script_in_process(script, args: list[str], capsys) -> "subprocess.CompletedProcess":
+    """`python SCRIPT ARGS...` in this process (runpy, sys.argv set): main_in_process for a
+    job script, its own code included."""
+    import runpy
+    import sys
+    before = sys.argv
+    sys.argv = [str(script), *map(str, args)]
+    try:
+        return main_in_process(lambda _: runpy.run_path(str(script), run_name="__main__"), list(args), capsys)
+    finally:
+        sys.argv = before

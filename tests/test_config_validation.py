@@ -5,6 +5,7 @@ import sys
 
 import pytest
 
+from conftest import script_in_process
 from img2cadseq.config import ConfigError, PrepareConfig, checked_value, from_dict
 from img2cadseq.train.config import apply_overrides, diffusion_profile
 
@@ -21,12 +22,15 @@ CASES = [
 
 
 @pytest.mark.parametrize("job,text,message", CASES, ids=[f"{c[0].split('/')[1][:-3]}-{i}" for i, c in enumerate(CASES)])
-def test_a_bad_config_file_is_one_line_naming_the_key(tmp_path, job, text, message):
+def test_a_bad_config_file_is_one_line_naming_the_key(tmp_path, job, text, message, capsys):
     (tmp_path / "bad.yaml").write_text(text)
     extra = ["--run", str(tmp_path / "run"), "--data", str(tmp_path / "data")] if "train" in job \
         else ["--output", str(tmp_path / "out")]
-    r = subprocess.run([sys.executable, job, "--config", str(tmp_path / "bad.yaml"), *extra],
-                       capture_output=True, text=True, timeout=180)
+    args = ["--config", str(tmp_path / "bad.yaml"), *extra]
+    if next(c for c in CASES if c[0] == job) == (job, text, message):  # each job's first case as a user runs it
+        r = subprocess.run([sys.executable, job, *args], capture_output=True, text=True, timeout=180)
+    else:  # the others the same script in this process (a Python start costs 3-7 s)
+        r = script_in_process(job, args, capsys)
     assert r.returncode == 2, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and message in r.stderr and "Traceback" not in r.stderr
 

@@ -17,7 +17,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import REPO, deepcad_files, needs_deepcad
+from conftest import REPO, deepcad_files, needs_deepcad, script_in_process
 from img2cadseq import fuzzing
 from img2cadseq.isolated import IsolatedWorker
 
@@ -150,6 +150,10 @@ def test_fuzz_job_counts_a_case_past_the_time_limit_as_a_hang(worker):
 
 @pytest.mark.parametrize("args", [["--cases", "0"], ["--cases", "x"], ["--targets", "nope"], ["--bogus"],
                                   ["--time-limit", "-1"]])
-def test_fuzz_job_refuses_bad_options_with_one_line(args):
-    r = fuzz_job(*args, timeout=60)
+def test_fuzz_job_refuses_bad_options_with_one_line(args, capsys):
+    # the first as a user runs it; the others the same script in this process (a Python start costs 3-7 s)
+    if args == ["--cases", "0"]:
+        r = fuzz_job(*args, timeout=60)
+    else:
+        r = script_in_process(REPO / "jobs" / "fuzz_inputs.py", args, capsys)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr

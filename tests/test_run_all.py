@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import REPO, compilable_deepcad_files, deepcad_files, needs_deepcad
+from conftest import REPO, compilable_deepcad_files, deepcad_files, main_in_process, needs_deepcad, script_in_process
 
 CLI = [sys.executable, "-m", "img2cadseq.cli"]
 
@@ -56,9 +56,14 @@ def test_run_all_writes_parts_data_models_samples_and_reconstructions(demo_run):
     (["--stage-steps", "align=many"], "needs a step count"),
     (["--baselines", "flat_codebook,oracle"], "unknown 'oracle'"),
 ])
-def test_run_all_rejects_bad_options_in_one_line(tmp_path, args, message):
-    r = subprocess.run([sys.executable, str(REPO / "jobs" / "run_all.py"), "--out", str(tmp_path), *args],
-                       capture_output=True, text=True, timeout=120)
+def test_run_all_rejects_bad_options_in_one_line(tmp_path, args, message, capsys):
+    argv = ["--out", str(tmp_path), *args]
+    # the first as a user runs it; the others the same script in this process (a Python start costs 3-7 s)
+    if args == ["--n", "0"]:
+        r = subprocess.run([sys.executable, str(REPO / "jobs" / "run_all.py"), *argv], capture_output=True, text=True,
+                           timeout=120)
+    else:
+        r = script_in_process(REPO / "jobs" / "run_all.py", argv, capsys)
     assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
 
@@ -137,21 +142,30 @@ def test_reconstruct_a_point_cloud_file(demo_run, tmp_path):
         np.testing.assert_allclose(np.array(r.stdout.split(), float).reshape(2, 3), [lo, hi], atol=0.05 * (hi - lo).max())
 
 
-@pytest.mark.parametrize("make,args,message", [
+RECONSTRUCT_BAD_INPUT = [
     (lambda p: p.write_bytes(b"not an image at all"), ["IMG"], "not a readable image"),
     (lambda p: p.write_bytes(b""), ["IMG"], "not a readable image"),
     (None, ["missing.png"], "no such file"),
     (lambda p: p.write_text("0 0 0\n1 nan 1\n" * 20), ["--points", "IMG"], "NaN"),
     (None, [], "give either IMAGE (one or several views of one part) or --points"),
-])
-def test_reconstruct_bad_input_is_one_line_and_exit_2(tmp_path, make, args, message):
+]
+
+
+@pytest.mark.parametrize("make,args,message", RECONSTRUCT_BAD_INPUT)
+def test_reconstruct_bad_input_is_one_line_and_exit_2(tmp_path, make, args, message, capsys, monkeypatch):
+    first = (make, args, message) == RECONSTRUCT_BAD_INPUT[0]
     path = tmp_path / ("cloud.xyz" if "--points" in args else "photo.png")
     if make:
         make(path)
     args = [str(path) if a == "IMG" else a for a in args]
     # no trained run is needed: the input is read and refused before any model is loaded
-    r = subprocess.run([*CLI, "reconstruct", *args, "-o", str(tmp_path / "out.step"), "--checkpoint",
-                        str(tmp_path / "no-run")], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    argv = ["reconstruct", *args, "-o", str(tmp_path / "out.step"), "--checkpoint", str(tmp_path / "no-run")]
+    if first:  # as a user runs it
+        r = subprocess.run([*CLI, *argv], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    else:  # the same main() in this process (a Python start costs 3-7 s)
+        monkeypatch.chdir(tmp_path)
+        from img2cadseq.cli import main
+        r = main_in_process(main, argv, capsys)
     assert r.returncode == 2, r.stderr
     assert message in r.stderr and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
 
@@ -208,10 +222,15 @@ def test_evaluate_job_alone_on_one_setting(demo_run, tmp_path):
     (["--run", "NO_RUN", "--setting", "sketches"], "invalid choice"),
     (["--run", "NO_RUN", "--baselines", "oracle"], "unknown 'oracle'"),
 ])
-def test_evaluate_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
+def test_evaluate_bad_input_is_one_line_and_exit_2(tmp_path, args, message, capsys):
+    first = args == ["--run", "NO_RUN"]
     args = [str(tmp_path / "no-run") if a == "NO_RUN" else a for a in args]
-    r = subprocess.run([sys.executable, str(REPO / "jobs" / "evaluate.py"), *args], capture_output=True, text=True,
-                       timeout=120)
+    # the first as a user runs it; the others the same script in this process (a Python start costs 3-7 s)
+    if first:
+        r = subprocess.run([sys.executable, str(REPO / "jobs" / "evaluate.py"), *args], capture_output=True, text=True,
+                           timeout=120)
+    else:
+        r = script_in_process(REPO / "jobs" / "evaluate.py", args, capsys)
     assert r.returncode == 2, r.stderr
     assert message in r.stderr and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
 

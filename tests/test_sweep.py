@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import main_in_process
+from img2cadseq.cli import main as cli_main
 from img2cadseq.config import ConfigError, read_config_file
 from img2cadseq.train.sweep.space import align_overrides, load_space
 
@@ -98,12 +100,15 @@ def test_missing_run_or_data_exits_2(tmp_path):
     ({"truncation": 0.9}, ["--candidates", "0"], "--candidates must be at least 1"),
     ({}, ["--truncation", "1.5"], "--truncation must be in (0, 1]"),
 ])
-def test_reconstruct_config_is_checked_before_anything_loads(tmp_path, config, options, message):
+def test_reconstruct_config_is_checked_before_anything_loads(tmp_path, config, options, message, capsys):
     path = tmp_path / "best.json"
     path.write_text(json.dumps(config))
-    r = subprocess.run([sys.executable, "-m", "img2cadseq.cli", "reconstruct", "--points", str(tmp_path / "x.ply"),
-                        "-o", str(tmp_path / "x.step"), "--config", str(path), *options],
-                       capture_output=True, text=True, timeout=120)
+    args = ["reconstruct", "--points", str(tmp_path / "x.ply"), "-o", str(tmp_path / "x.step"), "--config", str(path),
+            *options]
+    if config == {"candidate": 3}:  # the first as a user runs it
+        r = subprocess.run([sys.executable, "-m", "img2cadseq.cli", *args], capture_output=True, text=True, timeout=120)
+    else:  # the others the same main() in this process (a Python start costs 3-7 s)
+        r = main_in_process(cli_main, args, capsys)
     assert r.returncode == 2 and message in r.stderr and r.stderr.count("\n") == 1, r.stderr
 
 
