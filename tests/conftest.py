@@ -3,6 +3,7 @@ clone (or $IMG2CADSEQ_SHARED_DATA); tests that need them skip with a reason with
 from __future__ import annotations
 
 import os
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -69,16 +70,21 @@ def one_thread():
 @pytest.fixture(scope="session")
 def demo_run(tmp_path_factory):
     """The main job on a tiny config (6 parts, tiny profile): a trained run folder, shared
-    by the tests of the job itself and of the serving endpoint. -> (run folder, process)."""
+    by the tests of the job itself and of the serving endpoint. -> (run folder, process).
+
+    The job runs in one Ray instance that every stage uses as it is (tests/one_ray_instance.py;
+    on its own each stage starts one: 13 in all), and scores the evaluation on 1,000 points
+    per shape, not 10,000 (no test reads those values beyond their ranges)."""
     import subprocess
     import sys
     reuse = os.environ.get("IMG2CADSEQ_TEST_DEMO_RUN")  # a folder this same command made, to iterate on tests
     if reuse and (Path(reuse) / "diffusion" / "model.pt").is_file():
         return Path(reuse), subprocess.CompletedProcess([], 0, "", "")
     out = tmp_path_factory.mktemp("demo")
-    r = subprocess.run([sys.executable, str(REPO / "jobs" / "run_all.py"), "--out", str(out), "--n", "6",
-                        "--profile", "tiny", "--max-steps", "0", "--samples", "3", "--examples", "2",
-                        "--candidates", "3"], capture_output=True, text=True, timeout=900)
+    r = subprocess.run([sys.executable, str(REPO / "tests" / "one_ray_instance.py"), str(REPO / "jobs" / "run_all.py"),
+                        "--out", str(out), "--n", "6", "--profile", "tiny", "--max-steps", "0", "--samples", "3",
+                        "--examples", "2", "--candidates", "3", "--eval-points", "1000"],
+                       capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     return out, r
 
@@ -100,13 +106,12 @@ def seed0_parts():
     return parts
 
 
-def main_in_process(main, argv: list[str], capsys) -> "subprocess.CompletedProcess":
+def main_in_process(main, argv: list[str], capsys) -> subprocess.CompletedProcess:
     """`main(argv)` of a command in this process, as `python -m ...` would run it: its exit
     status (a SystemExit's, as the interpreter would report it) with what it wrote to
     stdout and stderr. For the many bad-input checks of a command's message and exit
     status, beside at least one true subprocess run of it: each Python start imports torch,
     Ray and peft (3-7 s on 2 CPUs)."""
-    import subprocess
     capsys.readouterr()
     try:
         code = main(argv)
@@ -120,7 +125,7 @@ def main_in_process(main, argv: list[str], capsys) -> "subprocess.CompletedProce
     return subprocess.CompletedProcess(argv, code, out, err)
 
 
-def script_in_process(script, args: list[str], capsys) -> "subprocess.CompletedProcess":
+def script_in_process(script, args: list[str], capsys) -> subprocess.CompletedProcess:
     """`python SCRIPT ARGS...` in this process (runpy, sys.argv set): main_in_process for a
     job script, its own code included."""
     import runpy

@@ -5,7 +5,7 @@ import sys
 
 import numpy as np
 
-from conftest import REPO
+from conftest import REPO, script_in_process
 from img2cadseq.eval.diagnostics import _retrieval, codebook_usage
 
 
@@ -17,7 +17,7 @@ def test_retrieval_known_answers():
     assert shifted["top1"] == 0.0 and shifted["top5"] == 1.0
 
 
-def test_diagnose_job_on_the_tiny_run(demo_run, tmp_path):
+def test_diagnose_job_on_the_tiny_run(demo_run, tmp_path, capsys):
     run, _ = demo_run
     r = subprocess.run([sys.executable, str(REPO / "jobs" / "diagnose.py"), "--run", str(run), "--split", "train",
                         "--guidance-models", "2", "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
@@ -32,6 +32,6 @@ def test_diagnose_job_on_the_tiny_run(demo_run, tmp_path):
     for title in ("Does the denoiser use z_P?", "Does z_P carry shape?", "Codebooks", "ceiling", "The image side",
                   "Guidance"):
         assert title in md
-    bad = subprocess.run([sys.executable, str(REPO / "jobs" / "diagnose.py"), "--run", str(tmp_path / "none")],
-                         capture_output=True, text=True, timeout=120)
+    # the job's bad input in this process (it ran as a user runs it above; a Python start costs 3-7 s)
+    bad = script_in_process(REPO / "jobs" / "diagnose.py", ["--run", str(tmp_path / "none")], capsys)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

@@ -10,7 +10,7 @@ import time
 
 import pyarrow.parquet as pq
 import pytest
-from conftest import REPO
+from conftest import REPO, script_in_process
 
 from img2cadseq.config import PrepareConfig, RecordConfig
 from img2cadseq.data.datasets import PreparedDataset
@@ -108,16 +108,16 @@ def test_a_model_that_hangs_becomes_a_timeout_row_and_the_shard_goes_on(tmp_path
     assert not _processes_with(entry)
 
 
-@pytest.mark.slow  # the CLI case starts an interpreter (about 7 s here)
-def test_the_model_timeout_is_validated(tmp_path):
+def test_the_model_timeout_is_validated(tmp_path, capsys):
     from img2cadseq.config import ConfigError
     for bad in (0, -1, float("nan"), float("inf"), "60", True):
         cfg = config(tmp_path, source="synth", synth_n=1)
         cfg.resources.model_timeout_s = bad
         with pytest.raises(ConfigError, match="model_timeout_s must be a positive number"):
             prepare(cfg, log=lambda m: None)
-    proc = subprocess.run([sys.executable, str(REPO / "jobs" / "prepare_data.py"), "--model-timeout", "0",
-                           "-o", str(tmp_path / "o")], capture_output=True, text=True, timeout=120)
+    # the job script in this process (a Python start costs 3-7 s; tests/test_prepare.py runs it as a user does)
+    proc = script_in_process(REPO / "jobs" / "prepare_data.py", ["--model-timeout", "0", "-o", str(tmp_path / "o")],
+                             capsys)
     assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0
     assert "model_timeout_s must be a positive number" in proc.stderr
 

@@ -1,7 +1,5 @@
 """The run-folder layer: a planted pickle in a shared run folder is refused, never run."""
 import pickle
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -20,7 +18,7 @@ class _Payload:
         return (open, (self.target, "w"))
 
 
-def test_a_pickled_object_in_an_export_is_refused_and_never_runs(tmp_path):
+def test_a_pickled_object_in_an_export_is_refused_and_never_runs(tmp_path, capsys):
     layout = RunLayout(tmp_path / "run")
     layout.diffusion.mkdir(parents=True)
     marker = tmp_path / "pwned"
@@ -32,9 +30,11 @@ def test_a_pickled_object_in_an_export_is_refused_and_never_runs(tmp_path):
     # the same through the command line: one line, exit 2, and still no payload
     import numpy as np
     np.save(tmp_path / "c.npy", np.random.default_rng(0).normal(size=(64, 3)))
-    r = subprocess.run([sys.executable, "-m", "img2cadseq.cli", "reconstruct", "--points", str(tmp_path / "c.npy"),
-                        "-o", str(tmp_path / "o.step"), "--checkpoint", str(layout.root)],
-                       capture_output=True, text=True, timeout=120)
+    # in this process, where _Payload is importable (a fresh interpreter could not even unpickle it)
+    from conftest import main_in_process
+    from img2cadseq.cli import main
+    r = main_in_process(main, ["reconstruct", "--points", str(tmp_path / "c.npy"), "-o", str(tmp_path / "o.step"),
+                               "--checkpoint", str(layout.root)], capsys)
     assert r.returncode == 2 and "not a plain torch export" in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not marker.exists()
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import main_in_process
+from conftest import main_in_process, script_in_process
 from img2cadseq.cli import main as cli_main
 from img2cadseq.config import ConfigError, read_config_file
 from img2cadseq.train.sweep.space import align_overrides, load_space
@@ -88,8 +88,13 @@ def _sweep_cli(*args, timeout=600, **kw):
                           timeout=timeout, **kw)
 
 
-def test_missing_run_or_data_exits_2(tmp_path):
-    r = _sweep_cli("--run", str(tmp_path / "nope"), "--data", str(tmp_path), "--num-samples", "2", timeout=120)
+def _sweep_in_process(capsys, *args):
+    """jobs/sweep.py ARGS in this process (a Python start costs 3-7 s; the resume test runs it as a user does)."""
+    return script_in_process(REPO / "jobs" / "sweep.py", list(args), capsys)
+
+
+def test_missing_run_or_data_exits_2(tmp_path, capsys):
+    r = _sweep_in_process(capsys, "--run", str(tmp_path / "nope"), "--data", str(tmp_path), "--num-samples", "2")
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "no such run folder" in r.stderr
     assert "Traceback" not in r.stderr
 
@@ -125,11 +130,11 @@ def _rows(path: Path) -> list[dict]:
 
 
 @pytest.mark.slow
-def test_unknown_parameter_on_the_command_line_exits_2(tiny_run, tmp_path):
+def test_unknown_parameter_on_the_command_line_exits_2(tiny_run, tmp_path, capsys):
     cfg = tmp_path / "bad.yaml"
     cfg.write_text("align:\n  gamma: {uniform: [0, 1]}\n")
-    r = _sweep_cli("--run", str(tiny_run), "--data", str(tiny_run / "data"), "--num-samples", "2", "--config", str(cfg),
-                   timeout=120)
+    r = _sweep_in_process(capsys, "--run", str(tiny_run), "--data", str(tiny_run / "data"), "--num-samples", "2",
+                          "--config", str(cfg))
     assert r.returncode == 2 and "align.gamma: unknown parameter" in r.stderr and "Traceback" not in r.stderr
 
 

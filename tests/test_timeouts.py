@@ -10,6 +10,7 @@ import time
 
 import pytest
 
+from conftest import main_in_process
 from img2cadseq.cad.kernel import HANG_FOR_TESTS
 from img2cadseq.eval.tasks import pair_metrics, pair_metrics_limited, shape_cloud_limited
 from img2cadseq.isolated import process_worker
@@ -71,11 +72,12 @@ def test_timeouts_on_ray_workers(ray_local):
     assert "metrics" in rows[1]
 
 
-def test_reconstruct_refuses_a_non_positive_compile_timeout(tmp_path):
+def test_reconstruct_refuses_a_non_positive_compile_timeout(tmp_path, capsys):
+    from img2cadseq.cli import main
     (tmp_path / "c.xyz").write_text("0 0 0\n1 0 0\n0 1 0\n")
-    r = subprocess.run([sys.executable, "-m", "img2cadseq.cli", "reconstruct", "--points", str(tmp_path / "c.xyz"),
-                        "-o", str(tmp_path / "o.step"), "--compile-timeout", "0"], capture_output=True, text=True,
-                       timeout=120)
+    # `img2cadseq reconstruct` in this process (a Python start costs 3-7 s; tests/test_run_all.py runs it as a user does)
+    r = main_in_process(main, ["reconstruct", "--points", str(tmp_path / "c.xyz"), "-o", str(tmp_path / "o.step"),
+                               "--compile-timeout", "0"], capsys)
     assert r.returncode == 2 and r.stderr.strip() == \
         "img2cadseq: error: --compile-timeout must be a positive number of seconds"
 
