@@ -13,6 +13,12 @@ SHARED_DATA = Path(os.environ.get("IMG2CADSEQ_SHARED_DATA", REPO.parent / "share
 DEEPCAD = SHARED_DATA / "deepcad"
 ABC = SHARED_DATA / "abc"
 
+# Ray Train's controller polls its workers every RAY_TRAIN_HEALTH_CHECK_INTERVAL_S (2 s by
+# default), and a run's start, reports and end each wait for a poll: a tiny training stage
+# on 2 CPUs takes about 20 s of which 4 s are these waits. Set before any Ray instance starts
+# (the tests' own and the jobs' they run), so every Ray process inherits it.
+os.environ.setdefault("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.25")
+
 # Files with an extrude that names no profile (see shared/data/README.md).
 EMPTY_PROFILE_FILES = {"00000073", "00000175"}
 # Its properties.bounding_box (0.61 x 0.61 x 0.020 m, below z=0) matches no geometry in the
