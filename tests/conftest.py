@@ -3,6 +3,7 @@ clone (or $IMG2CADSEQ_SHARED_DATA); tests that need them skip with a reason with
 from __future__ import annotations
 
 import os
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -11,6 +12,12 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("IMG2CADSEQ_SHARED_DATA", REPO.parent / "shared" / "data"))
 DEEPCAD = SHARED_DATA / "deepcad"
 ABC = SHARED_DATA / "abc"
+
+# Ray Train's controller polls its workers every RAY_TRAIN_HEALTH_CHECK_INTERVAL_S (2 s by
+# default), and a run's start, reports and end each wait for a poll: a tiny training stage
+# on 2 CPUs takes about 20 s of which 4 s are these waits. Set before any Ray instance starts
+# (the tests' own and the jobs' they run), so every Ray process inherits it.
+os.environ.setdefault("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.25")
 
 # Files with an extrude that names no profile (see shared/data/README.md).
 EMPTY_PROFILE_FILES = {"00000073", "00000175"}
@@ -69,15 +76,69 @@ def one_thread():
 @pytest.fixture(scope="session")
 def demo_run(tmp_path_factory):
     """The main job on a tiny config (6 parts, tiny profile): a trained run folder, shared
-    by the tests of the job itself and of the serving endpoint. -> (run folder, process)."""
+    by the tests of the job itself and of the serving endpoint. -> (run folder, process).
+
+    The job runs in one Ray instance that every stage uses as it is (tests/one_ray_instance.py;
+    on its own each stage starts one: 13 in all), and scores the evaluation on 1,000 points
+    per shape, not 10,000 (no test reads those values beyond their ranges)."""
     import subprocess
     import sys
     reuse = os.environ.get("IMG2CADSEQ_TEST_DEMO_RUN")  # a folder this same command made, to iterate on tests
     if reuse and (Path(reuse) / "diffusion" / "model.pt").is_file():
         return Path(reuse), subprocess.CompletedProcess([], 0, "", "")
     out = tmp_path_factory.mktemp("demo")
-    r = subprocess.run([sys.executable, str(REPO / "jobs" / "run_all.py"), "--out", str(out), "--n", "6",
-                        "--profile", "tiny", "--max-steps", "0", "--samples", "3", "--examples", "2",
-                        "--candidates", "3"], capture_output=True, text=True, timeout=900)
+    r = subprocess.run([sys.executable, str(REPO / "tests" / "one_ray_instance.py"), str(REPO / "jobs" / "run_all.py"),
+                        "--out", str(out), "--n", "6", "--profile", "tiny", "--max-steps", "0", "--samples", "3",
+                        "--examples", "2", "--candidates", "3", "--eval-points", "1000"],
+                       capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     return out, r
+
+
+@pytest.fixture(scope="session")
+def seed0_parts():
+    """The 1,000 generated parts of seed 0, each with solid_info(compile_program(part)) or
+    the CADError compiling it raised: compiled once a session for the tests that need the
+    same parts compiled (test_synth's validity rate and sample, test_roundtrip_synth's
+    originals). -> [(program, SolidInfo | CADError)]."""
+    from img2cadseq.cad import kernel, synth
+    from img2cadseq.cad.errors import CADError
+    parts = []
+    for program in synth.generate(1000, seed=0):
+        try:
+            parts.append((program, kernel.solid_info(kernel.compile_program(program))))
+        except CADError as e:
+            parts.append((program, e))
+    return parts
+
+
+def main_in_process(main, argv: list[str], capsys) -> subprocess.CompletedProcess:
+    """`main(argv)` of a command in this process, as `python -m ...` would run it: its exit
+    status (a SystemExit's, as the interpreter would report it) with what it wrote to
+    stdout and stderr. For the many bad-input checks of a command's message and exit
+    status, beside at least one true subprocess run of it: each Python start imports torch,
+    Ray and peft (3-7 s on 2 CPUs)."""
+    capsys.readouterr()
+    try:
+        code = main(argv)
+    except SystemExit as e:
+        code = e.code
+    out, err = capsys.readouterr()
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):  # sys.exit("message"): printed to stderr, status 1
+        err, code = err + f"{code}\n", 1
+    return subprocess.CompletedProcess(argv, code, out, err)
+
+
+def script_in_process(script, args: list[str], capsys) -> subprocess.CompletedProcess:
+    """`python SCRIPT ARGS...` in this process (runpy, sys.argv set): main_in_process for a
+    job script, its own code included."""
+    import runpy
+    import sys
+    before = sys.argv
+    sys.argv = [str(script), *map(str, args)]
+    try:
+        return main_in_process(lambda _: runpy.run_path(str(script), run_name="__main__"), list(args), capsys)
+    finally:
+        sys.argv = before

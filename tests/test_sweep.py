@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import main_in_process, script_in_process
+from img2cadseq.cli import main as cli_main
 from img2cadseq.config import ConfigError, read_config_file
 from img2cadseq.train.sweep.space import align_overrides, load_space
 
@@ -86,8 +88,13 @@ def _sweep_cli(*args, timeout=600, **kw):
                           timeout=timeout, **kw)
 
 
-def test_missing_run_or_data_exits_2(tmp_path):
-    r = _sweep_cli("--run", str(tmp_path / "nope"), "--data", str(tmp_path), "--num-samples", "2", timeout=120)
+def _sweep_in_process(capsys, *args):
+    """jobs/sweep.py ARGS in this process (a Python start costs 3-7 s; the resume test runs it as a user does)."""
+    return script_in_process(REPO / "jobs" / "sweep.py", list(args), capsys)
+
+
+def test_missing_run_or_data_exits_2(tmp_path, capsys):
+    r = _sweep_in_process(capsys, "--run", str(tmp_path / "nope"), "--data", str(tmp_path), "--num-samples", "2")
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "no such run folder" in r.stderr
     assert "Traceback" not in r.stderr
 
@@ -98,12 +105,15 @@ def test_missing_run_or_data_exits_2(tmp_path):
     ({"truncation": 0.9}, ["--candidates", "0"], "--candidates must be at least 1"),
     ({}, ["--truncation", "1.5"], "--truncation must be in (0, 1]"),
 ])
-def test_reconstruct_config_is_checked_before_anything_loads(tmp_path, config, options, message):
+def test_reconstruct_config_is_checked_before_anything_loads(tmp_path, config, options, message, capsys):
     path = tmp_path / "best.json"
     path.write_text(json.dumps(config))
-    r = subprocess.run([sys.executable, "-m", "img2cadseq.cli", "reconstruct", "--points", str(tmp_path / "x.ply"),
-                        "-o", str(tmp_path / "x.step"), "--config", str(path), *options],
-                       capture_output=True, text=True, timeout=120)
+    args = ["reconstruct", "--points", str(tmp_path / "x.ply"), "-o", str(tmp_path / "x.step"), "--config", str(path),
+            *options]
+    if config == {"candidate": 3}:  # the first as a user runs it
+        r = subprocess.run([sys.executable, "-m", "img2cadseq.cli", *args], capture_output=True, text=True, timeout=120)
+    else:  # the others the same main() in this process (a Python start costs 3-7 s)
+        r = main_in_process(cli_main, args, capsys)
     assert r.returncode == 2 and message in r.stderr and r.stderr.count("\n") == 1, r.stderr
 
 
@@ -120,11 +130,11 @@ def _rows(path: Path) -> list[dict]:
 
 
 @pytest.mark.slow
-def test_unknown_parameter_on_the_command_line_exits_2(tiny_run, tmp_path):
+def test_unknown_parameter_on_the_command_line_exits_2(tiny_run, tmp_path, capsys):
     cfg = tmp_path / "bad.yaml"
     cfg.write_text("align:\n  gamma: {uniform: [0, 1]}\n")
-    r = _sweep_cli("--run", str(tiny_run), "--data", str(tiny_run / "data"), "--num-samples", "2", "--config", str(cfg),
-                   timeout=120)
+    r = _sweep_in_process(capsys, "--run", str(tiny_run), "--data", str(tiny_run / "data"), "--num-samples", "2",
+                          "--config", str(cfg))
     assert r.returncode == 2 and "align.gamma: unknown parameter" in r.stderr and "Traceback" not in r.stderr
 
 
