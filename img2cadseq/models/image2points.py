@@ -27,14 +27,13 @@ LoRA re-injects the adapters first so the state-dict keys (`...q_proj.base_layer
 from __future__ import annotations
 
 import dataclasses
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import peft
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from peft.tuners.lora import LoraLayer
 
 from ..runs import save_plain
 from .blocks import MLP, CrossAttention, SelfAttention, init_weights
@@ -260,8 +259,15 @@ def point_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
 # LoRA (peft)
 
 
+def _lora_layers(module: nn.Module) -> list[tuple[str, nn.Module]]:
+    """(name, layer) of the peft LoRA layers in module. peft is imported only where
+    adapters are made (it costs seconds at every start), so without it there are none."""
+    lora = sys.modules.get("peft.tuners.lora")
+    return [] if lora is None else [(n, m) for n, m in module.named_modules() if isinstance(m, lora.LoraLayer)]
+
+
 def has_lora(model: ImageToPoints) -> bool:
-    return any(isinstance(m, LoraLayer) for m in model.backbone.modules())
+    return bool(_lora_layers(model.backbone))
 
 
 def add_lora(model: ImageToPoints, lora: LoRAConfig) -> ImageToPoints:
@@ -278,6 +284,7 @@ def add_lora(model: ImageToPoints, lora: LoRAConfig) -> ImageToPoints:
         linears = sorted({n.rpartition(".")[2] for n, m in model.backbone.named_modules() if isinstance(m, nn.Linear)})
         raise ValueError(f"no backbone module matches LoRA target_modules {sorted(targets)}; "
                          f"the backbone's Linear names are {linears}")
+    import peft
     peft_cfg = peft.LoraConfig(r=lora.r, lora_alpha=lora.alpha, lora_dropout=lora.dropout,
                                target_modules=list(lora.target_modules))
     try:
@@ -307,12 +314,11 @@ def merge_lora(model: ImageToPoints) -> ImageToPoints:
     The result is a plain base model (base state-dict keys, no `lora_` tensors) with the
     same output; requires_grad flags are left as they were. No-op without adapters.
     """
-    for name, module in list(model.backbone.named_modules()):
-        if isinstance(module, LoraLayer):
-            module.merge()
-            parent_name, _, child = name.rpartition(".")
-            parent = model.backbone.get_submodule(parent_name) if parent_name else model.backbone
-            setattr(parent, child, module.get_base_layer())
+    for name, module in _lora_layers(model.backbone):
+        module.merge()
+        parent_name, _, child = name.rpartition(".")
+        parent = model.backbone.get_submodule(parent_name) if parent_name else model.backbone
+        setattr(parent, child, module.get_base_layer())
     # peft leaves its config on the module; a later injection would warn about "multiple adapters"
     if hasattr(model.backbone, "peft_config"):
         del model.backbone.peft_config
