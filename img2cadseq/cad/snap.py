@@ -185,13 +185,15 @@ def _turn_bound(length: float, tol: float, cap: float) -> float:
     return min(cap, 4.0 * tol / length) if length > 0 else 0.0
 
 
-def _direction_groups(mods: list[float], bounds: list[float], lengths: list[float]) -> list[tuple[float, list[int]]]:
+def _direction_groups(mods: list[float], bounds: list[float], lengths: list[float],
+                      fixed: list[bool]) -> list[tuple[float, list[int]]]:
     """[(common direction, members)] of directions mod 90 degrees. The sketch axes seed
-    one group at 0; then lines join, longest first, the group whose direction is nearest
-    within their own bound, as long as the group's new direction (length^2-weighted mean)
-    stays within every member's bound; else they start a group. Longest first, so that
-    short lines (wide bounds) follow long ones instead of chaining groups together."""
-    # lines already exactly parallel move as one: a snap never breaks an exact relation
+    one group at 0, and each set of lines already exactly parallel in the input (`fixed`)
+    one at its direction; those groups never turn. Then the other lines join, longest first, the group whose
+    direction is nearest within their own bound, as long as the group's new direction
+    (length^2-weighted mean) stays within every member's bound; else they start a group.
+    Longest first, so that short lines (wide bounds) follow long ones instead of chaining
+    groups together."""
     units: list[list[int]] = []
     for n in sorted(range(len(mods)), key=lambda n: mods[n]):
         if units and abs(_diff_quarter(mods[n], mods[units[-1][0]])) <= 1e-12:
@@ -200,8 +202,19 @@ def _direction_groups(mods: list[float], bounds: list[float], lengths: list[floa
             units.append([n])
     if len(units) > 1 and abs(_diff_quarter(mods[units[0][0]], mods[units[-1][0]])) <= 1e-12:
         units[0] += units.pop()
-    groups: list[list] = [[0.0, float("inf"), []]]  # [direction, weight, members]; the axes: fixed
-    for unit in sorted(units, key=lambda u: -max(lengths[n] for n in u)):
+    # [direction, weight, members]; the axes' group is fixed, and so is each set of lines
+    # exactly parallel in the input: taken as exact (a real part's file: without this, two
+    # deliberate directions 6 degrees apart on DeepCAD 00561068 merged), others may join it
+    groups: list[list] = [[0.0, float("inf"), []]]
+    singles = []
+    for unit in units:
+        if len(unit) == 1 or not all(fixed[q] for q in unit):
+            singles.append(unit)
+        elif abs(_diff_quarter(mods[unit[0]], 0.0)) <= 1e-12:
+            groups[0][2] += unit
+        else:
+            groups.append([mods[unit[0]], float("inf"), list(unit)])
+    for unit in sorted(singles, key=lambda u: -max(lengths[n] for n in u)):
         n = min(unit, key=lambda q: bounds[q])  # the unit's direction is as sure as its best line
         w = sum(lengths[q] ** 2 for q in unit)
         best = None
@@ -225,7 +238,23 @@ def _direction_groups(mods: list[float], bounds: list[float], lengths: list[floa
     return [(g[0], g[2]) for g in groups]
 
 
-def _snap_lines(program: CADProgram, tol: float, cap: float, records: list) -> CADProgram:
+def _exactly_parallel(program: CADProgram) -> set[tuple]:
+    """(extrude, profile, loop, curve) of every line exactly parallel or perpendicular to
+    another line of its sketch."""
+    out = set()
+    for i, ext in enumerate(program.extrudes):
+        by_dir: dict[float, list] = {}
+        for j, prof in enumerate(ext.profiles):
+            for k, loop in enumerate(prof.loops):
+                for m, c in enumerate(loop.curves):
+                    if isinstance(c, Line):
+                        a = round(_mod_quarter(c.start_tangent()), 12)
+                        by_dir.setdefault(0.0 if a in (0.0, round(_QUARTER, 12)) else a, []).append((i, j, k, m))
+        out.update(key for keys in by_dir.values() if len(keys) > 1 for key in keys)
+    return out
+
+
+def _snap_lines(program: CADProgram, tol: float, cap: float, records: list, exact: set = frozenset()) -> CADProgram:
     """Per sketch: lines grouped by `_direction_groups` become exactly parallel /
     perpendicular to their group's direction; those of the sketch axes' group become
     horizontal / vertical."""
@@ -244,7 +273,8 @@ def _snap_lines(program: CADProgram, tol: float, cap: float, records: list) -> C
         bounds = [_turn_bound(L, tol, cap) for *_, L in lines]
         new_angle: dict[tuple, float] = {}
         plan = []  # (axes group?, kept members)
-        for index, (target, members) in enumerate(_direction_groups(mods, bounds, [L for *_, L in lines])):
+        fixed = [(i, *line[:3]) in exact for line in lines]
+        for index, (target, members) in enumerate(_direction_groups(mods, bounds, [L for *_, L in lines], fixed)):
             kept = [n for n in members if abs(_diff_quarter(target, mods[n])) <= bounds[n] + _EPS]
             if index and len(kept) < 2:  # group 0 is the sketch axes'
                 continue
@@ -725,13 +755,14 @@ def part_size(program: CADProgram) -> tuple[float, float]:
 
 
 def _apply(program, groups, tol, ang_tol, rounder, records) -> CADProgram:
+    exact = _exactly_parallel(program)  # of the input, before symmetry makes lines exact
     for g in GROUPS:
         if g not in groups:
             continue
         if g == "symmetry":
             program = _snap_symmetry(program, tol, records)
         elif g == "lines":
-            program = _snap_lines(program, tol, ang_tol, records)
+            program = _snap_lines(program, tol, ang_tol, records, exact)
         elif g == "tangents":
             program = _snap_tangents(program, tol, math.radians(TANGENT_CAP_DEG), records)
         elif g == "radii":
