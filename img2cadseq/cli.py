@@ -246,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the most a line turns, in degrees (default 15); a line of length L turns at most "
                         "4 x tolerance x diagonal / L, so only short lines get near this")
     p.add_argument("--size-mm", type=float, default=None,
-                   help="the part's largest extent in mm: round values in mm (default: 1/100 of the box)")
+                   help="the part's largest extent in mm: round values in mm (default: no rounding)")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.set_defaults(func=cmd_snap)
 

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from .cad.errors import CADError
+from .cad.snap import DEFAULT_TOLERANCE as SNAP_TOLERANCE
 from .config import ConfigError
 
 MAX_IMAGE_PIXELS = 40_000_000      # a larger "photo" is refused (decompression bombs, mistakes)
@@ -164,7 +165,7 @@ class SnapSettings:
     rounding radii, extents and offsets to whole millimetres: `size_mm` (its longest side,
     as --size-mm) or else `mm_per_unit` (a point file: 1 / its normalisation scale); with
     neither (an image without --size-mm) nothing is rounded."""
-    tolerance: float = 0.005               # as cad.snap.DEFAULT_TOLERANCE (times the part's diagonal)
+    tolerance: float = SNAP_TOLERANCE      # times the part's bounding-box diagonal
     mm_per_unit: float | None = None
     size_mm: float | None = None
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import yaml
 
+from img2cadseq.cad.snap import DEFAULT_TOLERANCE as SNAP_TOLERANCE
 from img2cadseq.config import ConfigError
 
 CONFIG_FILE = Path(__file__).with_name("config.yaml")
@@ -21,7 +22,7 @@ class SamplerSettings:
     guidance: float = 1.0
     rank_points: int = 2048
     snap: bool = True              # snap each candidate (pipeline.snap_candidate); a request may say snap=false
-    snap_tolerance: float = 0.005  # times the part's bounding-box diagonal (cad.snap)
+    snap_tolerance: float = SNAP_TOLERANCE  # times the part's bounding-box diagonal (cad.snap)
 
 
 @dataclass

@@ -185,15 +185,9 @@ def _turn_bound(length: float, tol: float, cap: float) -> float:
     return min(cap, 4.0 * tol / length) if length > 0 else 0.0
 
 
-def _direction_groups(mods: list[float], bounds: list[float], lengths: list[float],
-                      fixed: list[bool]) -> list[tuple[float, list[int]]]:
-    """[(common direction, members)] of directions mod 90 degrees. The sketch axes seed
-    one group at 0, and each set of lines already exactly parallel in the input (`fixed`)
-    one at its direction; those groups never turn. Then the other lines join, longest first, the group whose
-    direction is nearest within their own bound, as long as the group's new direction
-    (length^2-weighted mean) stays within every member's bound; else they start a group.
-    Longest first, so that short lines (wide bounds) follow long ones instead of chaining
-    groups together."""
+def _parallel_sets(mods: list[float]) -> list[list[int]]:
+    """Indices of directions (mod 90 degrees) grouped where they are exactly equal (to
+    1e-12 rad, across the wrap at 90 degrees); every index in one set."""
     units: list[list[int]] = []
     for n in sorted(range(len(mods)), key=lambda n: mods[n]):
         if units and abs(_diff_quarter(mods[n], mods[units[-1][0]])) <= 1e-12:
@@ -202,19 +196,32 @@ def _direction_groups(mods: list[float], bounds: list[float], lengths: list[floa
             units.append([n])
     if len(units) > 1 and abs(_diff_quarter(mods[units[0][0]], mods[units[-1][0]])) <= 1e-12:
         units[0] += units.pop()
+    return units
+
+
+def _direction_groups(mods: list[float], bounds: list[float], lengths: list[float],
+                      fixed: list[bool]) -> list[tuple[float, list[int]]]:
+    """[(common direction, members)] of directions mod 90 degrees. The sketch axes seed
+    one group at 0, and each set of lines already exactly parallel in the input (`fixed`)
+    one at its direction; those groups never turn. Then the other lines join, longest
+    first, the group whose direction is nearest within their own bound, as long as the group's new direction
+    (length^2-weighted mean) stays within every member's bound; else they start a group.
+    Longest first, so that short lines (wide bounds) follow long ones instead of chaining
+    groups together."""
+    units = _parallel_sets(mods)
     # [direction, weight, members]; the axes' group is fixed, and so is each set of lines
     # exactly parallel in the input: taken as exact (a real part's file: without this, two
     # deliberate directions 6 degrees apart on DeepCAD 00561068 merged), others may join it
     groups: list[list] = [[0.0, float("inf"), []]]
-    singles = []
+    free = []  # the units that may turn
     for unit in units:
         if len(unit) == 1 or not all(fixed[q] for q in unit):
-            singles.append(unit)
+            free.append(unit)
         elif abs(_diff_quarter(mods[unit[0]], 0.0)) <= 1e-12:
             groups[0][2] += unit
         else:
             groups.append([mods[unit[0]], float("inf"), list(unit)])
-    for unit in sorted(singles, key=lambda u: -max(lengths[n] for n in u)):
+    for unit in sorted(free, key=lambda u: -max(lengths[n] for n in u)):
         n = min(unit, key=lambda q: bounds[q])  # the unit's direction is as sure as its best line
         w = sum(lengths[q] ** 2 for q in unit)
         best = None
@@ -243,14 +250,14 @@ def _exactly_parallel(program: CADProgram) -> set[tuple]:
     another line of its sketch."""
     out = set()
     for i, ext in enumerate(program.extrudes):
-        by_dir: dict[float, list] = {}
+        keys, mods = [], []
         for j, prof in enumerate(ext.profiles):
             for k, loop in enumerate(prof.loops):
                 for m, c in enumerate(loop.curves):
                     if isinstance(c, Line):
-                        a = round(_mod_quarter(c.start_tangent()), 12)
-                        by_dir.setdefault(0.0 if a in (0.0, round(_QUARTER, 12)) else a, []).append((i, j, k, m))
-        out.update(key for keys in by_dir.values() if len(keys) > 1 for key in keys)
+                        keys.append((i, j, k, m))
+                        mods.append(_mod_quarter(c.start_tangent()))
+        out.update(keys[n] for unit in _parallel_sets(mods) if len(unit) > 1 for n in unit)
     return out
 
 
@@ -287,8 +294,7 @@ def _snap_lines(program: CADProgram, tol: float, cap: float, records: list, exac
                     q = new / _QUARTER
                     new_angle[(j, k, m)] = round(q) * _QUARTER if abs(q - round(q)) < 1e-9 else new
         # exactly parallel lines are dropped together, so no drop breaks an exact relation
-        twins = {lines[n][:3]: {lines[q][:3] for q in range(len(lines))
-                                if abs(_diff_quarter(mods[q], mods[n])) <= 1e-12} for n in range(len(lines))}
+        twins = {lines[n][:3]: {lines[q][:3] for q in unit} for unit in _parallel_sets(mods) for n in unit}
         ext_new = _rebuilt_within(ext, new_angle, tol, twins)
         if ext_new is None:
             out.append(ext)
@@ -454,10 +460,6 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def _direction(angle: float) -> tuple[float, float]:
-    return _unit(angle) if abs(_diff_quarter(angle, 0.0)) < 1e-15 else (math.cos(angle), math.sin(angle))
-
-
 def _tangent_to_both(arc: Arc, line_in: Line, line_out: Line):
     """(start, end, sweep) of the arc tangent to both lines nearest the given one: it
     turns from line_in's direction to line_out's, and its tangent points sit where they
@@ -467,7 +469,7 @@ def _tangent_to_both(arc: Arc, line_in: Line, line_out: Line):
     sweep = arc.sweep + _wrap(t_out - t_in - arc.sweep)
     if not (0.0 < abs(sweep) < 2.0 * math.pi and sweep * arc.sweep > 0):
         return None
-    u, w = _direction(t_in), _direction(t_out)
+    u, w = _unit(t_in), _unit(t_out)
     corner = _intersect(line_in.end, u, line_out.start, w)
     if corner is None:  # parallel lines (a slot's end): a half circle across them
         if abs(abs(sweep) - math.pi) > 1e-9:
@@ -782,7 +784,7 @@ def snap_program(program: CADProgram, tolerance: float = DEFAULT_TOLERANCE,
                  groups=GROUPS, round_values: bool = True, box_grid: bool = False) -> tuple[CADProgram, dict]:
     """(snapped program, report). `box_grid`: without `size_mm`, round to 1/100 of the
     part's largest extent instead of not at all (off by default: an exact value within
-    0.1 of a grid step moves, by up to 0.1 % of the part). The report: The report: tolerance figures, "snaps" (one record per
+    0.1 of a grid step moves, by up to 0.1 % of the part). The report: tolerance figures, "snaps" (one record per
     snap: group, relation, entities, before, after), "dropped" ({group: reason} of the
     groups left out to keep the solid valid), "valid" (None when not checked), "changed".
 
