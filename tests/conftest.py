@@ -81,7 +81,6 @@ def demo_run(tmp_path_factory):
     The job runs in one Ray instance that every stage uses as it is (tests/one_ray_instance.py;
     on its own each stage starts one: 13 in all), and scores the evaluation on 1,000 points
     per shape, not 10,000 (no test reads those values beyond their ranges)."""
-    import subprocess
     import sys
     reuse = os.environ.get("IMG2CADSEQ_TEST_DEMO_RUN")  # a folder this same command made, to iterate on tests
     if reuse and (Path(reuse) / "diffusion" / "model.pt").is_file():

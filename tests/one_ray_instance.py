@@ -1,5 +1,5 @@
 """`python tests/one_ray_instance.py SCRIPT [ARGS...]`: run a job script as `python SCRIPT
-ARGS...` would, inside one private local Ray instance started first.
+ARGS...` would, inside one private local Ray instance started first (`ray_session`).
 
 Every stage of a job opens `ray_session()`, which uses an instance that is already up as
 it is (img2cadseq.ray_session); run on its own, each stage starts and stops a private
@@ -9,7 +9,6 @@ a free port with Ray's State API pinned to it, worker output on this process's s
 """
 from __future__ import annotations
 
-import os
 import runpy
 import sys
 from pathlib import Path
@@ -18,19 +17,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def main() -> None:
-    import ray
-
-    from img2cadseq.ray_session import free_port, state_api_pinned
+    from img2cadseq.ray_session import ray_session
     script, args = sys.argv[1], sys.argv[2:]
-    port = free_port()
-    with state_api_pinned(port):
-        ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=True, dashboard_host="127.0.0.1",
-                 dashboard_port=port, log_to_driver=True)
-        try:
-            sys.argv = [script, *args]
-            runpy.run_path(script, run_name="__main__")  # the script's sys.exit(main()) ends it
-        finally:
-            ray.shutdown()
+    with ray_session(dashboard=True):
+        sys.argv = [script, *args]
+        runpy.run_path(script, run_name="__main__")  # the script's sys.exit(main()) ends it
 
 
 if __name__ == "__main__":
