@@ -32,6 +32,7 @@ class RecordConfig:
     camera_distance: float = 3.0       # with the 45 degree view, a 1.15-radius sphere fits the frame
     view_angle_deg: float = 45.0
     render: bool = True
+    layer_size: int = 96               # dense targets: front/back ray hits on a layer_size^2 grid per view
     seed: int = 0                      # with the model id, seeds its points and cameras
 
 

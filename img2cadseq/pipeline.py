@@ -32,6 +32,7 @@ import torch
 from .cad.errors import CADError
 from .cad.snap import DEFAULT_TOLERANCE as SNAP_TOLERANCE
 from .config import ConfigError
+from .geometry.framing import resize_square  # noqa: F401  (the square resize callers take from here)
 
 MAX_IMAGE_PIXELS = 40_000_000      # a larger "photo" is refused (decompression bombs, mistakes)
 MIN_IMAGE_SIDE = 8
@@ -93,14 +94,6 @@ def load_image(path: str | Path, size: int | None = None, max_pixels: int | None
     square = Image.new("RGB", (side, side), fill)
     square.paste(im, ((side - w) // 2, (side - h) // 2))
     return resize_square(np.asarray(square), size) if size else np.asarray(square)
-
-
-def resize_square(image: np.ndarray, size: int) -> np.ndarray:
-    """(S, S, 3) uint8 -> (size, size, 3) uint8."""
-    from PIL import Image
-    if image.shape[0] == size:
-        return image
-    return np.asarray(Image.fromarray(image).resize((size, size), Image.Resampling.LANCZOS))
 
 
 def load_points(path: str | Path) -> np.ndarray:
@@ -215,6 +208,7 @@ class Reconstruction:
     input_kind: str                         # "image" | "points"
     scale: float = 1.0                      # normalised = scale * input + translate (points)
     translate: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    framing: list[dict] = field(default_factory=list)  # images: how each was framed (`Framing.to_dict`)
 
     @property
     def candidates_in_order(self) -> list[Candidate]:
@@ -410,32 +404,6 @@ def _evaluate_in_child(index: int, program, target: np.ndarray | None, seed: int
     return c.valid, c.reason, c.chamfer, c.faces, c.program, c.snap
 
 
-def fuse_views(clouds: list[np.ndarray]) -> np.ndarray:
-    """The clouds predicted from several views of one part, each (N, 3) in the normalised
-    frame (the model predicts the part's own frame whatever the camera) -> (N, 3) float32,
-    averaged point by point: point i of every view comes from the same decoder query.
-    Measured on 150 held-out models of the cpu run (`jobs/diagnose.py`, the image side):
-    Chamfer x10^2 to the ground truth 17.7-18.1 from one view, 17.4 averaged over four,
-    18.8 for an equal share of each view's points (a union blurs). One cloud comes back
-    unchanged."""
-    clouds = [np.asarray(c, np.float32) for c in clouds]
-    if not clouds:
-        raise ValueError("fuse_views: no clouds")
-    if len({c.shape for c in clouds}) != 1:
-        raise ValueError(f"fuse_views: clouds of different shapes {sorted({c.shape for c in clouds})}")
-    return clouds[0] if len(clouds) == 1 else np.mean(clouds, axis=0).astype(np.float32)
-
-
-@torch.no_grad()
-def predict_points(image2points, images: np.ndarray) -> np.ndarray:
-    """(B, S, S, 3) uint8 images at the model's input size -> (B, N, 3) coarse clouds in
-    the normalised frame, on the model's device."""
-    from .data.datasets import image_tensor
-    device = next(image2points.parameters()).device
-    x = torch.stack([image_tensor(im) for im in np.asarray(images)]).to(device)
-    return image2points(x).float().cpu().numpy()
-
-
 class Reconstructor:
     """The trained stages of a run folder, loaded once; see the module docstring. `snap`
     and `snap_tolerance`: see `CandidateSampler` (on by default, as in `reconstruct`)."""
@@ -467,31 +435,28 @@ class Reconstructor:
             raise ConfigError(f"{self.run}: no image -> points model (train jobs/train_image2points.py)")
         return self.image2points.cfg.image_size
 
-    def predict_points(self, image: np.ndarray) -> np.ndarray:
-        """(S, S, 3) uint8 at `image_size` -> (N, 3) coarse cloud in the normalised frame."""
-        if self.image2points is None:
-            raise ConfigError(f"{self.run}: no image -> points model (train jobs/train_image2points.py)")
-        return predict_points(self.image2points, image[None])[0]
-
     def reconstruct_image(self, image: np.ndarray, candidates: int = 8, seed: int = 0,
                           size_mm: float | None = None) -> Reconstruction:
-        """image: (S, S, 3) uint8 (`load_image`); resized to the model's input size.
+        """image: (H, W, 3) uint8 (`load_image`); framed (or resized) for the model (`prepare_image`).
         size_mm: the part's longest side, when known (snapping rounds to whole mm)."""
         return self.reconstruct_views([image], candidates, seed, size_mm)
 
-    def predict_views(self, images: list[np.ndarray]) -> np.ndarray:
-        """Several photos of one part, each (S_i, S_i, 3) uint8 -> one fused (N, 3) cloud
-        (`fuse_views`); one image gives its own predicted cloud."""
+    def predict_views(self, images: list[np.ndarray]) -> tuple[np.ndarray, list[dict]]:
+        """Several photos of one part, each (H_i, W_i, 3) uint8 -> (one fused (N, 3) cloud
+        (`fuse_clouds`), how each photo was framed); one image gives its own cloud."""
+        from .models.image2points import fuse_clouds, predict_images
         if self.image2points is None:
             raise ConfigError(f"{self.run}: no image -> points model (train jobs/train_image2points.py)")
-        batch = np.stack([resize_square(im, self.image_size) for im in images])
-        clouds = predict_points(self.image2points, batch)
-        return fuse_views(list(clouds))
+        clouds, framings = predict_images(self.image2points, images)
+        return fuse_clouds(self.image2points.cfg, list(clouds)), [f.to_dict() for f in framings]
 
     def reconstruct_views(self, images: list[np.ndarray], candidates: int = 8, seed: int = 0,
                           size_mm: float | None = None) -> Reconstruction:
         """One part from one or several photos (views); ranked against the fused cloud."""
-        return self.reconstruct_cloud(self.predict_views(images), candidates, seed, size_mm=size_mm)
+        cloud, framings = self.predict_views(images)
+        rec = self.reconstruct_cloud(cloud, candidates, seed, size_mm=size_mm)
+        rec.framing = framings
+        return rec
 
     def reconstruct_points(self, points: np.ndarray, candidates: int = 8, seed: int = 0,
                            size_mm: float | None = None) -> Reconstruction:
@@ -557,6 +522,28 @@ def output_frame(program, shape, input_kind: str, scale: float = 1.0, translate=
     return program, shape, to_mm
 
 
+def cloud_to_output(points: np.ndarray, shape, input_kind: str, scale: float = 1.0, translate=None,
+                    size_mm: float | None = None) -> np.ndarray:
+    """A cloud (N, 3) in the normalised frame -> (N, 3) in the frame and units the STEP of
+    `shape` is written in (`output_frame`, mm): the same affine map as the part's."""
+    from .cad import kernel
+    pts = np.asarray(points, np.float64)
+    to_mm, factor = IMAGE_UNIT_MM, 1.0
+    if input_kind == "points":
+        shift = -np.asarray(translate if translate is not None else np.zeros(3)) / scale
+        pts, factor, to_mm = pts / scale + shift, 1.0 / scale, 1.0
+    if size_mm:
+        lo, hi = np.array(kernel.bounding_box(shape)).reshape(2, 3)
+        pts = pts * float(size_mm) / (float((hi - lo).max()) * factor * to_mm)
+    return pts * to_mm
+
+
+def write_cloud(points: np.ndarray, path: str | Path) -> None:
+    """(N, 3) points as a binary PLY point cloud."""
+    import trimesh
+    trimesh.PointCloud(np.asarray(points, np.float64)).export(str(path))
+
+
 def write_candidate(program, shape, base: str | Path, input_kind: str, scale: float = 1.0, translate=None,
                     size_mm: float | None = None) -> dict:
     """BASE.step, BASE.json (DeepCAD) and BASE.py (CadQuery) of one candidate given in the
@@ -582,9 +569,11 @@ def units_note(input_kind: str, size_mm: float | None = None) -> str:
 
 def write_reconstruction(rec: Reconstruction, out_step: str | Path, all_candidates: bool = False,
                          size_mm: float | None = None) -> dict:
-    """Write the best candidate as OUT.step, OUT.json (DeepCAD), OUT.py (CadQuery) and
-    OUT.report.json (every candidate's rank, validity, reason, Chamfer, and what snapping
-    did to it when it was snapped); with
+    """Write the best candidate as OUT.step, OUT.json (DeepCAD), OUT.py (CadQuery),
+    OUT.points.ply (the cloud it was conditioned on and ranked against, in the STEP's
+    frame and units) and OUT.report.json (every candidate's rank, validity, reason,
+    Chamfer, and what snapping did to it when it was snapped; for images how each was
+    framed); with
     all_candidates also OUT_candidates/candidate_<rank>.{step,json,py}. OUT keeps every
     dot of the name given (part.v2.step -> part.v2.json). Returns the report."""
     out_step = Path(out_step)
@@ -596,8 +585,14 @@ def write_reconstruction(rec: Reconstruction, out_step: str | Path, all_candidat
 
     report = {"input": rec.input_kind, "candidates": [c.summary() for c in rec.candidates],
               "units": units_note(rec.input_kind, size_mm), "best": None}
+    if rec.framing:
+        report["framing"] = rec.framing
     if rec.best is not None:
         report["best"] = {"rank": 0, "chamfer": rec.best.chamfer, **write(rec.best, stem)}
+        points = with_extension(stem, ".points.ply")
+        write_cloud(cloud_to_output(rec.coarse_points, rec.best.solid(), rec.input_kind, rec.scale, rec.translate,
+                                    size_mm), points)
+        report["best"]["points"] = str(points)
         if rec.best.snap is not None:
             report["best"]["snapped"] = rec.best.snap["applied"]
     if all_candidates:

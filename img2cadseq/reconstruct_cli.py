@@ -108,6 +108,9 @@ def run_reconstruct(args) -> int:
         result = rec.reconstruct_views(images, opts.candidates, args.seed, size_mm=args.size_mm)
     report = write_reconstruction(result, args.output, args.all_candidates, size_mm=args.size_mm)
     valid = sum(c.valid for c in result.candidates)
+    for f in result.framing:
+        if f.get("warning"):
+            print(f"img2cadseq: warning: {f['warning']}", file=sys.stderr)
     if report["best"] is None:
         reasons = sorted({c.reason.split(":")[0] for c in result.candidates})
         print(f"img2cadseq: no valid candidate among {opts.candidates} ({', '.join(reasons)}); "
@@ -115,7 +118,8 @@ def run_reconstruct(args) -> int:
         return 1
     print(f"{args.output}: best of {opts.candidates} candidates ({valid} valid{snapped_note(result)}), Chamfer "
           f"{report['best']['chamfer']:.4f} to the {cloud_name(args)} cloud; "
-          f"program in {report['best']['json']} and {report['best']['cadquery']}")
+          f"program in {report['best']['json']} and {report['best']['cadquery']}, the cloud in "
+          f"{report['best']['points']}")
     return 0
 
 

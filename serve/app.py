@@ -4,7 +4,7 @@ deployments of serve/deployments.py.
     POST /v1/reconstruct          multipart `file` (+ candidates, seed, steps, size_mm, snap); several
                                   `file` images: views of one part, fused into one cloud
     POST /v1/reconstruct/batch    multipart `files` (repeated, up to max_batch_files)
-    GET  /v1/results/<id>/<name>  model.step | model.json | model.py | model.stl |
+    GET  /v1/results/<id>/<name>  model.step | model.json | model.py | model.stl | points.ply |
                                   preview.png | candidates.png | sample_NN.png | input.png
     GET  /v1/model                the run served, each stage's metadata, package versions
     GET  /healthz
@@ -136,7 +136,7 @@ class Ingress:
         res = self.settings.results
         self.store = ResultStore(res.dir, res.max_age_s, res.max_bytes)
         self.inflight = 0
-        self._image_size = None
+        self._i2p_config = None
         self._model_info = None
         self._pruned_at = 0.0
 
@@ -154,10 +154,13 @@ class Ingress:
                                      503, retry_after=2) from None
                 await asyncio.sleep(0.5)
 
-    async def image_size(self) -> int | None:
-        if self._image_size is None:
-            self._image_size = await self._call(self.i2p.image_size) or 0
-        return self._image_size or None
+    async def i2p_config(self):
+        """The served image -> points model's `ImageToPointsConfig`, or None without one."""
+        if self._i2p_config is None:
+            from img2cadseq.models.image2points import ImageToPointsConfig
+            cfg = await self._call(self.i2p.config)
+            self._i2p_config = ImageToPointsConfig(**cfg) if cfg else False
+        return self._i2p_config or None
 
     async def _form(self, request: Request):
         ctype = request.headers.get("content-type", "")
@@ -208,7 +211,8 @@ class Ingress:
 
     async def _reconstruct(self, files: list[tuple[str, bytes]], opts: dict) -> dict:
         """files: one (name, content), or several images: views of one part."""
-        from img2cadseq.pipeline import InputError, fuse_views, normalize_points, resize_square, units_note
+        from img2cadseq.models.image2points import fuse_clouds
+        from img2cadseq.pipeline import InputError, normalize_points, units_note
         from serve.inputs import read_upload
         uploads = []
         for name, content in files:
@@ -228,15 +232,16 @@ class Ingress:
             now = time.perf_counter()
             timings[name] = round(now - clock, 3)
             clock = now
+        framing = None
         if upload.kind == "image":
-            size = await self.image_size()
-            if size is None:
+            i2p_cfg = await self.i2p_config()
+            if i2p_cfg is None:
                 raise BadRequest("this run has no image -> points model: send a point file", 422)
             from PIL import Image
             Image.fromarray(upload.data).save(folder / "input.png")
-            clouds = await asyncio.gather(*(self._call(self.i2p.predict, resize_square(u.data, size))
-                                            for u in uploads))
-            cloud = fuse_views(clouds)
+            predicted = await asyncio.gather(*(self._call(self.i2p.predict, u.data) for u in uploads))
+            cloud = fuse_clouds(i2p_cfg, [p["cloud"] for p in predicted])
+            framing = [p["framing"] for p in predicted]
             lap("image_to_points_s")
         else:
             normalised, scale, translate = normalize_points(upload.data)
@@ -262,6 +267,7 @@ class Ingress:
                   "best": None, "files": {}}
         if upload.kind == "image":
             result["files"]["input"] = f"{base}/input.png"
+            result["framing"] = framing
         best = ranked[0] if ranked and ranked[0]["valid"] else None
         if best is not None:
             sheet = [(str(folder / f"sample_{c['sample']:02d}.png") if c["valid"] else None,
@@ -270,7 +276,7 @@ class Ingress:
                 "program": best.get("program") or sampled["programs"][best["sample"]], "folder": str(folder),
                 "input_kind": upload.kind,
                 "scale": scale, "translate": np.asarray(translate).tolist(), "size_mm": opts["size_mm"],
-                "sheet": sheet})
+                "sheet": sheet, "cloud": cloud})
             if "error" in exported:
                 result["export_error"] = exported["error"]
             else:
@@ -278,7 +284,8 @@ class Ingress:
                                   "faces": best["faces"], "snapped": bool(best.get("snap") and best["snap"]["applied"])}
                 result["files"].update({"step": f"{base}/model.step", "json": f"{base}/model.json",
                                         "cadquery": f"{base}/model.py", "preview": f"{base}/preview.png",
-                                        "sheet": f"{base}/candidates.png", "mesh": f"{base}/model.stl"})
+                                        "sheet": f"{base}/candidates.png", "mesh": f"{base}/model.stl",
+                                        "points": f"{base}/points.ply"})
             lap("export_s")
         result["timings"] = timings
         (folder / "result.json").write_text(json.dumps(result, indent=1))

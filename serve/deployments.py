@@ -36,15 +36,18 @@ class ImageToPoints:
         self.predict.set_max_batch_size(max(1, max_batch_size))
         self.predict.set_batch_wait_timeout_s(batch_wait_timeout_s)
 
-    def image_size(self) -> int | None:
-        """The model's input size (None when the run has no image -> points model)."""
-        return None if self.model is None else self.model.cfg.image_size
+    def config(self) -> dict | None:
+        """The model's `ImageToPointsConfig` as a dict (None when the run has no image -> points model)."""
+        import dataclasses
+        return None if self.model is None else dataclasses.asdict(self.model.cfg)
 
     @serve.batch(max_batch_size=8, batch_wait_timeout_s=0.02)
-    async def predict(self, images: list[np.ndarray]) -> list[np.ndarray]:
-        """Images (S, S, 3) uint8 at `image_size` -> coarse clouds (N, 3) float32."""
-        from img2cadseq.pipeline import predict_points
-        return list(predict_points(self.model, np.stack(images)))
+    async def predict(self, images: list[np.ndarray]) -> list[dict]:
+        """Pictures (H, W, 3) uint8 -> {"cloud": (N, 3) float32 coarse cloud, "framing":
+        what framing did (`Framing.to_dict`)} each."""
+        from img2cadseq.models.image2points import predict_images
+        clouds, framings = predict_images(self.model, images)
+        return [{"cloud": c, "framing": f.to_dict()} for c, f in zip(clouds, framings)]
 
 
 @serve.deployment

@@ -66,11 +66,12 @@ def _plain_snapped(program) -> dict | None:
 
 def export(job: dict) -> dict:
     """job: {"program" (normalised frame), "folder", "input_kind", "scale", "translate",
-    "size_mm", "sheet": [(png path or None, label), ...]} -> the names written in folder:
-    model.step/.json/.py (`pipeline.write_candidate`), model.stl (a mesh for the 3D
-    view), preview.png (the best candidate) and candidates.png (every candidate)."""
+    "size_mm", "sheet": [(png path or None, label), ...], "cloud": (N, 3) normalised} -> the
+    names written in folder: model.step/.json/.py (`pipeline.write_candidate`), model.stl
+    (a mesh for the 3D view), points.ply (the cloud, in the STEP's frame and units),
+    preview.png (the best candidate) and candidates.png (every candidate)."""
     from img2cadseq.cad import kernel
-    from img2cadseq.pipeline import output_frame, write_candidate
+    from img2cadseq.pipeline import cloud_to_output, output_frame, write_candidate, write_cloud
     folder = Path(job["folder"])
     program = _program(job["program"], "model")
     shape, _ = kernel.compile_valid(program)
@@ -81,9 +82,12 @@ def export(job: dict) -> dict:
     # as coarse as the ranking mesh: 0.005 of a normalised part (1.5 across)
     tess = kernel.tessellate(framed, linear=0.005 * float((hi - lo).max()) / 1.5, angular=0.3)
     _write_stl(tess.vertices * to_mm, tess.triangles, folder / "model.stl")
+    write_cloud(cloud_to_output(job["cloud"], shape, job["input_kind"], job["scale"], job["translate"],
+                                job["size_mm"]), folder / "points.ply")
     _save_png(_render(shape, PREVIEW_SIZE), folder / "preview.png")
     _write_sheet(job["sheet"], folder / "candidates.png")
-    return {"files": ["model.step", "model.json", "model.py", "model.stl", "preview.png", "candidates.png"]}
+    return {"files": ["model.step", "model.json", "model.py", "model.stl", "points.ply", "preview.png",
+                      "candidates.png"]}
 
 
 def _render(shape, size: int) -> np.ndarray:

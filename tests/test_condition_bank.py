@@ -28,7 +28,9 @@ from img2cadseq.train.config import BankResources, align_profile
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_thread")]
 
 DRAWS, VIEWS = 2, 4
-I2P = ImageToPointsConfig(image_size=32, patch_size=8, width=32, depth=2, heads=2, n_points=64, n_queries=16)
+# the global decoder without framing: the reference below feeds the renders as they are
+I2P = ImageToPointsConfig(image_size=32, patch_size=8, width=32, depth=2, heads=2, n_points=64, n_queries=16,
+                          decoder="global", framing=False)
 quiet = lambda *a, **k: None  # noqa: E731
 
 

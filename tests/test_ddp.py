@@ -181,14 +181,27 @@ def test_every_trainable_parameter_of_each_level_vqvae_is_reached(level):
 
 
 def test_every_trainable_parameter_of_image_to_points_is_reached(tmp_path):
-    from img2cadseq.models.image2points import (ImageToPoints, load_base_for_finetune, point_loss,
+    import dataclasses
+
+    from img2cadseq.models.image2points import (ImageToPoints, dense_loss, load_base_for_finetune, point_loss,
                                                 save_checkpoint)
     from img2cadseq.train.config import image2points_profile
     cfg = image2points_profile("tiny", "lora")
+    assert cfg.model.decoder == "dense"
     torch.manual_seed(0)
-    base = ImageToPoints(cfg.model).train()
+    G = cfg.model.dense_size
     image, gt = torch.rand(2, 3, cfg.model.image_size, cfg.model.image_size), torch.rand(2, 64, 3)
-    assert _unreached(base, point_loss(base(image), gt)) == []
+    hit, targets = torch.rand(2, G, G) > 0.5, torch.rand(2, 2, G, G, 3)
+
+    def loss(model):
+        return dense_loss(model(image, maps=True), hit, targets, gt)["loss"]
+
+    base = ImageToPoints(cfg.model).train()
+    assert _unreached(base, loss(base)) == []
     save_checkpoint(tmp_path / "base.pt", base, cfg.model)
     lora = load_base_for_finetune(tmp_path / "base.pt", cfg.lora)
-    assert _unreached(lora, point_loss(lora(image), gt)) == []
+    assert _unreached(lora, loss(lora)) == []
+    # the global decoder, kept for comparison, trains by Chamfer
+    global_cfg = dataclasses.replace(cfg.model, decoder="global", framing=False)
+    flat = ImageToPoints(global_cfg).train()
+    assert _unreached(flat, point_loss(flat(image), gt)) == []

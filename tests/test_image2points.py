@@ -9,7 +9,9 @@ from img2cadseq.models.image2points import (ImageToPoints, ImageToPointsConfig, 
                                             merge_lora, point_loss, save_checkpoint, trainable_parameter_names)
 from img2cadseq.models.point_ops import chamfer_distance
 
-TINY = dict(image_size=32, patch_size=8, width=32, depth=2, heads=2, n_points=64, n_queries=16, decoder_depth=2)
+# the global (point-query) decoder; tests/test_dense_image2points.py covers the dense one
+TINY = dict(image_size=32, patch_size=8, width=32, depth=2, heads=2, n_points=64, n_queries=16, decoder_depth=2,
+            decoder="global", framing=False)
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -5,8 +5,8 @@ import pytest
 import torch
 from PIL import Image
 
-from img2cadseq.pipeline import (InputError, SnapSettings, fuse_views, load_image, load_points, normalize_points,
-                                 resize_square)
+from img2cadseq.models.image2points import ImageToPointsConfig, fuse_clouds
+from img2cadseq.pipeline import InputError, SnapSettings, load_image, load_points, normalize_points, resize_square
 from img2cadseq.models.alignment import bootstrap_indices
 from img2cadseq.train.diffusion_stage import condition_lookup
 from img2cadseq.train.image2points_stage import subsample
@@ -142,6 +142,26 @@ def test_every_output_keeps_the_whole_stem_given(tmp_path):
     np.testing.assert_allclose(_box_mm(tmp_path / "part.v2.step"), [1.0, 3.0, 4.0], rtol=1e-6)
 
 
+@pytest.mark.parametrize("kind, scale, translate, size_mm", [("image", 1.0, (0, 0, 0), None),
+                                                            ("points", 2.0, (0.1, -0.3, 0.2), None),
+                                                            ("points", 2.0, (0.1, 0, 0), 50.0),
+                                                            ("image", 1.0, (0, 0, 0), 80.0)])
+def test_the_cloud_is_written_in_the_steps_frame_and_units(tmp_path, kind, scale, translate, size_mm):
+    """OUT.points.ply: the corners of the part's box given as the cloud come out on the
+    corners of the STEP's box, whatever the input's frame and the size asked."""
+    import trimesh
+
+    from img2cadseq.cad import kernel
+    from img2cadseq.pipeline import write_reconstruction
+    rec = _reconstruction(kind, scale, translate)
+    rec.coarse_points = np.array(kernel.bounding_box(rec.best.shape)).reshape(2, 3)
+    report = write_reconstruction(rec, tmp_path / "p.step", size_mm=size_mm)
+    assert report["best"]["points"] == str(tmp_path / "p.points.ply")
+    cloud = np.asarray(trimesh.load(tmp_path / "p.points.ply").vertices)
+    step_box = np.array(kernel.bounding_box(kernel.read_step(tmp_path / "p.step"))).reshape(2, 3)
+    np.testing.assert_allclose(cloud, step_box, atol=1e-6 * np.abs(step_box).max())
+
+
 def test_size_mm_fixes_the_scale_of_every_file(tmp_path):
     import subprocess
     import sys
@@ -158,16 +178,25 @@ def test_size_mm_fixes_the_scale_of_every_file(tmp_path):
     np.testing.assert_allclose(sorted(map(float, r.stdout.split())), [20.0, 60.0, 80.0], rtol=1e-4)
 
 
-def test_fuse_views_averages_point_by_point():
+def test_fuse_clouds_averages_global_and_resamples_dense_views():
+    global_cfg = ImageToPointsConfig(image_size=32, patch_size=8, n_points=10, n_queries=10, decoder="global")
     a, b, c = (np.full((10, 3), v, np.float32) for v in (1.0, 2.0, 6.0))
     one = np.arange(30, dtype=np.float32).reshape(10, 3)
-    assert np.array_equal(fuse_views([one]), one)
-    fused = fuse_views([a, b, c])
+    assert np.array_equal(fuse_clouds(global_cfg, [one]), one)
+    fused = fuse_clouds(global_cfg, [a, b, c])
     assert fused.shape == (10, 3) and fused.dtype == np.float32 and np.allclose(fused, 3.0)
     with pytest.raises(ValueError, match="no clouds"):
-        fuse_views([])
+        fuse_clouds(global_cfg, [])
     with pytest.raises(ValueError, match="different shapes"):
-        fuse_views([a, one[:5]])
+        fuse_clouds(global_cfg, [a, one[:5]])
+    # dense: each view sees one face of a unit box; the union keeps both, thinned to N
+    dense_cfg = ImageToPointsConfig(image_size=32, patch_size=8, dense_size=16, n_points=64, n_queries=16)
+    rng = np.random.default_rng(0)
+    front = np.c_[np.full(64, 0.5), rng.uniform(-0.5, 0.5, (64, 2))].astype(np.float32)
+    back = front * np.array([-1, 1, 1], np.float32)
+    fused = fuse_clouds(dense_cfg, [front, back])
+    assert fused.shape == (64, 3)
+    assert 24 <= (fused[:, 0] > 0).sum() <= 40  # an even share of each face, not one view's points
 
 
 def _noisy_part(index: int):

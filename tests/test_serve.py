@@ -87,9 +87,15 @@ def test_one_image_gives_the_clis_candidates_and_a_valid_step(server, tmp_path):
     assert step.status_code == 200 and step.content.startswith(b"ISO-10303-21")
     (tmp_path / "best.step").write_bytes(step.content)
     assert kernel.solid_info(kernel.read_step(tmp_path / "best.step")).valid
-    for key in ("json", "cadquery", "preview", "sheet", "mesh", "input"):
+    for key in ("json", "cadquery", "preview", "sheet", "mesh", "input", "points"):
         got = requests.get(url + body["files"][key], timeout=30)
         assert got.status_code == 200 and len(got.content) > 50, key
+    # the cloud the model saw, in the STEP's frame (1 unit = 100 mm for an image), and how the image was framed
+    import trimesh
+    (tmp_path / "points.ply").write_bytes(requests.get(url + body["files"]["points"], timeout=30).content)
+    cloud = np.asarray(trimesh.load(tmp_path / "points.ply").vertices)
+    assert cloud.shape[1] == 3 and np.abs(cloud).max() < 100.0 * 2
+    assert len(body["framing"]) == 1 and body["framing"][0]["framed"] in (True, False)
     assert "cadquery" in requests.get(url + body["files"]["cadquery"], timeout=30).text
     valid = [c for c in body["candidates"] if c["valid"]]
     assert all(requests.get(url + c["preview"], timeout=30).status_code == 200 for c in valid)

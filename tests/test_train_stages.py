@@ -175,3 +175,23 @@ def test_a_storage_root_holds_the_checkpoints_and_accumulation_widens_the_global
     start = json.loads((run / "diffusion" / "events.jsonl").read_text().splitlines()[0])
     assert start["event"] == "start" and start["global_batch"] == 4 * 1 * 2
     assert _csv_steps(run / "diffusion" / "metrics.csv")[-1] == 6
+
+
+def test_a_data_folder_without_ray_layers_is_refused_in_one_line(tiny_data, tmp_path, capsys):
+    """Data prepared before the dense targets existed: the dense image -> points stage says
+    to re-run the preparation (exit 2), before any training starts."""
+    import shutil
+
+    from img2cadseq.cli import main
+    from conftest import main_in_process
+    old = tmp_path / "old"
+    shutil.copytree(tiny_data, old)
+    manifest = json.loads((old / "manifest.json").read_text())
+    del manifest["record_config"]["layer_size"]
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    r = main_in_process(main, ["train", "image2points", "--run", str(tmp_path / "run"), "--data", str(old),
+                               "--profile", "tiny"], capsys)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "re-run img2cadseq data prepare" in lines[0] and "Traceback" not in r.stderr
+    assert not (tmp_path / "run" / "image2points_base" / "model.pt").exists()

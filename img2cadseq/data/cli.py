@@ -72,6 +72,7 @@ def config_from_args(args: argparse.Namespace) -> PrepareConfig:
 def _check(cfg: PrepareConfig) -> None:
     positive = {"shard_size": cfg.shard_size, "record.n_points": cfg.record.n_points,
                 "record.n_views": cfg.record.n_views, "record.image_size": cfg.record.image_size,
+                "record.layer_size": cfg.record.layer_size,
                 "resources.workers": cfg.resources.workers}
     for name, value in positive.items():
         if not isinstance(value, int) or value < 1:

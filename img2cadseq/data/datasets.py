@@ -158,6 +158,45 @@ class ImagePointDataset(PreparedDataset):
                 "normals": torch.from_numpy(np.array(r["normals"], np.float32))}
 
 
+def require_layers(root: str | Path, manifest: dict) -> None:
+    """A one-line error for a data folder prepared before the dense targets existed."""
+    from ..config import ConfigError
+    if not manifest.get("record_config", {}).get("layer_size"):
+        raise ConfigError(f"{root}: prepared without the per-pixel ray layers the dense image -> points model "
+                          f"trains on; re-run img2cadseq data prepare into a new folder")
+
+
+class DenseViewDataset(PreparedDataset):
+    """One view per model, framed (and with `augment`, repainted) as `data.augment.
+    training_view` does: {"id", "image" (3, input_size, input_size) in [0, 1], "hit"
+    (grid, grid) bool, "targets" (N_LAYERS, grid, grid, 3), "known" bool, "points" (N, 3)}.
+
+    view: "random" (among the model's views) or a fixed index. Each item's random draws
+    come from torch's generator, so DataLoader seeding governs them.
+    """
+    columns = ("id", "images", "view_mask", "camera_intrinsics", "camera_extrinsics", "layer_depth", "points")
+
+    def __init__(self, root: str | Path, split: str | None = None, input_size: int = 224, grid: int = 56,
+                 view: int | str = "random", augment=None):
+        super().__init__(root, split)
+        require_layers(self.root, self.manifest)
+        self.input_size, self.grid, self.view, self.augment = input_size, grid, view, augment
+        self.image_size = int(self.manifest["record_config"]["image_size"])
+
+    def __getitem__(self, i: int) -> dict:
+        from .augment import training_view
+        r = self.row(i)
+        valid = np.flatnonzero(r["view_mask"])
+        if not len(valid):
+            raise ValueError(f"model {r['id']} has no views")
+        v = int(valid[torch.randint(len(valid), (1,)).item()]) if self.view == "random" else int(self.view)
+        rng = np.random.default_rng(int(torch.randint(2 ** 62, (1,)).item()))
+        out = training_view(np.asarray(r["images"][v]), r["layer_depth"][v], r["camera_intrinsics"][v],
+                            r["camera_extrinsics"][v], self.input_size, self.grid, rng, self.augment)
+        out.update(id=r["id"], points=torch.from_numpy(np.array(r["points"], np.float32)))
+        return out
+
+
 def load_program_features(root: str | Path, split: str | None = None,
                           encoding: str = "hierarchical") -> list[dict]:
     """Every program of a prepared folder (optionally one split) in memory, read column by

@@ -114,6 +114,8 @@ def build_record(item: dict, cfg: RecordConfig, renderer=None) -> dict:
         record.update(_program_columns(program))
     with timer("render"):
         record.update(_image_columns(item, tess, cfg, rng, renderer))
+    with timer("layers"):
+        record["layer_depth"] = _layer_depth(record, tess, cfg)
     record.update({f"t_{k}": v for k, v in timer.ms.items()})
     return record
 
@@ -155,6 +157,22 @@ def _image_columns(item: dict, tess, cfg: RecordConfig, rng, renderer) -> dict:
         mask[:] = True
     return {"images": images, "view_mask": mask, "camera_intrinsics": intrinsics,
             "camera_extrinsics": extrinsics, "camera_angles": angles}
+
+
+def _layer_depth(record: dict, tess, cfg: RecordConfig) -> np.ndarray:
+    """(V, N_LAYERS, G, G) front/back ray-hit distances of each rendered view (zeros for a
+    view without a camera: photos, or rendering off)."""
+    from ..geometry.raycast import N_LAYERS, ray_layers
+    from ..geometry.render import Camera
+    v, g = cfg.n_views, cfg.layer_size
+    depth = np.zeros((v, N_LAYERS, g, g), np.float32)
+    angles = record["camera_angles"]
+    views = [k for k in range(v) if np.isfinite(angles[k]).all()]
+    if views:
+        cams = [Camera(float(angles[k][0]), float(angles[k][1]), cfg.camera_distance, cfg.view_angle_deg,
+                       cfg.image_size) for k in views]
+        depth[views] = ray_layers(tess.vertices, tess.triangles, cams, g)
+    return depth
 
 
 def load_photo(path, size: int) -> np.ndarray:

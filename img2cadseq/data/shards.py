@@ -17,15 +17,16 @@ import pyarrow.parquet as pq
 
 from ..atomic import replacing
 from ..config import RecordConfig
+from ..geometry.raycast import N_LAYERS
 
 STRING_COLUMNS = ("id", "source", "split", "tier", "program_json")
-TIMING_COLUMNS = ("t_load", "t_compile", "t_tessellate", "t_sample", "t_encode", "t_render")
+TIMING_COLUMNS = ("t_load", "t_compile", "t_tessellate", "t_sample", "t_encode", "t_render", "t_layers")
 ERROR_COLUMNS = ("id", "source", "path", "error_type", "reason")
 
 
 def array_shapes(cfg: RecordConfig) -> dict[str, tuple[tuple, str]]:
     """Array column -> (shape, numpy dtype); -1 marks a variable-length leading axis."""
-    n, v, s = cfg.n_points, cfg.n_views, cfg.image_size
+    n, v, s, g = cfg.n_points, cfg.n_views, cfg.image_size, cfg.layer_size
     return {
         "translate": ((3,), "float64"),
         "points": ((n, 3), "float32"), "normals": ((n, 3), "float32"),
@@ -36,6 +37,7 @@ def array_shapes(cfg: RecordConfig) -> dict[str, tuple[tuple, str]]:
         "images": ((v, s, s, 3), "uint8"), "view_mask": ((v,), "bool"),
         "camera_intrinsics": ((v, 3, 3), "float32"), "camera_extrinsics": ((v, 4, 4), "float32"),
         "camera_angles": ((v, 2), "float32"),
+        "layer_depth": ((v, N_LAYERS, g, g), "float16"),  # distances 2-4.3: float16 steps of at most 0.004
     }
 
 

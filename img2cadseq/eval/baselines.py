@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from ..config import ConfigError
-from ..models.image2points import image_features
+from ..models.image2points import image_batch, image_features, prepare_image
 from ..runs import IMAGE_FEATURES, RunLayout, load_image2points
 
 BASELINES = ("retrieval", "flat_codebook", "no_bridge")
@@ -105,9 +105,7 @@ class NoBridgeReconstructor:
 
     @torch.no_grad()
     def reconstruct_image(self, image: np.ndarray, k: int = 8, seed: int = 0) -> list:
-        """(S, S, 3) uint8 -> candidates, valid first in sampling order (`pipeline.Candidate`)."""
-        from ..data.datasets import image_tensor
-        from ..pipeline import resize_square
+        """(H, W, 3) uint8 -> candidates, valid first in sampling order (`pipeline.Candidate`)."""
         gen = torch.Generator(device=self.device).manual_seed(seed)
-        x = image_tensor(resize_square(image, self.image2points.cfg.image_size))[None].to(self.device)
+        x = image_batch([prepare_image(self.image2points.cfg, image)[0]], self.device)
         return self.sampler.candidates(image_features(self.image2points, x).float(), k, gen, seed)

@@ -141,30 +141,42 @@ def tokenizer_ceiling(run: Path, ds, ids: list[str], n_points: int = 2000) -> di
 
 @torch.no_grad()
 def image_clouds(run: Path, data: Path, ids: list[str], n_views: int = 4) -> dict:
-    """Chamfer of each view's predicted cloud, and of all views fused, to the ground truth."""
+    """Chamfer of each view's predicted cloud, and of all views fused (`fuse_clouds`), to
+    the ground truth; each render goes through the product's own framing. composite_ratio:
+    per background, the mean over models of view 0's Chamfer as a composite photo
+    (`data.augment.composite`: 25-60 % of a 448-pixel frame, off-centre, JPEG 60-90) over
+    its Chamfer as the clean render."""
+    from ..data.augment import BACKGROUNDS, composite
     from ..data.datasets import ImagePointDataset
     from ..eval.metrics import chamfer_distance
-    from ..pipeline import fuse_views, predict_points, resize_square
+    from ..models.image2points import fuse_clouds, predict_images
     i2p = load_image2points(run)
     images = ImagePointDataset(data)
     index = {m: i for i, m in enumerate(images.ids)}
-    per_view, fused, averaged = [[] for _ in range(n_views)], [], []
+    per_view, fused, unframed = [[] for _ in range(n_views)], [], 0
+    composites = {bg: [] for bg in BACKGROUNDS}
     for m in ids:
         row = images.row(index[m])
         mask = np.asarray(row["view_mask"], bool)
         gt = np.asarray(row["points"], np.float32)
-        batch = np.stack([resize_square(np.asarray(row["images"][v]), i2p.cfg.image_size) for v in range(n_views)])
-        clouds = predict_points(i2p, batch)
+        clouds, framings = predict_images(i2p, [np.asarray(row["images"][v]) for v in range(n_views)])
+        unframed += sum(1 for v, f in enumerate(framings) if mask[v] and i2p.cfg.framing and not f.framed)
         for v in range(n_views):
             if mask[v]:
                 per_view[v].append(float(chamfer_distance(clouds[v], gt, squared=False)))
         real = [clouds[v] for v in range(n_views) if mask[v]]
-        averaged.append(float(chamfer_distance(fuse_views(real), gt, squared=False)))
-        # the alternative fusion: an equal share of each view's points (their union, thinned)
-        union = np.concatenate([c[v::len(real)] for v, c in enumerate(real)])
-        fused.append(float(chamfer_distance(union, gt, squared=False)))
-    return {"per_view": [float(np.mean(v)) if v else None for v in per_view], "fused": float(np.mean(fused)),
-            "averaged": float(np.mean(averaged)), "models": len(ids)}
+        fused.append(float(chamfer_distance(fuse_clouds(i2p.cfg, real), gt, squared=False)))
+        if mask[0]:  # view 0 as a photo: scaled, off-centre, on each background, JPEG
+            rng = np.random.default_rng([len(fused), 7])
+            for bg in BACKGROUNDS:
+                photo, _ = composite(np.asarray(row["images"][0]), rng, 448, float(rng.uniform(0.25, 0.6)), bg,
+                                     int(rng.integers(60, 91)))
+                cloud = predict_images(i2p, [photo])[0][0]
+                composites[bg].append(float(chamfer_distance(cloud, gt, squared=False)) / max(per_view[0][-1], 1e-9))
+    return {"decoder": i2p.cfg.decoder, "per_view": [float(np.mean(v)) if v else None for v in per_view],
+            "fused": float(np.mean(fused)), "framing_skipped": unframed,
+            "composite_ratio": {bg: float(np.mean(r)) if r else None for bg, r in composites.items()},
+            "models": len(ids)}
 
 
 def guidance_sweep(run: Path, ds, ids: list[str], scales=(1.0, 2.0, 3.0), k: int = 4, steps: int = 20,
@@ -246,10 +258,15 @@ def diagnostics_markdown(d: dict) -> str:
                   f"{100 * ce['compiled']:.1f}% compile, CD x10^2 {cd} to the ground truth (2,000 points).", ""]
     if im:
         views = ", ".join("-" if v is None else f"{100 * v:.2f}" for v in im["per_view"])
-        lines += ["## The image side", "", f"Chamfer x10^2 of the predicted cloud to the ground truth, per view: "
-                                           f"{views}; all views averaged point by point (`fuse_views`): "
-                                           f"{100 * im['averaged']:.2f}; an equal share of each view's points: "
-                                           f"{100 * im['fused']:.2f}.", ""]
+        lines += ["## The image side", "", f"Chamfer x10^2 of the predicted cloud ({im.get('decoder', 'global')} "
+                                           f"decoder) to the ground truth, per view: {views}; all views fused "
+                                           f"(`fuse_clouds`): {100 * im['fused']:.2f}. Framing skipped on "
+                                           f"{im.get('framing_skipped', 0)} views.", ""]
+        ratios = im.get("composite_ratio") or {}
+        if ratios:
+            lines += ["View 0 as a composite photo (25-60 % of the frame, off-centre, JPEG 60-90): its Chamfer "
+                      "over the clean render's, mean over models: " +
+                      ", ".join(f"{bg} {r:.2f}" for bg, r in ratios.items() if r is not None) + ".", ""]
     if gd:
         lines += ["## Guidance scale (points setting, best of 4, 20 steps)", "",
                   "| scale | mean CD x10^2 | valid share |", "|---|---|---|"]

@@ -10,10 +10,20 @@ attention Query and Value projections. No pretrained backbone ships with this pr
     Query and Value projections by name; a user's pretrained backbone is passed in instead
     (cfg.backbone_dim = D) and should name its projections the same way, or be given
     other `LoRAConfig.target_modules`.
-  - `decoder` (`PointDecoder`): learned point queries that self-attend and cross-attend to
-    the tokens, each query emitting n_points // n_queries unconstrained xyz points. Its
-    attention Linears are deliberately not called q_proj / v_proj, and adapters are only
-    ever injected into `model.backbone`, so LoRA never lands in the decoder.
+  - `decoder`, one of two kinds (`cfg.decoder`):
+    - "dense" (`DenseDecoder`, the default): a DPT/UNet-style convolutional decoder over
+      the patch tokens, with the image itself as a skip at every scale, predicting for
+      each cell of a dense_size x dense_size grid a foreground logit and the part-frame
+      coordinates of the first (front) and last (back) surface hit along its ray
+      (NOCS-style: the frame of the codebooks and the alignment). The cloud is the union
+      of the foreground cells' layers, farthest-point resampled to n_points. Trained
+      against ray-cast targets (`geometry.raycast`, stored by `data prepare`): the
+      foreground per cell, the layers as a set against the surface (`dense_loss`).
+    - "global" (`PointDecoder`, the earlier model, kept for comparison): learned point
+      queries that self-attend and cross-attend to the tokens, each query emitting
+      n_points // n_queries unconstrained xyz points, trained by Chamfer.
+    Neither decoder has a Linear called q_proj / v_proj, and adapters are only ever
+    injected into `model.backbone`, so LoRA never lands in the decoder.
 
 LoRA itself is the real peft library (`peft.inject_adapter_in_model` on the backbone):
 `add_lora` injects fresh adapters and freezes everything of the backbone but them,
@@ -31,17 +41,21 @@ import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ..geometry.framing import Framing, frame_image, resize_square, to_tensor
 from ..runs import save_plain
 from .blocks import MLP, CrossAttention, SelfAttention, init_weights
-from .point_ops import chamfer_distance
+from .point_ops import chamfer_distance, farthest_point_sample
 
 # images in [0, 1] are mapped to roughly [-2, 2]: (x - 0.5) / 0.25
 PIXEL_MEAN = 0.5
 PIXEL_STD = 0.25
+DECODERS = ("dense", "global")
+N_LAYERS = 2  # front and back hit, as geometry.raycast.N_LAYERS
 
 
 @dataclass
@@ -53,11 +67,24 @@ class ImageToPointsConfig:
     heads: int = 6
     n_points: int = 2048       # points out
     n_queries: int = 256       # decoder point queries, n_points // n_queries points each
-    decoder_depth: int = 2
+    decoder_depth: int = 2     # global decoder blocks
     dropout: float = 0.0
     backbone_dim: int = 0      # 0: the built-in encoder's width; else a user backbone's token size
+    decoder: str = "dense"     # dense (per-cell ray layers) | global (point queries); a checkpoint without it is global
+    dense_size: int = 56       # dense: the output grid's side, image_size // patch_size times a power of 2
+    dense_channels: int = 64   # dense: channels at the finest scale (doubling towards the tokens, up to width)
+    framing: bool = True       # inputs are framed to the part (`geometry.framing`); False for global checkpoints
 
     def __post_init__(self):
+        if self.decoder not in DECODERS:
+            raise ValueError(f"decoder must be one of {', '.join(DECODERS)}, not {self.decoder!r}")
+        if self.decoder == "dense":
+            ratio = self.dense_size / max(1, self.image_size // self.patch_size)
+            if ratio < 1 or ratio != int(ratio) or int(ratio) & (int(ratio) - 1):
+                raise ValueError(f"dense_size {self.dense_size} must be the token grid's side "
+                                 f"({self.image_size // self.patch_size}) times a power of 2")
+            if self.dense_channels < 8:
+                raise ValueError(f"dense_channels must be at least 8, got {self.dense_channels}")
         if self.image_size % self.patch_size != 0:
             raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
         if self.width % self.heads != 0:
@@ -221,6 +248,133 @@ class PointDecoder(nn.Module):
         return self.head(self.ln_f(x)).reshape(B, self.cfg.n_points, 3)
 
 
+# ---------------------------------------------------------------------------------------
+# dense decoder (per-cell ray layers)
+
+
+class ConvBlock(nn.Module):
+    """Two 3x3 convolutions with GroupNorm and GELU, (B, c_in, H, W) -> (B, c_out, H, W)."""
+
+    def __init__(self, c_in: int, c_out: int):
+        super().__init__()
+        groups = max(1, min(8, c_out // 8))
+        self.net = nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.GroupNorm(groups, c_out), nn.GELU(),
+                                 nn.Conv2d(c_out, c_out, 3, padding=1), nn.GroupNorm(groups, c_out), nn.GELU())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class DenseDecoder(nn.Module):
+    """Tokens (B, g*g, width) and the image (B, 3, H, W) -> per-cell maps on a G x G grid
+    (G = cfg.dense_size, g = image_size // patch_size):
+    {"logits": (B, G, G) foreground, "layers": (B, N_LAYERS, G, G, 3) front/back hits}.
+
+    The token grid is upsampled by 2 per stage; each stage also sees the (normalised)
+    image resized to its scale, which carries the silhouette's edges the tokens blur.
+    """
+
+    def __init__(self, cfg: ImageToPointsConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.grid = cfg.image_size // cfg.patch_size
+        n_up = (cfg.dense_size // self.grid).bit_length() - 1
+        chans = [min(cfg.width, cfg.dense_channels * 2 ** (n_up - i)) for i in range(n_up + 1)]
+        self.ln_tokens = nn.LayerNorm(cfg.width)
+        self.stem = ConvBlock(cfg.width + 3, chans[0])
+        self.stages = nn.ModuleList([ConvBlock(chans[i] + 3, chans[i + 1]) for i in range(n_up)])
+        self.head = nn.Conv2d(chans[-1], 1 + 3 * N_LAYERS, 1)
+
+    def forward(self, tokens: torch.Tensor, image: torch.Tensor) -> dict[str, torch.Tensor]:
+        B, T, C = tokens.shape
+        g = self.grid
+        if T != g * g:
+            raise ValueError(f"dense decoder expects {g * g} tokens (a {g}x{g} grid), got {T}")
+        x = self.ln_tokens(tokens).transpose(1, 2).reshape(B, C, g, g)
+        img = (image.float() - PIXEL_MEAN) / PIXEL_STD
+
+        def skip(size):
+            return F.interpolate(img, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+
+        x = self.stem(torch.cat([x, skip(g)], 1))
+        for stage in self.stages:
+            x = F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)
+            x = stage(torch.cat([x, skip(x.shape[-1])], 1))
+        out = self.head(x)  # (B, 1 + 3L, G, G)
+        G = out.shape[-1]
+        layers = out[:, 1:].reshape(B, N_LAYERS, 3, G, G).permute(0, 1, 3, 4, 2)
+        return {"logits": out[:, 0], "layers": layers}
+
+
+@torch.no_grad()
+def maps_to_points(maps: dict[str, torch.Tensor], n_points: int) -> torch.Tensor:
+    """Dense maps (`DenseDecoder`) -> (B, n_points, 3): every layer of the cells whose
+    foreground probability is over 1/2, farthest-point resampled. A map with no
+    foreground cell falls back to its single most probable cell."""
+    logits, layers = maps["logits"], maps["layers"]
+    B, L = layers.shape[:2]
+    fg = logits > 0
+    none = ~fg.flatten(1).any(1)
+    if none.any():
+        best = logits.flatten(1).argmax(1)
+        flat = fg.flatten(1).clone()
+        flat[none, best[none]] = True
+        fg = flat.view_as(fg)
+    pts = layers.reshape(B, -1, 3).float()
+    valid = fg[:, None].expand(-1, L, -1, -1).reshape(B, -1)
+    idx = farthest_point_sample(pts, valid, n_points)
+    return pts.gather(1, idx[..., None].expand(-1, -1, 3))
+
+
+def _masked_chamfer(pred: torch.Tensor, valid: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """pred (B, P, 3) of which valid (B, P) count, gt (B, M, 3) -> (B,): the mean distance
+    (not squared) from each valid predicted point to gt plus from each gt point to the
+    nearest valid predicted one."""
+    d = torch.cdist(pred, gt)  # (B, P, M)
+    to_gt = (d.min(2).values * valid).sum(1) / valid.sum(1).clamp_min(1)
+    to_pred = d.masked_fill(~valid[..., None], float("inf")).min(1).values.mean(1)
+    return to_gt + to_pred
+
+
+def dense_loss(maps: dict[str, torch.Tensor], hit: torch.Tensor, targets: torch.Tensor, points: torch.Tensor,
+               known: torch.Tensor | None = None, max_points: int = 1024, cell_weight: float = 0.2,
+               generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    """Loss of dense maps against ray-cast targets at the decoder's grid.
+
+    maps: `DenseDecoder` output; hit (B, G, G) bool (a ray hit the part); targets
+    (B, N_LAYERS, G, G, 3) part-frame points; points (B, M, 3) the part's surface
+    samples; known (B,) bool: the rows that have targets (a photo without a camera has
+    none). -> {"loss", "mask", "chamfer", "cells"}:
+    - mask: binary cross-entropy of the foreground;
+    - chamfer: the layers of the hit cells (up to max_points of them, at random) against
+      the surface points, two-sided, unsquared. A set loss, so a symmetric part may come
+      out in any of its equivalent poses;
+    - cells: the mean L1 distance of each hit cell's layers to its own targets, weighted
+      by cell_weight: per cell it would pull a symmetric part's ambiguous coordinates to
+      their middle, so it only steadies the start.
+    """
+    known = torch.ones(hit.shape[0], dtype=torch.bool, device=hit.device) if known is None else known
+    zero = maps["logits"].sum() * 0.0
+    if not known.any():
+        return {"loss": zero, "mask": zero, "chamfer": zero, "cells": zero}
+    logits, layers = maps["logits"][known].float(), maps["layers"][known].float()
+    hit, targets, points = hit[known], targets[known], points[known].float()
+    mask = F.binary_cross_entropy_with_logits(logits, hit.float())
+    B, L = layers.shape[:2]
+    on = hit[:, None].expand(-1, L, -1, -1)
+    if not on.any():
+        return {"loss": mask, "mask": mask, "chamfer": zero, "cells": zero}
+    cells = (layers - targets).abs().sum(-1)[on].mean()
+    flat, valid = layers.reshape(B, -1, 3), on.reshape(B, -1)
+    if flat.shape[1] > max_points:  # a random subset, the valid cells first
+        noise = torch.rand(valid.shape, device=valid.device, generator=generator)
+        keep = (noise - valid.float()).argsort(1)[:, :max_points]
+        flat, valid = flat.gather(1, keep[..., None].expand(-1, -1, 3)), valid.gather(1, keep)
+    rows = valid.any(1)
+    chamfer = _masked_chamfer(flat[rows], valid[rows], points[rows]).mean()
+    return {"loss": mask + chamfer + cell_weight * cells, "mask": mask, "chamfer": chamfer, "cells": cells}
+
+
 class ImageToPoints(nn.Module):
     """images (B, 3, H, W) float in [0, 1] -> points (B, n_points, 3).
 
@@ -240,14 +394,26 @@ class ImageToPoints(nn.Module):
         self.backbone = backbone
         self.adapter = nn.Identity() if cfg.token_dim == cfg.width else nn.Linear(cfg.token_dim, cfg.width)
         self.adapter.apply(init_weights)
-        self.decoder = PointDecoder(cfg)
+        self.decoder = DenseDecoder(cfg) if cfg.decoder == "dense" else PointDecoder(cfg)
 
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
+    @property
+    def dense(self) -> bool:
+        return self.cfg.decoder == "dense"
+
+    def forward(self, image: torch.Tensor, maps: bool = False):
+        """-> points (B, n_points, 3); with maps=True (dense decoder only) the per-cell
+        maps of `DenseDecoder` instead, for the training loss."""
         tokens = self.backbone(image)
         if tokens.dim() != 3 or tokens.shape[-1] != self.cfg.token_dim:
             raise ValueError(f"backbone returned {tuple(tokens.shape)}, expected (B, T, {self.cfg.token_dim}) "
                              f"(set cfg.backbone_dim to the backbone's token size)")
-        return self.decoder(self.adapter(tokens))
+        tokens = self.adapter(tokens)
+        if not self.dense:
+            if maps:
+                raise ValueError("maps=True needs the dense decoder")
+            return self.decoder(tokens)
+        out = self.decoder(tokens, image)
+        return out if maps else maps_to_points(out, self.cfg.n_points)
 
 
 def point_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
@@ -368,7 +534,10 @@ def load_checkpoint(path: str | Path, map_location="cpu", backbone: nn.Module | 
     keys = {"config", "lora", "model", "extra"}
     if not isinstance(ckpt, dict) or not keys <= set(ckpt):
         raise ValueError(f"{path}: not an ImageToPoints checkpoint (needs keys {sorted(keys)})")
-    cfg = _from_dict(ImageToPointsConfig, ckpt["config"], path, "config")
+    config = dict(ckpt["config"]) if isinstance(ckpt["config"], dict) else ckpt["config"]
+    if isinstance(config, dict) and "decoder" not in config:  # written before the dense decoder existed
+        config.update(decoder="global", framing=False)
+    cfg = _from_dict(ImageToPointsConfig, config, path, "config")
     lora = None if ckpt["lora"] is None else _from_dict(LoRAConfig, ckpt["lora"], path, "lora config")
     try:
         model = ImageToPoints(cfg, backbone)
@@ -384,6 +553,53 @@ def load_checkpoint(path: str | Path, map_location="cpu", backbone: nn.Module | 
     if isinstance(map_location, (str, torch.device)):
         model.to(map_location)
     return model.eval(), cfg, lora, ckpt["extra"]
+
+
+# ---------------------------------------------------------------------------------------
+# pictures in, clouds out (what every caller of a trained model goes through)
+
+
+def prepare_image(cfg: ImageToPointsConfig, image: np.ndarray) -> tuple[np.ndarray, Framing]:
+    """A picture (H, W, 3) uint8 -> (the model's input (S, S, 3) uint8 at cfg.image_size,
+    what framing did): framed to the part (`geometry.framing.frame_image`) for a model
+    trained on framed views, else padded to a square and resized, as it was trained."""
+    if cfg.framing:
+        return frame_image(image, cfg.image_size)
+    return resize_square(image, cfg.image_size), Framing(False, warning=None)
+
+
+def image_batch(images: list[np.ndarray], device) -> torch.Tensor:
+    """Inputs (S, S, 3) uint8 -> (B, 3, S, S) float in [0, 1] on device."""
+    return torch.stack([to_tensor(im) for im in images]).to(device)
+
+
+@torch.no_grad()
+def predict_images(model: ImageToPoints, images: list[np.ndarray]) -> tuple[np.ndarray, list[Framing]]:
+    """Pictures of any size -> ((B, n_points, 3) float32 clouds in the normalised part
+    frame, how each was framed)."""
+    prepared = [prepare_image(model.cfg, im) for im in images]
+    device = next(model.parameters()).device
+    clouds = model(image_batch([p for p, _ in prepared], device)).float().cpu().numpy()
+    return clouds, [f for _, f in prepared]
+
+
+def fuse_clouds(cfg: ImageToPointsConfig, clouds: list[np.ndarray]) -> np.ndarray:
+    """The clouds predicted from several views of one part, each (N, 3) -> one (N, 3)
+    float32. The dense model's clouds are surface samples: their union, farthest-point
+    resampled to N. The global model's point i of every view comes from the same query:
+    averaged point by point. One cloud comes back unchanged."""
+    clouds = [np.asarray(c, np.float32) for c in clouds]
+    if not clouds:
+        raise ValueError("fuse_clouds: no clouds")
+    if len({c.shape for c in clouds}) != 1:
+        raise ValueError(f"fuse_clouds: clouds of different shapes {sorted({c.shape for c in clouds})}")
+    if len(clouds) == 1:
+        return clouds[0]
+    if cfg.decoder != "dense":
+        return np.mean(clouds, axis=0).astype(np.float32)
+    union = torch.from_numpy(np.concatenate(clouds))[None]
+    idx = farthest_point_sample(union, torch.ones(union.shape[:2], dtype=torch.bool), len(clouds[0]))
+    return union[0, idx[0]].numpy()
 
 
 @torch.no_grad()
@@ -404,6 +620,8 @@ def load_base_for_finetune(path: str | Path, lora: LoRAConfig, backbone: nn.Modu
     return add_lora(model, lora).train()
 
 
-__all__ = ["ImageToPointsConfig", "LoRAConfig", "ImageEncoder", "PointDecoder", "ImageToPoints", "point_loss",
+__all__ = ["ImageToPointsConfig", "LoRAConfig", "ImageEncoder", "PointDecoder", "DenseDecoder", "ImageToPoints",
+           "point_loss", "dense_loss", "maps_to_points", "DECODERS", "N_LAYERS",
            "add_lora", "has_lora", "merge_lora", "lora_state_dict", "trainable_parameter_names",
-           "save_checkpoint", "load_checkpoint", "load_base_for_finetune", "image_features"]
+           "save_checkpoint", "load_checkpoint", "load_base_for_finetune", "image_features", "prepare_image",
+           "image_batch", "predict_images", "fuse_clouds"]

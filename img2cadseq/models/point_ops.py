@@ -6,6 +6,7 @@ not differentiable anyway), so nothing of it stays alive for the backward pass.
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 
@@ -53,4 +54,41 @@ def chamfer_distance(a: torch.Tensor, b: torch.Tensor, chunk: int = 1024) -> tor
     return _nearest_sq(a, b, chunk).mean(1) + _nearest_sq(b, a, chunk).mean(1)
 
 
-__all__ = ["knn", "gather_neighbours", "chamfer_distance"]
+def _fps_one(xyz: np.ndarray, n: int) -> np.ndarray:
+    """FPS over one cloud's (3, N) float32 coordinates (structure of arrays: 5x faster
+    than (N, 3) rows in numpy and torch alike) -> (n,) indices; with N < n, the FPS order
+    of all N repeated cyclically."""
+    N = xyz.shape[1]
+    if N < n:
+        return np.resize(_fps_one(xyz, N), n)
+    x, y, z = xyz
+    centroid = xyz.mean(1)
+    cur = int(((x - centroid[0]) ** 2 + (y - centroid[1]) ** 2 + (z - centroid[2]) ** 2).argmin())
+    out = np.empty(n, np.int64)
+    dist = np.full(xyz.shape[1], np.inf, np.float32)
+    for i in range(n):
+        out[i] = cur
+        np.minimum(dist, (x - x[cur]) ** 2 + (y - y[cur]) ** 2 + (z - z[cur]) ** 2, out=dist)
+        cur = int(dist.argmax())
+    return out
+
+
+@torch.no_grad()
+def farthest_point_sample(points: torch.Tensor, valid: torch.Tensor, n: int) -> torch.Tensor:
+    """Indices of n points chosen by farthest-point sampling among the valid ones.
+
+    points (B, N, 3), valid (B, N) bool -> (B, n) long. The first pick is each cloud's
+    valid point nearest its valid centroid (deterministic). A cloud with fewer than n
+    valid points repeats them in their FPS order; one with none gets index 0 throughout.
+    """
+    pts = points.detach().float().cpu().numpy()
+    ok = valid.detach().cpu().numpy()
+    out = np.zeros((len(pts), n), np.int64)
+    for b in range(len(pts)):
+        keep = np.flatnonzero(ok[b])
+        if len(keep):
+            out[b] = keep[_fps_one(np.ascontiguousarray(pts[b, keep].T), n)]
+    return torch.from_numpy(out).to(points.device)
+
+
+__all__ = ["knn", "gather_neighbours", "chamfer_distance", "farthest_point_sample"]

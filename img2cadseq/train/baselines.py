@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from ..config import ConfigError
-from ..models.image2points import image_features
+from ..models.image2points import image_batch, image_features, prepare_image
 from ..runs import IMAGE_FEATURES, RunLayout, load_image2points
 
 TRAINED_BASELINES = ("flat_codebook", "no_bridge")
@@ -41,7 +41,7 @@ def build_image_feature_bank(run: str | Path, data: str | Path, out: str | Path,
     """Like `align_stage.build_condition_bank`, with the ViT features of every rendered
     view of every model with tokens instead of point embeddings: out (ids, splits,
     z (n, V, C), sources ["view0", ...], condition "image_features")."""
-    from ..data.datasets import ImagePointDataset, image_tensor
+    from ..data.datasets import ImagePointDataset
     run = Path(run)
     i2p = load_image2points(run)
     with np.load(RunLayout(run).tokens_npz) as z:
@@ -57,7 +57,7 @@ def build_image_feature_bank(run: str | Path, data: str | Path, out: str | Path,
         views = [images.row(i) for i in rows[a:a + batch]]
         per_view = []
         for v in range(n_views):
-            img = torch.stack([image_tensor(r["images"][v]) for r in views])
+            img = image_batch([prepare_image(i2p.cfg, np.asarray(r["images"][v]))[0] for r in views], "cpu")
             per_view.append(image_features(i2p, img))
         feats = torch.stack(per_view, 1)  # (b, V, C)
         # a model without some view repeats its first real one there

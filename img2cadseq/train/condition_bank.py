@@ -52,8 +52,9 @@ import torch
 
 from ..atomic import replacing
 from ..config import ConfigError
-from ..data.datasets import PreparedDataset, image_tensor
+from ..data.datasets import PreparedDataset
 from ..models.alignment import AlignmentModel, embed_cloud
+from ..models.image2points import predict_images
 from ..runs import RunLayout, load_alignment
 from .config import BankResources
 
@@ -93,8 +94,8 @@ def _generator(seed: int, model_id: str, slot: int) -> torch.Generator:
 @torch.inference_mode()
 def embed_model(model: AlignmentModel, i2p, record: dict, draws: int, n_views: int, seed: int) -> np.ndarray:
     """One model's bank rows: record {"id", "points" (N, 3)[, "images" (V, H, W, 3) uint8,
-    "view_mask" (V,)]} -> z (draws + n_views, D) float32. `i2p`: images (B, 3, H, W) ->
-    clouds (B, N', 3), used when n_views > 0."""
+    "view_mask" (V,)]} -> z (draws + n_views, D) float32. `i2p`: the image -> points
+    model, used when n_views > 0 (each render framed as the product frames a photo)."""
     model_id = record["id"]
     cloud = torch.from_numpy(np.array(record["points"], np.float32))[None]  # (1, N, 3)
     z = [embed_cloud(model, cloud, _generator(seed, model_id, k))[0] for k in range(draws)]
@@ -104,8 +105,8 @@ def embed_model(model: AlignmentModel, i2p, record: dict, draws: int, n_views: i
             raise ValueError(f"{mask.shape[0] if mask.ndim else 0} views, the bank has {n_views}")
         valid = np.flatnonzero(mask)
         if len(valid):
-            predicted = i2p(torch.stack([image_tensor(record["images"][v]) for v in valid]))  # (V', N', 3)
-            by_view = dict(zip(valid.tolist(), predicted))
+            predicted, _ = predict_images(i2p, [np.asarray(record["images"][v]) for v in valid])  # (V', N', 3)
+            by_view = dict(zip(valid.tolist(), torch.from_numpy(predicted)))
         for v in range(n_views):
             z.append(embed_cloud(model, by_view[v][None], _generator(seed, model_id, draws + v))[0]
                      if mask[v] else z[0])

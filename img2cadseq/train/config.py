@@ -22,6 +22,7 @@ import typing
 from dataclasses import dataclass, field
 
 from ..config import ConfigError, checked_value, from_dict
+from ..data.augment import AugmentConfig
 from ..models.contrastive import ContrastiveConfig
 from ..models.diffusion import DiffusionConfig
 from ..models.image2points import ImageToPointsConfig, LoRAConfig
@@ -154,7 +155,8 @@ class ImageToPointsStageConfig:
     base_checkpoint: str = ""      # lora: default <run>/image2points_base/model.pt
     model: ImageToPointsConfig = field(default_factory=ImageToPointsConfig)
     lora: LoRAConfig = field(default_factory=LoRAConfig)
-    target_points: int = 2048      # ground-truth points in each Chamfer term
+    target_points: int = 2048      # global decoder: ground-truth points in each Chamfer term
+    augment: AugmentConfig = field(default_factory=AugmentConfig)  # dense decoder: the photo-like repaint
     schedule: TrainSchedule = field(default_factory=lambda: TrainSchedule(
         epochs=100, batch_size=64, lr=1e-4, warmup_steps=1000, checkpoint_every=2000))
     resources: TrainResources = field(default_factory=TrainResources)
@@ -249,7 +251,8 @@ def image2points_profile(name: str, mode: str = "base") -> ImageToPointsStageCon
     if name == "cpu":
         return ImageToPointsStageConfig(
             mode=mode, model=ImageToPointsConfig(image_size=128, patch_size=16, width=128, depth=4, heads=4,
-                                                 n_points=1024, n_queries=64, decoder_depth=2),
+                                                 n_points=1024, n_queries=64, decoder_depth=2, dense_size=64,
+                                                 dense_channels=16),
             target_points=1024,
             schedule=TrainSchedule(epochs=10**6, max_steps=800 if mode == "base" else 300, batch_size=16,
                                    lr=1e-3 if mode == "base" else 5e-4, warmup_steps=100,
@@ -257,7 +260,8 @@ def image2points_profile(name: str, mode: str = "base") -> ImageToPointsStageCon
             resources=TrainResources(**_CPU_RESOURCES))
     return ImageToPointsStageConfig(
         mode=mode, model=ImageToPointsConfig(image_size=32, patch_size=8, width=32, depth=2, heads=2,
-                                             n_points=128, n_queries=16, decoder_depth=1),
+                                             n_points=128, n_queries=16, decoder_depth=1, dense_size=16,
+                                             dense_channels=8),
         lora=LoRAConfig(r=4, alpha=8), target_points=128,
         schedule=TrainSchedule(epochs=10**6, max_steps=20, batch_size=8, lr=2e-3, warmup_steps=2,
                                checkpoint_every=10, log_every=5),

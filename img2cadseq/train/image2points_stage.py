@@ -9,8 +9,13 @@ Two modes (section 3.2 of the paper):
   <run>/image2points/model.pt. A user with their own pretrained backbone saves it with
   `image2points.save_checkpoint` and points `base_checkpoint` at it.
 
-Both measure the held-out Chamfer distance (val split, view 0) of the model they start
-from and of the one they end with, into metrics.json of the stage folder.
+The dense decoder (the default, `ImageToPointsConfig.decoder`) trains per cell on the
+ray-cast layers of the prepared data (`data.augment.training_view`: repainted like a
+photo, framed as every input is); the global one by Chamfer to the surface points.
+
+Both measure the held-out Chamfer distance (val split, view 0, framed without
+augmentation) of the model they start from and of the one they end with, into
+metrics.json of the stage folder.
 """
 from __future__ import annotations
 
@@ -23,8 +28,9 @@ import torch
 from torch.utils.data import DataLoader
 
 from ..config import ConfigError
-from ..data.datasets import ImagePointDataset
-from ..models.image2points import (ImageToPoints, ImageToPointsConfig, LoRAConfig, load_base_for_finetune,
+from ..data.augment import AugmentConfig
+from ..data.datasets import DenseViewDataset, ImagePointDataset
+from ..models.image2points import (ImageToPoints, ImageToPointsConfig, LoRAConfig, dense_loss, load_base_for_finetune,
                                    load_checkpoint, point_loss, save_checkpoint, trainable_parameter_names)
 from ..models.point_ops import chamfer_distance
 from ..runs import RunLayout
@@ -46,21 +52,40 @@ def build_model(config: dict) -> ImageToPoints:
     return load_base_for_finetune(config["base_checkpoint"], LoRAConfig(**config["lora"]))
 
 
+def _dataset(model_cfg: ImageToPointsConfig, data, split: str, view="random", augment: AugmentConfig | None = None):
+    if model_cfg.decoder == "dense":
+        return DenseViewDataset(data, split, model_cfg.image_size, model_cfg.dense_size, view=view, augment=augment)
+    return ImagePointDataset(data, split, view=view)
+
+
+_BATCH_KEYS = {"dense": ("image", "hit", "targets", "known", "points"), "global": ("image", "points")}
+
+
+def _collate(decoder: str):
+    keys = _BATCH_KEYS[decoder]
+    return lambda rows: {k: torch.stack([r[k] for r in rows]) for k in keys}
+
+
 def train_loop_per_worker(config: dict) -> None:
     import ray.train.torch
     rank, world, device = worker_setup(config)
     log = StageLog(config["stage_dir"], rank == 0)
     sched = config["schedule"]
-    data = ImagePointDataset(config["data"], "train", view="random")
-    loader = DataLoader(data, batch_size=sched["batch_size"], shuffle=True,
-                        drop_last=len(data) >= 2 * sched["batch_size"] * world,
-                        collate_fn=lambda rows: {k: torch.stack([r[k] for r in rows]) for k in ("image", "points")})
-    loader = ray.train.torch.prepare_data_loader(loader, move_to_device=False)
     model = build_model(config)
+    decoder = model.cfg.decoder
+    data = _dataset(model.cfg, config["data"], "train", augment=AugmentConfig(**config["augment"]))
+    loader = DataLoader(data, batch_size=sched["batch_size"], shuffle=True,
+                        drop_last=len(data) >= 2 * sched["batch_size"] * world, collate_fn=_collate(decoder))
+    loader = ray.train.torch.prepare_data_loader(loader, move_to_device=False)
     target_points = config["target_points"]
 
     def loss_fn(net, batch):
         image = batch["image"].to(device, non_blocking=True)
+        if decoder == "dense":
+            maps = net(image, maps=True)
+            gt = subsample(batch["points"].to(device, non_blocking=True), target_points)
+            terms = dense_loss(maps, batch["hit"].to(device), batch["targets"].to(device), gt, batch["known"].to(device))
+            return terms, len(image)
         gt = subsample(batch["points"].to(device, non_blocking=True), target_points)
         pred = net(image)
         return {"loss": point_loss(pred.float(), gt)}, len(image)
@@ -72,9 +97,9 @@ def train_loop_per_worker(config: dict) -> None:
 def heldout_chamfer(model: ImageToPoints, data: str | Path, split: str = "val", batch_size: int = 32,
                     max_models: int = 256) -> float | None:
     """Mean Chamfer distance (squared, sum of the two means) between predicted and
-    ground-truth points on view 0 of up to max_models models of `split`; None when the
-    split is empty."""
-    ds = ImagePointDataset(data, split, view=0)
+    ground-truth points on view 0 of up to max_models models of `split` (framed, not
+    augmented, for the dense model); None when the split is empty."""
+    ds = _dataset(model.cfg, data, split, view=0)
     n = min(len(ds), max_models)
     if n == 0:
         return None
@@ -111,7 +136,7 @@ def train_image2points(cfg: ImageToPointsStageConfig, log=print) -> dict:
                    "base_checkpoint": cfg.base_checkpoint, "model": dataclasses.asdict(cfg.model),
                    "lora": dataclasses.asdict(cfg.lora), "target_points": cfg.target_points,
                    "schedule": dataclasses.asdict(cfg.schedule), "resources": dataclasses.asdict(cfg.resources),
-                   "amp": cfg.amp}
+                   "augment": dataclasses.asdict(cfg.augment), "amp": cfg.amp}
     start = _start_model(cfg)
     before = heldout_chamfer(start, cfg.data)
     log(f"image2points ({cfg.mode}): {len(ImagePointDataset(cfg.data, 'train'))} training models, "

@@ -1,0 +1,141 @@
+"""The dense image -> points model: per-cell ray layers, its loss, the cloud it gives, LoRA and
+checkpoints (img2cadseq/models/image2points.py, decoder "dense")."""
+import numpy as np
+import pytest
+import torch
+
+from img2cadseq.models.image2points import (ImageToPoints, ImageToPointsConfig, LoRAConfig, add_lora, dense_loss,
+                                            load_checkpoint, maps_to_points, predict_images, save_checkpoint,
+                                            trainable_parameter_names)
+
+TINY = dict(image_size=32, patch_size=8, width=32, depth=2, heads=2, n_points=64, n_queries=16, dense_size=16,
+            dense_channels=8)
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def tiny(seed=0, **kw) -> ImageToPoints:
+    torch.manual_seed(seed)
+    return ImageToPoints(ImageToPointsConfig(**{**TINY, **kw})).eval()
+
+
+def test_shapes_and_the_cloud():
+    model = tiny()
+    x = torch.rand(3, 3, 32, 32)
+    maps = model(x, maps=True)
+    assert maps["logits"].shape == (3, 16, 16) and maps["layers"].shape == (3, 2, 16, 16, 3)
+    cloud = model(x)
+    assert cloud.shape == (3, 64, 3)
+    # every output point is one of the layers of a foreground cell
+    fg = maps["logits"] > 0
+    for b in range(3):
+        allowed = maps["layers"][b][:, fg[b]].reshape(-1, 3)
+        if len(allowed):
+            assert torch.cdist(cloud[b], allowed).min(1).values.max() < 1e-3  # cdist rounds
+
+
+def test_config_checks_the_grid():
+    with pytest.raises(ValueError, match="power of 2"):
+        ImageToPointsConfig(**{**TINY, "dense_size": 24})
+    with pytest.raises(ValueError, match="decoder must be"):
+        ImageToPointsConfig(**{**TINY, "decoder": "nope"})
+
+
+def test_maps_to_points_known_answer():
+    """Two foreground cells, 2 layers: 4 candidate points, sampled 8 times -> each twice."""
+    logits = torch.full((1, 4, 4), -5.0)
+    logits[0, 1, 2] = logits[0, 3, 0] = 5.0
+    layers = torch.zeros(1, 2, 4, 4, 3)
+    layers[0, 0, 1, 2] = torch.tensor([1.0, 0, 0])
+    layers[0, 1, 1, 2] = torch.tensor([-1.0, 0, 0])
+    layers[0, 0, 3, 0] = torch.tensor([0, 1.0, 0])
+    layers[0, 1, 3, 0] = torch.tensor([0, -1.0, 0])
+    pts = maps_to_points({"logits": logits, "layers": layers}, 8)[0]
+    uniq, counts = torch.unique(pts, dim=0, return_counts=True)
+    assert len(uniq) == 4 and (counts == 2).all()
+    # no foreground at all: the most probable cell still gives a cloud
+    logits[:] = -5.0
+    logits[0, 3, 0] = -1.0
+    pts = maps_to_points({"logits": logits, "layers": layers}, 8)[0]
+    assert {tuple(p) for p in pts.tolist()} == {(0.0, 1.0, 0.0), (0.0, -1.0, 0.0)}
+
+
+def test_dense_loss_known_answer():
+    hit = torch.zeros(2, 4, 4, dtype=torch.bool)
+    hit[:, :2] = True
+    targets = torch.rand(2, 2, 4, 4, 3)
+    surface = targets[:, :, :2].reshape(2, -1, 3)  # the surface is exactly the hit cells' layers
+    perfect = {"logits": torch.where(hit, 30.0, -30.0), "layers": targets.clone()}
+    out = dense_loss(perfect, hit, targets, surface)
+    assert out["mask"] < 1e-6 and out["cells"] < 1e-6 and out["chamfer"] < 1e-3  # cdist rounds near 0
+    shift = torch.tensor([0.1, -0.2, 0.0])
+    off = {"logits": perfect["logits"], "layers": targets + shift}
+    assert dense_loss(off, hit, targets, surface)["cells"].item() == pytest.approx(0.3, abs=1e-5)  # L1 over xyz
+    # a set loss: the same points in other cells (a symmetric part's other pose) cost nothing
+    swapped = {"logits": perfect["logits"], "layers": targets.flip(1).clone()}
+    swapped_out = dense_loss(swapped, hit, targets, surface)
+    assert swapped_out["chamfer"] < 1e-3 and swapped_out["cells"] > 0.1
+    # a row without targets (a photo without a camera) does not count
+    known = torch.tensor([True, False])
+    bad = {"logits": perfect["logits"].clone(), "layers": off["layers"].clone()}
+    bad["layers"][0] = targets[0]
+    assert dense_loss(bad, hit, targets, surface, known)["cells"] < 1e-6
+    assert dense_loss(bad, hit, targets, surface, torch.tensor([False, False]))["loss"] == 0
+
+
+def test_lora_lands_in_the_backbone_only():
+    model = add_lora(tiny(), LoRAConfig(r=2))
+    names = trainable_parameter_names(model)
+    lora = [n for n in names if "lora_" in n]
+    assert lora and all(n.startswith("backbone.") and ("q_proj" in n or "v_proj" in n) for n in lora)
+    assert any(n.startswith("decoder.") for n in names)  # train_decoder: the dense decoder trains too
+    assert not any("lora_" in n for n, _ in model.decoder.named_parameters())
+
+
+def test_a_few_steps_fit_one_view():
+    model = tiny().train()
+    x = torch.rand(2, 3, 32, 32)
+    hit = torch.zeros(2, 16, 16, dtype=torch.bool)
+    hit[:, 4:12, 4:12] = True
+    targets = torch.rand(2, 2, 16, 16, 3) - 0.5
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(40):
+        loss = dense_loss(model(x, maps=True), hit, targets, targets[:, :, 4:12, 4:12].reshape(2, -1, 3))["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.6 * losses[0]
+
+
+def test_checkpoints_keep_the_decoder(tmp_path):
+    model = tiny(seed=3)
+    save_checkpoint(tmp_path / "m.pt", model, model.cfg)
+    back, cfg, _, _ = load_checkpoint(tmp_path / "m.pt")
+    assert cfg.decoder == "dense" and cfg.framing
+    x = torch.rand(1, 3, 32, 32)
+    assert torch.allclose(back(x, maps=True)["layers"], model(x, maps=True)["layers"])
+
+
+def test_a_checkpoint_from_before_the_dense_decoder_loads_as_global(tmp_path):
+    cfg = ImageToPointsConfig(**{**TINY, "decoder": "global", "framing": False})
+    model = ImageToPoints(cfg)
+    save_checkpoint(tmp_path / "old.pt", model, cfg)
+    ckpt = torch.load(tmp_path / "old.pt", weights_only=True)
+    for key in ("decoder", "dense_size", "dense_channels", "framing"):
+        del ckpt["config"][key]  # what a file written before them holds
+    torch.save(ckpt, tmp_path / "old.pt")
+    back, cfg, _, _ = load_checkpoint(tmp_path / "old.pt")
+    assert cfg.decoder == "global" and not cfg.framing
+    assert back(torch.rand(1, 3, 32, 32)).shape == (1, 64, 3)
+
+
+def test_predict_images_frames_pictures_of_any_size():
+    model = tiny()
+    white = np.full((50, 70, 3), 255, np.uint8)
+    part = white.copy()
+    part[10:30, 20:45] = 90
+    clouds, framings = predict_images(model, [part, white])
+    assert clouds.shape == (2, 64, 3)
+    assert framings[0].framed and not framings[1].framed and "framing skipped" in framings[1].warning
