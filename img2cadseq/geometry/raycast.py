@@ -7,8 +7,8 @@ centre), the distance along the ray from the camera centre to the first surface 
 are then `origin + depth * direction` in the world (normalised part) frame, the frame of
 the cameras in `geometry.render`.
 
-Rays are cast with trimesh's ray queries, on Embree (embreex) where it is installed, the
-pure-numpy intersector otherwise (slower, same answers).
+Rays are cast with trimesh's ray queries, on Embree (embreex, a dependency of the
+package; trimesh's pure-numpy fallback would need rtree).
 """
 from __future__ import annotations
 
