@@ -70,16 +70,21 @@ def test_dense_loss_known_answer():
     assert out["mask"] < 1e-6 and out["cells"] < 1e-6 and out["chamfer"] < 1e-3  # cdist rounds near 0
     shift = torch.tensor([0.1, -0.2, 0.0])
     off = {"logits": perfect["logits"], "layers": targets + shift}
-    assert dense_loss(off, hit, targets, surface)["cells"].item() == pytest.approx(0.3, abs=1e-5)  # L1 over xyz
-    # a set loss: the same points in other cells (a symmetric part's other pose) cost nothing
+    cells = dense_loss(off, hit, targets, surface)["cells"].item()
+    assert 0.05 < cells <= 0.3 + 1e-5  # L1 summed over xyz; no pose does better than by a little
+    # a symmetric pose (a quarter turn about z) costs nothing per cell: the Chamfer tells it apart
+    quarter = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    turned = {"logits": perfect["logits"], "layers": targets @ quarter.T}
+    turned_out = dense_loss(turned, hit, targets, surface)
+    assert turned_out["cells"] < 1e-5 and turned_out["chamfer"] > 0.05
+    # a set loss: the same points in other cells cost no Chamfer
     swapped = {"logits": perfect["logits"], "layers": targets.flip(1).clone()}
-    swapped_out = dense_loss(swapped, hit, targets, surface)
-    assert swapped_out["chamfer"] < 1e-3 and swapped_out["cells"] > 0.1
+    assert dense_loss(swapped, hit, targets, surface)["chamfer"] < 1e-3
     # a row without targets (a photo without a camera) does not count
     known = torch.tensor([True, False])
     bad = {"logits": perfect["logits"].clone(), "layers": off["layers"].clone()}
     bad["layers"][0] = targets[0]
-    assert dense_loss(bad, hit, targets, surface, known)["cells"] < 1e-6
+    assert dense_loss(bad, hit, targets, surface, known)["cells"] < 1e-5
     assert dense_loss(bad, hit, targets, surface, torch.tensor([False, False]))["loss"] == 0
 
 
@@ -139,3 +144,13 @@ def test_predict_images_frames_pictures_of_any_size():
     clouds, framings = predict_images(model, [part, white])
     assert clouds.shape == (2, 64, 3)
     assert framings[0].framed and not framings[1].framed and "framing skipped" in framings[1].warning
+
+
+def test_part_symmetries_are_distinct_orthogonal_poses_about_z():
+    from img2cadseq.models.image2points import part_symmetries
+    sym = part_symmetries()
+    assert sym.shape == (48, 3, 3)
+    assert torch.allclose(sym @ sym.transpose(1, 2), torch.eye(3).expand(48, 3, 3), atol=1e-6)
+    assert torch.allclose(sym[0], torch.eye(3))
+    assert len({tuple(m.round(decimals=4).flatten().tolist()) for m in sym}) == 48
+    assert torch.allclose(sym[:, 2, :2], torch.zeros(48, 2))  # z stays on z

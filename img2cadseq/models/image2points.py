@@ -37,6 +37,8 @@ LoRA re-injects the adapters first so the state-dict keys (`...q_proj.base_layer
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -336,43 +338,62 @@ def _masked_chamfer(pred: torch.Tensor, valid: torch.Tensor, gt: torch.Tensor) -
     return to_gt + to_pred
 
 
+@functools.lru_cache(maxsize=4)
+def part_symmetries(steps: int = 12) -> torch.Tensor:
+    """(4 steps, 3, 3): rotations about the part's z axis by multiples of 360/steps degrees,
+    each also mirrored in x, and in z: the poses a sketch-and-extrude part (its sketches in
+    the xy plane, extruded along z) may be indistinguishable in, from one view."""
+    mats = []
+    for k in range(steps):
+        a = 2 * math.pi * k / steps
+        rot = torch.tensor([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        for mx in (1.0, -1.0):
+            for mz in (1.0, -1.0):
+                mats.append(rot @ torch.diag(torch.tensor([mx, 1.0, mz])))
+    return torch.stack(mats)
+
+
 def dense_loss(maps: dict[str, torch.Tensor], hit: torch.Tensor, targets: torch.Tensor, points: torch.Tensor,
-               known: torch.Tensor | None = None, max_points: int = 1024, cell_weight: float = 0.2,
+               known: torch.Tensor | None = None, max_points: int = 1024,
                generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
     """Loss of dense maps against ray-cast targets at the decoder's grid.
 
     maps: `DenseDecoder` output; hit (B, G, G) bool (a ray hit the part); targets
     (B, N_LAYERS, G, G, 3) part-frame points; points (B, M, 3) the part's surface
     samples; known (B,) bool: the rows that have targets (a photo without a camera has
-    none). -> {"loss", "mask", "chamfer", "cells"}:
+    none). -> {"loss", "mask", "cells", "chamfer"}, loss = mask + cells + chamfer:
     - mask: binary cross-entropy of the foreground;
-    - chamfer: the layers of the hit cells (up to max_points of them, at random) against
-      the surface points, two-sided, unsquared. A set loss, so a symmetric part may come
-      out in any of its equivalent poses;
-    - cells: the mean L1 distance of each hit cell's layers to its own targets, weighted
-      by cell_weight: per cell it would pull a symmetric part's ambiguous coordinates to
-      their middle, so it only steadies the start.
+    - cells: the mean L1 distance (summed over xyz) of the hit cells' layers (up to
+      max_points of them, at random) to their own targets, in the best of the poses of `part_symmetries` per row: one view cannot tell
+      a flange's or a plate's symmetric poses apart, and a plain per-cell loss pulls such
+      coordinates to their middle (measured: it stalled at the error of the centre);
+    - chamfer: the same layers against the surface points, two-sided, unsquared: it picks, among those poses, the ones the
+      part really has.
     """
     known = torch.ones(hit.shape[0], dtype=torch.bool, device=hit.device) if known is None else known
     zero = maps["logits"].sum() * 0.0
     if not known.any():
-        return {"loss": zero, "mask": zero, "chamfer": zero, "cells": zero}
+        return {"loss": zero, "mask": zero, "cells": zero, "chamfer": zero}
     logits, layers = maps["logits"][known].float(), maps["layers"][known].float()
     hit, targets, points = hit[known], targets[known], points[known].float()
     mask = F.binary_cross_entropy_with_logits(logits, hit.float())
     B, L = layers.shape[:2]
     on = hit[:, None].expand(-1, L, -1, -1)
     if not on.any():
-        return {"loss": mask, "mask": mask, "chamfer": zero, "cells": zero}
-    cells = (layers - targets).abs().sum(-1)[on].mean()
-    flat, valid = layers.reshape(B, -1, 3), on.reshape(B, -1)
+        return {"loss": mask, "mask": mask, "cells": zero, "chamfer": zero}
+    flat, valid, goal = layers.reshape(B, -1, 3), on.reshape(B, -1), targets.reshape(B, -1, 3)
     if flat.shape[1] > max_points:  # a random subset, the valid cells first
         noise = torch.rand(valid.shape, device=valid.device, generator=generator)
         keep = (noise - valid.float()).argsort(1)[:, :max_points]
-        flat, valid = flat.gather(1, keep[..., None].expand(-1, -1, 3)), valid.gather(1, keep)
+        index = keep[..., None].expand(-1, -1, 3)
+        flat, valid, goal = flat.gather(1, index), valid.gather(1, keep), goal.gather(1, index)
+    posed = torch.einsum("bnj,sij->bsni", goal, part_symmetries().to(layers))  # every target in every pose
+    err = (flat[:, None] - posed).abs().sum(-1)  # (B, S, N)
+    per_pose = (err * valid[:, None]).sum(-1) / valid.sum(-1, keepdim=True).clamp_min(1)
     rows = valid.any(1)
+    cells = per_pose.min(1).values[rows].mean()
     chamfer = _masked_chamfer(flat[rows], valid[rows], points[rows]).mean()
-    return {"loss": mask + chamfer + cell_weight * cells, "mask": mask, "chamfer": chamfer, "cells": cells}
+    return {"loss": mask + cells + chamfer, "mask": mask, "cells": cells, "chamfer": chamfer}
 
 
 class ImageToPoints(nn.Module):
@@ -621,7 +642,7 @@ def load_base_for_finetune(path: str | Path, lora: LoRAConfig, backbone: nn.Modu
 
 
 __all__ = ["ImageToPointsConfig", "LoRAConfig", "ImageEncoder", "PointDecoder", "DenseDecoder", "ImageToPoints",
-           "point_loss", "dense_loss", "maps_to_points", "DECODERS", "N_LAYERS",
+           "point_loss", "dense_loss", "part_symmetries", "maps_to_points", "DECODERS", "N_LAYERS",
            "add_lora", "has_lora", "merge_lora", "lora_state_dict", "trainable_parameter_names",
            "save_checkpoint", "load_checkpoint", "load_base_for_finetune", "image_features", "prepare_image",
            "image_batch", "predict_images", "fuse_clouds"]

@@ -49,8 +49,11 @@ function showResult(item, file) {
                  el("a", { href: item.files.json, download: "" }, "DeepCAD JSON"),
                  el("a", { href: item.files.cadquery, download: "" }, "CadQuery script"),
                  el("a", { href: item.files.mesh, download: "" }, "STL mesh"),
+                 el("a", { href: item.files.points, download: "" }, "point cloud (PLY)"),
                  el("a", { href: item.files.sheet, target: "_blank" }, "all candidates"));
     links.append(el("span", {}, `units: ${item.units}`));
+    const skipped = (item.framing || []).filter((f) => f.warning);
+    if (skipped.length) links.append(el("span", { class: "warning" }, skipped[0].warning));
   } else {
     links.append("no valid candidate" + (item.export_error ? `: ${item.export_error}` : ""));
   }
