@@ -26,8 +26,9 @@ def test_shapes_and_the_cloud():
     assert maps["logits"].shape == (3, 16, 16) and maps["layers"].shape == (3, 2, 16, 16, 3)
     cloud = model(x)
     assert cloud.shape == (3, 64, 3)
-    # every output point is one of the layers of a foreground cell
-    fg = maps["logits"] > 0
+    # every output point is a layer of a foreground cell, or of the 64 / 2 most probable ones
+    kth = maps["logits"].flatten(1).topk(32, dim=1).values[:, -1]
+    fg = (maps["logits"] > 0) | (maps["logits"] >= kth[:, None, None])
     for b in range(3):
         allowed = maps["layers"][b][:, fg[b]].reshape(-1, 3)
         if len(allowed):
@@ -42,22 +43,27 @@ def test_config_checks_the_grid():
 
 
 def test_maps_to_points_known_answer():
-    """Two foreground cells, 2 layers: 4 candidate points, sampled 8 times -> each twice."""
+    """Two foreground cells, 2 layers: 4 candidate points; 8 asked -> each twice."""
     logits = torch.full((1, 4, 4), -5.0)
     logits[0, 1, 2] = logits[0, 3, 0] = 5.0
+    logits[0, 0, 0] = -1.0  # the most probable background cell
     layers = torch.zeros(1, 2, 4, 4, 3)
     layers[0, 0, 1, 2] = torch.tensor([1.0, 0, 0])
     layers[0, 1, 1, 2] = torch.tensor([-1.0, 0, 0])
     layers[0, 0, 3, 0] = torch.tensor([0, 1.0, 0])
     layers[0, 1, 3, 0] = torch.tensor([0, -1.0, 0])
+    layers[0, :, 0, 0] = torch.tensor([0, 0, 1.0])
+    pts = maps_to_points({"logits": logits, "layers": layers}, 4)[0]
+    assert {tuple(p) for p in pts.tolist()} == {(1.0, 0, 0), (-1.0, 0, 0), (0, 1.0, 0), (0, -1.0, 0)}
+    # 8 points need 4 cells: the two foreground ones and the two most probable others
     pts = maps_to_points({"logits": logits, "layers": layers}, 8)[0]
     uniq, counts = torch.unique(pts, dim=0, return_counts=True)
-    assert len(uniq) == 4 and (counts == 2).all()
-    # no foreground at all: the most probable cell still gives a cloud
+    assert (0.0, 0.0, 1.0) in {tuple(p) for p in uniq.tolist()} and counts.sum() == 8
+    # no foreground at all: the most probable cells still give distinct points
     logits[:] = -5.0
-    logits[0, 3, 0] = -1.0
-    pts = maps_to_points({"logits": logits, "layers": layers}, 8)[0]
-    assert {tuple(p) for p in pts.tolist()} == {(0.0, 1.0, 0.0), (0.0, -1.0, 0.0)}
+    logits[0, 3, 0], logits[0, 1, 2] = -1.0, -2.0
+    pts = maps_to_points({"logits": logits, "layers": layers}, 4)[0]
+    assert {tuple(p) for p in pts.tolist()} == {(1.0, 0, 0), (-1.0, 0, 0), (0, 1.0, 0), (0, -1.0, 0)}
 
 
 def test_dense_loss_known_answer():

@@ -311,19 +311,20 @@ class DenseDecoder(nn.Module):
 @torch.no_grad()
 def maps_to_points(maps: dict[str, torch.Tensor], n_points: int) -> torch.Tensor:
     """Dense maps (`DenseDecoder`) -> (B, n_points, 3): every layer of the cells whose
-    foreground probability is over 1/2, farthest-point resampled. A map with no
-    foreground cell falls back to its single most probable cell."""
+    foreground probability is over 1/2, farthest-point resampled. A map with fewer such
+    cells than n_points / N_LAYERS takes its most probable cells up to that many, so that
+    an unsure model still gives a cloud of distinct points, not a few repeated ones."""
     logits, layers = maps["logits"], maps["layers"]
     B, L = layers.shape[:2]
-    fg = logits > 0
-    none = ~fg.flatten(1).any(1)
-    if none.any():
-        best = logits.flatten(1).argmax(1)
-        flat = fg.flatten(1).clone()
-        flat[none, best[none]] = True
-        fg = flat.view_as(fg)
-    pts = layers.reshape(B, -1, 3).float()
-    valid = fg[:, None].expand(-1, L, -1, -1).reshape(B, -1)
+    flat = logits.flatten(1)
+    fg = flat > 0
+    least = min(flat.shape[1], -(-n_points // L))
+    short = fg.sum(1) < least
+    if short.any():
+        top = flat[short].topk(least, dim=1).indices
+        fg[short] = fg[short].scatter(1, top, True)
+    pts = layers.reshape(B, L, -1, 3).reshape(B, -1, 3).float()
+    valid = fg[:, None].expand(-1, L, -1).reshape(B, -1)
     idx = farthest_point_sample(pts, valid, n_points)
     return pts.gather(1, idx[..., None].expand(-1, -1, 3))
 
