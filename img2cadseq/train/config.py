@@ -155,7 +155,7 @@ class ImageToPointsStageConfig:
     base_checkpoint: str = ""      # lora: default <run>/image2points_base/model.pt
     model: ImageToPointsConfig = field(default_factory=ImageToPointsConfig)
     lora: LoRAConfig = field(default_factory=LoRAConfig)
-    target_points: int = 2048      # global decoder: ground-truth points in each Chamfer term
+    target_points: int = 2048      # ground-truth surface points in each Chamfer term
     augment: AugmentConfig = field(default_factory=AugmentConfig)  # dense decoder: the photo-like repaint
     schedule: TrainSchedule = field(default_factory=lambda: TrainSchedule(
         epochs=100, batch_size=64, lr=1e-4, warmup_steps=1000, checkpoint_every=2000))

@@ -81,14 +81,12 @@ def train_loop_per_worker(config: dict) -> None:
 
     def loss_fn(net, batch):
         image = batch["image"].to(device, non_blocking=True)
+        gt = subsample(batch["points"].to(device, non_blocking=True), target_points)
         if decoder == "dense":
             maps = net(image, maps=True)
-            gt = subsample(batch["points"].to(device, non_blocking=True), target_points)
-            terms = dense_loss(maps, batch["hit"].to(device), batch["targets"].to(device), gt, batch["known"].to(device))
-            return terms, len(image)
-        gt = subsample(batch["points"].to(device, non_blocking=True), target_points)
-        pred = net(image)
-        return {"loss": point_loss(pred.float(), gt)}, len(image)
+            return dense_loss(maps, batch["hit"].to(device), batch["targets"].to(device), gt,
+                              batch["known"].to(device)), len(image)
+        return {"loss": point_loss(net(image).float(), gt)}, len(image)
 
     fit_module(config, model, loader, loss_fn, rank=rank, world=world, device=device, log=log)
 
