@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..geometry.framing import crop_square, jittered_box, part_box, to_tensor
+from ..geometry.framing import Box, border_colour, crop_square, jittered_box, part_box, to_tensor
 from ..geometry.raycast import layer_points
 
 BACKGROUNDS = ("flat", "gradient", "noise")
@@ -110,13 +110,6 @@ def repaint(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator, cfg: 
     return out
 
 
-def border_colour(image: np.ndarray) -> torch.Tensor:
-    """(3,) float in [0, 1]: the median colour of an image's outermost pixels (the fill
-    outside a crop, as `geometry.framing.frame_image` uses)."""
-    edge = np.concatenate([image[0], image[-1], image[:, 0], image[:, -1]]).reshape(-1, 3)
-    return torch.from_numpy(np.median(edge, axis=0).astype(np.float32)) / 255.0
-
-
 def training_view(image: np.ndarray, depth: np.ndarray | None, intrinsics: np.ndarray, extrinsics: np.ndarray,
                   input_size: int, grid: int, rng: np.random.Generator,
                   augment: AugmentConfig | None = None) -> dict[str, torch.Tensor]:
@@ -137,9 +130,9 @@ def training_view(image: np.ndarray, depth: np.ndarray | None, intrinsics: np.nd
         if augment is not None:
             box = jittered_box(box, rng, augment.box_scale, augment.box_shift)
     else:
-        from ..geometry.framing import Box
         box = Box(S / 2.0, S / 2.0, float(S))
-    x = crop_square(to_tensor(image), box, input_size, outside=border_colour(image))
+    outside = torch.tensor(border_colour(image), dtype=torch.float32) / 255.0  # as frame_image fills it
+    x = crop_square(to_tensor(image), box, input_size, outside=outside)
     L = 0 if depth is None else len(depth)
     if not has_camera:
         return {"image": x, "hit": torch.zeros(grid, grid, dtype=torch.bool),
@@ -176,5 +169,5 @@ def composite(render: np.ndarray, rng: np.random.Generator, canvas: int = 448, s
     return (_jpeg(out, jpeg_quality) if jpeg_quality else out), box
 
 
-__all__ = ["AugmentConfig", "BACKGROUNDS", "render_mask", "random_background", "repaint", "border_colour",
-           "training_view", "composite"]
+__all__ = ["AugmentConfig", "BACKGROUNDS", "render_mask", "random_background", "repaint", "training_view",
+           "composite"]

@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from ..config import ConfigError
+from .augment import training_view
 from .shards import ShardFile
 
 
@@ -160,7 +162,6 @@ class ImagePointDataset(PreparedDataset):
 
 def require_layers(root: str | Path, manifest: dict) -> None:
     """A one-line error for a data folder prepared before the dense targets existed."""
-    from ..config import ConfigError
     if not manifest.get("record_config", {}).get("layer_size"):
         raise ConfigError(f"{root}: prepared without the per-pixel ray layers the dense image -> points model "
                           f"trains on; re-run img2cadseq data prepare into a new folder")
@@ -184,7 +185,6 @@ class DenseViewDataset(PreparedDataset):
         self.image_size = int(self.manifest["record_config"]["image_size"])
 
     def __getitem__(self, i: int) -> dict:
-        from .augment import training_view
         r = self.row(i)
         valid = np.flatnonzero(r["view_mask"])
         if not len(valid):

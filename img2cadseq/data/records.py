@@ -163,7 +163,7 @@ def _layer_depth(record: dict, tess, cfg: RecordConfig) -> np.ndarray:
     """(V, N_LAYERS, G, G) front/back ray-hit distances of each rendered view (zeros for a
     view without a camera: photos, or rendering off)."""
     from ..geometry.raycast import N_LAYERS, ray_layers
-    from ..geometry.render import Camera
+    from ..geometry.render import Camera  # VTK: only the processes that build records load it
     v, g = cfg.n_views, cfg.layer_size
     depth = np.zeros((v, N_LAYERS, g, g), np.float32)
     angles = record["camera_angles"]

@@ -173,16 +173,25 @@ def to_uint8(x: torch.Tensor) -> np.ndarray:
     return (x.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).permute(1, 2, 0).numpy()
 
 
+def border_colour(image: np.ndarray) -> tuple[int, int, int]:
+    """The median colour of an (H, W, 3) uint8 picture's border band: what fills the
+    outside of a crop or the padding to a square."""
+    H, W, _ = image.shape
+    band = max(2, int(round(_BAND * min(H, W))))
+    edge = np.concatenate([image[:band].reshape(-1, 3), image[-band:].reshape(-1, 3),
+                           image[:, :band].reshape(-1, 3), image[:, -band:].reshape(-1, 3)])
+    return tuple(int(v) for v in np.median(edge, axis=0))
+
+
 def resize_square(image: np.ndarray, size: int) -> np.ndarray:
-    """(H, W, 3) uint8 -> (size, size, 3) uint8: padded to a square with its border's
-    median colour (when it is not one), then resized (Lanczos)."""
+    """(H, W, 3) uint8 -> (size, size, 3) uint8: padded to a square with its
+    `border_colour` (when it is not one), then resized (Lanczos)."""
     from PIL import Image
     image = np.asarray(image, np.uint8)
     H, W, _ = image.shape
     if H != W:
-        edge = np.concatenate([image[0], image[-1], image[:, 0], image[:, -1]]).reshape(-1, 3)
         square = np.empty((max(H, W), max(H, W), 3), np.uint8)
-        square[:] = np.median(edge, axis=0).astype(np.uint8)
+        square[:] = border_colour(image)
         top, left = (max(H, W) - H) // 2, (max(H, W) - W) // 2
         square[top:top + H, left:left + W] = image
         image = square
@@ -196,10 +205,7 @@ def frame_image(image: np.ndarray, size: int) -> tuple[np.ndarray, Framing]:
     inputs are, what was done). With no part found the whole image is resized instead
     (padded to a square with its border colour), and the Framing says why."""
     H, W, _ = image.shape
-    band = max(2, int(round(_BAND * min(H, W))))
-    edge = np.concatenate([image[:band].reshape(-1, 3), image[-band:].reshape(-1, 3),
-                           image[:, :band].reshape(-1, 3), image[:, -band:].reshape(-1, 3)])
-    colour = tuple(int(v) for v in np.median(edge, axis=0))
+    colour = border_colour(image)
     mask, why = foreground_mask(image)
     if why is None:
         box = part_box(mask)
@@ -219,4 +225,4 @@ def frame_image(image: np.ndarray, size: int) -> tuple[np.ndarray, Framing]:
 
 
 __all__ = ["FILL", "Box", "Framing", "part_box", "jittered_box", "crop_square", "foreground_mask",
-           "frame_image", "resize_square", "to_tensor", "to_uint8"]
+           "frame_image", "resize_square", "border_colour", "to_tensor", "to_uint8"]
