@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..geometry.framing import Box, border_colour, crop_square, jittered_box, part_box, to_tensor
+from ..geometry.framing import Box, border_colour, crop_square, jittered_box, mask_bounds, part_box, to_tensor
 from ..geometry.raycast import layer_points
 
 BACKGROUNDS = ("flat", "gradient", "noise")
@@ -164,8 +164,8 @@ def composite(render: np.ndarray, rng: np.random.Generator, canvas: int = 448, s
     region = out[y0:y0 + side, x0:x0 + side]
     out[y0:y0 + side, x0:x0 + side] = alpha * small + (1 - alpha) * region
     out = (np.clip(out, 0, 255) + 0.5).astype(np.uint8)
-    rows, cols = np.flatnonzero((small_mask > 0.5).any(1)), np.flatnonzero((small_mask > 0.5).any(0))
-    box = (x0 + int(cols[0]), y0 + int(rows[0]), x0 + int(cols[-1]) + 1, y0 + int(rows[-1]) + 1)
+    bx0, by0, bx1, by1 = mask_bounds(small_mask > 0.5)
+    box = (x0 + bx0, y0 + by0, x0 + bx1, y0 + by1)
     return (_jpeg(out, jpeg_quality) if jpeg_quality else out), box
 
 

@@ -53,11 +53,16 @@ class Framing:
         return d
 
 
+def mask_bounds(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """x0, y0, x1, y1 (exclusive) of a non-empty (H, W) bool mask's bounding box."""
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    return int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1
+
+
 def part_box(mask: np.ndarray, fill: float = FILL) -> Box:
     """The crop that frames a foreground mask (H, W) bool: centred on its bounding box,
     the box's longer side `fill` of the crop's side."""
-    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
-    x0, x1, y0, y1 = cols[0], cols[-1] + 1, rows[0], rows[-1] + 1
+    x0, y0, x1, y1 = mask_bounds(mask)
     return Box((x0 + x1) / 2.0, (y0 + y1) / 2.0, max(x1 - x0, y1 - y0) / fill)
 
 
@@ -209,9 +214,7 @@ def frame_image(image: np.ndarray, size: int) -> tuple[np.ndarray, Framing]:
     mask, why = foreground_mask(image)
     if why is None:
         box = part_box(mask)
-        rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
-        found = (int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1)
-        framing = Framing(True, box, found, colour)
+        framing = Framing(True, box, mask_bounds(mask), colour)
     else:
         box = Box(W / 2.0, H / 2.0, float(max(W, H)))
         framing = Framing(False, box, None, colour, warning=f"framing skipped: {why}")
@@ -224,5 +227,5 @@ def frame_image(image: np.ndarray, size: int) -> tuple[np.ndarray, Framing]:
     return to_uint8(out), framing
 
 
-__all__ = ["FILL", "Box", "Framing", "part_box", "jittered_box", "crop_square", "foreground_mask",
+__all__ = ["FILL", "Box", "Framing", "mask_bounds", "part_box", "jittered_box", "crop_square", "foreground_mask",
            "frame_image", "resize_square", "border_colour", "to_tensor", "to_uint8"]

@@ -18,7 +18,8 @@ attention Query and Value projections. No pretrained backbone ships with this pr
       (NOCS-style: the frame of the codebooks and the alignment). The cloud is the union
       of the foreground cells' layers, farthest-point resampled to n_points. Trained
       against ray-cast targets (`geometry.raycast`, stored by `data prepare`): the
-      foreground per cell, the layers as a set against the surface (`dense_loss`).
+      foreground and the layers per cell (in the best of the part's symmetric poses),
+      and the layers as a set against the surface (`dense_loss`).
     - "global" (`PointDecoder`, the earlier model, kept for comparison): learned point
       queries that self-attend and cross-attend to the tokens, each query emitting
       n_points // n_queries unconstrained xyz points, trained by Chamfer.
@@ -49,6 +50,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..geometry.framing import Framing, frame_image, resize_square, to_tensor
+from ..geometry.raycast import N_LAYERS
 from ..runs import save_plain
 from .blocks import MLP, CrossAttention, SelfAttention, init_weights
 from .point_ops import chamfer_distance, farthest_point_sample
@@ -57,7 +59,6 @@ from .point_ops import chamfer_distance, farthest_point_sample
 PIXEL_MEAN = 0.5
 PIXEL_STD = 0.25
 DECODERS = ("dense", "global")
-N_LAYERS = 2  # front and back hit, as geometry.raycast.N_LAYERS
 
 
 @dataclass
@@ -323,7 +324,7 @@ def maps_to_points(maps: dict[str, torch.Tensor], n_points: int) -> torch.Tensor
     if short.any():
         top = flat[short].topk(least, dim=1).indices
         fg[short] = fg[short].scatter(1, top, True)
-    pts = layers.reshape(B, L, -1, 3).reshape(B, -1, 3).float()
+    pts = layers.reshape(B, -1, 3).float()
     valid = fg[:, None].expand(-1, L, -1).reshape(B, -1)
     idx = farthest_point_sample(pts, valid, n_points)
     return pts.gather(1, idx[..., None].expand(-1, -1, 3))
