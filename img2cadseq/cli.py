@@ -3,7 +3,7 @@
     img2cadseq cad compile IN.json -o OUT.step [--normalize]
     img2cadseq cad info FILE.step|FILE.json [--json]
     img2cadseq cad roundtrip IN.json [--json]
-    img2cadseq cad synth --n N --seed S -o DIR
+    img2cadseq cad synth --n N --seed S -o DIR [--generator families|random|mix]
     img2cadseq cad script IN.json -o OUT.py
     img2cadseq cad import-script PART.py -o PART.json [--json]
     img2cadseq cad snap IN.json -o OUT.json [--tolerance REL] [--angle-tolerance DEG] [--size-mm MM | --round-box] [--json]
@@ -112,10 +112,14 @@ def cmd_roundtrip(args) -> int:
 def cmd_synth(args) -> int:
     if args.n < 1:
         raise UsageError("--n must be at least 1")
+    if args.seed < 0:
+        raise UsageError("--seed must not be negative")
     from .cad.synth_batch import write_synth_batch
-    summary = write_synth_batch(args.n, args.seed, Path(args.output), progress=not args.quiet)
-    print(f"wrote {summary['written']} parts to {args.output} "
-          f"({summary['failed']} failed; summary.json has the reasons)")
+    summary = write_synth_batch(args.n, args.seed, Path(args.output), progress=not args.quiet,
+                                generator=args.generator)
+    dropped = len(summary.get("duplicates", []))
+    print(f"wrote {summary['written']} parts to {args.output} ({summary['failed']} failed"
+          + (f", {dropped} near-duplicates dropped" if dropped else "") + "; summary.json has the reasons)")
     return 0
 
 
@@ -221,6 +225,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n", type=int, required=True)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("-o", "--output", required=True)
+    p.add_argument("--generator", choices=("families", "random", "mix"), default="families",
+                   help="families (default): the hand-written part families; random: CAD-Recode-style random "
+                        "sketch-and-extrude parts; mix: even indices families, odd indices random")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_synth)
 

@@ -841,10 +841,12 @@ def part_name(index: int, seed: int = 0, families: Sequence[str] | None = None) 
 
 
 def family_of(name: str) -> str | None:
-    """The family of a generated part's name (`part_name`), None for any other id."""
+    """The family of a generated part's name (`part_name`; "random" for a part of
+    `synth_random`), None for any other id."""
     head, _, rest = name.rpartition("_")
     family, _, seed = head.rpartition("_")
-    return family if family in _BUILDERS and seed.isdigit() and rest.isdigit() else None
+    known = family in _BUILDERS or family == "random"
+    return family if known and seed.isdigit() and rest.isdigit() else None
 
 
 def generate_part(index: int, seed: int = 0, families: Sequence[str] | None = None) -> CADProgram:

@@ -1,5 +1,7 @@
 """Write a batch of generated parts: <name>.json (DeepCAD) + <name>.step (mm) each,
-and summary.json. A part that fails is recorded with its reason; the batch goes on."""
+and summary.json. A part that fails is recorded with its reason; the batch goes on.
+With the random generator (or mix), a random part that repeats an earlier one
+(`synth_random.signature`) is not written and is listed under "duplicates"."""
 from __future__ import annotations
 
 import json
@@ -11,17 +13,26 @@ from pathlib import Path
 from . import kernel
 from .deepcad_json import write_deepcad_json
 from .errors import CADError
-from .synth import generate
+from .synth_generators import DEFAULT_GENERATOR, check_generator, generate_part, part_name
 
 
-def write_synth_batch(n: int, seed: int, out: Path, progress: bool = True) -> dict:
+def write_synth_batch(n: int, seed: int, out: Path, progress: bool = True,
+                      generator: str = DEFAULT_GENERATOR) -> dict:
+    check_generator(generator)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    failures, families, valid_single = [], Counter(), 0
-    programs = generate(n, seed)
-    for i, program in enumerate(programs, 1):
-        families[program.meta.get("family", "unknown")] += 1
+    failures, duplicates, families, valid_single, seen = [], [], Counter(), 0, {}
+    for i in range(n):
+        name = part_name(i, seed, generator)
         try:
+            program = generate_part(i, seed, generator)
+            families[program.meta.get("family", program.meta.get("generator", "unknown"))] += 1
+            sig = program.meta.get("signature")
+            if sig is not None and sig in seen:
+                duplicates.append({"name": name, "duplicate_of": seen[sig]})
+                continue
+            if sig is not None:
+                seen[sig] = name
             shape = kernel.compile_program(program)
             info = kernel.solid_info(shape)
             bbox_mm = [[v * kernel.METRES_TO_MM for v in c] for c in info.bbox]
@@ -32,13 +43,17 @@ def write_synth_batch(n: int, seed: int, out: Path, progress: bool = True) -> di
                 failures.append({"name": program.name, "reason": f"valid={info.valid}, solids={info.solids}",
                                  "bbox_mm": bbox_mm})
         except CADError as e:
-            failures.append({"name": program.name, "reason": f"{type(e).__name__}: {e}"})
-        if progress and (i % 25 == 0 or i == n):
-            print(f"  synth: {i}/{n} parts, {len(failures)} failed, {time.perf_counter() - t0:.1f} s",
-                  file=sys.stderr, flush=True)
-    summary = {"n": n, "seed": seed, "written": n - sum("bbox_mm" not in f for f in failures),
+            failures.append({"name": name, "reason": f"{type(e).__name__}: {e}"})
+        done = i + 1
+        if progress and (done % 25 == 0 or done == n):
+            print(f"  synth: {done}/{n} parts, {len(failures)} failed, {len(duplicates)} duplicates, "
+                  f"{time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+    written = n - len(duplicates) - sum("bbox_mm" not in f for f in failures)
+    summary = {"n": n, "seed": seed, "generator": generator, "written": written,
                "valid_single_solid": valid_single, "failed": len(failures),
                "families": dict(families), "seconds": round(time.perf_counter() - t0, 2),
                "failures": failures}
+    if generator != DEFAULT_GENERATOR:
+        summary["duplicates"] = duplicates
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary

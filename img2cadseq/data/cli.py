@@ -13,7 +13,8 @@ from ..config import ConfigError, PrepareConfig, from_dict, read_config_file
 # option -> (path in the config, type)
 _OVERRIDES = {
     "source": (("source",), str), "input": (("input",), str), "output": (("output",), str),
-    "n": (("synth_n",), int), "seed": (("synth_seed",), int), "limit": (("limit",), int),
+    "n": (("synth_n",), int), "seed": (("synth_seed",), int),
+    "generator": (("synth_generator",), str), "limit": (("limit",), int),
     "shard_size": (("shard_size",), int), "split_file": (("split_file",), str),
     "points": (("record", "n_points"), int), "views": (("record", "n_views"), int),
     "image_size": (("record", "image_size"), int),
@@ -30,6 +31,8 @@ def add_prepare_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="JSON or YAML file with PrepareConfig keys")
     p.add_argument("--n", type=int, help="synth: number of generated parts (default 300)")
     p.add_argument("--seed", type=int, help="synth: generator seed")
+    p.add_argument("--generator", choices=("families", "random", "mix"),
+                   help="synth: families (default), random (CAD-Recode-style) or mix (even indices families, odd random)")
     p.add_argument("--limit", type=int, help="only the first N models (by id)")
     p.add_argument("--shard-size", type=int, help="models per shard (default 8)")
     p.add_argument("--split-file", help="official split JSON (default: <input>/train_val_test_split.json)")
@@ -83,6 +86,9 @@ def _check(cfg: PrepareConfig) -> None:
         raise ConfigError("resources.cpus_per_worker must be > 0")
     if cfg.source == "synth" and cfg.synth_n < 1:
         raise ConfigError("synth_n must be at least 1")
+    from ..cad.synth_generators import GENERATORS
+    if cfg.synth_generator not in GENERATORS:
+        raise ConfigError(f"synth_generator must be one of {', '.join(GENERATORS)}, got {cfg.synth_generator!r}")
     from .prepare import check_model_timeout
     check_model_timeout(cfg)
 

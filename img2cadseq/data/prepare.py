@@ -260,6 +260,8 @@ def _fingerprint(cfg: PrepareConfig) -> dict:
     d = to_dict(cfg)
     d.pop("resources")
     d.pop("output")
+    if d["synth_generator"] == "families":  # plans made before the option existed lack it
+        d.pop("synth_generator")
     if d["input"]:
         d["input"] = str(Path(d["input"]).resolve())
     return d
@@ -277,7 +279,8 @@ def _split_file(cfg: PrepareConfig) -> Path | None:
 
 
 def make_plan(cfg: PrepareConfig, out: Path) -> dict:
-    items = list_items(cfg.source, cfg.input, cfg.synth_n, cfg.synth_seed, None if cfg.curate else cfg.limit)
+    items = list_items(cfg.source, cfg.input, cfg.synth_n, cfg.synth_seed, None if cfg.curate else cfg.limit,
+                       cfg.synth_generator)
     curation = None
     if cfg.curate:
         if cfg.source != "abc":
@@ -611,6 +614,7 @@ def write_manifest(cfg: PrepareConfig, plan: dict, out: Path, seconds: float, re
     manifest = {
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "source": cfg.source, "input": cfg.input,
+        "generator": cfg.synth_generator if cfg.source == "synth" else None,
         "counts": {"models": plan["n_items"], "records": records, "failed": len(errors),
                    "by_split": {s: by_split.get(s, 0) for s in split_lib.SPLITS},
                    "shards": len(plan["shards"]), "shards_resumed": resumed},

@@ -12,7 +12,7 @@ it into a *record* (a flat dict of numbers and arrays, one parquet row):
 - for programs: the DeepCAD JSON of the normalised program and its EB/SP/CC features;
 - the milliseconds spent in each step (`t_*`), for the benchmark.
 
-Items: {"id", "source": "synth", "index", "seed"} | {"id", "source": "deepcad", "path"} |
+Items: {"id", "source": "synth", "index", "seed", "generator"?} | {"id", "source": "deepcad", "path"} |
 {"id", "source": "abc", "path", "tier"?} | {"id", "source": "printcad", "path", "photos"}.
 
 `IMG2CADSEQ_TEST_HANG_IDS=<id>,<id>,...` makes the compile of those models hang for good:
@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cad import kernel, synth
+from ..cad import kernel, synth_generators
 from ..cad.deepcad_json import program_to_deepcad, read_deepcad_json
 from ..cad.errors import CADError, InvalidInputError
 from ..cad.normalize import normalize
@@ -63,7 +63,8 @@ def load_item(item: dict):
         raise InvalidInputError(item["error"])
     source = item["source"]
     if source == "synth":
-        program = synth.generate_part(int(item["index"]), int(item["seed"]))
+        program = synth_generators.generate_part(int(item["index"]), int(item["seed"]),
+                                                 item.get("generator", synth_generators.DEFAULT_GENERATOR))
     else:
         path = Path(item["path"])
         suffix = path.suffix.lower()

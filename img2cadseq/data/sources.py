@@ -1,6 +1,8 @@
 """The items (model descriptions) of each source, sorted by id.
 
-- synth: parts `0..n-1` of the generator with a seed (`cad.synth.generate_part`).
+- synth: parts `0..n-1` of a generator (families, random or mix) with a seed
+  (`cad.synth_generators.generate_part`); the item names its generator. Near-duplicate
+  random parts are not dropped here: that needs every earlier part built first.
 - deepcad: every `*.json` under the input folder except the split file; the id is the
   path relative to the folder without the suffix ("0000/00000007" in the DeepCAD
   layout, "00000007" in a flat folder).
@@ -22,7 +24,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..cad.errors import InvalidInputError
-from ..cad.synth import part_name
+from ..cad.synth_generators import DEFAULT_GENERATOR, part_name
 
 SOURCES = ("synth", "deepcad", "abc", "printcad")
 PROGRAM_SUFFIXES = (".json",)
@@ -42,8 +44,12 @@ def _file_items(root: Path, suffixes: tuple[str, ...], source: str) -> list[dict
             for p in _files(root, suffixes)]
 
 
-def synth_items(n: int, seed: int) -> list[dict]:
-    return [{"id": part_name(i, seed), "source": "synth", "index": i, "seed": seed} for i in range(n)]
+def synth_items(n: int, seed: int, generator: str = DEFAULT_GENERATOR) -> list[dict]:
+    items = [{"id": part_name(i, seed, generator), "source": "synth", "index": i, "seed": seed} for i in range(n)]
+    if generator != DEFAULT_GENERATOR:  # the families' items stay as they were (their fingerprints too)
+        for item in items:
+            item["generator"] = generator
+    return items
 
 
 def printcad_item(folder: Path) -> dict:
@@ -63,11 +69,11 @@ def printcad_item(folder: Path) -> dict:
 
 
 def list_items(source: str, input_dir: str | None, synth_n: int = 0, synth_seed: int = 0,
-               limit: int | None = None) -> list[dict]:
+               limit: int | None = None, synth_generator: str = DEFAULT_GENERATOR) -> list[dict]:
     if source not in SOURCES:
         raise InvalidInputError(f"unknown source {source!r}; choose one of {', '.join(SOURCES)}")
     if source == "synth":
-        items = synth_items(synth_n, synth_seed)
+        items = synth_items(synth_n, synth_seed, synth_generator)
     else:
         if not input_dir:
             raise InvalidInputError(f"--source {source} needs --input FOLDER")

@@ -1,0 +1,57 @@
+"""Which generator makes synthetic part i: the hand-written families, the random one, or a mix.
+
+- families: `synth.generate_part` (part i of family FAMILIES[i % 11]), the default;
+- random: `synth_random.generate_random_part`;
+- mix: even indices from the families, odd indices from the random generator.
+
+Every choice keeps part i a function of (seed, i, generator) alone. `generate` drops
+the random parts' near-duplicates (`synth_random.drop_near_duplicates`, first occurrence
+kept, family parts never dropped), so whether part j is kept depends on parts 0..j only.
+"""
+from __future__ import annotations
+
+from .errors import InvalidInputError
+from .program import CADProgram
+from . import synth, synth_random
+
+GENERATORS = ("families", "random", "mix")
+DEFAULT_GENERATOR = "families"
+
+
+def check_generator(generator: str) -> str:
+    if generator not in GENERATORS:
+        raise InvalidInputError(f"unknown generator {generator!r}; choose one of {', '.join(GENERATORS)}")
+    return generator
+
+
+def source_of(index: int, generator: str) -> str:
+    """'families' or 'random': the generator that makes part `index`."""
+    check_generator(generator)
+    if generator == "mix":
+        return "families" if index % 2 == 0 else "random"
+    return generator
+
+
+def part_name(index: int, seed: int = 0, generator: str = DEFAULT_GENERATOR) -> str:
+    if source_of(index, generator) == "random":
+        return synth_random.part_name(index, seed)
+    return synth.part_name(index, seed)
+
+
+def generator_of(name: str) -> str | None:
+    """'families' or 'random' for a generated part's name, None for any other id."""
+    if synth_random.is_random_name(name):
+        return "random"
+    return "families" if synth.family_of(name) else None
+
+
+def generate_part(index: int, seed: int = 0, generator: str = DEFAULT_GENERATOR) -> CADProgram:
+    if source_of(index, generator) == "random":
+        return synth_random.generate_random_part(index, seed)
+    return synth.generate_part(index, seed)
+
+
+def generate(n: int, seed: int = 0, generator: str = DEFAULT_GENERATOR) -> tuple[list[CADProgram], list]:
+    """(kept parts, dropped (part, name it repeats)) of parts 0..n-1."""
+    check_generator(generator)
+    return synth_random.drop_near_duplicates(generate_part(i, seed, generator) for i in range(n))
