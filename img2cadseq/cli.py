@@ -8,6 +8,7 @@
     img2cadseq cad import-script PART.py -o PART.json [--json]
     img2cadseq cad snap IN.json -o OUT.json [--tolerance REL] [--angle-tolerance DEG] [--size-mm MM | --round-box] [--json]
     img2cadseq data prepare --source synth|deepcad|abc|printcad [--input DIR] -o OUT [options]
+    img2cadseq data merge A B [...] -o OUT
     img2cadseq train vqvae --data DIR --run RUN [--level eb|sp|cc|all] [--profile paper|cpu|tiny]
     img2cadseq train diffusion --run RUN [--profile ...]
     img2cadseq train tokens --run RUN --data DIR [--evaluate]
@@ -262,6 +263,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = data.add_parser("prepare", help="models -> parquet shards of points, renders and features")
     add_prepare_arguments(p)
     p.set_defaults(func=run_prepare)
+    p = data.add_parser("merge", help="several prepared folders -> one (a training mix); splits are kept")
+    p.add_argument("inputs", nargs="+", help="prepared folders (data prepare outputs)")
+    p.add_argument("--output", "-o", required=True, help="a new folder")
+    p.set_defaults(func=cmd_merge)
     from .train.cli import add_train_parsers
     add_train_parsers(top)
     from .reconstruct_cli import add_reconstruct_parsers
@@ -272,6 +277,15 @@ def build_parser() -> argparse.ArgumentParser:
     from .train.sweep.cli import add_sweep_parser
     add_sweep_parser(top)
     return parser
+
+
+def cmd_merge(args) -> int:
+    from .data.merge import merge_prepared
+    manifest = merge_prepared(args.inputs, args.output)
+    counts = manifest["counts"]
+    print(f"merged {len(args.inputs)} folders into {args.output}: {counts['records']} models "
+          f"({', '.join(f'{k} {v}' for k, v in counts['by_split'].items())}), {counts['shards']} shards")
+    return 0
 
 
 def main(argv=None) -> int:

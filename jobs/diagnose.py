@@ -1,6 +1,6 @@
 """Diagnostic figures of a trained run (img2cadseq/eval/diagnostics.py says what each is):
 
-    python jobs/diagnose.py --run RUN [--data DATA] [--split test] [--max-models 0] [--out RUN/diagnostics]
+    python jobs/diagnose.py --run RUN [--data DATA] [--split test] [--max-models 0] [--real REAL] [--out RUN/diagnostics]
 
 writes OUT/diagnostics.json and OUT/diagnostics.md."""
 import argparse
@@ -21,11 +21,13 @@ def main(argv=None) -> int:
                     help="heldout: val and test")
     ap.add_argument("--max-models", type=int, default=0, help="at most this many models (0: the whole split)")
     ap.add_argument("--guidance-models", type=int, default=40, help="models in the guidance sweep (0: no sweep)")
+    ap.add_argument("--real", help="a prepared folder of real parts (e.g. cadprompt with its split file): the "
+                                   "codebooks' ceiling and accuracies on its test split, beside the run's")
     ap.add_argument("--out", help="output folder (default RUN/diagnostics)")
     args = ap.parse_args(argv)
     from img2cadseq.eval.diagnostics import diagnose, diagnostics_markdown
     try:
-        d = diagnose(args.run, args.data, args.split, args.max_models, args.guidance_models)
+        d = diagnose(args.run, args.data, args.split, args.max_models, args.guidance_models, real=args.real)
     except (ConfigError, FileNotFoundError) as e:
         print(f"diagnose: error: {e}", file=sys.stderr)
         return 2

@@ -1,7 +1,7 @@
 """Measure `cad snap` on generated parts against their exact design intent, per relation type.
 
     python jobs/measure_snap.py --n 200 --noise 0.005            # consistent perturbation
-    python jobs/measure_snap.py --n 200 --source vqvae --run runs/cpu1500
+    python jobs/measure_snap.py --n 200 --source vqvae --run RUN --seed 1000 [--generator random]
 
 --source noise (default): every distinct length of the part (a sketch coordinate, a radius,
 an extent, a plane-origin coordinate) moves by `--noise` times the bounding-box diagonal,
@@ -21,9 +21,13 @@ instead of, the exact figure.
 """
 import argparse
 import json
+import math
 import sys
 
+import numpy as np
 
+
+from img2cadseq.cad.program import Circle
 from img2cadseq.cad.snap import part_size, perturb_consistently, near_relations, relations, snap_program
 from img2cadseq.cad.synth import generate_part
 
@@ -40,15 +44,33 @@ def _structure(program) -> list:
     return [[[type(c).__name__ for c in lp.curves] for p in e.profiles for lp in p.loops] for e in program.extrudes]
 
 
-def vqvae_pairs(n: int, seed: int, run: str, skipped: dict):
-    """(exact decode, VQ-VAE round trip, median |coordinate change|) for generated parts
-    with the same structure both ways; the rest counted in `skipped` by reason."""
+def sketch_vertices(program) -> list:
+    """World coordinates of every curve's start point (a circle's centre), in program order."""
+    out = []
+    for e in program.extrudes:
+        for p in e.profiles:
+            for lp in p.loops:
+                for c in lp.curves:
+                    out.append(e.plane.to_world(c.center if isinstance(c, Circle) else c.start))
+    return out
+
+
+def vqvae_pairs(n: int, seed: int, run: str, skipped: dict, generator: str = "families", moves: list | None = None):
+    """(exact decode, VQ-VAE round trip, None) for generated parts with the same structure
+    both ways; the rest counted in `skipped` by reason. `moves` collects each vertex's
+    move over the part's bounding-box diagonal."""
     from img2cadseq.cad.normalize import normalize
+    from img2cadseq.cad.synth_generators import generate_part as generated
     from img2cadseq.encoding.hierarchy import HierarchyConfig, decode_program, encode_program
     from img2cadseq.runs import load_tokenizer
     tokenizer = load_tokenizer(run)
     for i in range(n):
-        norm, _, _ = normalize(generate_part(i, seed))
+        try:
+            part = generated(i, seed, generator)
+        except Exception as e:  # a part the generator gave up on
+            skipped[type(e).__name__] = skipped.get(type(e).__name__, 0) + 1
+            continue
+        norm, _, _ = normalize(part)
         feats = encode_program(norm)
         ref = decode_program(feats, HierarchyConfig())
         row = {"eb": feats.eb, "sp": feats.sp, "sp_block": feats.sp_block, "cc": feats.cc, "cc_loop": feats.cc_loop}
@@ -62,6 +84,9 @@ def vqvae_pairs(n: int, seed: int, run: str, skipped: dict):
         if _structure(got) != _structure(ref):
             skipped["other structure"] = skipped.get("other structure", 0) + 1
             continue
+        if moves is not None:
+            diag = part_size(ref)[0]
+            moves += [math.dist(a, b) / diag for a, b in zip(sketch_vertices(ref), sketch_vertices(got))]
         yield ref, got, None
 
 
@@ -72,12 +97,16 @@ def main(argv=None) -> int:
     ap.add_argument("--source", choices=("noise", "vqvae"), default="noise")
     ap.add_argument("--run", default="runs/cpu1500", help="run folder with vqvae/ (--source vqvae)")
     ap.add_argument("--tolerance", type=float, default=None, help="snap tolerance (default: snap's own)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="generator seed (for --source vqvae pick one the run did "
+                                                          "not train on, e.g. 1000)")
+    ap.add_argument("--generator", default="families", choices=("families", "random", "mix"),
+                    help="which generator's parts (--source vqvae)")
     ap.add_argument("--json", help="also write the table here")
     args = ap.parse_args(argv)
     skipped: dict = {}
+    moves: list = []
     pairs = (noisy_pairs(args.n, args.noise, args.seed) if args.source == "noise"
-             else vqvae_pairs(args.n, args.seed, args.run, skipped))
+             else vqvae_pairs(args.n, args.seed, args.run, skipped, args.generator, moves))
     kw = {} if args.tolerance is None else {"tolerance": args.tolerance}
     tally, scored, snaps = {}, 0, 0
     for truth, noisy, amp in pairs:
@@ -95,6 +124,11 @@ def main(argv=None) -> int:
     what = f"noise {args.noise} of the diagonal" if args.source == "noise" else f"VQ-VAE round trip ({args.run})"
     print(f"{scored} of {args.n} parts scored, {what}, {snaps / max(1, scored):.1f} snaps per part"
           + (f"; skipped: {skipped}" if skipped else ""))
+    vertex = None
+    if moves:
+        vertex = {"vertices": len(moves), "median": float(np.median(moves)), "p90": float(np.percentile(moves, 90))}
+        print(f"vertex move over the diagonal: median {100 * vertex['median']:.2f}%, "
+              f"90th percentile {100 * vertex['p90']:.2f}% ({vertex['vertices']} vertices)")
     print(f"{'relation':11s} {'P(all)':>7s} {'P(res.)':>7s} {'R(all)':>7s} {'truth':>6s} | "
           f"{'P(new)':>7s} {'R(broken)':>9s} {'broken':>6s}")
     rows = {}
@@ -106,7 +140,8 @@ def main(argv=None) -> int:
                    "recall_broken": ntp / nt if nt else None, "broken": nt}
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"args": vars(args), "scored": scored, "skipped": skipped, "relations": rows}, fh, indent=1)
+            json.dump({"args": vars(args), "scored": scored, "skipped": skipped, "vertex_move": vertex,
+                       "relations": rows}, fh, indent=1)
     return 0
 
 

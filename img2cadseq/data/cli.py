@@ -35,7 +35,8 @@ def add_prepare_arguments(p: argparse.ArgumentParser) -> None:
                    help="synth: families (default), random (CAD-Recode-style) or mix (even indices families, odd random)")
     p.add_argument("--limit", type=int, help="only the first N models (by id)")
     p.add_argument("--shard-size", type=int, help="models per shard (default 8)")
-    p.add_argument("--split-file", help="official split JSON (default: <input>/train_val_test_split.json)")
+    p.add_argument("--split-file", help="official split JSON (default: <input>/train_val_test_split.json), or "
+                                        "'cadprompt': the shipped held-out half of the cadprompt parts")
     p.add_argument("--points", type=int, help="points per model (default 4096)")
     p.add_argument("--views", type=int, help="rendered views per model (default 4)")
     p.add_argument("--image-size", type=int, help="view size in pixels (default 224)")

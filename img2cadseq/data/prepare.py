@@ -269,7 +269,7 @@ def _fingerprint(cfg: PrepareConfig) -> dict:
 
 def _split_file(cfg: PrepareConfig) -> Path | None:
     if cfg.split_file:
-        path = Path(cfg.split_file)
+        path = split_lib.NAMED_SPLITS.get(cfg.split_file, Path(cfg.split_file))
         if not path.is_file():
             raise ConfigError(f"{path}: no such split file")
         return path

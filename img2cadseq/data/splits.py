@@ -16,6 +16,10 @@ from pathlib import Path
 from ..cad.errors import InvalidInputError
 
 SPLITS = ("train", "val", "test")
+# the held-out half of the 200 real cadprompt parts, kept out of every training set
+# (`--split-file cadprompt`); NAMED_SPLITS maps such names to the files shipped here
+CADPROMPT_SPLIT = Path(__file__).with_name("cadprompt_split.json")
+NAMED_SPLITS = {"cadprompt": CADPROMPT_SPLIT}
 _OFFICIAL_NAMES = {"train": "train", "validation": "val", "val": "val", "test": "test"}
 HASHED_FRACTIONS = (0.8, 0.1, 0.1)
 

@@ -13,6 +13,10 @@
 - ceiling: each held-out model's own token sequence decoded by the codebooks and
   compiled, against its ground truth: the best the generator could do with perfect
   tokens (compile rate, CD). A low ceiling caps every reconstruction.
+- fidelity: DeepCAD's parameter accuracy per level (within 3 of 256 levels) with the
+  VQ-VAE code alone and with each residual stage.
+- real_ceiling, real_fidelity: the same two on a folder of real parts (its test split,
+  e.g. cadprompt's held-out half), encoded by the run's codebooks.
 - image: Chamfer distance (unsquared, normalised frame) of each view's predicted cloud,
   and of the fused clouds of all views, to the ground-truth cloud.
 - guidance: best-of-k Chamfer to the given cloud (points setting) for a few guidance
@@ -119,24 +123,45 @@ def codebook_usage(run: Path) -> dict:
     return out
 
 
+def _ceiling(decoded: list, truth: list, n_points: int) -> dict:
+    from ..eval.tasks import pair_metrics_limited
+    cds = []
+    for i, (prog, true) in enumerate(zip(decoded, truth)):
+        r = pair_metrics_limited(prog, true, n_points, i)
+        if "metrics" in r:
+            cds.append(r["metrics"]["cd"])
+    return {"models": len(truth), "compiled": len(cds) / max(len(truth), 1),
+            "mean_cd": float(np.mean(cds)) if cds else None, "median_cd": float(np.median(cds)) if cds else None}
+
+
 def tokenizer_ceiling(run: Path, ds, ids: list[str], n_points: int = 2000) -> dict:
     """{"models", "compiled", "mean_cd", "median_cd"}: the held-out models' own tokens
     through the decoders (module docstring), scored like the evaluation (fewer points).
     ds: the run's data as an `EvalData`."""
-    from ..eval.tasks import pair_metrics_limited
     from ..runs import load_tokenizer
     arrays, layout = load_tokens(run)
     index = {m: i for i, m in enumerate(arrays["ids"].tolist())}
     programs = load_tokenizer(run, seq_len=layout.seq_len).decode(arrays["tokens"][[index[m] for m in ids]],
                                                                  name_prefix="ceiling")
-    truth = ds.programs
-    cds = []
-    for i, (m, prog) in enumerate(zip(ids, programs)):
-        r = pair_metrics_limited(prog, truth[m], n_points, i)
-        if "metrics" in r:
-            cds.append(r["metrics"]["cd"])
-    return {"models": len(ids), "compiled": len(cds) / max(len(ids), 1),
-            "mean_cd": float(np.mean(cds)) if cds else None, "median_cd": float(np.median(cds)) if cds else None}
+    return _ceiling(programs, [ds.programs[m] for m in ids], n_points)
+
+
+def real_ceiling(run: Path, features: list[dict], truth: dict, n_points: int = 2000) -> dict:
+    """The ceiling on parts outside the run's data (features: `load_program_features` rows;
+    truth: {id: program JSON}): each encoded and decoded by the run's codebooks."""
+    from ..runs import load_tokenizer
+    tokenizer = load_tokenizer(run)
+    decoded = tokenizer.decode(tokenizer.encode(features, pad=False), name_prefix="real")
+    return _ceiling(decoded, [truth[p["id"]] for p in features], n_points)
+
+
+def level_fidelity(run: Path, features: list[dict]) -> dict:
+    """{level: DeepCAD parameter accuracy with 0..R residual stages} on `features`."""
+    from ..encoding.fidelity import accuracy_by_stages
+    from ..runs import load_tokenizer
+    tokenizer = load_tokenizer(run)
+    return {level: accuracy_by_stages(model, codec, tokenizer.residuals.get(level), features)
+            for level, (model, codec) in tokenizer.models.items()}
 
 
 @torch.no_grad()
@@ -198,15 +223,35 @@ def guidance_sweep(run: Path, ds, ids: list[str], scales=(1.0, 2.0, 3.0), k: int
     return out
 
 
+# what each figure reads from the run folder: a figure whose input is missing is skipped
+NEEDS = {"condition": lambda r: (r.diffusion_model, r.condition_bank), "embedding": lambda r: (r.condition_bank,),
+         "codebooks": lambda r: (r.tokens_npz,), "ceiling": lambda r: (r.tokens_npz, r.vqvae),
+         "fidelity": lambda r: (r.vqvae,), "image": lambda r: (r.latest_image2points() or r.image2points_model("lora"),),
+         "guidance": lambda r: (r.diffusion_model, r.condition_bank)}
+
+
+def _missing(run: Path, name: str) -> str | None:
+    for path in NEEDS[name](RunLayout(run)):
+        if not path.exists():
+            return f"no {path.relative_to(run) if path.is_relative_to(run) else path}"
+    return None
+
+
 def diagnose(run: str | Path, data: str | Path | None = None, split: str = "test", max_models: int = 0,
-             guidance_models: int = 40, log=print) -> dict:
-    """Every figure of the module docstring on `split` (at most max_models; 0: all)."""
+             guidance_models: int = 40, real: str | Path | None = None, log=print) -> dict:
+    """Every figure of the module docstring on `split` (at most max_models; 0: all), the
+    ones whose inputs the run lacks skipped with the reason. real: a prepared folder of
+    real parts (its test split) for the codebooks' figures side by side."""
+    from ..data.datasets import load_program_features
     from ..eval.dataset import EvalData
     run = Path(run)
     data = Path(data) if data else run / "data"
     arrays, _ = load_tokens(run)
     wanted = ("val", "test") if split == "heldout" else (split,)
-    split_ids = [m for m, s in zip(arrays["ids"].tolist(), arrays["splits"].tolist()) if s in wanted]
+    real_ids = set() if not real else {p["id"] for p in load_program_features(real)}
+    # with a real folder beside, its parts (which a training mix may hold) are measured there only
+    split_ids = [m for m, s in zip(arrays["ids"].tolist(), arrays["splits"].tolist()) if s in wanted
+                 and m not in real_ids]
     if not split_ids:
         raise ConfigError(f"{run}/tokens: no {split} models")
     if max_models:  # spread over the split, as the evaluation's --max-models
@@ -215,25 +260,70 @@ def diagnose(run: str | Path, data: str | Path | None = None, split: str = "test
     on_disk = set(ds.images.ids)
     ids = [m for m in split_ids if m in on_disk]
     tok_index = {m: i for i, m in enumerate(arrays["ids"].tolist())}
-    out = {"run": str(run), "split": split, "models": len(ids)}
+    out = {"run": str(run), "split": split, "models": len(ids), "skipped": {}}
+    wanted_ids = set(ids)
+    features = [p for p in load_program_features(data) if p["id"] in wanted_ids]
     steps = [("condition", lambda: condition_usage(run, ids, arrays["tokens"][[tok_index[m] for m in ids]])),
              ("embedding", lambda: embedding_retrieval(run, ids)),
              ("codebooks", lambda: codebook_usage(run)),
              ("ceiling", lambda: tokenizer_ceiling(run, ds, ids)),
+             ("fidelity", lambda: level_fidelity(run, features)),
              ("image", lambda: image_clouds(run, data, ids))]
     if guidance_models:
         steps.append(("guidance", lambda: guidance_sweep(run, ds, ids[:guidance_models])))
+    if real:
+        real_ds = EvalData(real)
+        real_features = [p for p in load_program_features(real) if p["split"] == "test"]
+        if max_models:
+            real_features = real_features[:max_models]
+        out["real"] = {"data": str(real), "models": len(real_features)}
+        steps += [("real_ceiling", lambda: real_ceiling(run, real_features, real_ds.programs)),
+                  ("real_fidelity", lambda: level_fidelity(run, real_features))]
     for name, fn in steps:
+        why = _missing(run, name.removeprefix("real_"))
+        if why:
+            out["skipped"][name] = why
+            log(f"diagnostics: {name} skipped: {why}")
+            continue
         t0 = time.time()
         out[name] = fn()
         log(f"diagnostics: {name} in {time.time() - t0:.0f} s: {out[name]}")
     return out
 
 
+def _cd(c: dict) -> str:
+    return "-" if c.get("mean_cd") is None else f"{100 * c['mean_cd']:.2f} (median {100 * c['median_cd']:.2f})"
+
+
+def codebook_markdown(d: dict) -> list[str]:
+    """The ceiling and the per-level accuracies, generated held-out and real side by side."""
+    sets = [(f"{d['split']} split of the run's data" + (" (without the real folder's parts)" if d.get("real") else ""),
+             "")]
+    if d.get("real"):
+        sets.append((f"real held-out ({d['real']['models']} models, test split of `{Path(d['real']['data']).name}`)",
+                     "real_"))
+    lines = ["## The tokenizer's ceiling", "",
+             "Each held-out model's own tokens, decoded and compiled, against its ground truth (CD x10^2, "
+             "2,000 points), and DeepCAD's parameter accuracy per level (within 3 of 256 levels of the "
+             "training range) with the VQ-VAE code alone and with each residual stage:", "",
+             "| parts | models | compile | CD x10^2 mean (median) | EB | SP | CC |", "|---|---|---|---|---|---|---|"]
+    for label, prefix in sets:
+        c, f = d.get(prefix + "ceiling") or {}, d.get(prefix + "fidelity") or {}
+        acc = [" / ".join(f"{a:.3f}" for a in f.get(lv, [])) or "-" for lv in ("eb", "sp", "cc")]
+        compiled = f"{100 * c['compiled']:.1f}%" if c else "-"
+        lines.append(f"| {label} | {c.get('models', '-')} | {compiled} | {_cd(c) if c else '-'} | "
+                     + " | ".join(acc) + " |")
+    lines += ["", "(accuracies: code alone / + 1 stage / ... / all stages)", ""]
+    return lines
+
+
 def diagnostics_markdown(d: dict) -> str:
     c, e, cb, im, gd, ce = (d.get(k, {}) for k in ("condition", "embedding", "codebooks", "image", "guidance",
                                                      "ceiling"))
-    lines = [f"# Diagnostics of `{d['run']}` ({d['split']} split, {d['models']} models)", ""]
+    lines = [f"# Diagnostics of `{Path(d['run']).name}` ({d['split']} split, {d['models']} models)", ""]
+    if d.get("skipped"):
+        lines += ["Not measured (the run lacks their inputs): " +
+                  ", ".join(f"{k} ({v})" for k, v in d["skipped"].items()) + ".", ""]
     if c:
         lines += ["## Does the denoiser use z_P?", "",
                   "Masked-token cross-entropy (nats per masked token), mean over noise levels "
@@ -252,10 +342,8 @@ def diagnostics_markdown(d: dict) -> str:
         lines += [f"| {lv} | {cb[lv]['used']} | {cb[lv]['codebook_size']} |" for lv in ("eb", "sp", "cc")]
         lines += ["", f"Sequence length {cb['seq_len']} (mean {cb['length']['mean_real_tokens']:.1f} real tokens, "
                       f"max {cb['length']['max_real_tokens']}).", ""]
-    if ce:
-        cd = "-" if ce["mean_cd"] is None else f"{100 * ce['mean_cd']:.2f} (median {100 * ce['median_cd']:.2f})"
-        lines += ["## The tokenizer's ceiling", "", f"Each held-out model's own tokens, decoded and compiled: "
-                  f"{100 * ce['compiled']:.1f}% compile, CD x10^2 {cd} to the ground truth (2,000 points).", ""]
+    if ce or d.get("real_ceiling"):
+        lines += codebook_markdown(d)
     if im:
         views = ", ".join("-" if v is None else f"{100 * v:.2f}" for v in im["per_view"])
         lines += ["## The image side", "", f"Chamfer x10^2 of the predicted cloud ({im.get('decoder', 'global')} "

@@ -56,6 +56,11 @@ class LevelSpec:
     group_ids: bool = False              # rows carry a group index (SP: the block of each loop)
     angles: tuple[int, ...] = ()         # raw columns that are angles (compared on the circle)
     encoding: str = "hierarchical"       # which row encoding the level reads (`encoding.flat.ENCODINGS`)
+    # each continuous column's quantisation range in raw units, for DeepCAD's accuracy
+    # (`FeatureCodec.tolerance`): lengths and positions span the normalised box [-1, 1],
+    # angles a turn, sweeps two
+    ranges: tuple[float, ...] = ()
+    curvature: int | None = None         # the column judged by the curve's deviation (`within_tolerance`)
 
     @property
     def key(self) -> str:
@@ -76,15 +81,17 @@ class LevelSpec:
         return cls.astype(np.int64)
 
 
+_BOX, _TURN = 2.0, 2 * np.pi
 _HIERARCHICAL = (
-    LevelSpec("eb", EB_DIM, (0, 1, 2, 3, 4, 5, 6), (7, 8, 9), 4),
-    LevelSpec("sp", SP_DIM, (0, 1, 2, 3), (), 0, group_ids=True, angles=(3,)),
-    LevelSpec("cc", CC_DIM, (0, 1, 2, 3, 4), (5, 6, 7), 3, transform="curve", angles=(1,)),
+    LevelSpec("eb", EB_DIM, (0, 1, 2, 3, 4, 5, 6), (7, 8, 9), 4, ranges=(_BOX,) * 7),
+    LevelSpec("sp", SP_DIM, (0, 1, 2, 3), (), 0, group_ids=True, angles=(3,), ranges=(_BOX, _BOX, _BOX, _TURN)),
+    LevelSpec("cc", CC_DIM, (0, 1, 2, 3, 4), (5, 6, 7), 3, transform="curve", angles=(1,),
+              ranges=(_BOX, _TURN, _BOX, _BOX, _BOX), curvature=2),
 )
 _FLAT = (
     replace(_HIERARCHICAL[0], encoding="flat"),
     replace(_HIERARCHICAL[1], encoding="flat"),
-    LevelSpec("cc", CC_DIM, (0, 1, 2, 3, 4), (5, 6, 7), 3, encoding="flat"),
+    LevelSpec("cc", CC_DIM, (0, 1, 2, 3, 4), (5, 6, 7), 3, encoding="flat", ranges=(_BOX,) * 4 + (2 * _TURN,)),
 )
 LEVELS: dict[str, LevelSpec] = {spec.key: spec for spec in (*_HIERARCHICAL, *_FLAT)}
 CC_EOS_CLASS = 2
@@ -131,6 +138,10 @@ class FeatureCodec:
         """Statistics of the continuous columns over (N, raw_dim) training rows."""
         rows = np.asarray(rows, np.float64)
         x = cls._forward_transform(spec, rows[:, list(spec.continuous)])
+        # robust to a few far-out values (a real "through all" cut 300 units deep): the
+        # statistics of the values clipped to their 0.5-99.5 percentiles
+        lo, hi = np.percentile(x, [0.5, 99.5], axis=0) if len(x) else (0.0, 0.0)
+        x = np.clip(x, lo, hi)
         std = x.std(0)
         raw = rows[:, list(spec.continuous)]
         return cls(spec, x.mean(0), np.where(std > 1e-8, std, 1.0), raw.min(0), raw.max(0))
@@ -162,10 +173,44 @@ class FeatureCodec:
             rows[:, col] = (np.asarray(classes) == k)
         return rows
 
+    def periods(self) -> np.ndarray:
+        """(n_cont,) each continuous column's period in standardised units: 2*pi / std for
+        the angle columns (which no transform changes), 0 for the others."""
+        out = np.zeros(len(self.spec.continuous))
+        for c in self.spec.angles:
+            j = self.spec.continuous.index(c)
+            out[j] = 2 * np.pi / self.std[j]
+        return out
+
+    def within_tolerance(self, pred: np.ndarray, true: np.ndarray) -> np.ndarray:
+        """Standardised (..., n_cont) predictions and truths -> (..., n_cont) bool: DeepCAD's
+        test, each parameter within `tolerance()` of the truth in raw units (angles on the
+        circle).
+
+        A curvature has no quantisation range of its own (a line's is 0, a 0.5 mm fillet's
+        thousands): it counts as right when the curve it draws stays within the length
+        tolerance of the true one, i.e. when the sagitta over the true chord changes by
+        less than it (|dkappa| l^2 / 8), or, for a full circle (chord 0), the radius does."""
+        pred, true = self.to_raw_continuous(pred), self.to_raw_continuous(true)
+        diff = np.abs(pred - true)
+        for c in self.spec.angles:
+            j = self.spec.continuous.index(c)
+            diff[..., j] = np.abs(np.pi - np.mod(np.pi - (pred[..., j] - true[..., j]), 2 * np.pi))
+        if self.spec.curvature is not None:
+            k = self.spec.continuous.index(self.spec.curvature)
+            chord = np.abs(true[..., 0])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                radius = np.abs(1 / np.abs(pred[..., k]) - 1 / np.abs(true[..., k]))
+            diff[..., k] = np.where(chord > 1e-9, diff[..., k] * chord ** 2 / 8, np.nan_to_num(radius, nan=0.0))
+        return diff <= self.tolerance()
+
     def tolerance(self, levels: int = 256, eta: float = 3.0) -> np.ndarray:
-        """DeepCAD-style tolerance per continuous column: eta quantisation steps of the
-        column's training range split into `levels` levels (raw units)."""
-        return eta * (self.hi - self.lo) / levels
+        """DeepCAD's tolerance per continuous column: eta quantisation steps of the column's
+        range (`LevelSpec.ranges`, fixed, so that accuracies of runs trained on other data
+        compare) split into `levels` levels, in raw units; the training range for specs
+        without ranges."""
+        span = np.asarray(self.spec.ranges, np.float64) if self.spec.ranges else self.hi - self.lo
+        return eta * span / levels
 
     def state_dict(self) -> dict:
         return {"level": self.spec.name, "encoding": self.spec.encoding, "mean": self.mean.tolist(),

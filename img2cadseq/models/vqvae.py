@@ -190,29 +190,26 @@ def reconstruction_counts(out: VQVAEOutput, target: torch.Tensor, classes: torch
     class_correct / rows (type accuracy; for EB the boolean operation), param_correct /
     params (continuous parameters within `codec.tolerance()` of the truth, in raw units;
     CC EOS rows carry no parameters and are left out)."""
-    spec = codec.spec
-    pred = codec.to_raw_continuous(out.cont.float().cpu().numpy())
-    true = codec.to_raw_continuous(target.float().cpu().numpy())
+    ok = codec.within_tolerance(out.cont.float().cpu().numpy(), target.float().cpu().numpy())
     m = mask.cpu().numpy()
     cls = classes.cpu().numpy()
-    diff = np.abs(pred - true)
-    for c in spec.angles:
-        j = spec.continuous.index(c)
-        diff[..., j] = np.abs(np.pi - np.mod(np.pi - (pred[..., j] - true[..., j]), 2 * np.pi))
-    rows = m & (cls != CC_EOS_CLASS) if spec.name == "cc" else m
-    ok = diff <= codec.tolerance()[None, None]
-    counts = {"params": int(rows.sum()) * diff.shape[-1], "param_correct": int(ok[rows].sum()),
+    rows = m & (cls != CC_EOS_CLASS) if codec.spec.name == "cc" else m
+    counts = {"params": int(rows.sum()) * ok.shape[-1], "param_correct": int(ok[rows].sum()),
               "rows": int(m.sum()), "class_correct": int(m.sum())}
     if out.logits is not None:
         counts["class_correct"] = int((out.logits.argmax(-1).cpu().numpy() == cls)[m].sum())
     return counts
 
 
-def export_state(model: LevelVQVAE, codec: FeatureCodec, metrics: dict | None = None) -> dict:
-    """What `model.pt` holds: enough to rebuild the model without the training code."""
-    return {"kind": "vqvae", "config": asdict(model.cfg), "codec": codec.state_dict(),
-            "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-            "metrics": metrics or {}}
+def export_state(model: LevelVQVAE, codec: FeatureCodec, metrics: dict | None = None, residual=None) -> dict:
+    """What `model.pt` holds: enough to rebuild the model without the training code, and
+    the level's residual codebooks (`residual_codebooks.ResidualCodebooks`) when it has them."""
+    state = {"kind": "vqvae", "config": asdict(model.cfg), "codec": codec.state_dict(),
+             "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+             "metrics": metrics or {}}
+    if residual is not None and residual.stages:
+        state["residual"] = residual.state_dict()
+    return state
 
 
 def load_state(state: dict) -> tuple[LevelVQVAE, FeatureCodec]:

@@ -7,6 +7,10 @@
 - `cpu`: small models that train in minutes on a 2-CPU machine (2 workers x 1 CPU).
 - `tiny`: seconds; for tests and the demo pipeline.
 
+Every profile's codebooks carry residual stages after each VQ-VAE code
+(`RESIDUAL_STAGES`, `models.residual_codebooks`): the paper's single code per row cannot
+hold a row's continuous parameters (docs/codebooks.md).
+
 Stages, in the order `jobs/run_all.py` runs them: VQ-VAEs (`vqvae_profile`), tokens,
 image -> points base model and its LoRA fine-tuning (`image2points_profile`), UA-DGCNN
 + contrastive alignment (`align_profile`), then the VQ-Diffusion model conditioned on
@@ -107,10 +111,16 @@ class VQVAEStageConfig:
     # "flat": the ablation's HNC-CAD-like encoding (`encoding.flat`), computed from each
     # model's program_json. Recorded in every exported model.pt (its codec state).
     encoding: str = "hierarchical"
+    # residual codebooks fitted after training (`models.residual_codebooks`): stages per row
+    # after the VQ-VAE's code (0: the paper's one token per row), codes per stage
+    residual_stages: int = 0
+    residual_size: int = 256
 
     def __post_init__(self):
         from ..encoding.flat import check_encoding
         check_encoding(self.encoding)
+        if self.residual_stages < 0 or (self.residual_stages and self.residual_size < 2):
+            raise ConfigError("residual_stages must be >= 0 and residual_size >= 2")
 
 
 @dataclass
@@ -194,26 +204,32 @@ PROFILES = tuple(CODEBOOK_SIZES)
 _CPU_RESOURCES = dict(num_workers=2, cpus_per_worker=1.0, use_gpu=False, max_failures=2)
 
 
+# residual stages per row of the cpu profile: what each level needs to keep its parameters
+# within DeepCAD's 3 of 256 levels on held-out parts (docs/codebooks.md)
+RESIDUAL_STAGES = {"eb": 4, "sp": 2, "cc": 3}
+
+
 def vqvae_profile(name: str, level: str) -> VQVAEStageConfig:
     if name not in CODEBOOK_SIZES:
         raise ConfigError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}")
     k = CODEBOOK_SIZES[name][level]
     if name == "paper":
-        return VQVAEStageConfig(level=level, model=VQVAEConfig(level=level, codebook_size=k))
+        return VQVAEStageConfig(level=level, model=VQVAEConfig(level=level, codebook_size=k),
+                                residual_stages=RESIDUAL_STAGES[level])
     if name == "cpu":
         return VQVAEStageConfig(
             level=level, model=VQVAEConfig(level=level, width=128, depth=2, heads=4, dropout=0.0,
                                            codebook_size=k, code_dim=32),
             schedule=TrainSchedule(epochs=10**6, max_steps=1500, batch_size=64, lr=1e-3, warmup_steps=100,
                                    checkpoint_every=500, log_every=50),
-            resources=TrainResources(**_CPU_RESOURCES))
+            resources=TrainResources(**_CPU_RESOURCES), residual_stages=RESIDUAL_STAGES[level])
     return VQVAEStageConfig(
         level=level, model=VQVAEConfig(level=level, width=32, depth=1, heads=2, dropout=0.0,
                                        codebook_size=k, code_dim=8),
         schedule=TrainSchedule(epochs=10**6, max_steps=40, batch_size=16, lr=2e-3, warmup_steps=5,
                                checkpoint_every=20, log_every=10),
         resources=TrainResources(num_workers=1, cpus_per_worker=1.0, use_gpu=False, max_failures=1),
-        restart_every=20)
+        restart_every=20, residual_stages=1, residual_size=16)
 
 
 def diffusion_profile(name: str) -> DiffusionStageConfig:

@@ -21,6 +21,7 @@ from torch.utils.data import DataLoader
 from ..config import ConfigError
 from ..data.datasets import load_program_features
 from ..data.level_datasets import LevelDataset, collate_level, fit_codec, level_sequences
+from ..encoding.fidelity import accuracy_by_stages, fit_residuals
 from ..models.levels import FeatureCodec
 from ..models.vqvae import LevelVQVAE, VQVAEConfig, export_state, reconstruction_counts, vqvae_loss
 from ..runs import RunLayout, save_plain
@@ -186,14 +187,25 @@ def train_vqvae(cfgs: list[VQVAEStageConfig], log=print) -> dict:
     split = heldout_split(programs)
     held = [p for p in programs if p["split"] == split]
     all_metrics = {}
+    by_level = {cfg.level: cfg for cfg in cfgs}
     for level_config in levels:
         model_cfg = VQVAEConfig(**level_config["model"])
         model = LevelVQVAE(model_cfg)
         model.load_state_dict(state["done"][model_cfg.level])
-        metrics = {"level": model_cfg.level, "split": split, "train_seconds": round(time.time() - t0, 1),
-                   **evaluate_level(model, codecs[model_cfg.level], held)}
+        codec, cfg = codecs[model_cfg.level], by_level[model_cfg.level]
+        train_seconds = round(time.time() - t0, 1)
+        t_res = time.time()
+        residual = fit_residuals(model, codec, train, cfg.residual_stages, cfg.residual_size) \
+            if cfg.residual_stages else None
+        metrics = {"level": model_cfg.level, "split": split, "train_seconds": train_seconds,
+                   **evaluate_level(model, codec, held)}
+        by_stages = accuracy_by_stages(model, codec, residual, held) if residual is not None else []
+        if by_stages:
+            metrics.update(param_accuracy_vq=metrics["param_accuracy"], param_accuracy=by_stages[-1],
+                           param_accuracy_by_stages=by_stages, residual_stages=residual.stages,
+                           residual_size=residual.size, residual_seconds=round(time.time() - t_res, 1))
         (stage_dir / model_cfg.level).mkdir(parents=True, exist_ok=True)
-        save_plain(export_state(model, codecs[model_cfg.level], metrics), RunLayout(run).vqvae_model(model_cfg.level))
+        save_plain(export_state(model, codec, metrics, residual), RunLayout(run).vqvae_model(model_cfg.level))
         log(f"vqvae {model_cfg.level}: " + ", ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}"
                                                    for k, v in metrics.items()))
         all_metrics[model_cfg.level] = metrics
