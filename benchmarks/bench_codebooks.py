@@ -67,7 +67,8 @@ def bench_level(level: str, train: list, sets: dict, steps: int, every: int, pro
             train_s += time.perf_counter() - t0
             if step % every == 0 or step == steps:
                 t1 = time.perf_counter()
-                residual = fit_residuals(model, codec, train, cfg.residual_stages, cfg.residual_size)
+                residual = fit_residuals(model, codec, train, cfg.residual_stages, cfg.residual_size,
+                                         base=cfg.residual_base)
                 point = {"step": step, "train_minutes": round(train_s / 60, 2),
                          "fit_seconds": round(time.perf_counter() - t1, 1)}
                 for name, programs in sets.items():

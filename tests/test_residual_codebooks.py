@@ -79,7 +79,7 @@ def test_residual_codes_round_trip_and_stray_ones_are_left_out():
     assert lenient.skipped == 1 and lenient == codes.__class__(**{**codes.__dict__, "skipped": 1})
 
 
-def _tiny_tokenizer(programs, stages: int, size: int = 64):
+def _tiny_tokenizer(programs, stages: int, size: int = 64, base: str = "decoder"):
     torch.manual_seed(0)
     models, residuals = {}, {}
     for level in ("eb", "sp", "cc"):
@@ -87,7 +87,7 @@ def _tiny_tokenizer(programs, stages: int, size: int = 64):
         codec = fit_codec(level, programs)
         models[level] = (model, codec)
         if stages:
-            residuals[level] = fit_residuals(model, codec, programs, stages, size)
+            residuals[level] = fit_residuals(model, codec, programs, stages, size, base=base)
     return HierarchicalTokenizer(models, residuals=residuals)
 
 
@@ -95,6 +95,8 @@ def test_residual_stages_bring_an_untrained_tokenizer_close_to_the_rows():
     programs = [_features(generate_part(i, 0)) for i in range(12)]
     plain, fine = _tiny_tokenizer(programs, 0), _tiny_tokenizer(programs, 3)
     seqs = fine.encode(programs, pad=False)
+    fine.fit_length(seqs)  # keeps the residual stages of the layout
+    assert fine.layout.cc_stages == 3 and fine.layout.seq_len == max(len(s) for s in seqs)
     for p, s in zip(programs, seqs):
         curves = int((np.asarray(p["cc"])[:, 7] < 0.5).sum())  # EOS rows carry no residual
         rows = len(p["eb"]) + len(p["sp"]) + len(p["cc"])
@@ -155,3 +157,16 @@ def test_a_curvature_counts_by_how_far_the_curve_moves():
     circle = lambda r: codec.encode(np.array([[0.0, 0.0, 1 / r, 0.0, 0.0, 0.0, 1.0, 0.0]]))[0]  # noqa: E731
     assert codec.within_tolerance(circle(0.3 + 0.9 * tol), circle(0.3))[0, 2]
     assert not codec.within_tolerance(circle(0.3 + 1.1 * tol), circle(0.3))[0, 2]
+
+
+def test_residual_codes_on_the_values_fix_the_class_too():
+    programs = [_features(generate_part(i, 0)) for i in range(12)]
+    plain, fine = _tiny_tokenizer(programs, 0), _tiny_tokenizer(programs, 2, base="values")
+    assert fine.residuals["eb"].classes == 4 and fine.residuals["eb"].base == "values"
+
+    def ops(tok):
+        feats = tok.decode_features([parse(s, tok.layout) for s in tok.encode(programs, pad=False)])
+        return [np.where(f.eb[:, 7:10].max(1) < 0.5, 3, f.eb[:, 7:10].argmax(1)).tolist() for f in feats]
+    truth = [np.where(p["eb"][:, 7:10].max(1) < 0.5, 3, p["eb"][:, 7:10].argmax(1)).tolist() for p in programs]
+    assert ops(fine) == truth  # the untrained class head alone gets them wrong
+    assert ops(plain) != truth

@@ -10,7 +10,8 @@ from ..models.residual_codebooks import ResidualCodebooks
 from .tokens import level_codes, level_values, parameter_rows
 
 
-def _decoded_parameters(model, codec: FeatureCodec, programs: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+def _decoded_parameters(model, codec: FeatureCodec, programs: list[dict],
+                        with_classes: bool = False) -> tuple[np.ndarray, ...]:
     """(truth (M, n_cont), VQ-VAE decoding (M, n_cont)), standardised, over every row of
     `programs` that carries parameters (CC's EOS rows left out), through the codes only."""
     seqs, groups = level_sequences(model.cfg.level, programs)
@@ -18,33 +19,48 @@ def _decoded_parameters(model, codec: FeatureCodec, programs: list[dict]) -> tup
     seqs, groups = [seqs[i] for i in keep], [groups[i] for i in keep]
     model.eval()
     values = level_values(model, level_codes(model, codec, seqs, groups), groups)
-    truth, decoded = [], []
-    for rows, (cont, _) in zip(seqs, values):
+    truth, decoded, true_cls, decoded_cls = [], [], [], []
+    for rows, (cont, pred_cls) in zip(seqs, values):
         _, target, cls = network_input(codec, rows)
         real = parameter_rows(codec, cls)
         truth.append(target[real])
         decoded.append(cont[real])
+        true_cls.append(cls[real])
+        decoded_cls.append(pred_cls[real])
     n = len(codec.spec.continuous)
-    return (np.concatenate(truth).reshape(-1, n).astype(np.float64) if truth else np.zeros((0, n)),
-            np.concatenate(decoded).reshape(-1, n) if decoded else np.zeros((0, n)))
+    out = (np.concatenate(truth).reshape(-1, n).astype(np.float64) if truth else np.zeros((0, n)),
+           np.concatenate(decoded).reshape(-1, n) if decoded else np.zeros((0, n)))
+    if with_classes:
+        out += (np.concatenate(true_cls) if true_cls else np.zeros(0, np.int64),
+                np.concatenate(decoded_cls) if decoded_cls else np.zeros(0, np.int64))
+    return out
 
 
 def fit_residuals(model, codec: FeatureCodec, programs: list[dict], stages: int, size: int,
-                  seed: int = 0) -> ResidualCodebooks:
+                  seed: int = 0, base: str = "decoder") -> ResidualCodebooks:
     """The level's residual codebooks, fitted on what the VQ-VAE's codes leave of the
-    training rows (`models.residual_codebooks`)."""
-    truth, decoded = _decoded_parameters(model, codec, programs)
-    return ResidualCodebooks.fit(truth - decoded, codec.periods(), stages, size, seed)
+    training rows (base "decoder"), or on the rows' values (base "values")
+    (`models.residual_codebooks`)."""
+    truth, decoded, cls, _ = _decoded_parameters(model, codec, programs, with_classes=True)
+    if base == "decoder":
+        return ResidualCodebooks.fit(truth - decoded, codec.periods(), stages, size, seed, base=base)
+    n_classes = codec.spec.n_classes
+    shape = ResidualCodebooks([], np.zeros(0), base, n_classes)  # only to build the vectors
+    periods = np.concatenate([codec.periods(), np.zeros(n_classes)])
+    return ResidualCodebooks.fit(shape.vectors(truth, cls), periods, stages, size, seed, base=base, classes=n_classes)
 
 
 def accuracy_by_stages(model, codec: FeatureCodec, residual: ResidualCodebooks | None,
                        programs: list[dict]) -> list[float]:
     """DeepCAD's parameter accuracy of the tokens with 0, 1, ..., R residual stages (0: the
     VQ-VAE code alone), on `programs`."""
-    truth, decoded = _decoded_parameters(model, codec, programs)
+    truth, decoded, cls, _ = _decoded_parameters(model, codec, programs, with_classes=True)
     if not len(truth):
         return []
     stages = residual.stages if residual is not None else 0
-    codes = residual.encode(truth - decoded) if stages else np.zeros((len(truth), 0), np.int64)
-    return [float(codec.within_tolerance(decoded + (residual.decode(codes[:, :r]) if r else 0.0), truth).mean())
-            for r in range(stages + 1)]
+    if not stages:
+        return [float(codec.within_tolerance(decoded, truth).mean())]
+    origin = residual.origin(residual.vectors(decoded, cls))
+    codes = residual.encode(residual.vectors(truth, cls) - origin)
+    values = [decoded] + [residual.split(origin + residual.decode(codes[:, :r]))[0] for r in range(1, stages + 1)]
+    return [float(codec.within_tolerance(v, truth).mean()) for v in values]

@@ -24,7 +24,8 @@ the one its codecs were trained on; it picks the decoder.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+import math
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -355,7 +356,7 @@ class HierarchicalTokenizer:
         for rows, c, (cont, _) in zip(sequences, codes, level_values(model, codes, groups, self.batch_size,
                                                                     self.device)):
             _, target, cls = network_input(codec, rows)
-            res = residual.encode(target - cont)
+            res = residual.encode(residual.vectors(target, cls) - residual.origin(cont))
             keep = parameter_rows(codec, cls)
             out.append((c, [res[k].tolist() if keep[k] else [] for k in range(len(rows))]))
         return out
@@ -371,7 +372,12 @@ class HierarchicalTokenizer:
                 res = np.full((len(cont), residual.stages), -1, np.int64)
                 for k, r in enumerate(rows[:len(cont)]):
                     res[k, :min(len(r), residual.stages)] = r[:residual.stages]
-                cont = cont + residual.decode(res)
+                values, classes = residual.split(residual.origin(cont) + residual.decode(res))
+                # a row without residual codes (an EOS row, or a lenient parse's) keeps the decoder's reading
+                coded = (res >= 0).any(1)
+                cont = np.where(coded[:, None], values, cont)
+                if classes is not None:
+                    cls = np.where(coded, classes, cls)
             out.append(codec.decode(cont, cls))
         return out
 
@@ -405,8 +411,7 @@ class HierarchicalTokenizer:
 
     def fit_length(self, sequences: list[list[int]]) -> None:
         """Set seq_len to the longest unpadded sequence (END included)."""
-        longest = max(len(s) for s in sequences)
-        self.layout = TokenLayout(self.layout.eb_size, self.layout.sp_size, self.layout.cc_size, longest)
+        self.layout = replace(self.layout, seq_len=max(len(s) for s in sequences))
 
     def decode_features(self, codes: list[ProgramCodes]) -> list[ProgramFeatures]:
         eb = self._level_rows("eb", [c.eb for c in codes], [None] * len(codes), [c.eb_res for c in codes])
@@ -470,6 +475,12 @@ def features_to_program(feats: ProgramFeatures, name: str = "", cfg: HierarchyCo
     renormalised, depths made positive."""
     decode = decoder_for(encoding)
     eb = np.array(feats.eb, float)
+    if cfg.angle_snap_deg > 0:
+        # a normal within the snap angle of an axis plane lies on it: the canonical in-plane
+        # frame (`cad.frames.canonical_frame`) picks its x axis by the smallest component, so
+        # (0.003, 1, 0.001) would turn the sketch a quarter turn against (0, 1, 0)
+        n = eb[:, 0:3]
+        eb[:, 0:3] = np.where(np.abs(n) < math.sin(math.radians(cfg.angle_snap_deg)), 0.0, n)
     if np.any(np.linalg.norm(eb[:, 0:3], axis=1) < 1e-6):
         raise InvalidProgramError("a sketch normal is zero")
     eb[:, 6] = np.maximum(np.abs(eb[:, 6]), 1e-3)

@@ -123,18 +123,39 @@ def codebook_usage(run: Path) -> dict:
     return out
 
 
-def _ceiling(decoded: list, truth: list, n_points: int) -> dict:
+CEILING_POINTS = 10_000  # as the evaluation: at 2,000 points two samplings of one shape are 5e-2 apart
+
+
+def _ceiling(decoded: list, truth: list, n_points: int, features: list[dict] | None = None) -> dict:
+    """Compile rate and CD of `decoded` against `truth`; with the models' `features`, also
+    the floor: the same CD for each model's exact features decoded the same way (what the
+    sampling and the decoder's leniency cost with nothing lost to the codes)."""
     from ..eval.tasks import pair_metrics_limited
     cds = []
     for i, (prog, true) in enumerate(zip(decoded, truth)):
         r = pair_metrics_limited(prog, true, n_points, i)
         if "metrics" in r:
             cds.append(r["metrics"]["cd"])
-    return {"models": len(truth), "compiled": len(cds) / max(len(truth), 1),
-            "mean_cd": float(np.mean(cds)) if cds else None, "median_cd": float(np.median(cds)) if cds else None}
+    out = {"models": len(truth), "compiled": len(cds) / max(len(truth), 1), "n_points": n_points,
+           "mean_cd": float(np.mean(cds)) if cds else None, "median_cd": float(np.median(cds)) if cds else None}
+    if features is not None:
+        from ..encoding.hierarchy import ProgramFeatures
+        from ..encoding.tokens import features_to_program
+        floor = []
+        for i, (f, true) in enumerate(zip(features, truth)):
+            try:
+                exact = features_to_program(ProgramFeatures(*(np.asarray(f[k]) for k in
+                                                              ("eb", "sp", "sp_block", "cc", "cc_loop"))), f["id"])
+            except Exception:  # a real part whose own features do not decode: no floor for it
+                continue
+            r = pair_metrics_limited(exact, true, n_points, i)
+            if "metrics" in r:
+                floor.append(r["metrics"]["cd"])
+        out["floor_mean_cd"] = float(np.mean(floor)) if floor else None
+    return out
 
 
-def tokenizer_ceiling(run: Path, ds, ids: list[str], n_points: int = 2000) -> dict:
+def tokenizer_ceiling(run: Path, ds, ids: list[str], n_points: int = CEILING_POINTS, features=None) -> dict:
     """{"models", "compiled", "mean_cd", "median_cd"}: the held-out models' own tokens
     through the decoders (module docstring), scored like the evaluation (fewer points).
     ds: the run's data as an `EvalData`."""
@@ -143,16 +164,18 @@ def tokenizer_ceiling(run: Path, ds, ids: list[str], n_points: int = 2000) -> di
     index = {m: i for i, m in enumerate(arrays["ids"].tolist())}
     programs = load_tokenizer(run, seq_len=layout.seq_len).decode(arrays["tokens"][[index[m] for m in ids]],
                                                                  name_prefix="ceiling")
-    return _ceiling(programs, [ds.programs[m] for m in ids], n_points)
+    by_id = {f["id"]: f for f in features or []}
+    return _ceiling(programs, [ds.programs[m] for m in ids], n_points,
+                    [by_id[m] for m in ids] if features is not None else None)
 
 
-def real_ceiling(run: Path, features: list[dict], truth: dict, n_points: int = 2000) -> dict:
+def real_ceiling(run: Path, features: list[dict], truth: dict, n_points: int = CEILING_POINTS) -> dict:
     """The ceiling on parts outside the run's data (features: `load_program_features` rows;
     truth: {id: program JSON}): each encoded and decoded by the run's codebooks."""
     from ..runs import load_tokenizer
     tokenizer = load_tokenizer(run)
     decoded = tokenizer.decode(tokenizer.encode(features, pad=False), name_prefix="real")
-    return _ceiling(decoded, [truth[p["id"]] for p in features], n_points)
+    return _ceiling(decoded, [truth[p["id"]] for p in features], n_points, features)
 
 
 def level_fidelity(run: Path, features: list[dict]) -> dict:
@@ -266,7 +289,7 @@ def diagnose(run: str | Path, data: str | Path | None = None, split: str = "test
     steps = [("condition", lambda: condition_usage(run, ids, arrays["tokens"][[tok_index[m] for m in ids]])),
              ("embedding", lambda: embedding_retrieval(run, ids)),
              ("codebooks", lambda: codebook_usage(run)),
-             ("ceiling", lambda: tokenizer_ceiling(run, ds, ids)),
+             ("ceiling", lambda: tokenizer_ceiling(run, ds, ids, features=features)),
              ("fidelity", lambda: level_fidelity(run, features)),
              ("image", lambda: image_clouds(run, data, ids))]
     if guidance_models:
@@ -303,15 +326,18 @@ def codebook_markdown(d: dict) -> list[str]:
         sets.append((f"real held-out ({d['real']['models']} models, test split of `{Path(d['real']['data']).name}`)",
                      "real_"))
     lines = ["## The tokenizer's ceiling", "",
-             "Each held-out model's own tokens, decoded and compiled, against its ground truth (CD x10^2, "
-             "2,000 points), and DeepCAD's parameter accuracy per level (within 3 of 256 levels of the "
-             "training range) with the VQ-VAE code alone and with each residual stage:", "",
-             "| parts | models | compile | CD x10^2 mean (median) | EB | SP | CC |", "|---|---|---|---|---|---|---|"]
+             "Each held-out model's own tokens, decoded and compiled, against its ground truth (CD x10^2 at "
+             f"{(d.get('ceiling') or d.get('real_ceiling') or {}).get('n_points', 2000):,} points; the floor: "
+             "its exact features decoded the same way), and DeepCAD's parameter accuracy per level (within 3 "
+             "of 256 levels of a fixed range) with the VQ-VAE code alone and with each residual stage:", "",
+             "| parts | models | compile | CD x10^2 mean (median) | floor | EB | SP | CC |",
+             "|---|---|---|---|---|---|---|---|"]
     for label, prefix in sets:
         c, f = d.get(prefix + "ceiling") or {}, d.get(prefix + "fidelity") or {}
         acc = [" / ".join(f"{a:.3f}" for a in f.get(lv, [])) or "-" for lv in ("eb", "sp", "cc")]
         compiled = f"{100 * c['compiled']:.1f}%" if c else "-"
-        lines.append(f"| {label} | {c.get('models', '-')} | {compiled} | {_cd(c) if c else '-'} | "
+        floor = f"{100 * c['floor_mean_cd']:.2f}" if c.get("floor_mean_cd") is not None else "-"
+        lines.append(f"| {label} | {c.get('models', '-')} | {compiled} | {_cd(c) if c else '-'} | {floor} | "
                      + " | ".join(acc) + " |")
     lines += ["", "(accuracies: code alone / + 1 stage / ... / all stages)", ""]
     return lines

@@ -97,6 +97,9 @@ LEVELS: dict[str, LevelSpec] = {spec.key: spec for spec in (*_HIERARCHICAL, *_FL
 CC_EOS_CLASS = 2
 CC_ARC_CLASS = 1
 LENGTH_SCALE = 0.01  # normalised units: lengths well above it are compared relatively
+# standardised values are clipped to +-this many standard deviations: a real part's "through
+# all" cut 300 units deep (the part spans 1.5) would otherwise dominate every loss
+STANDARD_CLIP = 8.0
 
 
 def level_spec(level: str, encoding: str = "hierarchical") -> LevelSpec:
@@ -154,7 +157,8 @@ class FeatureCodec:
         """(N, raw_dim) -> continuous (N, n_cont) float32, classes (N,) int64."""
         rows = np.asarray(rows, np.float64).reshape(-1, self.spec.raw_dim)
         x = self._forward_transform(self.spec, rows[:, list(self.spec.continuous)])
-        return ((x - self.mean) / self.std).astype(np.float32), self.spec.classes(rows)
+        z = np.clip((x - self.mean) / self.std, -STANDARD_CLIP, STANDARD_CLIP)
+        return z.astype(np.float32), self.spec.classes(rows)
 
     def to_raw_continuous(self, x):
         """Standardised (..., n_cont) -> raw units; numpy or torch (differentiable)."""

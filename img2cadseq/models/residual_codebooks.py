@@ -3,8 +3,9 @@
 A level's VQ-VAE gives each row one code (the paper's token); its decoder turns the codes
 back into the rows' standardised continuous values ŷ, to within what one code of a few
 hundred can say about a row of several continuous numbers. `ResidualCodebooks` quantise
-what is left, e = y - ŷ, in the same standardised parameter space, one stage after the
-other (residual vector quantisation): stage 1 picks the nearest of its K vectors to e,
+what is left, e = y - ŷ (or, with base "values", the values y themselves), in the same
+standardised parameter space, one stage after the other (residual vector
+quantisation): stage 1 picks the nearest of its K vectors to e,
 stage 2 the nearest to what stage 1 left, and so on. A row's tokens are then its VQ-VAE
 code followed by R residual codes, coarse to fine; any prefix decodes to a coarser row.
 
@@ -64,15 +65,49 @@ def kmeans(x: np.ndarray, k: int, rng: np.random.Generator, iters: int = 25) -> 
     return centres
 
 
+BASES = ("decoder", "values")
+# base "values": a level's class (EB's boolean operation, CC's curve type) is quantised
+# with its values, as a one-hot this many standard deviations long, so a row's residual
+# codes fix its class too (the decoder's class head misreads rare rows)
+CLASS_SCALE = 4.0
+
+
 class ResidualCodebooks:
     """R stages of (K, n_cont) codebooks over standardised residuals (module docstring).
 
     periods (n_cont,): each column's period in standardised units (0: not an angle).
+    base: what the stages refine. "decoder": the VQ-VAE decoder's values ŷ (the stages
+    quantise y - ŷ); "values": nothing (the stages quantise y itself, and the decoder's
+    values are used only for a row whose residual codes are missing). A decoder that
+    misreads rows unlike its training rows (a tilted plane, a real part's odd extent)
+    leaves residuals no training residual resembled; quantising the values themselves
+    does not depend on it.
     """
 
-    def __init__(self, codebooks: list[np.ndarray], periods: np.ndarray):
+    def __init__(self, codebooks: list[np.ndarray], periods: np.ndarray, base: str = "decoder", classes: int = 0):
+        if base not in BASES:
+            raise ValueError(f"unknown residual base {base!r}; known: {', '.join(BASES)}")
         self.codebooks = [np.asarray(c, np.float64) for c in codebooks]
-        self.periods = np.asarray(periods, np.float64)
+        self.periods = np.asarray(periods, np.float64)  # (n_cont + classes,): the class columns are 0
+        self.base = base
+        self.classes = classes  # base "values": the last `classes` columns are the class one-hot x CLASS_SCALE
+
+    def vectors(self, values: np.ndarray, classes: np.ndarray) -> np.ndarray:
+        """What the stages quantise for rows of standardised values (M, n_cont) and classes
+        (M,): the values, then (with class columns) the scaled class one-hot."""
+        if not self.classes:
+            return values
+        return np.concatenate([values, CLASS_SCALE * np.eye(self.classes)[np.asarray(classes, np.int64)]], 1)
+
+    def split(self, vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Decoded vectors -> (values (M, n_cont), classes (M,) or None without class columns)."""
+        if not self.classes:
+            return vectors, None
+        return vectors[:, :-self.classes], vectors[:, -self.classes:].argmax(1)
+
+    def origin(self, decoded: np.ndarray) -> np.ndarray:
+        """What the stages' sum is added to, given the decoder's vectors (M, D)."""
+        return decoded if self.base == "decoder" else np.zeros((len(decoded), len(self.periods)))
 
     @property
     def stages(self) -> int:
@@ -85,8 +120,9 @@ class ResidualCodebooks:
 
     @classmethod
     def fit(cls, residuals: np.ndarray, periods: np.ndarray, stages: int, size: int, seed: int = 0,
-            iters: int = 25) -> "ResidualCodebooks":
-        """Fit on (M, n_cont) training residuals y - ŷ (standardised)."""
+            iters: int = 25, base: str = "decoder", classes: int = 0) -> "ResidualCodebooks":
+        """Fit on (M, D) training residuals, y - origin(ŷ) (standardised), with `classes`
+        class columns at the end (base "values", `vectors`)."""
         rng = np.random.default_rng(seed)
         r = _wrap(np.asarray(residuals, np.float64), np.asarray(periods, np.float64))
         books = []
@@ -96,7 +132,7 @@ class ResidualCodebooks:
             cb = kmeans(r, size, rng, iters)
             books.append(cb)
             r = _wrap(r - cb[_nearest(r, cb)], periods)
-        return cls(books, periods)
+        return cls(books, periods, base, classes)
 
     def encode(self, residuals: np.ndarray) -> np.ndarray:
         """(M, n_cont) residuals -> (M, R) codes, greedily stage by stage."""
@@ -119,10 +155,12 @@ class ResidualCodebooks:
         return out
 
     def state_dict(self) -> dict:
-        return {"codebooks": [c.tolist() for c in self.codebooks], "periods": self.periods.tolist()}
+        return {"codebooks": [c.tolist() for c in self.codebooks], "periods": self.periods.tolist(), "base": self.base,
+                "classes": self.classes}
 
     @classmethod
     def from_state_dict(cls, state: dict | None) -> "ResidualCodebooks | None":
         if not state:
             return None
-        return cls([np.asarray(c, np.float64).reshape(len(c), -1) for c in state["codebooks"]], state["periods"])
+        return cls([np.asarray(c, np.float64).reshape(len(c), -1) for c in state["codebooks"]], state["periods"],
+                   state.get("base", "decoder"), int(state.get("classes", 0)))

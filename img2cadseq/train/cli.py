@@ -79,7 +79,11 @@ def run_vqvae(args) -> int:
         cfg = vqvae_profile(profile, level)
         cfg = apply_overrides(cfg, _file_overrides(args), args.config or "config")
         cfgs.append(apply_overrides(cfg, {**_overrides(args), **extra, "level": level}))
-    train_vqvae(cfgs)
+    if args.refit_residuals:
+        from .vqvae_stage import refit_residuals
+        refit_residuals(cfgs)
+    else:
+        train_vqvae(cfgs)
     if args.level == "all":
         evaluate_autoencoding(args.run, args.data)
         encode_tokens(args.run, args.data)
@@ -142,6 +146,8 @@ def add_train_parsers(top) -> None:
     p.add_argument("--data", required=True, help="prepared data folder")
     p.add_argument("--encoding", choices=tuple(ENCODINGS),
                    help="hierarchical (default: the paper's) | flat (the ablation's HNC-CAD-like encoding)")
+    p.add_argument("--refit-residuals", action="store_true",
+                   help="keep the run's trained VQ-VAEs and refit only their residual codebooks (seconds)")
     add_common_arguments(p)
     p.set_defaults(func=run_vqvae)
     p = train.add_parser("diffusion", help="the VQ-Diffusion model on <run>/tokens (conditioned on z_P "

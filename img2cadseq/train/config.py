@@ -115,12 +115,16 @@ class VQVAEStageConfig:
     # after the VQ-VAE's code (0: the paper's one token per row), codes per stage
     residual_stages: int = 0
     residual_size: int = 256
+    residual_base: str = "decoder"  # what the stages refine: "decoder" (y - ŷ) or "values" (y)
 
     def __post_init__(self):
         from ..encoding.flat import check_encoding
         check_encoding(self.encoding)
         if self.residual_stages < 0 or (self.residual_stages and self.residual_size < 2):
             raise ConfigError("residual_stages must be >= 0 and residual_size >= 2")
+        from ..models.residual_codebooks import BASES
+        if self.residual_base not in BASES:
+            raise ConfigError(f"residual_base must be one of {', '.join(BASES)}, got {self.residual_base!r}")
 
 
 @dataclass
@@ -204,9 +208,10 @@ PROFILES = tuple(CODEBOOK_SIZES)
 _CPU_RESOURCES = dict(num_workers=2, cpus_per_worker=1.0, use_gpu=False, max_failures=2)
 
 
-# residual stages per row of the cpu profile: what each level needs to keep its parameters
+# residual stages per row and what they refine: what each level needs to keep its parameters
 # within DeepCAD's 3 of 256 levels on held-out parts (docs/codebooks.md)
-RESIDUAL_STAGES = {"eb": 4, "sp": 2, "cc": 3}
+RESIDUAL_STAGES = {"eb": 6, "sp": 3, "cc": 3}
+RESIDUAL_BASES = {"eb": "values", "sp": "decoder", "cc": "values"}
 
 
 def vqvae_profile(name: str, level: str) -> VQVAEStageConfig:
@@ -215,14 +220,15 @@ def vqvae_profile(name: str, level: str) -> VQVAEStageConfig:
     k = CODEBOOK_SIZES[name][level]
     if name == "paper":
         return VQVAEStageConfig(level=level, model=VQVAEConfig(level=level, codebook_size=k),
-                                residual_stages=RESIDUAL_STAGES[level])
+                                residual_stages=RESIDUAL_STAGES[level], residual_base=RESIDUAL_BASES[level])
     if name == "cpu":
         return VQVAEStageConfig(
             level=level, model=VQVAEConfig(level=level, width=128, depth=2, heads=4, dropout=0.0,
                                            codebook_size=k, code_dim=32),
             schedule=TrainSchedule(epochs=10**6, max_steps=1500, batch_size=64, lr=1e-3, warmup_steps=100,
                                    checkpoint_every=500, log_every=50),
-            resources=TrainResources(**_CPU_RESOURCES), residual_stages=RESIDUAL_STAGES[level])
+            resources=TrainResources(**_CPU_RESOURCES), residual_stages=RESIDUAL_STAGES[level],
+            residual_base=RESIDUAL_BASES[level])
     return VQVAEStageConfig(
         level=level, model=VQVAEConfig(level=level, width=32, depth=1, heads=2, dropout=0.0,
                                        codebook_size=k, code_dim=8),

@@ -24,7 +24,7 @@ from ..data.level_datasets import LevelDataset, collate_level, fit_codec, level_
 from ..encoding.fidelity import accuracy_by_stages, fit_residuals
 from ..models.levels import FeatureCodec
 from ..models.vqvae import LevelVQVAE, VQVAEConfig, export_state, reconstruction_counts, vqvae_loss
-from ..runs import RunLayout, save_plain
+from ..runs import RunLayout, load_plain, save_plain
 from .common import (StageLog, fit_stage, global_batch, loader_total_steps, optimise, resume_state, unwrap,
                      worker_setup)
 from .config import VQVAEStageConfig
@@ -192,21 +192,52 @@ def train_vqvae(cfgs: list[VQVAEStageConfig], log=print) -> dict:
         model_cfg = VQVAEConfig(**level_config["model"])
         model = LevelVQVAE(model_cfg)
         model.load_state_dict(state["done"][model_cfg.level])
-        codec, cfg = codecs[model_cfg.level], by_level[model_cfg.level]
-        train_seconds = round(time.time() - t0, 1)
-        t_res = time.time()
-        residual = fit_residuals(model, codec, train, cfg.residual_stages, cfg.residual_size) \
-            if cfg.residual_stages else None
-        metrics = {"level": model_cfg.level, "split": split, "train_seconds": train_seconds,
-                   **evaluate_level(model, codec, held)}
-        by_stages = accuracy_by_stages(model, codec, residual, held) if residual is not None else []
-        if by_stages:
-            metrics.update(param_accuracy_vq=metrics["param_accuracy"], param_accuracy=by_stages[-1],
-                           param_accuracy_by_stages=by_stages, residual_stages=residual.stages,
-                           residual_size=residual.size, residual_seconds=round(time.time() - t_res, 1))
-        (stage_dir / model_cfg.level).mkdir(parents=True, exist_ok=True)
-        save_plain(export_state(model, codec, metrics, residual), RunLayout(run).vqvae_model(model_cfg.level))
+        metrics = export_level(model, codecs[model_cfg.level], by_level[model_cfg.level], train, held, split,
+                               round(time.time() - t0, 1), run)
         log(f"vqvae {model_cfg.level}: " + ", ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}"
                                                    for k, v in metrics.items()))
         all_metrics[model_cfg.level] = metrics
     return all_metrics
+
+
+def export_level(model: LevelVQVAE, codec: FeatureCodec, cfg: VQVAEStageConfig, train: list[dict],
+                 held: list[dict], split: str, train_seconds: float, run: Path) -> dict:
+    """Fit the level's residual codebooks (when cfg has stages), measure it on `held` and
+    write `<run>/vqvae/<level>/model.pt`; returns the metrics it holds."""
+    t_res = time.time()
+    residual = fit_residuals(model, codec, train, cfg.residual_stages, cfg.residual_size,
+                             base=cfg.residual_base) if cfg.residual_stages else None
+    metrics = {"level": model.cfg.level, "split": split, "train_seconds": train_seconds,
+               **evaluate_level(model, codec, held)}
+    by_stages = accuracy_by_stages(model, codec, residual, held) if residual is not None else []
+    if by_stages:
+        metrics.update(param_accuracy_vq=metrics["param_accuracy"], param_accuracy=by_stages[-1],
+                       param_accuracy_by_stages=by_stages, residual_stages=residual.stages,
+                       residual_size=residual.size, residual_base=residual.base,
+                       residual_seconds=round(time.time() - t_res, 1))
+    (RunLayout(run).vqvae / model.cfg.level).mkdir(parents=True, exist_ok=True)
+    save_plain(export_state(model, codec, metrics, residual), RunLayout(run).vqvae_model(model.cfg.level))
+    return metrics
+
+
+def refit_residuals(cfgs: list[VQVAEStageConfig], log=print) -> dict:
+    """Refit the residual codebooks of a run's trained levels with the configs' residual
+    settings (stages, size, base), keeping the VQ-VAEs: seconds instead of a training."""
+    from ..models.vqvae import load_state
+    first = cfgs[0]
+    programs = load_program_features(Path(first.data).resolve(), encoding=first.encoding)
+    train = [p for p in programs if p["split"] == "train"]
+    split = heldout_split(programs)
+    held = [p for p in programs if p["split"] == split]
+    out = {}
+    for cfg in cfgs:
+        path = RunLayout(cfg.run).vqvae_model(cfg.level)
+        if not path.is_file():
+            raise ConfigError(f"{path}: no trained {cfg.level} VQ-VAE to refit")
+        state = load_plain(path)
+        model, codec = load_state(state)
+        out[cfg.level] = export_level(model, codec, cfg, train, held, split,
+                                      state.get("metrics", {}).get("train_seconds", 0.0), Path(cfg.run))
+        log(f"vqvae {cfg.level}: residual codebooks refitted: param accuracy by stages "
+            f"{[round(a, 4) for a in out[cfg.level].get('param_accuracy_by_stages', [])]}")
+    return out
