@@ -29,7 +29,7 @@ from torch.utils.data import DataLoader  # noqa: E402
 from img2cadseq.cad.synth_generators import generator_of  # noqa: E402
 from img2cadseq.data.datasets import load_program_features  # noqa: E402
 from img2cadseq.data.level_datasets import LevelDataset, collate_level, fit_codec, level_sequences  # noqa: E402
-from img2cadseq.models.vqvae import LevelVQVAE, vqvae_loss  # noqa: E402
+from img2cadseq.models.vqvae import LevelVQVAE, train_step  # noqa: E402
 from img2cadseq.train.config import vqvae_profile  # noqa: E402
 from img2cadseq.encoding.fidelity import accuracy_by_stages, fit_residuals  # noqa: E402
 from img2cadseq.train.vqvae_stage import level_model_config  # noqa: E402
@@ -53,12 +53,7 @@ def bench_level(level: str, train: list, sets: dict, steps: int, every: int, pro
     while step < steps:
         for batch in loader:
             t0 = time.perf_counter()
-            model.train()
-            out = model(batch["x"], batch["mask"], batch["groups"])
-            terms = vqvae_loss(model, out, batch["cont"], batch["cls"], batch["mask"], codec, batch["circle"])
-            opt.zero_grad()
-            terms["loss"].backward()
-            opt.step()
+            out, _ = train_step(model, opt, batch, codec)
             scheduler.step()
             step += 1
             seen += len(batch["x"])

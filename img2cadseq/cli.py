@@ -9,7 +9,7 @@
     img2cadseq cad snap IN.json -o OUT.json [--tolerance REL] [--angle-tolerance DEG] [--size-mm MM | --round-box] [--json]
     img2cadseq data prepare --source synth|deepcad|abc|printcad [--input DIR] -o OUT [options]
     img2cadseq data merge A B [...] -o OUT
-    img2cadseq train vqvae --data DIR --run RUN [--level eb|sp|cc|all] [--profile paper|cpu|tiny]
+    img2cadseq train vqvae --data DIR --run RUN [--level eb|sp|cc|all] [--profile paper|cpu|tiny] [--refit-residuals]
     img2cadseq train diffusion --run RUN [--profile ...]
     img2cadseq train tokens --run RUN --data DIR [--evaluate]
     img2cadseq generate --checkpoint RUN --n N -o DIR [--steps S] [--truncation R]

@@ -10,7 +10,7 @@ from img2cadseq.data.level_datasets import LevelDataset, collate_level, fit_code
 from img2cadseq.encoding.hierarchy import encode_program, loop_closure_residual
 from img2cadseq.models.levels import LEVELS, FeatureCodec
 from img2cadseq.models.quantizer import QuantizerConfig, VectorQuantizer
-from img2cadseq.models.vqvae import LevelVQVAE, VQVAEConfig, loop_closure_loss, reconstruction_counts, vqvae_loss
+from img2cadseq.models.vqvae import LevelVQVAE, VQVAEConfig, loop_closure_loss, reconstruction_counts, train_step
 
 
 def _programs(n=12):
@@ -121,12 +121,7 @@ def test_tiny_vqvae_learns_a_few_programs(level):
     opt = torch.optim.AdamW(model.parameters(), 3e-3)
     first = None
     for step in range(150):
-        model.train()
-        out = model(batch["x"], batch["mask"], batch["groups"])
-        terms = vqvae_loss(model, out, batch["cont"], batch["cls"], batch["mask"], codec, batch["circle"])
-        opt.zero_grad()
-        terms["loss"].backward()
-        opt.step()
+        out, terms = train_step(model, opt, batch, codec)
         first = first if first is not None else float(terms["mse"].detach())
         if step % 50 == 49:
             model.quantizer.restart_dead_codes(out.z_e[batch["mask"]].detach())

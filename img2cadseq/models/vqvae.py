@@ -183,6 +183,18 @@ def vqvae_loss(model: LevelVQVAE, out: VQVAEOutput, target: torch.Tensor, classe
     return terms
 
 
+def train_step(model: LevelVQVAE, opt: torch.optim.Optimizer, batch: dict, codec: FeatureCodec) -> tuple:
+    """One optimiser step on a `collate_level` batch, outside Ray (tests, benchmarks):
+    -> (VQVAEOutput, loss terms)."""
+    model.train()
+    out = model(batch["x"], batch["mask"], batch["groups"])
+    terms = vqvae_loss(model, out, batch["cont"], batch["cls"], batch["mask"], codec, batch["circle"])
+    opt.zero_grad()
+    terms["loss"].backward()
+    opt.step()
+    return out, terms
+
+
 @torch.no_grad()
 def reconstruction_counts(out: VQVAEOutput, target: torch.Tensor, classes: torch.Tensor,
                           mask: torch.Tensor, codec: FeatureCodec) -> dict:
