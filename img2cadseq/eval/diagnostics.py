@@ -139,6 +139,7 @@ def _ceiling(decoded: list, truth: list, n_points: int, features: list[dict] | N
     out = {"models": len(truth), "compiled": len(cds) / max(len(truth), 1), "n_points": n_points,
            "mean_cd": float(np.mean(cds)) if cds else None, "median_cd": float(np.median(cds)) if cds else None}
     if features is not None:
+        from ..cad.errors import CADError
         from ..encoding.hierarchy import ProgramFeatures
         from ..encoding.tokens import features_to_program
         floor = []
@@ -146,7 +147,7 @@ def _ceiling(decoded: list, truth: list, n_points: int, features: list[dict] | N
             try:
                 exact = features_to_program(ProgramFeatures(*(np.asarray(f[k]) for k in
                                                               ("eb", "sp", "sp_block", "cc", "cc_loop"))), f["id"])
-            except Exception:  # a real part whose own features do not decode: no floor for it
+            except (CADError, ValueError, ZeroDivisionError):  # a part whose own features do not decode
                 continue
             r = pair_metrics_limited(exact, true, n_points, i)
             if "metrics" in r:
@@ -157,8 +158,8 @@ def _ceiling(decoded: list, truth: list, n_points: int, features: list[dict] | N
 
 def tokenizer_ceiling(run: Path, ds, ids: list[str], n_points: int = CEILING_POINTS, features=None) -> dict:
     """{"models", "compiled", "mean_cd", "median_cd"}: the held-out models' own tokens
-    through the decoders (module docstring), scored like the evaluation (fewer points).
-    ds: the run's data as an `EvalData`."""
+    through the decoders (module docstring), scored like the evaluation; with the models'
+    features, also the floor (`_ceiling`). ds: the run's data as an `EvalData`."""
     from ..runs import load_tokenizer
     arrays, layout = load_tokens(run)
     index = {m: i for i, m in enumerate(arrays["ids"].tolist())}
