@@ -6,7 +6,7 @@ import numpy as np
 
 from ..data.level_datasets import level_sequences, network_input
 from ..models.levels import FeatureCodec
-from ..models.residual_codebooks import ResidualCodebooks
+from ..models.residual_codebooks import ResidualCodebooks, with_classes
 from .tokens import level_codes, level_values, parameter_rows
 
 
@@ -45,9 +45,9 @@ def fit_residuals(model, codec: FeatureCodec, programs: list[dict], stages: int,
     if base == "decoder":
         return ResidualCodebooks.fit(truth - decoded, codec.periods(), stages, size, seed, base=base)
     n_classes = codec.spec.n_classes
-    shape = ResidualCodebooks([], np.zeros(0), base, n_classes)  # only to build the vectors
     periods = np.concatenate([codec.periods(), np.zeros(n_classes)])
-    return ResidualCodebooks.fit(shape.vectors(truth, cls), periods, stages, size, seed, base=base, classes=n_classes)
+    return ResidualCodebooks.fit(with_classes(truth, cls, n_classes), periods, stages, size, seed, base=base,
+                                 classes=n_classes)
 
 
 def accuracy_by_stages(model, codec: FeatureCodec, residual: ResidualCodebooks | None,

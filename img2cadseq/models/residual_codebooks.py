@@ -19,6 +19,14 @@ from __future__ import annotations
 import numpy as np
 
 
+def with_classes(values: np.ndarray, classes: np.ndarray, n_classes: int) -> np.ndarray:
+    """Rows of standardised values (M, n_cont) and classes (M,) -> (M, n_cont + n_classes):
+    the values, then the class one-hot x CLASS_SCALE (the values as they are for 0 classes)."""
+    if not n_classes:
+        return values
+    return np.concatenate([values, CLASS_SCALE * np.eye(n_classes)[np.asarray(classes, np.int64)]], 1)
+
+
 def _wrap(x: np.ndarray, periods: np.ndarray) -> np.ndarray:
     """Columns with a period p > 0 wrapped to [-p/2, p/2); the others as they are."""
     p = np.where(periods > 0, periods, 1.0)
@@ -93,11 +101,8 @@ class ResidualCodebooks:
         self.classes = classes  # base "values": the last `classes` columns are the class one-hot x CLASS_SCALE
 
     def vectors(self, values: np.ndarray, classes: np.ndarray) -> np.ndarray:
-        """What the stages quantise for rows of standardised values (M, n_cont) and classes
-        (M,): the values, then (with class columns) the scaled class one-hot."""
-        if not self.classes:
-            return values
-        return np.concatenate([values, CLASS_SCALE * np.eye(self.classes)[np.asarray(classes, np.int64)]], 1)
+        """What the stages quantise for rows of standardised values (M, n_cont) and classes (M,)."""
+        return with_classes(values, classes, self.classes)
 
     def split(self, vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Decoded vectors -> (values (M, n_cont), classes (M,) or None without class columns)."""
