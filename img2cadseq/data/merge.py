@@ -69,7 +69,7 @@ def merge_prepared(inputs: list[str | Path], output: str | Path) -> dict:
             name = f"shards/shard-{len(shards):05d}.parquet"
             _link(folder / shard["file"], out / name)
             shards.append({**shard, "file": name})
-            for model_id, split, has in zip(shard["ids"], shard["splits"], shard["has_program"]):
+            for model_id, split in zip(shard["ids"], shard["splits"]):
                 by_split[split] += 1
                 ids.setdefault(split, []).append(model_id)
     records = sum(s["rows"] for s in shards)

@@ -10,30 +10,27 @@ from ..models.residual_codebooks import ResidualCodebooks, with_classes
 from .tokens import level_codes, level_values, parameter_rows
 
 
-def _decoded_parameters(model, codec: FeatureCodec, programs: list[dict],
-                        with_classes: bool = False) -> tuple[np.ndarray, ...]:
-    """(truth (M, n_cont), VQ-VAE decoding (M, n_cont)), standardised, over every row of
-    `programs` that carries parameters (CC's EOS rows left out), through the codes only."""
+def _decoded_parameters(model, codec: FeatureCodec, programs: list[dict]) -> tuple[np.ndarray, ...]:
+    """(truth (M, n_cont), VQ-VAE decoding (M, n_cont)) standardised, and the true classes
+    (M,), over every row of `programs` that carries parameters (CC's EOS rows left out),
+    through the codes only."""
     seqs, groups = level_sequences(model.cfg.level, programs)
     keep = [i for i, r in enumerate(seqs) if len(r) and len(r) <= model.cfg.max_len]
     seqs, groups = [seqs[i] for i in keep], [groups[i] for i in keep]
     model.eval()
     values = level_values(model, level_codes(model, codec, seqs, groups), groups)
-    truth, decoded, true_cls, decoded_cls = [], [], [], []
-    for rows, (cont, pred_cls) in zip(seqs, values):
+    truth, decoded, classes = [], [], []
+    for rows, (cont, _) in zip(seqs, values):
         _, target, cls = network_input(codec, rows)
         real = parameter_rows(codec, cls)
         truth.append(target[real])
         decoded.append(cont[real])
-        true_cls.append(cls[real])
-        decoded_cls.append(pred_cls[real])
+        classes.append(cls[real])
     n = len(codec.spec.continuous)
-    out = (np.concatenate(truth).reshape(-1, n).astype(np.float64) if truth else np.zeros((0, n)),
-           np.concatenate(decoded).reshape(-1, n) if decoded else np.zeros((0, n)))
-    if with_classes:
-        out += (np.concatenate(true_cls) if true_cls else np.zeros(0, np.int64),
-                np.concatenate(decoded_cls) if decoded_cls else np.zeros(0, np.int64))
-    return out
+    if not truth:
+        return np.zeros((0, n)), np.zeros((0, n)), np.zeros(0, np.int64)
+    return (np.concatenate(truth).reshape(-1, n).astype(np.float64), np.concatenate(decoded).reshape(-1, n),
+            np.concatenate(classes))
 
 
 def fit_residuals(model, codec: FeatureCodec, programs: list[dict], stages: int, size: int,
@@ -41,7 +38,7 @@ def fit_residuals(model, codec: FeatureCodec, programs: list[dict], stages: int,
     """The level's residual codebooks, fitted on what the VQ-VAE's codes leave of the
     training rows (base "decoder"), or on the rows' values (base "values")
     (`models.residual_codebooks`)."""
-    truth, decoded, cls, _ = _decoded_parameters(model, codec, programs, with_classes=True)
+    truth, decoded, cls = _decoded_parameters(model, codec, programs)
     if base == "decoder":
         return ResidualCodebooks.fit(truth - decoded, codec.periods(), stages, size, seed, base=base)
     n_classes = codec.spec.n_classes
@@ -54,7 +51,7 @@ def accuracy_by_stages(model, codec: FeatureCodec, residual: ResidualCodebooks |
                        programs: list[dict]) -> list[float]:
     """DeepCAD's parameter accuracy of the tokens with 0, 1, ..., R residual stages (0: the
     VQ-VAE code alone), on `programs`."""
-    truth, decoded, cls, _ = _decoded_parameters(model, codec, programs, with_classes=True)
+    truth, decoded, cls = _decoded_parameters(model, codec, programs)
     if not len(truth):
         return []
     stages = residual.stages if residual is not None else 0

@@ -272,7 +272,8 @@ def diagnose(run: str | Path, data: str | Path | None = None, split: str = "test
     data = Path(data) if data else run / "data"
     arrays, _ = load_tokens(run)
     wanted = ("val", "test") if split == "heldout" else (split,)
-    real_ids = set() if not real else {p["id"] for p in load_program_features(real)}
+    real_programs = load_program_features(real) if real else []
+    real_ids = {p["id"] for p in real_programs}
     # with a real folder beside, its parts (which a training mix may hold) are measured there only
     split_ids = [m for m, s in zip(arrays["ids"].tolist(), arrays["splits"].tolist()) if s in wanted
                  and m not in real_ids]
@@ -297,7 +298,7 @@ def diagnose(run: str | Path, data: str | Path | None = None, split: str = "test
         steps.append(("guidance", lambda: guidance_sweep(run, ds, ids[:guidance_models])))
     if real:
         real_ds = EvalData(real)
-        real_features = [p for p in load_program_features(real) if p["split"] == "test"]
+        real_features = [p for p in real_programs if p["split"] == "test"]
         if max_models:
             real_features = real_features[:max_models]
         out["real"] = {"data": str(real), "models": len(real_features)}
