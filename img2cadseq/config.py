@@ -19,6 +19,11 @@ class ConfigError(ValueError):
     """A config file or option that cannot be used (one-line message)."""
 
 
+class InputError(ConfigError):
+    """An input file the reconstructor cannot use: an image, a point file, a scan
+    (one-line reason; exit code 2 in the CLI, a JSON 400 from the server)."""
+
+
 @dataclass
 class RecordConfig:
     """What one prepared model holds (the paper's settings by default)."""

@@ -22,16 +22,18 @@ from one seeded generator, and the models run in eval mode).
 from __future__ import annotations
 
 import json
+import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from .cad.errors import CADError
+from .cad.fit import FitSettings
 from .cad.snap import DEFAULT_TOLERANCE as SNAP_TOLERANCE
-from .config import ConfigError
+from .config import ConfigError, InputError  # noqa: F401  (InputError: callers take it from here too)
 from .geometry.framing import resize_square  # noqa: F401  (the square resize callers take from here)
 
 MAX_IMAGE_PIXELS = 40_000_000      # a larger "photo" is refused (decompression bombs, mistakes)
@@ -47,10 +49,6 @@ IMAGE_UNIT_MM = 100.0              # as compile_check.UNIT_MM
 # unsnapped one's: snapping is meant to make exact what is nearly so, not to move the part
 SNAP_CHAMFER_GUARD = 1.02
 POINT_FILE_SUFFIXES = (".ply", ".xyz", ".txt", ".csv", ".npy", ".pts", ".obj", ".off")
-
-
-class InputError(ConfigError):
-    """An input the reconstructor cannot use (one-line reason; exit code 2 in the CLI)."""
 
 
 def load_image(path: str | Path, size: int | None = None, max_pixels: int | None = None) -> np.ndarray:
@@ -184,6 +182,7 @@ class Candidate:
     program: object = None                 # CADProgram (normalised frame) when it decoded
     shape: object = None                   # TopoDS_Shape when valid and compiled here (see solid())
     snap: dict | None = None               # what snapping did (`snap_candidate`); None: not snapped
+    fit: dict | None = None                # what fitting did (`fit_candidate`); None: not fitted
 
     def solid(self):
         """The valid candidate's TopoDS_Shape; one checked in a child process under the time
@@ -196,7 +195,8 @@ class Candidate:
 
     def summary(self) -> dict:
         return {"rank": self.rank, "sample": self.sample, "valid": self.valid, "reason": self.reason, "chamfer": self.chamfer,
-                "faces": self.faces, "tokens": self.tokens, **({"snap": self.snap} if self.snap is not None else {})}
+                "faces": self.faces, "tokens": self.tokens, **({"snap": self.snap} if self.snap is not None else {}),
+                **({"fit": self.fit} if self.fit is not None else {})}
 
 
 @dataclass
@@ -234,16 +234,22 @@ class CandidateSampler:
     With `snap`, every decoded program is snapped (`snap_candidate`, with
     `snap_tolerance`); the evaluation passes snap=False so that its figures stay
     comparable with those measured before snapping existed.
+
+    With `fit` = K > 0 and a target, the K best valid candidates are then fitted to the
+    target (`fit_candidate`, in the child under the time limit plus the fit's budget)
+    and all are ranked again (`fit_ranked`).
     """
 
     def __init__(self, diffusion, tokenizer, steps: int | None = 50, truncation: float = 0.8,
                  guidance_scale: float = 1.0, rank_points: int = 2048,
                  compile_timeout_s: float | None = COMPILE_TIMEOUT_S, snap: bool = True,
-                 snap_tolerance: float = SnapSettings.tolerance):
+                 snap_tolerance: float = SnapSettings.tolerance, fit: int = 0,
+                 fit_settings: FitSettings = FitSettings()):
         self.diffusion, self.tokenizer = diffusion, tokenizer
         self.steps, self.truncation, self.guidance_scale = steps, truncation, guidance_scale
         self.rank_points, self.compile_timeout_s = rank_points, compile_timeout_s
         self.snap, self.snap_tolerance = snap, snap_tolerance
+        self.fit, self.fit_settings = fit, fit_settings
 
     def snap_settings(self, mm_per_unit: float | None = None, size_mm: float | None = None) -> SnapSettings | None:
         """The candidates' `SnapSettings` for a part of that scale; None when snapping is off."""
@@ -305,8 +311,39 @@ class CandidateSampler:
         """cond: (1, D) (repeated for the k samples) or None for the null condition."""
         tokens = self.sample_tokens(cond, k, generator)
         programs = self.decode(tokens)
-        return self.rank([self.evaluate(i, seq, prog, target, seed, mm_per_unit, size_mm)
-                          for i, (seq, prog) in enumerate(zip(tokens.tolist(), programs))])
+        ranked = self.rank([self.evaluate(i, seq, prog, target, seed, mm_per_unit, size_mm)
+                            for i, (seq, prog) in enumerate(zip(tokens.tolist(), programs))])
+        return self.fit_ranked(ranked, target, seed, mm_per_unit, size_mm)
+
+    def fit_ranked(self, ranked: list[Candidate], target: np.ndarray | None, seed: int,
+                   mm_per_unit: float | None = None, size_mm: float | None = None) -> list[Candidate]:
+        """The first `self.fit` valid candidates of a ranked list fitted to the target, and
+        the list ranked again; unchanged without a target or with fit = 0."""
+        if not self.fit or target is None:
+            return ranked
+        snap = self.snap_settings(mm_per_unit, size_mm)
+        for cand in [c for c in ranked if c.valid][:self.fit]:
+            self.fit_one(cand, target, seed, snap)
+        return self.rank(ranked)
+
+    def fit_one(self, cand: Candidate, target: np.ndarray, seed: int, snap: SnapSettings | None) -> Candidate:
+        """`fit_candidate` in the isolated child under the time limit (plus the fit's own
+        budget), or here without a limit; a timeout or crash leaves the candidate as it was."""
+        if self.compile_timeout_s is None:
+            return fit_candidate(cand, target, seed, self.rank_points, self.fit_settings, snap)
+        from .isolated import failure_reason, process_worker
+        try:
+            program, chamfer, faces, summary = process_worker().call(
+                "img2cadseq.pipeline:_fit_in_child", cand.sample, cand.program, cand.chamfer, target, seed,
+                self.rank_points, self.fit_settings, snap, timeout=self.compile_timeout_s + self.fit_settings.time_budget_s)
+        except Exception as e:  # Timeout, a crashed child
+            cand.fit = {"applied": False, "chamfer_before": cand.chamfer, "chamfer_after": None,
+                        "reverted": failure_reason(e)[:300]}
+            return cand
+        cand.fit = summary
+        if summary["applied"]:
+            cand.program, cand.chamfer, cand.faces, cand.shape = program, chamfer, faces, None
+        return cand
 
 
 def evaluate_candidate(index: int, seq: list[int], program, target: np.ndarray | None, seed: int,
@@ -396,6 +433,58 @@ def _short_record(record: dict) -> dict:
             "after": short(record.get("after"))}
 
 
+def fit_candidate(cand: Candidate, target: np.ndarray, seed: int, rank_points: int, settings: FitSettings,
+                  snap: SnapSettings | None = None) -> Candidate:
+    """The valid candidate fitted to the target (`cad.fit.fit_program`), then snapped again
+    when snapping is on (re-imposing the relations the shared variables do not hold
+    exactly, and rounding to the design grid when the scale is known), measured as the
+    ranking measures, and kept only when its solid is valid, every relation the candidate
+    held still holds, and its Chamfer is lower; else the candidate as it was. Either way
+    `cand.fit` says what happened: applied, the Chamfer before and after, the fit's own
+    record (variables, their values before and after, rounds, seconds) and why it was
+    reverted."""
+    from .cad.fit import fit_program
+    from .cad.snap import relations, snap_program
+    t0 = time.perf_counter()
+    summary = {"applied": False, "chamfer_before": cand.chamfer, "chamfer_after": None, "reverted": None}
+    cand.fit = summary
+    try:
+        result = fit_program(cand.program, target, replace(settings, seed=int(seed) * 1000 + cand.sample),
+                             shape=cand.shape)
+        fitted = result.program
+        summary["fit"] = result.summary()
+        if snap is not None:
+            fitted, report = snap_program(fitted, tolerance=snap.tolerance, size_mm=snap.part_mm(fitted),
+                                          validate=True, compile_timeout_s=None)
+            summary["resnapped"] = len(report["snaps"])
+        held, now = relations(cand.program), relations(fitted)
+        lost = {k: len(held[k] - now[k]) for k in held if held[k] - now[k]}
+        if lost:
+            summary["reverted"] = "relations lost: " + ", ".join(f"{k} {n}" for k, n in lost.items())
+            return cand
+        shape, faces, chamfer = _measure(fitted, target, seed, cand.sample, rank_points)
+    except _FAILURES + (ArithmeticError,) as e:
+        summary["reverted"] = f"{type(e).__name__}: {e}"[:300]
+        return cand
+    finally:
+        summary["seconds"] = round(time.perf_counter() - t0, 3)
+    summary["chamfer_after"] = chamfer
+    if cand.chamfer is not None and not chamfer < cand.chamfer:
+        summary["reverted"] = "no better"
+        return cand
+    summary["applied"] = True
+    cand.program, cand.shape, cand.faces, cand.chamfer = fitted, shape, faces, chamfer
+    return cand
+
+
+def _fit_in_child(index: int, program, chamfer: float | None, target: np.ndarray, seed: int, rank_points: int,
+                  settings: FitSettings, snap: SnapSettings | None) -> tuple:
+    """fit_candidate as plain data (the program kept, its Chamfer, faces, the fit summary)."""
+    c = fit_candidate(Candidate(0, index, [], True, chamfer=chamfer, program=program), target, seed, rank_points,
+                      settings, snap)
+    return c.program, c.chamfer, c.faces, c.fit
+
+
 def _evaluate_in_child(index: int, program, target: np.ndarray | None, seed: int, rank_points: int,
                        snap: SnapSettings | None = None) -> tuple:
     """evaluate_candidate as plain data (valid, reason, chamfer, faces, the program kept,
@@ -406,12 +495,15 @@ def _evaluate_in_child(index: int, program, target: np.ndarray | None, seed: int
 
 class Reconstructor:
     """The trained stages of a run folder, loaded once; see the module docstring. `snap`
-    and `snap_tolerance`: see `CandidateSampler` (on by default, as in `reconstruct`)."""
+    and `snap_tolerance`: see `CandidateSampler` (on by default, as in `reconstruct`);
+    `fit`: the number of best candidates fitted to the cloud (`CandidateSampler`; 0 here,
+    2 in `reconstruct` and the server)."""
 
     def __init__(self, run: str | Path, device: str | torch.device | None = None, steps: int | None = 50,
                  truncation: float = 0.8, guidance_scale: float = 1.0, rank_points: int = 2048,
                  image2points: bool = True, compile_timeout_s: float | None = COMPILE_TIMEOUT_S,
-                 snap: bool = True, snap_tolerance: float = SnapSettings.tolerance):
+                 snap: bool = True, snap_tolerance: float = SnapSettings.tolerance, fit: int = 0,
+                 fit_settings: FitSettings = FitSettings()):
         from .runs import RunLayout, load_alignment, load_image2points
         run = Path(run)
         self.run = run
@@ -420,7 +512,8 @@ class Reconstructor:
         self.sampler, self.meta = CandidateSampler.load(run, self.device, steps=steps, truncation=truncation,
                                                         guidance_scale=guidance_scale, rank_points=rank_points,
                                                         compile_timeout_s=compile_timeout_s, snap=snap,
-                                                        snap_tolerance=snap_tolerance)
+                                                        snap_tolerance=snap_tolerance, fit=fit,
+                                                        fit_settings=fit_settings)
         if self.meta.get("condition") != "points":
             raise ConfigError(f"{layout.diffusion_model}: trained without the point condition "
                               f"(retrain it after jobs/train_align.py)")

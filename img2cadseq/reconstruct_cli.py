@@ -18,6 +18,8 @@ class ReconstructOptions:
     truncation: float = 0.8
     guidance: float = 1.0    # classifier-free guidance scale (1 = none)
     snap: bool = True        # snap each candidate (pipeline.snap_candidate); --no-snap: off
+    fit: bool = True         # fit the best candidates to the cloud (pipeline.fit_candidate); --no-fit: off
+    fit_candidates: int = 2  # how many of the best valid candidates are fitted
 
     @classmethod
     def build(cls, values: dict, where: str) -> "ReconstructOptions":
@@ -40,6 +42,8 @@ class ReconstructOptions:
         opts = cls(**out)
         if opts.candidates < 1:
             raise ConfigError(f"{where}: candidates must be at least 1")
+        if opts.fit_candidates < 1:
+            raise ConfigError(f"{where}: fit_candidates must be at least 1")
         if opts.steps < 1:
             raise ConfigError(f"{where}: steps must be at least 1")
         if not 0 < opts.truncation <= 1:
@@ -67,7 +71,12 @@ def add_reconstruct_parsers(top) -> None:
     p.add_argument("--no-snap", dest="snap", action="store_false", default=None,
                    help="keep the decoded programs as they are (default: snap near-relations exact, keeping a "
                         "snapped candidate only if its solid is valid and its Chamfer at most 2%% worse)")
-    p.add_argument("--config", help="JSON/YAML with candidates, steps, truncation, guidance, snap (a sampler "
+    p.add_argument("--no-fit", dest="fit", action="store_false", default=None,
+                   help="keep the candidates as decoded (default: fit the best ones' dimensions to the cloud, "
+                        "topology and relations fixed, keeping a fitted one only if it is valid and closer)")
+    p.add_argument("--fit-candidates", type=int, help="how many of the best valid candidates are fitted (default 2)")
+    p.add_argument("--config", help="JSON/YAML with candidates, steps, truncation, guidance, snap, fit, "
+                                    "fit_candidates (a sampler "
                                     "sweep's best.json); options given here win")
     p.add_argument("--size-mm", type=float,
                    help="the part's longest side in mm (fixes an image's scale; default 1 unit = 100 mm)")
@@ -101,7 +110,7 @@ def run_reconstruct(args) -> int:
     images = [load_image(path) for path in args.image]
     rec = Reconstructor(resolve_run(args.checkpoint), steps=opts.steps, truncation=opts.truncation,
                         guidance_scale=opts.guidance, compile_timeout_s=args.compile_timeout or COMPILE_TIMEOUT_S,
-                        snap=opts.snap)
+                        snap=opts.snap, fit=opts.fit_candidates if opts.fit else 0)
     if points is not None:
         result = rec.reconstruct_points(points, opts.candidates, args.seed, size_mm=args.size_mm)
     else:
@@ -124,9 +133,11 @@ def run_reconstruct(args) -> int:
 
 
 def snapped_note(result) -> str:
-    """", 3 snapped" (candidates whose snapped program was kept), "" without snapping."""
+    """", 3 snapped, 2 fitted" (candidates whose snapped or fitted program was kept), "" without either."""
     snapped = [c for c in result.candidates if c.snap is not None]
-    return f", {sum(c.snap['applied'] for c in snapped)} snapped" if snapped else ""
+    fitted = [c for c in result.candidates if c.fit is not None]
+    return (f", {sum(c.snap['applied'] for c in snapped)} snapped" if snapped else "") + \
+        (f", {sum(c.fit['applied'] for c in fitted)} of {len(fitted)} fitted" if fitted else "")
 
 
 def cloud_name(args) -> str:
@@ -146,7 +157,8 @@ def reconstruct_options(args) -> ReconstructOptions:
             raise InputError(f"{args.config}: expected a mapping at the top level")
         ReconstructOptions.build(data, args.config)  # the file's own mistakes name the file
         values.update(data)
-    values.update({k: getattr(args, k) for k in ("candidates", "steps", "truncation", "guidance", "snap")
+    values.update({k: getattr(args, k) for k in ("candidates", "steps", "truncation", "guidance", "snap", "fit",
+                                                 "fit_candidates")
                    if getattr(args, k, None) is not None})
     try:
         return ReconstructOptions.build(values, "options")

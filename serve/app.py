@@ -35,7 +35,7 @@ from serve.deployments import CompileRank, ImageToPoints, Sampler
 from serve.settings import ServeSettings, parse_settings, read_config
 
 STATIC = Path(__file__).with_name("static")
-OPTION_FIELDS = ("candidates", "seed", "steps", "size_mm", "snap")
+OPTION_FIELDS = ("candidates", "seed", "steps", "size_mm", "snap", "fit")
 BOOLEANS = {"true": True, "1": True, "yes": True, "on": True, "false": False, "0": False, "no": False, "off": False}
 MAX_SEED = 2 ** 63 - 1
 MAX_VIEWS = 8
@@ -85,6 +85,12 @@ def _int_field(form, name: str, default: int, low: int, high: int) -> int:
     if not low <= value <= high:
         raise BadRequest(f"{name}: must be between {low} and {high}, got {value}")
     return value
+
+
+def _ranked(cands: list[dict]) -> list[dict]:
+    """Valid first, then by Chamfer, then in sampling order."""
+    return sorted(cands, key=lambda c: (not c["valid"], c["chamfer"] if c["chamfer"] is not None else float("inf"),
+                                        c["sample"]))
 
 
 def _bool_field(form, name: str, default: bool) -> bool:
@@ -185,7 +191,8 @@ class Ingress:
                 "seed": _int_field(form, "seed", 0, 0, MAX_SEED),
                 "steps": _int_field(form, "steps", self.settings.sampler.steps, 1, lim.max_steps),
                 "size_mm": _size_field(form),
-                "snap": _bool_field(form, "snap", self.settings.sampler.snap)}
+                "snap": _bool_field(form, "snap", self.settings.sampler.snap),
+                "fit": _bool_field(form, "fit", self.settings.sampler.fit)}
 
     async def _read(self, upload) -> tuple[str, bytes]:
         if isinstance(upload, str) or not hasattr(upload, "read"):
@@ -254,8 +261,10 @@ class Ingress:
                  "seed": seed, "preview": str(folder / f"sample_{i:02d}.png"), "snap": snap} for i in range(k)]
         cands = await asyncio.gather(*(self._call(self.compiler.evaluate, job) for job in jobs))
         lap("compile_rank_s")
-        ranked = sorted(cands, key=lambda c: (not c["valid"], c["chamfer"] if c["chamfer"] is not None else float("inf"),
-                                              c["sample"]))
+        ranked = _ranked(cands)
+        if opts["fit"]:
+            ranked = await self._fit(ranked, sampled["programs"], jobs)
+            lap("fit_s")
         base = f"/v1/results/{rid}"
         for rank, c in enumerate(ranked):
             c["rank"] = rank
@@ -263,7 +272,8 @@ class Ingress:
         result = {"id": rid, "filename": name, "input": upload.kind, "format": upload.format, "views": len(uploads),
                   "options": opts, "units": units_note(upload.kind, opts["size_mm"]),
                   "candidates": [{key: c.get(key) for key in ("rank", "sample", "valid", "reason", "chamfer", "faces",
-                                                              "preview", "snap")} for c in ranked],
+                                                              "preview", "snap", "fit") if key != "fit" or c.get(key)}
+                                 for c in ranked],
                   "best": None, "files": {}}
         if upload.kind == "image":
             result["files"]["input"] = f"{base}/input.png"
@@ -281,7 +291,8 @@ class Ingress:
                 result["export_error"] = exported["error"]
             else:
                 result["best"] = {"rank": 0, "sample": best["sample"], "chamfer": best["chamfer"],
-                                  "faces": best["faces"], "snapped": bool(best.get("snap") and best["snap"]["applied"])}
+                                  "faces": best["faces"], "snapped": bool(best.get("snap") and best["snap"]["applied"]),
+                                  "fitted": bool(best.get("fit") and best["fit"]["applied"])}
                 result["files"].update({"step": f"{base}/model.step", "json": f"{base}/model.json",
                                         "cadquery": f"{base}/model.py", "preview": f"{base}/preview.png",
                                         "sheet": f"{base}/candidates.png", "mesh": f"{base}/model.stl",
@@ -290,6 +301,20 @@ class Ingress:
         result["timings"] = timings
         (folder / "result.json").write_text(json.dumps(result, indent=1))
         return result
+
+    async def _fit(self, ranked: list[dict], programs: list[dict], jobs: list[dict]) -> list[dict]:
+        """The best `fit_candidates` valid candidates fitted to the cloud in parallel
+        (`serve.work.fit`), then all ranked again."""
+        s = self.settings.sampler
+        todo = [c for c in ranked if c["valid"]][:s.fit_candidates]
+        fitted = await asyncio.gather(*(self._call(self.compiler.fit, {
+            **jobs[c["sample"]], "program": c.get("program") or programs[c["sample"]], "chamfer": c["chamfer"],
+            "budget_s": s.fit_budget_s}) for c in todo))
+        for c, f in zip(todo, fitted):
+            c["fit"] = f["fit"]
+            if f["fit"]["applied"]:
+                c.update(program=f["program"], chamfer=f["chamfer"], faces=f["faces"])
+        return _ranked(ranked)
 
     def _snap_settings(self, opts: dict, kind: str, scale: float) -> dict | None:
         """The candidates' `pipeline.SnapSettings` fields (None: no snapping): a point file's

@@ -23,6 +23,9 @@ applications:
         rank_points: 2048
         snap: true          # snap each candidate's near-relations exact (kept if valid and Chamfer <= 1.02x); a request's snap=false wins
         snap_tolerance: 0.005
+        fit: true           # fit the best candidates' dimensions to the cloud (kept if valid and closer); a request's fit=false wins
+        fit_candidates: 2
+        fit_budget_s: 1.0   # per fitted candidate
       limits:
         max_upload_bytes: 20000000      # per file
         max_body_bytes: 100000000       # per request (a batch of files)

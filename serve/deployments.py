@@ -117,8 +117,8 @@ class CompileRank:
                                               "img2cadseq.geometry.render", "img2cadseq.generation", "trimesh"))
         self.worker.warm_up()
 
-    async def _call(self, target: str, job: dict):
-        return await asyncio.to_thread(self.worker.call, target, job, timeout=self.timeout)
+    async def _call(self, target: str, job: dict, extra_s: float = 0.0):
+        return await asyncio.to_thread(self.worker.call, target, job, timeout=self.timeout + extra_s)
 
     async def evaluate(self, job: dict) -> dict:
         """One candidate (see `serve.work.evaluate`); a hang or a crash is an invalid
@@ -129,6 +129,16 @@ class CompileRank:
         except (WorkerTimeout, WorkerCrashed, WorkerError) as e:
             reason = failure_reason(e)
         return {"sample": job["index"], "valid": False, "reason": reason, "chamfer": None, "faces": 0, "snap": None}
+
+    async def fit(self, job: dict) -> dict:
+        """One valid candidate fitted to the cloud (see `serve.work.fit`), under the time
+        limit plus the fit's budget; a hang or a crash leaves it as it was."""
+        job = {**job, "rank_points": self.rank_points}
+        try:
+            return await self._call("serve.work:fit", job, extra_s=job["budget_s"])
+        except (WorkerTimeout, WorkerCrashed, WorkerError) as e:
+            return {"fit": {"applied": False, "chamfer_before": job["chamfer"], "chamfer_after": None,
+                            "reverted": failure_reason(e)[:300]}}
 
     async def export(self, job: dict) -> dict:
         """The best candidate's files (see `serve.work.export`); {"error"} when it fails."""

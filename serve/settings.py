@@ -8,11 +8,13 @@ from pathlib import Path
 
 import yaml
 
+from img2cadseq.cad.fit import FitSettings
 from img2cadseq.cad.snap import DEFAULT_TOLERANCE as SNAP_TOLERANCE
 from img2cadseq.config import ConfigError
 
 CONFIG_FILE = Path(__file__).with_name("config.yaml")
 DEPLOYMENTS = ("Ingress", "ImageToPoints", "Sampler", "CompileRank")
+FIT_BUDGET_S = FitSettings.time_budget_s
 
 
 @dataclass
@@ -23,6 +25,9 @@ class SamplerSettings:
     rank_points: int = 2048
     snap: bool = True              # snap each candidate (pipeline.snap_candidate); a request may say snap=false
     snap_tolerance: float = SNAP_TOLERANCE  # times the part's bounding-box diagonal (cad.snap)
+    fit: bool = True               # fit the best candidates to the cloud (pipeline.fit_candidate); a request may say fit=false
+    fit_candidates: int = 2        # how many of the best valid candidates are fitted
+    fit_budget_s: float = FIT_BUDGET_S   # per candidate; the fit's round in progress finishes
 
 
 @dataclass
@@ -153,6 +158,10 @@ def parse_settings(args: dict | None) -> ServeSettings:
         raise ConfigError("args.sampler.truncation: must be in (0, 1]")
     if not settings.sampler.snap_tolerance > 0:
         raise ConfigError("args.sampler.snap_tolerance: must be positive")
+    if not 1 <= settings.sampler.fit_candidates <= lim.max_candidates:
+        raise ConfigError("args.sampler.fit_candidates: must be between 1 and limits.max_candidates")
+    if not settings.sampler.fit_budget_s > 0:
+        raise ConfigError("args.sampler.fit_budget_s: must be positive")
     return settings
 
 

@@ -55,6 +55,32 @@ def evaluate(job: dict) -> dict:
     return out
 
 
+def fit(job: dict) -> dict:
+    """job: an `evaluate` job of a valid candidate, with "program" the one it kept (DeepCAD
+    JSON), its "chamfer" and the fit's "budget_s" -> {"fit": what fitting did, and when the
+    fitted program was kept: "program" (DeepCAD JSON), "chamfer", "faces"}; its preview
+    is drawn again."""
+    from dataclasses import replace
+
+    from img2cadseq.pipeline import Candidate, FitSettings, SnapSettings, fit_candidate
+    index = job["index"]
+    snap = SnapSettings(**job["snap"]) if job.get("snap") else None
+    cand = Candidate(0, index, job["tokens"], True, chamfer=job["chamfer"],
+                     program=_program(job["program"], f"candidate_{index:02d}"))
+    settings = replace(FitSettings(), time_budget_s=float(job["budget_s"]))
+    cand = fit_candidate(cand, job["target"], job["seed"], job["rank_points"], settings, snap)
+    out = {"fit": cand.fit}
+    if cand.fit["applied"]:
+        plain = _plain_snapped(cand.program)
+        if plain is None:
+            cand.fit.update(applied=False, reverted="not writable as DeepCAD JSON")
+            return out
+        out.update(program=plain, chamfer=cand.chamfer, faces=cand.faces)
+        if job.get("preview"):
+            _save_png(_render(cand.solid(), PREVIEW_SIZE), job["preview"])
+    return out
+
+
 def _plain_snapped(program) -> dict | None:
     """A snapped program as DeepCAD JSON (None when it cannot be written)."""
     from img2cadseq.cad.deepcad_json import program_to_deepcad
