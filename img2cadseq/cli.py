@@ -6,7 +6,7 @@
     img2cadseq cad synth --n N --seed S -o DIR [--generator families|random|mix]
     img2cadseq cad script IN.json -o OUT.py
     img2cadseq cad import-script PART.py -o PART.json [--json]
-    img2cadseq cad snap IN.json -o OUT.json [--tolerance REL] [--angle-tolerance DEG] [--size-mm MM | --round-box] [--json]
+    img2cadseq cad snap IN.json -o OUT.json [--tolerance REL] [--angle-tolerance DEG] [--size-mm MM | --round-box | --no-round] [--json]
     img2cadseq data prepare --source synth|deepcad|abc|printcad [--input DIR] -o OUT [options]
     img2cadseq data merge A B [...] -o OUT
     img2cadseq train vqvae --data DIR --run RUN [--level eb|sp|cc|all] [--profile paper|cpu|tiny] [--refit-residuals]
@@ -164,15 +164,17 @@ def cmd_import_script(args) -> int:
 def cmd_snap(args) -> int:
     from .cad import kernel
     from .cad.deepcad_json import write_deepcad_json
-    from .cad.snap import COMPILE_TIMEOUT_S, checked_problem, snap_program
+    from .cad.snap import COMPILE_TIMEOUT_S, checked_problem, part_size, snap_program
     out = _json_output(args.output)
     if not (args.tolerance > 0 and args.angle_tolerance > 0) or (args.size_mm is not None and not args.size_mm > 0):
         raise UsageError("--tolerance, --angle-tolerance and --size-mm must be positive")
     _ensure_parent(out)
     program = _load_program(args.input)
     kernel.validate_program(program)
-    snapped, report = snap_program(program, args.tolerance, args.angle_tolerance, args.size_mm,
-                                   box_grid=args.round_box)
+    # DeepCAD JSON is in metres: its size is known, so it rounds to the design grid by default
+    size_mm = args.size_mm or (None if args.no_round or args.round_box else part_size(program)[1] * 1000.0)
+    snapped, report = snap_program(program, args.tolerance, args.angle_tolerance, size_mm,
+                                   box_grid=args.round_box, round_values=not args.no_round)
     problem = report.get("problem") if report["valid"] is False else (
         checked_problem(program, COMPILE_TIMEOUT_S) if not report["snaps"] else None)
     if problem:
@@ -254,7 +256,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the most a line turns, in degrees (default 15); a line of length L turns at most "
                         "4 x tolerance x diagonal / L, so only short lines get near this")
     p.add_argument("--size-mm", type=float, default=None,
-                   help="the part's largest extent in mm: round values in mm (default: no rounding)")
+                   help="the part's largest extent in mm (default: the file's own, DeepCAD JSON being in metres); "
+                        "radii, extents and offsets go to the design grid: metric 1, 0.5, 0.1 mm or inch "
+                        "1/8..1/64 in, detected from the values, within a tenth of the step and the tolerance")
+    p.add_argument("--no-round", action="store_true", help="make relations exact but round nothing")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.set_defaults(func=cmd_snap)
 

@@ -9,9 +9,9 @@ Four targets, each a function from one plain-data case to an outcome:
   `CADError` (`decode` hands them back as the sequence's entry).
 - "features": raw feature rows -> `decode_program` / `decode_program_flat` (exact or
   lenient config) or `features_to_program`; typed: `CADError`.
-- "inputs": the bytes of an image or point file -> `pipeline.load_image` /
-  `load_points`, the checks `img2cadseq reconstruct` runs before loading a model;
-  typed: `InputError`.
+- "inputs": the bytes of an image, point or mesh file -> `pipeline.load_image` /
+  `load_points` / `geometry.scan.load_scan`, the checks `img2cadseq reconstruct` runs
+  before loading a model; typed: `InputError`.
 
 An outcome is "ok", "typed" (one of the target's types, with a one-line message) or
 "untyped" (anything else, or a typed error whose message is not one line): a bug.
@@ -135,6 +135,10 @@ def run_input(case: dict) -> None:
         path.write_bytes(case["data"])
         if case["kind"] == "image":
             load_image(path, case.get("size"))
+        elif case["kind"] == "scan":
+            from .geometry.scan import load_scan
+            load_scan(path, units=case.get("units", "mm"), max_triangles=case.get("max_triangles", 2_000_000),
+                      n_points=case.get("n_points", 256), seed=case.get("seed", 0))
         else:
             load_points(path)
 
@@ -608,14 +612,142 @@ def _draw_points_case(draw) -> dict:
     return {"kind": "points", "suffix": suffix, "data": data}
 
 
-def input_cases(kind: str | None = None):
-    """Image and point files: made by PIL / numpy / trimesh or by hand, intact, mutated
-    (truncated, bytes flipped, garbage appended) or random bytes."""
+MESH_FORMATS = {"binary STL": ".stl", "ASCII STL": ".stl", "OBJ": ".obj", "binary PLY": ".ply",
+                "ASCII PLY": ".ply", "OFF": ".off"}
+MESH_SHAPES = ("box", "box", "sphere", "two boxes", "thin", "plane", "triangle", "soup", "none")
+
+
+def _draw_mesh(draw) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, faces) of a drawn shape, sometimes scaled to extremes, given special
+    values or faces whose indices are out of range."""
+    import trimesh
     st = _st()
-    images, points = st.composite(_draw_image_case)(), st.composite(_draw_points_case)()
+    rng = np.random.default_rng(draw(st.integers(0, 2 ** 16)))
+    shape = draw(st.sampled_from(MESH_SHAPES))
+    if shape in ("box", "thin"):
+        m = trimesh.creation.box((1.0, 0.6, 0.005 if shape == "thin" else 0.3))
+    elif shape == "sphere":
+        m = trimesh.creation.icosphere(subdivisions=draw(st.integers(0, 2)))
+    elif shape == "two boxes":  # a part and a floating fragment that cleaning removes
+        small = trimesh.creation.box((0.01, 0.01, 0.01))
+        small.apply_translation((0.8, 0.0, 0.0))
+        m = trimesh.util.concatenate([trimesh.creation.box((1.0, 0.6, 0.3)), small])
+    elif shape == "plane":
+        m = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], [[0, 1, 2], [0, 2, 3]])
+    elif shape == "triangle":
+        m = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]])
+    elif shape == "soup":  # random triangles, unmerged
+        n = draw(st.integers(1, 30))
+        m = trimesh.Trimesh(rng.normal(size=(3 * n, 3)), np.arange(3 * n).reshape(-1, 3), process=False)
+    else:
+        m = trimesh.Trimesh(rng.normal(size=(draw(st.integers(0, 20)), 3)), np.zeros((0, 3), np.int64),
+                            process=False)
+    vertices, faces = np.array(m.vertices, float), np.array(m.faces, np.int64)
+    vertices = vertices @ trimesh.transformations.random_rotation_matrix(rng.random(3))[:3, :3].T
+    vertices *= draw(st.sampled_from((1.0, 1.0, 25.4, 1e-9, 1e6, 1e300)))
+    if draw(st.integers(0, 4)) == 0 and vertices.size:
+        vertices.flat[rng.integers(0, vertices.size, 2)] = draw(st.sampled_from(SPECIAL_FLOATS))
+    if draw(st.integers(0, 4)) == 0 and faces.size:
+        faces.flat[rng.integers(0, faces.size)] = draw(st.sampled_from((-1, -5, len(vertices), 10 ** 6, 2 ** 31, 0)))
+    if draw(st.integers(0, 5)) == 0 and len(faces):  # duplicated faces and vertices
+        faces = np.vstack([faces, faces[:draw(st.integers(1, len(faces)))]])
+    return vertices, faces
+
+
+def _mesh_text(fmt: str, vertices: np.ndarray, faces: np.ndarray, draw) -> bytes:
+    """The mesh as an ASCII STL, OBJ, ASCII PLY or OFF written by hand (any indices)."""
+    st = _st()
+    num = (lambda v: repr(float(v))) if draw(st.booleans()) else (lambda v: f"{v:.6g}")
+    vline = [" ".join(num(c) for c in v) for v in vertices]
+    if fmt == "ASCII STL":
+        ok = faces[((faces >= 0) & (faces < len(vertices))).all(1)] if len(faces) else faces
+        facets = ["facet normal 0 0 0\n outer loop\n" + "".join(f"  vertex {vline[i]}\n" for i in f)
+                  + " endloop\nendfacet" for f in ok]
+        return "\n".join(["solid fuzz", *facets, "endsolid fuzz"]).encode()
+    if fmt == "OBJ":
+        relative = draw(st.booleans())
+        lines = ["# fuzz", *(f"v {line}" for line in vline)]
+        lines += ["f " + " ".join(str(i - len(vertices) if relative else i + 1) for i in f) for f in faces]
+        return "\n".join(lines).encode()
+    if fmt == "OFF":
+        return "\n".join(["OFF", f"{len(vertices)} {len(faces)} 0", *vline,
+                          *(f"3 {a} {b} {c}" for a, b, c in faces)]).encode()
+    header = ["ply", "format ascii 1.0", f"element vertex {len(vertices)}", "property float x", "property float y",
+              "property float z", f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    return "\n".join([*header, *vline, *(f"3 {a} {b} {c}" for a, b, c in faces)]).encode() + b"\n"
+
+
+def _mesh_binary(fmt: str, vertices: np.ndarray, faces: np.ndarray) -> bytes:
+    """The mesh as a binary STL or binary PLY written by hand (float32: huge values are inf)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        v32 = vertices.astype("<f4")
+    if fmt == "binary STL":
+        ok = faces[((faces >= 0) & (faces < len(vertices))).all(1)] if len(faces) else faces
+        records = np.zeros(len(ok), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])
+        records["v"] = v32[ok] if len(ok) else records["v"]
+        return b"fuzz".ljust(80, b" ") + np.uint32(len(ok)).tobytes() + records.tobytes()
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {len(vertices)}\nproperty float x\nproperty float y\nproperty float z\n"
+              f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n").encode()
+    rows = np.zeros(len(faces), dtype=[("k", "u1"), ("i", "<i4", 3)])
+    rows["k"] = 3
+    rows["i"] = np.clip(faces, -2 ** 31, 2 ** 31 - 1) if len(faces) else rows["i"]
+    return header + v32.tobytes() + rows.tobytes()
+
+
+def _draw_mesh_bytes(draw, fmt: str) -> bytes:
+    import trimesh
+    st = _st()
+    vertices, faces = _draw_mesh(draw)
+    valid = bool(len(faces)) and ((faces >= 0) & (faces < len(vertices))).all()
+    if valid and draw(st.booleans()):  # as trimesh writes it
+        file_type = {"binary STL": "stl", "ASCII STL": "stl_ascii", "OBJ": "obj", "OFF": "off"}.get(fmt, "ply")
+        kwargs = {"encoding": "ascii" if fmt == "ASCII PLY" else "binary"} if file_type == "ply" else {}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                data = trimesh.Trimesh(vertices, faces, process=False).export(file_type=file_type, **kwargs)
+                return data.encode() if isinstance(data, str) else data
+            except (ValueError, OverflowError):
+                pass
+    if fmt in ("binary STL", "binary PLY"):
+        return _mesh_binary(fmt, vertices, faces)
+    return _mesh_text(fmt, vertices, faces, draw)
+
+
+def _draw_scan_case(draw) -> dict:
+    from .geometry.scan import MESH_SUFFIXES
+    st = _st()
+    fmt = draw(st.sampled_from(sorted(MESH_FORMATS)))
+    data = _draw_mesh_bytes(draw, fmt)
+    source = draw(st.sampled_from(("intact", "intact", "mutated", "random")))
+    if source == "mutated":
+        data = _mutate_bytes(draw, data)
+    elif source == "random":
+        data = data[:draw(st.integers(0, 16))] + draw(st.binary(max_size=512))
+    suffix = MESH_FORMATS[fmt]
+    if draw(st.integers(0, 9)) == 0:  # a wrong, unknown or upper-case suffix
+        suffix = draw(st.sampled_from(MESH_SUFFIXES + (".STL", ".Obj", ".step", ".glb", "")))
+    return {"kind": "scan", "suffix": suffix, "data": data[:MAX_FILE_BYTES],
+            # mostly what goes deeper: known units and the default limit
+            "units": draw(st.sampled_from(("mm",) * 6 + ("m", "in", "cm"))),
+            "max_triangles": draw(st.sampled_from((2_000_000,) * 9 + (10,))), "n_points": 256,
+            "seed": draw(st.integers(0, 3))}
+
+
+INPUT_KINDS = ("image", "points", "scan")
+
+
+def input_cases(kind: str | None = None):
+    """Image, point and mesh files: made by PIL / numpy / trimesh or by hand, intact,
+    mutated (truncated, bytes flipped, garbage appended) or random bytes."""
+    st = _st()
+    kinds = {"image": st.composite(_draw_image_case)(), "points": st.composite(_draw_points_case)(),
+             "scan": st.composite(_draw_scan_case)()}
     if kind is None:
-        return st.one_of(images, points)
-    return {"image": images, "points": points}[kind]
+        return st.one_of(*kinds.values())
+    return kinds[kind]
 
 
 def cases(target: str, real_docs=()):

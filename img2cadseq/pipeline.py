@@ -316,13 +316,15 @@ class CandidateSampler:
         return self.fit_ranked(ranked, target, seed, mm_per_unit, size_mm)
 
     def fit_ranked(self, ranked: list[Candidate], target: np.ndarray | None, seed: int,
-                   mm_per_unit: float | None = None, size_mm: float | None = None) -> list[Candidate]:
-        """The first `self.fit` valid candidates of a ranked list fitted to the target, and
-        the list ranked again; unchanged without a target or with fit = 0."""
-        if not self.fit or target is None:
+                   mm_per_unit: float | None = None, size_mm: float | None = None,
+                   k: int | None = None) -> list[Candidate]:
+        """The first k (default `self.fit`) valid candidates of a ranked list fitted to the
+        target, and the list ranked again; unchanged without a target or with k = 0."""
+        k = self.fit if k is None else k
+        if not k or target is None:
             return ranked
         snap = self.snap_settings(mm_per_unit, size_mm)
-        for cand in [c for c in ranked if c.valid][:self.fit]:
+        for cand in [c for c in ranked if c.valid][:k]:
             self.fit_one(cand, target, seed, snap)
         return self.rank(ranked)
 

@@ -6,9 +6,10 @@
 Each target (img2cadseq/fuzzing.py says what it feeds to what) gets --cases cases drawn
 by hypothesis, each run in an isolated worker process under --time-limit seconds: a case
 past it is a hang (the worker is killed and replaced). Prints per target the cases run,
-how many passed, the typed errors and the untyped failures by type, and the hangs; with
---out also a JSON summary. Exit status 0 when no case failed untyped or hung, 1
-otherwise, 2 for bad options.
+how many passed, the typed errors and the untyped failures by type, and the hangs (for
+"inputs" also a row per kind of file: image, points, scan); with --out also a JSON
+summary. Exit status 0 when no case failed untyped or hung, 1 otherwise, 2 for bad
+options.
 """
 from __future__ import annotations
 
@@ -67,7 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
 class Tally:
     """What the cases of one target did."""
 
-    def __init__(self):
+    def __init__(self, by_kind: bool = False):
+        self.by_kind = by_kind  # also count the cases by their "kind" (the input files)
         self.cases = 0
         self.ok = 0
         self.typed: Counter = Counter()
@@ -75,11 +77,14 @@ class Tally:
         self.hangs = 0
         self.max_case_s = 0.0
         self.examples: dict[str, list] = {}
+        self.kinds: dict[str, Counter] = {}  # kind -> outcome status -> count
 
     def add(self, case, result: dict, seconds: float) -> None:
         self.cases += 1
         self.max_case_s = max(self.max_case_s, seconds)
         status = result["status"]
+        if self.by_kind:
+            self.kinds.setdefault(case["kind"], Counter())[status] += 1
         if status == "ok":
             self.ok += 1
         elif status == "typed":
@@ -96,7 +101,8 @@ class Tally:
     def to_dict(self) -> dict:
         return {"cases": self.cases, "ok": self.ok, "typed": dict(self.typed.most_common()),
                 "untyped": dict(self.untyped.most_common()), "hangs": self.hangs,
-                "max_case_s": round(self.max_case_s, 3), "examples": self.examples}
+                "max_case_s": round(self.max_case_s, 3), "examples": self.examples,
+                **({"kinds": {k: dict(c) for k, c in sorted(self.kinds.items())}} if self.kinds else {})}
 
 
 def fuzz_target(target: str, strategy, n: int, seed: int, worker, time_limit: float) -> Tally:
@@ -104,7 +110,7 @@ def fuzz_target(target: str, strategy, n: int, seed: int, worker, time_limit: fl
     stop at the first failure: the point is the count)."""
     from hypothesis import HealthCheck, Phase, given, settings
     from hypothesis import seed as fixed_seed
-    tally = Tally()
+    tally = Tally(by_kind=target == "inputs")
 
     @fixed_seed(seed)
     @settings(max_examples=n, database=None, deadline=None, phases=[Phase.generate],
@@ -125,6 +131,8 @@ def table(tallies: dict[str, Tally]) -> str:
     for target, t in tallies.items():
         rows.append(f"{target:<9} {t.cases:>6} {t.ok:>6} {sum(t.typed.values()):>6} {sum(t.untyped.values()):>8} "
                     f"{t.hangs:>6} {t.max_case_s:>7.2f}")
+        rows += [f"  {kind:<7} {sum(c.values()):>6} {c['ok']:>6} {c['typed']:>6} {c['untyped']:>8} {c['hang']:>6}"
+                 for kind, c in sorted(t.kinds.items())]
         rows += [f"    typed    {n:>6}  {name}" for name, n in t.typed.most_common()]
         rows += [f"    UNTYPED  {n:>6}  {name}" for name, n in t.untyped.most_common()]
     return "\n".join(rows)
@@ -146,7 +154,7 @@ def main(argv=None) -> int:
               f"deepcad: no real samples at {fuzzing.shared_deepcad_dir()}; random and generated documents only")
     from img2cadseq.isolated import IsolatedWorker
     worker = IsolatedWorker(preload=("img2cadseq.fuzzing", "img2cadseq.cad.kernel", "img2cadseq.encoding.tokens",
-                                     "img2cadseq.pipeline", "trimesh"))
+                                     "img2cadseq.pipeline", "img2cadseq.geometry.scan", "pymeshlab", "trimesh"))
     real_docs = fuzzing.read_documents(real) if "deepcad" in args.targets else ()
     t0 = time.monotonic()
     tallies = {}

@@ -1,5 +1,6 @@
 """Property-based fuzzing (issue 15): random and mutated DeepCAD JSON, token sequences,
-decoder features and input files raise only the project's typed errors, and never hang.
+decoder features and input files (images, point files, meshes) raise only the project's
+typed errors, and never hang.
 
 The strategies live in img2cadseq/fuzzing.py, shared with jobs/fuzz_inputs.py (which
 runs thousands of cases and counts them); here a few hundred, derandomized so that CI
@@ -117,6 +118,14 @@ def test_random_images_load_or_raise_input_error(case):
 @given(case=fuzzing.input_cases("points"))
 def test_random_point_files_load_or_raise_input_error(case):
     assert_typed(fuzzing.run_case("inputs", case))
+
+
+@pytest.mark.timeout(120)
+@settings(IN_WORKER, max_examples=80)
+@given(case=fuzzing.input_cases("scan"))
+def test_random_mesh_files_load_or_raise_input_error(worker, case):
+    # in the worker: pymeshlab's readers are C++, a crash or a hang there costs one case
+    in_worker(worker, "inputs", case)
 
 
 # --- the fuzzing job -----------------------------------------------------------------------

@@ -23,8 +23,11 @@ horizontal, two holes of radii 4.98 and 5.02, a boss 0.01 off the centre of its 
 
 Clustered values go to their mean. When the part's real size is known (`size_mm`: its
 largest bounding-box extent in millimetres), radii, extents and plane offsets then go to
-a whole millimetre where one is within 0.1 mm (and the tolerance); distinct clusters never
-round onto one value. Without `size_mm` nothing is rounded: a grid of 1/100 of the box
+the design grid (`design_grid`): the part is read as metric or inch from its values, and
+each value goes to the coarsest step of that system (1, 0.5, 0.1 mm; or 1/8 down to
+1/64 in) within a tenth of the step, 0.5 % of the value and the tolerance; distinct clusters never round onto
+one value, and a value already on the grid does not move. A part with any value exactly on
+its grid already (`exactly_on_grid`) is exact: nothing of it is rounded. Without `size_mm` nothing is rounded: a grid of 1/100 of the box
 is only an option (`box_grid`), as it moves exact values (a 10 mm extent on a 40 mm part
 became 10.026 mm, the box itself being what is noisy).
 
@@ -106,18 +109,64 @@ def _clusters_points(points: list[np.ndarray], tol: float) -> list[list[int]]:
     return list(out.values())
 
 
-class _Rounder:
-    """Round values on a grid where one is close; never two clusters onto one value."""
+# the design grids, coarsest step first, in mm
+METRIC_STEPS_MM = (1.0, 0.5, 0.1)
+INCH_STEPS_MM = tuple(25.4 / d for d in (8, 16, 32, 64))
+# a value is on a step when within this fraction of the step, this fraction of itself (a
+# decoded or measured value errs in proportion to its size), and the length tolerance
+GRID_REACH = 0.1
+VALUE_REACH = 0.005
 
-    def __init__(self, grid: float, tol: float):
-        self.grid, self.reach = grid, min(0.1 * grid, tol)
+
+def _reach(v: float, step: float, tol: float) -> float:
+    return min(GRID_REACH * step, VALUE_REACH * abs(v), tol)
+
+
+def _on_step(v: float, step: float, tol: float) -> bool:
+    return abs(v - round(v / step) * step) <= _reach(v, step, tol)
+
+
+def exactly_on_grid(values_mm: list[float], steps_mm) -> bool:
+    """True when a non-zero value lies on the finest step to 1e-9 of itself: the part is
+    exact (a designer's file; noise leaves no value on the grid), and rounding would only
+    move what was designed off the grid."""
+    fine = steps_mm[-1]
+    return any(abs(v - round(v / fine) * fine) <= 1e-9 * abs(v) for v in values_mm if abs(v) > 1e-9)
+
+
+def design_grid(values_mm: list[float], tol_mm: float) -> tuple[str, tuple[float, ...]]:
+    """("metric" | "inch", its steps in mm, coarsest first) for a part's lengths in mm: the
+    system whose two coarsest steps hold more of the values (each value counted once, at
+    its coarsest step, weighted 2 for the coarsest); metric on a tie."""
+    def score(steps):
+        total = 0
+        for v in values_mm:
+            if abs(v) <= 1e-9:
+                continue
+            total += 2 if _on_step(v, steps[0], tol_mm) else (1 if _on_step(v, steps[1], tol_mm) else 0)
+        return total
+    return ("inch", INCH_STEPS_MM) if score(INCH_STEPS_MM) > score(METRIC_STEPS_MM) else ("metric", METRIC_STEPS_MM)
+
+
+class _Rounder:
+    """Round each value to the coarsest grid step (program units) it lies near (within
+    GRID_REACH of the step and `tol`); never two clusters onto one value. tol 0: no rounding."""
+
+    def __init__(self, steps, tol: float):
+        self.steps, self.tol = tuple(steps), tol
+
+    def _round(self, v: float) -> float:
+        if self.tol <= 0:
+            return v
+        for step in self.steps:
+            r = round(v / step) * step
+            r = float(round(r, 12)) if abs(r) > 0 else 0.0
+            if abs(r - v) <= _reach(v, step, self.tol) and abs(r) > 0:
+                return r
+        return v
 
     def round_all(self, values: list[float]) -> list[float]:
-        rounded = []
-        for v in values:
-            r = round(v / self.grid) * self.grid
-            r = float(round(r, 12)) if abs(r) > 0 else 0.0
-            rounded.append(r if abs(r - v) <= self.reach and abs(v) > self.reach else v)
+        rounded = [self._round(v) for v in values]
         seen: dict[float, int] = {}
         for i, r in enumerate(rounded):
             if r != values[i]:
@@ -778,6 +827,15 @@ def _apply(program, groups, tol, ang_tol, rounder, records) -> CADProgram:
     return program
 
 
+def _roundable(program: CADProgram) -> list[float]:
+    """The values the snap rounds: circle radii, extent distances, plane offsets."""
+    out = [c.radius for *_, c in _circles(program)]
+    for e in program.extrudes:
+        out += [abs(d) for d in (e.extent.distance_one, e.extent.distance_two) if d]
+        out.append(abs(float(np.asarray(e.plane.origin, float) @ np.asarray(e.plane.normal, float))))
+    return out
+
+
 def snap_program(program: CADProgram, tolerance: float = DEFAULT_TOLERANCE,
                  angle_tolerance_deg: float = DEFAULT_ANGLE_TOLERANCE_DEG, size_mm: float | None = None,
                  validate: bool = True, compile_timeout_s: float | None = COMPILE_TIMEOUT_S,
@@ -793,12 +851,22 @@ def snap_program(program: CADProgram, tolerance: float = DEFAULT_TOLERANCE,
         raise ValueError("the tolerances must be positive")
     diag, largest = part_size(program)
     tol = tolerance * diag
-    grid = largest / size_mm if size_mm else (largest / 100.0 if box_grid else None)
-    rounder = _Rounder(grid or 1.0, tol if (round_values and grid) else 0.0)
+    system = None
+    if size_mm:
+        mm = size_mm / largest                       # mm per program unit
+        values_mm = [v * mm for v in _roundable(program)]
+        system, steps_mm = design_grid(values_mm, tol * mm)
+        steps = [] if exactly_on_grid(values_mm, steps_mm) else [s / mm for s in steps_mm]
+        if not steps:
+            system = f"{system}, exact: nothing rounded"
+    else:
+        steps = [largest / 100.0] if box_grid else []
+    grid = steps[0] if steps else None
+    rounder = _Rounder(steps, tol if (round_values and steps) else 0.0)
     ang_tol = math.radians(angle_tolerance_deg)
     report = {"tolerance": tolerance, "abs_tolerance": tol, "angle_tolerance_deg": angle_tolerance_deg,
-              "round_grid": grid, "size_mm": size_mm, "snaps": [], "dropped": {}, "valid": None,
-              "changed": False}
+              "round_grid": grid, "round_steps": steps, "units": system, "size_mm": size_mm, "snaps": [],
+              "dropped": {}, "valid": None, "changed": False}
     records: list = []
     snapped = _apply(program, groups, tol, ang_tol, rounder, records)
     if not records:

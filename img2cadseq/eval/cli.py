@@ -28,6 +28,9 @@ def add_evaluate_parser(top, train_baselines=None) -> None:
                    help="classifier-free guidance scale of every generative method (default 1 = none)")
     p.add_argument("--repeats", type=int, default=10, help="reference subsets drawn for MMD/COV/JSD (default 10)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fit", type=int, default=2,
+                   help="also score full + fit and retrieval + fit: the K best candidates (and the retrieved part) "
+                        "fitted to the cloud (default 2, as reconstruct; 0: off)")
     p.add_argument("--baselines", default=",".join(BASELINES),
                    help=f"comma-separated, or none (default {','.join(BASELINES)})")
     p.add_argument("--train-baselines", action="store_true",
@@ -59,5 +62,5 @@ def run_evaluate(args: argparse.Namespace, train_baselines=None) -> int:
     evaluate_run(args.run, data, settings, args.output, candidates=args.candidates, samples=args.samples,
                  max_models=args.max_models, seed=args.seed, steps=args.steps, n_points=args.points,
                  baselines=names, repeats=args.repeats, split=args.split,
-                 guidance=args.guidance)
+                 guidance=args.guidance, fit=args.fit)
     return 0

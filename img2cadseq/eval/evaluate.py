@@ -21,6 +21,12 @@ fails (no valid candidate) is excluded from the means, as the paper does, and co
 its reason; so is a model whose ground truth does not compile. Per-model seeds are
 seed + index, the same for every method. No method snaps its candidates (snap=False, unlike
 `reconstruct`): the figures stay comparable with those measured before snapping existed.
+
+With `fit` (K, default 2 as `reconstruct`), two more methods are scored beside them in the
+image and point settings: "full_fit", the same candidates with the K best fitted to the
+cloud (`pipeline.fit_candidate`, without snapping) and ranked again, and
+"retrieval_fit", the retrieved training part fitted the same way: what a user would
+otherwise do by hand with the nearest known part.
 """
 from __future__ import annotations
 
@@ -53,9 +59,10 @@ def _best_program(cands) -> dict:
 class Methods:
     """The full model and whichever baselines are trained, loaded once."""
 
-    def __init__(self, run: Path, programs: dict, baselines, steps, log, guidance: float = 1.0):
+    def __init__(self, run: Path, programs: dict, baselines, steps, log, guidance: float = 1.0, fit: int = 0):
         from ..pipeline import Reconstructor
         self.full = Reconstructor(run, steps=steps, guidance_scale=guidance, snap=False)
+        self.fit = fit
         self.missing = {}
         self.retrieval = self.flat = self.no_bridge = None
         for name in baselines:
@@ -79,6 +86,7 @@ class Methods:
         out = {"full": _best_program(r.candidates)}
         if self.retrieval is not None:
             out["retrieval"] = self.retrieval.predict(r.coarse_points, seed)
+        self._add_fitted(out, r.candidates, r.coarse_points, seed)
         if self.flat is not None:
             out["flat_codebook"] = _best_program(self.flat.reconstruct_image(image, k, seed).candidates)
         if self.no_bridge is not None:
@@ -86,12 +94,34 @@ class Methods:
         return out
 
     def points(self, cloud: np.ndarray, k: int, seed: int) -> dict:
-        out = {"full": _best_program(self.full.reconstruct_cloud(cloud, k, seed, kind="points").candidates)}
+        cands = self.full.reconstruct_cloud(cloud, k, seed, kind="points").candidates
+        out = {"full": _best_program(cands)}
         if self.retrieval is not None:
             out["retrieval"] = self.retrieval.predict(cloud, seed)
+        self._add_fitted(out, cands, cloud, seed)
         if self.flat is not None:
             out["flat_codebook"] = _best_program(self.flat.reconstruct_cloud(cloud, k, seed, kind="points").candidates)
         return out
+
+    def _add_fitted(self, out: dict, cands: list, cloud: np.ndarray, seed: int) -> None:
+        """out["full_fit"] and out["retrieval_fit"] (with fit on): the full model's K best
+        candidates and the retrieved part fitted to the cloud; each prediction records
+        whether its fit was kept and its seconds."""
+        if not self.fit:
+            return
+        sampler = self.full.sampler
+        t0 = time.perf_counter()
+        ranked = sampler.fit_ranked(cands, cloud, seed, k=self.fit)
+        out["full_fit"] = {**_best_program(ranked), **_fit_note(ranked[:1], t0)}
+        if "retrieval" in out:
+            from ..cad.deepcad_json import program_from_deepcad
+            t0 = time.perf_counter()
+            program = program_from_deepcad(json.loads(out["retrieval"]["program"]), name="retrieved")
+            cand = sampler.evaluate(0, [], program, cloud, seed)
+            if cand.valid:
+                sampler.fit_one(cand, cloud, seed, None)
+            out["retrieval_fit"] = {**_best_program([cand]), **_fit_note([cand], t0),
+                                    "retrieved": out["retrieval"]["retrieved"]}
 
     def samplers(self) -> dict:
         """{method: CandidateSampler} of the generative methods."""
@@ -101,6 +131,12 @@ class Methods:
         if self.no_bridge is not None:
             out["no_bridge"] = self.no_bridge.sampler
         return out
+
+
+def _fit_note(best: list, t0: float) -> dict:
+    fit = best[0].fit if best and best[0].fit else {}
+    return {"fitted": bool(fit.get("applied")), "fit_reverted": fit.get("reverted"),
+            "fit_seconds": round(time.perf_counter() - t0, 3)}
 
 
 def _summarise_pairs(rows: list[dict], n_models: int) -> dict:
@@ -212,7 +248,7 @@ def evaluate_run(run: str | Path, data: str | Path | None = None, settings=SETTI
                  candidates: int = 8, samples: int = 0, max_models: int = 0, seed: int = 0, steps: int | None = 50,
                  n_points: int = M.IMAGE_POINTS, baselines=BASELINES, repeats: int = 10, truncation: float = 0.8,
                  grid_rows: int = 8, render_size: int = 128, split: str = "auto", guidance: float = 1.0,
-                 log=print) -> dict:
+                 fit: int = 0, log=print) -> dict:
     """Evaluate `run` (see the module docstring); writes OUT/metrics.json, OUT/per_model.json,
     OUT/report.md and the figures, and returns the metrics. OUT defaults to <run>/eval."""
     from ..ray_session import ray_session
@@ -240,11 +276,11 @@ def evaluate_run(run: str | Path, data: str | Path | None = None, settings=SETTI
     t_start = time.time()
     metrics = {"run": str(run), "data": str(data), "split": split, "models": len(rows), "settings": list(settings),
                "candidates": candidates, "points_per_shape": n_points, "seed": seed, "steps": steps,
-               "guidance": guidance,
+               "guidance": guidance, "fit": fit,
                "paper_scale": M.PAPER_SCALE, "baselines": {}}
     records, nearest = {}, {}
     with ray_session():
-        methods = Methods(run, ds.programs, baselines, steps, log, guidance)
+        methods = Methods(run, ds.programs, baselines, steps, log, guidance, fit)
         for setting in settings:
             t0 = time.time()
             if setting == "unconditional":

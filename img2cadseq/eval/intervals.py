@@ -20,6 +20,8 @@ LEVEL = 0.95
 ORDERED_METRICS = (("points", "acc_err", "lower"), ("points", "comp_err", "lower"), ("points", "cd", "lower"),
                    ("image", "cd", "lower"), ("image", "seg_acc", "higher"))
 BASELINES_FOR_ORDERING = ("retrieval", "flat_codebook")
+# (method, baseline) pairs the fit's goals are judged on, in the image and point settings by CD
+FIT_ORDERINGS = (("full_fit", "full"), ("full_fit", "retrieval_fit"), ("retrieval_fit", "retrieval"))
 
 
 def _quantiles(stats: np.ndarray, level: float) -> tuple[float, float]:
@@ -82,19 +84,28 @@ def pair_intervals(records: list[dict], keys) -> dict:
 
 def orderings(records_by_setting: dict) -> list[dict]:
     """The full model against each baseline, per ORDERED_METRICS entry whose setting was
-    evaluated and whose baseline was scored there."""
+    evaluated and whose baseline was scored there; then the FIT_ORDERINGS pairs by CD.
+    Each entry names its "method" (the one the difference is taken of) and "baseline"."""
     out = []
-    for setting, key, better in ORDERED_METRICS:
+    pairs = [(s, k, b, "full", base) for s, k, b in ORDERED_METRICS for base in BASELINES_FOR_ORDERING]
+    pairs += [(s, "cd", "lower", m, base) for s in ("points", "image") for m, base in FIT_ORDERINGS]
+    for setting, key, better, method, baseline in pairs:
         records = records_by_setting.get(setting) or []
-        full = _per_model(records, "full", key)
-        for baseline in BASELINES_FOR_ORDERING:
-            other = _per_model(records, baseline, key)
-            if not full or not other:
-                continue
-            diff = paired_difference(full, other)
-            out.append({"setting": setting, "metric": key, "better": better, "baseline": baseline, **diff,
-                        "verdict": verdict(diff, better)})
+        mine, other = _per_model(records, method, key), _per_model(records, baseline, key)
+        if not mine or not other:
+            continue
+        diff = paired_difference(mine, other)
+        out.append({"setting": setting, "metric": key, "better": better, "method": method, "baseline": baseline,
+                    **diff, "verdict": verdict(diff, better),
+                    "ratio": _mean_ratio(mine, other)})
     return out
+
+
+def _mean_ratio(a: dict, b: dict) -> float | None:
+    """mean(a) / mean(b) over the ids both have."""
+    ids = sorted(set(a) & set(b))
+    den = float(np.mean([b[i] for i in ids])) if ids else 0.0
+    return float(np.mean([a[i] for i in ids])) / den if den > 0 else None
 
 
 __all__ = ["bootstrap_mean_ci", "paired_difference", "wilson_interval", "verdict", "pair_intervals", "orderings",

@@ -31,7 +31,9 @@ PAPER = {
 TITLES = {"image": "Image-conditioned (paper Tab. 1 and the ablation table)",
           "points": "Point-cloud-conditioned (paper Tab. 2)",
           "unconditional": "Unconditional generation (paper Tab. 3)"}
-METHOD_LABELS = {"full": "this run: full model", **{k: f"this run: {v}" for k, v in PAPER_NAMES.items()}}
+METHOD_LABELS = {"full": "this run: full model", **{k: f"this run: {v}" for k, v in PAPER_NAMES.items()},
+                 "full_fit": "this run: full model + fit", "retrieval_fit": "this run: retrieval + fit"}
+FIT_METHODS = ("full_fit", "retrieval_fit")
 
 
 def _fmt(v, digits: int = 2) -> str:
@@ -48,7 +50,7 @@ def _rows_of(metrics: dict, setting: str):
     """(label, values or None, note) per method of this run, the full model first."""
     if setting in metrics:
         yield METHOD_LABELS["full"], metrics[setting], _count(metrics[setting], setting)
-    for name in BASELINES:
+    for name in (*FIT_METHODS, *BASELINES):
         values = metrics.get("baselines", {}).get(name, {}).get(setting)
         if values is None:
             continue
@@ -125,6 +127,12 @@ def _interval(ci, key: str) -> str:
     return "-" if ci is None else f"[{_fmt(ci[0] * PAPER_SCALE[key])}, {_fmt(ci[1] * PAPER_SCALE[key])}]"
 
 
+def _verdict_text(o: dict) -> str:
+    method = o.get("method", "full")
+    text = VERDICTS[o["verdict"]]
+    return text if method == "full" else text.replace("full model", METHOD_LABELS[method].replace("this run: ", ""))
+
+
 def intervals_section(metrics: dict) -> list[str]:
     """95% bootstrap intervals per method, the paired orderings, and the unconditional goals."""
     from .intervals import LEVEL, RESAMPLES
@@ -146,13 +154,16 @@ def intervals_section(metrics: dict) -> list[str]:
         lines.append("")
     rows = metrics.get("orderings") or []
     if rows:
-        lines += ["| setting | metric | full - baseline | models | mean difference | interval | verdict |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += ["| setting | metric | full (or method) - baseline | models | mean difference | interval | ratio of means "
+                  "| verdict |", "|---|---|---|---|---|---|---|---|"]
         for o in rows:
             k = o["metric"]
             mean = "-" if o["mean"] is None else _fmt(o["mean"] * PAPER_SCALE[k])
-            lines.append(f"| {o['setting']} | {k} ({o['better']} is better) | {o['baseline']} | {o['n']} | {mean} "
-                         f"| {_interval(o['ci'], k)} | {VERDICTS[o['verdict']]} |")
+            ratio = "-" if o.get("ratio") is None else f"{o['ratio']:.2f}"
+            pair = o["baseline"] if o.get("method", "full") == "full" else f"{o['method']} - {o['baseline']}"
+            lines.append(f"| {o['setting']} | {k} ({o['better']} is better) | {pair} | {o['n']} | {mean} "
+                         f"| {_interval(o['ci'], k)} | {ratio} "
+                         f"| {_verdict_text(o)} |")
         lines.append("")
     u = metrics.get("unconditional")
     if u and u.get("samples"):
