@@ -83,8 +83,8 @@ def load_image(path: str | Path, size: int | None = None, max_pixels: int | None
         raise InputError(f"{path}: more than the {max_pixels:,} pixels accepted") from None
     except UnidentifiedImageError as e:
         raise InputError(f"{path}: not a readable image ({type(e).__name__})") from None
-    except OSError as e:
-        raise InputError(f"{path}: not a readable image ({e})") from None
+    except (OSError, ValueError) as e:  # PIL raises ValueError on some broken headers (PPM)
+        raise InputError(f"{path}: not a readable image ({' '.join(str(e).split())[:160]})") from None
     arr = np.asarray(im)
     border = np.concatenate([arr[0], arr[-1], arr[:, 0], arr[:, -1]]).reshape(-1, 3)
     fill = tuple(int(v) for v in np.median(border, axis=0))
@@ -209,6 +209,7 @@ class Reconstruction:
     scale: float = 1.0                      # normalised = scale * input + translate (points)
     translate: np.ndarray = field(default_factory=lambda: np.zeros(3))
     framing: list[dict] = field(default_factory=list)  # images: how each was framed (`Framing.to_dict`)
+    notes: dict = field(default_factory=dict)          # more facts for the report (a scan's cleaning)
 
     @property
     def candidates_in_order(self) -> list[Candidate]:
@@ -682,6 +683,7 @@ def write_reconstruction(rec: Reconstruction, out_step: str | Path, all_candidat
               "units": units_note(rec.input_kind, size_mm), "best": None}
     if rec.framing:
         report["framing"] = rec.framing
+    report.update(rec.notes)
     if rec.best is not None:
         report["best"] = {"rank": 0, "chamfer": rec.best.chamfer, **write(rec.best, stem)}
         points = with_extension(stem, ".points.ply")

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .config import ConfigError
+from .geometry.scan import DEFAULT_MAX_TRIANGLES, MESH_SUFFIXES, UNITS_MM
 
 
 @dataclass
@@ -54,9 +55,11 @@ class ReconstructOptions:
 
 
 def add_reconstruct_parsers(top) -> None:
-    p = top.add_parser("reconstruct", help="an image (or a point cloud) -> STEP, DeepCAD JSON and CadQuery script")
-    p.add_argument("image", nargs="*", help="a photo or render of one part; several: views of the same part, "
-                                            "fused into one cloud")
+    p = top.add_parser("reconstruct", help="an image, a scan (mesh) or a point cloud -> STEP, DeepCAD JSON and "
+                                           "CadQuery script")
+    p.add_argument("image", nargs="*", help="a photo or render of one part (several: views of the same part, "
+                                            "fused into one cloud), or one scan: a triangle mesh "
+                                            ".stl/.obj/.ply/.off")
     p.add_argument("--points", help="a point cloud instead (.ply, .xyz, .txt, .csv, .npy, ...)")
     p.add_argument("-o", "--output", required=True, help="OUT.step (OUT.json, OUT.py, OUT.report.json beside it)")
     p.add_argument("--checkpoint", help="run folder with every stage trained (default: the model shipped in "
@@ -78,6 +81,10 @@ def add_reconstruct_parsers(top) -> None:
     p.add_argument("--config", help="JSON/YAML with candidates, steps, truncation, guidance, snap, fit, "
                                     "fit_candidates (a sampler "
                                     "sweep's best.json); options given here win")
+    p.add_argument("--units", choices=tuple(UNITS_MM), default="mm",
+                   help="what one unit of a scan's coordinates is (default mm); sets the part's size in mm")
+    p.add_argument("--max-triangles", type=int, default=DEFAULT_MAX_TRIANGLES,
+                   help=f"a larger scan is refused before it is read (default {DEFAULT_MAX_TRIANGLES:,})")
     p.add_argument("--size-mm", type=float,
                    help="the part's longest side in mm (fixes an image's scale; default 1 unit = 100 mm)")
     p.add_argument("--compile-timeout", type=float, default=None,
@@ -97,7 +104,12 @@ def run_reconstruct(args) -> int:
     from .pipeline import COMPILE_TIMEOUT_S, InputError, Reconstructor, load_image, load_points, write_reconstruction
     from .runs import resolve_run
     if bool(args.image) == bool(args.points):
-        raise InputError("give either IMAGE (one or several views of one part) or --points CLOUD")
+        raise InputError("give either IMAGE (one or several views of one part), one SCAN (a mesh) or --points CLOUD")
+    scans = [p for p in args.image if Path(p).suffix.lower() in MESH_SUFFIXES]
+    if scans and len(args.image) > 1:
+        raise InputError(f"{scans[0]}: a scan is one part on its own; give it alone (not with images or other scans)")
+    if not args.max_triangles > 0:
+        raise InputError("--max-triangles must be a positive number")
     opts = reconstruct_options(args)
     if args.size_mm is not None and not args.size_mm > 0:
         raise InputError("--size-mm must be a positive length in mm")
@@ -107,7 +119,12 @@ def run_reconstruct(args) -> int:
         raise InputError(f"{args.output}: the output must be a .step file")
     # read the input before loading models, so a bad file fails fast
     points = load_points(args.points) if args.points else None
-    images = [load_image(path) for path in args.image]
+    scan = None
+    if scans:
+        from .geometry.scan import load_scan
+        scan = load_scan(scans[0], units=args.units, max_triangles=args.max_triangles, seed=args.seed)
+        points = scan.points * scan.mm_per_unit         # in mm: the STEP is written in mm
+    images = [load_image(path) for path in args.image if not scans]
     rec = Reconstructor(resolve_run(args.checkpoint), steps=opts.steps, truncation=opts.truncation,
                         guidance_scale=opts.guidance, compile_timeout_s=args.compile_timeout or COMPILE_TIMEOUT_S,
                         snap=opts.snap, fit=opts.fit_candidates if opts.fit else 0)
@@ -115,6 +132,8 @@ def run_reconstruct(args) -> int:
         result = rec.reconstruct_points(points, opts.candidates, args.seed, size_mm=args.size_mm)
     else:
         result = rec.reconstruct_views(images, opts.candidates, args.seed, size_mm=args.size_mm)
+    if scan is not None:
+        result.notes["scan"] = scan.summary()
     report = write_reconstruction(result, args.output, args.all_candidates, size_mm=args.size_mm)
     valid = sum(c.valid for c in result.candidates)
     for f in result.framing:
@@ -143,6 +162,8 @@ def snapped_note(result) -> str:
 def cloud_name(args) -> str:
     if args.points:
         return "given"
+    if Path(args.image[0]).suffix.lower() in MESH_SUFFIXES:
+        return "scan's"
     return "predicted" if len(args.image) == 1 else f"fused {len(args.image)}-view"
 
 

@@ -224,7 +224,8 @@ class Ingress:
         uploads = []
         for name, content in files:
             try:
-                uploads.append(await asyncio.to_thread(read_upload, content, name, self.limits.max_pixels))
+                uploads.append(await asyncio.to_thread(read_upload, content, name, self.limits.max_pixels,
+                                                       self.limits.max_triangles))
             except InputError as e:
                 raise BadRequest(str(e)) from None
         if len(uploads) > 1 and any(u.kind != "image" for u in uploads):
@@ -278,6 +279,8 @@ class Ingress:
         if upload.kind == "image":
             result["files"]["input"] = f"{base}/input.png"
             result["framing"] = framing
+        if upload.scan is not None:
+            result["scan"] = upload.scan
         best = ranked[0] if ranked and ranked[0]["valid"] else None
         if best is not None:
             sheet = [(str(folder / f"sample_{c['sample']:02d}.png") if c["valid"] else None,

@@ -25,11 +25,12 @@ applications:
         snap_tolerance: 0.005
         fit: true           # fit the best candidates' dimensions to the cloud (kept if valid and closer); a request's fit=false wins
         fit_candidates: 2
-        fit_budget_s: 1.0   # per fitted candidate
+        fit_budget_s: 5.0   # per fitted candidate: a limit for the slow case (a fit within it is deterministic)
       limits:
         max_upload_bytes: 20000000      # per file
         max_body_bytes: 100000000       # per request (a batch of files)
         max_pixels: 40000000            # decoded image size (decompression bombs)
+        max_triangles: 2000000          # a scan (mesh) over this is refused from its header
         max_batch_files: 64
         max_candidates: 16
         default_candidates: 4

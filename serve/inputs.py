@@ -1,24 +1,38 @@
 """An uploaded file, judged by its content (never by its name): an image (PNG, JPEG,
-WebP) or a point file (PLY, OFF, OBJ, .npy, or x y z text), read with the same checks
-as `img2cadseq reconstruct` (`pipeline.load_image`, `pipeline.load_points`)."""
+WebP), a scan (a triangle mesh: STL, or PLY, OFF, OBJ with faces; its units taken as mm)
+or a point file (PLY, OFF, OBJ without faces, .npy, or x y z text), read with the same
+checks as `img2cadseq reconstruct` (`pipeline.load_image`, `geometry.scan.load_scan`,
+`pipeline.load_points`)."""
 from __future__ import annotations
 
+import struct
 import tempfile
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from img2cadseq.geometry.scan import load_scan, triangle_count
 from img2cadseq.pipeline import InputError, load_image, load_points
+
+MESH_FORMATS = ("stl", "ply", "off", "obj")
+# pymeshlab changes the process's working directory while it reads a file: one read at a time
+_SCAN_LOCK = threading.Lock()
 
 IMAGE_KINDS = {"png": b"\x89PNG\r\n\x1a\n", "jpeg": b"\xff\xd8\xff"}
 
 
 @dataclass
 class Upload:
-    kind: str                     # "image" | "points"
-    format: str                   # png | jpeg | webp | ply | off | obj | npy | xyz | csv
-    data: np.ndarray              # (S, S, 3) uint8 square image, or (N, 3) float64 points
+    kind: str                     # "image" | "points" (a scan's samples are points too)
+    format: str                   # png | jpeg | webp | stl | ply | off | obj | npy | xyz | csv
+    data: np.ndarray              # (S, S, 3) uint8 square image, or (N, 3) float64 points (mm)
+    scan: dict | None = None      # a mesh's `Scan.summary()` (what cleaning removed, its size)
+
+
+def _binary_stl(content: bytes) -> bool:
+    return len(content) >= 84 and len(content) == 84 + 50 * struct.unpack("<I", content[80:84])[0]
 
 
 def sniff(content: bytes) -> str:
@@ -27,6 +41,8 @@ def sniff(content: bytes) -> str:
     for name, magic in IMAGE_KINDS.items():
         if head.startswith(magic):
             return name
+    if _binary_stl(content) or head.lstrip().lower().startswith(b"solid"):
+        return "stl"
     if head[:4] == b"RIFF" and head[8:12] == b"WEBP":
         return "webp"
     if head.startswith(b"\x93NUMPY"):
@@ -53,7 +69,8 @@ def sniff(content: bytes) -> str:
     raise InputError("the file is empty (send an image or a point file)")
 
 
-def read_upload(content: bytes, filename: str = "", max_pixels: int | None = None) -> Upload:
+def read_upload(content: bytes, filename: str = "", max_pixels: int | None = None,
+                max_triangles: int | None = None) -> Upload:
     """Upload from the raw bytes; InputError (one line, naming the file) when unusable."""
     label = Path(filename or "upload").name
     if not content:
@@ -69,6 +86,10 @@ def read_upload(content: bytes, filename: str = "", max_pixels: int | None = Non
         try:
             if fmt in ("png", "jpeg", "webp"):
                 return Upload("image", fmt, load_image(path, max_pixels=max_pixels))
+            if fmt in MESH_FORMATS and (fmt == "stl" or triangle_count(path) > 0):
+                with _SCAN_LOCK:
+                    scan = load_scan(path, **({"max_triangles": max_triangles} if max_triangles else {}))
+                return Upload("points", fmt, scan.points * scan.mm_per_unit, scan.summary())
             return Upload("points", fmt, load_points(path))
         except InputError as e:
             # the temporary name means nothing to the sender: name their file instead

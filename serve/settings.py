@@ -10,6 +10,7 @@ import yaml
 
 from img2cadseq.cad.fit import FitSettings
 from img2cadseq.cad.snap import DEFAULT_TOLERANCE as SNAP_TOLERANCE
+from img2cadseq.geometry.scan import DEFAULT_MAX_TRIANGLES
 from img2cadseq.config import ConfigError
 
 CONFIG_FILE = Path(__file__).with_name("config.yaml")
@@ -35,6 +36,7 @@ class Limits:
     max_upload_bytes: int = 20_000_000
     max_body_bytes: int = 100_000_000
     max_pixels: int = 40_000_000
+    max_triangles: int = DEFAULT_MAX_TRIANGLES   # a larger scan is refused from its header
     max_batch_files: int = 64
     max_candidates: int = 16
     default_candidates: int = 4
@@ -146,8 +148,8 @@ def parse_settings(args: dict | None) -> ServeSettings:
             raise ConfigError(f"args.deployments.{name}: give num_replicas or autoscaling_config, not both")
         settings.deployments[name] = _build(DeploymentSettings, values, f"args.deployments.{name}")
     lim = settings.limits
-    for key in ("max_upload_bytes", "max_body_bytes", "max_pixels", "max_batch_files", "max_candidates",
-                "default_candidates", "max_steps", "max_inflight"):
+    for key in ("max_upload_bytes", "max_body_bytes", "max_pixels", "max_triangles", "max_batch_files",
+                "max_candidates", "default_candidates", "max_steps", "max_inflight"):
         if getattr(lim, key) < 1:
             raise ConfigError(f"args.limits.{key}: must be at least 1")
     if not 1 <= lim.default_candidates <= lim.max_candidates:

@@ -75,9 +75,10 @@ def test_one_image_gives_the_clis_candidates_and_a_valid_step(server, tmp_path):
     body = r.json()
     assert body["input"] == "image" and len(body["candidates"]) == 8
     assert [c["rank"] for c in body["candidates"]] == list(range(8))
-    # the CLI's reconstructor, same image, seed and steps: the same candidates, ranked the same
+    # the CLI's reconstructor, same image, seed and steps (and the fit of the 2 best): the same
+    # candidates, ranked the same
     (tmp_path / "in.png").write_bytes(png)
-    cli = Reconstructor(run, steps=20).reconstruct_image(load_image(tmp_path / "in.png"), 8, 3)
+    cli = Reconstructor(run, steps=20, fit=2).reconstruct_image(load_image(tmp_path / "in.png"), 8, 3)
     assert [(c.sample, c.valid) for c in cli.candidates] == [(c["sample"], c["valid"]) for c in body["candidates"]], \
         ([c.reason for c in cli.candidates], [c["reason"] for c in body["candidates"]])
     for mine, theirs in zip(cli.candidates, body["candidates"]):
@@ -113,7 +114,8 @@ def test_several_views_of_one_part_give_the_clis_fused_candidates(server, tmp_pa
     assert body["views"] == 3 and len(body["candidates"]) == 4
     for v, png in enumerate(views):
         (tmp_path / f"v{v}.png").write_bytes(png)
-    cli = Reconstructor(run, steps=10).reconstruct_views([load_image(tmp_path / f"v{v}.png") for v in range(3)], 4, 5)
+    cli = Reconstructor(run, steps=10, fit=2).reconstruct_views([load_image(tmp_path / f"v{v}.png") for v in range(3)],
+                                                                4, 5)
     assert [(c.sample, c.valid) for c in cli.candidates] == [(c["sample"], c["valid"]) for c in body["candidates"]]
     # views are images: a point file among them is refused in one line
     pts = "\n".join(f"{x:.4f} {y:.4f} {z:.4f}" for x, y, z in np.random.default_rng(0).normal(size=(40, 3))).encode()
@@ -138,12 +140,52 @@ def test_size_mm_and_a_point_file(server, tmp_path):
     assert body["options"]["snap"] is True
     for c in body["candidates"]:
         assert c["snap"] is None or {"applied", "snaps", "relations", "chamfer_before", "reverted"} <= set(c["snap"])
-        if c["valid"]:
+        if c["valid"] and c.get("fit"):  # the two best are fitted after snapping: the chamfer is the fit's
+            assert c["fit"]["chamfer_before"] == (c["snap"]["chamfer_after"] if c["snap"]["applied"]
+                                                  else c["snap"]["chamfer_before"])
+            assert c["chamfer"] == (c["fit"]["chamfer_after"] if c["fit"]["applied"] else c["fit"]["chamfer_before"])
+        elif c["valid"]:
             assert c["chamfer"] == (c["snap"]["chamfer_after"] if c["snap"]["applied"] else c["snap"]["chamfer_before"])
+    valid = sum(c["valid"] for c in body["candidates"])
+    assert body["options"]["fit"] is True and sum(bool(c.get("fit")) for c in body["candidates"]) == min(2, valid)
     if body["best"] is not None:
         (tmp_path / "p.step").write_bytes(requests.get(url + body["files"]["step"], timeout=30).content)
         lo, hi = np.array(kernel.bounding_box(kernel.read_step(tmp_path / "p.step"))).reshape(2, 3)
         assert (hi - lo).max() == pytest.approx(120.0, rel=1e-3)
+
+
+def _box_stl(tmp_path, fragment: bool = True) -> bytes:
+    """A 40 x 20 x 10 mm box (and a 0.2 mm floating speck that cleaning removes) as binary STL."""
+    import trimesh
+    mesh = trimesh.creation.box((40.0, 20.0, 10.0))
+    if fragment:
+        mesh = trimesh.util.concatenate([mesh, trimesh.creation.box((0.2, 0.2, 0.2)).apply_translation((30, 0, 0))])
+    mesh.export(tmp_path / "box.stl")
+    return (tmp_path / "box.stl").read_bytes()
+
+
+def test_a_scan_is_cleaned_sampled_and_reconstructed_and_bad_meshes_are_400(server, tmp_path):
+    url, _ = server
+    stl = _box_stl(tmp_path)
+    r = _post(url, stl, name="box.stl", candidates=4, seed=2, steps=5)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["input"] == "points" and body["format"] == "stl" and body["units"] == "input units (mm)"
+    assert body["scan"]["cleaning"]["small_components"] == 1 and body["scan"]["size_mm"] == pytest.approx(40.0)
+    assert body["scan"]["n_points"] == 4096 and len(body["candidates"]) == 4
+    nan_stl = b"solid s\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex nan 0 0\nvertex 0 1 0\nendloop\n" \
+              b"endfacet\nendsolid s\n"
+    plane = "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n" \
+            "element face 2\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n" \
+            "3 0 1 2\n3 0 2 3\n"
+    bad = {"truncated.stl": stl[:-20], "empty.stl": b"solid empty\nendsolid empty\n", "nan.stl": nan_stl,
+           "plane.ply": plane.encode()}
+    for name, content in bad.items():
+        r = _post(url, content, name=name, steps=5)
+        assert r.status_code == 400, (name, r.text)
+        error = r.json()["error"]
+        assert "\n" not in error and name in error, (name, error)
+    assert requests.get(f"{url}/healthz", timeout=10).json()["status"] == "ok"
 
 
 def test_a_batch_keeps_its_order_and_bad_items_do_not_fail_it(server):
@@ -343,5 +385,12 @@ def test_the_page_uploads_a_render_shows_candidates_and_downloads_the_step(serve
             page.click("#submit")
             page.wait_for_selector("text=input (1 of 3 views)", timeout=120_000)
             assert page.locator(".result").count() == 1 and page.locator(".result .cand").count() == 2
+            # a scan: an STL mesh gives its own result
+            page.uncheck("#views")
+            _box_stl(tmp_path, fragment=False)
+            page.set_input_files("#files", str(tmp_path / "box.stl"))
+            page.click("#submit")
+            page.wait_for_selector(".result >> text=box.stl", timeout=120_000)
+            assert page.locator(".result .cand").count() == 2
         finally:
             browser.close()

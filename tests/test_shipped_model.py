@@ -39,3 +39,41 @@ def test_reconstruct_without_a_checkpoint_uses_the_shipped_model(tmp_path):
     assert kernel.solid_info(kernel.read_step(tmp_path / "out.step")).valid
     report = json.loads((tmp_path / "out.report.json").read_text())
     assert report["best"] is not None
+
+
+@pytest.mark.slow
+def test_a_scan_reconstructs_with_its_fit_recorded_and_no_fit_compares(tmp_path):
+    """A generated part's mesh in mm: the scan is cleaned and sampled, the two best
+    candidates are fitted (the report says what each fit did), the STEP is in the scan's mm,
+    and --no-fit gives the same candidates unfitted, none closer than the fitted best."""
+    import numpy as np
+
+    from img2cadseq.cad import kernel
+    from img2cadseq.cad.synth import generate_part
+    shape, _ = kernel.compile_valid(generate_part(0, seed=123))
+    tess = kernel.tessellate(shape)
+    import trimesh
+    trimesh.Trimesh(tess.vertices * 1000.0, tess.triangles).export(tmp_path / "scan.stl")  # metres -> mm
+
+    def run(*extra):
+        r = subprocess.run([sys.executable, "-m", "img2cadseq.cli", "reconstruct", str(tmp_path / "scan.stl"),
+                            "-o", str(tmp_path / f"out{len(extra)}.step"), "--candidates", "8", "--steps", "10",
+                            *extra], capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-2000:]
+        return json.loads((tmp_path / f"out{len(extra)}.report.json").read_text())
+    fitted, plain = run(), run("--no-fit")
+    assert fitted["scan"]["triangles"] == len(tess.triangles) and fitted["scan"]["n_points"] == 4096
+    valid = [c for c in fitted["candidates"] if c["valid"]]
+    assert sum("fit" in c for c in fitted["candidates"]) == min(2, len(valid))
+    for c in fitted["candidates"]:
+        if "fit" in c:
+            f = c["fit"]
+            assert {"applied", "chamfer_before", "chamfer_after", "seconds", "reverted"} <= set(f)
+            assert c["chamfer"] == (f["chamfer_after"] if f["applied"] else f["chamfer_before"])
+    assert not any("fit" in c for c in plain["candidates"])
+    assert sorted(c["sample"] for c in plain["candidates"]) == sorted(c["sample"] for c in fitted["candidates"])
+    if fitted["best"] is not None:
+        assert fitted["best"]["chamfer"] <= min(c["chamfer"] for c in plain["candidates"] if c["valid"]) + 1e-12
+        lo, hi = np.array(kernel.bounding_box(kernel.read_step(tmp_path / "out0.step"))).reshape(2, 3)
+        true_lo, true_hi = tess.vertices.min(0) * 1000.0, tess.vertices.max(0) * 1000.0
+        assert (hi - lo).max() == pytest.approx((true_hi - true_lo).max(), rel=0.5)  # mm, the scan's scale

@@ -67,7 +67,9 @@ class FitSettings:
     lr: float = 0.02
     points: int = 1024              # surface samples attached per round
     target_points: int = 2048       # the target cloud is subsampled to at most this
-    time_budget_s: float = 2.0      # per program; the round in progress finishes
+    # per program, a limit for the slow case only: a fit within it is the same on any
+    # machine; one that reaches it ends early (the round in progress finishes)
+    time_budget_s: float = 5.0
     seed: int = 0
 
 
