@@ -20,7 +20,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from img2cadseq.cad import kernel  # noqa: E402
-from img2cadseq.cad.fit import sample_solid  # noqa: E402
 from img2cadseq.cad.synth import generate_part  # noqa: E402
 from img2cadseq.pipeline import Reconstructor  # noqa: E402
 from img2cadseq.runs import resolve_run  # noqa: E402
@@ -40,7 +39,7 @@ def main(argv=None) -> int:
     rows = []
     for i in range(args.n):
         shape, _ = kernel.compile_valid(generate_part(i, seed=args.seed))
-        cloud = sample_solid(shape, 4096, np.random.default_rng(i)) * 1000.0
+        cloud = kernel.surface_samples(shape, 4096, np.random.default_rng(i)) * 1000.0
         t0 = time.perf_counter()
         result = rec.reconstruct_points(cloud, args.candidates, i)
         t1 = time.perf_counter()

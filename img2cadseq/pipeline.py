@@ -137,17 +137,10 @@ def normalize_points(points: np.ndarray, size: float = 0.75) -> tuple[np.ndarray
 
 
 def surface_points(shape, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(n, 3) points uniformly over a solid's surface (a coarse mesh is enough to rank)."""
+    """(n, 3) points uniformly over a solid's surface (`kernel.surface_samples`: a coarse
+    mesh is enough to rank)."""
     from .cad import kernel
-    from .geometry.sampling import triangle_areas
-    tess = kernel.tessellate(shape, linear=0.005, angular=0.3)
-    areas = triangle_areas(tess.vertices, tess.triangles)
-    if not len(areas) or not areas.sum() > 0:
-        raise ValueError("the solid has no surface")
-    tri = rng.choice(len(areas), size=n, p=areas / areas.sum())
-    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
-    w = np.stack([1.0 - r1, r1 * (1.0 - r2), r1 * r2], axis=1)
-    return np.einsum("nk,nkd->nd", w, tess.vertices[tess.triangles[tri]])
+    return kernel.surface_samples(shape, n, rng)
 
 
 @dataclass(frozen=True)
@@ -329,16 +322,18 @@ class CandidateSampler:
             self.fit_one(cand, target, seed, snap)
         return self.rank(ranked)
 
-    def fit_one(self, cand: Candidate, target: np.ndarray, seed: int, snap: SnapSettings | None) -> Candidate:
+    def fit_one(self, cand: Candidate, target: np.ndarray, seed: int, snap: SnapSettings | None,
+                settings: FitSettings | None = None) -> Candidate:
         """`fit_candidate` in the isolated child under the time limit (plus the fit's own
         budget), or here without a limit; a timeout or crash leaves the candidate as it was."""
+        settings = settings or self.fit_settings
         if self.compile_timeout_s is None:
-            return fit_candidate(cand, target, seed, self.rank_points, self.fit_settings, snap)
+            return fit_candidate(cand, target, seed, self.rank_points, settings, snap)
         from .isolated import failure_reason, process_worker
         try:
             program, chamfer, faces, summary = process_worker().call(
                 "img2cadseq.pipeline:_fit_in_child", cand.sample, cand.program, cand.chamfer, target, seed,
-                self.rank_points, self.fit_settings, snap, timeout=self.compile_timeout_s + self.fit_settings.time_budget_s)
+                self.rank_points, settings, snap, timeout=self.compile_timeout_s + settings.time_budget_s)
         except Exception as e:  # Timeout, a crashed child
             cand.fit = {"applied": False, "chamfer_before": cand.chamfer, "chamfer_after": None,
                         "reverted": failure_reason(e)[:300]}
@@ -440,44 +435,82 @@ def fit_candidate(cand: Candidate, target: np.ndarray, seed: int, rank_points: i
                   snap: SnapSettings | None = None) -> Candidate:
     """The valid candidate fitted to the target (`cad.fit.fit_program`), then snapped again
     when snapping is on (re-imposing the relations the shared variables do not hold
-    exactly, and rounding to the design grid when the scale is known), measured as the
-    ranking measures, and kept only when its solid is valid, every relation the candidate
-    held still holds, and its Chamfer is lower; else the candidate as it was. Either way
+    exactly), measured as the ranking measures, and kept only when its solid is valid,
+    every relation the candidate held still holds, and its Chamfer is lower; else the
+    candidate as it was. When the scale is known, the snapped fit is also rounded to the
+    design grid (`cad.snap.design_grid`), and the rounded one is kept when it is valid,
+    holds the relations and its Chamfer is no worse than the unrounded one's. Either way
     `cand.fit` says what happened: applied, the Chamfer before and after, the fit's own
-    record (variables, their values before and after, rounds, seconds) and why it was
-    reverted."""
+    record (variables, their values before and after, rounds, seconds), the rounding, and
+    why it was reverted."""
     from .cad.fit import fit_program
-    from .cad.snap import relations, snap_program
     t0 = time.perf_counter()
     summary = {"applied": False, "chamfer_before": cand.chamfer, "chamfer_after": None, "reverted": None}
     cand.fit = summary
     try:
         result = fit_program(cand.program, target, replace(settings, seed=int(seed) * 1000 + cand.sample),
                              shape=cand.shape)
-        fitted = result.program
         summary["fit"] = result.summary()
-        if snap is not None:
-            fitted, report = snap_program(fitted, tolerance=snap.tolerance, size_mm=snap.part_mm(fitted),
-                                          validate=True, compile_timeout_s=None)
-            summary["resnapped"] = len(report["snaps"])
-        held, now = relations(cand.program), relations(fitted)
-        lost = {k: len(held[k] - now[k]) for k in held if held[k] - now[k]}
-        if lost:
-            summary["reverted"] = "relations lost: " + ", ".join(f"{k} {n}" for k, n in lost.items())
+        measured, reason = None, None
+        for label, program in _resnapped(result.program, snap, summary):
+            try:
+                lost = _lost_relations(cand.program, program)
+                if lost:
+                    raise ValueError("relations lost: " + lost)
+                shape, faces, chamfer = _measure(program, target, seed, cand.sample, rank_points)
+            except _FAILURES + (ArithmeticError,) as e:
+                reason = reason or f"{type(e).__name__}: {e}"[:300]
+                if label == "rounded":
+                    summary["rounding"]["kept"], summary["rounding"]["why_not"] = False, reason
+                continue
+            if label == "rounded":
+                summary["rounding"].update(chamfer=chamfer, kept=measured is None or chamfer <= measured[3])
+                if not summary["rounding"]["kept"]:
+                    summary["rounding"]["why_not"] = "worse"
+                    continue
+            measured = (program, shape, faces, chamfer)
+        if measured is None:
+            summary["reverted"] = (reason or "no version measured").removeprefix("ValueError: ")
             return cand
-        shape, faces, chamfer = _measure(fitted, target, seed, cand.sample, rank_points)
-    except _FAILURES + (ArithmeticError,) as e:
-        summary["reverted"] = f"{type(e).__name__}: {e}"[:300]
-        return cand
     finally:
         summary["seconds"] = round(time.perf_counter() - t0, 3)
+    program, shape, faces, chamfer = measured
     summary["chamfer_after"] = chamfer
     if cand.chamfer is not None and not chamfer < cand.chamfer:
         summary["reverted"] = "no better"
         return cand
     summary["applied"] = True
-    cand.program, cand.shape, cand.faces, cand.chamfer = fitted, shape, faces, chamfer
+    cand.program, cand.shape, cand.faces, cand.chamfer = program, shape, faces, chamfer
     return cand
+
+
+def _resnapped(fitted, snap: SnapSettings | None, summary: dict):
+    """The fitted program's versions to measure, in order: ("fitted", snapped again without
+    rounding, or as fitted without snapping), then ("rounded", to the design grid) when
+    the scale is known and rounding moves something. Records the snaps in summary."""
+    from .cad.snap import snap_program
+    if snap is None:
+        yield "fitted", fitted
+        return
+    size_mm = snap.part_mm(fitted)
+    plain, report = snap_program(fitted, tolerance=snap.tolerance, size_mm=size_mm, validate=True,
+                                 compile_timeout_s=None, round_values=False)
+    summary["resnapped"] = len(report["snaps"])
+    yield "fitted", plain
+    if size_mm:
+        rounded, report = snap_program(plain, tolerance=snap.tolerance, size_mm=size_mm, validate=True,
+                                       compile_timeout_s=None)
+        moved = [r for r in report["snaps"] if r["relation"].startswith("round")]
+        summary["rounding"] = {"units": report.get("units"), "values": len(moved), "kept": False}
+        if moved:
+            yield "rounded", rounded
+
+
+def _lost_relations(before, after) -> str:
+    """"" when `after` holds every relation `before` holds, else which kinds it lost."""
+    from .cad.snap import relations
+    held, now = relations(before), relations(after)
+    return ", ".join(f"{k} {len(held[k] - now[k])}" for k in held if held[k] - now[k])
 
 
 def _fit_in_child(index: int, program, chamfer: float | None, target: np.ndarray, seed: int, rank_points: int,

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from img2cadseq.cad import kernel
-from img2cadseq.cad.fit import FitSettings, SharedLengths, angle_pairs, fit_program, sample_solid, turn_frames
+from img2cadseq.cad.fit import FitSettings, SharedLengths, angle_pairs, fit_program, turn_frames
 from img2cadseq.cad.normalize import normalize
 from img2cadseq.cad.program import CADProgram, Circle
 from img2cadseq.cad.snap import perturb_consistently, relations
@@ -20,7 +20,7 @@ SETTINGS = FitSettings(time_budget_s=30.0)
 
 
 def _cloud(program, n=3000, seed=1):
-    return sample_solid(kernel.compile_valid(program)[0], n, np.random.default_rng(seed))
+    return kernel.surface_samples(kernel.compile_valid(program)[0], n, np.random.default_rng(seed))
 
 
 def _cd(program, target, n=2048):

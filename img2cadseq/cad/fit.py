@@ -26,8 +26,10 @@ each sample is attached to the generating surface it lies on (`attach`: the side
 one curve of one extrude, at curve parameter u and height fraction w, or one of its end
 caps at an in-plane point). An attached point is a closed-form function of the variables,
 so the Chamfer to the target is differentiated by torch and Adam steps the variables.
-The solid is recompiled and the samples re-attached every round; a round whose program
-does not compile to a valid solid ends the fit at the last valid one.
+The solid is recompiled and the samples re-attached every round; when a round's program
+does not compile to a valid solid, the variables go halfway back to the last valid ones,
+twice, and then the fit ends at the last valid round. The fit kept is the round with the
+lowest Chamfer.
 """
 from __future__ import annotations
 
@@ -52,8 +54,6 @@ ATTACH_REACH = 0.02
 # |v| below this (times the diagonal) is a zero: fixed; values within it of each other
 # are one variable; line angles within it (radians) are one direction
 _ZERO = 1e-9
-
-
 # the weight of the squared sine of each held angle relation's error, against the Chamfer
 RELATION_WEIGHT = 100.0
 
@@ -385,7 +385,9 @@ def attach(program: CADProgram, points: np.ndarray) -> Attached:
 # --- the attached points as functions of the variables ------------------------------------
 
 class _Points(torch.nn.Module):
-    """theta -> the attached points (M, 3) in the world, after the global scale and shift."""
+    """The attached samples as functions of the variables: forward(theta (V,), log_scale (),
+    shift (3,)) -> (M, 3) points in the world, after the global scale and shift; slots(theta)
+    -> (S,) the program's numbers."""
 
     def __init__(self, lengths: SharedLengths, att: Attached, frames: list[_Frame]):
         super().__init__()
@@ -446,20 +448,6 @@ def chamfer(a: torch.Tensor, b: torch.Tensor, b_tree=None) -> torch.Tensor:
 
 # --- the fit ------------------------------------------------------------------------------
 
-def sample_solid(shape, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(n, 3) points uniformly over a compiled solid's surface (a coarse mesh)."""
-    from . import kernel
-    tess = kernel.tessellate(shape, linear=0.005, angular=0.3)
-    a, b, c = (tess.vertices[tess.triangles[:, k]] for k in range(3))
-    areas = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    if not len(areas) or not areas.sum() > 0:
-        raise ValueError("the solid has no surface")
-    tri = rng.choice(len(areas), size=n, p=areas / areas.sum())
-    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
-    w = np.stack([1.0 - r1, r1 * (1.0 - r2), r1 * r2], axis=1)
-    return np.einsum("nk,nkd->nd", w, tess.vertices[tess.triangles[tri]])
-
-
 @dataclass
 class FitResult:
     program: CADProgram              # the fitted program (the input when nothing helped)
@@ -513,6 +501,7 @@ def fit_program(program: CADProgram, target: np.ndarray, settings: FitSettings =
     """Fit the program to a target cloud (N, 3) in the program's frame (module docstring).
     `shape`: the program's compiled solid, when the caller has it. Raises CADError when
     the program itself does not compile to a valid solid."""
+    from . import kernel
     from .errors import CADError
     t0 = time.perf_counter()
     rng = np.random.default_rng(settings.seed)
@@ -546,7 +535,7 @@ def fit_program(program: CADProgram, target: np.ndarray, settings: FitSettings =
                 break
         valid_state = (phi.detach().clone(), log_scale.detach().clone(), shift.detach().clone())
         try:
-            samples = sample_solid(solid, settings.points, rng)
+            samples = kernel.surface_samples(solid, settings.points, rng)
         except ValueError as e:
             stopped = str(e)
             break
@@ -585,7 +574,8 @@ def fit_program(program: CADProgram, target: np.ndarray, settings: FitSettings =
             stopped = f"last round invalid, also halfway back: {current}"[:200]
         else:
             with torch.no_grad():
-                end = float(chamfer(torch.from_numpy(sample_solid(solid, settings.points, rng)), target_t, tree))
+                samples = kernel.surface_samples(solid, settings.points, rng)
+                end = float(chamfer(torch.from_numpy(samples), target_t, tree))
                 if best[1] is None or end < best[1]:
                     best = (current, end, float(torch.exp(log_scale)), shift.tolist(), (theta0 * torch.exp(phi)).numpy())
     if first is None:

@@ -534,6 +534,20 @@ def tessellate(shape: TopoDS_Shape, linear: float = PAPER_LINEAR_DEFLECTION,
                         np.concatenate(normals), tuple(types))
 
 
+def surface_samples(shape: TopoDS_Shape, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) points uniformly (by area) over a solid's surface, from a coarse mesh (0.005
+    normalised units, 0.3 rad): enough to rank candidates and to fit them."""
+    tess = tessellate(shape, linear=0.005, angular=0.3)
+    a, b, c = (tess.vertices[tess.triangles[:, k]] for k in range(3))
+    areas = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    if not len(areas) or not areas.sum() > 0:
+        raise ValueError("the solid has no surface")
+    tri = rng.choice(len(areas), size=n, p=areas / areas.sum())
+    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
+    w = np.stack([1.0 - r1, r1 * (1.0 - r2), r1 * r2], axis=1)
+    return np.einsum("nk,nkd->nd", w, tess.vertices[tess.triangles[tri]])
+
+
 def export_stl(shape: TopoDS_Shape, path: str | Path, to_mm: float = METRES_TO_MM,
                linear: float = PAPER_LINEAR_DEFLECTION, angular: float = PAPER_ANGULAR_DEFLECTION) -> None:
     """Binary STL in millimetres, tessellated with the paper's settings."""
