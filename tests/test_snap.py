@@ -8,7 +8,7 @@ import pytest
 from img2cadseq.cad.deepcad_json import read_deepcad_json, write_deepcad_json
 from img2cadseq.cad.program import (CADProgram, Circle, Extent, ExtentType, Extrude, Line, Loop,
                                     Operation, Profile, SketchPlane)
-from img2cadseq.cad.snap import perturb_consistently, relations, snap_program
+from img2cadseq.cad.snap import part_size, perturb_consistently, relations, snap_program
 from img2cadseq.cad.synth import generate_part, loop_through
 from img2cadseq.cli import main
 
@@ -224,3 +224,48 @@ def test_box_grid_rounds_to_a_hundredth_of_the_part_only_when_asked():
     assert report["round_grid"] == pytest.approx(1 * MM)  # 100 mm / 100
     assert plain.extrudes[0].extent.distance_one == pytest.approx(10 * MM, abs=1e-12)
     assert boxed.extrudes[0].extent.distance_one == boxed.extrudes[1].extent.distance_one == 0.01
+
+
+# --- the design grid ---------------------------------------------------------------------
+
+def test_design_grid_reads_metric_or_inch_from_the_values():
+    from img2cadseq.cad.snap import INCH_STEPS_MM, METRIC_STEPS_MM, design_grid, exactly_on_grid
+    assert design_grid([25.4, 6.35, 9.525, 3.175], 0.5) == ("inch", INCH_STEPS_MM)
+    assert design_grid([20.0, 5.0, 12.5, 3.0], 0.5) == ("metric", METRIC_STEPS_MM)
+    assert design_grid([20.03, 5.01, 12.49], 0.5)[0] == "metric"        # near the grid counts too
+    assert design_grid([], 0.5)[0] == "metric"                           # a tie is metric
+    assert exactly_on_grid([20.0, 7.123], METRIC_STEPS_MM) and not exactly_on_grid([20.02, 7.123], METRIC_STEPS_MM)
+
+
+def test_an_exact_file_comes_back_unchanged_and_a_noisy_one_goes_to_the_grid():
+    from shapes import plate_with_hole
+    exact = plate_with_hole(w=0.06, h=0.04, t=0.008, r=0.006)   # metres: 60 x 40 x 8 mm, r 6 mm
+    size_mm = part_size(exact)[1] * 1000.0
+    snapped, report = snap_program(exact, size_mm=size_mm, validate=False)
+    assert report["units"] == "metric, exact: nothing rounded" and snapped == exact
+    # every length 0.2% off: radius 6.012, thickness 8.016 mm ... go back to 6 and 8
+    noisy = perturb_consistently(exact, lambda v, rng: v * 1.002)
+    snapped, report = snap_program(noisy, size_mm=part_size(noisy)[1] * 1000.0, validate=False)
+    assert report["units"] == "metric"
+    circle = [c for lp in snapped.extrudes[0].loops for c in lp.curves if isinstance(c, Circle)][0]
+    assert circle.radius == pytest.approx(0.006, abs=1e-12)
+    assert snapped.extrudes[0].extent.distance_one == pytest.approx(0.008, abs=1e-12)
+    # a value farther from the grid than 0.5% of itself is left where it is
+    far = perturb_consistently(exact, lambda v, rng: v * 1.03)
+    snapped, _ = snap_program(far, size_mm=part_size(far)[1] * 1000.0, validate=False)
+    circle = [c for lp in snapped.extrudes[0].loops for c in lp.curves if isinstance(c, Circle)][0]
+    assert circle.radius == pytest.approx(0.006 * 1.03, abs=1e-12)
+
+
+def test_cad_snap_rounds_a_deepcad_json_by_its_own_size(tmp_path):
+    from shapes import plate_with_hole
+    noisy = perturb_consistently(plate_with_hole(), lambda v, rng: v * 1.002)
+    write_deepcad_json(noisy, tmp_path / "in.json")
+    assert main(["cad", "snap", str(tmp_path / "in.json"), "-o", str(tmp_path / "out.json")]) == 0
+    circle = [c for lp in read_deepcad_json(tmp_path / "out.json").extrudes[0].loops for c in lp.curves
+              if isinstance(c, Circle)][0]
+    assert circle.radius == pytest.approx(0.006, abs=1e-9)
+    assert main(["cad", "snap", str(tmp_path / "in.json"), "-o", str(tmp_path / "kept.json"), "--no-round"]) == 0
+    circle = [c for lp in read_deepcad_json(tmp_path / "kept.json").extrudes[0].loops for c in lp.curves
+              if isinstance(c, Circle)][0]
+    assert circle.radius == pytest.approx(0.006 * 1.002, abs=1e-9)
