@@ -3,7 +3,8 @@
 1. requests/s and p50/p99 latency at concurrency 1, 4 and 16, with batching on (the
    config's batch sizes) and off (batch size 1 in ImageToPoints and Sampler), in one
    process on one machine, so the two are compared as a ratio;
-2. the warm latency of one request with 4 candidates (median of --repeats);
+2. the warm latency of one request with 4 candidates (median of --repeats), with the fit
+   of the 2 best (the default) and without (fit=false), alternating;
 3. the Chamfer cost of fewer sampler steps on held-out renders (in-process, no server):
    the mean Chamfer distance of the best candidate to the ground-truth cloud at 100, 50,
    20 and 10 steps, and the fewest steps within 5% of 100.
@@ -72,7 +73,8 @@ def load(url: str, images: list[bytes], concurrency: int, n_requests: int, candi
             "p99_s": round(float(np.percentile(lat, 99)), 3)}
 
 
-def serving(run: Path, images: list[bytes], n_requests: int, repeats: int, candidates: int) -> dict:
+def serving(run: Path, images: list[bytes], n_requests: int, repeats: int, candidates: int,
+            skip_load: bool = False) -> dict:
     import requests
     import ray
     from ray import serve
@@ -88,7 +90,7 @@ def serving(run: Path, images: list[bytes], n_requests: int, repeats: int, candi
     base = read_config()[1]["args"]
     out = {"candidates": candidates, "steps": base["sampler"]["steps"]}
     try:
-        for mode in ("batched", "unbatched"):
+        for mode in ("batched",) if skip_load else ("batched", "unbatched"):
             args = json.loads(json.dumps(base))
             args["run"] = str(run)
             args["limits"]["max_inflight"] = 64
@@ -97,22 +99,28 @@ def serving(run: Path, images: list[bytes], n_requests: int, repeats: int, candi
                     args["deployments"][name]["max_batch_size"] = 1
             serve.run(build_app(args), name="img2cadseq", route_prefix="/")
             load(url, images, 4, 8, candidates)  # warm up every replica
-            out[mode] = [load(url, images, c, n_requests if c > 1 else max(8, n_requests // 4), candidates)
-                         for c in (1, 4, 16)]
-            print(mode, json.dumps(out[mode]), flush=True)
+            if not skip_load:
+                out[mode] = [load(url, images, c, n_requests if c > 1 else max(8, n_requests // 4), candidates)
+                             for c in (1, 4, 16)]
+                print(mode, json.dumps(out[mode]), flush=True)
             if mode == "batched":
-                lat = []
+                lat = {"true": [], "false": []}
                 for i in range(repeats):
-                    t0 = time.perf_counter()
-                    r = requests.post(f"{url}/v1/reconstruct", files={"file": ("in.png", images[i % len(images)])},
-                                      data={"candidates": "4", "seed": str(i)}, timeout=600)
-                    assert r.status_code == 200, r.text
-                    lat.append(time.perf_counter() - t0)
-                out["warm_single_4_candidates"] = {"median_s": round(statistics.median(lat), 3),
-                                                   "min_s": round(min(lat), 3), "repeats": repeats}
-                print("warm single request:", out["warm_single_4_candidates"], flush=True)
-        b16, u16 = out["batched"][-1]["requests_per_s"], out["unbatched"][-1]["requests_per_s"]
-        out["batched_over_unbatched_at_16"] = round(b16 / u16, 2)
+                    for fit in ("true", "false"):
+                        t0 = time.perf_counter()
+                        r = requests.post(f"{url}/v1/reconstruct", files={"file": ("in.png", images[i % len(images)])},
+                                          data={"candidates": "4", "seed": str(i), "fit": fit}, timeout=600)
+                        assert r.status_code == 200, r.text
+                        lat[fit].append(time.perf_counter() - t0)
+                for fit, key in (("true", "warm_single_4_candidates"), ("false", "warm_single_4_candidates_no_fit")):
+                    out[key] = {"median_s": round(statistics.median(lat[fit]), 3), "min_s": round(min(lat[fit]), 3),
+                                "repeats": repeats}
+                    print(key, out[key], flush=True)
+                out["fit_over_no_fit"] = round(out["warm_single_4_candidates"]["median_s"] /
+                                               out["warm_single_4_candidates_no_fit"]["median_s"], 2)
+        if not skip_load:
+            b16, u16 = out["batched"][-1]["requests_per_s"], out["unbatched"][-1]["requests_per_s"]
+            out["batched_over_unbatched_at_16"] = round(b16 / u16, 2)
     finally:
         serve.shutdown()
         ray.shutdown()
@@ -162,6 +170,7 @@ def main() -> int:
     ap.add_argument("--heldout", type=int, default=32, help="held-out renders for the steps sweep")
     ap.add_argument("--skip-serving", action="store_true")
     ap.add_argument("--skip-steps", action="store_true")
+    ap.add_argument("--skip-load", action="store_true", help="only the warm single-request latency")
     ap.add_argument("-o", "--output", help="write the figures as JSON here")
     args = ap.parse_args()
     run = Path(args.run).resolve()
@@ -173,7 +182,8 @@ def main() -> int:
     if not args.skip_steps:
         figures["steps"] = steps_sweep(run, renders, args.candidates)
     if not args.skip_serving:
-        figures["serving"] = serving(run, [png for _, png, _ in renders], args.requests, args.repeats, args.candidates)
+        figures["serving"] = serving(run, [png for _, png, _ in renders], args.requests, args.repeats, args.candidates,
+                                     args.skip_load)
     print(json.dumps(figures, indent=1))
     if args.output:
         Path(args.output).write_text(json.dumps(figures, indent=1))
