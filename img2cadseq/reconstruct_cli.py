@@ -104,7 +104,7 @@ def run_reconstruct(args) -> int:
     from .pipeline import COMPILE_TIMEOUT_S, InputError, Reconstructor, load_image, load_points, write_reconstruction
     from .runs import resolve_run
     if bool(args.image) == bool(args.points):
-        raise InputError("give either IMAGE (one or several views of one part), one SCAN (a mesh) or --points CLOUD")
+        raise InputError("give either IMAGE (one or several views of one part) or --points CLOUD, or one SCAN (a mesh)")
     scans = [p for p in args.image if Path(p).suffix.lower() in MESH_SUFFIXES]
     if scans and len(args.image) > 1:
         raise InputError(f"{scans[0]}: a scan is one part on its own; give it alone (not with images or other scans)")

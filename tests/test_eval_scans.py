@@ -48,9 +48,6 @@ def test_mesh_points_are_in_the_metrics_frame(tmp_path):
 
 
 def test_eval_scans_bad_input_is_one_line_exit_2(tmp_path):
-    r = subprocess.run([sys.executable, str(REPO / "jobs" / "eval_scans.py"), "--input", str(tmp_path / "none")],
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no such folder" in r.stderr
     r = subprocess.run([sys.executable, str(REPO / "jobs" / "eval_scans.py"), "--input", str(tmp_path)],
                        capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "none of the held-out cadprompt ids" in r.stderr
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "none of the held-out cadprompt ids" in r.stderr

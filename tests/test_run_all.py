@@ -103,7 +103,11 @@ def test_reconstruct_an_image_is_ranked_reported_and_repeatable(demo_run, tmp_pa
         assert r.returncode in (0, 1), r.stderr[-2000:]
         assert "Traceback" not in r.stderr
         reports.append(json.loads((tmp_path / f"{name}.report.json").read_text()))
-    assert reports[0]["candidates"] == reports[1]["candidates"]  # same input, same seed: same output
+    def untimed(cands):  # a fit records its seconds, the one thing a second run may change
+        return [{**c, "fit": {k: v for k, v in c["fit"].items() if k != "seconds"}
+                 | {"fit": {k: v for k, v in c["fit"].get("fit", {}).items() if k != "seconds"}}}
+                if c.get("fit") else c for c in cands]
+    assert untimed(reports[0]["candidates"]) == untimed(reports[1]["candidates"])  # same input, same seed: same output
     cands = reports[0]["candidates"]
     assert [c["rank"] for c in cands] == list(range(6)) and sorted(c["sample"] for c in cands) == list(range(6))
     valid = [c for c in cands if c["valid"]]
@@ -224,7 +228,7 @@ def test_evaluate_job_alone_on_one_setting(demo_run, tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     metrics = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert metrics["settings"] == ["points"] and "image" not in metrics and metrics["points_per_shape"] == 1000
-    assert set(metrics["baselines"]) == {"retrieval"}
+    assert set(metrics["baselines"]) == {"retrieval", "full_fit", "retrieval_fit"}  # --fit 2 by default
 
 
 @pytest.mark.parametrize("args,message", [

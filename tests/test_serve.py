@@ -283,7 +283,8 @@ def test_32_concurrent_requests_all_answered(server):
     url, run = server
     png = _render(run)
     with cf.ThreadPoolExecutor(32) as pool:
-        results = list(pool.map(lambda i: _post(url, png, candidates=1, steps=5, seed=i, timeout=180), range(32)))
+        results = list(pool.map(lambda i: _post(url, png, candidates=1, steps=5, seed=i, fit="false", timeout=180),
+                                range(32)))
     assert [r.status_code for r in results] == [200] * 32, [r.text[:200] for r in results if r.status_code != 200]
     assert len({r.json()["id"] for r in results}) == 32
 
@@ -292,7 +293,8 @@ def test_a_full_queue_is_429_with_retry_after(server):
     url, run = server
     png = _render(run)
     with cf.ThreadPoolExecutor(60) as pool:
-        results = list(pool.map(lambda i: _post(url, png, candidates=1, steps=5, seed=i, timeout=300), range(60)))
+        results = list(pool.map(lambda i: _post(url, png, candidates=1, steps=5, seed=i, fit="false", timeout=300),
+                                range(60)))
     codes = [r.status_code for r in results]
     assert set(codes) <= {200, 429} and codes.count(429) >= 1, codes
     busy = next(r for r in results if r.status_code == 429)
@@ -321,7 +323,7 @@ def test_a_replica_killed_under_load_leaves_no_request_unanswered(server):
 
     def one(i):
         try:
-            return _post(url, png, candidates=2, steps=5, seed=i, timeout=150)
+            return _post(url, png, candidates=2, steps=5, seed=i, fit="false", timeout=150)
         except requests.Timeout:
             return None
 
@@ -390,7 +392,7 @@ def test_the_page_uploads_a_render_shows_candidates_and_downloads_the_step(serve
             _box_stl(tmp_path, fragment=False)
             page.set_input_files("#files", str(tmp_path / "box.stl"))
             page.click("#submit")
-            page.wait_for_selector(".result >> text=box.stl", timeout=120_000)
-            assert page.locator(".result .cand").count() == 2
+            page.wait_for_selector('.result[data-filename="box.stl"] .cand', timeout=120_000)
+            assert page.locator('.result[data-filename="box.stl"] .cand').count() == 2
         finally:
             browser.close()
