@@ -82,7 +82,11 @@ def test_one_image_gives_the_clis_candidates_and_a_valid_step(server, tmp_path):
     assert [(c.sample, c.valid) for c in cli.candidates] == [(c["sample"], c["valid"]) for c in body["candidates"]], \
         ([c.reason for c in cli.candidates], [c["reason"] for c in body["candidates"]])
     for mine, theirs in zip(cli.candidates, body["candidates"]):
-        assert (mine.chamfer is None and theirs["chamfer"] is None) or mine.chamfer == pytest.approx(theirs["chamfer"])
+        # a fitted candidate's program reached the server's fit as DeepCAD JSON, whose last digits the fit's
+        # steps carry on: its Chamfer agrees to 1%, an unfitted one's to float precision
+        fitted = bool(theirs.get("fit") and theirs["fit"]["applied"])
+        assert (mine.chamfer is None and theirs["chamfer"] is None) or \
+            mine.chamfer == pytest.approx(theirs["chamfer"], rel=1e-2 if fitted else 1e-6)
     assert body["best"] is not None, f"no valid candidate: {[c['reason'] for c in body['candidates']]}"
     step = requests.get(url + body["files"]["step"], timeout=30)
     assert step.status_code == 200 and step.content.startswith(b"ISO-10303-21")
@@ -392,7 +396,8 @@ def test_the_page_uploads_a_render_shows_candidates_and_downloads_the_step(serve
             _box_stl(tmp_path, fragment=False)
             page.set_input_files("#files", str(tmp_path / "box.stl"))
             page.click("#submit")
-            page.wait_for_selector('.result[data-filename="box.stl"] .cand', timeout=120_000)
-            assert page.locator('.result[data-filename="box.stl"] .cand').count() == 2
+            page.wait_for_selector('.result[data-filename="box.stl"] .cand[data-rank]', timeout=120_000)
+            assert page.locator('.result[data-filename="box.stl"] .cand[data-rank]').count() == 2
+            assert page.locator('.result[data-filename="box.stl"] >> text=scan (stl, 12 triangles)').count() == 1
         finally:
             browser.close()

@@ -32,7 +32,8 @@ function showResult(item, file) {
   const row = el("div", { class: "row" });
   const input = el("div", { class: "input" });
   if (item.files.input) input.append(el("img", { src: item.files.input, alt: "input" }));
-  else input.append(el("div", { class: "cand" }, `point file (${item.format})`));
+  else input.append(el("div", { class: "cand" }, item.scan ? `scan (${item.format}, ${item.scan.triangles} triangles)`
+                                                     : `point file (${item.format})`));
   input.append(el("div", {}, item.views > 1 ? `input (1 of ${item.views} views)` : "input"));
   row.append(input);
   for (const c of item.candidates) {
