@@ -444,6 +444,7 @@ def fit_candidate(cand: Candidate, target: np.ndarray, seed: int, rank_points: i
     record (variables, their values before and after, rounds, seconds), the rounding, and
     why it was reverted."""
     from .cad.fit import fit_program
+    from .cad.snap import relations
     t0 = time.perf_counter()
     summary = {"applied": False, "chamfer_before": cand.chamfer, "chamfer_after": None, "reverted": None}
     cand.fit = summary
@@ -451,10 +452,10 @@ def fit_candidate(cand: Candidate, target: np.ndarray, seed: int, rank_points: i
         result = fit_program(cand.program, target, replace(settings, seed=int(seed) * 1000 + cand.sample),
                              shape=cand.shape)
         summary["fit"] = result.summary()
-        measured, reason = None, None
+        measured, reason, held = None, None, relations(cand.program)
         for label, program in _resnapped(result.program, snap, summary):
             try:
-                lost = _lost_relations(cand.program, program)
+                lost = _lost_relations(held, program)
                 if lost:
                     raise ValueError("relations lost: " + lost)
                 shape, faces, chamfer = _measure(program, target, seed, cand.sample, rank_points)
@@ -506,10 +507,11 @@ def _resnapped(fitted, snap: SnapSettings | None, summary: dict):
             yield "rounded", rounded
 
 
-def _lost_relations(before, after) -> str:
-    """"" when `after` holds every relation `before` holds, else which kinds it lost."""
+def _lost_relations(held: dict, after) -> str:
+    """"" when `after` holds every relation of `held` (`snap.relations` of the candidate),
+    else which kinds it lost."""
     from .cad.snap import relations
-    held, now = relations(before), relations(after)
+    now = relations(after)
     return ", ".join(f"{k} {len(held[k] - now[k])}" for k in held if held[k] - now[k])
 
 
