@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from .config import ConfigError
-from .runs import SHIPPED_FILES, load_plain
+from .runs import SHIPPED_FILES, load_plain, portable_name
 
 # the keys each export may hold (anything else, an optimiser's state for one, stays behind)
 EXPORT_KEYS = {"kind", "config", "codec", "state_dict", "metrics", "condition", "layout", "point_config",
@@ -69,7 +69,7 @@ def _write_export(run: Path, out: Path, extra: dict | None) -> dict:
         else:
             shutil.copyfile(src, dst)
         files[name] = {"bytes": dst.stat().st_size, "sha256": _sha256(dst)}
-    manifest = {"source_run": str(run.resolve()), "files": files,
+    manifest = {"source_run": portable_name(run), "files": files,
                 "total_bytes": sum(f["bytes"] for f in files.values()), **(extra or {})}
     (out / "MANIFEST.json").write_text(json.dumps(manifest, indent=1))
     return manifest

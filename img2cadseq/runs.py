@@ -101,6 +101,15 @@ class RunLayout:
             raise ConfigError(f"{self.root}: not a trained run (no diffusion/model.pt; jobs/run_all.py trains one)")
 
 
+def portable_name(run: str | Path) -> str:
+    """The run as written into files that travel (a shipped model, a report): its path
+    relative to the repository when it lies inside it, else its folder name; never this
+    machine's absolute path."""
+    path = Path(run).resolve()
+    repo = SHIPPED_RUN.parents[2]
+    return str(path.relative_to(repo)) if path.is_relative_to(repo) else path.name
+
+
 def resolve_run(run: str | Path | None) -> Path:
     """`run`, or with none given the trained model shipped with the package (SHIPPED_RUN)."""
     if run:

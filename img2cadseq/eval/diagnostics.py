@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from ..config import ConfigError
-from ..runs import RunLayout, load_diffusion, load_image2points, load_tokens
+from ..runs import RunLayout, load_diffusion, load_image2points, load_tokens, portable_name
 
 
 def _bank(run: Path, ids: list[str]):
@@ -285,7 +285,7 @@ def diagnose(run: str | Path, data: str | Path | None = None, split: str = "test
     on_disk = set(ds.images.ids)
     ids = [m for m in split_ids if m in on_disk]
     tok_index = {m: i for i, m in enumerate(arrays["ids"].tolist())}
-    out = {"run": str(run), "split": split, "models": len(ids), "skipped": {}}
+    out = {"run": portable_name(run), "split": split, "models": len(ids), "skipped": {}}
     wanted_ids = set(ids)
     features = [p for p in load_program_features(data) if p["id"] in wanted_ids]
     steps = [("condition", lambda: condition_usage(run, ids, arrays["tokens"][[tok_index[m] for m in ids]])),
