@@ -35,7 +35,7 @@ from conftest import REPO
 LAUNCHER = REPO / "cluster" / "aws-8xa100.yaml"
 KUBERAY = REPO / "cluster" / "kuberay"
 DOCKERFILE = REPO / "Dockerfile"
-README = REPO / "README.md"
+README = REPO / "docs" / "cluster.md"  # the manual's "On a cluster" (moved from README.md)
 
 
 def cluster_section() -> str:
