@@ -28,10 +28,10 @@ from torch.utils.data import DataLoader  # noqa: E402
 
 from img2cadseq.cad.synth_generators import generator_of  # noqa: E402
 from img2cadseq.data.datasets import load_program_features  # noqa: E402
-from img2cadseq.data.level_datasets import LevelDataset, collate_level, fit_codec, level_sequences  # noqa: E402
+from img2cadseq.models.level_sequences import LevelDataset, collate_level, fit_codec, level_sequences  # noqa: E402
 from img2cadseq.models.vqvae import LevelVQVAE, train_step  # noqa: E402
 from img2cadseq.train.config import vqvae_profile  # noqa: E402
-from img2cadseq.encoding.fidelity import accuracy_by_stages, fit_residuals  # noqa: E402
+from img2cadseq.models.fidelity import accuracy_by_stages, fit_residuals  # noqa: E402
 from img2cadseq.train.vqvae_stage import level_model_config  # noqa: E402
 
 GOALS = {"gen": 0.95, "real": 0.90}

@@ -38,7 +38,9 @@ import torch
 
 from img2cadseq.data.datasets import ImagePointDataset, PointDataset, image_tensor
 from img2cadseq.models.alignment import embed_cloud
-from img2cadseq.runs import RunLayout, load_alignment, load_image2points
+from img2cadseq.runs.layout import RunLayout
+from img2cadseq.models.alignment import load_alignment
+from img2cadseq.runs.stages import load_image2points
 from img2cadseq.train.condition_bank import BankRows, build_condition_bank
 from img2cadseq.train.config import BankResources
 
@@ -99,7 +101,7 @@ def driver_loop(run: Path, data: Path, draws: int, batch: int, seed: int = 0) ->
 
 
 def measure(mode: str, run: Path, data: Path, args) -> tuple[dict, np.ndarray]:
-    import ray
+    import ray  # Ray: loaded only where it is needed
     print(f"{mode}: {args.n} models ...", file=sys.stderr, flush=True)
     threads_before = torch.get_num_threads()
     if mode.startswith("actors"):

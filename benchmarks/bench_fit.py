@@ -30,19 +30,23 @@ import numpy as np  # noqa: E402
 
 from img2cadseq.cad import kernel  # noqa: E402
 from img2cadseq.cad.synth import generate_part  # noqa: E402
-from img2cadseq.pipeline import Reconstructor  # noqa: E402
-from img2cadseq.runs import resolve_run  # noqa: E402
+from img2cadseq.pipeline.reconstructor import Reconstructor  # noqa: E402
+from img2cadseq.runs.layout import resolve_run  # noqa: E402
+from scipy.optimize import minimize
+from img2cadseq.cad.errors import CADError
+from img2cadseq.cad.fit import SharedLengths, chamfer
+from scipy.spatial import cKDTree
+import torch
+from img2cadseq.cad.fit import fit_program
+from img2cadseq.cad.normalize import normalize
+from img2cadseq.cad.snap import perturb_consistently
+from img2cadseq.geometry.distance import chamfer_distance
 
 
 def _powell(program, target, budget_s: float):
     """Derivative-free fit: Powell over the log-lengths, log-scale and shift, each
     evaluation a compiled solid sampled and scored; stops at the time budget."""
-    from scipy.optimize import minimize
 
-    from img2cadseq.cad.errors import CADError
-    from img2cadseq.cad.fit import SharedLengths, chamfer
-    from scipy.spatial import cKDTree
-    import torch
     lengths = SharedLengths(program)
     tree, target_t = cKDTree(target), torch.from_numpy(target)
     t0, best = time.perf_counter(), [np.inf, None]
@@ -69,10 +73,6 @@ def _powell(program, target, budget_s: float):
 
 
 def compare_methods(n: int) -> dict:
-    from img2cadseq.cad.fit import fit_program
-    from img2cadseq.cad.normalize import normalize
-    from img2cadseq.cad.snap import perturb_consistently
-    from img2cadseq.eval.metrics import chamfer_distance
     rows = []
     for i in range(n):
         truth = normalize(generate_part(i, seed=7))[0]

@@ -23,7 +23,8 @@ import torch
 
 from img2cadseq.data.datasets import ImagePointDataset
 from img2cadseq.models.image2points import image_batch, maps_to_points, prepare_image
-from img2cadseq.runs import RunLayout, load_image2points
+from img2cadseq.runs.layout import RunLayout
+from img2cadseq.runs.stages import load_image2points
 
 
 def heldout_renders(data: Path, n: int) -> list[np.ndarray]:

@@ -14,6 +14,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from img2cadseq.cad.synth import generate_part
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -23,9 +24,8 @@ def main(argv=None) -> int:
     ap.add_argument("--shapes", type=int, default=20)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    from img2cadseq.cad import kernel
-    from img2cadseq.cad.synth import generate_part
-    from img2cadseq.eval import metrics
+    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
+    from img2cadseq.eval import metrics  # OCC: loaded only where it is needed
     shapes = [kernel.compile_program(generate_part(i, 0)) for i in range(args.shapes)]
     t0 = time.perf_counter()
     dense = [metrics.surface_points(s, metrics.IMAGE_POINTS, seed=i) for i, s in enumerate(shapes)]

@@ -62,7 +62,7 @@ _renderer = None  # one per pool worker
 
 def _init_worker(image_size: int) -> None:
     global _renderer
-    from img2cadseq.geometry.render import MeshRenderer
+    from img2cadseq.geometry.render import MeshRenderer  # VTK: loaded only where it is needed
     _renderer = MeshRenderer(image_size)
 
 
@@ -72,7 +72,7 @@ def _pool_shard(args) -> int:
 
 
 def run_loop(cfg: PrepareConfig, out: Path) -> None:
-    from img2cadseq.geometry.render import MeshRenderer
+    from img2cadseq.geometry.render import MeshRenderer  # VTK: loaded only where it is needed
     plan = prep.make_plan(cfg, out)
     renderer = MeshRenderer(cfg.record.image_size)
     for k, items in enumerate(plan["shards"]):
@@ -92,7 +92,7 @@ def run_ray(cfg: PrepareConfig, out: Path) -> None:
 
 
 def measure(mode: str, args, root: Path) -> dict:
-    import ray
+    import ray  # Ray: loaded only where it is needed
     workers = 1 if mode in ("loop", "ray1", "actors1") else 2
     out = root / mode
     out.mkdir()

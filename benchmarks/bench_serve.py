@@ -23,6 +23,16 @@ import time
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
+from img2cadseq.data.datasets import ImagePointDataset
+import requests
+from img2cadseq.ray_session import free_port
+from serve.settings import read_config
+from img2cadseq.geometry.distance import chamfer_distance
+from img2cadseq.pipeline.reconstructor import Reconstructor
+from img2cadseq.pipeline.inputs import load_image
+from img2cadseq.pipeline.candidates import surface_points
+import tempfile
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -30,9 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 def heldout_renders(run: Path, n: int) -> list[tuple[str, bytes, np.ndarray]]:
     """(id/view, PNG bytes, ground-truth points) of up to n held-out renders: every view
     of the test models, then of the val models (a small demo run holds out only a few)."""
-    from PIL import Image
 
-    from img2cadseq.data.datasets import ImagePointDataset
     out = []
     for split in ("test", "val"):
         for view in range(4):
@@ -55,7 +63,6 @@ def heldout_renders(run: Path, n: int) -> list[tuple[str, bytes, np.ndarray]]:
 
 
 def load(url: str, images: list[bytes], concurrency: int, n_requests: int, candidates: int) -> dict:
-    import requests
 
     def one(i):
         t0 = time.perf_counter()
@@ -75,13 +82,10 @@ def load(url: str, images: list[bytes], concurrency: int, n_requests: int, candi
 
 def serving(run: Path, images: list[bytes], n_requests: int, repeats: int, candidates: int,
             skip_load: bool = False) -> dict:
-    import requests
-    import ray
-    from ray import serve
+    import ray  # Ray: loaded only where it is needed
+    from ray import serve  # Ray: loaded only where it is needed
 
-    from img2cadseq.ray_session import free_port
-    from serve.app import build_app
-    from serve.settings import read_config
+    from serve.app import build_app  # Ray: loaded only where it is needed
     # a free port for Ray's own HTTP head, never a `ray start` cluster's 8265
     ray.init(address="local", num_cpus=2, include_dashboard=False, dashboard_port=free_port(), log_to_driver=False)
     port = free_port(18000, 18999)
@@ -128,9 +132,6 @@ def serving(run: Path, images: list[bytes], n_requests: int, repeats: int, candi
 
 
 def steps_sweep(run: Path, renders: list, candidates: int, steps_list=(100, 50, 20, 10)) -> dict:
-    from img2cadseq.eval.metrics import chamfer_distance
-    from img2cadseq.pipeline import Reconstructor, load_image, surface_points
-    import tempfile
     rec = Reconstructor(run, snap=False)  # the Chamfer of each step count, as measured before snapping
     out = {"models": len(renders), "candidates": candidates, "by_steps": {}}
     with tempfile.TemporaryDirectory() as tmp:

@@ -35,6 +35,21 @@ import torch
 from img2cadseq.train.common import autocast
 from img2cadseq.train.config import (CODEBOOK_SIZES, align_profile, diffusion_profile, image2points_profile,
                                      vqvae_profile)
+from img2cadseq.runs.layout import SHIPPED_RUN
+from img2cadseq.cad.normalize import normalize
+from img2cadseq.cad.synth import generate_part
+from img2cadseq.models.level_sequences import LevelDataset, collate_level, fit_codec
+from img2cadseq.encoding.hierarchy import encode_program
+from img2cadseq.models.vqvae import LevelVQVAE, vqvae_loss
+from img2cadseq.models.image2points import ImageToPoints, point_loss
+from img2cadseq.models.alignment import AlignmentModel
+from img2cadseq.models.diffusion import VQDiffusion
+from img2cadseq.encoding.tokens import TokenLayout
+from torch.utils.flop_counter import FlopCounterMode
+from img2cadseq.train.config import apply_overrides
+from img2cadseq.ray_session import ray_session
+from img2cadseq.train.diffusion_stage import train_diffusion
+from img2cadseq.train.align_stage import train_alignment
 
 STAGES = ("vqvae_cc", "image2points", "align", "diffusion")
 
@@ -45,17 +60,11 @@ def _device() -> torch.device:
 
 def _seq_len(default: int = 86) -> int:
     """The token length of the shipped run (86 on the cpu run's data), else `default`."""
-    from img2cadseq.runs import SHIPPED_RUN
     path = Path(SHIPPED_RUN) / "tokens" / "layout.json"
     return json.loads(path.read_text())["layout"]["seq_len"] if path.is_file() else default
 
 
 def vqvae_case(profile: str, batch: int, device):
-    from img2cadseq.cad.normalize import normalize
-    from img2cadseq.cad.synth import generate_part
-    from img2cadseq.data.level_datasets import LevelDataset, collate_level, fit_codec
-    from img2cadseq.encoding.hierarchy import encode_program
-    from img2cadseq.models.vqvae import LevelVQVAE, vqvae_loss
     programs = []
     for i in range(batch):
         f = encode_program(normalize(generate_part(i, 0))[0])
@@ -73,7 +82,6 @@ def vqvae_case(profile: str, batch: int, device):
 
 
 def image2points_case(profile: str, batch: int, device):
-    from img2cadseq.models.image2points import ImageToPoints, point_loss
     cfg = image2points_profile(profile, "base")
     model = ImageToPoints(cfg.model).to(device)
     image = torch.rand(batch, 3, cfg.model.image_size, cfg.model.image_size, device=device)
@@ -82,7 +90,6 @@ def image2points_case(profile: str, batch: int, device):
 
 
 def align_case(profile: str, batch: int, device):
-    from img2cadseq.models.alignment import AlignmentModel
     cfg = align_profile(profile)
     L = _seq_len()
     seq = dataclasses.replace(cfg.sequence, vocab_size=_vocab(profile), seq_len=L, embed_dim=cfg.point.out_dim)
@@ -93,7 +100,6 @@ def align_case(profile: str, batch: int, device):
 
 
 def diffusion_case(profile: str, batch: int, device):
-    from img2cadseq.models.diffusion import VQDiffusion
     cfg = diffusion_profile(profile)
     L = _seq_len()
     cond_dim = align_profile(profile).point.out_dim
@@ -105,7 +111,6 @@ def diffusion_case(profile: str, batch: int, device):
 
 
 def _vocab(profile: str) -> int:
-    from img2cadseq.encoding.tokens import TokenLayout
     k = CODEBOOK_SIZES[profile]
     return TokenLayout(eb_size=k["eb"], sp_size=k["sp"], cc_size=k["cc"], seq_len=1).vocab_size
 
@@ -121,7 +126,6 @@ CASES = {"vqvae_cc": vqvae_case, "image2points": image2points_case, "align": ali
 
 
 def flops_per_sample(model, loss, batch: int) -> float:
-    from torch.utils.flop_counter import FlopCounterMode
     counter = FlopCounterMode(display=False)
     with counter:
         loss().backward()
@@ -194,7 +198,6 @@ def project(rows: list[dict], gpus: int = 8) -> list[dict]:
 # --- DDP scaling on Ray Train ------------------------------------------------------------
 
 def _scaling_run(src: Path, stage: str, workers: int, cpus: float, steps: int, tmp: Path) -> float:
-    from img2cadseq.train.config import apply_overrides
     run = tmp / f"{stage}_{workers}w"
     (run / "tokens").mkdir(parents=True)
     for name in ("tokens.npz", "layout.json"):
@@ -202,19 +205,16 @@ def _scaling_run(src: Path, stage: str, workers: int, cpus: float, steps: int, t
     overrides = {"run": str(run), "schedule": {"max_steps": steps, "checkpoint_every": steps, "log_every": steps},
                  "resources": {"num_workers": workers, "cpus_per_worker": cpus, "use_gpu": False}}
     if stage == "diffusion":
-        from img2cadseq.train.diffusion_stage import train_diffusion
         (run / "align").mkdir()
         shutil.copy(src / "align" / "condition_bank.npz", run / "align" / "condition_bank.npz")
         metrics = train_diffusion(apply_overrides(diffusion_profile("cpu"), overrides), log=lambda *a: None)
     else:
-        from img2cadseq.train.align_stage import train_alignment
         overrides["data"] = json.loads((src / "run.json").read_text()).get("data", str(src / "data"))
         metrics = train_alignment(apply_overrides(align_profile("cpu"), overrides), log=lambda *a: None)
     return float(metrics["samples_per_s"])
 
 
 def scaling(src: Path, steps: int) -> list[dict]:
-    from img2cadseq.ray_session import ray_session
     rows = []
     with tempfile.TemporaryDirectory() as d, ray_session(num_cpus=2, dashboard=True):
         for stage in ("diffusion", "align"):

@@ -19,10 +19,12 @@ import numpy as np
 import torch
 
 from img2cadseq.data.datasets import DenseViewDataset
-from img2cadseq.eval.metrics import chamfer_distance
+from img2cadseq.geometry.distance import chamfer_distance
 from img2cadseq.models.alignment import embed_cloud
 from img2cadseq.models.point_ops import farthest_point_sample
-from img2cadseq.runs import RunLayout, load_alignment, load_tokens
+from img2cadseq.runs.layout import RunLayout
+from img2cadseq.models.alignment import load_alignment
+from img2cadseq.runs.stages import load_tokens
 
 
 def main(argv=None) -> int:

@@ -2,7 +2,7 @@
 rename it into place (`os.replace` is atomic on one file system).
 
 Used by the prepared shards and markers (`data/shards.py`), every exported model and
-checkpoint (`runs.save_plain`) and the condition bank (`train/condition_bank.py`).
+checkpoint (`plainfile.save_plain`) and the condition bank (`train/condition_bank.py`).
 """
 from __future__ import annotations
 

@@ -63,7 +63,7 @@ def state_api_pinned(port: int):
 
 @contextlib.contextmanager
 def ray_session(num_cpus: int | None = None, dashboard: bool = False):
-    import ray
+    import ray  # Ray: loaded only where it is needed
     if ray.is_initialized():
         yield
         return
@@ -89,7 +89,7 @@ def ray_session(num_cpus: int | None = None, dashboard: bool = False):
 def run_chunks(fn, items: list, chunk: int, *args, cpus: float = 1.0) -> list:
     """fn(items[a:a+chunk], *args) (a list per chunk) on Ray tasks of `cpus` CPUs each,
     the results flattened in order. Ray must be up. A task is retried once."""
-    import ray
+    import ray  # Ray: loaded only where it is needed
     remote = ray.remote(num_cpus=cpus, max_retries=1)(fn)
     futures = [remote.remote(items[a:a + chunk], *args) for a in range(0, len(items), chunk)]
     return [r for part in ray.get(futures) for r in part]

@@ -11,6 +11,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from img2cadseq.config import ConfigError  # noqa: E402
+from img2cadseq.eval.diagnostics import diagnose, diagnostics_markdown
 
 
 def main(argv=None) -> int:
@@ -25,7 +26,6 @@ def main(argv=None) -> int:
                                    "codebooks' ceiling and accuracies on its test split, beside the run's")
     ap.add_argument("--out", help="output folder (default RUN/diagnostics)")
     args = ap.parse_args(argv)
-    from img2cadseq.eval.diagnostics import diagnose, diagnostics_markdown
     try:
         d = diagnose(args.run, args.data, args.split, args.max_models, args.guidance_models, real=args.real)
     except (ConfigError, FileNotFoundError) as e:

@@ -17,6 +17,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from img2cadseq.config import ConfigError, PrepareConfig  # noqa: E402
+from img2cadseq.runs.layout import SHIPPED_RUN, resolve_run
+import pyarrow.parquet as pq
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -24,7 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 def per_part_table(per_model: dict, failed: dict) -> str:
     """The markdown table of real_parts.md: one row per input part (failed: {id: reason}
     of the parts that could not be prepared)."""
-    from img2cadseq.eval.metrics import PAPER_SCALE
+    from img2cadseq.eval.metrics import PAPER_SCALE  # OCC: loaded only where it is needed
     rows = {}
     for setting in ("image", "points"):
         for r in per_model["pairs"].get(setting, []):
@@ -57,9 +59,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance scale (default 1)")
     args = ap.parse_args(argv)
-    from img2cadseq.data.prepare import prepare
-    from img2cadseq.eval.evaluate import evaluate_run
-    from img2cadseq.runs import SHIPPED_RUN, resolve_run
+    from img2cadseq.data.prepare import prepare  # OCC: loaded only where it is needed
+    from img2cadseq.eval.evaluate import evaluate_run  # OCC: loaded only where it is needed
     try:
         run = resolve_run(args.run)
         out = Path(args.out) if args.out else (REPO / "runs" / "real_parts" if run == SHIPPED_RUN
@@ -72,7 +73,6 @@ def main(argv=None) -> int:
     except ConfigError as e:
         print(f"eval_real_parts: error: {e}", file=sys.stderr)
         return 2
-    import pyarrow.parquet as pq
     per_model = json.loads((out / "per_model.json").read_text())
     errors = out / "data" / manifest["errors_table"]
     failed = {e["id"]: f"{e['error_type']}: {e['reason']}" for e in pq.read_table(errors).to_pylist()} \

@@ -8,8 +8,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from img2cadseq.config import ConfigError  # noqa: E402
-from img2cadseq.export import export_run  # noqa: E402
-from img2cadseq.runs import SHIPPED_RUN  # noqa: E402
+from img2cadseq.runs.export import export_run  # noqa: E402
+from img2cadseq.runs.layout import SHIPPED_RUN  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -22,7 +22,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from img2cadseq import fuzzing  # noqa: E402
+from img2cadseq.eval import fuzzing  # noqa: E402
+from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import seed as fixed_seed
+from img2cadseq.isolated import IsolatedWorker
 
 EXAMPLES_KEPT = 3  # cases kept in the summary per failure type
 
@@ -108,8 +111,6 @@ class Tally:
 def fuzz_target(target: str, strategy, n: int, seed: int, worker, time_limit: float) -> Tally:
     """Run n cases of a strategy through the worker; every case runs (no shrinking, no
     stop at the first failure: the point is the count)."""
-    from hypothesis import HealthCheck, Phase, given, settings
-    from hypothesis import seed as fixed_seed
     tally = Tally(by_kind=target == "inputs")
 
     @fixed_seed(seed)
@@ -152,8 +153,7 @@ def main(argv=None) -> int:
     if "deepcad" in args.targets:
         print(f"deepcad: mutating {len(real)} real samples" if real else
               f"deepcad: no real samples at {fuzzing.shared_deepcad_dir()}; random and generated documents only")
-    from img2cadseq.isolated import IsolatedWorker
-    worker = IsolatedWorker(preload=("img2cadseq.fuzzing", "img2cadseq.cad.kernel", "img2cadseq.encoding.tokens",
+    worker = IsolatedWorker(preload=("img2cadseq.eval.fuzzing", "img2cadseq.cad.kernel", "img2cadseq.encoding.tokens",
                                      "img2cadseq.pipeline", "img2cadseq.geometry.scan", "pymeshlab", "trimesh"))
     real_docs = fuzzing.read_documents(real) if "deepcad" in args.targets else ()
     t0 = time.monotonic()

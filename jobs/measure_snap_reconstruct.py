@@ -25,6 +25,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from img2cadseq.config import ConfigError  # noqa: E402
+from img2cadseq.cad.synth import generate_part, part_name
+from img2cadseq.data.splits import hashed_split
+from img2cadseq.pipeline.candidates import surface_points
+from img2cadseq.pipeline.reconstructor import Reconstructor
+from img2cadseq.runs.layout import resolve_run
 
 MM_PER_METRE = 1000.0  # generated parts are in metres (the DeepCAD convention)
 
@@ -32,8 +37,6 @@ MM_PER_METRE = 1000.0  # generated parts are in metres (the DeepCAD convention)
 def heldout_parts(run: Path, n: int) -> list[tuple[str, object]]:
     """[(id, CADProgram in metres)] of n held-out parts of the run's procedural data,
     spread over the held-out split (ids are grouped by part family)."""
-    from img2cadseq.cad.synth import generate_part, part_name
-    from img2cadseq.data.splits import hashed_split
     meta_path = run / "run.json"
     meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
     if not meta.get("n"):
@@ -49,8 +52,7 @@ def heldout_parts(run: Path, n: int) -> list[tuple[str, object]]:
 
 def part_cloud(program, n_points: int, seed: int) -> np.ndarray:
     """(n_points, 3) on the part's surface, in mm."""
-    from img2cadseq.cad import kernel
-    from img2cadseq.pipeline import surface_points
+    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     shape, _ = kernel.compile_valid(program)
     return surface_points(shape, n_points, np.random.default_rng(seed)) * MM_PER_METRE
 
@@ -122,8 +124,6 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="snap_reconstruct.json", help="the JSON written")
     args = ap.parse_args(argv)
-    from img2cadseq.pipeline import Reconstructor
-    from img2cadseq.runs import resolve_run
     try:
         if args.n < 1 or args.candidates < 1 or args.steps < 1 or args.points < 16:
             raise ConfigError("--n, --candidates and --steps must be at least 1, --points at least 16")

@@ -41,6 +41,17 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable from a clone without install
 
 from img2cadseq.train.baselines import TRAINED_BASELINES  # noqa: E402
+from img2cadseq.config import PrepareConfig
+from img2cadseq.pipeline.unconditional import generate
+from img2cadseq.eval.heldout import reconstruct_heldout
+from img2cadseq.train.align_stage import train_alignment
+from img2cadseq.train.condition_bank import build_condition_bank
+from img2cadseq.train.config import align_profile, apply_overrides, diffusion_profile, image2points_profile, vqvae_profile
+from img2cadseq.train.image2points_stage import train_image2points
+from img2cadseq.train.diffusion_stage import train_diffusion
+from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
+from img2cadseq.train.vqvae_stage import train_vqvae
+from img2cadseq.train.baselines import train_baselines
 
 
 STAGES = ("vqvae", "image2points_base", "image2points", "align", "diffusion")
@@ -103,30 +114,19 @@ def main(argv=None) -> int:
         print(f"\n== [{time.time() - t_start:5.0f} s] {name}", flush=True)
 
     stage("parts")
-    from img2cadseq.cad.synth_batch import write_synth_batch
+    from img2cadseq.cad.synth_batch import write_synth_batch  # OCC: loaded only where it is needed
     out = Path(args.out) / "parts"
     summary = write_synth_batch(args.n, args.seed, out)
     print(json.dumps({k: v for k, v in summary.items() if k != "failures"}, indent=1))
     print(f"STEP files and summary.json in {out}")
 
     stage("data (Ray Data)")
-    from img2cadseq.config import PrepareConfig
-    from img2cadseq.data.prepare import prepare
+    from img2cadseq.data.prepare import prepare  # OCC: loaded only where it is needed
     data = Path(args.out) / "data"
     manifest = prepare(PrepareConfig(source="synth", synth_n=args.n, synth_seed=args.seed, output=str(data)))
     print(json.dumps(manifest["counts"], indent=1))
     print(f"prepared shards and manifest.json in {data}")
 
-    from img2cadseq.generation import generate
-    from img2cadseq.heldout import reconstruct_heldout
-    from img2cadseq.train.align_stage import train_alignment
-    from img2cadseq.train.condition_bank import build_condition_bank
-    from img2cadseq.train.config import (align_profile, apply_overrides, diffusion_profile, image2points_profile,
-                                         vqvae_profile)
-    from img2cadseq.train.image2points_stage import train_image2points
-    from img2cadseq.train.diffusion_stage import train_diffusion
-    from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
-    from img2cadseq.train.vqvae_stage import train_vqvae
     run = Path(args.out)
 
     def steps(name: str) -> dict:
@@ -152,8 +152,7 @@ def main(argv=None) -> int:
     stage("held-out reconstructions")
     summary = reconstruct_heldout(run, data, run / "reconstructions", n=args.examples, candidates=args.candidates)
     print(f"{summary['reconstructed']}/{summary['n']} held-out renders reconstructed into {run / 'reconstructions'}")
-    from img2cadseq.eval.evaluate import evaluate_run
-    from img2cadseq.train.baselines import train_baselines
+    from img2cadseq.eval.evaluate import evaluate_run  # OCC: loaded only where it is needed
     if baselines:
         stage("baselines: " + ", ".join(baselines))
         train_baselines(run, data, args.profile, {k: caps[k] for k in ("vqvae", "diffusion")}, names=baselines)

@@ -33,6 +33,20 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from serve.deployments import CompileRank, ImageToPoints, Sampler
 from serve.settings import ServeSettings, parse_settings, read_config
+import importlib.metadata as md
+from img2cadseq.runs.stages import describe
+from img2cadseq.runs.layout import RunLayout, resolve_run
+import os
+from serve.results import ResultStore
+from img2cadseq.models.image2points import fuse_clouds
+from img2cadseq.config import InputError
+from img2cadseq.pipeline.inputs import normalize_points
+from img2cadseq.pipeline.outputs import units_note
+from serve.inputs import read_upload
+from serve.results import MEDIA_TYPES
+from img2cadseq.models.image2points import ImageToPointsConfig
+from PIL import Image
+from img2cadseq.ray_session import free_port
 
 STATIC = Path(__file__).with_name("static")
 OPTION_FIELDS = ("candidates", "seed", "steps", "size_mm", "snap", "fit")
@@ -120,9 +134,7 @@ def _size_field(form) -> float | None:
 
 
 def describe_served(settings: ServeSettings) -> dict:
-    import importlib.metadata as md
 
-    from img2cadseq.runs import describe
     out = describe(settings.run)
     out["profile"] = (out.get("job") or {}).get("profile")
     out["sampler"] = settings.to_dict()["sampler"]
@@ -135,7 +147,6 @@ def describe_served(settings: ServeSettings) -> dict:
 @serve.ingress(app)
 class Ingress:
     def __init__(self, image2points, sampler, compiler, settings: ServeSettings):
-        from serve.results import ResultStore
         self.i2p, self.sampler, self.compiler = image2points, sampler, compiler
         self.settings = settings
         self.limits = self.settings.limits
@@ -150,7 +161,7 @@ class Ingress:
 
     async def _call(self, method, *args):
         """A downstream call; a replica that died mid-call is retried once, then 503."""
-        import ray.exceptions as rex
+        import ray.exceptions as rex  # Ray: loaded only where it is needed
         for attempt in (0, 1):
             try:
                 return await method.remote(*args)
@@ -163,7 +174,6 @@ class Ingress:
     async def i2p_config(self):
         """The served image -> points model's `ImageToPointsConfig`, or None without one."""
         if self._i2p_config is None:
-            from img2cadseq.models.image2points import ImageToPointsConfig
             cfg = await self._call(self.i2p.config)
             self._i2p_config = ImageToPointsConfig(**cfg) if cfg else False
         return self._i2p_config or None
@@ -218,9 +228,6 @@ class Ingress:
 
     async def _reconstruct(self, files: list[tuple[str, bytes]], opts: dict) -> dict:
         """files: one (name, content), or several images: views of one part."""
-        from img2cadseq.models.image2points import fuse_clouds
-        from img2cadseq.pipeline import InputError, normalize_points, units_note
-        from serve.inputs import read_upload
         uploads = []
         for name, content in files:
             try:
@@ -245,7 +252,6 @@ class Ingress:
             i2p_cfg = await self.i2p_config()
             if i2p_cfg is None:
                 raise BadRequest("this run has no image -> points model: send a point file", 422)
-            from PIL import Image
             Image.fromarray(upload.data).save(folder / "input.png")
             predicted = await asyncio.gather(*(self._call(self.i2p.predict, u.data) for u in uploads))
             cloud = fuse_clouds(i2p_cfg, [p["cloud"] for p in predicted])
@@ -391,7 +397,6 @@ class Ingress:
 
     @app.get("/v1/results/{rid}/{name}")
     async def result_file(self, rid: str, name: str):
-        from serve.results import MEDIA_TYPES
         path = self.store.path(rid, name)
         if path is None:
             return error(f"no result file {name!r} for id {rid[:40]!r}", 404)
@@ -423,7 +428,6 @@ class Ingress:
 
 def build_app(args: dict | None = None):
     """The Serve application for the `args` of serve/config.yaml (see serve/settings.py)."""
-    from img2cadseq.runs import RunLayout, resolve_run
     settings = parse_settings(args)
     run = resolve_run(settings.run).resolve()
     RunLayout(run).require_trained()
@@ -445,9 +449,8 @@ def serve_forever(config: str | None = None, run: str | None = None, host: str |
                   port: int | None = None) -> int:
     """`img2cadseq serve`: the application of a config file (default serve/config.yaml),
     with the run, host and port overridden when given; runs until interrupted."""
-    import os
 
-    import ray
+    import ray  # Ray: loaded only where it is needed
     whole, entry = read_config(config)
     args = dict(entry.get("args") or {})
     if run:
@@ -460,7 +463,6 @@ def serve_forever(config: str | None = None, run: str | None = None, host: str |
         if os.environ.get("RAY_ADDRESS"):
             ray.init()
         else:
-            from img2cadseq.ray_session import free_port
             # Ray's HTTP head on a free port, never a `ray start` cluster's 8265
             ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, dashboard_port=free_port())
     serve.start(http_options=http)

@@ -20,17 +20,21 @@ import numpy as np
 from ray import serve
 
 from img2cadseq.isolated import IsolatedWorker, WorkerCrashed, WorkerError, WorkerTimeout, failure_reason
+import torch
+from img2cadseq.cad.deepcad_json import program_to_deepcad
+from img2cadseq.runs.stages import load_image2points
+import dataclasses
+from img2cadseq.models.image2points import predict_images
+from img2cadseq.pipeline.reconstructor import Reconstructor
 
 
 def _torch_threads(n: int) -> None:
-    import torch
     torch.set_num_threads(max(1, int(n)))
 
 
 @serve.deployment
 class ImageToPoints:
     def __init__(self, run: str, max_batch_size: int = 8, batch_wait_timeout_s: float = 0.02, torch_threads: int = 1):
-        from img2cadseq.runs import load_image2points
         _torch_threads(torch_threads)
         self.model = load_image2points(run, "cpu", required=False)
         self.predict.set_max_batch_size(max(1, max_batch_size))
@@ -38,14 +42,12 @@ class ImageToPoints:
 
     def config(self) -> dict | None:
         """The model's `ImageToPointsConfig` as a dict (None when the run has no image -> points model)."""
-        import dataclasses
         return None if self.model is None else dataclasses.asdict(self.model.cfg)
 
     @serve.batch(max_batch_size=8, batch_wait_timeout_s=0.02)
     async def predict(self, images: list[np.ndarray]) -> list[dict]:
         """Pictures (H, W, 3) uint8 -> {"cloud": (N, 3) float32 coarse cloud, "framing":
         what framing did (`Framing.to_dict`)} each."""
-        from img2cadseq.models.image2points import predict_images
         clouds, framings = predict_images(self.model, images)
         return [{"cloud": c, "framing": f.to_dict()} for c, f in zip(clouds, framings)]
 
@@ -54,7 +56,6 @@ class ImageToPoints:
 class Sampler:
     def __init__(self, run: str, steps: int = 20, truncation: float = 0.8, guidance: float = 1.0,
                  max_batch_size: int = 8, batch_wait_timeout_s: float = 0.05, torch_threads: int = 2):
-        from img2cadseq.pipeline import Reconstructor
         _torch_threads(torch_threads)
         self.rec = Reconstructor(run, device="cpu", steps=steps, truncation=truncation, guidance_scale=guidance,
                                  image2points=False)
@@ -69,7 +70,6 @@ class Sampler:
     async def sample(self, requests: list[dict]) -> list[dict]:
         """Each request: {"cloud" (N, 3) float32 normalised, "k", "seed", "steps"} ->
         {"tokens": k lists, "programs": k DeepCAD dicts (or {"error"}), "scores" (N,)}."""
-        import torch
 
         rec, out = self.rec, [None] * len(requests)
         embedded = []
@@ -98,7 +98,6 @@ class Sampler:
 def _plain_program(program) -> dict:
     """A decoded program as DeepCAD JSON, or {"error": reason} when it did not decode or
     cannot be written (a degenerate curve: it would not compile either)."""
-    from img2cadseq.cad.deepcad_json import program_to_deepcad
     if isinstance(program, Exception):
         return {"error": f"{type(program).__name__}: {program}"}
     try:
@@ -113,8 +112,8 @@ class CompileRank:
         self.timeout, self.rank_points = compile_timeout_s, rank_points
         # every import up front, so that no part's time limit pays for cadquery's or VTK's
         self.worker = IsolatedWorker(preload=("serve.work", "img2cadseq.pipeline", "img2cadseq.cad.kernel",
-                                              "img2cadseq.eval.metrics", "img2cadseq.compile_check",
-                                              "img2cadseq.geometry.render", "img2cadseq.generation", "trimesh"))
+                                              "img2cadseq.eval.metrics", "img2cadseq.pipeline.compile_check",
+                                              "img2cadseq.geometry.render", "img2cadseq.pipeline.unconditional", "trimesh"))
         self.worker.warm_up()
 
     async def _call(self, target: str, job: dict, extra_s: float = 0.0):

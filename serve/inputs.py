@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from img2cadseq.geometry.scan import load_scan, triangle_count
-from img2cadseq.pipeline import InputError, load_image, load_points
+from img2cadseq.config import InputError
+from img2cadseq.pipeline.inputs import load_image, load_points
 
 MESH_FORMATS = ("stl", "ply", "off", "obj")
 # pymeshlab changes the process's working directory while it reads a file: one read at a time

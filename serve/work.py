@@ -13,12 +13,22 @@ import time
 from pathlib import Path
 
 import numpy as np
+from img2cadseq.cad.deepcad_json import program_from_deepcad
+from img2cadseq.pipeline.candidates import SnapSettings, evaluate_candidate
+from dataclasses import replace
+from img2cadseq.pipeline.candidates import Candidate, fit_candidate
+from img2cadseq.cad.fit import FitSettings
+from img2cadseq.cad.deepcad_json import program_to_deepcad
+from img2cadseq.pipeline.outputs import cloud_to_output, output_frame, write_candidate, write_cloud
+from img2cadseq.pipeline.compile_check import render_shape
+from PIL import Image
+from img2cadseq.geometry.sheets import contact_sheet
+import trimesh
 
 PREVIEW_SIZE = 256
 
 
 def _program(program: dict, name: str):
-    from img2cadseq.cad.deepcad_json import program_from_deepcad
     return program_from_deepcad(program, name=name)
 
 
@@ -33,7 +43,6 @@ def evaluate(job: dict) -> dict:
     snapping)} -> the candidate's summary {"sample", "valid", "reason", "chamfer",
     "faces", "snap"} and, when its snapped version was kept, that "program" (DeepCAD
     JSON: the one to export); a valid one's render goes to job["preview"]."""
-    from img2cadseq.pipeline import SnapSettings, evaluate_candidate
     index, program = job["index"], job["program"]
     _hang_hook(index, job["seed"])
     if "error" in program:  # it did not decode: nothing to compile
@@ -60,9 +69,7 @@ def fit(job: dict) -> dict:
     JSON), its "chamfer" and the fit's "budget_s" -> {"fit": what fitting did, and when the
     fitted program was kept: "program" (DeepCAD JSON), "chamfer", "faces"}; its preview
     is drawn again."""
-    from dataclasses import replace
 
-    from img2cadseq.pipeline import Candidate, FitSettings, SnapSettings, fit_candidate
     index = job["index"]
     snap = SnapSettings(**job["snap"]) if job.get("snap") else None
     cand = Candidate(0, index, job["tokens"], True, chamfer=job["chamfer"],
@@ -83,7 +90,6 @@ def fit(job: dict) -> dict:
 
 def _plain_snapped(program) -> dict | None:
     """A snapped program as DeepCAD JSON (None when it cannot be written)."""
-    from img2cadseq.cad.deepcad_json import program_to_deepcad
     try:
         return program_to_deepcad(program)
     except (ValueError, ArithmeticError):
@@ -96,8 +102,7 @@ def export(job: dict) -> dict:
     names written in folder: model.step/.json/.py (`pipeline.write_candidate`), model.stl
     (a mesh for the 3D view), points.ply (the cloud, in the STEP's frame and units),
     preview.png (the best candidate) and candidates.png (every candidate)."""
-    from img2cadseq.cad import kernel
-    from img2cadseq.pipeline import cloud_to_output, output_frame, write_candidate, write_cloud
+    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     folder = Path(job["folder"])
     program = _program(job["program"], "model")
     shape, _ = kernel.compile_valid(program)
@@ -117,19 +122,15 @@ def export(job: dict) -> dict:
 
 
 def _render(shape, size: int) -> np.ndarray:
-    from img2cadseq.compile_check import render_shape
     return render_shape(shape, size)
 
 
 def _save_png(image: np.ndarray, path) -> None:
-    from PIL import Image
     Image.fromarray(image).save(path)
 
 
 def _write_sheet(tiles: list, path) -> None:
-    from PIL import Image
 
-    from img2cadseq.generation import contact_sheet
     images = []
     for png, _ in tiles:
         if png and Path(png).is_file():
@@ -141,5 +142,4 @@ def _write_sheet(tiles: list, path) -> None:
 
 
 def _write_stl(vertices: np.ndarray, triangles: np.ndarray, path) -> None:
-    import trimesh
     trimesh.Trimesh(vertices=vertices, faces=triangles, process=False).export(path)

@@ -13,7 +13,7 @@ import torch
 from ray.train import Checkpoint
 
 from img2cadseq.config import ConfigError
-from img2cadseq.runs import load_plain, save_plain
+from img2cadseq.plainfile import load_plain, save_plain
 from img2cadseq.train.common import StageLog, first_loadable_state, older_checkpoints
 
 

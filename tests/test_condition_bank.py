@@ -20,7 +20,9 @@ from img2cadseq.data.datasets import ImagePointDataset, image_tensor
 from img2cadseq.data.prepare import prepare
 from img2cadseq.models.alignment import embed_cloud
 from img2cadseq.models.image2points import ImageToPoints, ImageToPointsConfig, save_checkpoint
-from img2cadseq.runs import RunLayout, load_alignment, load_image2points
+from img2cadseq.runs.layout import RunLayout
+from img2cadseq.models.alignment import load_alignment
+from img2cadseq.runs.stages import load_image2points
 from img2cadseq.train.align_stage import _model, export_alignment
 from img2cadseq.train.condition_bank import BankError, build_condition_bank, embed_model, row_seed
 from img2cadseq.train.config import BankResources, align_profile

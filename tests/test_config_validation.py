@@ -64,7 +64,7 @@ def test_nested_keys_are_named_in_full():
 def test_the_placement_strategy_is_one_of_ray_trains():
     import argparse
 
-    from img2cadseq.train.cli import _overrides, add_common_arguments
+    from img2cadseq.commands.train import _overrides, add_common_arguments
     assert apply_overrides(diffusion_profile("tiny"), {}).resources.placement_strategy == "PACK"
     cfg = apply_overrides(diffusion_profile("tiny"), {"resources": {"placement_strategy": "SPREAD"}})
     assert cfg.resources.placement_strategy == "SPREAD"

@@ -167,7 +167,7 @@ def test_every_trainable_parameter_of_the_alignment_model_is_reached():
 @pytest.mark.parametrize("level", ["eb", "sp", "cc"])
 def test_every_trainable_parameter_of_each_level_vqvae_is_reached(level):
     from test_vqvae import _programs, _tiny
-    from img2cadseq.data.level_datasets import LevelDataset, collate_level, fit_codec
+    from img2cadseq.models.level_sequences import LevelDataset, collate_level, fit_codec
     from img2cadseq.models.vqvae import vqvae_loss
     programs = _programs(6)
     codec = fit_codec(level, programs)

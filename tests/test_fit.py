@@ -11,8 +11,8 @@ from img2cadseq.cad.fit import FitSettings, SharedLengths, angle_pairs, fit_prog
 from img2cadseq.cad.normalize import normalize
 from img2cadseq.cad.program import CADProgram, Circle
 from img2cadseq.cad.snap import perturb_consistently, relations
-from img2cadseq.eval.metrics import chamfer_distance
-from img2cadseq.pipeline import Candidate, SnapSettings, fit_candidate
+from img2cadseq.geometry.distance import chamfer_distance
+from img2cadseq.pipeline.candidates import Candidate, SnapSettings, fit_candidate
 
 from shapes import box, circle_loop, one_extrude, plate_with_hole, rect_loop, rounded_slot
 

@@ -17,11 +17,12 @@ from img2cadseq.cad.program import Arc, CADProgram, Circle, Line, Loop
 from img2cadseq.cad.synth import generate_part
 from img2cadseq.config import ConfigError, PrepareConfig, RecordConfig
 from img2cadseq.data.datasets import load_program_features
-from img2cadseq.data.level_datasets import LevelDataset, fit_codec, level_sequences
+from img2cadseq.models.level_sequences import LevelDataset, fit_codec, level_sequences
 from img2cadseq.encoding.flat import (decode_loop_flat, decode_program_flat, encode_loop_flat,
                                       encode_program_flat)
 from img2cadseq.encoding.hierarchy import canonicalize_loop, encode_program
-from img2cadseq.encoding.tokens import LENIENT, HierarchicalTokenizer, features_to_program
+from img2cadseq.encoding.tokens import LENIENT, features_to_program
+from img2cadseq.models.tokenizer import HierarchicalTokenizer
 from img2cadseq.models.levels import LEVELS, FeatureCodec, level_spec
 from img2cadseq.models.vqvae import LevelVQVAE, VQVAEConfig
 
@@ -287,7 +288,7 @@ def test_load_program_features_computes_flat_features_from_the_program_json(tiny
 @pytest.mark.slow
 def test_flat_vqvaes_train_tokenize_and_decode(tiny_data, tmp_path, ray_local):
     from img2cadseq.train.config import apply_overrides, vqvae_profile
-    from img2cadseq.runs import load_tokens
+    from img2cadseq.runs.stages import load_tokens
     from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
     from img2cadseq.train.vqvae_stage import train_vqvae
     run = tmp_path / "run"

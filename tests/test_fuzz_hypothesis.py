@@ -19,7 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from conftest import REPO, deepcad_files, needs_deepcad, script_in_process
-from img2cadseq import fuzzing
+from img2cadseq.eval import fuzzing
 from img2cadseq.isolated import IsolatedWorker
 
 pytestmark = pytest.mark.slow
@@ -32,7 +32,7 @@ IN_WORKER = settings(HERE, deadline=None)  # the worker's timeout is the per-cas
 
 @pytest.fixture(scope="module")
 def worker():
-    w = IsolatedWorker(preload=("img2cadseq.fuzzing", "img2cadseq.cad.kernel"))
+    w = IsolatedWorker(preload=("img2cadseq.eval.fuzzing", "img2cadseq.cad.kernel"))
     w.warm_up()
     yield w
     w.close()

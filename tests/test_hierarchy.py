@@ -9,7 +9,7 @@ import shapes
 from conftest import compilable_deepcad_files, needs_deepcad
 from img2cadseq.cad.deepcad_json import read_deepcad_json
 from img2cadseq.cad.program import Arc, CADProgram, Circle, ExtentType, Line, Loop, Operation
-from img2cadseq.cli import roundtrip_report
+from img2cadseq.commands.cad import roundtrip_report
 from img2cadseq.encoding.hierarchy import (HierarchyConfig, canonicalize_loop, decode_loop, decode_program,
                                            encode_loop, encode_program, loop_closure_residual, loop_score)
 

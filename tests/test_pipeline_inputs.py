@@ -6,7 +6,10 @@ import torch
 from PIL import Image
 
 from img2cadseq.models.image2points import ImageToPointsConfig, fuse_clouds
-from img2cadseq.pipeline import InputError, SnapSettings, load_image, load_points, normalize_points, resize_square
+from img2cadseq.config import InputError
+from img2cadseq.pipeline.candidates import SnapSettings
+from img2cadseq.pipeline.inputs import load_image, load_points, normalize_points
+from img2cadseq.geometry.framing import resize_square
 from img2cadseq.models.alignment import bootstrap_indices
 from img2cadseq.train.diffusion_stage import condition_lookup
 from img2cadseq.train.image2points_stage import subsample
@@ -117,7 +120,8 @@ def test_condition_lookup_orders_rows_by_id_and_flags_missing_ones(tmp_path):
 def _reconstruction(kind="image", scale=1.0, translate=(0.0, 0.0, 0.0)):
     """A Reconstruction whose best candidate is a box of 0.04 x 0.03 x 0.01 (normalised frame)."""
     from img2cadseq.cad import kernel
-    from img2cadseq.pipeline import Candidate, Reconstruction
+    from img2cadseq.pipeline.candidates import Candidate
+    from img2cadseq.pipeline.reconstructor import Reconstruction
     from shapes import box
     program = box()
     shape, info = kernel.compile_valid(program)
@@ -132,7 +136,7 @@ def _box_mm(step):
 
 
 def test_every_output_keeps_the_whole_stem_given(tmp_path):
-    from img2cadseq.pipeline import write_reconstruction
+    from img2cadseq.pipeline.outputs import write_reconstruction
     report = write_reconstruction(_reconstruction(), tmp_path / "part.v2.step", all_candidates=True)
     for name in ("part.v2.step", "part.v2.json", "part.v2.py", "part.v2.report.json",
                  "part.v2_candidates/candidate_00.step"):
@@ -152,7 +156,7 @@ def test_the_cloud_is_written_in_the_steps_frame_and_units(tmp_path, kind, scale
     import trimesh
 
     from img2cadseq.cad import kernel
-    from img2cadseq.pipeline import write_reconstruction
+    from img2cadseq.pipeline.outputs import write_reconstruction
     rec = _reconstruction(kind, scale, translate)
     rec.coarse_points = np.array(kernel.bounding_box(rec.best.shape)).reshape(2, 3)
     report = write_reconstruction(rec, tmp_path / "p.step", size_mm=size_mm)
@@ -165,7 +169,7 @@ def test_the_cloud_is_written_in_the_steps_frame_and_units(tmp_path, kind, scale
 def test_size_mm_fixes_the_scale_of_every_file(tmp_path):
     import subprocess
     import sys
-    from img2cadseq.pipeline import write_reconstruction
+    from img2cadseq.pipeline.outputs import write_reconstruction
     report = write_reconstruction(_reconstruction(), tmp_path / "p.step", size_mm=80.0)
     assert report["units"].startswith("mm") and "80" in report["units"]
     np.testing.assert_allclose(_box_mm(tmp_path / "p.step"), [20.0, 60.0, 80.0], rtol=1e-6)
@@ -205,13 +209,13 @@ def _noisy_part(index: int):
     from img2cadseq.cad import kernel
     from img2cadseq.cad.snap import perturb_consistently
     from img2cadseq.cad.synth import generate_part
-    from img2cadseq.pipeline import surface_points
+    from img2cadseq.pipeline.candidates import surface_points
     noisy = perturb_consistently(generate_part(index), lambda v, rng: v * (1 + rng.uniform(-2e-3, 2e-3)), seed=index)
     return noisy, surface_points(kernel.compile_valid(noisy)[0], 1024, np.random.default_rng(1)).astype(np.float32)
 
 
 def test_a_snapped_candidate_is_kept_valid_with_its_summary():
-    from img2cadseq.pipeline import _evaluate_in_child, evaluate_candidate
+    from img2cadseq.pipeline.candidates import _evaluate_in_child, evaluate_candidate
     noisy, target = _noisy_part(17)
     plain = evaluate_candidate(0, [], noisy, target, 0, 512)
     # in mm (the part's units are metres): an extent of 0.998 mm goes to 1 mm, a slanted pair becomes perpendicular
@@ -225,7 +229,7 @@ def test_a_snapped_candidate_is_kept_valid_with_its_summary():
 
 
 def test_a_snap_that_moves_the_part_is_reverted_with_its_reason():
-    from img2cadseq.pipeline import evaluate_candidate
+    from img2cadseq.pipeline.candidates import evaluate_candidate
     noisy, target = _noisy_part(15)
     # a tolerance of 20 % of the diagonal makes two distinct sketch planes one
     cand = evaluate_candidate(0, [], noisy, target, 0, 512, SnapSettings(tolerance=0.2))
@@ -236,7 +240,7 @@ def test_a_snap_that_moves_the_part_is_reverted_with_its_reason():
 
 def test_the_snap_option_of_reconstruct_and_its_config_file():
     from img2cadseq.config import ConfigError
-    from img2cadseq.reconstruct_cli import ReconstructOptions
+    from img2cadseq.pipeline.options import ReconstructOptions
     assert ReconstructOptions().snap is True and ReconstructOptions.build({"snap": False}, "f").snap is False
     with pytest.raises(ConfigError, match="f: snap: expected true or false"):
         ReconstructOptions.build({"snap": 0}, "f")

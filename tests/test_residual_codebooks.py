@@ -6,13 +6,13 @@ import torch
 
 from img2cadseq.cad.synth import generate_part
 from img2cadseq.cad.normalize import normalize
-from img2cadseq.data.level_datasets import fit_codec
+from img2cadseq.models.level_sequences import fit_codec
 from img2cadseq.encoding.hierarchy import encode_program
-from img2cadseq.encoding.tokens import (END, HierarchicalTokenizer, ProgramCodes, TokenError, TokenLayout, assemble,
-                                        parse)
+from img2cadseq.encoding.tokens import END, ProgramCodes, TokenError, TokenLayout, assemble, parse
+from img2cadseq.models.tokenizer import HierarchicalTokenizer
 from img2cadseq.models.residual_codebooks import ResidualCodebooks, kmeans
 from img2cadseq.models.vqvae import LevelVQVAE, VQVAEConfig
-from img2cadseq.encoding.fidelity import accuracy_by_stages, fit_residuals
+from img2cadseq.models.fidelity import accuracy_by_stages, fit_residuals
 
 
 def _features(program) -> dict:

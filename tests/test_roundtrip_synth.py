@@ -4,7 +4,7 @@ import pytest
 from img2cadseq.cad import kernel
 from img2cadseq.cad.errors import CADError
 from img2cadseq.cad.synth import generate
-from img2cadseq.cli import roundtrip_report
+from img2cadseq.commands.cad import roundtrip_report
 
 
 class _Compiled:

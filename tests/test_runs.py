@@ -5,7 +5,9 @@ import pytest
 import torch
 
 from img2cadseq.config import ConfigError
-from img2cadseq.runs import RunLayout, load_diffusion, load_plain
+from img2cadseq.runs.layout import RunLayout
+from img2cadseq.models.diffusion import load_diffusion
+from img2cadseq.plainfile import load_plain
 
 
 class _Payload:
@@ -54,9 +56,9 @@ def test_export_ships_weights_and_metadata_only(demo_run, tmp_path):
 
     import numpy as np
 
-    from img2cadseq.export import export_run
-    from img2cadseq.pipeline import Reconstructor
-    from img2cadseq.runs import SHIPPED_FILES
+    from img2cadseq.runs.export import export_run
+    from img2cadseq.pipeline.reconstructor import Reconstructor
+    from img2cadseq.runs.layout import SHIPPED_FILES
     run, _ = demo_run
     src = tmp_path / "run"
     for name in SHIPPED_FILES:

@@ -68,7 +68,8 @@ def test_health_and_model(server):
 def test_one_image_gives_the_clis_candidates_and_a_valid_step(server, tmp_path):
     url, run = server
     from img2cadseq.cad import kernel
-    from img2cadseq.pipeline import Reconstructor, load_image
+    from img2cadseq.pipeline.reconstructor import Reconstructor
+    from img2cadseq.pipeline.inputs import load_image
     png = _render(run)
     r = _post(url, png, candidates=8, seed=3, steps=20)
     assert r.status_code == 200, r.text
@@ -108,7 +109,8 @@ def test_one_image_gives_the_clis_candidates_and_a_valid_step(server, tmp_path):
 
 def test_several_views_of_one_part_give_the_clis_fused_candidates(server, tmp_path):
     url, run = server
-    from img2cadseq.pipeline import Reconstructor, load_image
+    from img2cadseq.pipeline.reconstructor import Reconstructor
+    from img2cadseq.pipeline.inputs import load_image
     views = [_render(run, view=v) for v in (0, 1, 2)]
     files = [("file", (f"v{v}.png", png, "image/png")) for v, png in enumerate(views)]
     r = requests.post(f"{url}/v1/reconstruct", files=files, data={"candidates": "4", "seed": "5", "steps": "10"},

@@ -8,7 +8,7 @@ import pytest
 
 from img2cadseq.config import ConfigError
 from img2cadseq.isolated import IsolatedWorker, WorkerError, WorkerTimeout
-from img2cadseq.pipeline import InputError
+from img2cadseq.config import InputError
 from serve.inputs import read_upload, sniff
 from serve.results import ResultStore
 from serve.settings import parse_settings, read_config

@@ -7,7 +7,8 @@ import sys
 
 import pytest
 
-from img2cadseq.runs import SHIPPED_FILES, SHIPPED_RUN, load_plain, resolve_run
+from img2cadseq.runs.layout import SHIPPED_FILES, SHIPPED_RUN, resolve_run
+from img2cadseq.plainfile import load_plain
 
 
 def test_the_shipped_model_is_complete_plain_and_matches_its_manifest():
@@ -29,7 +30,7 @@ def test_reconstruct_without_a_checkpoint_uses_the_shipped_model(tmp_path):
 
     from img2cadseq.cad import kernel
     from img2cadseq.cad.synth import generate_part
-    from img2cadseq.compile_check import render_shape
+    from img2cadseq.pipeline.compile_check import render_shape
     shape, _ = kernel.compile_valid(generate_part(3, seed=123))
     Image.fromarray(render_shape(shape, 256)).save(tmp_path / "part.png")
     r = subprocess.run([sys.executable, "-m", "img2cadseq.cli", "reconstruct", str(tmp_path / "part.png"),

@@ -18,7 +18,7 @@ import pytest
 from conftest import main_in_process, script_in_process
 from img2cadseq.cli import main as cli_main
 from img2cadseq.config import ConfigError, read_config_file
-from img2cadseq.train.sweep.space import align_overrides, load_space
+from img2cadseq.sweep.space import align_overrides, load_space
 
 REPO = Path(__file__).resolve().parents[1]
 TINY_SETTINGS = {"max_concurrent_trials": 2, "reports": 2, "heldout_models": 2, "objective_candidates": 2,
@@ -140,7 +140,7 @@ def test_unknown_parameter_on_the_command_line_exits_2(tiny_run, tmp_path, capsy
 
 @pytest.mark.slow
 def test_four_trial_align_sweep(tiny_run, tmp_path, ray_local):
-    from img2cadseq.train.sweep.driver import SweepRequest, run_sweep
+    from img2cadseq.sweep.driver import SweepRequest, run_sweep
     from img2cadseq.train.config import align_profile, apply_overrides
     cfg = write_config(tmp_path / "s.json")
     summary = run_sweep(SweepRequest(run=str(tiny_run), data=str(tiny_run / "data"), num_samples=4, profile="tiny",
@@ -171,7 +171,7 @@ def test_four_trial_align_sweep(tiny_run, tmp_path, ray_local):
 
 @pytest.mark.slow
 def test_an_impossible_value_errors_one_trial_and_the_sweep_finishes(tiny_run, tmp_path, ray_local):
-    from img2cadseq.train.sweep.driver import SweepRequest, run_sweep
+    from img2cadseq.sweep.driver import SweepRequest, run_sweep
     cfg = write_config(tmp_path / "s.json", {"diffusion_steps": 0}, align={"lam": {"grid": [0.5, 1.5]}})
     summary = run_sweep(SweepRequest(run=str(tiny_run), data=str(tiny_run / "data"), num_samples=1, profile="tiny",
                                      max_steps=4, config=cfg, name="impossible"))
@@ -184,7 +184,7 @@ def test_an_impossible_value_errors_one_trial_and_the_sweep_finishes(tiny_run, t
 
 @pytest.mark.slow
 def test_sampler_sweep_writes_a_reconstruct_config(tiny_run, tmp_path, ray_local):
-    from img2cadseq.train.sweep.driver import SweepRequest, run_sweep
+    from img2cadseq.sweep.driver import SweepRequest, run_sweep
     cfg = write_config(tmp_path / "s.json", sampler={"steps": {"choice": [2, 4]}, "candidates": {"choice": [1, 2]},
                                                    "truncation": {"uniform": [0.7, 1.0]}})
     summary = run_sweep(SweepRequest(run=str(tiny_run), data=str(tiny_run / "data"), num_samples=3, stage="sampler",

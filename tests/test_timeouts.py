@@ -14,7 +14,7 @@ from conftest import main_in_process
 from img2cadseq.cad.kernel import HANG_FOR_TESTS
 from img2cadseq.eval.tasks import pair_metrics, pair_metrics_limited, shape_cloud_limited
 from img2cadseq.isolated import process_worker
-from img2cadseq.pipeline import CandidateSampler
+from img2cadseq.pipeline.candidates import CandidateSampler
 from shapes import box, cylinder
 
 pytestmark = pytest.mark.timeout(300)

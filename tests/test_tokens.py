@@ -7,10 +7,10 @@ from conftest import compilable_deepcad_files, needs_deepcad
 from img2cadseq.cad.deepcad_json import read_deepcad_json
 from img2cadseq.cad.normalize import normalize
 from img2cadseq.cad.synth import generate_part
-from img2cadseq.data.level_datasets import fit_codec
+from img2cadseq.models.level_sequences import fit_codec
 from img2cadseq.encoding.hierarchy import decode_program, encode_program
-from img2cadseq.encoding.tokens import (END, PAD, HierarchicalTokenizer, ProgramCodes, TokenError, TokenLayout,
-                                        assemble, features_to_program, parse)
+from img2cadseq.encoding.tokens import (END, PAD, ProgramCodes, TokenError, TokenLayout, assemble, features_to_program, parse)
+from img2cadseq.models.tokenizer import HierarchicalTokenizer
 from img2cadseq.models.vqvae import LevelVQVAE, VQVAEConfig
 
 LAYOUT = TokenLayout(eb_size=4, sp_size=5, cc_size=6, seq_len=16)

@@ -17,10 +17,10 @@ from PIL import Image
 from img2cadseq.config import DataResources, PrepareConfig, RecordConfig
 from img2cadseq.data.prepare import prepare
 from img2cadseq.encoding.tokens import parse
-from img2cadseq.generation import generate
+from img2cadseq.pipeline.unconditional import generate
 from img2cadseq.train.config import apply_overrides, diffusion_profile, vqvae_profile
 from img2cadseq.train.diffusion_stage import train_diffusion
-from img2cadseq.runs import load_tokens
+from img2cadseq.runs.stages import load_tokens
 from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
 from img2cadseq.train.vqvae_stage import train_vqvae
 

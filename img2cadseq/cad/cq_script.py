@@ -32,9 +32,9 @@ from __future__ import annotations
 
 import math
 
-from . import geometry2d as g2
-from .frames import block_in_frame
-from .program import Arc, CADProgram, Circle, Line, Loop, Operation
+from img2cadseq.cad import geometry2d as g2
+from img2cadseq.cad.frames import block_in_frame
+from img2cadseq.cad.program import Arc, CADProgram, Circle, Line, Loop, Operation
 
 _COMBINE = {Operation.NEW: "union", Operation.JOIN: "union", Operation.CUT: "cut",
             Operation.INTERSECT: "intersect"}

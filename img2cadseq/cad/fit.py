@@ -43,10 +43,12 @@ import torch
 from scipy.spatial import cKDTree
 from shapely.geometry import Polygon
 
-from .geometry2d import outer_loop_index, transform_profile
-from .normalize import transform_program
-from .program import Arc, CADProgram, Circle, Extent, ExtentType, Line, Loop, Profile
-from .snap import part_size
+from img2cadseq.cad.geometry2d import outer_loop_index, transform_profile
+from img2cadseq.cad.normalize import transform_program
+from img2cadseq.cad.program import Arc, CADProgram, Circle, Extent, ExtentType, Line, Loop, Profile
+from img2cadseq.cad.snap import part_size
+from img2cadseq.cad.snap import relations
+from img2cadseq.cad.errors import CADError
 
 # samples farther than this (times the part's diagonal) from every generating surface
 # are left out: tessellation chords of small arcs, seams
@@ -241,7 +243,6 @@ def angle_pairs(program: CADProgram) -> list[tuple[int, int, float, float]]:
     turn of a, turn of b)], a and b lines parallel (or perpendicular: the turn is a quarter)
     or a line and an arc tangent at their join (the arc's chord turned by -sweep/2 at its
     start, +sweep/2 at its end). Axis lines are left out: their shared values hold them."""
-    from .snap import relations
     held = relations(program)
     slots = _curve_slots(program)
     out = []
@@ -475,8 +476,7 @@ def _valid_or_back(lengths, current, phi, log_scale, shift, valid_state, theta0)
     """(solid, program) of the current variables, or, when that program is not a valid
     solid, of the variables halfway back to the last valid ones, twice (the variables are
     set there); (None, reason) when none is valid."""
-    from . import kernel
-    from .errors import CADError
+    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     reason = ""
     for attempt in range(3):
         try:
@@ -501,8 +501,7 @@ def fit_program(program: CADProgram, target: np.ndarray, settings: FitSettings =
     """Fit the program to a target cloud (N, 3) in the program's frame (module docstring).
     `shape`: the program's compiled solid, when the caller has it. Raises CADError when
     the program itself does not compile to a valid solid."""
-    from . import kernel
-    from .errors import CADError
+    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     t0 = time.perf_counter()
     rng = np.random.default_rng(settings.seed)
     target = np.asarray(target, np.float64)

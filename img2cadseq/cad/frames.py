@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import geometry2d as g2
-from .program import Extrude, Loop, SketchPlane
+from img2cadseq.cad import geometry2d as g2
+from img2cadseq.cad.program import Extrude, Loop, SketchPlane
 
 
 def frame_from_hint(normal, x_hint) -> tuple[np.ndarray, np.ndarray]:

@@ -8,8 +8,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from .errors import SelfIntersectionError
-from .program import Arc, Circle, Curve, Line, Loop, Point2, Profile, TWO_PI
+from img2cadseq.cad.errors import SelfIntersectionError
+from img2cadseq.cad.program import Arc, Circle, Curve, Line, Loop, Point2, Profile, TWO_PI
 
 
 def _cross(ax: float, ay: float, bx: float, by: float) -> float:

@@ -50,11 +50,10 @@ from OCP.TopoDS import TopoDS, TopoDS_Shape
 from OCP.TopTools import TopTools_IndexedMapOfShape, TopTools_ListOfShape
 from OCP.gp import gp_Ax2, gp_Ax3, gp_Circ, gp_Dir, gp_Pln, gp_Pnt, gp_Trsf, gp_Vec
 
-from . import geometry2d as g2
-from .errors import (CADError, DegenerateCurveError, EmptyResultError, InvalidInputError, InvalidProgramError,
-                     KernelError, OpenLoopError, SelfIntersectionError, ZeroExtentError)
-from .normalize import NORM_FACTOR, normalization
-from .program import Arc, CADProgram, Circle, Extrude, Line, Loop, Operation, SketchPlane
+from img2cadseq.cad import geometry2d as g2
+from img2cadseq.cad.errors import (CADError, DegenerateCurveError, EmptyResultError, InvalidInputError, InvalidProgramError, KernelError, OpenLoopError, SelfIntersectionError, ZeroExtentError)
+from img2cadseq.cad.normalize import NORM_FACTOR, normalization
+from img2cadseq.cad.program import Arc, CADProgram, Circle, Extrude, Line, Loop, Operation, SketchPlane
 
 # OCC's Precision::Confusion: shorter than this, an edge cannot exist.
 CONFUSION = 1e-7

@@ -23,9 +23,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from . import geometry2d as g2
-from .frames import canonical_frame
-from .program import Arc, CADProgram, Circle, Extent, Extrude, Line, Loop, Operation, Profile, SketchPlane
+from img2cadseq.cad import geometry2d as g2
+from img2cadseq.cad.frames import canonical_frame
+from img2cadseq.cad.program import (Arc, CADProgram, Circle, Extent, Extrude, Line, Loop, Operation, Profile, SketchPlane)
 
 NORM_FACTOR = 0.75
 

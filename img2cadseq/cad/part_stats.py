@@ -14,9 +14,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from . import kernel
-from .errors import CADError
-from .program import Arc, CADProgram, Circle
+from img2cadseq.cad import kernel
+from img2cadseq.cad.errors import CADError
+from img2cadseq.cad.program import Arc, CADProgram, Circle
 
 MAX_EXTRUDES = 8
 

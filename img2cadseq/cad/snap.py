@@ -50,8 +50,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from .normalize import program_bbox
-from .program import Arc, CADProgram, Circle, Extent, Extrude, Line, Loop, Point2, Profile
+from img2cadseq.cad.normalize import program_bbox
+from img2cadseq.cad.program import Arc, CADProgram, Circle, Extent, Extrude, Line, Loop, Point2, Profile
+from img2cadseq.cad.errors import CADError
+from img2cadseq.isolated import failure_reason, process_worker
 
 DEFAULT_TOLERANCE = 0.005
 DEFAULT_ANGLE_TOLERANCE_DEG = 15.0
@@ -768,8 +770,7 @@ def _snap_extents(program, tol, rounder, records) -> CADProgram:
 
 def solid_problem(program: CADProgram) -> str | None:
     """None when the program compiles to a valid solid, else the reason (runs OCC)."""
-    from . import kernel
-    from .errors import CADError
+    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     try:
         kernel.compile_valid(program)
     except CADError as e:
@@ -780,7 +781,6 @@ def solid_problem(program: CADProgram) -> str | None:
 def _checker(timeout_s: float | None):
     if timeout_s is None:
         return solid_problem
-    from ..isolated import failure_reason, process_worker
 
     def check(program):
         try:

@@ -10,10 +10,10 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from . import kernel
-from .deepcad_json import write_deepcad_json
-from .errors import CADError
-from .synth_generators import DEFAULT_GENERATOR, check_generator, generate_part, part_name
+from img2cadseq.cad import kernel
+from img2cadseq.cad.deepcad_json import write_deepcad_json
+from img2cadseq.cad.errors import CADError
+from img2cadseq.cad.synth_generators import DEFAULT_GENERATOR, check_generator, generate_part, part_name
 
 
 def write_synth_batch(n: int, seed: int, out: Path, progress: bool = True,

@@ -34,11 +34,12 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from . import kernel
-from .errors import CADError
-from .frames import canonical_frame
-from .program import CADProgram, Extent, ExtentType, Extrude, Operation, Profile, SketchPlane
-from .synth_sketch import SketchRefused, draw_region, region_profiles
+from img2cadseq.cad import kernel
+from img2cadseq.cad.errors import CADError
+from img2cadseq.cad.frames import canonical_frame
+from img2cadseq.cad.program import CADProgram, Extent, ExtentType, Extrude, Operation, Profile, SketchPlane
+from img2cadseq.cad.synth_sketch import SketchRefused, draw_region, region_profiles
+from img2cadseq.cad.geometry2d import transform_profile
 
 GENERATOR = "random"
 # extrudes per part: P(1..8)
@@ -89,7 +90,6 @@ def _local(plane: SketchPlane, p) -> tuple[float, float]:
 
 
 def _shifted(profiles: tuple[Profile, ...], du: float, dv: float) -> tuple[Profile, ...]:
-    from .geometry2d import transform_profile
     return tuple(transform_profile(p, (1.0, 0.0, 0.0, 1.0), (du, dv)) for p in profiles)
 
 
@@ -213,7 +213,7 @@ def _body(program: CADProgram):
         shape = kernel.compile_program(program, clean=False)
     except CADError:
         return None
-    from OCP.TopAbs import TopAbs_SOLID
+    from OCP.TopAbs import TopAbs_SOLID  # OCC: loaded only where it is needed
     if kernel.count_subshapes(shape, TopAbs_SOLID) != 1:
         return None
     return shape, kernel.bounding_box(shape), kernel.volume(shape, None)

@@ -23,7 +23,7 @@ import shapely
 from shapely.geometry import LineString, MultiPolygon, Point, Polygon, box
 from shapely.geometry.polygon import orient
 
-from .program import Arc, Circle, Line, Loop, Point2, Profile
+from img2cadseq.cad.program import Arc, Circle, Line, Loop, Point2, Profile
 
 QUAD_SEGS = 64                        # polygon edges per quarter circle handed to shapely
 _STEP = math.pi / (2 * QUAD_SEGS)     # angle one of those edges turns

@@ -21,8 +21,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..geometry.framing import Box, border_colour, crop_square, jittered_box, mask_bounds, part_box, to_tensor
-from ..geometry.raycast import layer_points
+from img2cadseq.geometry.framing import (Box, border_colour, crop_square, jittered_box, mask_bounds, part_box, to_tensor)
+from img2cadseq.geometry.raycast import layer_points
+from PIL import Image
 
 BACKGROUNDS = ("flat", "gradient", "noise")
 RENDER_BACKGROUND = 255  # the renders' white, exactly: multisampling is off, so edges are never blended
@@ -77,7 +78,6 @@ def _relight(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def _jpeg(image: np.ndarray, quality: int) -> np.ndarray:
-    from PIL import Image
     buf = io.BytesIO()
     Image.fromarray(image).save(buf, format="JPEG", quality=int(quality))
     buf.seek(0)
@@ -87,7 +87,6 @@ def _jpeg(image: np.ndarray, quality: int) -> np.ndarray:
 
 def _resample(image: np.ndarray, factor: float) -> np.ndarray:
     """(H, W, 3) uint8 shrunk by factor and enlarged back (antialiased)."""
-    from PIL import Image
     H, W, _ = image.shape
     im = Image.fromarray(image)
     small = im.resize((max(4, round(W * factor)), max(4, round(H * factor))), Image.Resampling.BILINEAR,
@@ -152,7 +151,6 @@ def composite(render: np.ndarray, rng: np.random.Generator, canvas: int = 448, s
     frame is `share` of a canvas x canvas picture, placed off-centre at random (inside
     the canvas), on a `background` (`random_background`), optionally JPEG-compressed.
     -> (the (canvas, canvas, 3) uint8 photo, the part's box in it: x0, y0, x1, y1)."""
-    from PIL import Image
     mask = render_mask(render)
     side = max(8, int(round(share * canvas)))
     small = np.asarray(Image.fromarray(render).resize((side, side), Image.Resampling.LANCZOS)).astype(np.float64)

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import CurationConfig, DataResources
+from img2cadseq.config import CurationConfig, DataResources
+from img2cadseq.cad.errors import CADError
 
 CURATION_FILE = "curation.json"
 
@@ -44,8 +45,7 @@ def scaled_targets(targets: tuple, total: int) -> list[int]:
 
 def count_faces_batch(batch: dict) -> dict:
     """Ray Data map: STEP path -> face count, or -1 and the reason."""
-    from ..cad import kernel
-    from ..cad.errors import CADError
+    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     faces, errors = [], []
     for path in batch["path"]:
         try:
@@ -61,7 +61,7 @@ def count_faces_batch(batch: dict) -> dict:
 
 
 def count_faces(items: list[dict], resources: DataResources) -> dict[str, tuple[int, str]]:
-    import ray
+    import ray  # Ray: loaded only where it is needed
     ds = ray.data.from_items([{"id": i["id"], "path": i["path"]} for i in items])
     ds = ds.map_batches(count_faces_batch, batch_size=8, num_cpus=resources.cpus_per_worker)
     return {r["id"]: (int(r["faces"]), r["error"]) for r in ds.iter_rows()}

@@ -22,9 +22,13 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..config import ConfigError
-from .augment import training_view
-from .shards import ShardFile
+from img2cadseq.config import ConfigError
+from img2cadseq.data.augment import training_view
+from img2cadseq.data.shards import ShardFile
+from img2cadseq.encoding.flat import check_encoding
+from img2cadseq.cad.deepcad_json import program_from_deepcad
+from img2cadseq.cad.errors import CADError
+from img2cadseq.encoding.flat import encoder_for
 
 
 def image_tensor(image: np.ndarray) -> torch.Tensor:
@@ -207,7 +211,6 @@ def load_program_features(root: str | Path, split: str | None = None,
     preparation time; any other encoding (`encoding.flat.ENCODINGS`) computes them from
     each model's program_json.
     """
-    from ..encoding.flat import check_encoding
     check_encoding(encoding)
     stored = encoding == "hierarchical"
     columns = list(ProgramDataset.columns) if stored else ["id", "program_json"]
@@ -235,9 +238,6 @@ def load_program_features(root: str | Path, split: str | None = None,
 def program_features(program_json: str, encoding: str, model_id: str = "") -> dict:
     """{"eb", "sp", "sp_block", "cc", "cc_loop"} of a DeepCAD program JSON in an encoding,
     with the dtypes of the stored columns (float32 rows, int32 indices)."""
-    from ..cad.deepcad_json import program_from_deepcad
-    from ..cad.errors import CADError
-    from ..encoding.flat import encoder_for
     try:
         feats = encoder_for(encoding)(program_from_deepcad(json.loads(program_json), model_id))
     except (CADError, ValueError) as e:

@@ -15,8 +15,8 @@ from collections import Counter
 from datetime import datetime, timezone
 from pathlib import Path
 
-from ..config import ConfigError
-from .splits import SPLITS
+from img2cadseq.config import ConfigError
+from img2cadseq.data.splits import SPLITS
 
 MANIFEST = "manifest.json"
 

@@ -14,12 +14,13 @@ stuck in native code leaves nothing behind.
 from __future__ import annotations
 
 import os
+from img2cadseq.config import RecordConfig, from_dict
+import importlib
 
 _state: dict = {}
 
 
 def _setup(record_config: dict):
-    from ..config import RecordConfig, from_dict
     if _state.get("config") != record_config:
         _state.update(config=record_config, cfg=from_dict(RecordConfig, record_config), renderer=None)
     return _state["cfg"]
@@ -28,7 +29,7 @@ def _setup(record_config: dict):
 def _renderer(item: dict):
     cfg = _state["cfg"]
     if _state["renderer"] is None and cfg.render and item["source"] != "printcad":
-        from ..geometry.render import MeshRenderer
+        from img2cadseq.geometry.render import MeshRenderer  # VTK: loaded only where it is needed
         _state["renderer"] = MeshRenderer(cfg.image_size)
     return _state["renderer"]
 
@@ -36,7 +37,6 @@ def _renderer(item: dict):
 def start(record_config: dict, renderer: bool) -> int:
     """Warm a fresh child up (imports, the renderer) so that a model's time limit
     counts the model alone; returns the child's pid."""
-    import importlib
     importlib.import_module("img2cadseq.data.records")  # OpenCascade: the slow imports
     _setup(record_config)
     if renderer:
@@ -46,6 +46,6 @@ def start(record_config: dict, renderer: bool) -> int:
 
 def build(item: dict, record_config: dict) -> tuple[dict | None, dict | None]:
     """(record, None) or (None, error row) of one model, as `records.try_build_record`."""
-    from .records import try_build_record
+    from img2cadseq.data.records import try_build_record  # OCC: loaded only where it is needed
     cfg = _setup(record_config)
     return try_build_record(item, cfg, _renderer(item))

@@ -57,11 +57,17 @@ from collections import Counter
 from datetime import datetime, timezone
 from pathlib import Path
 
-from ..config import ConfigError, PrepareConfig, RecordConfig, from_dict, to_dict
-from . import splits as split_lib
-from .shards import (error_row, errors_to_table, temporary_leftovers, write_atomically, write_shard,
-                     write_text_atomically)
-from .sources import SPLIT_FILE_NAME, list_items
+from img2cadseq.config import ConfigError, PrepareConfig, RecordConfig, from_dict, to_dict
+from img2cadseq.data import splits as split_lib
+from img2cadseq.data.shards import (error_row, errors_to_table, temporary_leftovers, write_atomically, write_shard, write_text_atomically)
+from img2cadseq.data.sources import SPLIT_FILE_NAME, list_items
+import socket
+from img2cadseq.isolated import WorkerCrashed, WorkerError, WorkerTimeout
+from img2cadseq.ray_session import ray_session
+from importlib.metadata import PackageNotFoundError, version
+import resource
+from img2cadseq.isolated import IsolatedWorker
+from img2cadseq.data.curate import curate_cad220k
 
 PLAN_FILE, MANIFEST_FILE, ERRORS_FILE = "plan.json", "manifest.json", "errors.parquet"
 SHARD_DIR = "shards"
@@ -101,7 +107,7 @@ def build_shard(k: int, items: list[dict], cfg: RecordConfig, out: Path, rendere
     `records.try_build_record` in this process). Raises ShardWriteError when the shard
     or its marker cannot be written."""
     if build_one is None:
-        from .records import try_build_record  # OpenCascade: only where records are built, not in the driver
+        from img2cadseq.data.records import try_build_record  # OpenCascade: only where records are built, not in the driver
 
         def build_one(item):
             return try_build_record(item, cfg, renderer)
@@ -135,7 +141,6 @@ def build_shard(k: int, items: list[dict], cfg: RecordConfig, out: Path, rendere
 
 def _where() -> dict:
     """The machine that built a shard: host name and Ray node id (None outside Ray)."""
-    import socket
     ray = sys.modules.get("ray")  # a Ray worker has it imported; the driver need not
     node = ray.get_runtime_context().get_node_id() if ray is not None and ray.is_initialized() else None
     return {"host": socket.gethostname(), "node_id": node}
@@ -149,7 +154,6 @@ def _os_error(e: OSError) -> str:
 
 
 def _model_error(item: dict, e: Exception, timeout: float) -> dict:
-    from ..isolated import WorkerCrashed, WorkerError, WorkerTimeout
     if isinstance(e, WorkerTimeout):
         return error_row(item, "Timeout", f"no record in {timeout:g} s (stuck in OpenCascade?); "
                                           "its process was killed and replaced")
@@ -164,7 +168,6 @@ def _model_error(item: dict, e: Exception, timeout: float) -> dict:
 def _test_hook_before_write() -> None:
     limit = os.environ.get(TEST_ENV_PREFIX + "WORKER_FSIZE")
     if limit:  # a full disk for this worker's writes (not its model child's, started before): EFBIG past `limit`
-        import resource
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # CPython ignores it already; make sure
         resource.setrlimit(resource.RLIMIT_FSIZE, (int(limit), resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
@@ -197,7 +200,6 @@ class ShardBuilder:
         """Start a fresh child and run its imports (and make its renderer) now, so that a
         model's time limit counts the model alone. Called from the thread that builds the
         models: the child dies with the thread that started it (isolated.py)."""
-        from ..isolated import WorkerCrashed, WorkerError, WorkerTimeout
         try:
             self._child.call("img2cadseq.data.model_worker:start", self.record_config, renderer,
                              timeout=CHILD_START_TIMEOUT_S)
@@ -211,12 +213,11 @@ class ShardBuilder:
 
     def renderer(self, items: list[dict]):
         if self._renderer is None and self._needs_renderer(items):
-            from ..geometry.render import MeshRenderer
+            from img2cadseq.geometry.render import MeshRenderer  # VTK: loaded only where it is needed
             self._renderer = MeshRenderer(self.cfg.image_size)
         return self._renderer
 
     def _build_isolated(self, item: dict, renderer: bool) -> tuple[dict | None, dict | None]:
-        from ..isolated import IsolatedWorker, WorkerCrashed, WorkerError, WorkerTimeout
         if self._child is None:
             self._child = IsolatedWorker()
         if self._warm != self._child.restarts:  # a fresh child: the first, or one after a kill
@@ -285,7 +286,6 @@ def make_plan(cfg: PrepareConfig, out: Path) -> dict:
     if cfg.curate:
         if cfg.source != "abc":
             raise ConfigError("--curate applies to --source abc only")
-        from .curate import curate_cad220k
         curation = curate_cad220k(items, cfg.curation, cfg.resources, out)
         items = curation.pop("items")
         if cfg.limit is not None:
@@ -371,7 +371,7 @@ def lost_with_node(e: BaseException) -> bool:
     crashed node's workers refuse connections until the cluster declares it dead, some
     seconds later, so retries on the same actor fail at once), or the actor died with
     its node. Such a shard is no suspect: it is built again elsewhere."""
-    from ray.exceptions import ActorDiedError, ActorUnavailableError
+    from ray.exceptions import ActorDiedError, ActorUnavailableError  # Ray: loaded only where it is needed
     if isinstance(e, ActorUnavailableError):
         return True
     return isinstance(e, ActorDiedError) and (e.preempted or "because its node has died" in str(e))
@@ -433,8 +433,8 @@ def run_shards_on_ray_data(plan: dict, pending: list[int], cfg: PrepareConfig, o
     node crashed are spent in a second, before the cluster declares the node dead and
     restarts the actor elsewhere; so when a shard was lost with its node, the shards left
     unfinished get one more pass (`node_loss_passes`) on a new pool."""
-    import ray
-    from ray.data import ActorPoolStrategy, DataContext
+    import ray  # Ray: loaded only where it is needed
+    from ray.data import ActorPoolStrategy, DataContext  # Ray: loaded only where it is needed
     res = cfg.resources
     ctx = DataContext.get_current()
     ctx.enable_progress_bars = False  # one line per shard instead
@@ -491,8 +491,8 @@ def run_shards_on_actors(plan: dict, pending: list[int], cfg: PrepareConfig, out
     its shard left unfinished, so the manifest lists it and a rerun retries it; a shard
     whose actor was lost with its node (`lost_with_node`) goes back to the queue, for a
     new actor on a node that is up (SHARD_RETRIES times)."""
-    import ray
-    from ray.exceptions import RayActorError, RayTaskError
+    import ray  # Ray: loaded only where it is needed
+    from ray.exceptions import RayActorError, RayTaskError  # Ray: loaded only where it is needed
     res = cfg.resources
     builder = ray.remote(num_cpus=res.cpus_per_worker, max_restarts=0, **_worker_options())(ShardBuilder)
     kwargs = _builder_args(cfg, out)
@@ -547,7 +547,6 @@ EXECUTORS = {"ray_data": run_shards_on_ray_data, "actors": run_shards_on_actors}
 
 def prepare(cfg: PrepareConfig, log=_log) -> dict:
     """Run (or resume) the job; returns the manifest."""
-    from ..ray_session import ray_session
     check_model_timeout(cfg)
     out = Path(cfg.output)
     out.mkdir(parents=True, exist_ok=True)
@@ -582,7 +581,6 @@ def prepare(cfg: PrepareConfig, log=_log) -> dict:
 
 
 def package_versions() -> dict:
-    from importlib.metadata import PackageNotFoundError, version
     out = {"python": sys.version.split()[0]}
     for name in ("img2cadseq", "ray", "torch", "cadquery", "cadquery-ocp", "vtk", "numpy", "pyarrow", "scipy",
                  "trimesh", "pillow"):

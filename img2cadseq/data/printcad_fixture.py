@@ -13,11 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cad import kernel
-from ..cad.deepcad_json import write_deepcad_json
-from ..cad.normalize import normalize
-from ..cad.synth import generate_part
-from ..geometry.render import MeshRenderer, random_cameras
+from img2cadseq.cad import kernel
+from img2cadseq.cad.deepcad_json import write_deepcad_json
+from img2cadseq.cad.normalize import normalize
+from img2cadseq.cad.synth import generate_part
+from img2cadseq.geometry.render import MeshRenderer, random_cameras
+from PIL import Image, ImageFilter
 
 KEY = (1.0, 0.0, 1.0)  # magenta: never a shade of the grey part
 
@@ -44,7 +45,6 @@ def photo_like(view: np.ndarray, rng: np.random.Generator, width_pad: int) -> np
 
 def write_printcad_fixture(out: str | Path, n: int, seed: int = 0, size: int = 256) -> list[Path]:
     """n model folders under out; returns them."""
-    from PIL import Image, ImageFilter
     out = Path(out)
     rng = np.random.default_rng(seed)
     renderer = MeshRenderer(size, background=KEY)

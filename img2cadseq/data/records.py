@@ -30,15 +30,17 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cad import kernel, synth_generators
-from ..cad.deepcad_json import program_to_deepcad, read_deepcad_json
-from ..cad.errors import CADError, InvalidInputError
-from ..cad.normalize import normalize
-from ..config import RecordConfig
-from ..encoding.hierarchy import encode_program
-from ..geometry.sampling import face_primitives, sample_surface
-from .shards import error_row
-from .sources import PROGRAM_SUFFIXES, STEP_SUFFIXES
+from img2cadseq.cad import kernel, synth_generators
+from img2cadseq.cad.deepcad_json import program_to_deepcad, read_deepcad_json
+from img2cadseq.cad.errors import CADError, InvalidInputError
+from img2cadseq.cad.normalize import normalize
+from img2cadseq.config import RecordConfig
+from img2cadseq.encoding.hierarchy import encode_program
+from img2cadseq.geometry.sampling import face_primitives, sample_surface
+from img2cadseq.data.shards import error_row
+from img2cadseq.data.sources import PROGRAM_SUFFIXES, STEP_SUFFIXES
+from img2cadseq.geometry.raycast import N_LAYERS, ray_layers
+from PIL import Image, UnidentifiedImageError
 
 
 def model_rng(model_id: str, seed: int) -> np.random.Generator:
@@ -134,7 +136,7 @@ def _program_columns(program) -> dict:
 
 
 def _image_columns(item: dict, tess, cfg: RecordConfig, rng, renderer) -> dict:
-    from ..geometry.render import random_cameras
+    from img2cadseq.geometry.render import random_cameras  # VTK: loaded only where it is needed
     v, s = cfg.n_views, cfg.image_size
     images = np.zeros((v, s, s, 3), np.uint8)
     intrinsics = np.full((v, 3, 3), np.nan, np.float32)
@@ -163,8 +165,7 @@ def _image_columns(item: dict, tess, cfg: RecordConfig, rng, renderer) -> dict:
 def _layer_depth(record: dict, tess, cfg: RecordConfig) -> np.ndarray:
     """(V, N_LAYERS, G, G) front/back ray-hit distances of each rendered view (zeros for a
     view without a camera: photos, or rendering off)."""
-    from ..geometry.raycast import N_LAYERS, ray_layers
-    from ..geometry.render import Camera  # VTK: only the processes that build records load it
+    from img2cadseq.geometry.render import Camera  # VTK: only the processes that build records load it
     v, g = cfg.n_views, cfg.layer_size
     depth = np.zeros((v, N_LAYERS, g, g), np.float32)
     angles = record["camera_angles"]
@@ -178,7 +179,6 @@ def _layer_depth(record: dict, tess, cfg: RecordConfig) -> np.ndarray:
 
 def load_photo(path, size: int) -> np.ndarray:
     """A photo as (size, size, 3) uint8: centre-cropped to a square, then resized."""
-    from PIL import Image, UnidentifiedImageError
     try:
         with Image.open(path) as im:
             im = im.convert("RGB")

@@ -15,9 +15,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ..atomic import replacing
-from ..config import RecordConfig
-from ..geometry.raycast import N_LAYERS
+from img2cadseq.atomic import replacing
+from img2cadseq.config import RecordConfig
+from img2cadseq.geometry.raycast import N_LAYERS
 
 STRING_COLUMNS = ("id", "source", "split", "tier", "program_json")
 TIMING_COLUMNS = ("t_load", "t_compile", "t_tessellate", "t_sample", "t_encode", "t_render", "t_layers")

@@ -23,8 +23,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..cad.errors import InvalidInputError
-from ..cad.synth_generators import DEFAULT_GENERATOR, part_name
+from img2cadseq.cad.errors import InvalidInputError
+from img2cadseq.cad.synth_generators import DEFAULT_GENERATOR, part_name
 
 SOURCES = ("synth", "deepcad", "abc", "printcad")
 PROGRAM_SUFFIXES = (".json",)

@@ -13,7 +13,7 @@ import json
 from collections import Counter
 from pathlib import Path
 
-from ..cad.errors import InvalidInputError
+from img2cadseq.cad.errors import InvalidInputError
 
 SPLITS = ("train", "val", "test")
 # the held-out half of the 200 real cadprompt parts, kept out of every training set

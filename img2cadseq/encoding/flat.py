@@ -58,11 +58,10 @@ from typing import Callable
 
 import numpy as np
 
-from ..cad import geometry2d as g2
-from ..cad.program import Arc, CADProgram, Circle, Curve, Line, Loop
-from ..config import ConfigError
-from .hierarchy import (EOS_ROW, LINE, HierarchyConfig, ProgramFeatures, close_near_gap, decode_blocks,
-                        decode_program, encode_blocks, encode_program, loop_start, n_curve_rows, snap_angle)
+from img2cadseq.cad import geometry2d as g2
+from img2cadseq.cad.program import Arc, CADProgram, Circle, Curve, Line, Loop
+from img2cadseq.config import ConfigError
+from img2cadseq.encoding.hierarchy import (EOS_ROW, LINE, HierarchyConfig, ProgramFeatures, close_near_gap, decode_blocks, decode_program, encode_blocks, encode_program, loop_start, n_curve_rows, snap_angle)
 
 
 # --- encoding ---------------------------------------------------------------------------

@@ -43,11 +43,11 @@ from typing import Callable
 
 import numpy as np
 
-from ..cad import geometry2d as g2
-from ..cad.errors import DegenerateCurveError, InvalidProgramError
-from ..cad.frames import block_in_frame, canonical_frame
-from ..cad.program import (Arc, CADProgram, Circle, Curve, Extent, ExtentType, Extrude, Line, Loop,
-                           Operation, SketchPlane)
+from img2cadseq.cad import geometry2d as g2
+from img2cadseq.cad.errors import DegenerateCurveError, InvalidProgramError
+from img2cadseq.cad.frames import block_in_frame, canonical_frame
+from img2cadseq.cad.program import (Arc, CADProgram, Circle, Curve, Extent, ExtentType, Extrude, Line, Loop, Operation, SketchPlane)
+import torch
 
 EB_DIM, SP_DIM, CC_DIM = 10, 4, 8
 LINE, ARC, EOS = 0, 1, 2  # curve-type one-hot positions (columns 5, 6, 7 of a CC row)
@@ -352,7 +352,6 @@ def decode_program(feats: ProgramFeatures, cfg: HierarchyConfig = HierarchyConfi
 def _namespace(x):
     if isinstance(x, np.ndarray):
         return np
-    import torch  # only when called with tensors
     return torch
 
 

@@ -29,9 +29,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..config import ConfigError
-from ..models.image2points import image_batch, image_features, prepare_image
-from ..runs import IMAGE_FEATURES, RunLayout, load_image2points
+from img2cadseq.config import ConfigError
+from img2cadseq.models.image2points import image_batch, image_features, prepare_image
+from img2cadseq.runs.layout import IMAGE_FEATURES, RunLayout
+from img2cadseq.runs.stages import load_image2points
+from img2cadseq.pipeline.candidates import CandidateSampler
 
 BASELINES = ("retrieval", "flat_codebook", "no_bridge")
 # the settings each baseline applies to (retrieval does not generate; no_bridge has no cloud input)
@@ -94,7 +96,6 @@ class NoBridgeReconstructor:
 
     def __init__(self, run: str | Path, device: torch.device | str | None = None, steps: int | None = 50,
                  truncation: float = 0.8, guidance_scale: float = 1.0):
-        from ..pipeline import CandidateSampler
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         folder = baseline_dir(run, "no_bridge")
         self.sampler, meta = CandidateSampler.load(folder, self.device, steps=steps, truncation=truncation,

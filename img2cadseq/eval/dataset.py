@@ -6,7 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import ConfigError
+from img2cadseq.config import ConfigError
+from img2cadseq.data.datasets import ImagePointDataset, load_program_features
 
 
 SPLITS = ("train", "val", "test")
@@ -24,7 +25,6 @@ class EvalData:
     """
 
     def __init__(self, data: str | Path):
-        from ..data.datasets import ImagePointDataset, load_program_features
         self.root = Path(data)
         if not (self.root / "manifest.json").is_file():
             raise ConfigError(f"{self.root}: no manifest.json (not a prepared data folder: jobs/prepare_data.py)")

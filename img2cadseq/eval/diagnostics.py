@@ -30,8 +30,22 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..config import ConfigError
-from ..runs import RunLayout, load_diffusion, load_image2points, load_tokens, portable_name
+from img2cadseq.config import ConfigError
+from img2cadseq.runs.layout import RunLayout, portable_name
+from img2cadseq.models.diffusion import load_diffusion
+from img2cadseq.runs.stages import load_image2points, load_tokens
+from img2cadseq.runs.stages import load_tokenizer
+from img2cadseq.models.fidelity import accuracy_by_stages
+from img2cadseq.data.augment import BACKGROUNDS, composite
+from img2cadseq.data.datasets import ImagePointDataset
+from img2cadseq.geometry.distance import chamfer_distance
+from img2cadseq.models.image2points import fuse_clouds, predict_images
+from img2cadseq.pipeline.reconstructor import Reconstructor
+from img2cadseq.data.datasets import load_program_features
+from img2cadseq.eval.dataset import EvalData
+from img2cadseq.cad.errors import CADError
+from img2cadseq.encoding.hierarchy import ProgramFeatures
+from img2cadseq.encoding.tokens import features_to_program
 
 
 def _bank(run: Path, ids: list[str]):
@@ -130,7 +144,7 @@ def _ceiling(decoded: list, truth: list, n_points: int, features: list[dict] | N
     """Compile rate and CD of `decoded` against `truth`; with the models' `features`, also
     the floor: the same CD for each model's exact features decoded the same way (what the
     sampling and the decoder's leniency cost with nothing lost to the codes)."""
-    from ..eval.tasks import pair_metrics_limited
+    from img2cadseq.eval.tasks import pair_metrics_limited  # OCC: loaded only where it is needed
     cds = []
     for i, (prog, true) in enumerate(zip(decoded, truth)):
         r = pair_metrics_limited(prog, true, n_points, i)
@@ -139,9 +153,6 @@ def _ceiling(decoded: list, truth: list, n_points: int, features: list[dict] | N
     out = {"models": len(truth), "compiled": len(cds) / max(len(truth), 1), "n_points": n_points,
            "mean_cd": float(np.mean(cds)) if cds else None, "median_cd": float(np.median(cds)) if cds else None}
     if features is not None:
-        from ..cad.errors import CADError
-        from ..encoding.hierarchy import ProgramFeatures
-        from ..encoding.tokens import features_to_program
         floor = []
         for i, (f, true) in enumerate(zip(features, truth)):
             try:
@@ -160,7 +171,6 @@ def tokenizer_ceiling(run: Path, ds, ids: list[str], n_points: int = CEILING_POI
     """{"models", "compiled", "mean_cd", "median_cd"}: the held-out models' own tokens
     through the decoders (module docstring), scored like the evaluation; with the models'
     features, also the floor (`_ceiling`). ds: the run's data as an `EvalData`."""
-    from ..runs import load_tokenizer
     arrays, layout = load_tokens(run)
     index = {m: i for i, m in enumerate(arrays["ids"].tolist())}
     programs = load_tokenizer(run, seq_len=layout.seq_len).decode(arrays["tokens"][[index[m] for m in ids]],
@@ -173,7 +183,6 @@ def tokenizer_ceiling(run: Path, ds, ids: list[str], n_points: int = CEILING_POI
 def real_ceiling(run: Path, features: list[dict], truth: dict, n_points: int = CEILING_POINTS) -> dict:
     """The ceiling on parts outside the run's data (features: `load_program_features` rows;
     truth: {id: program JSON}): each encoded and decoded by the run's codebooks."""
-    from ..runs import load_tokenizer
     tokenizer = load_tokenizer(run)
     decoded = tokenizer.decode(tokenizer.encode(features, pad=False), name_prefix="real")
     return _ceiling(decoded, [truth[p["id"]] for p in features], n_points, features)
@@ -181,8 +190,6 @@ def real_ceiling(run: Path, features: list[dict], truth: dict, n_points: int = C
 
 def level_fidelity(run: Path, features: list[dict]) -> dict:
     """{level: DeepCAD parameter accuracy with 0..R residual stages} on `features`."""
-    from ..encoding.fidelity import accuracy_by_stages
-    from ..runs import load_tokenizer
     tokenizer = load_tokenizer(run)
     return {level: accuracy_by_stages(model, codec, tokenizer.residuals.get(level), features)
             for level, (model, codec) in tokenizer.models.items()}
@@ -195,10 +202,6 @@ def image_clouds(run: Path, data: Path, ids: list[str], n_views: int = 4) -> dic
     per background, the mean over models of view 0's Chamfer as a composite photo
     (`data.augment.composite`: 25-60 % of a 448-pixel frame, off-centre, JPEG 60-90) over
     its Chamfer as the clean render."""
-    from ..data.augment import BACKGROUNDS, composite
-    from ..data.datasets import ImagePointDataset
-    from ..eval.metrics import chamfer_distance
-    from ..models.image2points import fuse_clouds, predict_images
     i2p = load_image2points(run)
     images = ImagePointDataset(data)
     index = {m: i for i, m in enumerate(images.ids)}
@@ -231,7 +234,6 @@ def image_clouds(run: Path, data: Path, ids: list[str], n_views: int = 4) -> dic
 def guidance_sweep(run: Path, ds, ids: list[str], scales=(1.0, 2.0, 3.0), k: int = 4, steps: int = 20,
                    seed: int = 0) -> dict:
     """{scale: {"mean_cd", "valid_share"}}: best-of-k Chamfer to the given cloud (ds: `EvalData`)."""
-    from ..pipeline import Reconstructor
     index = {m: i for i, m in enumerate(ds.images.ids)}
     clouds = [ds.item(index[m])["points"] for m in ids]
     out = {}
@@ -266,8 +268,6 @@ def diagnose(run: str | Path, data: str | Path | None = None, split: str = "test
     """Every figure of the module docstring on `split` (at most max_models; 0: all), the
     ones whose inputs the run lacks skipped with the reason. real: a prepared folder of
     real parts (its test split) for the codebooks' figures side by side."""
-    from ..data.datasets import load_program_features
-    from ..eval.dataset import EvalData
     run = Path(run)
     data = Path(data) if data else run / "data"
     arrays, _ = load_tokens(run)

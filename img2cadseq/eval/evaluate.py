@@ -37,11 +37,18 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import ConfigError
-from . import metrics as M
-from .baselines import BASELINE_SETTINGS, BASELINES, NoBridgeReconstructor, Retrieval, baseline_dir, is_trained
-from ..runs import RunLayout
-from .dataset import EvalData
+from img2cadseq.config import ConfigError
+from img2cadseq.eval import metrics as M
+from img2cadseq.eval.baselines import (BASELINE_SETTINGS, BASELINES, NoBridgeReconstructor, Retrieval, baseline_dir, is_trained)
+from img2cadseq.runs.layout import RunLayout
+from img2cadseq.eval.dataset import EvalData
+from img2cadseq.ray_session import run_chunks
+from img2cadseq.pipeline.unconditional import sample_tokens
+from img2cadseq.runs.stages import load_tokens
+from img2cadseq.eval.intervals import orderings, pair_intervals, wilson_interval
+from img2cadseq.ray_session import ray_session
+from img2cadseq.pipeline.reconstructor import Reconstructor
+from img2cadseq.cad.deepcad_json import program_from_deepcad
 
 SETTINGS = ("image", "points", "unconditional")
 PAIR_KEYS = ("cd", "cd_squared", "hf", "seg_acc", "acc_err", "comp_err", "precision", "recall")
@@ -60,7 +67,6 @@ class Methods:
     """The full model and whichever baselines are trained, loaded once."""
 
     def __init__(self, run: Path, programs: dict, baselines, steps, log, guidance: float = 1.0, fit: int = 0):
-        from ..pipeline import Reconstructor
         self.full = Reconstructor(run, steps=steps, guidance_scale=guidance, snap=False)
         self.fit = fit
         self.missing = {}
@@ -114,7 +120,6 @@ class Methods:
         ranked = sampler.fit_ranked(cands, cloud, seed, k=self.fit)
         out["full_fit"] = {**_best_program(ranked), **_fit_note(ranked[:1], t0)}
         if "retrieval" in out:
-            from ..cad.deepcad_json import program_from_deepcad
             t0 = time.perf_counter()
             program = program_from_deepcad(json.loads(out["retrieval"]["program"]), name="retrieved")
             cand = sampler.evaluate(0, [], program, cloud, seed)
@@ -152,8 +157,8 @@ def _summarise_pairs(rows: list[dict], n_models: int) -> dict:
 def _pair_setting(setting: str, methods: Methods, ds: EvalData, rows: list[int], k: int, seed: int,
                   n_points: int, render_rows: int, render_size: int, log) -> tuple[dict, list]:
     """Predict for every held-out model, score on Ray; ({method: summary}, per-model records)."""
-    from .tasks import pair_metrics_limited
-    import ray
+    from img2cadseq.eval.tasks import pair_metrics_limited  # OCC: loaded only where it is needed
+    import ray  # Ray: loaded only where it is needed
     remote = ray.remote(num_cpus=1, max_retries=1)(pair_metrics_limited)
     pending, records = [], []
     t0 = time.time()
@@ -182,17 +187,14 @@ def _pair_setting(setting: str, methods: Methods, ds: EvalData, rows: list[int],
 
 
 def _clouds(items: list[tuple], n_points: int, cloud: bool = True) -> list[dict]:
-    from ..ray_session import run_chunks
-    from .tasks import cloud_chunk
+    from img2cadseq.eval.tasks import cloud_chunk  # OCC: loaded only where it is needed
     return run_chunks(cloud_chunk, items, 8, n_points, cloud)
 
 
 def _unconditional(methods: Methods, ds: EvalData, held_ids: list[str], run: Path, n_samples: int, seed: int,
                    repeats: int, truncation: float, log) -> tuple[dict, dict]:
     """({method: metrics}, {method: per-sample squared Chamfer to the nearest held-out shape})."""
-    from ..generation import sample_tokens
-    from ..runs import load_tokens
-    from .tasks import pairwise_chamfer_on_ray
+    from img2cadseq.eval.tasks import pairwise_chamfer_on_ray  # OCC: loaded only where it is needed
     ref = [r["cloud"] for r in _clouds([(ds.programs[m], seed + i) for i, m in enumerate(held_ids)],
                                        M.UNCONDITIONAL_POINTS) if r["valid"]]
     if not ref:
@@ -236,7 +238,6 @@ def add_intervals(metrics: dict, records: dict) -> None:
     """metrics["intervals"] (95% bootstrap interval of each method's mean, per pair
     setting), metrics["orderings"] (paired full - baseline differences and their verdicts)
     and each unconditional method's "ir_ci" (Wilson)."""
-    from .intervals import orderings, pair_intervals, wilson_interval
     metrics["intervals"] = {s: pair_intervals(rs, PAIR_KEYS) for s, rs in records.items()}
     metrics["orderings"] = orderings(records)
     for values in [metrics.get("unconditional"), *(b.get("unconditional") for b in metrics["baselines"].values())]:
@@ -251,8 +252,7 @@ def evaluate_run(run: str | Path, data: str | Path | None = None, settings=SETTI
                  fit: int = 0, log=print) -> dict:
     """Evaluate `run` (see the module docstring); writes OUT/metrics.json, OUT/per_model.json,
     OUT/report.md and the figures, and returns the metrics. OUT defaults to <run>/eval."""
-    from ..ray_session import ray_session
-    from .report import write_report
+    from img2cadseq.eval.report import write_report  # OCC: loaded only where it is needed
     run = Path(run)
     RunLayout(run).require_trained()
     data = Path(data) if data else run / "data"

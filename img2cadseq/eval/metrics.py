@@ -51,9 +51,10 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
-from ..cad import kernel
-from ..cad.errors import CADError
-from ..geometry.sampling import sample_surface
+from img2cadseq.cad import kernel
+from img2cadseq.cad.errors import CADError
+from img2cadseq.geometry.distance import as_cloud, chamfer_distance, nearest_distances, one_way_distance  # noqa: F401  (the metrics API)
+from img2cadseq.geometry.sampling import sample_surface
 
 # The factor each metric is multiplied by in the paper's tables. CD (Tab. 1 and the
 # ablation: "x10^2"), Acc/Comp Err (Tab. 2: "x10^3") and JSD (Tab. 3: "x10^2") are
@@ -93,16 +94,6 @@ def scaled(name: str, value: float) -> float:
 
 # --- point sets ------------------------------------------------------------------------
 
-def _cloud(x, name: str = "points") -> np.ndarray:
-    a = np.asarray(x, dtype=np.float64)
-    if a.ndim != 2 or a.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), not {a.shape}")
-    if not len(a):
-        raise ValueError(f"{name} is empty")
-    if not np.isfinite(a).all():
-        raise ValueError(f"{name} has non-finite coordinates")
-    return a
-
 
 def _labels(x, n: int, name: str) -> np.ndarray:
     lab = np.asarray(x).reshape(-1)
@@ -110,39 +101,6 @@ def _labels(x, n: int, name: str) -> np.ndarray:
         raise ValueError(f"{name} has {len(lab)} entries for {n} points")
     return lab
 
-
-def _tree(points, tree: cKDTree | None = None) -> cKDTree:
-    return tree if tree is not None else cKDTree(points)
-
-
-def nearest_distances(a, b, tree_b: cKDTree | None = None, workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """(distance, index) of each point of a to its nearest point of b (Euclidean)."""
-    a, b = _cloud(a, "a"), _cloud(b, "b")
-    return _tree(b, tree_b).query(a, k=1, workers=workers)
-
-
-def one_way_distance(a, b, squared: bool = False, tree_b: cKDTree | None = None, workers: int = 1) -> float:
-    """Mean over the points of a of the distance to the nearest point of b.
-
-    Not squared by default (the paper's Acc/Comp Err are "mean one-way distances");
-    `squared=True` averages squared distances (DeepCAD's one-way term).
-    """
-    d, _ = nearest_distances(a, b, tree_b, workers)
-    return float(np.mean(d * d if squared else d))
-
-
-def chamfer_distance(a, b, squared: bool = True, workers: int = 1) -> float:
-    """Symmetric Chamfer distance: one_way(a, b) + one_way(b, a), the SUM of the two
-    one-way means (as DeepCAD's `chamfer_dist` and the `dl.mean + dr.mean` of
-    DeepCAD/BrepGen's `_pairwise_CD`), not their average.
-
-    squared=True (default) averages squared Euclidean distances, DeepCAD's convention
-    and the one for MMD/COV. The paper's image-conditioned CD is "the average minimum
-    Euclidean distance", which reads as squared=False; its printed magnitude (1.21 x
-    10^-2 for a good reconstruction) fits unsquared distances too, so
-    `reconstruction_metrics` uses squared=False (a choice). Units: those of the points.
-    """
-    return one_way_distance(a, b, squared, workers=workers) + one_way_distance(b, a, squared, workers=workers)
 
 
 def accuracy_error(pred, gt, workers: int = 1) -> float:
@@ -165,7 +123,7 @@ def fit_unit_cube(points, center: str | None = "mean") -> np.ndarray:
     `normalize_pc`), center=None only divides (DeepCAD's, whose clouds come from
     already centred shapes), center="bbox" centres the bounding box (this project's
     `normalized_shape` convention)."""
-    p = _cloud(points)
+    p = as_cloud(points)
     if center == "mean":
         p = p - p.mean(axis=0)
     elif center == "bbox":
@@ -245,7 +203,7 @@ def segmentation_accuracy(pred_points, pred_labels, gt_points, gt_labels, worker
     neighbour), so a prediction is judged where it has geometry. Labels are any
     comparable values (here indices into `kernel.FACE_TYPES`).
     """
-    pred, gt = _cloud(pred_points, "pred_points"), _cloud(gt_points, "gt_points")
+    pred, gt = as_cloud(pred_points, "pred_points"), as_cloud(gt_points, "gt_points")
     pl = _labels(pred_labels, len(pred), "pred_labels")
     gl = _labels(gt_labels, len(gt), "gt_labels")
     _, idx = cKDTree(gt).query(pred, k=1, workers=workers)
@@ -308,7 +266,7 @@ def primitive_precision_recall(pred_points, pred_labels, gt_points, gt_labels, t
       of such predicted points, recall the share of ground-truth points with a
       same-label predicted point within threshold.
     """
-    pred, gt = _cloud(pred_points, "pred_points"), _cloud(gt_points, "gt_points")
+    pred, gt = as_cloud(pred_points, "pred_points"), as_cloud(gt_points, "gt_points")
     pl = _labels(pred_labels, len(pred), "pred_labels")
     gl = _labels(gt_labels, len(gt), "gt_labels")
     if threshold <= 0:
@@ -375,7 +333,7 @@ def reconstruction_metrics(pred_shape, gt_shape, n_points: int = IMAGE_POINTS, s
 # --- unconditional generation ----------------------------------------------------------
 
 def _clouds(clouds, name: str) -> list[np.ndarray]:
-    out = [_cloud(c, f"{name}[{i}]") for i, c in enumerate(clouds)]
+    out = [as_cloud(c, f"{name}[{i}]") for i, c in enumerate(clouds)]
     if not out:
         raise ValueError(f"{name} is empty")
     return out
@@ -462,7 +420,7 @@ def occupancy_histogram(clouds, resolution: int = JSD_RESOLUTION) -> np.ndarray:
     if resolution < 2:
         raise ValueError("resolution must be at least 2")
     if isinstance(clouds, np.ndarray) and clouds.ndim == 2:
-        pts = _cloud(clouds)  # one cloud
+        pts = as_cloud(clouds)  # one cloud
     else:
         pts = np.concatenate(_clouds(clouds, "clouds"))  # (S, N, 3) array or list of clouds
     spacing = 2.0 / (resolution - 1)
@@ -550,7 +508,7 @@ def geometry_key(points_or_shape, digits: int = 3, bits: int = 6) -> Hashable:
       shape sampled with the same seed), not for independent random samples.
     """
     if isinstance(points_or_shape, np.ndarray):
-        p = _cloud(points_or_shape)
+        p = as_cloud(points_or_shape)
         r = 2 ** bits
         idx = np.clip(np.floor((p + 1.0) / 2.0 * r), 0, r - 1).astype(np.int64)
         return frozenset(((idx[:, 0] * r + idx[:, 1]) * r + idx[:, 2]).tolist())

@@ -7,8 +7,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .baselines import BASELINES, PAPER_NAMES
-from .metrics import PAPER_SCALE
+from img2cadseq.eval.baselines import BASELINES, PAPER_NAMES
+from img2cadseq.eval.metrics import PAPER_SCALE
+from img2cadseq.eval.intervals import LEVEL, RESAMPLES
+from img2cadseq.cad.synth import family_of
+from PIL import Image
+from img2cadseq.geometry.sheets import example_sheet
+import matplotlib
+import matplotlib.pyplot as plt
 
 # (key in metrics.json, key in PAPER_SCALE, column title, better)
 COLUMNS = {
@@ -135,7 +141,6 @@ def _verdict_text(o: dict) -> str:
 
 def intervals_section(metrics: dict) -> list[str]:
     """95% bootstrap intervals per method, the paired orderings, and the unconditional goals."""
-    from .intervals import LEVEL, RESAMPLES
     lines = []
     intervals = metrics.get("intervals") or {}
     for setting, per_method in intervals.items():
@@ -189,7 +194,6 @@ FAMILY_METRICS = {"image": ("cd", "seg_acc"), "points": ("cd", "acc_err", "comp_
 def family_section(records: dict) -> list[str]:
     """Per generated-part family, each method's mean of the main metrics (models whose id
     is not a generated part's are left out; nothing when none is)."""
-    from ..cad.synth import family_of
     lines = []
     for setting, keys in FAMILY_METRICS.items():
         table: dict = {}
@@ -224,8 +228,6 @@ def _scaled(values: dict, key: str):
 
 def grid_figure(records: list[dict], path: Path, size: int) -> bool:
     """Rows of input | each method's reconstruction (with its CD) | ground truth."""
-    from PIL import Image
-    from ..heldout import example_sheet
     by_model: dict[str, dict] = {}
     for r in records:
         if r.get("input_image") is not None:  # the first models of the run carry renders
@@ -257,9 +259,7 @@ def grid_figure(records: list[dict], path: Path, size: int) -> bool:
 def distributions_figure(records: dict, nearest: dict, path: Path) -> bool:
     """Box plots of the per-model metrics per method, and the unconditional samples'
     distance to their nearest held-out shape."""
-    import matplotlib
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     panels = []
     for setting, key, title in (("image", "cd", "image: CD x10^2"), ("image", "seg_acc", "image: Seg Acc %"),
                                 ("points", "acc_err", "points: Acc Err x10^3"),

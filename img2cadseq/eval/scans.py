@@ -20,10 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import ConfigError
-from ..data.splits import NAMED_SPLITS
-from . import metrics as M
-from .intervals import bootstrap_mean_ci, paired_difference, wilson_interval
+from img2cadseq.config import ConfigError
+from img2cadseq.data.splits import NAMED_SPLITS
+from img2cadseq.eval import metrics as M
+from img2cadseq.eval.intervals import bootstrap_mean_ci, paired_difference, wilson_interval
+import trimesh
+from img2cadseq.geometry.scan import load_scan
 
 METHODS = ("full", "full_fit")
 
@@ -38,7 +40,6 @@ def heldout_meshes(folder: Path, split: str = "cadprompt") -> list[Path]:
 
 def mesh_points(path: Path, n: int, seed: int) -> np.ndarray:
     """(n, 3) area-uniform points of a mesh, normalised as `metrics.surface_points` does."""
-    import trimesh
     mesh = trimesh.load(path, force="mesh")
     pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
     lo, hi = pts.min(0), pts.max(0)
@@ -47,7 +48,7 @@ def mesh_points(path: Path, n: int, seed: int) -> np.ndarray:
 
 def _score(cand, truth: np.ndarray, seed: int, tmp: Path) -> dict:
     """valid (a STEP written and read back valid) and the CD of the best candidate."""
-    from ..cad import kernel
+    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     if cand is None:
         return {"valid": False}
     shape = cand.solid()
@@ -61,7 +62,6 @@ def _score(cand, truth: np.ndarray, seed: int, tmp: Path) -> dict:
 
 def reconstruct_scan(rec, path: Path, k: int, fit: int, seed: int, tmp: Path) -> dict:
     """One mesh -> {"id", "scan" (its summary), "full": {...}, "full_fit": {...}, seconds}."""
-    from ..geometry.scan import load_scan
     row = {"id": path.stem}
     t0 = time.perf_counter()
     try:

@@ -17,8 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..isolated import failure_reason, process_worker
-from . import metrics as M
+from img2cadseq.isolated import failure_reason, process_worker
+from img2cadseq.eval import metrics as M
+from img2cadseq.cad.deepcad_json import program_from_deepcad
+from img2cadseq.cad.errors import CADError
+from img2cadseq.pipeline.compile_check import render_shape
 
 # one model's compile(s), points, metrics and renders; the slowest measured take a few seconds
 MODEL_TIMEOUT_S = 60.0
@@ -37,9 +40,7 @@ def _plain(program):
 
 def _compile(program):
     """program -> (shape, None), or (None, reason)."""
-    from ..cad import kernel
-    from ..cad.deepcad_json import program_from_deepcad
-    from ..cad.errors import CADError
+    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     if program is None:
         return None, "no prediction"
     if isinstance(program, Exception):
@@ -55,7 +56,6 @@ def _compile(program):
 
 
 def _render(shape, size: int):
-    from ..compile_check import render_shape
     try:
         return render_shape(shape, size)
     except Exception:  # a figure tile, never a reason to lose the metrics
@@ -123,7 +123,7 @@ def cloud_chunk(items: list[tuple], n_points: int, cloud: bool) -> list[dict]:
 
 def pairwise_chamfer_on_ray(gen: list[np.ndarray], ref: list[np.ndarray], rows_per_task: int = 32) -> np.ndarray:
     """`metrics.pairwise_chamfer(gen, ref)` (squared), its rows split over Ray tasks."""
-    import ray
+    import ray  # Ray: loaded only where it is needed
     if not gen or not ref:
         raise ValueError("pairwise Chamfer of an empty set")
     ref_ref = ray.put(ref)

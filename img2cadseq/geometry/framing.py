@@ -20,6 +20,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy import ndimage
+from PIL import Image
 
 FILL = 0.8              # the part's bounding box, longer side, as a share of the crop's side
 _BAND = 0.03            # the border band that models the background, as a share of the side
@@ -114,7 +116,6 @@ def _background_model(image: np.ndarray, band: int) -> tuple[np.ndarray, np.ndar
 def _pixel_features(image: np.ndarray, background: np.ndarray, window: int) -> np.ndarray:
     """(H, W, 4): each pixel's colour less the background plane, and the grey-level spread,
     both over a window x window neighbourhood."""
-    from scipy import ndimage
     x = image.astype(np.float64)
     residual = np.stack([ndimage.uniform_filter(x[..., c] - background[..., c], window) for c in range(3)], -1)
     grey = x.mean(-1)
@@ -134,7 +135,6 @@ def foreground_mask(image: np.ndarray) -> tuple[np.ndarray, str | None]:
     and 99.9th percentiles). A flat background's model is floored at a few grey levels,
     a textured one's is as wide as its texture, so smooth grey parts stand out of both.
     """
-    from scipy import ndimage
     H, W, _ = image.shape
     side = min(H, W)
     band = max(2, int(round(_BAND * side)))
@@ -191,7 +191,6 @@ def border_colour(image: np.ndarray) -> tuple[int, int, int]:
 def resize_square(image: np.ndarray, size: int) -> np.ndarray:
     """(H, W, 3) uint8 -> (size, size, 3) uint8: padded to a square with its
     `border_colour` (when it is not one), then resized (Lanczos)."""
-    from PIL import Image
     image = np.asarray(image, np.uint8)
     H, W, _ = image.shape
     if H != W:

@@ -15,9 +15,10 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
+import trimesh
 
 if TYPE_CHECKING:  # render imports VTK; the shard readers import this module for N_LAYERS
-    from .render import Camera
+    from img2cadseq.geometry.render import Camera
 
 N_LAYERS = 2  # front and back
 
@@ -43,7 +44,6 @@ def matrix_rays(intrinsics: np.ndarray, extrinsics: np.ndarray, image_size: int,
 
 
 def _intersector(vertices: np.ndarray, triangles: np.ndarray):
-    import trimesh
     mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(triangles, np.int64), process=False)
     return mesh.ray
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..cad.kernel import FACE_TYPES, Tessellation
+from img2cadseq.cad.kernel import FACE_TYPES, Tessellation
 
 PRIMITIVE_INDEX = {name: i for i, name in enumerate(FACE_TYPES)}
 

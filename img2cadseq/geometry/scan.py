@@ -37,7 +37,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import ConfigError, InputError
+from img2cadseq.config import ConfigError, InputError
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off")
 UNITS_MM = {"mm": 1.0, "m": 1000.0, "in": 25.4}
@@ -294,7 +297,7 @@ def load_mesh(path: Path, header: Header, max_triangles: int):
     STL and PLY go through pymeshlab's readers. OBJ and OFF are read here: pymeshlab's
     readers keep their out-of-range face indices (its filters then crash the process, or
     the reader itself does) and renumber the faces after a vertex they cannot read."""
-    import pymeshlab
+    import pymeshlab  # pymeshlab: loaded only where it is needed
     if header.kind in ("OBJ", "OFF"):
         vertices, faces, short = (read_obj if header.kind == "OBJ" else read_off)(path)
         check_arrays(path, vertices, faces, header.kind, max_triangles)
@@ -428,8 +431,6 @@ def _counts(ms) -> tuple[int, int]:
 def component_count(faces: np.ndarray, n_vertices: int) -> int:
     """Connected components of the faces (vertices joined by an edge), unreferenced
     vertices left out."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
     if not len(faces):
         return 0
     a = np.concatenate([faces[:, 0], faces[:, 1]])
@@ -441,7 +442,7 @@ def component_count(faces: np.ndarray, n_vertices: int) -> int:
 
 def clean(ms, small_component: float) -> dict:
     """Run the cleaning filters on the current mesh; what they removed."""
-    import pymeshlab
+    import pymeshlab  # pymeshlab: loaded only where it is needed
 
     def removed(filter_name: str, **params) -> tuple[int, int]:
         before = _counts(ms)
@@ -504,7 +505,6 @@ def dart_throw(points: np.ndarray, radius: float) -> np.ndarray:
     """Indices of the points that dart throwing in index order keeps: each point unless an
     earlier kept one is closer than `radius`. Computed in rounds (a point is decided once
     every earlier neighbour is), which gives the same set as the one-by-one loop."""
-    from scipy.spatial import cKDTree
     pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")   # i < j
     state = np.zeros(len(points), np.int8)                               # 0 open, 1 kept, -1 dropped
     while len(pairs):

@@ -5,11 +5,13 @@ the condition bank and the retrieval baseline).
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 
-from .contrastive import (CADSequenceEncoder, ContrastiveConfig, LearnableTemperature, gather_rows, info_nce,
-                          retrieval_accuracy)
-from .uadgcnn import UADGCNN, UADGCNNConfig, importance_loss, importance_target
+from img2cadseq.plainfile import load_export
+from img2cadseq.models.contrastive import (CADSequenceEncoder, ContrastiveConfig, LearnableTemperature, gather_rows, info_nce, retrieval_accuracy)
+from img2cadseq.models.uadgcnn import UADGCNN, UADGCNNConfig, importance_loss, importance_target
 
 
 def bootstrap_indices(batch: int, n_points: int, n: int, device, generator=None) -> torch.Tensor:
@@ -69,3 +71,11 @@ def embed_points(model: AlignmentModel, clouds: torch.Tensor, generator=None) ->
 def embed_cloud(model: AlignmentModel, clouds: torch.Tensor, generator=None) -> torch.Tensor:
     """(B, N, 3) clouds -> z_P (B, D): bootstrap, importance, resample, encode."""
     return embed_points(model, clouds, generator)[0]["z"]
+
+
+def load_alignment(path: str | Path):
+    """(AlignmentModel in eval mode, the exported dict without weights) from <run>/align/model.pt."""
+    state = load_export(Path(path), "align", "alignment model (train it with jobs/train_align.py)")
+    model = AlignmentModel(UADGCNNConfig(**state["point_config"]), ContrastiveConfig(**state["sequence_config"]))
+    model.load_state_dict(state.pop("state_dict"))
+    return model.eval(), state

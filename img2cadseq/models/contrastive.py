@@ -31,7 +31,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from .blocks import MLP, SelfAttention, init_weights
+from img2cadseq.models.blocks import MLP, SelfAttention, init_weights
+import torch.distributed as dist
 
 
 @dataclass
@@ -186,7 +187,6 @@ class _GatherRows(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: torch.Tensor) -> torch.Tensor:
-        import torch.distributed as dist
         ctx.world, ctx.rank, ctx.n = dist.get_world_size(), dist.get_rank(), x.shape[0]
         parts = [torch.empty_like(x) for _ in range(ctx.world)]
         dist.all_gather(parts, x.contiguous())
@@ -201,7 +201,6 @@ def gather_rows(x: torch.Tensor) -> torch.Tensor:
     """x (B, D) on each of W DDP ranks -> (W*B, D), rank order, gradients to the own rows
     (see `_GatherRows`); x itself outside a process group of more than one rank. Every
     rank must hold the same B (DistributedSampler gives each rank equal shares)."""
-    import torch.distributed as dist
     if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
         return x
     return _GatherRows.apply(x)

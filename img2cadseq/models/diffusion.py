@@ -31,11 +31,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from .blocks import MLP, CrossAttention, SelfAttention, init_weights
+from img2cadseq.plainfile import load_export
+from img2cadseq.models.blocks import MLP, CrossAttention, SelfAttention, init_weights
 
 # log(0) is clamped to this: exp(-70) ~ 4e-31 is still a normal float32, and differences
 # of clamped logs stay far from overflow, so KLs and logsumexps never produce inf/NaN.
@@ -445,3 +447,11 @@ class VQDiffusion(nn.Module):
             log_p = truncate_log_probs(log_p, truncation)
             x = self.schedule.step(log_p, t, s, x, generator)
         return x
+
+
+def load_diffusion(path: str | Path):
+    """(VQDiffusion in eval mode, the exported dict without weights) from a model.pt."""
+    state = load_export(Path(path), "diffusion", "diffusion model (train it with jobs/train_diffusion.py)")
+    model = VQDiffusion(DiffusionConfig(**state["config"]))
+    model.load_state_dict(state.pop("state_dict"))
+    return model.eval(), state

@@ -49,11 +49,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..geometry.framing import Framing, frame_image, resize_square, to_tensor
-from ..geometry.raycast import N_LAYERS
-from ..runs import save_plain
-from .blocks import MLP, CrossAttention, SelfAttention, init_weights
-from .point_ops import chamfer_distance, farthest_point_sample
+from img2cadseq.geometry.framing import Framing, frame_image, resize_square, to_tensor
+from img2cadseq.geometry.raycast import N_LAYERS
+from img2cadseq.plainfile import save_plain
+from img2cadseq.models.blocks import MLP, CrossAttention, SelfAttention, init_weights
+from img2cadseq.models.point_ops import chamfer_distance, farthest_point_sample
 
 # images in [0, 1] are mapped to roughly [-2, 2]: (x - 0.5) / 0.25
 PIXEL_MEAN = 0.5
@@ -473,7 +473,7 @@ def add_lora(model: ImageToPoints, lora: LoRAConfig) -> ImageToPoints:
         linears = sorted({n.rpartition(".")[2] for n, m in model.backbone.named_modules() if isinstance(m, nn.Linear)})
         raise ValueError(f"no backbone module matches LoRA target_modules {sorted(targets)}; "
                          f"the backbone's Linear names are {linears}")
-    import peft
+    import peft  # peft: loaded only where it is needed
     peft_cfg = peft.LoraConfig(r=lora.r, lora_alpha=lora.alpha, lora_dropout=lora.dropout,
                                target_modules=list(lora.target_modules))
     try:

@@ -36,8 +36,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from ..encoding.flat import check_encoding
-from ..encoding.hierarchy import CC_DIM, EB_DIM, SP_DIM
+from img2cadseq.encoding.flat import check_encoding
+from img2cadseq.encoding.hierarchy import CC_DIM, EB_DIM, SP_DIM
 
 
 def spec_key(level: str, encoding: str) -> str:

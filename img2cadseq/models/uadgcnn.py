@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .point_ops import gather_neighbours, knn
+from img2cadseq.models.point_ops import gather_neighbours, knn
 
 
 @dataclass

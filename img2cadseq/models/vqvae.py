@@ -25,13 +25,12 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .levels import CC_ARC_CLASS, CC_EOS_CLASS, LEVELS, FeatureCodec
-from .quantizer import QuantizerConfig, VectorQuantizer
+from img2cadseq.models.levels import CC_ARC_CLASS, CC_EOS_CLASS, LEVELS, FeatureCodec
+from img2cadseq.models.quantizer import QuantizerConfig, VectorQuantizer
 
 
 @dataclass

@@ -27,15 +27,17 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from ..config import ConfigError
-from ..data.datasets import PointDataset
-from ..models.alignment import AlignmentModel, embed_cloud
-from ..models.contrastive import ContrastiveConfig, retrieval_accuracy
-from ..models.uadgcnn import UADGCNNConfig
-from ..runs import RunLayout, load_tokens, save_plain
-from .common import StageLog, fit_module, fit_stage, unwrap, worker_setup
-from .config import AlignStageConfig
-from .tokens_stage import encode_tokens
+from img2cadseq.config import ConfigError
+from img2cadseq.data.datasets import PointDataset
+from img2cadseq.models.alignment import AlignmentModel, embed_cloud
+from img2cadseq.models.contrastive import ContrastiveConfig, retrieval_accuracy
+from img2cadseq.models.uadgcnn import UADGCNNConfig
+from img2cadseq.runs.layout import RunLayout
+from img2cadseq.runs.stages import load_tokens
+from img2cadseq.plainfile import save_plain
+from img2cadseq.train.common import StageLog, fit_module, fit_stage, unwrap, worker_setup
+from img2cadseq.train.config import AlignStageConfig
+from img2cadseq.train.tokens_stage import encode_tokens
 
 
 class PointTokenDataset(Dataset):
@@ -68,7 +70,7 @@ def _model(config: dict) -> AlignmentModel:
 
 
 def train_loop_per_worker(config: dict) -> None:
-    import ray.train.torch
+    import ray.train.torch  # Ray: loaded only where it is needed
     rank, world, device = worker_setup(config)
     log = StageLog(config["stage_dir"], rank == 0)
     sched = config["schedule"]
@@ -174,4 +176,4 @@ def train_alignment(cfg: AlignStageConfig, log=print, callbacks=()) -> dict:
 
 
 # the bank is built on Ray Data in its own module; kept importable from here
-from .condition_bank import build_condition_bank  # noqa: E402,F401
+from img2cadseq.train.condition_bank import build_condition_bank  # noqa: E402,F401

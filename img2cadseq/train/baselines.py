@@ -11,9 +11,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..config import ConfigError
-from ..models.image2points import image_batch, image_features, prepare_image
-from ..runs import IMAGE_FEATURES, RunLayout, load_image2points
+from img2cadseq.config import ConfigError
+from img2cadseq.models.image2points import image_batch, image_features, prepare_image
+from img2cadseq.runs.layout import IMAGE_FEATURES, RunLayout
+from img2cadseq.runs.stages import load_image2points
+from img2cadseq.data.datasets import ImagePointDataset
+from img2cadseq.train.config import apply_overrides, diffusion_profile
+from img2cadseq.train.diffusion_stage import train_diffusion
+from img2cadseq.train.config import vqvae_profile
+from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
+from img2cadseq.train.vqvae_stage import train_vqvae
 
 TRAINED_BASELINES = ("flat_codebook", "no_bridge")
 
@@ -41,7 +48,6 @@ def build_image_feature_bank(run: str | Path, data: str | Path, out: str | Path,
     """Like `align_stage.build_condition_bank`, with the ViT features of every rendered
     view of every model with tokens instead of point embeddings: out (ids, splits,
     z (n, V, C), sources ["view0", ...], condition "image_features")."""
-    from ..data.datasets import ImagePointDataset
     run = Path(run)
     i2p = load_image2points(run)
     with np.load(RunLayout(run).tokens_npz) as z:
@@ -77,8 +83,6 @@ def build_image_feature_bank(run: str | Path, data: str | Path, out: str | Path,
 
 
 def train_no_bridge(run: Path, data: Path, profile: str, max_steps, log=print) -> dict:
-    from .config import apply_overrides, diffusion_profile
-    from .diffusion_stage import train_diffusion
     folder = _baseline_dir(run, "no_bridge")
     folder.mkdir(parents=True, exist_ok=True)
     for name in ("tokens", "vqvae"):
@@ -89,10 +93,6 @@ def train_no_bridge(run: Path, data: Path, profile: str, max_steps, log=print) -
 
 
 def train_flat_codebook(run: Path, data: Path, profile: str, max_steps, log=print) -> dict:
-    from .config import apply_overrides, diffusion_profile, vqvae_profile
-    from .diffusion_stage import train_diffusion
-    from .tokens_stage import encode_tokens, evaluate_autoencoding
-    from .vqvae_stage import train_vqvae
     folder = _baseline_dir(run, "flat_codebook")
     folder.mkdir(parents=True, exist_ok=True)
     for name in ("align", "image2points", "image2points_base"):

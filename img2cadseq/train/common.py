@@ -23,8 +23,13 @@ from pathlib import Path
 
 import torch
 
-from ..config import ConfigError
-from ..runs import load_plain
+from img2cadseq.config import ConfigError
+from img2cadseq.plainfile import load_plain
+import socket
+import posixpath
+import pyarrow.fs
+import hashlib
+from img2cadseq.ray_session import ray_session
 
 
 def lr_factor(step: int, warmup: int, total: int) -> float:
@@ -94,9 +99,8 @@ class StageLog:
 def write_worker_pid(stage_dir: str | Path, rank: int) -> None:
     """workers/rank<N>.pid (the pid alone) and workers/rank<N>.json: pid, host and Ray node
     id of this attempt's worker of rank N (which machine a rank runs on, in a multi-node run)."""
-    import socket
 
-    import ray
+    import ray  # Ray: loaded only where it is needed
     d = Path(stage_dir) / "workers"
     d.mkdir(parents=True, exist_ok=True)
     (d / f"rank{rank}.pid").write_text(str(os.getpid()))
@@ -110,7 +114,7 @@ def write_worker_pid(stage_dir: str | Path, rank: int) -> None:
 def report(metrics: dict, state: dict | None, rank: int) -> None:
     """ray.train.report on every worker (it is a barrier); rank 0 attaches `state` as a
     checkpoint (state.pt) when one is given."""
-    import ray.train
+    import ray.train  # Ray: loaded only where it is needed
     if state is not None and rank == 0:
         with tempfile.TemporaryDirectory() as tmp:
             torch.save(state, os.path.join(tmp, "state.pt"))
@@ -126,7 +130,7 @@ def resume_state(log: "StageLog | None" = None) -> dict | None:
     object: loading is weights_only=True) is skipped for the newest older one kept beside
     it in the run's storage (CheckpointConfig keeps two); `log` records the skip.
     """
-    import ray.train
+    import ray.train  # Ray: loaded only where it is needed
     ckpt = ray.train.get_checkpoint()
     if ckpt is None:
         return None
@@ -136,10 +140,8 @@ def resume_state(log: "StageLog | None" = None) -> dict | None:
 def older_checkpoints(ckpt) -> list:
     """The checkpoint_* folders beside `ckpt` in its storage (local or remote), newest
     first; Ray Train names them by time, so names sort by age."""
-    import posixpath
 
-    import pyarrow.fs
-    from ray.train import Checkpoint
+    from ray.train import Checkpoint  # Ray: loaded only where it is needed
     parent, name = posixpath.split(ckpt.path.rstrip("/"))
     infos = ckpt.filesystem.get_file_info(pyarrow.fs.FileSelector(parent))
     older = sorted((i.path for i in infos if i.type == pyarrow.fs.FileType.Directory
@@ -181,9 +183,9 @@ def run_trainer(loop, loop_config: dict, stage_dir: Path, resources, name: str =
     Returns the Ray Train Result; raises RuntimeError with the workers' error when the
     run failed after its restarts.
     """
-    import ray
-    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
-    from ray.train.torch import TorchTrainer
+    import ray  # Ray: loaded only where it is needed
+    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig  # Ray: loaded only where it is needed
+    from ray.train.torch import TorchTrainer  # Ray: loaded only where it is needed
     check_fits(ray.cluster_resources(), resources)
     stage_dir.mkdir(parents=True, exist_ok=True)
     trainer = TorchTrainer(
@@ -211,7 +213,6 @@ def train_storage(stage_dir: Path, root: str = "") -> str:
     path keeps two runs of one name apart (a shared name would silently resume the other
     run's checkpoints) and stays the same for a rerun, which then resumes.
     """
-    import hashlib
     stage_dir = Path(stage_dir).resolve()
     root = root or os.environ.get(STORAGE_ENV, "")
     if not root:
@@ -228,7 +229,6 @@ def fit_stage(loop, loop_config: dict, stage_dir: Path, resources, name: str = "
     """Run a stage's train loop in its own Ray session (dashboard on: Ray Train's State API
     wants it; inside a running one, such as a sweep's trial, in that one); returns (the last
     checkpoint's state, the Ray Train Result)."""
-    from ..ray_session import ray_session
     with ray_session(dashboard=True):
         result = run_trainer(loop, loop_config, stage_dir, resources, name, callbacks)
     return result_state(result), result
@@ -256,8 +256,8 @@ def result_state(result) -> dict:
 def worker_setup(config: dict) -> tuple[int, int, torch.device]:
     """(rank, world size, device) of this Ray Train worker; seeds torch per rank and
     records the worker's pid; threads follow the worker's CPU share."""
-    import ray.train
-    import ray.train.torch
+    import ray.train  # Ray: loaded only where it is needed
+    import ray.train.torch  # Ray: loaded only where it is needed
     ctx = ray.train.get_context()
     rank, world = ctx.get_world_rank(), ctx.get_world_size()
     torch.manual_seed(config["schedule"]["seed"] + 1000 * rank)
@@ -342,7 +342,7 @@ def fit_module(config: dict, module: torch.nn.Module, loader, loss_fn, *, rank: 
     extra_state() -> more entries for the checkpoint; after_step(net, step, total) -> extra
     metrics for the step's row and report.
     """
-    import ray.train.torch
+    import ray.train.torch  # Ray: loaded only where it is needed
     sched = config["schedule"]
     total = loader_total_steps(loader, sched)
     state = resume_state(log)

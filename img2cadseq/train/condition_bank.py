@@ -50,13 +50,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..atomic import replacing
-from ..config import ConfigError
-from ..data.datasets import PreparedDataset
-from ..models.alignment import AlignmentModel, embed_cloud
-from ..models.image2points import predict_images
-from ..runs import RunLayout, load_alignment
-from .config import BankResources
+from img2cadseq.atomic import replacing
+from img2cadseq.config import ConfigError
+from img2cadseq.data.datasets import PreparedDataset
+from img2cadseq.models.alignment import AlignmentModel, embed_cloud
+from img2cadseq.models.image2points import predict_images
+from img2cadseq.runs.layout import RunLayout
+from img2cadseq.models.alignment import load_alignment
+from img2cadseq.train.config import BankResources
+from img2cadseq.ray_session import ray_session
+from img2cadseq.runs.stages import load_image2points
 
 BATCH_RETRIES = 2  # reruns of a batch whose actor died
 
@@ -122,7 +125,6 @@ class BankEmbedder:
     """
 
     def __init__(self, run: str, data: str, draws: int, n_views: int, seed: int, threads: int = 1):
-        from ..runs import load_image2points
         torch.set_num_threads(threads)
         self.model, _ = load_alignment(RunLayout(run).align_model)
         self.i2p = load_image2points(run, required=False) if n_views else None
@@ -168,10 +170,9 @@ def _no_progress_bars(context):
 def _embed_on_ray(run: Path, data: Path, rows: list[int], draws: int, n_views: int, dim: int, seed: int,
                   res: BankResources, log) -> tuple[np.ndarray, dict[int, str]]:
     """z (len(rows), draws + n_views, dim) in the order of `rows`, and {position: error}."""
-    import ray
-    from ray.data import ActorPoolStrategy, DataContext
+    import ray  # Ray: loaded only where it is needed
+    from ray.data import ActorPoolStrategy, DataContext  # Ray: loaded only where it is needed
 
-    from ..ray_session import ray_session
     n = len(rows)
     blocks = -(-n // res.batch)
     z = np.zeros((n, draws + n_views, dim), np.float32)

@@ -25,13 +25,15 @@ import dataclasses
 import typing
 from dataclasses import dataclass, field
 
-from ..config import ConfigError, checked_value, from_dict
-from ..data.augment import AugmentConfig
-from ..models.contrastive import ContrastiveConfig
-from ..models.diffusion import DiffusionConfig
-from ..models.image2points import ImageToPointsConfig, LoRAConfig
-from ..models.uadgcnn import UADGCNNConfig
-from ..models.vqvae import VQVAEConfig
+from img2cadseq.config import ConfigError, checked_value, from_dict
+from img2cadseq.data.augment import AugmentConfig
+from img2cadseq.models.contrastive import ContrastiveConfig
+from img2cadseq.models.diffusion import DiffusionConfig
+from img2cadseq.models.image2points import ImageToPointsConfig, LoRAConfig
+from img2cadseq.models.uadgcnn import UADGCNNConfig
+from img2cadseq.models.vqvae import VQVAEConfig
+from img2cadseq.encoding.flat import check_encoding
+from img2cadseq.models.residual_codebooks import BASES
 
 
 @dataclass
@@ -118,11 +120,9 @@ class VQVAEStageConfig:
     residual_base: str = "decoder"  # what the stages refine: "decoder" (y - ŷ) or "values" (y)
 
     def __post_init__(self):
-        from ..encoding.flat import check_encoding
         check_encoding(self.encoding)
         if self.residual_stages < 0 or (self.residual_stages and self.residual_size < 2):
             raise ConfigError("residual_stages must be >= 0 and residual_size >= 2")
-        from ..models.residual_codebooks import BASES
         if self.residual_base not in BASES:
             raise ConfigError(f"residual_base must be one of {', '.join(BASES)}, got {self.residual_base!r}")
 

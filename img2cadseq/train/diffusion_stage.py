@@ -21,12 +21,14 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, TensorDataset
 
-from ..config import ConfigError
-from ..models.diffusion import DiffusionConfig, VQDiffusion
-from .common import StageLog, fit_module, fit_stage, worker_setup
-from .config import DiffusionStageConfig
-from ..runs import RunLayout, load_plain, load_tokens, save_plain
-from .tokens_stage import encode_tokens
+from img2cadseq.config import ConfigError
+from img2cadseq.models.diffusion import DiffusionConfig, VQDiffusion
+from img2cadseq.train.common import StageLog, fit_module, fit_stage, worker_setup
+from img2cadseq.train.config import DiffusionStageConfig
+from img2cadseq.runs.layout import RunLayout
+from img2cadseq.plainfile import load_plain, save_plain
+from img2cadseq.runs.stages import load_tokens
+from img2cadseq.train.tokens_stage import encode_tokens
 
 
 class DiffusionLoss(torch.nn.Module):
@@ -42,7 +44,7 @@ class DiffusionLoss(torch.nn.Module):
 
 
 def train_loop_per_worker(config: dict) -> None:
-    import ray.train.torch
+    import ray.train.torch  # Ray: loaded only where it is needed
     rank, world, device = worker_setup(config)
     log = StageLog(config["stage_dir"], rank == 0)
     sched = config["schedule"]

@@ -27,15 +27,14 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
-from ..config import ConfigError
-from ..data.augment import AugmentConfig
-from ..data.datasets import DenseViewDataset, ImagePointDataset
-from ..models.image2points import (ImageToPoints, ImageToPointsConfig, LoRAConfig, dense_loss, load_base_for_finetune,
-                                   load_checkpoint, point_loss, save_checkpoint, trainable_parameter_names)
-from ..models.point_ops import chamfer_distance
-from ..runs import RunLayout
-from .common import StageLog, fit_module, fit_stage, worker_setup
-from .config import ImageToPointsStageConfig
+from img2cadseq.config import ConfigError
+from img2cadseq.data.augment import AugmentConfig
+from img2cadseq.data.datasets import DenseViewDataset, ImagePointDataset
+from img2cadseq.models.image2points import (ImageToPoints, ImageToPointsConfig, LoRAConfig, dense_loss, load_base_for_finetune, load_checkpoint, point_loss, save_checkpoint, trainable_parameter_names)
+from img2cadseq.models.point_ops import chamfer_distance
+from img2cadseq.runs.layout import RunLayout
+from img2cadseq.train.common import StageLog, fit_module, fit_stage, worker_setup
+from img2cadseq.train.config import ImageToPointsStageConfig
 
 
 def subsample(points: torch.Tensor, n: int) -> torch.Tensor:
@@ -67,7 +66,7 @@ def _collate(decoder: str):
 
 
 def train_loop_per_worker(config: dict) -> None:
-    import ray.train.torch
+    import ray.train.torch  # Ray: loaded only where it is needed
     rank, world, device = worker_setup(config)
     log = StageLog(config["stage_dir"], rank == 0)
     sched = config["schedule"]

@@ -15,12 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data.datasets import load_program_features
-from ..encoding.tokens import HierarchicalTokenizer, assemble, parse
-from ..ray_session import ray_session
-from ..compile_check import check_programs
-from ..runs import RunLayout, load_plain
-from .vqvae_stage import heldout_split
+from img2cadseq.data.datasets import load_program_features
+from img2cadseq.models.tokenizer import HierarchicalTokenizer
+from img2cadseq.encoding.tokens import assemble, parse
+from img2cadseq.ray_session import ray_session
+from img2cadseq.pipeline.compile_check import check_programs
+from img2cadseq.runs.layout import RunLayout
+from img2cadseq.plainfile import load_plain
+from img2cadseq.train.vqvae_stage import heldout_split
 
 
 def encode_tokens(run: str | Path, data: str | Path, log=print) -> dict:

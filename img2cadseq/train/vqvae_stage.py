@@ -18,16 +18,17 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
-from ..config import ConfigError
-from ..data.datasets import load_program_features
-from ..data.level_datasets import LevelDataset, collate_level, fit_codec, level_sequences
-from ..encoding.fidelity import accuracy_by_stages, fit_residuals
-from ..models.levels import FeatureCodec
-from ..models.vqvae import LevelVQVAE, VQVAEConfig, export_state, reconstruction_counts, vqvae_loss
-from ..runs import RunLayout, load_plain, save_plain
-from .common import (StageLog, fit_stage, global_batch, loader_total_steps, optimise, resume_state, unwrap,
-                     worker_setup)
-from .config import VQVAEStageConfig
+from img2cadseq.config import ConfigError
+from img2cadseq.data.datasets import load_program_features
+from img2cadseq.models.level_sequences import LevelDataset, collate_level, fit_codec, level_sequences
+from img2cadseq.models.fidelity import accuracy_by_stages, fit_residuals
+from img2cadseq.models.levels import FeatureCodec
+from img2cadseq.models.vqvae import LevelVQVAE, VQVAEConfig, export_state, reconstruction_counts, vqvae_loss
+from img2cadseq.runs.layout import RunLayout
+from img2cadseq.plainfile import load_plain, save_plain
+from img2cadseq.train.common import (StageLog, fit_stage, global_batch, loader_total_steps, optimise, resume_state, unwrap, worker_setup)
+from img2cadseq.train.config import VQVAEStageConfig
+from img2cadseq.models.vqvae import load_state
 
 
 def _to(batch: dict, device) -> dict:
@@ -58,7 +59,7 @@ def train_loop_per_worker(config: dict) -> None:
 
 def _train_level(level_config: dict, config: dict, current: dict | None, done: dict, rank: int, world: int,
                  device) -> dict:
-    import ray.train.torch
+    import ray.train.torch  # Ray: loaded only where it is needed
     sched = config["schedule"]
     model_cfg = VQVAEConfig(**level_config["model"])
     log = StageLog(Path(config["stage_dir"]) / model_cfg.level, rank == 0)
@@ -223,7 +224,6 @@ def export_level(model: LevelVQVAE, codec: FeatureCodec, cfg: VQVAEStageConfig, 
 def refit_residuals(cfgs: list[VQVAEStageConfig], log=print) -> dict:
     """Refit the residual codebooks of a run's trained levels with the configs' residual
     settings (stages, size, base), keeping the VQ-VAEs: seconds instead of a training."""
-    from ..models.vqvae import load_state
     first = cfgs[0]
     programs = load_program_features(Path(first.data).resolve(), encoding=first.encoding)
     train = [p for p in programs if p["split"] == "train"]

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..models.levels import CC_ARC_CLASS, CC_EOS_CLASS, FeatureCodec, level_spec
+from img2cadseq.models.levels import CC_ARC_CLASS, CC_EOS_CLASS, FeatureCodec, level_spec
 
 
 def level_sequences(level: str, programs: list[dict]) -> tuple[list[np.ndarray], list[np.ndarray | None]]:

@@ -1,145 +1,42 @@
-"""The reconstructor: one image (or point cloud) in, a STEP file and its program out.
-
-    image -> coarse points (image2points, LoRA-tuned) -> UA-DGCNN importance, resampling
-    and z_P -> K token sequences (VQ-Diffusion conditioned on z_P) -> programs (the
-    VQ-VAE decoders) -> solids (OpenCascade)
-
-Candidates are ranked valid first, then by the Chamfer distance between points sampled
-on the candidate's surface and the cloud the condition came from (the predicted cloud
-for an image, the given one for a point file). With snapping on (`SnapSettings`, the
-default of the reconstructor), each decoded program is snapped (`cad.snap.snap_program`:
-near-relations made exact) and the snapped one kept when its solid is valid and its
-Chamfer is at most `SNAP_CHAMFER_GUARD` times the unsnapped one's (`snap_candidate`).
-
-Everything lives in the normalised frame of the training data (centred, largest
-half-extent 0.75): a point file is normalised on the way in and its STEP file is written
-back in the file's own units (taken as mm); an image has no scale, so its STEP is written
-at 1 unit = 100 mm like generated samples.
-
-The same input with the same seed gives the same candidates (every random draw comes
-from one seeded generator, and the models run in eval mode).
-"""
+"""Candidates: sampling token sequences, decoding them to programs, compiling, snapping,
+fitting and ranking them (each compile in an isolated child under a time limit)."""
 from __future__ import annotations
 
-import json
 import time
-import warnings
-from dataclasses import dataclass, field, replace
-from pathlib import Path
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 
-from .cad.errors import CADError
-from .cad.fit import FitSettings
-from .cad.snap import DEFAULT_TOLERANCE as SNAP_TOLERANCE
-from .config import ConfigError, InputError  # noqa: F401  (InputError: callers take it from here too)
-from .geometry.framing import resize_square  # noqa: F401  (the square resize callers take from here)
+from img2cadseq.cad.errors import CADError
+from img2cadseq.cad.fit import FitSettings, fit_program
+from img2cadseq.cad.snap import DEFAULT_TOLERANCE as SNAP_TOLERANCE
+from img2cadseq.cad.snap import part_size, relations, snap_program
+from img2cadseq.geometry.distance import chamfer_distance
+from img2cadseq.isolated import failure_reason, process_worker
+from img2cadseq.runs.stages import load_generator
+from pathlib import Path
+from img2cadseq.config import ConfigError
 
-MAX_IMAGE_PIXELS = 40_000_000      # a larger "photo" is refused (decompression bombs, mistakes)
-MIN_IMAGE_SIDE = 8
-MIN_POINTS = 16
+
 # a candidate's compile (and its Chamfer points) past this is a Timeout; the slowest valid
 # programs measured compile in well under a second (perf-notes), so 20 s is only ever a hang
 COMPILE_TIMEOUT_S = 20.0
+
+
 # what a candidate that does not compile to a valid solid raises (OCC, the kernel's checks)
 _FAILURES = (CADError, ValueError, RuntimeError)
-IMAGE_UNIT_MM = 100.0              # as compile_check.UNIT_MM
+
+
 # a snapped program is kept only if its Chamfer to the target is at most this times the
 # unsnapped one's: snapping is meant to make exact what is nearly so, not to move the part
 SNAP_CHAMFER_GUARD = 1.02
-POINT_FILE_SUFFIXES = (".ply", ".xyz", ".txt", ".csv", ".npy", ".pts", ".obj", ".off")
-
-
-def load_image(path: str | Path, size: int | None = None, max_pixels: int | None = None) -> np.ndarray:
-    """(S, S, 3) uint8: the image padded to a square with its border colour, then resized
-    to size x size (kept at its own size when size is None; see `resize_square`). An
-    image of more than max_pixels (default MAX_IMAGE_PIXELS) is refused before decoding."""
-    from PIL import Image, UnidentifiedImageError
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such file")
-    max_pixels = max_pixels or MAX_IMAGE_PIXELS
-    Image.MAX_IMAGE_PIXELS = max(MAX_IMAGE_PIXELS, max_pixels)
-    try:
-        with warnings.catch_warnings():  # PIL warns past the limit; the check below says why in one line
-            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            im = Image.open(path)
-        with im:
-            w, h = im.size
-            if w * h > max_pixels:
-                raise InputError(f"{path}: {w}x{h} pixels is more than the {max_pixels:,} accepted")
-            if min(w, h) < MIN_IMAGE_SIDE:
-                raise InputError(f"{path}: {w}x{h} pixels is too small (at least {MIN_IMAGE_SIDE} a side)")
-            if im.mode in ("RGBA", "LA", "PA") or "transparency" in im.info:
-                # a cut-out part: transparent pixels become the white of the training renders
-                rgba = im.convert("RGBA")
-                im = Image.new("RGB", rgba.size, (255, 255, 255))
-                im.paste(rgba, mask=rgba.getchannel("A"))
-            else:
-                im = im.convert("RGB")
-            im.load()
-    except Image.DecompressionBombError:  # PIL's own limit (2 x ours) stops it before it reads the size out
-        raise InputError(f"{path}: more than the {max_pixels:,} pixels accepted") from None
-    except UnidentifiedImageError as e:
-        raise InputError(f"{path}: not a readable image ({type(e).__name__})") from None
-    except (OSError, ValueError) as e:  # PIL raises ValueError on some broken headers (PPM)
-        raise InputError(f"{path}: not a readable image ({' '.join(str(e).split())[:160]})") from None
-    arr = np.asarray(im)
-    border = np.concatenate([arr[0], arr[-1], arr[:, 0], arr[:, -1]]).reshape(-1, 3)
-    fill = tuple(int(v) for v in np.median(border, axis=0))
-    side = max(w, h)
-    square = Image.new("RGB", (side, side), fill)
-    square.paste(im, ((side - w) // 2, (side - h) // 2))
-    return resize_square(np.asarray(square), size) if size else np.asarray(square)
-
-
-def load_points(path: str | Path) -> np.ndarray:
-    """(N, 3) float64 from a .ply/.obj/.off (vertices), .npy, or a text file with x y z
-    in the first three columns."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such file")
-    suffix = path.suffix.lower()
-    if suffix not in POINT_FILE_SUFFIXES:
-        raise InputError(f"{path}: unknown point file type {suffix or '(none)'}; use one of "
-                         f"{', '.join(POINT_FILE_SUFFIXES)}")
-    try:
-        if suffix == ".npy":
-            pts = np.load(path, allow_pickle=False)
-        elif suffix in (".ply", ".obj", ".off"):
-            import trimesh
-            pts = np.asarray(trimesh.load(path, process=False).vertices)
-        else:
-            pts = np.loadtxt(path, delimiter="," if suffix == ".csv" else None, ndmin=2)[:, :3]
-        pts = np.asarray(pts, dtype=np.float64)  # an .npy of strings or records fails here
-    except Exception as e:  # every reader has its own error types
-        raise InputError(f"{path}: not a readable point file ({type(e).__name__}: {str(e)[:120]})") from None
-    if pts.ndim != 2 or pts.shape[1] < 3:
-        raise InputError(f"{path}: expected N x 3 coordinates, got shape {pts.shape}")
-    pts = pts[:, :3]
-    if not np.isfinite(pts).all():
-        raise InputError(f"{path}: {int((~np.isfinite(pts)).any(1).sum())} points have NaN or infinite coordinates")
-    if len(pts) < MIN_POINTS:
-        raise InputError(f"{path}: {len(pts)} points; at least {MIN_POINTS} are needed")
-    if not np.ptp(pts, axis=0).max() > 0:
-        raise InputError(f"{path}: every point is the same")
-    return pts
-
-
-def normalize_points(points: np.ndarray, size: float = 0.75) -> tuple[np.ndarray, float, np.ndarray]:
-    """(normalised points, scale, translate), normalised = scale * points + translate: the
-    box centred at the origin, its largest half-extent `size` (the data's frame)."""
-    lo, hi = points.min(0), points.max(0)
-    scale = size / (0.5 * float((hi - lo).max()))
-    translate = -scale * 0.5 * (lo + hi)
-    return points * scale + translate, scale, translate
 
 
 def surface_points(shape, n: int, rng: np.random.Generator) -> np.ndarray:
     """(n, 3) points uniformly over a solid's surface (`kernel.surface_samples`: a coarse
     mesh is enough to rank)."""
-    from .cad import kernel
+    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     return kernel.surface_samples(shape, n, rng)
 
 
@@ -158,7 +55,6 @@ class SnapSettings:
         if self.size_mm:
             return float(self.size_mm)
         if self.mm_per_unit:
-            from .cad.snap import part_size
             return part_size(program)[1] * float(self.mm_per_unit)
         return None
 
@@ -182,7 +78,7 @@ class Candidate:
         limit is compiled again here on first use (it finished there, and compiling is
         deterministic)."""
         if self.shape is None and self.valid:
-            from .cad import kernel
+            from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
             self.shape = kernel.compile_valid(self.program)[0]
         return self.shape
 
@@ -190,27 +86,6 @@ class Candidate:
         return {"rank": self.rank, "sample": self.sample, "valid": self.valid, "reason": self.reason, "chamfer": self.chamfer,
                 "faces": self.faces, "tokens": self.tokens, **({"snap": self.snap} if self.snap is not None else {}),
                 **({"fit": self.fit} if self.fit is not None else {})}
-
-
-@dataclass
-class Reconstruction:
-    candidates: list[Candidate]             # ranked: valid first, then by Chamfer
-    coarse_points: np.ndarray               # (N, 3) the predicted (or given, normalised) cloud
-    refined_points: np.ndarray              # (M, 3) after the importance resampling
-    scores: np.ndarray                      # (N,) importance of each coarse point
-    input_kind: str                         # "image" | "points"
-    scale: float = 1.0                      # normalised = scale * input + translate (points)
-    translate: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    framing: list[dict] = field(default_factory=list)  # images: how each was framed (`Framing.to_dict`)
-    notes: dict = field(default_factory=dict)          # more facts for the report (a scan's cleaning)
-
-    @property
-    def candidates_in_order(self) -> list[Candidate]:
-        return sorted(self.candidates, key=lambda c: c.sample)
-
-    @property
-    def best(self) -> Candidate | None:
-        return self.candidates[0] if self.candidates and self.candidates[0].valid else None
 
 
 class CandidateSampler:
@@ -252,7 +127,6 @@ class CandidateSampler:
     @classmethod
     def load(cls, run: str | Path, device: torch.device, **options) -> tuple["CandidateSampler", dict]:
         """From the run's diffusion export and codebooks; also returns the export's metadata."""
-        from .runs import load_generator
         diffusion, tokenizer, meta = load_generator(run, device)
         return cls(diffusion, tokenizer, **options), meta
 
@@ -280,11 +154,10 @@ class CandidateSampler:
         snap = self.snap_settings(mm_per_unit, size_mm)
         if self.compile_timeout_s is None or isinstance(program, Exception):
             return evaluate_candidate(index, seq, program, target, seed, self.rank_points, snap)
-        from .isolated import failure_reason, process_worker
         summary = None
         try:
             valid, reason, chamfer, faces, program, summary = process_worker().call(
-                "img2cadseq.pipeline:_evaluate_in_child", index, program, target, seed, self.rank_points, snap,
+                "img2cadseq.pipeline.candidates:_evaluate_in_child", index, program, target, seed, self.rank_points, snap,
                 timeout=self.compile_timeout_s)
         except Exception as e:  # Timeout, a crashed child, or what the function raised
             valid, reason, chamfer, faces = False, failure_reason(e), None, 0
@@ -329,10 +202,9 @@ class CandidateSampler:
         settings = settings or self.fit_settings
         if self.compile_timeout_s is None:
             return fit_candidate(cand, target, seed, self.rank_points, settings, snap)
-        from .isolated import failure_reason, process_worker
         try:
             program, chamfer, faces, summary = process_worker().call(
-                "img2cadseq.pipeline:_fit_in_child", cand.sample, cand.program, cand.chamfer, target, seed,
+                "img2cadseq.pipeline.candidates:_fit_in_child", cand.sample, cand.program, cand.chamfer, target, seed,
                 self.rank_points, settings, snap, timeout=self.compile_timeout_s + settings.time_budget_s)
         except Exception as e:  # Timeout, a crashed child
             cand.fit = {"applied": False, "chamfer_before": cand.chamfer, "chamfer_after": None,
@@ -363,8 +235,7 @@ def _measure(program, target: np.ndarray | None, seed: int, index: int, rank_poi
     """(shape, faces, Chamfer to target or None) of a program; raises one of _FAILURES when
     it does not compile to a valid solid (or has no surface). The surface points come from
     the candidate's own stream, so a program and its snapped version are measured alike."""
-    from .cad import kernel
-    from .eval.metrics import chamfer_distance
+    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     shape, info = kernel.compile_valid(program)
     if target is None:
         return shape, info.faces, None
@@ -379,7 +250,6 @@ def snap_candidate(cand: Candidate, target: np.ndarray | None, seed: int, rank_p
     times the unsnapped one's (an invalid candidate made valid is always kept); else the
     candidate as it was. Either way `cand.snap` says what happened: applied, the number of
     snaps and their relations, the Chamfer before and after, and why it was reverted."""
-    from .cad.snap import snap_program
     summary = {"applied": False, "snaps": 0, "relations": [], "chamfer_before": cand.chamfer, "chamfer_after": None,
                "reverted": None}
     cand.snap = summary
@@ -443,8 +313,6 @@ def fit_candidate(cand: Candidate, target: np.ndarray, seed: int, rank_points: i
     `cand.fit` says what happened: applied, the Chamfer before and after, the fit's own
     record (variables, their values before and after, rounds, seconds), the rounding, and
     why it was reverted."""
-    from .cad.fit import fit_program
-    from .cad.snap import relations
     t0 = time.perf_counter()
     summary = {"applied": False, "chamfer_before": cand.chamfer, "chamfer_after": None, "reverted": None}
     cand.fit = summary
@@ -489,7 +357,6 @@ def _resnapped(fitted, snap: SnapSettings | None, summary: dict):
     """The fitted program's versions to measure, in order: ("fitted", snapped again without
     rounding, or as fitted without snapping), then ("rounded", to the design grid) when
     the scale is known and rounding moves something. Records the snaps in summary."""
-    from .cad.snap import snap_program
     if snap is None:
         yield "fitted", fitted
         return
@@ -510,7 +377,6 @@ def _resnapped(fitted, snap: SnapSettings | None, summary: dict):
 def _lost_relations(held: dict, after) -> str:
     """"" when `after` holds every relation of `held` (`snap.relations` of the candidate),
     else which kinds it lost."""
-    from .cad.snap import relations
     now = relations(after)
     return ", ".join(f"{k} {len(held[k] - now[k])}" for k in held if held[k] - now[k])
 
@@ -529,209 +395,3 @@ def _evaluate_in_child(index: int, program, target: np.ndarray | None, seed: int
     the snap summary): a shape does not cross processes."""
     c = evaluate_candidate(index, [], program, target, seed, rank_points, snap)
     return c.valid, c.reason, c.chamfer, c.faces, c.program, c.snap
-
-
-class Reconstructor:
-    """The trained stages of a run folder, loaded once; see the module docstring. `snap`
-    and `snap_tolerance`: see `CandidateSampler` (on by default, as in `reconstruct`);
-    `fit`: the number of best candidates fitted to the cloud (`CandidateSampler`; 0 here,
-    2 in `reconstruct` and the server)."""
-
-    def __init__(self, run: str | Path, device: str | torch.device | None = None, steps: int | None = 50,
-                 truncation: float = 0.8, guidance_scale: float = 1.0, rank_points: int = 2048,
-                 image2points: bool = True, compile_timeout_s: float | None = COMPILE_TIMEOUT_S,
-                 snap: bool = True, snap_tolerance: float = SnapSettings.tolerance, fit: int = 0,
-                 fit_settings: FitSettings = FitSettings()):
-        from .runs import RunLayout, load_alignment, load_image2points
-        run = Path(run)
-        self.run = run
-        layout = RunLayout(run)
-        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-        self.sampler, self.meta = CandidateSampler.load(run, self.device, steps=steps, truncation=truncation,
-                                                        guidance_scale=guidance_scale, rank_points=rank_points,
-                                                        compile_timeout_s=compile_timeout_s, snap=snap,
-                                                        snap_tolerance=snap_tolerance, fit=fit,
-                                                        fit_settings=fit_settings)
-        if self.meta.get("condition") != "points":
-            raise ConfigError(f"{layout.diffusion_model}: trained without the point condition "
-                              f"(retrain it after jobs/train_align.py)")
-        self.diffusion, self.tokenizer = self.sampler.diffusion, self.sampler.tokenizer
-        self.align, _ = load_alignment(layout.align_model)
-        self.align.to(self.device)
-        self.image2points = load_image2points(run, self.device, required=False) if image2points else None
-
-    @property
-    def image_size(self) -> int:
-        if self.image2points is None:
-            raise ConfigError(f"{self.run}: no image -> points model (train jobs/train_image2points.py)")
-        return self.image2points.cfg.image_size
-
-    def reconstruct_image(self, image: np.ndarray, candidates: int = 8, seed: int = 0,
-                          size_mm: float | None = None) -> Reconstruction:
-        """image: (H, W, 3) uint8 (`load_image`); framed (or resized) for the model (`prepare_image`).
-        size_mm: the part's longest side, when known (snapping rounds to whole mm)."""
-        return self.reconstruct_views([image], candidates, seed, size_mm)
-
-    def predict_views(self, images: list[np.ndarray]) -> tuple[np.ndarray, list[dict]]:
-        """Several photos of one part, each (H_i, W_i, 3) uint8 -> (one fused (N, 3) cloud
-        (`fuse_clouds`), how each photo was framed); one image gives its own cloud."""
-        from .models.image2points import fuse_clouds, predict_images
-        if self.image2points is None:
-            raise ConfigError(f"{self.run}: no image -> points model (train jobs/train_image2points.py)")
-        clouds, framings = predict_images(self.image2points, images)
-        return fuse_clouds(self.image2points.cfg, list(clouds)), [f.to_dict() for f in framings]
-
-    def reconstruct_views(self, images: list[np.ndarray], candidates: int = 8, seed: int = 0,
-                          size_mm: float | None = None) -> Reconstruction:
-        """One part from one or several photos (views); ranked against the fused cloud."""
-        cloud, framings = self.predict_views(images)
-        rec = self.reconstruct_cloud(cloud, candidates, seed, size_mm=size_mm)
-        rec.framing = framings
-        return rec
-
-    def reconstruct_points(self, points: np.ndarray, candidates: int = 8, seed: int = 0,
-                           size_mm: float | None = None) -> Reconstruction:
-        """points: (N, 3) in mm, any frame (normalised here, and written back in it)."""
-        normalised, scale, translate = normalize_points(np.asarray(points, np.float64))
-        rec = self.reconstruct_cloud(normalised.astype(np.float32), candidates, seed, kind="points",
-                                     mm_per_unit=1.0 / scale, size_mm=size_mm)
-        rec.scale, rec.translate = scale, translate
-        return rec
-
-    @torch.no_grad()
-    def embed(self, coarse: np.ndarray, generator: torch.Generator) -> tuple[dict, torch.Tensor]:
-        """(N, 3) normalised cloud -> (UA-DGCNN outputs for a bootstrap of it, the bootstrap's
-        indices (1, M)), as in training; out["z"] (1, D) is z_P."""
-        from .models.alignment import embed_points
-        cloud = torch.from_numpy(np.asarray(coarse, np.float32)).to(self.device)[None]
-        return embed_points(self.align, cloud, generator)
-
-    @staticmethod
-    def importance(coarse: np.ndarray, out: dict, idx: torch.Tensor) -> np.ndarray:
-        """(N,) importance of each coarse point (0 where the bootstrap left it out)."""
-        scores = np.zeros(len(coarse), np.float32)
-        scores[idx[0].cpu().numpy()] = out["scores"][0].float().cpu().numpy()
-        return scores
-
-    @torch.no_grad()
-    def reconstruct_cloud(self, coarse: np.ndarray, k: int, seed: int = 0, conditional: bool = True,
-                          kind: str = "image", mm_per_unit: float | None = None,
-                          size_mm: float | None = None) -> Reconstruction:
-        """Candidates for a cloud (N, 3) in the normalised frame; conditional=False samples
-        with the null condition (a baseline) but ranks the same way. mm_per_unit, size_mm:
-        the part's scale for snapping (`SnapSettings`)."""
-        if k < 1:
-            raise ConfigError("--candidates must be at least 1")
-        gen = torch.Generator(device=self.device).manual_seed(seed)
-        out, idx = self.embed(coarse, gen)
-        cands = self.sampler.candidates(out["z"].float() if conditional else None, k, gen, seed, coarse,
-                                        mm_per_unit, size_mm)
-        return Reconstruction(cands, coarse, out["refined"][0].float().cpu().numpy(),
-                              self.importance(coarse, out, idx), kind)
-
-
-def with_extension(base: Path, ext: str) -> Path:
-    """base + ext, keeping every dot of the name ("part.v2" -> "part.v2.step")."""
-    return base.parent / (base.name + ext)
-
-
-def output_frame(program, shape, input_kind: str, scale: float = 1.0, translate=None,
-                 size_mm: float | None = None):
-    """(program, shape, to_mm) in the frame a candidate is written in: a point file's own
-    frame and units (taken as mm; the inverse of `normalize_points`), or for an image 1
-    unit = 100 mm; with size_mm the part is scaled so that its longest side is that."""
-    from .cad import kernel
-    from .cad.normalize import transform_program
-    to_mm = IMAGE_UNIT_MM
-    if input_kind == "points":
-        inv, shift = 1.0 / scale, -np.asarray(translate if translate is not None else np.zeros(3)) / scale
-        program, shape, to_mm = transform_program(program, inv, shift), kernel.affine_shape(shape, inv, shift), 1.0
-    if size_mm:
-        lo, hi = np.array(kernel.bounding_box(shape)).reshape(2, 3)
-        factor = float(size_mm) / (float((hi - lo).max()) * to_mm)
-        program, shape = transform_program(program, factor, np.zeros(3)), kernel.affine_shape(shape, factor, np.zeros(3))
-    return program, shape, to_mm
-
-
-def cloud_to_output(points: np.ndarray, shape, input_kind: str, scale: float = 1.0, translate=None,
-                    size_mm: float | None = None) -> np.ndarray:
-    """A cloud (N, 3) in the normalised frame -> (N, 3) in the frame and units the STEP of
-    `shape` is written in (`output_frame`, mm): the same affine map as the part's."""
-    from .cad import kernel
-    pts = np.asarray(points, np.float64)
-    to_mm, factor = IMAGE_UNIT_MM, 1.0
-    if input_kind == "points":
-        shift = -np.asarray(translate if translate is not None else np.zeros(3)) / scale
-        pts, factor, to_mm = pts / scale + shift, 1.0 / scale, 1.0
-    if size_mm:
-        lo, hi = np.array(kernel.bounding_box(shape)).reshape(2, 3)
-        pts = pts * float(size_mm) / (float((hi - lo).max()) * factor * to_mm)
-    return pts * to_mm
-
-
-def write_cloud(points: np.ndarray, path: str | Path) -> None:
-    """(N, 3) points as a binary PLY point cloud."""
-    import trimesh
-    trimesh.PointCloud(np.asarray(points, np.float64)).export(str(path))
-
-
-def write_candidate(program, shape, base: str | Path, input_kind: str, scale: float = 1.0, translate=None,
-                    size_mm: float | None = None) -> dict:
-    """BASE.step, BASE.json (DeepCAD) and BASE.py (CadQuery) of one candidate given in the
-    normalised frame, written in the frame of `output_frame`. Returns their paths."""
-    from .cad import kernel
-    from .cad.cq_script import program_to_cadquery_script
-    from .cad.deepcad_json import write_deepcad_json
-    base = Path(base)
-    program, shape, to_mm = output_frame(program, shape, input_kind, scale, translate, size_mm)
-    paths = {"step": with_extension(base, ".step"), "json": with_extension(base, ".json"),
-             "cadquery": with_extension(base, ".py")}
-    kernel.export_step(shape, paths["step"], to_mm=to_mm)
-    write_deepcad_json(program, paths["json"])
-    paths["cadquery"].write_text(program_to_cadquery_script(program, to_mm=to_mm))
-    return {k: str(v) for k, v in paths.items()}
-
-
-def units_note(input_kind: str, size_mm: float | None = None) -> str:
-    if size_mm:
-        return f"mm, scaled so that the longest side is {size_mm:g} mm"
-    return "input units (mm)" if input_kind == "points" else f"1 unit = {IMAGE_UNIT_MM:g} mm"
-
-
-def write_reconstruction(rec: Reconstruction, out_step: str | Path, all_candidates: bool = False,
-                         size_mm: float | None = None) -> dict:
-    """Write the best candidate as OUT.step, OUT.json (DeepCAD), OUT.py (CadQuery),
-    OUT.points.ply (the cloud it was conditioned on and ranked against, in the STEP's
-    frame and units) and OUT.report.json (every candidate's rank, validity, reason,
-    Chamfer, and what snapping did to it when it was snapped; for images how each was
-    framed); with
-    all_candidates also OUT_candidates/candidate_<rank>.{step,json,py}. OUT keeps every
-    dot of the name given (part.v2.step -> part.v2.json). Returns the report."""
-    out_step = Path(out_step)
-    out_step.parent.mkdir(parents=True, exist_ok=True)
-    stem = out_step.with_suffix("")
-
-    def write(c: Candidate, base: Path) -> dict:
-        return write_candidate(c.program, c.solid(), base, rec.input_kind, rec.scale, rec.translate, size_mm)
-
-    report = {"input": rec.input_kind, "candidates": [c.summary() for c in rec.candidates],
-              "units": units_note(rec.input_kind, size_mm), "best": None}
-    if rec.framing:
-        report["framing"] = rec.framing
-    report.update(rec.notes)
-    if rec.best is not None:
-        report["best"] = {"rank": 0, "chamfer": rec.best.chamfer, **write(rec.best, stem)}
-        points = with_extension(stem, ".points.ply")
-        write_cloud(cloud_to_output(rec.coarse_points, rec.best.solid(), rec.input_kind, rec.scale, rec.translate,
-                                    size_mm), points)
-        report["best"]["points"] = str(points)
-        if rec.best.snap is not None:
-            report["best"]["snapped"] = rec.best.snap["applied"]
-    if all_candidates:
-        folder = with_extension(stem, "_candidates")
-        folder.mkdir(exist_ok=True)
-        for c in rec.candidates:
-            if c.valid:
-                report["candidates"][c.rank].update(write(c, folder / f"candidate_{c.rank:02d}"))
-    with_extension(stem, ".report.json").write_text(json.dumps(report, indent=1))
-    return report

@@ -3,14 +3,16 @@ from __future__ import annotations
 
 import argparse
 
-from .baselines import BASELINES
-from .dataset import EVAL_SPLITS
-from .evaluate import SETTINGS
+from img2cadseq.eval.baselines import BASELINES
+from img2cadseq.eval.dataset import EVAL_SPLITS
+from img2cadseq.eval.evaluate import SETTINGS
+from img2cadseq.train.baselines import train_baselines
+from img2cadseq.eval.baselines import is_trained
+from img2cadseq.config import ConfigError
+from img2cadseq.runs.layout import RunLayout
 
 
-def add_evaluate_parser(top, train_baselines=None) -> None:
-    """train_baselines(run, data, profile, max_steps, names): what --train-baselines calls
-    (the caller passes `train.baselines.train_baselines`; evaluation never imports train/)."""
+def register(top) -> None:
     p = top.add_parser("evaluate", help="the paper's metrics on a run's held-out split, baselines beside it")
     p.add_argument("--run", required=True, help="a trained run folder (jobs/run_all.py makes one)")
     p.add_argument("--data", help="the prepared data (default RUN/data)")
@@ -38,14 +40,11 @@ def add_evaluate_parser(top, train_baselines=None) -> None:
     p.add_argument("--profile", default="cpu", choices=("paper", "cpu", "tiny"),
                    help="training profile for --train-baselines")
     p.add_argument("--max-steps", type=int, default=0, help="optimiser steps per baseline stage (0: the profile's)")
-    p.set_defaults(func=lambda args: run_evaluate(args, train_baselines))
+    p.set_defaults(func=run_evaluate)
 
 
-def run_evaluate(args: argparse.Namespace, train_baselines=None) -> int:
-    from .baselines import is_trained
-    from .evaluate import evaluate_run
-    from ..config import ConfigError
-    from ..runs import RunLayout
+def run_evaluate(args: argparse.Namespace) -> int:
+    from img2cadseq.eval.evaluate import evaluate_run  # OCC: loaded only where it is needed
     names = [] if args.baselines == "none" else [b.strip() for b in args.baselines.split(",") if b.strip()]
     unknown = [b for b in names if b not in BASELINES]
     if unknown:
@@ -53,8 +52,6 @@ def run_evaluate(args: argparse.Namespace, train_baselines=None) -> int:
     RunLayout(args.run).require_trained()
     data = args.data or str(RunLayout(args.run).root / "data")
     if args.train_baselines:
-        if train_baselines is None:
-            raise ConfigError("--train-baselines: training is not available here (use img2cadseq evaluate)")
         todo = [b for b in names if b != "retrieval" and not is_trained(args.run, b)]
         if todo:
             train_baselines(args.run, data, args.profile, args.max_steps or None, todo)

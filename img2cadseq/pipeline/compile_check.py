@@ -11,6 +11,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from img2cadseq.cad.deepcad_json import write_deepcad_json
+from img2cadseq.cad.errors import CADError
+from img2cadseq.ray_session import run_chunks
 
 _RENDERER = {}
 
@@ -22,9 +25,7 @@ UNIT_MM = 100.0
 
 def check_program(program, out_dir: str | None = None, render_size: int = 0) -> dict:
     """{"name", "valid", "reason", "solids", "faces", "image" (H, W, 3) uint8 or None}."""
-    from .cad import kernel
-    from .cad.deepcad_json import write_deepcad_json
-    from .cad.errors import CADError
+    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     result = {"name": getattr(program, "name", ""), "valid": False, "reason": "", "solids": 0, "faces": 0,
               "image": None}
     if isinstance(program, Exception):
@@ -46,8 +47,8 @@ def check_program(program, out_dir: str | None = None, render_size: int = 0) -> 
 
 def render_shape(shape, size: int) -> np.ndarray:
     """(size, size, 3) uint8: a shaded view of the solid, normalised, from azimuth 45 / elevation 30."""
-    from .cad import kernel
-    from .geometry.render import Camera, MeshRenderer
+    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
+    from img2cadseq.geometry.render import Camera, MeshRenderer  # VTK: loaded only where it is needed
     renderer = _RENDERER.get(size)
     if renderer is None:
         renderer = _RENDERER[size] = MeshRenderer(size)
@@ -65,7 +66,6 @@ def check_programs(programs: list, out_dir: str | Path | None = None, render_siz
                    chunk_size: int = 8, cpus_per_task: float = 1.0) -> list[dict]:
     """check_program over `programs` (CADProgram or the Exception that stood in its way)
     on Ray tasks, in order; Ray must be initialised."""
-    from .ray_session import run_chunks
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         out_dir = str(Path(out_dir).resolve())

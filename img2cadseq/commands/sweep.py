@@ -1,12 +1,13 @@
 """`img2cadseq sweep` (= `python jobs/sweep.py`): see `sweep.driver`."""
 from __future__ import annotations
 
-from .outputs import OBJECTIVES
-from .space import STAGES
+from img2cadseq.sweep.outputs import OBJECTIVES
+from img2cadseq.sweep.space import STAGES
+from img2cadseq.train.config import PROFILES
+from img2cadseq.sweep.driver import SweepRequest, run_sweep
 
 
-def add_sweep_parser(top) -> None:
-    from ..config import PROFILES
+def register(top) -> None:
     p = top.add_parser("sweep", help="a Ray Tune sweep: the alignment's lambda/beta/temperature, or the sampler's "
                                      "options; results.csv, best.json and a plot in RUN/sweep/NAME")
     p.add_argument("--run", required=True, help="a trained run folder (its codebooks, tokens, diffusion model)")
@@ -25,7 +26,6 @@ def add_sweep_parser(top) -> None:
 
 
 def run_sweep_command(args) -> int:
-    from .driver import SweepRequest, run_sweep
     summary = run_sweep(SweepRequest(run=args.run, data=args.data, num_samples=args.num_samples, stage=args.stage,
                                      profile=args.profile, max_steps=args.max_steps, config=args.config,
                                      name=args.name, objective=args.objective, resume=args.resume))

@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from ...config import ConfigError, read_config_file
+from img2cadseq.config import ConfigError, read_config_file
 
 DEFAULT_CONFIG = Path(__file__).with_name("default.yaml")
 STAGES = ("align", "sampler")
@@ -37,7 +37,7 @@ class Domain:
         return self.kind == "loguniform"
 
     def to_tune(self):
-        from ray import tune
+        from ray import tune  # Ray: loaded only where it is needed
         if self.kind == "grid":
             return tune.grid_search(list(self.values))
         if self.kind == "choice":

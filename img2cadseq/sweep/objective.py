@@ -8,14 +8,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ...config import ConfigError
+from img2cadseq.config import ConfigError
+from img2cadseq.eval.dataset import EvalData
 
 
 def heldout_set(data: str | Path, wanted: str, n: int) -> tuple[str, list[str], list[np.ndarray]]:
     """(split, ids, ground-truth clouds (N, 3) float32) of the first `n` models of the
     held-out split: `wanted` when it holds at least 2 models with a program, else test, val,
     then train (a tiny dataset may hold out almost nothing)."""
-    from ...eval.dataset import EvalData
     ds = EvalData(data)
     split = next((s for s in dict.fromkeys((wanted, "test", "val", "train")) if len(ds.rows(s)) >= 2), None)
     if split is None:

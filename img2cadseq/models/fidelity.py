@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..data.level_datasets import level_sequences, network_input
-from ..models.levels import FeatureCodec
-from ..models.residual_codebooks import ResidualCodebooks, with_classes
-from .tokens import level_codes, level_values, parameter_rows
+from img2cadseq.models.level_sequences import level_sequences, network_input
+from img2cadseq.models.levels import FeatureCodec
+from img2cadseq.models.residual_codebooks import ResidualCodebooks, with_classes
+from img2cadseq.models.tokenizer import level_codes, level_values, parameter_rows
 
 
 def _decoded_parameters(model, codec: FeatureCodec, programs: list[dict]) -> tuple[np.ndarray, ...]:

@@ -8,7 +8,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..config import ConfigError, PrepareConfig, from_dict, read_config_file
+from img2cadseq.data.merge import merge_prepared
+from img2cadseq.config import ConfigError, PrepareConfig, from_dict, read_config_file
 
 # option -> (path in the config, type)
 _OVERRIDES = {
@@ -87,10 +88,10 @@ def _check(cfg: PrepareConfig) -> None:
         raise ConfigError("resources.cpus_per_worker must be > 0")
     if cfg.source == "synth" and cfg.synth_n < 1:
         raise ConfigError("synth_n must be at least 1")
-    from ..cad.synth_generators import GENERATORS
+    from img2cadseq.cad.synth_generators import GENERATORS  # OCC: loaded only where it is needed
     if cfg.synth_generator not in GENERATORS:
         raise ConfigError(f"synth_generator must be one of {', '.join(GENERATORS)}, got {cfg.synth_generator!r}")
-    from .prepare import check_model_timeout
+    from img2cadseq.data.prepare import check_model_timeout  # OCC: loaded only where it is needed
     check_model_timeout(cfg)
 
 
@@ -98,7 +99,7 @@ EXIT_JOB_FAILED = 1  # the job stopped (a full disk) or left shards unfinished; 
 
 
 def run_prepare(args: argparse.Namespace) -> int:
-    from .prepare import PrepareError, prepare
+    from img2cadseq.data.prepare import PrepareError, prepare  # OCC: loaded only where it is needed
     try:
         manifest = prepare(config_from_args(args))
     except PrepareError as e:
@@ -111,3 +112,21 @@ def run_prepare(args: argparse.Namespace) -> int:
         return EXIT_JOB_FAILED
     return 0
 
+
+def register(top) -> None:
+    data = top.add_parser("data", help="prepared datasets (Ray Data)").add_subparsers(dest="command", required=True)
+    p = data.add_parser("prepare", help="models -> parquet shards of points, renders and features")
+    add_prepare_arguments(p)
+    p.set_defaults(func=run_prepare)
+    p = data.add_parser("merge", help="several prepared folders -> one (a training mix); splits are kept")
+    p.add_argument("inputs", nargs="+", help="prepared folders (data prepare outputs)")
+    p.add_argument("--output", "-o", required=True, help="a new folder")
+    p.set_defaults(func=cmd_merge)
+
+
+def cmd_merge(args) -> int:
+    manifest = merge_prepared(args.inputs, args.output)
+    counts = manifest["counts"]
+    print(f"merged {len(args.inputs)} folders into {args.output}: {counts['records']} models "
+          f"({', '.join(f'{k} {v}' for k, v in counts['by_split'].items())}), {counts['shards']} shards")
+    return 0

@@ -9,15 +9,27 @@ from __future__ import annotations
 
 import argparse
 
-from ..config import ConfigError, read_config_file
-from ..encoding.flat import ENCODINGS
-from .config import PLACEMENT_STRATEGIES, PROFILES, apply_overrides
+from img2cadseq.config import ConfigError, read_config_file
+from img2cadseq.encoding.flat import ENCODINGS
+from img2cadseq.train.config import PLACEMENT_STRATEGIES, PROFILES, apply_overrides
+import torch
+from img2cadseq.train.config import vqvae_profile
+from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
+from img2cadseq.train.vqvae_stage import train_vqvae
+from img2cadseq.train.config import diffusion_profile
+from img2cadseq.train.diffusion_stage import train_diffusion
+from img2cadseq.train.config import image2points_profile
+from img2cadseq.train.image2points_stage import train_image2points
+from img2cadseq.train.align_stage import train_alignment
+from img2cadseq.train.condition_bank import build_condition_bank
+from img2cadseq.train.config import align_profile
+from img2cadseq.pipeline.unconditional import generate
+from img2cadseq.train.vqvae_stage import refit_residuals
 
 LEVELS = ("eb", "sp", "cc")
 
 
 def _default_profile() -> str:
-    import torch
     return "paper" if torch.cuda.is_available() else "cpu"
 
 
@@ -68,9 +80,6 @@ def _file_overrides(args) -> dict:
 
 
 def run_vqvae(args) -> int:
-    from .config import vqvae_profile
-    from .tokens_stage import encode_tokens, evaluate_autoencoding
-    from .vqvae_stage import train_vqvae
     levels = LEVELS if args.level == "all" else (args.level,)
     profile = args.profile or _default_profile()
     extra = {"encoding": args.encoding} if args.encoding else {}
@@ -80,7 +89,6 @@ def run_vqvae(args) -> int:
         cfg = apply_overrides(cfg, _file_overrides(args), args.config or "config")
         cfgs.append(apply_overrides(cfg, {**_overrides(args), **extra, "level": level}))
     if args.refit_residuals:
-        from .vqvae_stage import refit_residuals
         refit_residuals(cfgs)
     else:
         train_vqvae(cfgs)
@@ -91,8 +99,6 @@ def run_vqvae(args) -> int:
 
 
 def run_diffusion(args) -> int:
-    from .config import diffusion_profile
-    from .diffusion_stage import train_diffusion
     cfg = diffusion_profile(args.profile or _default_profile())
     cfg = apply_overrides(cfg, _file_overrides(args), args.config or "config")
     extra = {"condition": args.condition} if args.condition else {}
@@ -101,8 +107,6 @@ def run_diffusion(args) -> int:
 
 
 def run_image2points(args) -> int:
-    from .config import image2points_profile
-    from .image2points_stage import train_image2points
     cfg = image2points_profile(args.profile or _default_profile(), args.mode)
     cfg = apply_overrides(cfg, _file_overrides(args), args.config or "config")
     extra = {"base_checkpoint": args.base_checkpoint} if args.base_checkpoint else {}
@@ -111,9 +115,6 @@ def run_image2points(args) -> int:
 
 
 def run_align(args) -> int:
-    from .align_stage import train_alignment
-    from .condition_bank import build_condition_bank
-    from .config import align_profile
     cfg = align_profile(args.profile or _default_profile())
     cfg = apply_overrides(cfg, _file_overrides(args), args.config or "config")
     point = {k: v for k, v in (("lam", args.lam), ("beta", args.beta)) if v is not None}
@@ -125,7 +126,6 @@ def run_align(args) -> int:
 
 
 def run_tokens(args) -> int:
-    from .tokens_stage import encode_tokens, evaluate_autoencoding
     encode_tokens(args.run, args.data)
     if args.evaluate:
         evaluate_autoencoding(args.run, args.data)
@@ -133,13 +133,12 @@ def run_tokens(args) -> int:
 
 
 def run_generate(args) -> int:
-    from ..generation import generate
     generate(args.checkpoint, args.n, args.output, steps=args.steps, truncation=args.truncation,
              seed=args.seed, batch_size=args.batch_size)
     return 0
 
 
-def add_train_parsers(top) -> None:
+def register(top) -> None:
     train = top.add_parser("train", help="train a stage on Ray Train").add_subparsers(dest="command", required=True)
     p = train.add_parser("vqvae", help="the three codebooks (then tokens and the autoencoding check with --level all)")
     p.add_argument("--level", choices=(*LEVELS, "all"), default="all")

@@ -15,21 +15,22 @@ Output folder:
 from __future__ import annotations
 
 import json
-import math
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from .config import ConfigError
-from .encoding.tokens import HierarchicalTokenizer
-from .ray_session import ray_session
+from img2cadseq.config import ConfigError
+from img2cadseq.ray_session import ray_session
+from img2cadseq.encoding.tokens import TokenError, parse
+from img2cadseq.pipeline.compile_check import check_programs
+from img2cadseq.runs.stages import load_generator, load_tokens
+from img2cadseq.geometry.sheets import contact_sheet
 
 
 def _reads_strictly(seq, layout) -> bool:
     """Whether a sequence is a program without leaving any token out."""
-    from .encoding.tokens import TokenError, parse
     try:
         parse(seq, layout, strict=True)
         return True
@@ -46,30 +47,10 @@ def sample_tokens(model, n: int, batch_size: int, steps: int | None, truncation:
     return torch.cat(out).numpy()
 
 
-def contact_sheet(images: list[np.ndarray | None], labels: list[str], tile: int):
-    """A PIL image: one tile per sample (its render, or a crossed grey tile), label below."""
-    from PIL import Image, ImageDraw
-    cols = max(1, math.ceil(math.sqrt(len(images))))
-    rows = max(1, math.ceil(len(images) / cols))
-    sheet = Image.new("RGB", (cols * tile, rows * (tile + 14)), "white")
-    draw = ImageDraw.Draw(sheet)
-    for i, (img, label) in enumerate(zip(images, labels)):
-        x, y = (i % cols) * tile, (i // cols) * (tile + 14)
-        if img is None:
-            draw.rectangle([x + 2, y + 2, x + tile - 3, y + tile - 3], fill=(200, 200, 200))
-            draw.line([x + 8, y + 8, x + tile - 9, y + tile - 9], fill=(170, 40, 40), width=3)
-            draw.line([x + tile - 9, y + 8, x + 8, y + tile - 9], fill=(170, 40, 40), width=3)
-        else:
-            sheet.paste(Image.fromarray(img), (x, y))
-        draw.text((x + 3, y + tile), label, fill=(0, 0, 0))
-    return sheet
-
 
 def generate(run: str | Path, n: int, out: str | Path, steps: int | None = None, truncation: float = 0.8,
              seed: int = 0, batch_size: int = 64, render_size: int = 128, log=print) -> dict:
     """Sample n programs from a run; returns the summary (also written to out/summary.json)."""
-    from .compile_check import check_programs
-    from .runs import load_generator, load_tokens
     if n < 1:
         raise ConfigError("--n must be at least 1")
     if not 0 < truncation <= 1:

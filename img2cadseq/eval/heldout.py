@@ -25,41 +25,16 @@ import time
 from pathlib import Path
 
 import numpy as np
+from img2cadseq.cad.deepcad_json import program_from_deepcad
+from img2cadseq.eval.dataset import EvalData
+from img2cadseq.geometry.distance import chamfer_distance
+from img2cadseq.pipeline.reconstructor import Reconstructor
+from img2cadseq.pipeline.candidates import surface_points
+from img2cadseq.pipeline.outputs import write_reconstruction
+from img2cadseq.pipeline.compile_check import render_shape
+from img2cadseq.geometry.sheets import example_sheet, points_image
 
 
-
-def points_image(points: np.ndarray, scores: np.ndarray | None, size: int) -> np.ndarray:
-    """(size, size, 3) uint8: the points seen from the sheet's camera, far ones first,
-    coloured from blue (score 0) to red (score 1)."""
-    from PIL import Image, ImageDraw
-    from .geometry.render import Camera
-    cam = Camera(azimuth_deg=45.0, elevation_deg=30.0, distance=3.0, view_angle_deg=45.0, image_size=size)
-    uv = cam.project(points)
-    depth = (np.asarray(points) - cam.position()) @ (-cam.position() / cam.distance)
-    s = np.zeros(len(points)) if scores is None else np.clip(np.asarray(scores, float), 0, 1)
-    im = Image.new("RGB", (size, size), "white")
-    draw = ImageDraw.Draw(im)
-    r = max(1, size // 128)
-    for i in np.argsort(-depth):
-        u, v = uv[i]
-        colour = (int(40 + 200 * s[i]), 60, int(220 - 180 * s[i]))
-        draw.ellipse([u - r, v - r, u + r, v + r], fill=colour)
-    return np.asarray(im)
-
-
-def example_sheet(tiles: list[np.ndarray | None], labels: list[str], size: int):
-    """One row of tiles with a label under each; a missing tile is grey with a cross."""
-    from .generation import contact_sheet
-    from PIL import Image
-    sheet = contact_sheet([None if t is None else np.asarray(Image.fromarray(t).resize((size, size)))
-                           for t in tiles], labels, size)
-    # contact_sheet lays tiles on a square grid; a sheet per example reads better as one row
-    row = Image.new("RGB", (size * len(tiles), size + 14), "white")
-    cols = max(1, int(np.ceil(np.sqrt(len(tiles)))))
-    for i in range(len(tiles)):
-        x, y = (i % cols) * size, (i // cols) * (size + 14)
-        row.paste(sheet.crop((x, y, x + size, y + size + 14)), (i * size, 0))
-    return row
 
 
 def _first_valid(rec):
@@ -70,12 +45,7 @@ def _first_valid(rec):
 def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: int = 8, candidates: int = 8,
                         seed: int = 0, steps: int | None = 50, guidance_scale: float = 1.0, sheet_size: int = 160,
                         log=print) -> dict:
-    from .cad.deepcad_json import program_from_deepcad
-    from .cad import kernel
-    from .eval.dataset import EvalData
-    from .eval.metrics import chamfer_distance
-    from .pipeline import Reconstructor, surface_points, write_reconstruction
-    from .compile_check import render_shape
+    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     run, out = Path(run), Path(out)
     ds = EvalData(data)
     _, rows = ds.heldout_rows()

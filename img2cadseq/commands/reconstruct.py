@@ -1,60 +1,22 @@
-"""`img2cadseq reconstruct` (also `python jobs/reconstruct.py`) and `img2cadseq serve`."""
+"""`img2cadseq reconstruct` (also `python jobs/reconstruct.py`): an image, views, a scan or
+a point cloud -> STEP, DeepCAD JSON and CadQuery script."""
 from __future__ import annotations
 
-import dataclasses
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 
-from .config import ConfigError
-from .geometry.scan import DEFAULT_MAX_TRIANGLES, MESH_SUFFIXES, UNITS_MM
+from img2cadseq.config import ConfigError, InputError, read_config_file
+from img2cadseq.geometry.scan import DEFAULT_MAX_TRIANGLES, MESH_SUFFIXES, UNITS_MM, load_scan
+from img2cadseq.pipeline.candidates import COMPILE_TIMEOUT_S
+from img2cadseq.pipeline.inputs import load_image, load_points
+from img2cadseq.pipeline.options import ReconstructOptions
+from img2cadseq.pipeline.outputs import write_reconstruction
+from img2cadseq.pipeline.reconstructor import Reconstructor
+from img2cadseq.runs.layout import resolve_run
 
 
-@dataclass
-class ReconstructOptions:
-    """The sampler options of `reconstruct`, also the keys of its --config file (a sampler
-    sweep's best.json) and the parameters of a sampler sweep."""
-    candidates: int = 8      # token sequences sampled and ranked
-    steps: int = 10          # diffusion sampling steps (as the server: benchmarks/bench_serve.py)
-    truncation: float = 0.8
-    guidance: float = 1.0    # classifier-free guidance scale (1 = none)
-    snap: bool = True        # snap each candidate (pipeline.snap_candidate); --no-snap: off
-    fit: bool = True         # fit the best candidates to the cloud (pipeline.fit_candidate); --no-fit: off
-    fit_candidates: int = 2  # how many of the best valid candidates are fitted
 
-    @classmethod
-    def build(cls, values: dict, where: str) -> "ReconstructOptions":
-        """From a mapping (unknown keys, wrong types and out-of-range values: ConfigError)."""
-        fields = {f.name: f.type for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - set(fields))
-        if unknown:
-            raise ConfigError(f"{where}: unknown key {unknown[0]!r}; known: {', '.join(fields)}")
-        out = {}
-        for key, value in values.items():
-            if fields[key] in (bool, "bool"):
-                if not isinstance(value, bool):
-                    raise ConfigError(f"{where}: {key}: expected true or false, got {value!r}")
-                out[key] = value
-                continue
-            integer = fields[key] in (int, "int")
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and value != int(value)):
-                raise ConfigError(f"{where}: {key}: expected {'an integer' if integer else 'a number'}, got {value!r}")
-            out[key] = int(value) if integer else float(value)
-        opts = cls(**out)
-        if opts.candidates < 1:
-            raise ConfigError(f"{where}: candidates must be at least 1")
-        if opts.fit_candidates < 1:
-            raise ConfigError(f"{where}: fit_candidates must be at least 1")
-        if opts.steps < 1:
-            raise ConfigError(f"{where}: steps must be at least 1")
-        if not 0 < opts.truncation <= 1:
-            raise ConfigError(f"{where}: truncation must be in (0, 1]")
-        if not opts.guidance > 0:
-            raise ConfigError(f"{where}: guidance must be positive")
-        return opts
-
-
-def add_reconstruct_parsers(top) -> None:
+def register(top) -> None:
     p = top.add_parser("reconstruct", help="an image, a scan (mesh) or a point cloud -> STEP, DeepCAD JSON and "
                                            "CadQuery script")
     p.add_argument("image", nargs="*", help="a photo or render of one part (several: views of the same part, "
@@ -92,17 +54,8 @@ def add_reconstruct_parsers(top) -> None:
                         "Timeout (default 20)")
     p.set_defaults(func=run_reconstruct)
 
-    p = top.add_parser("serve", help="the batch-reconstruction HTTP endpoint (Ray Serve), as serve/config.yaml")
-    p.add_argument("--checkpoint", help="run folder to serve (default: the config's; none there: the shipped model)")
-    p.add_argument("--config", help="a Serve config file (default: serve/config.yaml of the package)")
-    p.add_argument("--host", help="address to bind (default: the config's, 127.0.0.1)")
-    p.add_argument("--port", type=int, help="port (default: the config's, 8000)")
-    p.set_defaults(func=run_serve)
-
 
 def run_reconstruct(args) -> int:
-    from .pipeline import COMPILE_TIMEOUT_S, InputError, Reconstructor, load_image, load_points, write_reconstruction
-    from .runs import resolve_run
     if bool(args.image) == bool(args.points):
         raise InputError("give either IMAGE (one or several views of one part) or --points CLOUD, or one SCAN (a mesh)")
     scans = [p for p in args.image if Path(p).suffix.lower() in MESH_SUFFIXES]
@@ -121,7 +74,6 @@ def run_reconstruct(args) -> int:
     points = load_points(args.points) if args.points else None
     scan = None
     if scans:
-        from .geometry.scan import load_scan
         scan = load_scan(scans[0], units=args.units, max_triangles=args.max_triangles, seed=args.seed)
         points = scan.points * scan.mm_per_unit         # in mm: the STEP is written in mm
     images = [load_image(path) for path in args.image if not scans]
@@ -169,8 +121,6 @@ def cloud_name(args) -> str:
 
 def reconstruct_options(args) -> ReconstructOptions:
     """The defaults, then --config, then the options given on the command line."""
-    from .config import read_config_file
-    from .pipeline import InputError
     values = {}
     if args.config:
         data = read_config_file(args.config)
@@ -191,6 +141,3 @@ def report_path(output: str) -> str:
     return str(Path(output).with_suffix("")) + ".report.json"
 
 
-def run_serve(args) -> int:
-    from serve.app import serve_forever
-    return serve_forever(config=args.config, run=args.checkpoint, host=args.host, port=args.port)

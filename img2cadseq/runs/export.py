@@ -1,5 +1,5 @@
 """Export a trained run's inference files into a folder that ships: weights and
-metadata only (`runs.SHIPPED_FILES`), no optimiser state, no Ray checkpoints, no data.
+metadata only (`runs.layout.SHIPPED_FILES`), no optimiser state, no Ray checkpoints, no data.
 
 Every model file is loaded with weights_only=True and written again holding only its
 exported keys, so what ships is plain data whatever the run folder held. The evaluation
@@ -17,8 +17,9 @@ from pathlib import Path
 
 import torch
 
-from .config import ConfigError
-from .runs import SHIPPED_FILES, load_plain, portable_name
+from img2cadseq.config import ConfigError
+from img2cadseq.runs.layout import SHIPPED_FILES, portable_name
+from img2cadseq.plainfile import load_plain
 
 # the keys each export may hold (anything else, an optimiser's state for one, stays behind)
 EXPORT_KEYS = {"kind", "config", "codec", "state_dict", "metrics", "condition", "layout", "point_config",

@@ -22,8 +22,17 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from .objective import heldout_chamfer
-from .space import align_overrides
+from img2cadseq.sweep.objective import heldout_chamfer
+from img2cadseq.sweep.space import align_overrides
+from img2cadseq.pipeline.reconstructor import Reconstructor
+from img2cadseq.runs.layout import RunLayout
+from img2cadseq.plainfile import load_plain
+from img2cadseq.train.align_stage import train_alignment
+from img2cadseq.train.condition_bank import build_condition_bank
+from img2cadseq.train.config import align_profile, apply_overrides, diffusion_profile
+from img2cadseq.train.diffusion_stage import train_diffusion
+from img2cadseq.pipeline.options import ReconstructOptions
+from img2cadseq.models.diffusion import DiffusionConfig
 
 LINKED = ("vqvae", "tokens", "image2points_base", "image2points")
 
@@ -42,7 +51,7 @@ class TrialContext:
 
 
 def trial_folder(ctx: TrialContext) -> Path:
-    from ray import tune
+    from ray import tune  # Ray: loaded only where it is needed
     folder = Path(ctx.trials_dir) / tune.get_context().get_trial_id()
     folder.mkdir(parents=True, exist_ok=True)
     return folder
@@ -62,21 +71,15 @@ def _log_start(folder: Path, config: dict) -> None:
 
 
 def _finish(folder: Path, metrics: dict) -> None:
-    from ray import tune
+    from ray import tune  # Ray: loaded only where it is needed
     (folder / "trial.json").write_text(json.dumps(metrics, indent=1, default=str))
     tune.report({**metrics, "final": 1})
 
 
 def align_trial(config: dict, ctx: TrialContext) -> None:
     """Tune trainable: config = {lam, beta, temperature, ...} (the sampled parameters)."""
-    from ray.tune.integration.ray_train import TuneReportCallback
+    from ray.tune.integration.ray_train import TuneReportCallback  # Ray: loaded only where it is needed
 
-    from ...pipeline import Reconstructor
-    from ...runs import RunLayout, load_plain
-    from ..align_stage import train_alignment
-    from ..condition_bank import build_condition_bank
-    from ..config import align_profile, apply_overrides, diffusion_profile
-    from ..diffusion_stage import train_diffusion
     t0 = time.time()
     s = ctx.settings
     folder = trial_folder(ctx)
@@ -100,7 +103,6 @@ def align_trial(config: dict, ctx: TrialContext) -> None:
         if not layout.diffusion.exists():
             layout.diffusion.symlink_to((base / "diffusion").resolve(), target_is_directory=True)
     else:
-        from ...models.diffusion import DiffusionConfig
         base_model = RunLayout(base).diffusion_model
         model_cfg = DiffusionConfig(**load_plain(base_model)["config"])
         dcfg = diffusion_profile(ctx.profile)
@@ -120,15 +122,12 @@ def diffusion_steps(setting: int, profile: str, max_steps: int) -> int:
     """settings.diffusion_steps resolved: -1 is the profile's diffusion steps, capped by --max-steps."""
     if setting >= 0:
         return setting
-    from ..config import diffusion_profile
     steps = diffusion_profile(profile).schedule.max_steps
     return min(steps, max_steps) if max_steps else steps
 
 
 def sampler_trial(config: dict, ctx: TrialContext) -> None:
     """Tune trainable: config = {guidance, truncation, steps, candidates} (some of them)."""
-    from ...pipeline import Reconstructor
-    from ...reconstruct_cli import ReconstructOptions
     t0 = time.time()
     s = ctx.settings
     folder = trial_folder(ctx)

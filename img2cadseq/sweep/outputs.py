@@ -15,7 +15,11 @@ import json
 import math
 from pathlib import Path
 
-from .space import SweepSpace, align_overrides
+from img2cadseq.sweep.space import SweepSpace, align_overrides
+import logging
+import matplotlib
+import matplotlib.pyplot as plt
+from matplotlib.ticker import NullFormatter
 
 METRICS = ("heldout_retrieval", "chamfer", "chamfer_valid", "valid_rate", "train_steps", "diffusion_steps", "tau",
            "seconds_per_model")
@@ -33,9 +37,8 @@ def saved_statuses(tune_dir: Path) -> dict:
     """{trial id: status (TERMINATED, ERROR, PENDING, ...)} as Tune saved them, which is
     what a resume goes by. The ResultGrid of an interrupted fit shows a stopped trial as
     TERMINATED, like one ASHA stopped, so read the saved state."""
-    import logging
 
-    from ray.tune import ExperimentAnalysis
+    from ray.tune import ExperimentAnalysis  # Ray: loaded only where it is needed
     logging.getLogger("ray.tune.analysis.experiment_analysis").setLevel(logging.ERROR)
     return {t.trial_id: t.status for t in ExperimentAnalysis(str(tune_dir)).trials}
 
@@ -116,10 +119,7 @@ def write_outputs(out: Path, rows: list[dict], space: SweepSpace, objective: str
 
 
 def plot_objective(path: Path, rows: list[dict], space: SweepSpace, key: str, best: dict | None) -> None:
-    import matplotlib
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import NullFormatter
     names = list(space.params)
     fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names), 3.0), squeeze=False)
     done = [r for r in rows if r["status"] == "completed" and _finite(r.get(key))]

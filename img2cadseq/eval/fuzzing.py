@@ -37,6 +37,30 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+from img2cadseq.cad.deepcad_json import program_from_deepcad
+from img2cadseq.encoding.hierarchy import decode_program, encode_program
+import torch
+from img2cadseq.models.tokenizer import HierarchicalTokenizer
+from img2cadseq.models.levels import FeatureCodec, level_spec
+from img2cadseq.runs.layout import SHIPPED_RUN
+from img2cadseq.runs.stages import load_tokenizer
+from img2cadseq.encoding.tokens import TokenLayout
+from img2cadseq.encoding.flat import decoder_for
+from img2cadseq.encoding.hierarchy import HierarchyConfig, ProgramFeatures
+from img2cadseq.encoding.tokens import LENIENT, features_to_program
+from img2cadseq.pipeline.inputs import load_image, load_points
+from img2cadseq.cad.errors import CADError
+from img2cadseq.isolated import WorkerCrashed, WorkerError, WorkerTimeout
+from img2cadseq.cad.deepcad_json import program_to_deepcad
+from img2cadseq.cad.synth import FAMILIES, generate_part
+from hypothesis import strategies as st
+from img2cadseq.encoding.flat import encoder_for
+from PIL import Image
+import trimesh
+from img2cadseq.geometry.scan import MESH_SUFFIXES
+from img2cadseq.encoding.tokens import TokenError
+from img2cadseq.config import InputError
+from img2cadseq.geometry.scan import load_scan
 
 TARGETS = ("deepcad", "tokens", "features", "inputs")
 ENCODINGS = ("hierarchical", "flat")
@@ -74,9 +98,7 @@ def outcome(fn, typed: tuple[type, ...]) -> dict:
 
 
 def run_deepcad(doc) -> None:
-    from .cad import kernel
-    from .cad.deepcad_json import program_from_deepcad
-    from .encoding.hierarchy import decode_program, encode_program
+    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     program = program_from_deepcad(doc)
     kernel.compile_valid(program)
     decode_program(encode_program(program))
@@ -87,11 +109,7 @@ def tokenizer(encoding: str):
     """The shipped VQ-VAEs as a tokenizer. For "flat" the same networks, with codecs of the
     flat specs and the same statistics: their rows are no trained flat model's, but every
     decoded row reaches the flat decoder, which is what is fuzzed."""
-    import torch
 
-    from .encoding.tokens import HierarchicalTokenizer
-    from .models.levels import FeatureCodec, level_spec
-    from .runs import SHIPPED_RUN, load_tokenizer
     torch.set_num_threads(1)  # one small model per case: threads only add overhead
     tok = load_tokenizer(SHIPPED_RUN)
     if encoding == "hierarchical":
@@ -103,8 +121,6 @@ def tokenizer(encoding: str):
 
 def shipped_layout():
     """The token layout of the shipped model (read without loading any network)."""
-    from .encoding.tokens import TokenLayout
-    from .runs import SHIPPED_RUN
     return TokenLayout(**json.loads((SHIPPED_RUN / "tokens" / "layout.json").read_text())["layout"])
 
 
@@ -115,9 +131,6 @@ def run_tokens(case: dict) -> None:
 
 
 def run_features(case: dict) -> None:
-    from .encoding.flat import decoder_for
-    from .encoding.hierarchy import HierarchyConfig, ProgramFeatures
-    from .encoding.tokens import LENIENT, features_to_program
     feats = ProgramFeatures(*(np.asarray(case[k], dtype) for k, dtype in
                               (("eb", float), ("sp", float), ("sp_block", np.int64), ("cc", float),
                                ("cc_loop", np.int64))))
@@ -129,14 +142,12 @@ def run_features(case: dict) -> None:
 
 
 def run_input(case: dict) -> None:
-    from .pipeline import load_image, load_points
     with tempfile.TemporaryDirectory(prefix="img2cadseq-fuzz-") as tmp:
         path = Path(tmp) / f"input{case['suffix']}"
         path.write_bytes(case["data"])
         if case["kind"] == "image":
             load_image(path, case.get("size"))
         elif case["kind"] == "scan":
-            from .geometry.scan import load_scan
             load_scan(path, units=case.get("units", "mm"), max_triangles=case.get("max_triangles", 2_000_000),
                       n_points=case.get("n_points", 256), seed=case.get("seed", 0))
         else:
@@ -144,12 +155,9 @@ def run_input(case: dict) -> None:
 
 
 def typed_errors(target: str) -> tuple[type, ...]:
-    from .cad.errors import CADError
     if target == "tokens":
-        from .encoding.tokens import TokenError
         return (TokenError, CADError)
     if target == "inputs":
-        from .pipeline import InputError
         return (InputError,)
     return (CADError,)
 
@@ -169,9 +177,8 @@ def check(target: str, case, worker=None, timeout: float = 30.0) -> dict:
     status "hang"; a dead worker is an untyped "WorkerCrashed")."""
     if worker is None:
         return run_case(target, case)
-    from .isolated import WorkerCrashed, WorkerError, WorkerTimeout
     try:
-        return worker.call("img2cadseq.fuzzing:run_case", target, case, timeout=timeout)
+        return worker.call("img2cadseq.eval.fuzzing:run_case", target, case, timeout=timeout)
     except WorkerTimeout as e:
         return {"status": "hang", "type": "hang", "message": str(e)}
     except WorkerCrashed as e:
@@ -191,8 +198,6 @@ def describe(result: dict) -> str:
 @lru_cache(maxsize=1)
 def synthetic_documents() -> tuple[dict, ...]:
     """Two generated parts of each family as cad_json: valid programs to mutate."""
-    from .cad.deepcad_json import program_to_deepcad
-    from .cad.synth import FAMILIES, generate_part
     return tuple(program_to_deepcad(generate_part(i)) for i in range(2 * len(FAMILIES)))
 
 
@@ -203,7 +208,6 @@ def read_documents(paths) -> tuple[dict, ...]:
 # --- strategies (hypothesis) -------------------------------------------------------------
 
 def _st():
-    from hypothesis import strategies as st
     return st
 
 
@@ -445,8 +449,6 @@ def _draw_features(draw) -> dict:
 
 @lru_cache(maxsize=None)
 def _encoded_parts(encoding: str) -> tuple[dict, ...]:
-    from .cad.synth import FAMILIES, generate_part
-    from .encoding.flat import encoder_for
     out = []
     for i in range(2 * len(FAMILIES)):
         f = encoder_for(encoding)(generate_part(i))
@@ -489,7 +491,6 @@ IMAGE_SUFFIXES = tuple(IMAGE_FORMATS.values()) + (".jpeg", ".txt", "")
 
 def _image_bytes(mode: str, size, fmt: str, seed: int, transparency: bool) -> bytes:
     """An image file made with PIL (PNG of the RGB version when fmt cannot hold the mode)."""
-    from PIL import Image
     rng = np.random.default_rng(seed)
     im = Image.fromarray(rng.integers(0, 256, (size[1], size[0], 3), dtype=np.uint8)).convert(mode)
     kwargs = {"transparency": 0} if transparency and mode in ("L", "P") else {}
@@ -583,7 +584,6 @@ def _text_bytes(draw, pts: np.ndarray, suffix: str) -> bytes:
 
 
 def _ply_bytes(draw, pts: np.ndarray) -> bytes:
-    import trimesh
     if pts.ndim != 2 or pts.shape[1] != 3 or not len(pts):
         return _text_bytes(draw, pts, ".ply")
     encoding = draw(_st().sampled_from(("binary", "ascii")))
@@ -620,7 +620,6 @@ MESH_SHAPES = ("box", "box", "sphere", "two boxes", "thin", "plane", "triangle",
 def _draw_mesh(draw) -> tuple[np.ndarray, np.ndarray]:
     """(vertices, faces) of a drawn shape, sometimes scaled to extremes, given special
     values or faces whose indices are out of range."""
-    import trimesh
     st = _st()
     rng = np.random.default_rng(draw(st.integers(0, 2 ** 16)))
     shape = draw(st.sampled_from(MESH_SHAPES))
@@ -697,7 +696,6 @@ def _mesh_binary(fmt: str, vertices: np.ndarray, faces: np.ndarray) -> bytes:
 
 
 def _draw_mesh_bytes(draw, fmt: str) -> bytes:
-    import trimesh
     st = _st()
     vertices, faces = _draw_mesh(draw)
     valid = bool(len(faces)) and ((faces >= 0) & (faces < len(vertices))).all()
@@ -717,7 +715,6 @@ def _draw_mesh_bytes(draw, fmt: str) -> bytes:
 
 
 def _draw_scan_case(draw) -> dict:
-    from .geometry.scan import MESH_SUFFIXES
     st = _st()
     fmt = draw(st.sampled_from(sorted(MESH_FORMATS)))
     data = _draw_mesh_bytes(draw, fmt)

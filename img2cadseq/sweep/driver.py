@@ -23,9 +23,16 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from ...config import ConfigError
-from .outputs import OBJECTIVES, saved_statuses, trial_rows, write_outputs
-from .space import SweepSpace, load_space
+from img2cadseq.config import ConfigError
+from img2cadseq.sweep.outputs import OBJECTIVES, saved_statuses, trial_rows, write_outputs
+from img2cadseq.sweep.space import SweepSpace, load_space
+from img2cadseq.runs.layout import RunLayout
+from img2cadseq.train.config import PROFILES
+from img2cadseq.sweep.objective import heldout_set
+from img2cadseq.ray_session import ray_session
+from img2cadseq.sweep.trials import TRAINABLES, TrialContext
+from img2cadseq.train.config import align_profile
+from img2cadseq.pipeline.options import ReconstructOptions
 
 
 @dataclass
@@ -47,8 +54,6 @@ def sweep_dir(req: SweepRequest) -> Path:
 
 
 def check_request(req: SweepRequest) -> SweepSpace:
-    from ...runs import RunLayout
-    from ..config import PROFILES
     run = RunLayout(req.run)
     if not run.root.is_dir():
         raise ConfigError(f"{req.run}: no such run folder")
@@ -75,13 +80,11 @@ def default_point(space: SweepSpace, profile: str) -> dict | None:
     if not space.settings.include_default or space.has_grid:
         return None
     if space.stage == "align":
-        from ..config import align_profile
         cfg = align_profile(profile)
         values = {"lam": cfg.point.lam, "beta": cfg.point.beta, "temperature": cfg.sequence.init_temperature,
                   "learnable_temperature": cfg.sequence.learnable_temperature,
                   "importance_weight": cfg.importance_weight}
     else:
-        from ...reconstruct_cli import ReconstructOptions
         values = dataclasses.asdict(ReconstructOptions())
     return {k: values[k] for k in space.params}
 
@@ -117,7 +120,6 @@ def run_sweep(req: SweepRequest, log=print) -> dict:
     elif tune_dir.exists():
         raise ConfigError(f"{out}: already holds a sweep; --resume finishes it, or give another --name")
     space = check_request(req)
-    from .objective import heldout_set
     split, ids, clouds = heldout_set(req.data, space.settings.heldout_split, space.settings.heldout_models)
     default = default_point(space, req.profile)
     if not req.resume:
@@ -131,10 +133,9 @@ def run_sweep(req: SweepRequest, log=print) -> dict:
                                                     "heldout_ids": ids, "default": default}, indent=1))
     log(f"sweep {space.stage}: {req.num_samples} sample(s) of {', '.join(space.params)}; held-out set: {len(ids)} "
         f"{split} models; objective {req.objective}; into {out}")
-    from ...ray_session import ray_session
     t0 = time.time()
     with ray_session(dashboard=True):
-        import ray
+        import ray  # Ray: loaded only where it is needed
         _check_fits(space, ray.cluster_resources().get("CPU", 0))
         results = _fit(req, space, out, split, clouds, default)
     rows = trial_rows(results, space, default, saved_statuses(tune_dir))
@@ -155,11 +156,10 @@ def run_sweep(req: SweepRequest, log=print) -> dict:
 
 
 def _fit(req: SweepRequest, space: SweepSpace, out: Path, split: str, clouds: list, default: dict | None):
-    from ray import tune
-    from ray.tune.schedulers import ASHAScheduler
-    from ray.tune.search.basic_variant import BasicVariantGenerator
+    from ray import tune  # Ray: loaded only where it is needed
+    from ray.tune.schedulers import ASHAScheduler  # Ray: loaded only where it is needed
+    from ray.tune.search.basic_variant import BasicVariantGenerator  # Ray: loaded only where it is needed
 
-    from .trials import TRAINABLES, TrialContext
     s = space.settings
     ctx = TrialContext(run=str(Path(req.run).resolve()), data=str(Path(req.data).resolve()),
                        trials_dir=str(out / "trials"), profile=req.profile, max_steps=req.max_steps,
