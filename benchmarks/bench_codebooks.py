@@ -20,19 +20,17 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from torch.utils.data import DataLoader  # noqa: E402
-
-from img2cadseq.cad.synth_generators import generator_of  # noqa: E402
-from img2cadseq.data.datasets import load_program_features  # noqa: E402
-from img2cadseq.models.level_sequences import LevelDataset, collate_level, fit_codec, level_sequences  # noqa: E402
-from img2cadseq.models.vqvae import LevelVQVAE, train_step  # noqa: E402
-from img2cadseq.train.config import vqvae_profile  # noqa: E402
-from img2cadseq.models.fidelity import accuracy_by_stages, fit_residuals  # noqa: E402
-from img2cadseq.train.vqvae_stage import level_model_config  # noqa: E402
+from img2cadseq.cad.synth_generators import generator_of
+from img2cadseq.data.datasets import load_program_features
+from img2cadseq.models.fidelity import accuracy_by_stages, fit_residuals
+from img2cadseq.models.level_sequences import LevelDataset, collate_level, fit_codec, level_sequences
+from img2cadseq.models.vqvae import LevelVQVAE, train_step
+from img2cadseq.train.config import vqvae_profile
+from img2cadseq.train.vqvae_stage import level_model_config
 
 GOALS = {"gen": 0.95, "real": 0.90}
 

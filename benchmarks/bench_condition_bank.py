@@ -37,9 +37,8 @@ import numpy as np
 import torch
 
 from img2cadseq.data.datasets import ImagePointDataset, PointDataset, image_tensor
-from img2cadseq.models.alignment import embed_cloud
+from img2cadseq.models.alignment import embed_cloud, load_alignment
 from img2cadseq.runs.layout import RunLayout
-from img2cadseq.models.alignment import load_alignment
 from img2cadseq.runs.stages import load_image2points
 from img2cadseq.train.condition_bank import BankRows, build_condition_bank
 from img2cadseq.train.config import BankResources

@@ -1,4 +1,4 @@
-"""Rounding to the design grid on real DeepCAD files (cad snap, issue 26):
+"""Rounding to the design grid on real DeepCAD files (cad snap):
 
     python benchmarks/bench_design_grid.py [--real ../shared/data/cadprompt] [--n 100] [--out bench.json]
 
@@ -18,14 +18,12 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from img2cadseq.cad import kernel  # noqa: E402
-from img2cadseq.cad.deepcad_json import read_deepcad_json  # noqa: E402
-from img2cadseq.cad.errors import CADError  # noqa: E402
-from img2cadseq.cad.snap import _roundable, part_size, perturb_consistently, snap_program  # noqa: E402
+from img2cadseq.cad import kernel
+from img2cadseq.cad.deepcad_json import read_deepcad_json
+from img2cadseq.cad.errors import CADError
+from img2cadseq.cad.snap import _roundable, part_size, perturb_consistently, snap_program
 
 ROUND_RELATIONS = ("round radius", "round extent", "round offset")
 

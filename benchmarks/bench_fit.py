@@ -1,4 +1,4 @@
-"""Time and effect of fitting the best candidates (pipeline.fit_candidate), per part:
+"""Time and effect of fitting the best candidates (candidates.fit_candidate), per part:
 
     python benchmarks/bench_fit.py [--run RUN] [--n 20] [--candidates 8] [--fit 2] [--steps 10] [--out bench.json]
     python benchmarks/bench_fit.py --methods [--n 8]     # gradient fit vs derivative-free search
@@ -24,23 +24,20 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import numpy as np  # noqa: E402
-
-from img2cadseq.cad import kernel  # noqa: E402
-from img2cadseq.cad.synth import generate_part  # noqa: E402
-from img2cadseq.pipeline.reconstructor import Reconstructor  # noqa: E402
-from img2cadseq.runs.layout import resolve_run  # noqa: E402
-from scipy.optimize import minimize
-from img2cadseq.cad.errors import CADError
-from img2cadseq.cad.fit import SharedLengths, chamfer
-from scipy.spatial import cKDTree
+import numpy as np
 import torch
-from img2cadseq.cad.fit import fit_program
+from scipy.optimize import minimize
+from scipy.spatial import cKDTree
+
+from img2cadseq.cad import kernel
+from img2cadseq.cad.errors import CADError
+from img2cadseq.cad.fit import SharedLengths, chamfer, fit_program
 from img2cadseq.cad.normalize import normalize
 from img2cadseq.cad.snap import perturb_consistently
+from img2cadseq.cad.synth import generate_part
 from img2cadseq.geometry.distance import chamfer_distance
+from img2cadseq.pipeline.reconstructor import Reconstructor
+from img2cadseq.runs.layout import resolve_run
 
 
 def _powell(program, target, budget_s: float):

@@ -1,4 +1,4 @@
-"""Time per 1,000 shapes of the evaluation metrics (issue 6), on generated parts.
+"""Time per 1,000 shapes of the evaluation metrics, on generated parts.
 
     python benchmarks/bench_metrics.py [--shapes 20] [--json]
 
@@ -13,10 +13,8 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
-from img2cadseq.cad.synth import generate_part
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from img2cadseq.cad.synth import generate_part
 
 
 def main(argv=None) -> int:

@@ -19,22 +19,21 @@ import io
 import json
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
-from img2cadseq.data.datasets import ImagePointDataset
 import requests
+from PIL import Image
+
+from img2cadseq.data.datasets import ImagePointDataset
+from img2cadseq.geometry.distance import chamfer_distance
+from img2cadseq.pipeline.candidates import surface_points
+from img2cadseq.pipeline.inputs import load_image
+from img2cadseq.pipeline.reconstructor import Reconstructor
 from img2cadseq.ray_session import free_port
 from serve.settings import read_config
-from img2cadseq.geometry.distance import chamfer_distance
-from img2cadseq.pipeline.reconstructor import Reconstructor
-from img2cadseq.pipeline.inputs import load_image
-from img2cadseq.pipeline.candidates import surface_points
-import tempfile
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def heldout_renders(run: Path, n: int) -> list[tuple[str, bytes, np.ndarray]]:

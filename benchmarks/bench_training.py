@@ -31,25 +31,30 @@ import time
 from pathlib import Path
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
-from img2cadseq.train.common import autocast
-from img2cadseq.train.config import (CODEBOOK_SIZES, align_profile, diffusion_profile, image2points_profile,
-                                     vqvae_profile)
-from img2cadseq.runs.layout import SHIPPED_RUN
 from img2cadseq.cad.normalize import normalize
 from img2cadseq.cad.synth import generate_part
-from img2cadseq.models.level_sequences import LevelDataset, collate_level, fit_codec
 from img2cadseq.encoding.hierarchy import encode_program
-from img2cadseq.models.vqvae import LevelVQVAE, vqvae_loss
-from img2cadseq.models.image2points import ImageToPoints, point_loss
+from img2cadseq.encoding.tokens import TokenLayout
 from img2cadseq.models.alignment import AlignmentModel
 from img2cadseq.models.diffusion import VQDiffusion
-from img2cadseq.encoding.tokens import TokenLayout
-from torch.utils.flop_counter import FlopCounterMode
-from img2cadseq.train.config import apply_overrides
+from img2cadseq.models.image2points import ImageToPoints, point_loss
+from img2cadseq.models.level_sequences import LevelDataset, collate_level, fit_codec
+from img2cadseq.models.vqvae import LevelVQVAE, vqvae_loss
 from img2cadseq.ray_session import ray_session
-from img2cadseq.train.diffusion_stage import train_diffusion
+from img2cadseq.runs.layout import SHIPPED_RUN
 from img2cadseq.train.align_stage import train_alignment
+from img2cadseq.train.common import autocast
+from img2cadseq.train.config import (
+    CODEBOOK_SIZES,
+    align_profile,
+    apply_overrides,
+    diffusion_profile,
+    image2points_profile,
+    vqvae_profile,
+)
+from img2cadseq.train.diffusion_stage import train_diffusion
 
 STAGES = ("vqvae_cc", "image2points", "align", "diffusion")
 

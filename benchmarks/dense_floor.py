@@ -20,10 +20,9 @@ import torch
 
 from img2cadseq.data.datasets import DenseViewDataset
 from img2cadseq.geometry.distance import chamfer_distance
-from img2cadseq.models.alignment import embed_cloud
+from img2cadseq.models.alignment import embed_cloud, load_alignment
 from img2cadseq.models.point_ops import farthest_point_sample
 from img2cadseq.runs.layout import RunLayout
-from img2cadseq.models.alignment import load_alignment
 from img2cadseq.runs.stages import load_tokens
 
 

@@ -3,7 +3,7 @@
 A config file (JSON or YAML) holds a mapping with the same nested keys; unknown keys are
 an error (a typo must not silently fall back to a default). Resources (CPUs per Ray
 worker or actor) live here and nowhere else: on 2 CPUs several Ray defaults deadlock
-(see the README), so every stage sizes its slots from its config.
+(docs/data.md), so every stage sizes its slots from its config.
 """
 from __future__ import annotations
 
@@ -57,8 +57,8 @@ class DataResources:
     workers: int = 2                   # actors building records
     cpus_per_worker: float = 0.5       # < 1 leaves CPU slots for Ray Data's own tasks
     batches_in_flight: int = 2         # ray_data: shards queued per actor (1 leaves gaps)
-    executor: str = "ray_data"         # ray_data | actors (plain actors: less start-up, see README)
-    model_timeout_s: float | None = 60.0  # per model (a record takes ~0.2 s); past it: a Timeout error row. None: no limit
+    executor: str = "ray_data"         # ray_data | actors (plain actors: less start-up, docs/data.md)
+    model_timeout_s: float | None = 60.0  # per model, far above a record's build time (docs/data.md); past it: a Timeout error row. None: no limit
 
 
 @dataclass

@@ -51,7 +51,7 @@ class WorkerError(Exception):
         self.type_name = type_name
 
 
-# address space of one child: its imports (torch, cadquery) map about 1.4 GB; the rest
+# address space of one child: its imports (torch, cadquery) map a good part of it; the rest
 # is room for one model's geometry, far above what any valid part needs
 MEMORY_LIMIT_BYTES = 6 * 1024 ** 3
 
@@ -133,7 +133,7 @@ class IsolatedWorker:
             t0 = time.monotonic()
             try:
                 self._conn.send((target, args))
-                # the first call also waits for the child's imports (cadquery: about 2 s)
+                # the first call also waits for the child's imports (cadquery's are the slow ones)
                 ready = self._conn.poll(timeout)
             except (BrokenPipeError, EOFError, OSError):
                 self._kill()

@@ -8,9 +8,7 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from img2cadseq.config import ConfigError  # noqa: E402
+from img2cadseq.config import ConfigError
 from img2cadseq.eval.diagnostics import diagnose, diagnostics_markdown
 
 

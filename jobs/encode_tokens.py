@@ -5,11 +5,8 @@ give absolute --run/--data paths on storage every node sees (the working directo
 uploaded copy).
 """
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from img2cadseq.cli import main  # noqa: E402
+from img2cadseq.cli import main
 
 if __name__ == "__main__":
     sys.exit(main(['train', 'tokens', *sys.argv[1:]]))

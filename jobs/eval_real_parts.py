@@ -14,11 +14,10 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from img2cadseq.config import ConfigError, PrepareConfig  # noqa: E402
-from img2cadseq.runs.layout import SHIPPED_RUN, resolve_run
 import pyarrow.parquet as pq
+
+from img2cadseq.config import ConfigError, PrepareConfig
+from img2cadseq.runs.layout import SHIPPED_RUN, resolve_run
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -15,9 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from img2cadseq.config import ConfigError  # noqa: E402
+from img2cadseq.config import ConfigError
 from img2cadseq.pipeline.reconstructor import Reconstructor
 from img2cadseq.runs.layout import resolve_run
 
@@ -60,7 +58,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-parts", type=int, default=0, help="only the first N held-out parts (0: all)")
     args = ap.parse_args(argv)
-    from img2cadseq.eval.scans import heldout_meshes, per_part_table, reconstruct_scan, summarise  # OCC: loaded only where it is needed
+    from img2cadseq.eval.scans import (  # OCC: loaded only where it is needed
+        heldout_meshes,
+        per_part_table,
+        reconstruct_scan,
+        summarise,
+    )
     try:
         if args.candidates < 1 or args.fit < 1 or args.steps < 1:
             raise ConfigError("--candidates, --steps and --fit must be at least 1")

@@ -6,11 +6,8 @@ bridge) beside the full model; writes RUN/eval/{metrics.json, per_model.json, re
 grid.png, distributions.png}. See --help.
 """
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from img2cadseq.cli import main  # noqa: E402
+from img2cadseq.cli import main
 
 if __name__ == "__main__":
     sys.exit(main(['evaluate', *sys.argv[1:]]))

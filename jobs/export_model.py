@@ -1,15 +1,12 @@
 """Export a trained run as the shipped model: `python jobs/export_model.py --run RUN
-[--out img2cadseq/pretrained/cpu]` (weights and metadata only; see img2cadseq/export.py).
+[--out img2cadseq/pretrained/cpu]` (weights and metadata only; see img2cadseq/runs/export.py).
 `img2cadseq reconstruct` and the server use that folder when no --checkpoint is given."""
 import argparse
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from img2cadseq.config import ConfigError  # noqa: E402
-from img2cadseq.runs.export import export_run  # noqa: E402
-from img2cadseq.runs.layout import SHIPPED_RUN  # noqa: E402
+from img2cadseq.config import ConfigError
+from img2cadseq.runs.export import export_run
+from img2cadseq.runs.layout import SHIPPED_RUN
 
 
 def main(argv=None) -> int:

@@ -1,9 +1,9 @@
-"""Fuzz what the project reads from outside, and count what happens (issue 15):
+"""Fuzz what the project reads from outside, and count what happens:
 
     python jobs/fuzz_inputs.py [--cases 1000] [--targets deepcad,tokens,features,inputs]
                                [--seed 0] [--time-limit 30] [--deepcad-data DIR] [--out summary.json]
 
-Each target (img2cadseq/fuzzing.py says what it feeds to what) gets --cases cases drawn
+Each target (img2cadseq/eval/fuzzing.py says what it feeds to what) gets --cases cases drawn
 by hypothesis, each run in an isolated worker process under --time-limit seconds: a case
 past it is a hang (the worker is killed and replaced). Prints per target the cases run,
 how many passed, the typed errors and the untyped failures by type, and the hangs (for
@@ -20,11 +20,10 @@ import time
 from collections import Counter
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from img2cadseq.eval import fuzzing  # noqa: E402
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import seed as fixed_seed
+
+from img2cadseq.eval import fuzzing
 from img2cadseq.isolated import IsolatedWorker
 
 EXAMPLES_KEPT = 3  # cases kept in the summary per failure type

@@ -26,11 +26,10 @@ import sys
 
 import numpy as np
 
-
-from img2cadseq.cad.program import Circle
-from img2cadseq.cad.snap import part_size, perturb_consistently, near_relations, relations, snap_program
-from img2cadseq.cad.synth import generate_part
 from img2cadseq.cad.normalize import normalize
+from img2cadseq.cad.program import Circle
+from img2cadseq.cad.snap import near_relations, part_size, perturb_consistently, relations, snap_program
+from img2cadseq.cad.synth import generate_part
 from img2cadseq.encoding.hierarchy import HierarchyConfig, decode_program, encode_program
 from img2cadseq.runs.stages import load_tokenizer
 

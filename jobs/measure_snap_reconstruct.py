@@ -1,6 +1,6 @@
-"""What snapping does to reconstructions (issue 17): held-out parts of a trained run,
+"""What snapping does to reconstructions: held-out parts of a trained run,
 each given as a point cloud in mm (as `img2cadseq reconstruct --points`), K candidates
-each, snapped as `reconstruct` snaps them (`pipeline.snap_candidate`).
+each, snapped as `reconstruct` snaps them (`candidates.snap_candidate`).
 
     python jobs/measure_snap_reconstruct.py [--run RUN] [--n 30] [--candidates 4] [--out snap.json]
 
@@ -22,10 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from img2cadseq.config import ConfigError  # noqa: E402
 from img2cadseq.cad.synth import generate_part, part_name
+from img2cadseq.config import ConfigError
 from img2cadseq.data.splits import hashed_split
 from img2cadseq.pipeline.candidates import surface_points
 from img2cadseq.pipeline.reconstructor import Reconstructor

@@ -5,11 +5,8 @@ Also `ray job submit --working-dir . -- python jobs/prepare_data.py ...` on a cl
 `img2cadseq data prepare --help`; the work is `img2cadseq.data.prepare.prepare`.
 """
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from img2cadseq.cli import main  # noqa: E402
+from img2cadseq.cli import main
 
 if __name__ == "__main__":
     sys.exit(main(["data", "prepare", *sys.argv[1:]]))

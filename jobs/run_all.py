@@ -38,21 +38,23 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable from a clone without install
-
-from img2cadseq.train.baselines import TRAINED_BASELINES  # noqa: E402
 from img2cadseq.config import PrepareConfig
-from img2cadseq.pipeline.unconditional import generate
 from img2cadseq.eval.heldout import reconstruct_heldout
+from img2cadseq.pipeline.unconditional import generate
 from img2cadseq.train.align_stage import train_alignment
+from img2cadseq.train.baselines import TRAINED_BASELINES, train_baselines
 from img2cadseq.train.condition_bank import build_condition_bank
-from img2cadseq.train.config import align_profile, apply_overrides, diffusion_profile, image2points_profile, vqvae_profile
-from img2cadseq.train.image2points_stage import train_image2points
+from img2cadseq.train.config import (
+    align_profile,
+    apply_overrides,
+    diffusion_profile,
+    image2points_profile,
+    vqvae_profile,
+)
 from img2cadseq.train.diffusion_stage import train_diffusion
+from img2cadseq.train.image2points_stage import train_image2points
 from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
 from img2cadseq.train.vqvae_stage import train_vqvae
-from img2cadseq.train.baselines import train_baselines
-
 
 STAGES = ("vqvae", "image2points_base", "image2points", "align", "diffusion")
 

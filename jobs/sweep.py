@@ -8,11 +8,8 @@ Under `ray job submit --working-dir . -- python jobs/sweep.py ...` the job joins
 give absolute --run/--data paths on storage every node sees.
 """
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from img2cadseq.cli import main  # noqa: E402
+from img2cadseq.cli import main
 
 if __name__ == "__main__":
     sys.exit(main(['sweep', *sys.argv[1:]]))

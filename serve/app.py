@@ -19,8 +19,10 @@ queue is full, 503 (Retry-After) when a stage is down or the request ran out of 
 # through Serve's class-based ingress
 
 import asyncio
+import importlib.metadata as md
 import json
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -28,25 +30,22 @@ import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
+from PIL import Image
 from ray import serve
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from serve.deployments import CompileRank, ImageToPoints, Sampler
-from serve.settings import ServeSettings, parse_settings, read_config
-import importlib.metadata as md
-from img2cadseq.runs.stages import describe
-from img2cadseq.runs.layout import RunLayout, resolve_run
-import os
-from serve.results import ResultStore
-from img2cadseq.models.image2points import fuse_clouds
 from img2cadseq.config import InputError
+from img2cadseq.models.image2points import ImageToPointsConfig, fuse_clouds
+from img2cadseq.pipeline.candidates import ranking_key
 from img2cadseq.pipeline.inputs import normalize_points
 from img2cadseq.pipeline.outputs import units_note
-from serve.inputs import read_upload
-from serve.results import MEDIA_TYPES
-from img2cadseq.models.image2points import ImageToPointsConfig
-from PIL import Image
 from img2cadseq.ray_session import free_port
+from img2cadseq.runs.layout import RunLayout, resolve_run
+from img2cadseq.runs.stages import describe
+from serve.deployments import CompileRank, ImageToPoints, Sampler
+from serve.inputs import read_upload
+from serve.results import MEDIA_TYPES, ResultStore
+from serve.settings import ServeSettings, parse_settings, read_config
 
 STATIC = Path(__file__).with_name("static")
 OPTION_FIELDS = ("candidates", "seed", "steps", "size_mm", "snap", "fit")
@@ -102,9 +101,8 @@ def _int_field(form, name: str, default: int, low: int, high: int) -> int:
 
 
 def _ranked(cands: list[dict]) -> list[dict]:
-    """Valid first, then by Chamfer, then in sampling order."""
-    return sorted(cands, key=lambda c: (not c["valid"], c["chamfer"] if c["chamfer"] is not None else float("inf"),
-                                        c["sample"]))
+    """The candidates' records in the pipeline's order (`candidates.ranking_key`)."""
+    return sorted(cands, key=lambda c: ranking_key(c["valid"], c["chamfer"], c["sample"]))
 
 
 def _bool_field(form, name: str, default: bool) -> bool:
@@ -326,7 +324,7 @@ class Ingress:
         return _ranked(ranked)
 
     def _snap_settings(self, opts: dict, kind: str, scale: float) -> dict | None:
-        """The candidates' `pipeline.SnapSettings` fields (None: no snapping): a point file's
+        """The candidates' `candidates.SnapSettings` fields (None: no snapping): a point file's
         scale is known (its units are mm), an image's only with size_mm."""
         if not opts["snap"]:
             return None

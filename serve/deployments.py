@@ -6,7 +6,7 @@
                    request drawing from its own seeded stream (`VQDiffusion.sample`), so a
                    request gets the same candidates whatever it is batched with
     CompileRank    one candidate -> compiled, checked, Chamfer to the cloud, snapped
-                   (`pipeline.snap_candidate`, unless the request turned it off), preview; and
+                   (`candidates.snap_candidate`, unless the request turned it off), preview; and
                    the best one's files. OpenCascade runs in a child process per replica,
                    killed and replaced when a part runs past its time limit
 
@@ -15,17 +15,17 @@ Each loads what it needs from the run folder through `img2cadseq.runs` / the pip
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 
 import numpy as np
+import torch
 from ray import serve
 
-from img2cadseq.isolated import IsolatedWorker, WorkerCrashed, WorkerError, WorkerTimeout, failure_reason
-import torch
 from img2cadseq.cad.deepcad_json import program_to_deepcad
-from img2cadseq.runs.stages import load_image2points
-import dataclasses
+from img2cadseq.isolated import IsolatedWorker, WorkerCrashed, WorkerError, WorkerTimeout, failure_reason
 from img2cadseq.models.image2points import predict_images
 from img2cadseq.pipeline.reconstructor import Reconstructor
+from img2cadseq.runs.stages import load_image2points
 
 
 def _torch_threads(n: int) -> None:

@@ -1,8 +1,8 @@
 """An uploaded file, judged by its content (never by its name): an image (PNG, JPEG,
 WebP), a scan (a triangle mesh: STL, or PLY, OFF, OBJ with faces; its units taken as mm)
 or a point file (PLY, OFF, OBJ without faces, .npy, or x y z text), read with the same
-checks as `img2cadseq reconstruct` (`pipeline.load_image`, `geometry.scan.load_scan`,
-`pipeline.load_points`)."""
+checks as `img2cadseq reconstruct` (`inputs.load_image`, `geometry.scan.load_scan`,
+`inputs.load_points`)."""
 from __future__ import annotations
 
 import struct
@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from img2cadseq.geometry.scan import load_scan, triangle_count
 from img2cadseq.config import InputError
+from img2cadseq.geometry.scan import load_scan, triangle_count
 from img2cadseq.pipeline.inputs import load_image, load_points
 
 MESH_FORMATS = ("stl", "ply", "off", "obj")

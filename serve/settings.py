@@ -10,8 +10,8 @@ import yaml
 
 from img2cadseq.cad.fit import FitSettings
 from img2cadseq.cad.snap import DEFAULT_TOLERANCE as SNAP_TOLERANCE
-from img2cadseq.geometry.scan import DEFAULT_MAX_TRIANGLES
 from img2cadseq.config import ConfigError
+from img2cadseq.geometry.scan import DEFAULT_MAX_TRIANGLES
 
 CONFIG_FILE = Path(__file__).with_name("config.yaml")
 DEPLOYMENTS = ("Ingress", "ImageToPoints", "Sampler", "CompileRank")
@@ -24,9 +24,9 @@ class SamplerSettings:
     truncation: float = 0.8
     guidance: float = 1.0
     rank_points: int = 2048
-    snap: bool = True              # snap each candidate (pipeline.snap_candidate); a request may say snap=false
+    snap: bool = True              # snap each candidate (candidates.snap_candidate); a request may say snap=false
     snap_tolerance: float = SNAP_TOLERANCE  # times the part's bounding-box diagonal (cad.snap)
-    fit: bool = True               # fit the best candidates to the cloud (pipeline.fit_candidate); a request may say fit=false
+    fit: bool = True               # fit the best candidates to the cloud (candidates.fit_candidate); a request may say fit=false
     fit_candidates: int = 2        # how many of the best valid candidates are fitted
     fit_budget_s: float = FIT_BUDGET_S   # per candidate; the fit's round in progress finishes
 

@@ -10,20 +10,19 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from img2cadseq.cad.deepcad_json import program_from_deepcad
-from img2cadseq.pipeline.candidates import SnapSettings, evaluate_candidate
-from dataclasses import replace
-from img2cadseq.pipeline.candidates import Candidate, fit_candidate
-from img2cadseq.cad.fit import FitSettings
-from img2cadseq.cad.deepcad_json import program_to_deepcad
-from img2cadseq.pipeline.outputs import cloud_to_output, output_frame, write_candidate, write_cloud
-from img2cadseq.pipeline.compile_check import render_shape
-from PIL import Image
-from img2cadseq.geometry.sheets import contact_sheet
 import trimesh
+from PIL import Image
+
+from img2cadseq.cad.deepcad_json import program_from_deepcad, program_to_deepcad
+from img2cadseq.cad.fit import FitSettings
+from img2cadseq.geometry.sheets import contact_sheet
+from img2cadseq.pipeline.candidates import Candidate, SnapSettings, evaluate_candidate, fit_candidate
+from img2cadseq.pipeline.compile_check import render_shape
+from img2cadseq.pipeline.outputs import cloud_to_output, output_frame, write_candidate, write_cloud
 
 PREVIEW_SIZE = 256
 

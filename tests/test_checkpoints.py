@@ -69,7 +69,7 @@ def test_a_truncated_latest_checkpoint_falls_back_and_none_loading_is_an_error(t
 
 _WRITER = """
 import sys, torch
-from img2cadseq.runs import save_plain
+from img2cadseq.plainfile import save_plain
 save_plain({"w": torch.zeros(%d)}, sys.argv[1])
 """
 
@@ -94,7 +94,7 @@ def test_a_full_disk_leaves_the_previous_export_and_says_so(tmp_path):
     script = ("import resource, signal, sys, torch\n"
               "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
               "resource.setrlimit(resource.RLIMIT_FSIZE, (1 << 20, 1 << 20))\n"
-              "from img2cadseq.runs import save_plain\n"
+              "from img2cadseq.plainfile import save_plain\n"
               "try:\n"
               "    save_plain({'w': torch.zeros(1_000_000)}, sys.argv[1])\n"
               "except (OSError, RuntimeError) as e:\n"

@@ -1,4 +1,4 @@
-"""Known answers for fitting a program to a cloud (cad/fit.py, pipeline.fit_candidate):
+"""Known answers for fitting a program to a cloud (cad/fit.py, candidates.fit_candidate):
 a part drawn wrong by known amounts comes back to its true size, its relations hold,
 and a candidate is never lost to its fit."""
 import math

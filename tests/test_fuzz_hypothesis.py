@@ -2,7 +2,7 @@
 decoder features and input files (images, point files, meshes) raise only the project's
 typed errors, and never hang.
 
-The strategies live in img2cadseq/fuzzing.py, shared with jobs/fuzz_inputs.py (which
+The strategies live in img2cadseq/eval/fuzzing.py, shared with jobs/fuzz_inputs.py (which
 runs thousands of cases and counts them); here a few hundred, derandomized so that CI
 draws the same cases every run. Cases that run OpenCascade go through an IsolatedWorker
 whose timeout is the per-case limit; the others run here under hypothesis' deadline.

@@ -139,6 +139,25 @@ def test_unknown_parameter_on_the_command_line_exits_2(tiny_run, tmp_path, capsy
 
 
 @pytest.mark.slow
+def test_the_profile_defaults_to_the_runs_own(tiny_run):
+    from img2cadseq.runs.layout import RunLayout
+    from img2cadseq.sweep.driver import SweepRequest, with_profile
+    assert RunLayout(tiny_run).recorded_profile() == "tiny"
+    assert with_profile(SweepRequest(run=str(tiny_run), data=str(tiny_run / "data"))).profile == "tiny"
+    assert with_profile(SweepRequest(run=str(tiny_run), data="", profile="cpu")).profile == "cpu"
+
+
+@pytest.mark.slow
+def test_a_profile_that_cannot_warm_start_is_refused_before_any_trial(tiny_run, capsys):
+    r = _sweep_in_process(capsys, "--run", str(tiny_run), "--data", str(tiny_run / "data"), "--num-samples", "4",
+                          "--profile", "cpu", "--name", "wrong-profile")
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0, r.stderr
+    assert "--profile cpu: its alignment embeds in 128 dimensions" in r.stderr
+    assert "conditioned on 32" in r.stderr and "--profile tiny" in r.stderr and "Traceback" not in r.stderr
+    assert not (tiny_run / "sweep" / "wrong-profile").exists()
+
+
+@pytest.mark.slow
 def test_four_trial_align_sweep(tiny_run, tmp_path, ray_local):
     from img2cadseq.sweep.driver import SweepRequest, run_sweep
     from img2cadseq.train.config import align_profile, apply_overrides

@@ -19,8 +19,27 @@ from pathlib import Path
 from typing import Any
 
 from img2cadseq.cad import geometry2d as g2
-from img2cadseq.cad.errors import (DegenerateCurveError, EmptyProfileError, InvalidInputError, OpenLoopError, UnsupportedFeatureError)
-from img2cadseq.cad.program import (Arc, CADProgram, Circle, Curve, Extent, ExtentType, Extrude, Line, Loop, Operation, Profile, SketchPlane)
+from img2cadseq.cad.errors import (
+    DegenerateCurveError,
+    EmptyProfileError,
+    InvalidInputError,
+    OpenLoopError,
+    UnsupportedFeatureError,
+)
+from img2cadseq.cad.program import (
+    Arc,
+    CADProgram,
+    Circle,
+    Curve,
+    Extent,
+    ExtentType,
+    Extrude,
+    Line,
+    Loop,
+    Operation,
+    Profile,
+    SketchPlane,
+)
 
 _EXTENT_TYPES = {
     "OneSideFeatureExtentType": ExtentType.ONE_SIDE,

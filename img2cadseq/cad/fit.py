@@ -19,7 +19,7 @@ back after. Relations that still do not reduce to equal values (tangent joins, a
 family of parallel lines) are held by a penalty on the sine of their angle
 (RELATION_WEIGHT), so they drift only a little: the caller snaps the fitted program again,
 which makes them exact, and keeps it only when every relation still holds
-(`pipeline.fit_candidate`).
+(`candidates.fit_candidate`).
 
 How the gradient is taken: the solid is compiled and its tessellated surface sampled;
 each sample is attached to the generating surface it lies on (`attach`: the side wall of
@@ -43,12 +43,11 @@ import torch
 from scipy.spatial import cKDTree
 from shapely.geometry import Polygon
 
+from img2cadseq.cad.errors import CADError
 from img2cadseq.cad.geometry2d import outer_loop_index, transform_profile
 from img2cadseq.cad.normalize import transform_program
 from img2cadseq.cad.program import Arc, CADProgram, Circle, Extent, ExtentType, Line, Loop, Profile
-from img2cadseq.cad.snap import part_size
-from img2cadseq.cad.snap import relations
-from img2cadseq.cad.errors import CADError
+from img2cadseq.cad.snap import part_size, relations
 
 # samples farther than this (times the part's diagonal) from every generating surface
 # are left out: tessellation chords of small arcs, seams

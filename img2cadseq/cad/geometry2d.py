@@ -9,7 +9,7 @@ import math
 from collections.abc import Sequence
 
 from img2cadseq.cad.errors import SelfIntersectionError
-from img2cadseq.cad.program import Arc, Circle, Curve, Line, Loop, Point2, Profile, TWO_PI
+from img2cadseq.cad.program import TWO_PI, Arc, Circle, Curve, Line, Loop, Point2, Profile
 
 
 def _cross(ax: float, ay: float, bx: float, by: float) -> float:

@@ -25,18 +25,23 @@ from pathlib import Path
 import numpy as np
 from OCP.Bnd import Bnd_Box
 from OCP.BRep import BRep_Tool
+from OCP.BRepAdaptor import BRepAdaptor_Surface
 from OCP.BRepAlgoAPI import BRepAlgoAPI_Common, BRepAlgoAPI_Cut, BRepAlgoAPI_Fuse
 from OCP.BRepBndLib import BRepBndLib
-from OCP.BRepBuilderAPI import (BRepBuilderAPI_MakeEdge, BRepBuilderAPI_MakeFace,
-                                BRepBuilderAPI_MakeWire, BRepBuilderAPI_Transform)
+from OCP.BRepBuilderAPI import (
+    BRepBuilderAPI_MakeEdge,
+    BRepBuilderAPI_MakeFace,
+    BRepBuilderAPI_MakeWire,
+    BRepBuilderAPI_Transform,
+)
 from OCP.BRepCheck import BRepCheck_Analyzer
-from OCP.BRepLib import BRepLib_ToolTriangulatedShape
 from OCP.BRepGProp import BRepGProp
+from OCP.BRepLib import BRepLib_ToolTriangulatedShape
 from OCP.BRepMesh import BRepMesh_IncrementalMesh
 from OCP.BRepPrimAPI import BRepPrimAPI_MakePrism
-from OCP.BRepAdaptor import BRepAdaptor_Surface
 from OCP.GC import GC_MakeArcOfCircle
 from OCP.GeomAbs import GeomAbs_SurfaceType as ST
+from OCP.gp import gp_Ax2, gp_Ax3, gp_Circ, gp_Dir, gp_Pln, gp_Pnt, gp_Trsf, gp_Vec
 from OCP.GProp import GProp_GProps
 from OCP.IFSelect import IFSelect_RetDone
 from OCP.Interface import Interface_Static
@@ -48,10 +53,19 @@ from OCP.TopExp import TopExp, TopExp_Explorer
 from OCP.TopLoc import TopLoc_Location
 from OCP.TopoDS import TopoDS, TopoDS_Shape
 from OCP.TopTools import TopTools_IndexedMapOfShape, TopTools_ListOfShape
-from OCP.gp import gp_Ax2, gp_Ax3, gp_Circ, gp_Dir, gp_Pln, gp_Pnt, gp_Trsf, gp_Vec
 
 from img2cadseq.cad import geometry2d as g2
-from img2cadseq.cad.errors import (CADError, DegenerateCurveError, EmptyResultError, InvalidInputError, InvalidProgramError, KernelError, OpenLoopError, SelfIntersectionError, ZeroExtentError)
+from img2cadseq.cad.errors import (
+    CADError,
+    DegenerateCurveError,
+    EmptyResultError,
+    InvalidInputError,
+    InvalidProgramError,
+    KernelError,
+    OpenLoopError,
+    SelfIntersectionError,
+    ZeroExtentError,
+)
 from img2cadseq.cad.normalize import NORM_FACTOR, normalization
 from img2cadseq.cad.program import Arc, CADProgram, Circle, Extrude, Line, Loop, Operation, SketchPlane
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from img2cadseq.cad import geometry2d as g2
 from img2cadseq.cad.frames import canonical_frame
-from img2cadseq.cad.program import (Arc, CADProgram, Circle, Extent, Extrude, Line, Loop, Operation, Profile, SketchPlane)
+from img2cadseq.cad.program import Arc, CADProgram, Circle, Extent, Extrude, Line, Loop, Operation, Profile, SketchPlane
 
 NORM_FACTOR = 0.75
 

@@ -52,7 +52,19 @@ from pathlib import Path
 
 from img2cadseq.cad.errors import InvalidInputError
 from img2cadseq.cad.frames import frame_from_hint
-from img2cadseq.cad.program import (Arc, CADProgram, Circle, Extent, ExtentType, Extrude, Line, Loop, Operation, Profile, SketchPlane)
+from img2cadseq.cad.program import (
+    Arc,
+    CADProgram,
+    Circle,
+    Extent,
+    ExtentType,
+    Extrude,
+    Line,
+    Loop,
+    Operation,
+    Profile,
+    SketchPlane,
+)
 
 DEFAULT_MM_PER_UNIT = 1000.0
 

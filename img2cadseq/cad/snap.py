@@ -1,4 +1,4 @@
-"""Snapping: make the design intent of a decoded program exact (issue 17).
+"""Snapping: make the design intent of a decoded program exact.
 
 A decoded program comes out with small numeric errors: a line 0.3 degrees off
 horizontal, two holes of radii 4.98 and 5.02, a boss 0.01 off the centre of its flange.
@@ -50,9 +50,9 @@ from dataclasses import replace
 
 import numpy as np
 
+from img2cadseq.cad.errors import CADError
 from img2cadseq.cad.normalize import program_bbox
 from img2cadseq.cad.program import Arc, CADProgram, Circle, Extent, Extrude, Line, Loop, Point2, Profile
-from img2cadseq.cad.errors import CADError
 from img2cadseq.isolated import failure_reason, process_worker
 
 DEFAULT_TOLERANCE = 0.005

@@ -40,7 +40,20 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from img2cadseq.cad.frames import canonical_frame, frame_from_hint
-from img2cadseq.cad.program import (Arc, CADProgram, Circle, Extent, ExtentType, Extrude, Line, Loop, Operation, Point2, Profile, SketchPlane)
+from img2cadseq.cad.program import (
+    Arc,
+    CADProgram,
+    Circle,
+    Extent,
+    ExtentType,
+    Extrude,
+    Line,
+    Loop,
+    Operation,
+    Point2,
+    Profile,
+    SketchPlane,
+)
 
 MM = 1e-3
 # ISO 273 medium clearance holes for M3, M4, M5, M6, M8, M10, M12 (metres).

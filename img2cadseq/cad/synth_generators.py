@@ -10,9 +10,9 @@ kept, family parts never dropped), so whether part j is kept depends on parts 0.
 """
 from __future__ import annotations
 
+from img2cadseq.cad import synth, synth_random
 from img2cadseq.cad.errors import InvalidInputError
 from img2cadseq.cad.program import CADProgram
-from img2cadseq.cad import synth, synth_random
 
 GENERATORS = ("families", "random", "mix")
 DEFAULT_GENERATOR = "families"

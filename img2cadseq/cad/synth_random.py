@@ -37,9 +37,9 @@ import numpy as np
 from img2cadseq.cad import kernel
 from img2cadseq.cad.errors import CADError
 from img2cadseq.cad.frames import canonical_frame
+from img2cadseq.cad.geometry2d import transform_profile
 from img2cadseq.cad.program import CADProgram, Extent, ExtentType, Extrude, Operation, Profile, SketchPlane
 from img2cadseq.cad.synth_sketch import SketchRefused, draw_region, region_profiles
-from img2cadseq.cad.geometry2d import transform_profile
 
 GENERATOR = "random"
 # extrudes per part: P(1..8)

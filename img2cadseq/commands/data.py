@@ -8,8 +8,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from img2cadseq.data.merge import merge_prepared
 from img2cadseq.config import ConfigError, PrepareConfig, from_dict, read_config_file
+from img2cadseq.data.merge import merge_prepared
 
 # option -> (path in the config, type)
 _OVERRIDES = {

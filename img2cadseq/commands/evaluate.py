@@ -3,13 +3,12 @@ from __future__ import annotations
 
 import argparse
 
-from img2cadseq.eval.baselines import BASELINES
+from img2cadseq.config import ConfigError
+from img2cadseq.eval.baselines import BASELINES, is_trained
 from img2cadseq.eval.dataset import EVAL_SPLITS
 from img2cadseq.eval.evaluate import SETTINGS
-from img2cadseq.train.baselines import train_baselines
-from img2cadseq.eval.baselines import is_trained
-from img2cadseq.config import ConfigError
 from img2cadseq.runs.layout import RunLayout
+from img2cadseq.train.baselines import train_baselines
 
 
 def register(top) -> None:

@@ -15,7 +15,6 @@ from img2cadseq.pipeline.reconstructor import Reconstructor
 from img2cadseq.runs.layout import resolve_run
 
 
-
 def register(top) -> None:
     p = top.add_parser("reconstruct", help="an image, a scan (mesh) or a point cloud -> STEP, DeepCAD JSON and "
                                            "CadQuery script")

@@ -1,10 +1,10 @@
 """`img2cadseq sweep` (= `python jobs/sweep.py`): see `sweep.driver`."""
 from __future__ import annotations
 
+from img2cadseq.sweep.driver import SweepRequest, run_sweep
 from img2cadseq.sweep.outputs import OBJECTIVES
 from img2cadseq.sweep.space import STAGES
 from img2cadseq.train.config import PROFILES
-from img2cadseq.sweep.driver import SweepRequest, run_sweep
 
 
 def register(top) -> None:
@@ -15,9 +15,10 @@ def register(top) -> None:
     p.add_argument("--num-samples", type=int, default=8, help="trials (times each grid value; default 8)")
     p.add_argument("--stage", choices=STAGES, default="align",
                    help="align (default): train a trial per sample | sampler: inference only")
-    p.add_argument("--profile", choices=PROFILES, default="cpu", help="training profile of the trials (default cpu)")
+    p.add_argument("--profile", choices=PROFILES, default="",
+                   help="training profile of the trials (default: the run's own, from its run.json; else cpu)")
     p.add_argument("--max-steps", type=int, default=0, help="optimiser steps per training trial (default: the profile's)")
-    p.add_argument("--config", help="JSON/YAML over the defaults (img2cadseq/train/sweep/default.yaml): ranges and settings")
+    p.add_argument("--config", help="JSON/YAML over the defaults (img2cadseq/sweep/default.yaml): ranges and settings")
     p.add_argument("--name", default="", help="the sweep's folder under RUN/sweep (default: the stage)")
     p.add_argument("--objective", choices=tuple(OBJECTIVES), default="chamfer",
                    help="what ranks the trials: chamfer (default; held-out, point-conditioned) | retrieval")

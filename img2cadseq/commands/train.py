@@ -9,22 +9,26 @@ from __future__ import annotations
 
 import argparse
 
+import torch
+
 from img2cadseq.config import ConfigError, read_config_file
 from img2cadseq.encoding.flat import ENCODINGS
-from img2cadseq.train.config import PLACEMENT_STRATEGIES, PROFILES, apply_overrides
-import torch
-from img2cadseq.train.config import vqvae_profile
-from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
-from img2cadseq.train.vqvae_stage import train_vqvae
-from img2cadseq.train.config import diffusion_profile
-from img2cadseq.train.diffusion_stage import train_diffusion
-from img2cadseq.train.config import image2points_profile
-from img2cadseq.train.image2points_stage import train_image2points
+from img2cadseq.pipeline.unconditional import generate
 from img2cadseq.train.align_stage import train_alignment
 from img2cadseq.train.condition_bank import build_condition_bank
-from img2cadseq.train.config import align_profile
-from img2cadseq.pipeline.unconditional import generate
-from img2cadseq.train.vqvae_stage import refit_residuals
+from img2cadseq.train.config import (
+    PLACEMENT_STRATEGIES,
+    PROFILES,
+    align_profile,
+    apply_overrides,
+    diffusion_profile,
+    image2points_profile,
+    vqvae_profile,
+)
+from img2cadseq.train.diffusion_stage import train_diffusion
+from img2cadseq.train.image2points_stage import train_image2points
+from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
+from img2cadseq.train.vqvae_stage import refit_residuals, train_vqvae
 
 LEVELS = ("eb", "sp", "cc")
 

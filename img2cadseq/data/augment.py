@@ -20,10 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-
-from img2cadseq.geometry.framing import (Box, border_colour, crop_square, jittered_box, mask_bounds, part_box, to_tensor)
-from img2cadseq.geometry.raycast import layer_points
 from PIL import Image
+
+from img2cadseq.geometry.framing import Box, border_colour, crop_square, jittered_box, mask_bounds, part_box, to_tensor
+from img2cadseq.geometry.raycast import layer_points
 
 BACKGROUNDS = ("flat", "gradient", "noise")
 RENDER_BACKGROUND = 255  # the renders' white, exactly: multisampling is off, so edges are never blended

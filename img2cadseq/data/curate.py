@@ -6,7 +6,7 @@ the models that read, capped at 220K) in the same proportions, rounded so they a
 to `total`; a tier with fewer models than its target gives all it has (the shortfall
 is reported, not moved to other tiers). Within a tier the models are chosen by a
 seeded hash of their id, so the choice is deterministic and stable when the folder grows.
-Face counting runs as Ray Data tasks (a STEP read costs ~20 ms, ABC has a million).
+Face counting runs as Ray Data tasks (every STEP file is read, and ABC has a million).
 """
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from img2cadseq.config import CurationConfig, DataResources
 from img2cadseq.cad.errors import CADError
+from img2cadseq.config import CurationConfig, DataResources
 
 CURATION_FILE = "curation.json"
 

@@ -22,13 +22,12 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from img2cadseq.cad.deepcad_json import program_from_deepcad
+from img2cadseq.cad.errors import CADError
 from img2cadseq.config import ConfigError
 from img2cadseq.data.augment import training_view
 from img2cadseq.data.shards import ShardFile
-from img2cadseq.encoding.flat import check_encoding
-from img2cadseq.cad.deepcad_json import program_from_deepcad
-from img2cadseq.cad.errors import CADError
-from img2cadseq.encoding.flat import encoder_for
+from img2cadseq.encoding.flat import check_encoding, encoder_for
 
 
 def image_tensor(image: np.ndarray) -> torch.Tensor:

@@ -13,9 +13,10 @@ stuck in native code leaves nothing behind.
 """
 from __future__ import annotations
 
-import os
-from img2cadseq.config import RecordConfig, from_dict
 import importlib
+import os
+
+from img2cadseq.config import RecordConfig, from_dict
 
 _state: dict = {}
 

@@ -12,7 +12,7 @@ Output folder:
 Each Ray Data row is one shard; a pool of `ShardBuilder` actors (persistent processes,
 so OpenCascade never runs in a forked child) builds its records and writes the shard.
 `resources.executor = "actors"` feeds the same actors with plain Ray calls instead,
-which skips Ray Data's fixed start-up (see the README for the measured difference).
+which skips Ray Data's fixed start-up (docs/data.md has the measured difference).
 A model that fails becomes an error row and the shard goes on. A shard counts as
 finished when its `.done.json` exists, so a rerun on the same folder skips finished
 shards and builds the rest.
@@ -48,32 +48,38 @@ import json
 import logging
 import math
 import os
+import resource
 import signal
+import socket
 import sys
 import threading
 import time
 import warnings
 from collections import Counter
 from datetime import datetime, timezone
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from img2cadseq.config import ConfigError, PrepareConfig, RecordConfig, from_dict, to_dict
 from img2cadseq.data import splits as split_lib
-from img2cadseq.data.shards import (error_row, errors_to_table, temporary_leftovers, write_atomically, write_shard, write_text_atomically)
-from img2cadseq.data.sources import SPLIT_FILE_NAME, list_items
-import socket
-from img2cadseq.isolated import WorkerCrashed, WorkerError, WorkerTimeout
-from img2cadseq.ray_session import ray_session
-from importlib.metadata import PackageNotFoundError, version
-import resource
-from img2cadseq.isolated import IsolatedWorker
 from img2cadseq.data.curate import curate_cad220k
+from img2cadseq.data.shards import (
+    error_row,
+    errors_to_table,
+    temporary_leftovers,
+    write_atomically,
+    write_shard,
+    write_text_atomically,
+)
+from img2cadseq.data.sources import SPLIT_FILE_NAME, list_items
+from img2cadseq.isolated import IsolatedWorker, WorkerCrashed, WorkerError, WorkerTimeout
+from img2cadseq.ray_session import ray_session
 
 PLAN_FILE, MANIFEST_FILE, ERRORS_FILE = "plan.json", "manifest.json", "errors.parquet"
 SHARD_DIR = "shards"
 SHARD_RETRIES = 2  # reruns of a shard whose worker died, before it is left for a rerun
 NODE_LOSS_PASSES = 1  # ray_data: extra passes over the shards lost with a node
-CHILD_START_TIMEOUT_S = 300.0  # a fresh model child's imports (cadquery, VTK: 2-3 s idle)
+CHILD_START_TIMEOUT_S = 300.0  # a fresh model child's imports (cadquery, VTK: seconds when idle, far more under load)
 TEST_ENV_PREFIX = "IMG2CADSEQ_TEST_"
 
 
@@ -107,7 +113,9 @@ def build_shard(k: int, items: list[dict], cfg: RecordConfig, out: Path, rendere
     `records.try_build_record` in this process). Raises ShardWriteError when the shard
     or its marker cannot be written."""
     if build_one is None:
-        from img2cadseq.data.records import try_build_record  # OpenCascade: only where records are built, not in the driver
+        from img2cadseq.data.records import (
+            try_build_record,  # OpenCascade: only where records are built, not in the driver
+        )
 
         def build_one(item):
             return try_build_record(item, cfg, renderer)

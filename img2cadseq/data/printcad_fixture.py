@@ -12,13 +12,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from PIL import Image, ImageFilter
 
 from img2cadseq.cad import kernel
 from img2cadseq.cad.deepcad_json import write_deepcad_json
 from img2cadseq.cad.normalize import normalize
 from img2cadseq.cad.synth import generate_part
 from img2cadseq.geometry.render import MeshRenderer, random_cameras
-from PIL import Image, ImageFilter
 
 KEY = (1.0, 0.0, 1.0)  # magenta: never a shade of the grey part
 

@@ -29,18 +29,18 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 from img2cadseq.cad import kernel, synth_generators
 from img2cadseq.cad.deepcad_json import program_to_deepcad, read_deepcad_json
 from img2cadseq.cad.errors import CADError, InvalidInputError
 from img2cadseq.cad.normalize import normalize
 from img2cadseq.config import RecordConfig
-from img2cadseq.encoding.hierarchy import encode_program
-from img2cadseq.geometry.sampling import face_primitives, sample_surface
 from img2cadseq.data.shards import error_row
 from img2cadseq.data.sources import PROGRAM_SUFFIXES, STEP_SUFFIXES
+from img2cadseq.encoding.hierarchy import encode_program
 from img2cadseq.geometry.raycast import N_LAYERS, ray_layers
-from PIL import Image, UnidentifiedImageError
+from img2cadseq.geometry.sampling import face_primitives, sample_surface
 
 
 def model_rng(model_id: str, seed: int) -> np.random.Generator:

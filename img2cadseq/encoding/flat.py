@@ -61,8 +61,20 @@ import numpy as np
 from img2cadseq.cad import geometry2d as g2
 from img2cadseq.cad.program import Arc, CADProgram, Circle, Curve, Line, Loop
 from img2cadseq.config import ConfigError
-from img2cadseq.encoding.hierarchy import (EOS_ROW, LINE, HierarchyConfig, ProgramFeatures, close_near_gap, decode_blocks, decode_program, encode_blocks, encode_program, loop_start, n_curve_rows, snap_angle)
-
+from img2cadseq.encoding.hierarchy import (
+    EOS_ROW,
+    LINE,
+    HierarchyConfig,
+    ProgramFeatures,
+    close_near_gap,
+    decode_blocks,
+    decode_program,
+    encode_blocks,
+    encode_program,
+    loop_start,
+    n_curve_rows,
+    snap_angle,
+)
 
 # --- encoding ---------------------------------------------------------------------------
 

@@ -42,12 +42,24 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+import torch
 
 from img2cadseq.cad import geometry2d as g2
 from img2cadseq.cad.errors import DegenerateCurveError, InvalidProgramError
 from img2cadseq.cad.frames import block_in_frame, canonical_frame
-from img2cadseq.cad.program import (Arc, CADProgram, Circle, Curve, Extent, ExtentType, Extrude, Line, Loop, Operation, SketchPlane)
-import torch
+from img2cadseq.cad.program import (
+    Arc,
+    CADProgram,
+    Circle,
+    Curve,
+    Extent,
+    ExtentType,
+    Extrude,
+    Line,
+    Loop,
+    Operation,
+    SketchPlane,
+)
 
 EB_DIM, SP_DIM, CC_DIM = 10, 4, 8
 LINE, ARC, EOS = 0, 1, 2  # curve-type one-hot positions (columns 5, 6, 7 of a CC row)

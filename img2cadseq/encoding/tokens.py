@@ -38,9 +38,9 @@ LEVEL_ORDER = ("eb", "sp", "cc")
 # degrees of a multiple of 15 degrees snap to it, loops are closed (the gap spread over
 # their vertices) when their end is within their own size (bounding-box diagonal) of the
 # start, an arc row whose chord is under 0.2 radius is a circle, and arcs sweeping under
-# ~0.6 degrees are lines. The closing tolerance was chosen on one set of 256 samples of
-# the cpu-profile run (0.5 -> 1.0: 84.8% -> 88.7% valid) and checked on another (82.0%
-# -> 86.7%); the solids are still held to BRepCheck.
+# ~0.6 degrees are lines. The closing tolerance was chosen on one set of samples of a
+# cpu-profile run and checked on another (docs/training.md, Tokens); the solids are still
+# held to BRepCheck.
 LENIENT = HierarchyConfig(snap_tolerance=1.0, circle_chord_ratio=0.2, min_arc_sweep=0.01, angle_snap_deg=2.0)
 
 

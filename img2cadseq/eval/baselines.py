@@ -31,9 +31,9 @@ import torch
 
 from img2cadseq.config import ConfigError
 from img2cadseq.models.image2points import image_batch, image_features, prepare_image
+from img2cadseq.pipeline.candidates import CandidateSampler
 from img2cadseq.runs.layout import IMAGE_FEATURES, RunLayout
 from img2cadseq.runs.stages import load_image2points
-from img2cadseq.pipeline.candidates import CandidateSampler
 
 BASELINES = ("retrieval", "flat_codebook", "no_bridge")
 # the settings each baseline applies to (retrieval does not generate; no_bridge has no cloud input)
@@ -106,7 +106,7 @@ class NoBridgeReconstructor:
 
     @torch.no_grad()
     def reconstruct_image(self, image: np.ndarray, k: int = 8, seed: int = 0) -> list:
-        """(H, W, 3) uint8 -> candidates, valid first in sampling order (`pipeline.Candidate`)."""
+        """(H, W, 3) uint8 -> candidates, valid first in sampling order (`candidates.Candidate`)."""
         gen = torch.Generator(device=self.device).manual_seed(seed)
         x = image_batch([prepare_image(self.image2points.cfg, image)[0]], self.device)
         return self.sampler.candidates(image_features(self.image2points, x).float(), k, gen, seed)

@@ -9,7 +9,6 @@ import numpy as np
 from img2cadseq.config import ConfigError
 from img2cadseq.data.datasets import ImagePointDataset, load_program_features
 
-
 SPLITS = ("train", "val", "test")
 # auto: test, else val, else train; heldout: val and test together; all: every model
 EVAL_SPLITS = ("auto", "test", "val", "train", "heldout", "all")

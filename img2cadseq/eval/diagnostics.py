@@ -30,22 +30,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from img2cadseq.config import ConfigError
-from img2cadseq.runs.layout import RunLayout, portable_name
-from img2cadseq.models.diffusion import load_diffusion
-from img2cadseq.runs.stages import load_image2points, load_tokens
-from img2cadseq.runs.stages import load_tokenizer
-from img2cadseq.models.fidelity import accuracy_by_stages
-from img2cadseq.data.augment import BACKGROUNDS, composite
-from img2cadseq.data.datasets import ImagePointDataset
-from img2cadseq.geometry.distance import chamfer_distance
-from img2cadseq.models.image2points import fuse_clouds, predict_images
-from img2cadseq.pipeline.reconstructor import Reconstructor
-from img2cadseq.data.datasets import load_program_features
-from img2cadseq.eval.dataset import EvalData
 from img2cadseq.cad.errors import CADError
+from img2cadseq.config import ConfigError
+from img2cadseq.data.augment import BACKGROUNDS, composite
+from img2cadseq.data.datasets import ImagePointDataset, load_program_features
 from img2cadseq.encoding.hierarchy import ProgramFeatures
 from img2cadseq.encoding.tokens import features_to_program
+from img2cadseq.eval.dataset import EvalData
+from img2cadseq.geometry.distance import chamfer_distance
+from img2cadseq.models.diffusion import load_diffusion
+from img2cadseq.models.fidelity import accuracy_by_stages
+from img2cadseq.models.image2points import fuse_clouds, predict_images
+from img2cadseq.pipeline.reconstructor import Reconstructor
+from img2cadseq.runs.layout import RunLayout, portable_name
+from img2cadseq.runs.stages import load_image2points, load_tokenizer, load_tokens
 
 
 def _bank(run: Path, ids: list[str]):
@@ -137,7 +135,7 @@ def codebook_usage(run: Path) -> dict:
     return out
 
 
-CEILING_POINTS = 10_000  # as the evaluation: at 2,000 points two samplings of one shape are 5e-2 apart
+CEILING_POINTS = 10_000  # as the evaluation: at 2,000 points the sampling noise alone is as large as the differences measured (docs/codebooks.md)
 
 
 def _ceiling(decoded: list, truth: list, n_points: int, features: list[dict] | None = None) -> dict:

@@ -24,7 +24,7 @@ seed + index, the same for every method. No method snaps its candidates (snap=Fa
 
 With `fit` (K, default 2 as `reconstruct`), two more methods are scored beside them in the
 image and point settings: "full_fit", the same candidates with the K best fitted to the
-cloud (`pipeline.fit_candidate`, without snapping) and ranked again, and
+cloud (`candidates.fit_candidate`, without snapping) and ranked again, and
 "retrieval_fit", the retrieved training part fitted the same way: what a user would
 otherwise do by hand with the nearest known part.
 """
@@ -37,18 +37,24 @@ from pathlib import Path
 
 import numpy as np
 
+from img2cadseq.cad.deepcad_json import program_from_deepcad
 from img2cadseq.config import ConfigError
 from img2cadseq.eval import metrics as M
-from img2cadseq.eval.baselines import (BASELINE_SETTINGS, BASELINES, NoBridgeReconstructor, Retrieval, baseline_dir, is_trained)
-from img2cadseq.runs.layout import RunLayout
+from img2cadseq.eval.baselines import (
+    BASELINE_SETTINGS,
+    BASELINES,
+    NoBridgeReconstructor,
+    Retrieval,
+    baseline_dir,
+    is_trained,
+)
 from img2cadseq.eval.dataset import EvalData
-from img2cadseq.ray_session import run_chunks
-from img2cadseq.pipeline.unconditional import sample_tokens
-from img2cadseq.runs.stages import load_tokens
 from img2cadseq.eval.intervals import orderings, pair_intervals, wilson_interval
-from img2cadseq.ray_session import ray_session
 from img2cadseq.pipeline.reconstructor import Reconstructor
-from img2cadseq.cad.deepcad_json import program_from_deepcad
+from img2cadseq.pipeline.unconditional import sample_tokens
+from img2cadseq.ray_session import ray_session, run_chunks
+from img2cadseq.runs.layout import RunLayout
+from img2cadseq.runs.stages import load_tokens
 
 SETTINGS = ("image", "points", "unconditional")
 PAIR_KEYS = ("cd", "cd_squared", "hf", "seg_acc", "acc_err", "comp_err", "precision", "recall")
@@ -157,8 +163,9 @@ def _summarise_pairs(rows: list[dict], n_models: int) -> dict:
 def _pair_setting(setting: str, methods: Methods, ds: EvalData, rows: list[int], k: int, seed: int,
                   n_points: int, render_rows: int, render_size: int, log) -> tuple[dict, list]:
     """Predict for every held-out model, score on Ray; ({method: summary}, per-model records)."""
-    from img2cadseq.eval.tasks import pair_metrics_limited  # OCC: loaded only where it is needed
     import ray  # Ray: loaded only where it is needed
+
+    from img2cadseq.eval.tasks import pair_metrics_limited  # OCC: loaded only where it is needed
     remote = ray.remote(num_cpus=1, max_retries=1)(pair_metrics_limited)
     pending, records = [], []
     t0 = time.time()

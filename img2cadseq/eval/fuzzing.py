@@ -1,4 +1,4 @@
-"""Property-based fuzzing of what the project reads from outside (issue 15).
+"""Property-based fuzzing of what the project reads from outside.
 
 Four targets, each a function from one plain-data case to an outcome:
 
@@ -9,7 +9,7 @@ Four targets, each a function from one plain-data case to an outcome:
   `CADError` (`decode` hands them back as the sequence's entry).
 - "features": raw feature rows -> `decode_program` / `decode_program_flat` (exact or
   lenient config) or `features_to_program`; typed: `CADError`.
-- "inputs": the bytes of an image, point or mesh file -> `pipeline.load_image` /
+- "inputs": the bytes of an image, point or mesh file -> `inputs.load_image` /
   `load_points` / `geometry.scan.load_scan`, the checks `img2cadseq reconstruct` runs
   before loading a model; typed: `InputError`.
 
@@ -37,30 +37,25 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-from img2cadseq.cad.deepcad_json import program_from_deepcad
-from img2cadseq.encoding.hierarchy import decode_program, encode_program
 import torch
-from img2cadseq.models.tokenizer import HierarchicalTokenizer
+import trimesh
+from hypothesis import strategies as st
+from PIL import Image
+
+from img2cadseq.cad.deepcad_json import program_from_deepcad, program_to_deepcad
+from img2cadseq.cad.errors import CADError
+from img2cadseq.cad.synth import FAMILIES, generate_part
+from img2cadseq.config import InputError
+from img2cadseq.encoding.flat import decoder_for, encoder_for
+from img2cadseq.encoding.hierarchy import HierarchyConfig, ProgramFeatures, decode_program, encode_program
+from img2cadseq.encoding.tokens import LENIENT, TokenError, TokenLayout, features_to_program
+from img2cadseq.geometry.scan import MESH_SUFFIXES, load_scan
+from img2cadseq.isolated import WorkerCrashed, WorkerError, WorkerTimeout
 from img2cadseq.models.levels import FeatureCodec, level_spec
+from img2cadseq.models.tokenizer import HierarchicalTokenizer
+from img2cadseq.pipeline.inputs import load_image, load_points
 from img2cadseq.runs.layout import SHIPPED_RUN
 from img2cadseq.runs.stages import load_tokenizer
-from img2cadseq.encoding.tokens import TokenLayout
-from img2cadseq.encoding.flat import decoder_for
-from img2cadseq.encoding.hierarchy import HierarchyConfig, ProgramFeatures
-from img2cadseq.encoding.tokens import LENIENT, features_to_program
-from img2cadseq.pipeline.inputs import load_image, load_points
-from img2cadseq.cad.errors import CADError
-from img2cadseq.isolated import WorkerCrashed, WorkerError, WorkerTimeout
-from img2cadseq.cad.deepcad_json import program_to_deepcad
-from img2cadseq.cad.synth import FAMILIES, generate_part
-from hypothesis import strategies as st
-from img2cadseq.encoding.flat import encoder_for
-from PIL import Image
-import trimesh
-from img2cadseq.geometry.scan import MESH_SUFFIXES
-from img2cadseq.encoding.tokens import TokenError
-from img2cadseq.config import InputError
-from img2cadseq.geometry.scan import load_scan
 
 TARGETS = ("deepcad", "tokens", "features", "inputs")
 ENCODINGS = ("hierarchical", "flat")

@@ -25,16 +25,15 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from img2cadseq.cad.deepcad_json import program_from_deepcad
 from img2cadseq.eval.dataset import EvalData
 from img2cadseq.geometry.distance import chamfer_distance
-from img2cadseq.pipeline.reconstructor import Reconstructor
-from img2cadseq.pipeline.candidates import surface_points
-from img2cadseq.pipeline.outputs import write_reconstruction
-from img2cadseq.pipeline.compile_check import render_shape
 from img2cadseq.geometry.sheets import example_sheet, points_image
-
-
+from img2cadseq.pipeline.candidates import surface_points
+from img2cadseq.pipeline.compile_check import render_shape
+from img2cadseq.pipeline.outputs import write_reconstruction
+from img2cadseq.pipeline.reconstructor import Reconstructor
 
 
 def _first_valid(rec):

@@ -1,6 +1,6 @@
 """Bootstrap intervals for the evaluation, and the orderings they decide.
 
-A mean over 150 held-out models moves by several percent from one draw of models to the
+A mean over a held-out set of this size moves noticeably from one draw of models to the
 next, so "method A beats method B" is claimed only when the paired bootstrap interval of
 the per-model difference (over the models both methods scored) lies wholly on one side of
 zero. Per-method means get a plain bootstrap interval over their scored models; a rate
@@ -16,7 +16,7 @@ RESAMPLES = 2000
 LEVEL = 0.95
 
 # (setting, metric, better) for each ordering the evaluation decides: the full model
-# against each baseline that applies in the setting (issue 14's goals)
+# against each baseline that applies in the setting
 ORDERED_METRICS = (("points", "acc_err", "lower"), ("points", "comp_err", "lower"), ("points", "cd", "lower"),
                    ("image", "cd", "lower"), ("image", "seg_acc", "higher"))
 BASELINES_FOR_ORDERING = ("retrieval", "flat_codebook")

@@ -345,10 +345,10 @@ def pairwise_chamfer(set_a: Sequence, set_b: Sequence, squared: bool = True, wor
     Exact, with KD-trees only: one tree per cloud, built once; for each a_i the b -> a_i
     terms of all b_j come from one query of a_i's tree with every point of b (split per
     cloud with `np.add.reduceat`), and the a_i -> b_j terms from b_j's trees. The cost is
-    in the nearest-neighbour queries themselves, 2 * len(a) * len(b) * N of them (about
-    2 ms per pair of 2,000-point clouds on one core, the same as a loop of
-    `chamfer_distance`; merging the clouds into fewer, larger queries does not help):
-    3,000 x 1,000 such clouds take ~2 h on one core, so raise `workers` (cKDTree's
+    in the nearest-neighbour queries themselves, 2 * len(a) * len(b) * N of them (the
+    same as a loop of `chamfer_distance`; merging the clouds into fewer, larger queries
+    does not help): the full 3,000 x 1,000 protocol takes CPU-hours on one core
+    (docs/evaluation.md, benchmarks/bench_metrics.py), so raise `workers` (cKDTree's
     threads), split the rows across processes, or use a GPU brute force as DeepCAD and
     BrepGen do for the full protocol.
     """

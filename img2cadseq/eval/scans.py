@@ -19,12 +19,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 from img2cadseq.config import ConfigError
 from img2cadseq.data.splits import NAMED_SPLITS
 from img2cadseq.eval import metrics as M
 from img2cadseq.eval.intervals import bootstrap_mean_ci, paired_difference, wilson_interval
-import trimesh
 from img2cadseq.geometry.scan import load_scan
 
 METHODS = ("full", "full_fit")

@@ -17,13 +17,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from img2cadseq.isolated import failure_reason, process_worker
-from img2cadseq.eval import metrics as M
 from img2cadseq.cad.deepcad_json import program_from_deepcad
 from img2cadseq.cad.errors import CADError
+from img2cadseq.eval import metrics as M
+from img2cadseq.isolated import failure_reason, process_worker
 from img2cadseq.pipeline.compile_check import render_shape
 
-# one model's compile(s), points, metrics and renders; the slowest measured take a few seconds
+# one model's compile(s), points, metrics and renders; far above the slowest model measured (docs/reliability.md)
 MODEL_TIMEOUT_S = 60.0
 
 

@@ -20,8 +20,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
-from scipy import ndimage
 from PIL import Image
+from scipy import ndimage
 
 FILL = 0.8              # the part's bounding box, longer side, as a share of the crop's side
 _BAND = 0.03            # the border band that models the background, as a share of the side

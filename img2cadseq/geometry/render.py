@@ -27,8 +27,15 @@ import vtkmodules.vtkRenderingOpenGL2  # noqa: F401  (registers the OpenGL backe
 from vtkmodules.util import numpy_support
 from vtkmodules.vtkCommonCore import VTK_ID_TYPE, vtkObject, vtkPoints
 from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
-from vtkmodules.vtkRenderingCore import (vtkActor, vtkCamera, vtkLight, vtkPolyDataMapper,
-                                         vtkRenderer, vtkRenderWindow, vtkWindowToImageFilter)
+from vtkmodules.vtkRenderingCore import (
+    vtkActor,
+    vtkCamera,
+    vtkLight,
+    vtkPolyDataMapper,
+    vtkRenderer,
+    vtkRenderWindow,
+    vtkWindowToImageFilter,
+)
 
 Color = tuple[float, float, float]
 
@@ -173,7 +180,7 @@ def _offscreen_window(image_size: int) -> vtkRenderWindow:
 
 
 class MeshRenderer:
-    """One offscreen vtkRenderWindow reused for every call (the first frame costs ~0.1 s; later ones ~2-4 ms)."""
+    """One offscreen vtkRenderWindow reused for every call (the first frame pays for the window; later ones are cheap)."""
 
     def __init__(self, image_size: int = 224, background: Color = (1.0, 1.0, 1.0),
                  color: Color = (0.72, 0.74, 0.78)) -> None:

@@ -36,11 +36,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-from img2cadseq.config import ConfigError, InputError
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
+
+from img2cadseq.config import ConfigError, InputError
 
 MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off")
 UNITS_MM = {"mm": 1.0, "m": 1000.0, "in": 25.4}

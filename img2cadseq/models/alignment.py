@@ -9,9 +9,16 @@ from pathlib import Path
 
 import torch
 
-from img2cadseq.plainfile import load_export
-from img2cadseq.models.contrastive import (CADSequenceEncoder, ContrastiveConfig, LearnableTemperature, gather_rows, info_nce, retrieval_accuracy)
+from img2cadseq.models.contrastive import (
+    CADSequenceEncoder,
+    ContrastiveConfig,
+    LearnableTemperature,
+    gather_rows,
+    info_nce,
+    retrieval_accuracy,
+)
 from img2cadseq.models.uadgcnn import UADGCNN, UADGCNNConfig, importance_loss, importance_target
+from img2cadseq.plainfile import load_export
 
 
 def bootstrap_indices(batch: int, n_points: int, n: int, device, generator=None) -> torch.Tensor:

@@ -29,10 +29,11 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.distributed as dist
 import torch.nn as nn
 import torch.nn.functional as F
+
 from img2cadseq.models.blocks import MLP, SelfAttention, init_weights
-import torch.distributed as dist
 
 
 @dataclass

@@ -36,8 +36,9 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from img2cadseq.plainfile import load_export
+
 from img2cadseq.models.blocks import MLP, CrossAttention, SelfAttention, init_weights
+from img2cadseq.plainfile import load_export
 
 # log(0) is clamped to this: exp(-70) ~ 4e-31 is still a normal float32, and differences
 # of clamped logs stay far from overflow, so KLs and logsumexps never produce inf/NaN.
@@ -213,7 +214,7 @@ class AbsorbingSchedule:
 
         The draw is the Gumbel-max over `posterior_log_probs` of a masked position (an
         unmasked one stays put), computed without building the one-hot rows of the
-        unmasked positions: the same numbers, a third of the sampler's time less.
+        unmasked positions: the same numbers, for less of the sampler's time (docs/serving.md).
         """
         K = log_p_x0.shape[-1]
         if K != self.mask_id:

@@ -51,9 +51,9 @@ import torch.nn.functional as F
 
 from img2cadseq.geometry.framing import Framing, frame_image, resize_square, to_tensor
 from img2cadseq.geometry.raycast import N_LAYERS
-from img2cadseq.plainfile import save_plain
 from img2cadseq.models.blocks import MLP, CrossAttention, SelfAttention, init_weights
 from img2cadseq.models.point_ops import chamfer_distance, farthest_point_sample
+from img2cadseq.plainfile import save_plain
 
 # images in [0, 1] are mapped to roughly [-2, 2]: (x - 0.5) / 0.25
 PIXEL_MEAN = 0.5

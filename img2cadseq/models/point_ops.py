@@ -49,13 +49,13 @@ def chamfer_distance(a: torch.Tensor, b: torch.Tensor, chunk: int = 1024) -> tor
     """Symmetric Chamfer distance per cloud: mean squared nearest distance a->b plus b->a.
 
     a (B, N, 3), b (B, M, 3) -> (B,). Differentiable in both clouds. The same definition
-    (squared distances, sum of the two means) as `img2cadseq.eval.metrics.chamfer_distance`.
+    (squared distances, sum of the two means) as `img2cadseq.geometry.distance.chamfer_distance`.
     """
     return _nearest_sq(a, b, chunk).mean(1) + _nearest_sq(b, a, chunk).mean(1)
 
 
 def _fps_one(xyz: np.ndarray, n: int) -> np.ndarray:
-    """FPS over one cloud's (3, N) float32 coordinates (structure of arrays: 5x faster
+    """FPS over one cloud's (3, N) float32 coordinates (structure of arrays: faster
     than (N, 3) rows in numpy and torch alike) -> (n,) indices; with N < n, the FPS order
     of all N repeated cyclically."""
     N = xyz.shape[1]

@@ -14,16 +14,23 @@ import numpy as np
 import torch
 
 from img2cadseq.cad.errors import CADError
+from img2cadseq.cad.program import CADProgram
 from img2cadseq.config import ConfigError
 from img2cadseq.encoding.hierarchy import ProgramFeatures
-from img2cadseq.encoding.tokens import (LEVEL_ORDER, ProgramCodes, TokenError, TokenLayout, assemble,
-                                        features_to_program, parse)
+from img2cadseq.encoding.tokens import (
+    LEVEL_ORDER,
+    ProgramCodes,
+    TokenError,
+    TokenLayout,
+    assemble,
+    features_to_program,
+    parse,
+    row_at,
+)
 from img2cadseq.models.level_sequences import level_sequences, network_input
 from img2cadseq.models.levels import CC_EOS_CLASS
 from img2cadseq.models.residual_codebooks import ResidualCodebooks
 from img2cadseq.models.vqvae import load_state
-from img2cadseq.cad.program import CADProgram
-from img2cadseq.encoding.tokens import row_at
 
 
 def _pad_batch(seqs: list[np.ndarray], value=0) -> tuple[torch.Tensor, torch.Tensor]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -12,15 +13,13 @@ from img2cadseq.cad.errors import CADError
 from img2cadseq.cad.fit import FitSettings, fit_program
 from img2cadseq.cad.snap import DEFAULT_TOLERANCE as SNAP_TOLERANCE
 from img2cadseq.cad.snap import part_size, relations, snap_program
+from img2cadseq.config import ConfigError
 from img2cadseq.geometry.distance import chamfer_distance
 from img2cadseq.isolated import failure_reason, process_worker
 from img2cadseq.runs.stages import load_generator
-from pathlib import Path
-from img2cadseq.config import ConfigError
 
-
-# a candidate's compile (and its Chamfer points) past this is a Timeout; the slowest valid
-# programs measured compile in well under a second (perf-notes), so 20 s is only ever a hang
+# a candidate's compile (and its Chamfer points) past this is a Timeout: far above any
+# valid program's compile time (docs/reliability.md), so 20 s is only ever a hang
 COMPILE_TIMEOUT_S = 20.0
 
 
@@ -57,6 +56,12 @@ class SnapSettings:
         if self.mm_per_unit:
             return part_size(program)[1] * float(self.mm_per_unit)
         return None
+
+
+def ranking_key(valid: bool, chamfer: float | None, sample: int) -> tuple:
+    """How candidates rank, here and in the server: valid first, then by Chamfer (a
+    candidate without one last), then in sampling order."""
+    return (not valid, chamfer if chamfer is not None else float("inf"), sample)
 
 
 @dataclass
@@ -166,7 +171,7 @@ class CandidateSampler:
     @staticmethod
     def rank(cands: list[Candidate]) -> list[Candidate]:
         """Valid first, then by Chamfer, then in sampling order; sets each rank."""
-        cands = sorted(cands, key=lambda c: (not c.valid, c.chamfer if c.chamfer is not None else float("inf"), c.sample))
+        cands = sorted(cands, key=lambda c: ranking_key(c.valid, c.chamfer, c.sample))
         for r, c in enumerate(cands):
             c.rank = r
         return cands

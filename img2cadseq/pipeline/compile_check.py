@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
 from img2cadseq.cad.deepcad_json import write_deepcad_json
 from img2cadseq.cad.errors import CADError
 from img2cadseq.ray_session import run_chunks

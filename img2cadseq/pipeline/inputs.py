@@ -11,7 +11,6 @@ from PIL import Image, UnidentifiedImageError
 from img2cadseq.config import InputError
 from img2cadseq.geometry.framing import resize_square
 
-
 MAX_IMAGE_PIXELS = 40_000_000      # a larger "photo" is refused (decompression bombs, mistakes)
 
 

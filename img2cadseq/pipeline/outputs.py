@@ -14,7 +14,6 @@ from img2cadseq.cad.normalize import transform_program
 from img2cadseq.pipeline.candidates import Candidate
 from img2cadseq.pipeline.reconstructor import Reconstruction
 
-
 IMAGE_UNIT_MM = 100.0              # as compile_check.UNIT_MM
 
 

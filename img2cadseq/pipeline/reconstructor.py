@@ -27,15 +27,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from img2cadseq.cad.fit import FitSettings
 from img2cadseq.config import ConfigError
 from img2cadseq.models.alignment import embed_points, load_alignment
 from img2cadseq.models.image2points import fuse_clouds, predict_images
-from img2cadseq.pipeline.candidates import Candidate, CandidateSampler, SnapSettings
+from img2cadseq.pipeline.candidates import COMPILE_TIMEOUT_S, Candidate, CandidateSampler, SnapSettings
+from img2cadseq.pipeline.inputs import normalize_points
 from img2cadseq.runs.layout import RunLayout
 from img2cadseq.runs.stages import load_image2points
-from img2cadseq.cad.fit import FitSettings
-from img2cadseq.pipeline.candidates import COMPILE_TIMEOUT_S
-from img2cadseq.pipeline.inputs import normalize_points
 
 
 @dataclass

@@ -22,11 +22,11 @@ import numpy as np
 import torch
 
 from img2cadseq.config import ConfigError
-from img2cadseq.ray_session import ray_session
 from img2cadseq.encoding.tokens import TokenError, parse
-from img2cadseq.pipeline.compile_check import check_programs
-from img2cadseq.runs.stages import load_generator, load_tokens
 from img2cadseq.geometry.sheets import contact_sheet
+from img2cadseq.pipeline.compile_check import check_programs
+from img2cadseq.ray_session import ray_session
+from img2cadseq.runs.stages import load_generator, load_tokens
 
 
 def _reads_strictly(seq, layout) -> bool:

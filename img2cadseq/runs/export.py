@@ -18,8 +18,8 @@ from pathlib import Path
 import torch
 
 from img2cadseq.config import ConfigError
-from img2cadseq.runs.layout import SHIPPED_FILES, portable_name
 from img2cadseq.plainfile import load_plain
+from img2cadseq.runs.layout import SHIPPED_FILES, portable_name
 
 # the keys each export may hold (anything else, an optimiser's state for one, stays behind)
 EXPORT_KEYS = {"kind", "config", "codec", "state_dict", "metrics", "condition", "layout", "point_config",

@@ -14,6 +14,7 @@ read through it and `runs.stages`, so nothing at inference imports `train/`.
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from img2cadseq.config import ConfigError
@@ -90,6 +91,17 @@ class RunLayout:
             if path.is_file():
                 return path
         return None
+
+    def recorded_profile(self) -> str | None:
+        """The training profile the run's job wrote into run.json (None without one)."""
+        path = self.root / "run.json"
+        if not path.is_file():
+            return None
+        try:
+            profile = json.loads(path.read_text()).get("profile")
+        except (ValueError, AttributeError):
+            return None
+        return profile if isinstance(profile, str) else None
 
     def require_trained(self) -> None:
         if not self.diffusion_model.is_file():

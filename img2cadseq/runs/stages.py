@@ -9,14 +9,12 @@ import numpy as np
 import torch
 
 from img2cadseq.config import ConfigError
+from img2cadseq.encoding.tokens import TokenLayout
+from img2cadseq.models.diffusion import load_diffusion
+from img2cadseq.models.image2points import load_checkpoint
+from img2cadseq.models.tokenizer import HierarchicalTokenizer
 from img2cadseq.plainfile import load_plain
 from img2cadseq.runs.layout import RunLayout
-from img2cadseq.models.tokenizer import HierarchicalTokenizer
-from img2cadseq.encoding.tokens import TokenLayout
-from img2cadseq.models.image2points import load_checkpoint
-from img2cadseq.models.diffusion import load_diffusion
-
-
 
 
 def load_tokenizer(run: str | Path, seq_len: int = 0, device: str | torch.device = "cpu"):

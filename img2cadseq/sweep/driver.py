@@ -24,15 +24,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from img2cadseq.config import ConfigError
+from img2cadseq.pipeline.options import ReconstructOptions
+from img2cadseq.plainfile import load_plain
+from img2cadseq.ray_session import ray_session
+from img2cadseq.runs.layout import RunLayout
+from img2cadseq.sweep.objective import heldout_set
 from img2cadseq.sweep.outputs import OBJECTIVES, saved_statuses, trial_rows, write_outputs
 from img2cadseq.sweep.space import SweepSpace, load_space
-from img2cadseq.runs.layout import RunLayout
-from img2cadseq.train.config import PROFILES
-from img2cadseq.sweep.objective import heldout_set
-from img2cadseq.ray_session import ray_session
 from img2cadseq.sweep.trials import TRAINABLES, TrialContext
-from img2cadseq.train.config import align_profile
-from img2cadseq.pipeline.options import ReconstructOptions
+from img2cadseq.train.config import PROFILES, align_profile
 
 
 @dataclass
@@ -41,7 +41,7 @@ class SweepRequest:
     data: str
     num_samples: int = 8
     stage: str = "align"
-    profile: str = "cpu"
+    profile: str = ""              # "": the run's own (its run.json), else cpu
     max_steps: int = 0             # 0: the profile's steps per training trial
     config: str | None = None      # a config file over default.yaml
     name: str = ""                 # default: the stage
@@ -66,6 +66,8 @@ def check_request(req: SweepRequest) -> SweepSpace:
         raise ConfigError("--stage sampler trains nothing, so it has no retrieval: use --objective chamfer")
     if req.profile not in PROFILES:
         raise ConfigError(f"unknown profile {req.profile!r}; known: {', '.join(PROFILES)}")
+    if req.stage == "align":
+        check_warm_start(run, req.profile)
     if req.num_samples < 1:
         raise ConfigError("--num-samples must be at least 1")
     if req.max_steps < 0:
@@ -73,6 +75,26 @@ def check_request(req: SweepRequest) -> SweepSpace:
     if req.stage == "align" and not run.tokens_npz.is_file():
         raise ConfigError(f"{req.run}: no tokens/tokens.npz to train the alignment on")
     return load_space(req.stage, req.config)
+
+
+def with_profile(req: SweepRequest) -> SweepRequest:
+    """The request with its profile resolved: the one given, else the run's own (run.json), else cpu."""
+    return dataclasses.replace(req, profile=req.profile or RunLayout(req.run).recorded_profile() or "cpu")
+
+
+def check_warm_start(run: RunLayout, profile: str) -> None:
+    """An alignment trial's embeddings condition the run's diffusion model (fine-tuned from
+    it, or used as it is): the profile's embedding size must be the size that model takes."""
+    if not run.diffusion_model.is_file():
+        return
+    cond_dim = load_plain(run.diffusion_model).get("config", {}).get("cond_dim")
+    out_dim = align_profile(profile).point.out_dim
+    if cond_dim is not None and cond_dim != out_dim:
+        recorded = run.recorded_profile()
+        hint = (f"the run was trained with --profile {recorded}: give that, or leave --profile out"
+                if recorded and recorded != profile else "give the profile the run was trained with")
+        raise ConfigError(f"--profile {profile}: its alignment embeds in {out_dim} dimensions, but the run's diffusion "
+                          f"model is conditioned on {cond_dim}, so no trial could warm-start from it ({hint})")
 
 
 def default_point(space: SweepSpace, profile: str) -> dict | None:
@@ -119,6 +141,7 @@ def run_sweep(req: SweepRequest, log=print) -> dict:
         req = _stored_request(out, req, log)
     elif tune_dir.exists():
         raise ConfigError(f"{out}: already holds a sweep; --resume finishes it, or give another --name")
+    req = with_profile(req)
     space = check_request(req)
     split, ids, clouds = heldout_set(req.data, space.settings.heldout_split, space.settings.heldout_models)
     default = default_point(space, req.profile)

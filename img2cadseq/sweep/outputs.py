@@ -12,14 +12,15 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import math
 from pathlib import Path
 
-from img2cadseq.sweep.space import SweepSpace, align_overrides
-import logging
 import matplotlib
 import matplotlib.pyplot as plt
 from matplotlib.ticker import NullFormatter
+
+from img2cadseq.sweep.space import SweepSpace, align_overrides
 
 METRICS = ("heldout_retrieval", "chamfer", "chamfer_valid", "valid_rate", "train_steps", "diffusion_steps", "tau",
            "seconds_per_model")

@@ -22,17 +22,17 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from img2cadseq.models.diffusion import DiffusionConfig
+from img2cadseq.pipeline.options import ReconstructOptions
+from img2cadseq.pipeline.reconstructor import Reconstructor
+from img2cadseq.plainfile import load_plain
+from img2cadseq.runs.layout import RunLayout
 from img2cadseq.sweep.objective import heldout_chamfer
 from img2cadseq.sweep.space import align_overrides
-from img2cadseq.pipeline.reconstructor import Reconstructor
-from img2cadseq.runs.layout import RunLayout
-from img2cadseq.plainfile import load_plain
 from img2cadseq.train.align_stage import train_alignment
 from img2cadseq.train.condition_bank import build_condition_bank
 from img2cadseq.train.config import align_profile, apply_overrides, diffusion_profile
 from img2cadseq.train.diffusion_stage import train_diffusion
-from img2cadseq.pipeline.options import ReconstructOptions
-from img2cadseq.models.diffusion import DiffusionConfig
 
 LINKED = ("vqvae", "tokens", "image2points_base", "image2points")
 

@@ -32,9 +32,9 @@ from img2cadseq.data.datasets import PointDataset
 from img2cadseq.models.alignment import AlignmentModel, embed_cloud
 from img2cadseq.models.contrastive import ContrastiveConfig, retrieval_accuracy
 from img2cadseq.models.uadgcnn import UADGCNNConfig
+from img2cadseq.plainfile import save_plain
 from img2cadseq.runs.layout import RunLayout
 from img2cadseq.runs.stages import load_tokens
-from img2cadseq.plainfile import save_plain
 from img2cadseq.train.common import StageLog, fit_module, fit_stage, unwrap, worker_setup
 from img2cadseq.train.config import AlignStageConfig
 from img2cadseq.train.tokens_stage import encode_tokens

@@ -12,13 +12,12 @@ import numpy as np
 import torch
 
 from img2cadseq.config import ConfigError
+from img2cadseq.data.datasets import ImagePointDataset
 from img2cadseq.models.image2points import image_batch, image_features, prepare_image
 from img2cadseq.runs.layout import IMAGE_FEATURES, RunLayout
 from img2cadseq.runs.stages import load_image2points
-from img2cadseq.data.datasets import ImagePointDataset
-from img2cadseq.train.config import apply_overrides, diffusion_profile
+from img2cadseq.train.config import apply_overrides, diffusion_profile, vqvae_profile
 from img2cadseq.train.diffusion_stage import train_diffusion
-from img2cadseq.train.config import vqvae_profile
 from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
 from img2cadseq.train.vqvae_stage import train_vqvae
 

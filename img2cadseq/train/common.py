@@ -14,21 +14,21 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import hashlib
 import json
 import math
 import os
+import posixpath
+import socket
 import tempfile
 import time
 from pathlib import Path
 
+import pyarrow.fs
 import torch
 
 from img2cadseq.config import ConfigError
 from img2cadseq.plainfile import load_plain
-import socket
-import posixpath
-import pyarrow.fs
-import hashlib
 from img2cadseq.ray_session import ray_session
 
 
@@ -184,7 +184,12 @@ def run_trainer(loop, loop_config: dict, stage_dir: Path, resources, name: str =
     run failed after its restarts.
     """
     import ray  # Ray: loaded only where it is needed
-    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig  # Ray: loaded only where it is needed
+    from ray.train import (  # Ray: loaded only where it is needed
+        CheckpointConfig,
+        FailureConfig,
+        RunConfig,
+        ScalingConfig,
+    )
     from ray.train.torch import TorchTrainer  # Ray: loaded only where it is needed
     check_fits(ray.cluster_resources(), resources)
     stage_dir.mkdir(parents=True, exist_ok=True)

@@ -25,10 +25,9 @@ private one (`ray_session`). Sizes come from `BankResources` (AlignStageConfig.b
 Determinism: every embedding has a generator of its own, seeded from (seed, model id,
 slot) by `row_seed`, and each model goes through the networks by itself (its views as
 one image batch), so the bank is the same for any number of actors and any batch size.
-Not batching models costs nothing here: at the cpu profile, 32 clouds through the
-UA-DGCNN one at a time took 0.81 s against 1.2 s as one batch (one thread), and a
-model's 4 views as one image batch cost about 10% more than 64 views at once (0.5 ms a
-model). The draws differ from the bank of the former driver loop (one generator walking
+Not batching models costs nothing here: at the cpu profile, one model at a time through
+the UA-DGCNN was no slower than one batch, and a model's views as one image batch cost
+little more than many models' views at once (docs/training.md, Condition bank). The draws differ from the bank of the former driver loop (one generator walking
 the batches), not in distribution.
 
 Failures: a model that cannot be read or embedded (an unreadable shard, a missing view
@@ -53,13 +52,12 @@ import torch
 from img2cadseq.atomic import replacing
 from img2cadseq.config import ConfigError
 from img2cadseq.data.datasets import PreparedDataset
-from img2cadseq.models.alignment import AlignmentModel, embed_cloud
+from img2cadseq.models.alignment import AlignmentModel, embed_cloud, load_alignment
 from img2cadseq.models.image2points import predict_images
-from img2cadseq.runs.layout import RunLayout
-from img2cadseq.models.alignment import load_alignment
-from img2cadseq.train.config import BankResources
 from img2cadseq.ray_session import ray_session
+from img2cadseq.runs.layout import RunLayout
 from img2cadseq.runs.stages import load_image2points
+from img2cadseq.train.config import BankResources
 
 BATCH_RETRIES = 2  # reruns of a batch whose actor died
 

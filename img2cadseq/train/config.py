@@ -27,13 +27,13 @@ from dataclasses import dataclass, field
 
 from img2cadseq.config import ConfigError, checked_value, from_dict
 from img2cadseq.data.augment import AugmentConfig
+from img2cadseq.encoding.flat import check_encoding
 from img2cadseq.models.contrastive import ContrastiveConfig
 from img2cadseq.models.diffusion import DiffusionConfig
 from img2cadseq.models.image2points import ImageToPointsConfig, LoRAConfig
+from img2cadseq.models.residual_codebooks import BASES
 from img2cadseq.models.uadgcnn import UADGCNNConfig
 from img2cadseq.models.vqvae import VQVAEConfig
-from img2cadseq.encoding.flat import check_encoding
-from img2cadseq.models.residual_codebooks import BASES
 
 
 @dataclass
@@ -90,7 +90,7 @@ class BankResources:
     tasks. On a cluster: workers ~ its CPUs / cpus_per_worker, less a slot or two."""
     workers: int = 2               # actors, each with the alignment and image -> points models loaded once
     cpus_per_worker: float = 0.5   # Ray slots per actor; torch threads = max(1, round(cpus_per_worker))
-    batch: int = 16                # models per actor call (~0.2 s each at the cpu profile)
+    batch: int = 16                # models per actor call (a call takes seconds, not minutes)
 
     def __post_init__(self):
         if self.workers < 1 or self.batch < 1:
@@ -246,7 +246,7 @@ def diffusion_profile(name: str) -> DiffusionStageConfig:
     if name == "cpu":
         return DiffusionStageConfig(
             # the condition as 4 cross-attention tokens and in adaLN: on the cpu run's held-out
-            # models it is worth 0.31 nats per masked token (jobs/diagnose.py; README)
+            # models the denoiser uses it (jobs/diagnose.py; docs/shipped-model.md)
             model=DiffusionConfig(vocab_size=0, seq_len=0, width=128, depth=3, heads=4, cond_dim=128,
                                   cond_tokens=4, cond_adaln=True),
             truth_share=0.5,
@@ -254,8 +254,8 @@ def diffusion_profile(name: str) -> DiffusionStageConfig:
                                    checkpoint_every=500, log_every=50),
             resources=TrainResources(**_CPU_RESOURCES))
     return DiffusionStageConfig(
-        # one condition token: in 40 steps the tiny model with 2 tokens + adaLN learned the
-        # sequences' structure less well (most samples of the test run were not programs)
+        # one condition token: at this size and step count, more condition tokens + adaLN
+        # learned the sequences' structure less well (docs/training.md, Profiles)
         model=DiffusionConfig(vocab_size=0, seq_len=0, width=32, depth=1, heads=2, cond_dim=32),
         schedule=TrainSchedule(epochs=10**6, max_steps=40, batch_size=16, lr=2e-3, warmup_steps=5,
                                checkpoint_every=20, log_every=10),
@@ -299,11 +299,11 @@ def align_profile(name: str) -> AlignStageConfig:
     if name == "cpu":
         return AlignStageConfig(
             # the importance net's EdgeConvs dominate the cost: 512 points, k 10 and narrow
-            # layers give about 40 samples/s on 2 CPUs (1,024 points and k 16: 9)
+            # layers keep the stage's throughput near the other cpu stages' (docs/training.md)
             point=UADGCNNConfig(k=10, edge_dims=(16, 16, 32, 32), encoder_edge_dims=(32, 32, 64, 64),
                                 embed_dim=256, out_dim=128, n_out=256),
-            # init_temperature 0.03, not CLIP's 0.07: the cpu sweep on runs/demo (README, Sweeps)
-            # found the two best held-out Chamfers at 0.030 and 0.032 and the worst at 0.07
+            # init_temperature 0.03, not CLIP's 0.07: the cpu sweep's best trials started near
+            # 0.03 (docs/sweeps.md)
             sequence=ContrastiveConfig(vocab_size=0, seq_len=0, width=128, depth=2, heads=4, embed_dim=128,
                                        bootstrap_points=512, init_temperature=0.03),
             schedule=TrainSchedule(epochs=10**6, max_steps=800, batch_size=32, lr=1e-3, warmup_steps=100,

@@ -23,11 +23,11 @@ from torch.utils.data import DataLoader, TensorDataset
 
 from img2cadseq.config import ConfigError
 from img2cadseq.models.diffusion import DiffusionConfig, VQDiffusion
+from img2cadseq.plainfile import load_plain, save_plain
+from img2cadseq.runs.layout import RunLayout
+from img2cadseq.runs.stages import load_tokens
 from img2cadseq.train.common import StageLog, fit_module, fit_stage, worker_setup
 from img2cadseq.train.config import DiffusionStageConfig
-from img2cadseq.runs.layout import RunLayout
-from img2cadseq.plainfile import load_plain, save_plain
-from img2cadseq.runs.stages import load_tokens
 from img2cadseq.train.tokens_stage import encode_tokens
 
 

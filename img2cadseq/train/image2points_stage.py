@@ -30,7 +30,17 @@ from torch.utils.data import DataLoader
 from img2cadseq.config import ConfigError
 from img2cadseq.data.augment import AugmentConfig
 from img2cadseq.data.datasets import DenseViewDataset, ImagePointDataset
-from img2cadseq.models.image2points import (ImageToPoints, ImageToPointsConfig, LoRAConfig, dense_loss, load_base_for_finetune, load_checkpoint, point_loss, save_checkpoint, trainable_parameter_names)
+from img2cadseq.models.image2points import (
+    ImageToPoints,
+    ImageToPointsConfig,
+    LoRAConfig,
+    dense_loss,
+    load_base_for_finetune,
+    load_checkpoint,
+    point_loss,
+    save_checkpoint,
+    trainable_parameter_names,
+)
 from img2cadseq.models.point_ops import chamfer_distance
 from img2cadseq.runs.layout import RunLayout
 from img2cadseq.train.common import StageLog, fit_module, fit_stage, worker_setup

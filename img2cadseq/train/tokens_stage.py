@@ -16,12 +16,12 @@ from pathlib import Path
 import numpy as np
 
 from img2cadseq.data.datasets import load_program_features
-from img2cadseq.models.tokenizer import HierarchicalTokenizer
 from img2cadseq.encoding.tokens import assemble, parse
-from img2cadseq.ray_session import ray_session
+from img2cadseq.models.tokenizer import HierarchicalTokenizer
 from img2cadseq.pipeline.compile_check import check_programs
-from img2cadseq.runs.layout import RunLayout
 from img2cadseq.plainfile import load_plain
+from img2cadseq.ray_session import ray_session
+from img2cadseq.runs.layout import RunLayout
 from img2cadseq.train.vqvae_stage import heldout_split
 
 

@@ -14,21 +14,28 @@ import dataclasses
 import time
 from pathlib import Path
 
-
 import torch
 from torch.utils.data import DataLoader
 
 from img2cadseq.config import ConfigError
 from img2cadseq.data.datasets import load_program_features
-from img2cadseq.models.level_sequences import LevelDataset, collate_level, fit_codec, level_sequences
 from img2cadseq.models.fidelity import accuracy_by_stages, fit_residuals
+from img2cadseq.models.level_sequences import LevelDataset, collate_level, fit_codec, level_sequences
 from img2cadseq.models.levels import FeatureCodec
-from img2cadseq.models.vqvae import LevelVQVAE, VQVAEConfig, export_state, reconstruction_counts, vqvae_loss
-from img2cadseq.runs.layout import RunLayout
+from img2cadseq.models.vqvae import LevelVQVAE, VQVAEConfig, export_state, load_state, reconstruction_counts, vqvae_loss
 from img2cadseq.plainfile import load_plain, save_plain
-from img2cadseq.train.common import (StageLog, fit_stage, global_batch, loader_total_steps, optimise, resume_state, unwrap, worker_setup)
+from img2cadseq.runs.layout import RunLayout
+from img2cadseq.train.common import (
+    StageLog,
+    fit_stage,
+    global_batch,
+    loader_total_steps,
+    optimise,
+    resume_state,
+    unwrap,
+    worker_setup,
+)
 from img2cadseq.train.config import VQVAEStageConfig
-from img2cadseq.models.vqvae import load_state
 
 
 def _to(batch: dict, device) -> dict:
