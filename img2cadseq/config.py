@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
 
+import yaml
+
 
 class ConfigError(ValueError):
     """A config file or option that cannot be used (one-line message)."""
@@ -166,7 +168,6 @@ def read_config_file(path: str | Path) -> dict:
     text = path.read_text()
     try:
         if path.suffix.lower() in (".yaml", ".yml"):
-            import yaml
             data = yaml.safe_load(text) or {}
         else:
             data = json.loads(text)

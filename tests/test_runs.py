@@ -74,6 +74,10 @@ def test_export_ships_weights_and_metadata_only(demo_run, tmp_path):
     for name, entry in on_disk["files"].items():
         assert hashlib.sha256((out / name).read_bytes()).hexdigest() == entry["sha256"]
     assert not (out / "tokens" / "tokens.npz").exists() and not list(out.rglob("checkpoint*"))
+    # no path of this machine travels in an exported file's metadata
+    for name in SHIPPED_FILES:
+        if name.endswith(".pt"):
+            assert not _absolute_paths({k: v for k, v in load_plain(out / name).items() if k != "state_dict"}), name
     cloud = np.random.default_rng(0).normal(size=(256, 3)).astype(np.float32) * 0.3
     a = Reconstructor(src, steps=3).reconstruct_cloud(cloud, 2, seed=1)
     b = Reconstructor(out, steps=3).reconstruct_cloud(cloud, 2, seed=1)
@@ -87,3 +91,19 @@ def test_a_diffusion_truth_share_outside_0_1_names_the_key():
     with pytest.raises(ConfigError, match="truth_share must be in"):
         apply_overrides(diffusion_profile("cpu"), {"truth_share": 1.5})
     assert apply_overrides(diffusion_profile("cpu"), {"truth_share": None}).truth_share is None
+
+
+def _absolute_paths(value) -> list[str]:
+    if isinstance(value, dict):
+        return [p for v in value.values() for p in _absolute_paths(v)]
+    if isinstance(value, (list, tuple)):
+        return [p for v in value for p in _absolute_paths(v)]
+    return [value] if isinstance(value, str) and value.startswith("/") else []
+
+
+def test_portable_paths_are_relative_to_the_run_or_a_name(tmp_path):
+    from img2cadseq.runs.layout import portable_paths
+    run = tmp_path / "run"
+    got = portable_paths({"a": str(run / "image2points_base" / "model.pt"), "b": ["/elsewhere/x/model.pt", 3],
+                          "c": "relative/path", "d": None}, run)
+    assert got == {"a": "image2points_base/model.pt", "b": ["model.pt", 3], "c": "relative/path", "d": None}

@@ -6,6 +6,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+import trimesh
 from PIL import Image, UnidentifiedImageError
 
 from img2cadseq.config import InputError
@@ -79,7 +80,6 @@ def load_points(path: str | Path) -> np.ndarray:
         if suffix == ".npy":
             pts = np.load(path, allow_pickle=False)
         elif suffix in (".ply", ".obj", ".off"):
-            import trimesh
             pts = np.asarray(trimesh.load(path, process=False).vertices)
         else:
             pts = np.loadtxt(path, delimiter="," if suffix == ".csv" else None, ndmin=2)[:, :3]

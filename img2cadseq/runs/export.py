@@ -19,7 +19,7 @@ import torch
 
 from img2cadseq.config import ConfigError
 from img2cadseq.plainfile import load_plain
-from img2cadseq.runs.layout import SHIPPED_FILES, portable_name
+from img2cadseq.runs.layout import SHIPPED_FILES, portable_name, portable_paths
 
 # the keys each export may hold (anything else, an optimiser's state for one, stays behind)
 EXPORT_KEYS = {"kind", "config", "codec", "state_dict", "metrics", "condition", "layout", "point_config",
@@ -66,7 +66,9 @@ def _write_export(run: Path, out: Path, extra: dict | None) -> dict:
         dst.parent.mkdir(parents=True, exist_ok=True)
         if name.endswith(".pt"):
             state = load_plain(src)
-            torch.save({k: v for k, v in state.items() if k in EXPORT_KEYS}, dst)
+            # weights as trained; the metadata without this machine's paths
+            torch.save({k: v if k == "state_dict" else portable_paths(v, run) for k, v in state.items()
+                        if k in EXPORT_KEYS}, dst)
         else:
             shutil.copyfile(src, dst)
         files[name] = {"bytes": dst.stat().st_size, "sha256": _sha256(dst)}

@@ -117,6 +117,22 @@ def portable_name(run: str | Path) -> str:
     return str(path.relative_to(repo)) if path.is_relative_to(repo) else path.name
 
 
+def portable_paths(value, run: str | Path | None = None):
+    """`value` (plain data: dicts, lists, strings, numbers) with every absolute path string
+    replaced by its path relative to `run` when it lies inside it, else its
+    `portable_name`: what an export writes into a shipped model's files."""
+    if isinstance(value, dict):
+        return {k: portable_paths(v, run) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(portable_paths(v, run) for v in value)
+    if isinstance(value, str) and value.startswith("/") and "\n" not in value and len(value) < 4096:
+        path = Path(value).resolve()
+        if run is not None and path.is_relative_to(Path(run).resolve()):
+            return str(path.relative_to(Path(run).resolve()))
+        return portable_name(value)
+    return value
+
+
 def resolve_run(run: str | Path | None) -> Path:
     """`run`, or with none given the trained model shipped with the package (SHIPPED_RUN)."""
     if run:

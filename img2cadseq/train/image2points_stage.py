@@ -42,7 +42,7 @@ from img2cadseq.models.image2points import (
     trainable_parameter_names,
 )
 from img2cadseq.models.point_ops import chamfer_distance
-from img2cadseq.runs.layout import RunLayout
+from img2cadseq.runs.layout import RunLayout, portable_paths
 from img2cadseq.train.common import StageLog, fit_module, fit_stage, worker_setup
 from img2cadseq.train.config import ImageToPointsStageConfig
 
@@ -159,7 +159,7 @@ def train_image2points(cfg: ImageToPointsStageConfig, log=print) -> dict:
                "loss": result.metrics.get("loss"), "samples_per_s": result.metrics.get("samples_per_s"),
                "val_chamfer_before": before, "val_chamfer": after,
                "trainable_parameters": len(trainable_parameter_names(model)),
-               "base_checkpoint": cfg.base_checkpoint or None}
+               "base_checkpoint": portable_paths(cfg.base_checkpoint, run) if cfg.base_checkpoint else None}
     save_checkpoint(RunLayout(run).image2points_model(cfg.mode), model, model_cfg, lora, extra={"metrics": metrics})
     (stage_dir / "metrics.json").write_text(json.dumps(metrics, indent=1))
     log(f"image2points ({cfg.mode}): done, {metrics}")
