@@ -4,7 +4,7 @@ VENV := .venv
 VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench clean vendor
 
 $(VPY):
 	$(PY) -m venv $(VENV)
@@ -30,3 +30,7 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) runs
+
+# the page's 3D viewer (three.js) from the npm registry into serve/static/vendor/ (committed)
+vendor:
+	serve/static/vendor/fetch.sh

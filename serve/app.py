@@ -23,6 +23,7 @@ import importlib.metadata as md
 import json
 import logging
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -34,13 +35,14 @@ from PIL import Image
 from ray import serve
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from img2cadseq.cad.variables import EditError, Variable, checked_values
 from img2cadseq.config import InputError
 from img2cadseq.models.image2points import ImageToPointsConfig, fuse_clouds
 from img2cadseq.pipeline.candidates import ranking_key
 from img2cadseq.pipeline.inputs import normalize_points
 from img2cadseq.pipeline.outputs import units_note
 from img2cadseq.ray_session import free_port
-from img2cadseq.runs.layout import RunLayout, resolve_run
+from img2cadseq.runs.layout import RunLayout, portable_name, resolve_run
 from img2cadseq.runs.stages import describe
 from serve.deployments import CompileRank, ImageToPoints, Sampler
 from serve.inputs import read_upload
@@ -131,9 +133,17 @@ def _size_field(form) -> float | None:
     return value
 
 
-def describe_served(settings: ServeSettings) -> dict:
+def variable_unit(input_kind: str, size_mm: float | None) -> str:
+    """The unit of a served part's variables: mm when its scale is known (a point file or
+    scan is in mm; a photo only with size_mm), else mm at the assumed 1 unit = 100 mm."""
+    return "mm" if input_kind != "image" or size_mm else "mm (assumed scale)"
 
+
+def describe_served(settings: ServeSettings) -> dict:
+    """The served run's stages, profile, settings and versions; `name` is the run as the
+    page shows it (`portable_name`: never this machine's path)."""
     out = describe(settings.run)
+    out["name"] = portable_name(settings.run)
     out["profile"] = (out.get("job") or {}).get("profile")
     out["sampler"] = settings.to_dict()["sampler"]
     out["limits"] = settings.to_dict()["limits"]
@@ -274,10 +284,13 @@ class Ingress:
         for rank, c in enumerate(ranked):
             c["rank"] = rank
             c["preview"] = f"{base}/sample_{c['sample']:02d}.png" if c["valid"] else None
+            c["glb"] = f"{base}/sample_{c['sample']:02d}.glb" if c["valid"] else None
         result = {"id": rid, "filename": name, "input": upload.kind, "format": upload.format, "views": len(uploads),
                   "options": opts, "units": units_note(upload.kind, opts["size_mm"]),
+                  "variable_unit": variable_unit(upload.kind, opts["size_mm"]),
                   "candidates": [{key: c.get(key) for key in ("rank", "sample", "valid", "reason", "chamfer", "faces",
-                                                              "preview", "snap", "fit") if key != "fit" or c.get(key)}
+                                                              "preview", "glb", "snap", "fit")
+                                  if key != "fit" or c.get(key)}
                                  for c in ranked],
                   "best": None, "files": {}}
         if upload.kind == "image":
@@ -293,7 +306,7 @@ class Ingress:
                 "program": best.get("program") or sampled["programs"][best["sample"]], "folder": str(folder),
                 "input_kind": upload.kind,
                 "scale": scale, "translate": np.asarray(translate).tolist(), "size_mm": opts["size_mm"],
-                "sheet": sheet, "cloud": cloud})
+                "unit": variable_unit(upload.kind, opts["size_mm"]), "sheet": sheet, "cloud": cloud})
             if "error" in exported:
                 result["export_error"] = exported["error"]
             else:
@@ -303,7 +316,8 @@ class Ingress:
                 result["files"].update({"step": f"{base}/model.step", "json": f"{base}/model.json",
                                         "cadquery": f"{base}/model.py", "preview": f"{base}/preview.png",
                                         "sheet": f"{base}/candidates.png", "mesh": f"{base}/model.stl",
-                                        "points": f"{base}/points.ply"})
+                                        "glb": f"{base}/model.glb", "points": f"{base}/points.ply"})
+                result["variables"] = exported["variables"]
             lap("export_s")
         result["timings"] = timings
         (folder / "result.json").write_text(json.dumps(result, indent=1))
@@ -322,6 +336,35 @@ class Ingress:
             if f["fit"]["applied"]:
                 c.update(program=f["program"], chamfer=f["chamfer"], faces=f["faces"])
         return _ranked(ranked)
+
+    # --- editing a result --------------------------------------------------------------------
+
+    def _variables(self, rid: str) -> list[dict]:
+        path = self.store.path(rid, "variables.json")
+        if path is None:
+            raise BadRequest(f"no result {rid[:40]!r} with named dimensions (a reconstruction with a valid part)", 404)
+        return json.loads(path.read_text())
+
+    async def _edit(self, rid: str, values: dict) -> dict:
+        """A new result: the part of result `rid` with `values` (checked) in its script."""
+        parent = json.loads(self.store.path(rid, "result.json").read_text())
+        new, folder = self.store.new()
+        unit = parent.get("variable_unit", "mm")
+        done = await self._call(self.compiler.edit, {"source": str(self.store.root / rid), "folder": str(folder),
+                                                     "values": values, "unit": unit})
+        if "error" in done:
+            shutil.rmtree(folder, ignore_errors=True)
+            raise BadRequest(done["error"])
+        base = f"/v1/results/{new}"
+        result = {"id": new, "parent": rid, "filename": parent.get("filename"), "input": parent.get("input"),
+                  "edited": values, "units": parent.get("units"), "variable_unit": unit,
+                  "variables": done["variables"],
+                  "files": {"step": f"{base}/model.step", "json": f"{base}/model.json", "cadquery": f"{base}/model.py",
+                            "mesh": f"{base}/model.stl", "glb": f"{base}/model.glb", "preview": f"{base}/preview.png",
+                            **({"points": f"{base}/points.ply"} if "points.ply" in done["files"] else {}),
+                            **({"input": f"{base}/input.png"} if "input.png" in done["files"] else {})}}
+        (folder / "result.json").write_text(json.dumps(result, indent=1))
+        return result
 
     def _snap_settings(self, opts: dict, kind: str, scale: float) -> dict | None:
         """The candidates' `candidates.SnapSettings` fields (None: no snapping): a point file's
@@ -393,13 +436,42 @@ class Ingress:
         finally:
             self.inflight -= len(files)
 
+    @app.get("/v1/results/{rid}/variables")
+    async def variables(self, rid: str):
+        try:
+            return {"id": rid, "variables": self._variables(rid)}
+        except BadRequest as e:
+            return error(str(e), e.status)
+
+    @app.post("/v1/results/{rid}/edit")
+    async def edit(self, request: Request, rid: str):
+        try:
+            variables = self._variables(rid)
+            try:
+                body = await request.json()
+            except ValueError:
+                raise BadRequest("expected a JSON body {\"variables\": {name: number, ...}}") from None
+            if not isinstance(body, dict) or set(body) != {"variables"}:
+                raise BadRequest("expected a JSON body {\"variables\": {name: number, ...}} and nothing else")
+            try:
+                values = checked_values([Variable(**v) for v in variables], body["variables"])
+            except EditError as e:
+                raise BadRequest(str(e)) from None
+            self._admit(1)
+            try:
+                return await self._edit(rid, values)
+            finally:
+                self.inflight -= 1
+        except BadRequest as e:
+            return error(str(e), e.status, e.retry_after)
+
     @app.get("/v1/results/{rid}/{name}")
     async def result_file(self, rid: str, name: str):
         path = self.store.path(rid, name)
         if path is None:
             return error(f"no result file {name!r} for id {rid[:40]!r}", 404)
         return FileResponse(path, media_type=MEDIA_TYPES.get(path.suffix, "application/octet-stream"),
-                            filename=path.name if path.suffix in (".step", ".json", ".py", ".stl") else None)
+                            filename=path.name if path.suffix in (".step", ".json", ".py", ".stl", ".glb") else None)
 
     @app.get("/healthz")
     async def healthz(self):
@@ -415,11 +487,12 @@ class Ingress:
     async def page(self):
         return FileResponse(STATIC / "index.html", media_type="text/html")
 
-    @app.get("/static/{name}")
+    @app.get("/static/{name:path}")
     async def static(self, name: str):
-        path = STATIC / name
-        if "/" in name or name.startswith(".") or not path.is_file():
-            return error(f"no static file {name!r}", 404)
+        parts = name.split("/")
+        path = STATIC.joinpath(*parts)
+        if any(not p or p.startswith(".") for p in parts) or not path.is_file():
+            return error(f"no static file {name[:80]!r}", 404)
         media = {".js": "text/javascript", ".css": "text/css", ".html": "text/html"}.get(path.suffix)
         return FileResponse(path, media_type=media)
 

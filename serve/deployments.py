@@ -148,5 +148,16 @@ class CompileRank:
         except WorkerError as e:
             return {"error": f"{e.type_name}: {e}"}
 
+    async def edit(self, job: dict) -> dict:
+        """A result's part with new values of its variables (see `serve.work.edit`); {"error"}
+        naming the variables when they make no valid solid or the compile passes the time limit."""
+        try:
+            return await self._call("serve.work:edit", job)
+        except (WorkerTimeout, WorkerCrashed) as e:
+            names = ", ".join(f"{k} = {v:g}" for k, v in job["values"].items())
+            return {"error": f"{names}: the part did not compile ({failure_reason(e)[:200]})"}
+        except WorkerError as e:
+            return {"error": f"{e.type_name}: {' '.join(str(e).split())[:300]}"}
+
     def __del__(self):
         self.worker.close()

@@ -12,7 +12,7 @@ ID_PATTERN = re.compile(r"^[0-9a-f]{32}$")
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,80}$")
 MEDIA_TYPES = {".step": "application/step", ".json": "application/json", ".py": "text/x-python",
                ".png": "image/png", ".stl": "model/stl", ".jpg": "image/jpeg",
-               ".ply": "application/octet-stream"}
+               ".ply": "application/octet-stream", ".glb": "model/gltf-binary"}
 
 
 class ResultStore:

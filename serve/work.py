@@ -8,7 +8,9 @@ that really hangs), never set in production.
 """
 from __future__ import annotations
 
+import json
 import os
+import shutil
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -17,14 +19,19 @@ import numpy as np
 import trimesh
 from PIL import Image
 
-from img2cadseq.cad.deepcad_json import program_from_deepcad, program_to_deepcad
+from img2cadseq.cad.cq_script import program_to_cadquery_script
+from img2cadseq.cad.deepcad_json import program_from_deepcad, program_to_deepcad, write_deepcad_json
+from img2cadseq.cad.errors import CADError
 from img2cadseq.cad.fit import FitSettings
+from img2cadseq.cad.variables import edited_program, mm_per_unit, part_variables
 from img2cadseq.geometry.sheets import contact_sheet
 from img2cadseq.pipeline.candidates import Candidate, SnapSettings, evaluate_candidate, fit_candidate
 from img2cadseq.pipeline.compile_check import render_shape
 from img2cadseq.pipeline.outputs import cloud_to_output, output_frame, write_candidate, write_cloud
 
 PREVIEW_SIZE = 256
+# every radius, depth and circle centre of the served part is a variable of the page's form
+SCRIPT_MIN_USES = 1
 
 
 def _program(program: dict, name: str):
@@ -60,6 +67,7 @@ def evaluate(job: dict) -> dict:
         out["program"] = plain
     if cand.valid and job.get("preview"):
         _save_png(_render(cand.shape, PREVIEW_SIZE), job["preview"])
+        _write_views(cand.shape, 1.0, job["target"], _glb_beside(job["preview"]))
     return out
 
 
@@ -84,6 +92,7 @@ def fit(job: dict) -> dict:
         out.update(program=plain, chamfer=cand.chamfer, faces=cand.faces)
         if job.get("preview"):
             _save_png(_render(cand.solid(), PREVIEW_SIZE), job["preview"])
+            _write_views(cand.solid(), 1.0, job["target"], _glb_beside(job["preview"]))
     return out
 
 
@@ -97,27 +106,86 @@ def _plain_snapped(program) -> dict | None:
 
 def export(job: dict) -> dict:
     """job: {"program" (normalised frame), "folder", "input_kind", "scale", "translate",
-    "size_mm", "sheet": [(png path or None, label), ...], "cloud": (N, 3) normalised} -> the
-    names written in folder: model.step/.json/.py (`pipeline.write_candidate`), model.stl
-    (a mesh for the 3D view), points.ply (the cloud, in the STEP's frame and units),
-    preview.png (the best candidate) and candidates.png (every candidate)."""
+    "size_mm", "unit" (of the variables), "sheet": [(png path or None, label), ...],
+    "cloud": (N, 3) normalised} -> {"files": the names written in folder, "variables":
+    the script's named dimensions}: model.step/.json/.py (`outputs.write_candidate`, every
+    dimension of the script named), model.stl and model.glb (the part, the glb with the
+    cloud as points, for the 3D view), points.ply (the cloud, in the STEP's frame and
+    units), preview.png (the best candidate) and candidates.png (every candidate)."""
     from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     folder = Path(job["folder"])
     program = _program(job["program"], "model")
     shape, _ = kernel.compile_valid(program)
     write_candidate(program, shape, folder / "model", job["input_kind"], job["scale"], job["translate"],
-                    job["size_mm"])
+                    job["size_mm"], min_uses=SCRIPT_MIN_USES)
     _, framed, to_mm = output_frame(program, shape, job["input_kind"], job["scale"], job["translate"], job["size_mm"])
-    lo, hi = np.array(kernel.bounding_box(framed)).reshape(2, 3)
-    # as coarse as the ranking mesh: 0.005 of a normalised part (1.5 across)
-    tess = kernel.tessellate(framed, linear=0.005 * float((hi - lo).max()) / 1.5, angular=0.3)
-    _write_stl(tess.vertices * to_mm, tess.triangles, folder / "model.stl")
-    write_cloud(cloud_to_output(job["cloud"], shape, job["input_kind"], job["scale"], job["translate"],
-                                job["size_mm"]), folder / "points.ply")
+    cloud = cloud_to_output(job["cloud"], shape, job["input_kind"], job["scale"], job["translate"], job["size_mm"])
+    write_cloud(cloud, folder / "points.ply")
+    _write_views(framed, to_mm, cloud, folder / "model.glb", folder / "model.stl")
     _save_png(_render(shape, PREVIEW_SIZE), folder / "preview.png")
     _write_sheet(job["sheet"], folder / "candidates.png")
-    return {"files": ["model.step", "model.json", "model.py", "model.stl", "points.ply", "preview.png",
-                      "candidates.png"]}
+    variables = _write_variables(folder, job["unit"])
+    return {"files": ["model.step", "model.json", "model.py", "model.stl", "model.glb", "points.ply", "preview.png",
+                      "candidates.png"], "variables": variables}
+
+
+def edit(job: dict) -> dict:
+    """job: {"source" (a result folder with model.py), "folder" (the new one), "values"
+    {name: number}, "unit"} -> the edited part's {"files", "variables"}, written in folder
+    as `export` writes a part (the source's cloud and input image beside it), or
+    {"error": one line naming the variables} when the values do not make a valid solid.
+    The script is rebuilt as `cad import-script` reads it (`cad.variables`)."""
+    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
+    source, folder = Path(job["source"]), Path(job["folder"])
+    script = (source / "model.py").read_text()
+    program, _ = edited_program(script, job["values"], name="model")
+    to_mm = mm_per_unit(script)
+    named = ", ".join(f"{k} = {v:g}" for k, v in job["values"].items())
+    try:
+        shape, _ = kernel.compile_valid(program)
+    except CADError as e:
+        return {"error": f"{named}: the part is not a valid solid ({type(e).__name__}: {' '.join(str(e).split())})"}
+    kernel.export_step(shape, folder / "model.step", to_mm=to_mm)
+    write_deepcad_json(program, folder / "model.json")
+    (folder / "model.py").write_text(program_to_cadquery_script(program, to_mm=to_mm, min_uses=SCRIPT_MIN_USES))
+    cloud = None
+    if (source / "points.ply").is_file():
+        cloud = np.asarray(trimesh.load(source / "points.ply", process=False).vertices)
+        shutil.copyfile(source / "points.ply", folder / "points.ply")
+    if (source / "input.png").is_file():
+        shutil.copyfile(source / "input.png", folder / "input.png")
+    _write_views(shape, to_mm, cloud, folder / "model.glb", folder / "model.stl")
+    _save_png(_render(shape, PREVIEW_SIZE), folder / "preview.png")
+    variables = _write_variables(folder, job["unit"])
+    return {"files": sorted(p.name for p in folder.iterdir()), "variables": variables}
+
+
+def _write_variables(folder: Path, unit: str) -> list[dict]:
+    variables = [v.to_dict() for v in part_variables((folder / "model.py").read_text(), unit)]
+    (folder / "variables.json").write_text(json.dumps(variables, indent=1))
+    return variables
+
+
+def _glb_beside(preview: str) -> Path:
+    return Path(preview).with_suffix(".glb")
+
+
+def _write_views(shape, to_mm: float, cloud, glb: Path, stl: Path | None = None) -> None:
+    """The 3D view's files of one solid: glb (the part as triangles, and `cloud` (N, 3),
+    already in the frame and units the part is written in, as points) and optionally the
+    same mesh as an STL; the part's lengths are multiplied by to_mm."""
+    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
+    lo, hi = np.array(kernel.bounding_box(shape)).reshape(2, 3)
+    # as coarse as the ranking mesh: 0.005 of a normalised part (1.5 across)
+    tess = kernel.tessellate(shape, linear=0.005 * float((hi - lo).max()) / 1.5, angular=0.3)
+    mesh = trimesh.Trimesh(vertices=tess.vertices * to_mm, faces=tess.triangles, process=False)
+    if stl is not None:
+        mesh.export(stl)
+    scene = trimesh.Scene()
+    scene.add_geometry(mesh, node_name="part", geom_name="part")
+    if cloud is not None and len(cloud):
+        scene.add_geometry(trimesh.PointCloud(np.asarray(cloud, np.float64)), node_name="cloud", geom_name="cloud")
+    glb.write_bytes(scene.export(file_type="glb"))
 
 
 def _render(shape, size: int) -> np.ndarray:
@@ -129,7 +197,6 @@ def _save_png(image: np.ndarray, path) -> None:
 
 
 def _write_sheet(tiles: list, path) -> None:
-
     images = []
     for png, _ in tiles:
         if png and Path(png).is_file():
@@ -138,7 +205,3 @@ def _write_sheet(tiles: list, path) -> None:
         else:
             images.append(None)
     contact_sheet(images, [label for _, label in tiles], 160).save(path)
-
-
-def _write_stl(vertices: np.ndarray, triangles: np.ndarray, path) -> None:
-    trimesh.Trimesh(vertices=vertices, faces=triangles, process=False).export(path)

@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 import requests
+import trimesh
 
 from img2cadseq.ray_session import free_port
 
@@ -60,7 +61,7 @@ def test_health_and_model(server):
     url, run = server
     assert requests.get(f"{url}/healthz", timeout=10).json()["status"] == "ok"
     info = requests.get(f"{url}/v1/model", timeout=30).json()
-    assert info["run"] == str(run.resolve()) and info["profile"] == "tiny"
+    assert info["run"] == str(run.resolve()) and info["profile"] == "tiny" and info["name"] == run.name
     assert {"diffusion", "align", "image2points"} <= set(info["stages"]) and info["versions"]["ray"] == "2.61.0"
     assert info["stages"]["diffusion"]["condition"] == "points"
 
@@ -93,11 +94,16 @@ def test_one_image_gives_the_clis_candidates_and_a_valid_step(server, tmp_path):
     assert step.status_code == 200 and step.content.startswith(b"ISO-10303-21")
     (tmp_path / "best.step").write_bytes(step.content)
     assert kernel.solid_info(kernel.read_step(tmp_path / "best.step")).valid
-    for key in ("json", "cadquery", "preview", "sheet", "mesh", "input", "points"):
+    for key in ("json", "cadquery", "preview", "sheet", "mesh", "glb", "input", "points"):
         got = requests.get(url + body["files"][key], timeout=30)
         assert got.status_code == 200 and len(got.content) > 50, key
+    # the 3D view's glTF of the best and of every valid candidate: the part and the cloud as points
+    for glb in [body["files"]["glb"]] + [c["glb"] for c in body["candidates"] if c["valid"]]:
+        scene = trimesh.load(io.BytesIO(requests.get(url + glb, timeout=30).content), file_type="glb")
+        kinds = sorted(type(g).__name__ for g in scene.geometry.values())
+        assert kinds == ["PointCloud", "Trimesh"], (glb, kinds)
+    assert body["variables"] and all(set(v) == {"name", "value", "unit", "kind", "where"} for v in body["variables"])
     # the cloud the model saw, in the STEP's frame (1 unit = 100 mm for an image), and how the image was framed
-    import trimesh
     (tmp_path / "points.ply").write_bytes(requests.get(url + body["files"]["points"], timeout=30).content)
     cloud = np.asarray(trimesh.load(tmp_path / "points.ply").vertices)
     assert cloud.shape[1] == 3 and np.abs(cloud).max() < 100.0 * 2
@@ -105,6 +111,49 @@ def test_one_image_gives_the_clis_candidates_and_a_valid_step(server, tmp_path):
     assert "cadquery" in requests.get(url + body["files"]["cadquery"], timeout=30).text
     valid = [c for c in body["candidates"] if c["valid"]]
     assert all(requests.get(url + c["preview"], timeout=30).status_code == 200 for c in valid)
+
+
+def test_a_results_dimensions_edit_into_a_new_result_and_bad_edits_are_400(server, tmp_path):
+    url, run = server
+    body = _post(url, _render(run), candidates=8, seed=3, steps=20).json()
+    assert body["best"] is not None
+    rid, variables = body["id"], body["variables"]
+    assert requests.get(f"{url}/v1/results/{rid}/variables", timeout=30).json() == {"id": rid, "variables": variables}
+    assert all(v["unit"] == "mm (assumed scale)" for v in variables)  # a photo without size_mm
+    extent = next(v for v in variables if v["kind"] == "extent")
+    step_before = requests.get(url + body["files"]["step"], timeout=30).content
+    new = round(extent["value"] * 1.25, 4)
+    r = requests.post(f"{url}/v1/results/{rid}/edit", json={"variables": {extent["name"]: new}}, timeout=60)
+    assert r.status_code == 200, r.text
+    edited = r.json()
+    assert edited["id"] != rid and edited["parent"] == rid and edited["edited"] == {extent["name"]: new}
+    assert new in [v["value"] for v in edited["variables"] if v["kind"] == "extent"]
+    (tmp_path / "edited.step").write_bytes(requests.get(url + edited["files"]["step"], timeout=30).content)
+    from img2cadseq.cad import kernel
+    assert kernel.solid_info(kernel.read_step(tmp_path / "edited.step")).valid
+    assert requests.get(url + edited["files"]["glb"], timeout=30).content[:4] == b"glTF"
+    assert f"{extent['name']} = {new!r}" in requests.get(url + edited["files"]["cadquery"], timeout=30).text
+    # the result edited is untouched
+    assert requests.get(url + body["files"]["step"], timeout=30).content == step_before
+    assert requests.get(f"{url}/v1/results/{rid}/variables", timeout=30).json()["variables"] == variables
+    name = variables[0]["name"]
+    too_many = {f"v{i}": 1.0 for i in range(len(variables) + 1)}
+    bad = {"unknown variable 'r_99'": {"variables": {"r_99": 1.0}},
+           f"{name}: expected a number, got 'abc'": {"variables": {name: "abc"}},
+           f"{extent['name']}: an extent must be positive": {"variables": {extent["name"]: -1}},
+           f"{len(too_many)} variables given": {"variables": too_many},
+           "give the new values": {"variables": {}},
+           "and nothing else": {"variables": {name: 1.0}, "extra": 1}}
+    for message, payload in bad.items():
+        r = requests.post(f"{url}/v1/results/{rid}/edit", json=payload, timeout=30)
+        assert r.status_code == 400 and message in r.json()["error"], (message, r.text)
+    r = requests.post(f"{url}/v1/results/{rid}/edit", data='{"variables": {"%s": NaN}}' % name,
+                      headers={"content-type": "application/json"}, timeout=30)
+    assert r.status_code == 400 and "expected a finite number" in r.json()["error"], r.text
+    r = requests.post(f"{url}/v1/results/{rid}/edit", data="not json", timeout=30)
+    assert r.status_code == 400 and "expected a JSON body" in r.json()["error"]
+    r = requests.post(f"{url}/v1/results/{'0' * 32}/edit", json={"variables": {name: 1.0}}, timeout=30)
+    assert r.status_code == 404 and "no result" in r.json()["error"]
 
 
 def test_several_views_of_one_part_give_the_clis_fused_candidates(server, tmp_path):

@@ -26,7 +26,8 @@ one extrude's sketch `cx_n, cy_n`; each line's comment says where it is used, an
 written with the same text (the digits above), so the variable carries that exact text
 and the round trip is as exact as with literals; values that differ in the digits
 written are not merged (snap near-equal values before writing), and values used once
-stay literals. Line and arc points are always literals.
+stay literals (`min_uses=1` names every radius, depth and circle centre instead: the
+form of the server's page edits those). Line and arc points are always literals.
 """
 from __future__ import annotations
 
@@ -36,6 +37,7 @@ from img2cadseq.cad import geometry2d as g2
 from img2cadseq.cad.frames import block_in_frame
 from img2cadseq.cad.program import Arc, CADProgram, Circle, Line, Loop, Operation
 
+SHARED_HEADER = "# Shared dimensions (mm): edit one to change every feature that uses it"
 _COMBINE = {Operation.NEW: "union", Operation.JOIN: "union", Operation.CUT: "cut",
             Operation.INTERSECT: "intersect"}
 
@@ -99,13 +101,13 @@ class _SharedDims:
     def use(self, key: tuple, chain: str, label: str = "") -> None:
         self.uses.setdefault(key, []).append((chain, label))
 
-    def finish(self) -> None:
-        """Name the keys used at least twice, numbered per kind in first-use order."""
+    def finish(self, min_uses: int = 2) -> None:
+        """Name the keys used at least `min_uses` times, numbered per kind in first-use order."""
         self.names: dict[tuple, str] = {}
         self.block: list[str] = []
         count = {"r": 0, "depth": 0, "c": 0}
         for key, uses in self.uses.items():
-            if len(uses) < 2:
+            if len(uses) < min_uses:
                 continue
             kind = key[0]
             count[kind] += 1
@@ -120,7 +122,8 @@ class _SharedDims:
             else:  # concentric circles: ("c", extrude index, x text, y text)
                 self.names[("cx", key[2], key[3], key[1])] = f"cx_{n}"
                 self.names[("cy", key[2], key[3], key[1])] = f"cy_{n}"
-                self.block.append(f"cx_{n} = {key[2]}  # centre x of concentric {where}")
+                what = "concentric " if len(uses) > 1 else ""
+                self.block.append(f"cx_{n} = {key[2]}  # centre x of {what}{where}")
                 self.block.append(f"cy_{n} = {key[3]}  # centre y of the same")
 
     def for_extrude(self, i: int) -> dict:
@@ -176,8 +179,9 @@ def _runs(ns: list[int]) -> str:
     return ", ".join(out)
 
 
-def program_to_cadquery_script(program: CADProgram, to_mm: float = 1000.0) -> str:
-    """CadQuery source for the program; `to_mm` converts its units (metres: 1000)."""
+def program_to_cadquery_script(program: CADProgram, to_mm: float = 1000.0, min_uses: int = 2) -> str:
+    """CadQuery source for the program; `to_mm` converts its units (metres: 1000). A
+    radius, depth or circle centre written at least `min_uses` times is a variable."""
     k = to_mm
     # First pass: what each extrude writes, and which values it writes more than once.
     feats, shared = [], _SharedDims()
@@ -198,7 +202,7 @@ def program_to_cadquery_script(program: CADProgram, to_mm: float = 1000.0) -> st
                     shared.use(("r", _len(c0.radius, k)), name, label)
             shared.use(("depth", d), name)
         feats.append((i, ext, plane, groups, names, d))
-    shared.finish()
+    shared.finish(min_uses)
 
     lines = [
         f'"""CadQuery script for {program.name or "a CAD program"}, written by img2cadseq.',
@@ -210,7 +214,7 @@ def program_to_cadquery_script(program: CADProgram, to_mm: float = 1000.0) -> st
         "",
     ]
     if shared.block:
-        lines.append("# Shared dimensions (mm): edit one to change every feature that uses it")
+        lines.append(SHARED_HEADER)
         lines += shared.block
         lines.append("")
     for i, ext, plane, groups, names, d in feats:

@@ -347,6 +347,18 @@ def face_type(face) -> str:
     return _SURFACE_NAMES.get(BRepAdaptor_Surface(face).GetType(), "other")
 
 
+def cylinder_radii(shape: TopoDS_Shape) -> list[float]:
+    """The radius of every cylindrical face of the shape, sorted (the shape's units)."""
+    faces = TopTools_IndexedMapOfShape()
+    TopExp.MapShapes_s(shape, TopAbs_FACE, faces)
+    radii = []
+    for i in range(1, faces.Extent() + 1):
+        surface = BRepAdaptor_Surface(TopoDS.Face_s(faces.FindKey(i)))
+        if surface.GetType() == ST.GeomAbs_Cylinder:
+            radii.append(surface.Cylinder().Radius())
+    return sorted(radii)
+
+
 def hanging_face_count(shape: TopoDS_Shape) -> int:
     """Faces with at least one edge that no other face shares (the paper's HF).
 

@@ -61,9 +61,10 @@ def write_cloud(points: np.ndarray, path: str | Path) -> None:
 
 
 def write_candidate(program, shape, base: str | Path, input_kind: str, scale: float = 1.0, translate=None,
-                    size_mm: float | None = None) -> dict:
-    """BASE.step, BASE.json (DeepCAD) and BASE.py (CadQuery) of one candidate given in the
-    normalised frame, written in the frame of `output_frame`. Returns their paths."""
+                    size_mm: float | None = None, min_uses: int = 2) -> dict:
+    """BASE.step, BASE.json (DeepCAD) and BASE.py (CadQuery; a dimension written at least
+    `min_uses` times is a variable) of one candidate given in the normalised frame,
+    written in the frame of `output_frame`. Returns their paths."""
     from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     base = Path(base)
     program, shape, to_mm = output_frame(program, shape, input_kind, scale, translate, size_mm)
@@ -71,7 +72,7 @@ def write_candidate(program, shape, base: str | Path, input_kind: str, scale: fl
              "cadquery": with_extension(base, ".py")}
     kernel.export_step(shape, paths["step"], to_mm=to_mm)
     write_deepcad_json(program, paths["json"])
-    paths["cadquery"].write_text(program_to_cadquery_script(program, to_mm=to_mm))
+    paths["cadquery"].write_text(program_to_cadquery_script(program, to_mm=to_mm, min_uses=min_uses))
     return {k: str(v) for k, v in paths.items()}
 
 
