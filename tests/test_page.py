@@ -139,6 +139,17 @@ def test_the_part_is_drawn_in_3d_and_turns_with_the_mouse(page, tmp_path):
         assert page.locator("canvas.view3d").first.get_attribute("data-loaded").endswith(".glb")
 
 
+def _upload_holed_scan(pg, tmp_path) -> None:
+    scan = tmp_path / "part.stl"
+    _scan_stl(_part(*HOLED_PART), scan)
+    for name, value in SCAN_OPTIONS.items():
+        pg.fill(f"#{name}", value)
+    pg.set_input_files("#files", str(scan))
+    pg.click("#submit")
+    _wait_done(pg)
+    _wait_drawn(pg)
+
+
 def _hole_field(pg, radii=None, tol=1e-6):
     """The form's first hole radius (one the solid has a cylinder of, given its radii)."""
     fields = pg.locator("form.variables input[data-kind=radius]")
@@ -154,14 +165,7 @@ def _hole_field(pg, radii=None, tol=1e-6):
 
 
 def test_editing_a_hole_radius_in_the_form_gives_a_step_with_that_hole(page, page_url, tmp_path):
-    scan = tmp_path / "part.stl"
-    _scan_stl(_part(*HOLED_PART), scan)
-    for name, value in SCAN_OPTIONS.items():
-        page.fill(f"#{name}", value)
-    page.set_input_files("#files", str(scan))
-    page.click("#submit")
-    _wait_done(page)
-    _wait_drawn(page)
+    _upload_holed_scan(page, tmp_path)
     with page.expect_download() as original:
         page.click(".result a.step")
     original.value.save_as(tmp_path / "original.step")
@@ -169,7 +173,7 @@ def test_editing_a_hole_radius_in_the_form_gives_a_step_with_that_hole(page, pag
     ia = kernel.solid_info(a)
     size = max(hi - lo for lo, hi in zip(*ia.bbox))
     field = _hole_field(page, kernel.cylinder_radii(a), 1e-6 * size)
-    name, old = field.get_attribute("name"), float(field.input_value())
+    old = float(field.input_value())
     new = round(old * 0.8, 3)
     field.fill(str(new))
     loaded = page.locator("canvas.view3d").first.get_attribute("data-loaded")
@@ -203,14 +207,7 @@ def test_editing_a_hole_radius_in_the_form_gives_a_step_with_that_hole(page, pag
 
 
 def test_a_value_that_breaks_the_solid_shows_the_error_and_keeps_the_part(page, tmp_path):
-    scan = tmp_path / "part.stl"
-    _scan_stl(_part(*HOLED_PART), scan)
-    for name, value in SCAN_OPTIONS.items():
-        page.fill(f"#{name}", value)
-    page.set_input_files("#files", str(scan))
-    page.click("#submit")
-    _wait_done(page)
-    _wait_drawn(page)
+    _upload_holed_scan(page, tmp_path)
     field = _hole_field(page)
     name = field.get_attribute("name")
     loaded = page.locator("canvas.view3d").first.get_attribute("data-loaded")

@@ -28,7 +28,7 @@ def test_run_all_writes_parts_data_models_samples_and_reconstructions(demo_run):
     base = json.loads((out / "image2points_base" / "metrics.json").read_text())
     lora = json.loads((out / "image2points" / "metrics.json").read_text())
     assert base["mode"] == "base" and lora["mode"] == "lora"
-    assert lora["base_checkpoint"] == str((out / "image2points_base" / "model.pt").resolve())
+    assert lora["base_checkpoint"] == "image2points_base/model.pt"  # relative to the run: no machine path
     assert lora["trainable_parameters"] < base["trainable_parameters"]
     bank = np.load(out / "align" / "condition_bank.npz")
     assert bank["z"].shape[:2] == (6, 1 + 4)  # one ground-truth draw + the four views
