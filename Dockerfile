@@ -29,8 +29,8 @@ RUN apt-get update \
  && rm -rf /var/lib/apt/lists/*
 USER ray
 
-# The jobs (jobs/*.py) run from here: the RayJob's entrypoint names
-# /home/ray/img2cadseq/jobs/..., and each script puts its parent folder on sys.path.
+# The jobs (jobs/*.py) run from here: the RayJob's entrypoint names this folder's jobs/;
+# they import the package that `pip install .` below puts in site-packages.
 WORKDIR /home/ray/img2cadseq
 COPY --chown=ray:users pyproject.toml README.md ./
 COPY --chown=ray:users img2cadseq ./img2cadseq

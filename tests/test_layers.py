@@ -124,6 +124,15 @@ def test_no_circle(graph):
     assert found is None, "import circle: " + " -> ".join(found)
 
 
+def test_inference_never_imports_training(graph):
+    """The product (the pipeline, the server, the run loaders) loads trained stages through
+    `runs`, never through `train/`: training code stays out of a serving process."""
+    inference = ("img2cadseq.pipeline", "img2cadseq.runs", "img2cadseq.models", "serve")
+    wrong = [f"{m} imports {t}" for m, ts in sorted(graph.items()) for t in sorted(ts)
+             if m.startswith(inference) and t.startswith("img2cadseq.train")]
+    assert not wrong, "\n".join(wrong)
+
+
 def test_package_root_holds_entry_points_and_ground_floor():
     ground = set(floors()[0] + floors()[1] + floors()[-1])
     loose = {module_name(p) for p in (REPO / "img2cadseq").glob("*.py")}
