@@ -31,6 +31,7 @@ from img2cadseq.cad.program import Circle
 from img2cadseq.cad.snap import near_relations, part_size, perturb_consistently, relations, snap_program
 from img2cadseq.cad.synth import generate_part
 from img2cadseq.encoding.hierarchy import HierarchyConfig, decode_program, encode_program
+from img2cadseq.runs.layout import resolve_run
 from img2cadseq.runs.stages import load_tokenizer
 
 
@@ -94,7 +95,7 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--noise", type=float, default=0.005, help="of the bounding-box diagonal (--source noise)")
     ap.add_argument("--source", choices=("noise", "vqvae"), default="noise")
-    ap.add_argument("--run", default="runs/cpu1500", help="run folder with vqvae/ (--source vqvae)")
+    ap.add_argument("--run", help="run folder with vqvae/ (--source vqvae; default: the shipped model)")
     ap.add_argument("--tolerance", type=float, default=None, help="snap tolerance (default: snap's own)")
     ap.add_argument("--seed", type=int, default=0, help="generator seed (for --source vqvae pick one the run did "
                                                           "not train on, e.g. 1000)")
@@ -105,7 +106,7 @@ def main(argv=None) -> int:
     skipped: dict = {}
     moves: list = []
     pairs = (noisy_pairs(args.n, args.noise, args.seed) if args.source == "noise"
-             else vqvae_pairs(args.n, args.seed, args.run, skipped, args.generator, moves))
+             else vqvae_pairs(args.n, args.seed, resolve_run(args.run), skipped, args.generator, moves))
     kw = {} if args.tolerance is None else {"tolerance": args.tolerance}
     tally, scored, snaps = {}, 0, 0
     for truth, noisy, amp in pairs:
@@ -120,7 +121,7 @@ def main(argv=None) -> int:
             t[3] += len((S[k] - N[k]) & T[k]); t[4] += len(S[k] - N[k]); t[5] += len(T[k] - N[k])
             t[6] += len((S[k] - T[k]) & close.get(k, set()))
     f = lambda a, b: f"{a / b:.3f}" if b else "  -  "
-    what = f"noise {args.noise} of the diagonal" if args.source == "noise" else f"VQ-VAE round trip ({args.run})"
+    what = f"noise {args.noise} of the diagonal" if args.source == "noise" else f"VQ-VAE round trip ({resolve_run(args.run)})"
     print(f"{scored} of {args.n} parts scored, {what}, {snaps / max(1, scored):.1f} snaps per part"
           + (f"; skipped: {skipped}" if skipped else ""))
     vertex = None

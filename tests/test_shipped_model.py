@@ -78,3 +78,15 @@ def test_a_scan_reconstructs_with_its_fit_recorded_and_no_fit_compares(tmp_path)
         lo, hi = np.array(kernel.bounding_box(kernel.read_step(tmp_path / "out0.step"))).reshape(2, 3)
         true_lo, true_hi = tess.vertices.min(0) * 1000.0, tess.vertices.max(0) * 1000.0
         assert (hi - lo).max() == pytest.approx((true_hi - true_lo).max(), rel=0.5)  # mm, the scan's scale
+
+
+@pytest.mark.slow
+def test_generate_without_a_checkpoint_uses_the_shipped_model(tmp_path):
+    """`img2cadseq generate` falls back to the shipped model as `reconstruct` and the server do."""
+    r = subprocess.run([sys.executable, "-m", "img2cadseq.cli", "generate", "--n", "3", "--steps", "10",
+                        "-o", str(tmp_path / "samples")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    summary = json.loads((tmp_path / "samples" / "summary.json").read_text())
+    assert summary["n"] == 3 and summary["run"] == str(SHIPPED_RUN)
+    samples = json.loads((tmp_path / "samples" / "samples.json").read_text())
+    assert len(samples) == 3 and all(len(s["tokens"]) > 0 for s in samples)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from img2cadseq.config import DataResources, PrepareConfig, RecordConfig
+from img2cadseq.config import ConfigError, DataResources, PrepareConfig, RecordConfig
 from img2cadseq.data.prepare import prepare
 from img2cadseq.encoding.tokens import parse
 from img2cadseq.pipeline.unconditional import generate
@@ -66,6 +66,24 @@ def test_vqvae_levels_export_models_metrics_and_tokens(tiny_run):
     assert arrays["tokens"].shape == (len(arrays["ids"]), layout.seq_len)
     for seq in arrays["tokens"]:
         parse(seq, layout)  # every stored sequence is a program
+
+
+def test_a_length_cap_leaves_the_longer_programs_out_of_the_tokens_and_counts_them(tiny_run, tiny_data, tmp_path):
+    run = tiny_run[0]
+    full, _ = load_tokens(run)
+    lengths = (full["tokens"] != 0).sum(1)  # PAD (0) only follows END
+    capped = tmp_path / "capped"
+    capped.mkdir()
+    (capped / "vqvae").symlink_to(run / "vqvae")
+    cap = int(np.median(lengths))
+    summary = encode_tokens(capped, tiny_data, log=lambda *a: None, max_len=cap)
+    arrays, layout = load_tokens(capped)
+    kept = int((lengths <= cap).sum())
+    assert len(arrays["ids"]) == kept < len(full["ids"])
+    assert layout.seq_len <= cap and summary["max_len"] == cap
+    assert sum(summary["left_out_long"].values()) == len(full["ids"]) - kept
+    with pytest.raises(ConfigError, match="--max-len"):
+        encode_tokens(capped, tiny_data, log=lambda *a: None, max_len=-1)
 
 
 def test_diffusion_trains_and_generate_writes_steps_json_and_contact_sheet(tiny_run, tmp_path):

@@ -14,6 +14,7 @@ import torch
 from img2cadseq.config import ConfigError, read_config_file
 from img2cadseq.encoding.flat import ENCODINGS
 from img2cadseq.pipeline.unconditional import generate
+from img2cadseq.runs.layout import resolve_run
 from img2cadseq.train.align_stage import train_alignment
 from img2cadseq.train.condition_bank import build_condition_bank
 from img2cadseq.train.config import (
@@ -130,14 +131,14 @@ def run_align(args) -> int:
 
 
 def run_tokens(args) -> int:
-    encode_tokens(args.run, args.data)
+    encode_tokens(args.run, args.data, max_len=args.max_len)
     if args.evaluate:
         evaluate_autoencoding(args.run, args.data)
     return 0
 
 
 def run_generate(args) -> int:
-    generate(args.checkpoint, args.n, args.output, steps=args.steps, truncation=args.truncation,
+    generate(resolve_run(args.checkpoint), args.n, args.output, steps=args.steps, truncation=args.truncation,
              seed=args.seed, batch_size=args.batch_size)
     return 0
 
@@ -178,10 +179,14 @@ def register(top) -> None:
     p.add_argument("--run", required=True)
     p.add_argument("--data", required=True)
     p.add_argument("--evaluate", action="store_true", help="also measure held-out autoencoding (compile rate)")
+    p.add_argument("--max-len", type=int, default=0,
+                   help="leave out of the tokens the programs longer than this many tokens (0: none); the "
+                        "diffusion model's cost grows with the longest sequence")
     p.set_defaults(func=run_tokens)
 
     p = top.add_parser("generate", help="unconditional samples from a trained run -> STEP, JSON, contact sheet")
-    p.add_argument("--checkpoint", required=True, help="run folder, e.g. runs/demo")
+    p.add_argument("--checkpoint", help="run folder, e.g. runs/demo (default: the model shipped in "
+                                         "img2cadseq/pretrained/cpu)")
     p.add_argument("--n", type=int, default=16)
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--steps", type=int, help="sampling steps (default: the training steps, 100)")

@@ -4,6 +4,7 @@ relative links into the run. Retrieval needs no training.
 """
 from __future__ import annotations
 
+import json
 import os
 import time
 from pathlib import Path
@@ -100,7 +101,9 @@ def train_flat_codebook(run: Path, data: Path, profile: str, max_steps, log=prin
                                                                  "encoding": "flat", **_steps(max_steps, "vqvae")})
                  for level in ("eb", "sp", "cc")], log)
     evaluate_autoencoding(folder, data, log)
-    encode_tokens(folder, data, log)
+    # the same programs as the full model: its length cap, if it had one
+    full_layout = json.loads((run / "tokens" / "layout.json").read_text())
+    encode_tokens(folder, data, log, max_len=full_layout.get("max_len", 0))
     return train_diffusion(apply_overrides(diffusion_profile(profile), {"run": str(folder), "data": str(data),
                                                                        "condition": "points", **_steps(max_steps, "diffusion")}), log)
 

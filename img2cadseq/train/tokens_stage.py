@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from img2cadseq.config import ConfigError
 from img2cadseq.data.datasets import load_program_features
 from img2cadseq.encoding.tokens import assemble, parse
 from img2cadseq.models.tokenizer import HierarchicalTokenizer
@@ -25,12 +26,24 @@ from img2cadseq.runs.layout import RunLayout
 from img2cadseq.train.vqvae_stage import heldout_split
 
 
-def encode_tokens(run: str | Path, data: str | Path, log=print) -> dict:
+def encode_tokens(run: str | Path, data: str | Path, log=print, *, max_len: int = 0) -> dict:
+    """Encode every program of `data`; with `max_len`, the programs whose sequence is longer
+    are left out of tokens.npz (so out of the alignment's and the diffusion model's training)
+    and counted in layout.json's `left_out_long`, and seq_len is at most `max_len`."""
+    if max_len < 0:
+        raise ConfigError(f"--max-len must be 0 (no cap) or positive, got {max_len}")
     run, data = Path(run).resolve(), Path(data).resolve()
     tokenizer = HierarchicalTokenizer.load(RunLayout(run).vqvae)
     programs = load_program_features(data, encoding=tokenizer.encoding)
+    splits = [p["split"] for p in programs]
     codes = tokenizer.encode_codes(programs)
     unpadded = [assemble(c, tokenizer.layout, pad=False) for c in codes]
+    all_lengths = np.array([len(s) for s in unpadded])
+    if max_len:
+        keep = [i for i, s in enumerate(unpadded) if len(s) <= max_len]
+        if not keep:
+            raise ConfigError(f"--max-len {max_len}: every program is longer (shortest {all_lengths.min()} tokens)")
+        programs, unpadded = [programs[i] for i in keep], [unpadded[i] for i in keep]
     tokenizer.fit_length(unpadded)
     layout = tokenizer.layout
     tokens = np.array([s + [0] * (layout.seq_len - len(s)) for s in unpadded], np.int32)
@@ -41,9 +54,13 @@ def encode_tokens(run: str | Path, data: str | Path, log=print) -> dict:
     lengths = np.array([len(s) for s in unpadded])
     summary = {"layout": layout.to_dict(), "vocab_size": layout.vocab_size, "data": str(data),
                "encoding": tokenizer.encoding, "programs": len(programs), "length_mean": float(lengths.mean()),
-               "length_max": int(lengths.max())}
+               "length_max": int(lengths.max()), "max_len": max_len,
+               "left_out_long": {split: int(((all_lengths > max_len) & (np.array(splits) == split)).sum())
+                                 for split in sorted(set(splits))} if max_len else {},
+               "length_percentiles": {str(q): float(np.percentile(all_lengths, q)) for q in (50, 90, 95, 99, 100)}}
     (out / "layout.json").write_text(json.dumps(summary, indent=1))
-    log(f"tokens: {len(programs)} programs, seq_len {layout.seq_len}, vocab {layout.vocab_size}, in {out}")
+    left = f", {sum(summary['left_out_long'].values())} longer than {max_len} left out" if max_len else ""
+    log(f"tokens: {len(programs)} programs{left}, seq_len {layout.seq_len}, vocab {layout.vocab_size}, in {out}")
     return summary
 
 
