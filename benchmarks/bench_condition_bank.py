@@ -1,7 +1,7 @@
 """Condition-bank throughput (models/s): the former driver loop against the Ray Data actor
 map, on the same models of a trained run, in one run.
 
-    python benchmarks/bench_condition_bank.py [--run runs/cpu1500] [--data RUN/data]
+    python benchmarks/bench_condition_bank.py --run RUN [--data RUN/data]
         [--n 300] [--draws 2] [--batch 16] [--modes loop,loop1,actors1,actors2]
         [--repeat R] [--json FILE]
 
@@ -128,7 +128,7 @@ def measure(mode: str, run: Path, data: Path, args) -> tuple[dict, np.ndarray]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--run", default="runs/cpu1500", help="a trained run (align/, tokens/, image2points/)")
+    ap.add_argument("--run", required=True, help="a trained run (align/, tokens/, image2points/)")
     ap.add_argument("--data", help="its prepared data folder (default: RUN/data)")
     ap.add_argument("--n", type=int, default=300, help="models (the first with tokens)")
     ap.add_argument("--draws", type=int, default=2)

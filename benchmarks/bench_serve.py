@@ -9,7 +9,7 @@
    the mean Chamfer distance of the best candidate to the ground-truth cloud at 100, 50,
    20 and 10 steps, and the fewest steps within 5% of 100.
 
-    python benchmarks/bench_serve.py [--run runs/demo] [--requests 32] [--skip-steps]
+    python benchmarks/bench_serve.py [--run runs/demo] [--data RUN/data] [--requests 32] [--skip-steps]
 """
 from __future__ import annotations
 
@@ -36,7 +36,7 @@ from img2cadseq.ray_session import free_port
 from serve.settings import read_config
 
 
-def heldout_renders(run: Path, n: int) -> list[tuple[str, bytes, np.ndarray]]:
+def heldout_renders(data: Path, n: int) -> list[tuple[str, bytes, np.ndarray]]:
     """(id/view, PNG bytes, ground-truth points) of up to n held-out renders: every view
     of the test models, then of the val models (a small demo run holds out only a few)."""
 
@@ -44,7 +44,7 @@ def heldout_renders(run: Path, n: int) -> list[tuple[str, bytes, np.ndarray]]:
     for split in ("test", "val"):
         for view in range(4):
             try:
-                ds = ImagePointDataset(run / "data", split, view=view)
+                ds = ImagePointDataset(data, split, view=view)
             except (ValueError, FileNotFoundError):
                 continue
             for i in range(len(ds)):
@@ -164,6 +164,7 @@ def steps_sweep(run: Path, renders: list, candidates: int, steps_list=(100, 50, 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", default="runs/demo")
+    ap.add_argument("--data", help="prepared data with the held-out renders (default RUN/data)")
     ap.add_argument("--requests", type=int, default=32, help="requests per load level (concurrency 4 and 16)")
     ap.add_argument("--repeats", type=int, default=10, help="sequential requests for the warm latency")
     ap.add_argument("--candidates", type=int, default=4)
@@ -177,7 +178,7 @@ def main() -> int:
     if not (run / "diffusion" / "model.pt").is_file():
         print(f"bench_serve: error: {run} is not a trained run (make demo)", file=sys.stderr)
         return 2
-    renders = heldout_renders(run, args.heldout)
+    renders = heldout_renders(Path(args.data) if args.data else run / "data", args.heldout)
     figures = {"run": str(run)}
     if not args.skip_steps:
         figures["steps"] = steps_sweep(run, renders, args.candidates)

@@ -45,31 +45,18 @@ from img2cadseq.train.align_stage import train_alignment
 from img2cadseq.train.baselines import TRAINED_BASELINES, train_baselines
 from img2cadseq.train.condition_bank import build_condition_bank
 from img2cadseq.train.config import (
+    STAGES,
     align_profile,
     apply_overrides,
     diffusion_profile,
     image2points_profile,
+    stage_caps,
     vqvae_profile,
 )
 from img2cadseq.train.diffusion_stage import train_diffusion
 from img2cadseq.train.image2points_stage import train_image2points
 from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
 from img2cadseq.train.vqvae_stage import train_vqvae
-
-STAGES = ("vqvae", "image2points_base", "image2points", "align", "diffusion")
-
-
-def stage_caps(max_steps: int, spec: str) -> dict:
-    """{stage: step cap (0: the profile's)} from --max-steps and "stage=n,..." (ValueError names the bad part)."""
-    caps = {name: max_steps for name in STAGES}
-    for part in filter(None, (p.strip() for p in spec.split(","))):
-        name, _, value = part.partition("=")
-        if name not in STAGES:
-            raise ValueError(f"--stage-steps: unknown stage {name!r}; known: {', '.join(STAGES)}")
-        if not value.isdigit():
-            raise ValueError(f"--stage-steps: {part!r} needs a step count (stage=n, n >= 0)")
-        caps[name] = int(value)
-    return caps
 
 
 def main(argv=None) -> int:

@@ -69,8 +69,7 @@ def test_run_all_rejects_bad_options_in_one_line(tmp_path, args, message, capsys
 
 
 def test_stage_caps():
-    sys.path.insert(0, str(REPO / "jobs"))
-    from run_all import STAGES, stage_caps
+    from img2cadseq.train.config import STAGES, stage_caps
     assert stage_caps(150, "") == {s: 150 for s in STAGES}
     caps = stage_caps(0, "align=400, diffusion=2000")
     assert caps["align"] == 400 and caps["diffusion"] == 2000 and caps["vqvae"] == 0

@@ -15,7 +15,8 @@ def register(top) -> None:
     p = top.add_parser("evaluate", help="the paper's metrics on a run's held-out split, baselines beside it")
     p.add_argument("--run", required=True, help="a trained run folder (jobs/run_all.py makes one)")
     p.add_argument("--data", help="the prepared data (default RUN/data)")
-    p.add_argument("--setting", default="all", choices=(*SETTINGS, "all"))
+    p.add_argument("--setting", default="all",
+                   help=f"all (default), or one or more of {', '.join(SETTINGS)}, comma-separated")
     p.add_argument("--split", default="auto", choices=EVAL_SPLITS,
                    help="models evaluated: auto (test, else val, else train), one split, heldout (val + test) or all")
     p.add_argument("-o", "--output", help="output folder (default RUN/eval)")
@@ -54,7 +55,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         todo = [b for b in names if b != "retrieval" and not is_trained(args.run, b)]
         if todo:
             train_baselines(args.run, data, args.profile, args.max_steps or None, todo)
-    settings = SETTINGS if args.setting == "all" else (args.setting,)
+    settings = SETTINGS if args.setting == "all" else tuple(s.strip() for s in args.setting.split(",") if s.strip())
     evaluate_run(args.run, data, settings, args.output, candidates=args.candidates, samples=args.samples,
                  max_models=args.max_models, seed=args.seed, steps=args.steps, n_points=args.points,
                  baselines=names, repeats=args.repeats, split=args.split,

@@ -320,6 +320,23 @@ def align_profile(name: str) -> AlignStageConfig:
         resources=TrainResources(num_workers=1, cpus_per_worker=1.0, use_gpu=False, max_failures=1))
 
 
+# the stages a whole run trains, in order (jobs/run_all.py, jobs/train_shipped.py: --stage-steps)
+STAGES = ("vqvae", "image2points_base", "image2points", "align", "diffusion")
+
+
+def stage_caps(max_steps: int, spec: str) -> dict:
+    """{stage: step cap (0: the profile's)} from --max-steps and "stage=n,..." (ValueError names the bad part)."""
+    caps = {name: max_steps for name in STAGES}
+    for part in filter(None, (p.strip() for p in spec.split(","))):
+        name, _, value = part.partition("=")
+        if name not in STAGES:
+            raise ValueError(f"--stage-steps: unknown stage {name!r}; known: {', '.join(STAGES)}")
+        if not value.isdigit():
+            raise ValueError(f"--stage-steps: {part!r} needs a step count (stage=n, n >= 0)")
+        caps[name] = int(value)
+    return caps
+
+
 def apply_overrides(cfg, overrides: dict, where: str = "config"):
     """A copy of dataclass `cfg` with a nested mapping of fields replaced (unknown keys
     are an error)."""

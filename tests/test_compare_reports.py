@@ -1,0 +1,37 @@
+"""jobs/compare_reports.py: two evaluations' headline figures side by side."""
+import json
+
+from conftest import REPO, script_in_process
+
+JOB = REPO / "jobs" / "compare_reports.py"
+
+
+def _metrics(cd: float, ir: float, with_fit: bool) -> dict:
+    m = {"run": "runs/x", "models": 3, "candidates": 4, "steps": 10, "paper_scale": {"cd": 100, "ir": 100},
+         "image": {"cd": cd}, "unconditional": {"ir": ir},
+         "baselines": {"retrieval": {"image": {"cd": cd + 0.01}}},
+         "intervals": {"image": {"full": {"cd": [cd - 0.01, cd + 0.01]}}}}
+    if with_fit:
+        m["baselines"]["full_fit"] = {"image": {"cd": cd / 2}}
+    return m
+
+
+def test_compare_puts_each_method_and_metric_on_a_row_with_both_values(tmp_path, capsys):
+    old, new = tmp_path / "old.json", tmp_path / "new.json"
+    old.write_text(json.dumps(_metrics(0.25, 0.2, with_fit=False)))
+    new.write_text(json.dumps(_metrics(0.10, 0.05, with_fit=True)))
+    r = script_in_process(JOB, [old, new, "--labels", "v1,v2", "-o", tmp_path / "change.md"], capsys)
+    assert r.returncode == 0, r.stderr
+    rows = (tmp_path / "change.md").read_text().splitlines()
+    assert "| setting | metric | method | v1 | v2 |" in rows
+    assert "| image | cd (lower is better) | full | 25.00 [24.00, 26.00] | 10.00 [9.00, 11.00] |" in rows
+    assert "| image | cd (lower is better) | full_fit | - | 5.00 |" in rows  # a method only the new one scored
+    assert "| image | cd (lower is better) | retrieval | 26.00 | 11.00 |" in rows
+    assert "| unconditional | ir (lower is better) | full | 20.00 | 5.00 |" in rows
+    assert not any("flat_codebook" in row for row in rows)  # neither scored it
+
+
+def test_compare_reports_a_missing_file_in_one_line(tmp_path, capsys):
+    r = script_in_process(JOB, [tmp_path / "none.json", tmp_path / "none.json"], capsys)
+    assert r.returncode == 2 and "compare_reports: error:" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
