@@ -4,8 +4,8 @@ every stage of a profile, and the flat-codebook baseline on the same data and st
 
     python jobs/train_shipped.py --out runs/v2 [--datasets DIR] [--n 1500] [--seed 0]
         [--cadprompt ../shared/data/cadprompt | --no-real] [--profile cpu] [--max-len auto]
-        [--stage-steps vqvae=1000,image2points_base=800,image2points=120,align=400,diffusion=900]
-        [--no-baselines]
+        [--stage-steps vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=400]
+        [--diffusion-batch-size 16] [--no-baselines]
 
 DIR (default OUT/datasets) gets families/, random/, cadprompt/ (each prepared on Ray Data;
 a rerun resumes), mix/ (the training mix) and gen/ (the generated parts alone, for the
@@ -43,7 +43,7 @@ from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
 from img2cadseq.train.vqvae_stage import train_vqvae
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_STEPS = "vqvae=1000,image2points_base=800,image2points=120,align=400,diffusion=900"
+DEFAULT_STEPS = "vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=400"
 
 
 def auto_max_len(percentiles: dict) -> int:
@@ -85,12 +85,14 @@ def main(argv=None) -> int:
                          "percentile), N, or 0 (none)")
     ap.add_argument("--stage-steps", default=DEFAULT_STEPS, metavar="STAGE=N,...",
                     help=f"per-stage step caps, 0 keeps the profile's (default {DEFAULT_STEPS})")
+    ap.add_argument("--diffusion-batch-size", type=int, default=16,
+                    help="per worker, the model's and the baseline's (default 16: more steps for the same samples)")
     ap.add_argument("--no-baselines", action="store_true", help="skip the flat-codebook baseline")
     args = ap.parse_args(argv)
     try:
         caps = stage_caps(0, args.stage_steps)
-        if args.n < 1:
-            raise ValueError("--n must be at least 1")
+        if args.n < 1 or args.diffusion_batch_size < 1:
+            raise ValueError("--n and --diffusion-batch-size must be at least 1")
         if args.max_len != "auto" and not args.max_len.isdigit():
             raise ValueError(f"--max-len: {args.max_len!r} is not auto or a token count")
         cadprompt = None if args.no_real else Path(args.cadprompt)
@@ -128,16 +130,19 @@ def main(argv=None) -> int:
         align = apply_overrides(align_profile(args.profile), {**common, **steps("align")})
         timed("align", train_alignment, align)
         timed("condition_bank", build_condition_bank, run, mix, draws=align.bank_draws, resources=align.bank)
-        timed("diffusion", train_diffusion,
-              apply_overrides(diffusion_profile(args.profile), {"run": str(run), **steps("diffusion")}))
+        batch = {"batch_size": args.diffusion_batch_size}
+        timed("diffusion", train_diffusion, apply_overrides(
+            diffusion_profile(args.profile),
+            {"run": str(run), "schedule": {**steps("diffusion").get("schedule", {}), **batch}}))
         if not args.no_baselines:
             timed("flat_codebook", train_baselines, run, mix, args.profile,
-                  {k: caps[k] for k in ("vqvae", "diffusion")}, names=["flat_codebook"])
+                  {k: caps[k] for k in ("vqvae", "diffusion")}, names=["flat_codebook"], diffusion_schedule=batch)
     except ConfigError as e:
         print(f"train_shipped: error: {e}", file=sys.stderr)
         return 2
     (run / "run.json").write_text(json.dumps({
-        "job": "train_shipped", "profile": args.profile, "stage_steps": caps, "n": args.n, "seed": args.seed,
+        "job": "train_shipped", "profile": args.profile, "stage_steps": caps,
+        "diffusion_batch_size": args.diffusion_batch_size, "n": args.n, "seed": args.seed,
         "data": {"mix": ["families", "random"] + ([] if cadprompt is None else ["cadprompt (train half)"]),
                  "programs": tokens["programs"], "max_len": max_len, "left_out_long": tokens["left_out_long"]},
         "seconds": seconds, "command": "python jobs/train_shipped.py " + " ".join(argv or sys.argv[1:])}, indent=1))

@@ -9,7 +9,7 @@ JOB = REPO / "jobs" / "train_shipped.py"
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--n", "0"], "--n must be at least 1"),
+    (["--n", "0"], "--n and --diffusion-batch-size must be at least 1"),
     (["--stage-steps", "decoder=5"], "unknown stage 'decoder'"),
     (["--max-len", "long"], "--max-len: 'long' is not auto or a token count"),
     (["--cadprompt", "/nonexistent/cadprompt"], "is not a folder (give the real parts, or --no-real)"),

@@ -82,17 +82,16 @@ def build_image_feature_bank(run: str | Path, data: str | Path, out: str | Path,
     return out
 
 
-def train_no_bridge(run: Path, data: Path, profile: str, max_steps, log=print) -> dict:
+def train_no_bridge(run: Path, data: Path, profile: str, max_steps, schedule: dict, log=print) -> dict:
     folder = _baseline_dir(run, "no_bridge")
     folder.mkdir(parents=True, exist_ok=True)
     for name in ("tokens", "vqvae"):
         _link(run, folder, name)
     build_image_feature_bank(run, data, folder / "align" / "condition_bank.npz", log=log)
-    return train_diffusion(apply_overrides(diffusion_profile(profile), {"run": str(folder), "data": str(data),
-                                                                       "condition": "points", **_steps(max_steps, "diffusion")}), log)
+    return _train_diffusion(folder, data, profile, max_steps, schedule, log)
 
 
-def train_flat_codebook(run: Path, data: Path, profile: str, max_steps, log=print) -> dict:
+def train_flat_codebook(run: Path, data: Path, profile: str, max_steps, schedule: dict, log=print) -> dict:
     folder = _baseline_dir(run, "flat_codebook")
     folder.mkdir(parents=True, exist_ok=True)
     for name in ("align", "image2points", "image2points_base"):
@@ -104,8 +103,14 @@ def train_flat_codebook(run: Path, data: Path, profile: str, max_steps, log=prin
     # the same programs as the full model: its length cap, if it had one
     full_layout = json.loads((run / "tokens" / "layout.json").read_text())
     encode_tokens(folder, data, log, max_len=full_layout.get("max_len", 0))
+    return _train_diffusion(folder, data, profile, max_steps, schedule, log)
+
+
+def _train_diffusion(folder: Path, data: Path, profile: str, max_steps, schedule: dict, log) -> dict:
+    """The baseline's diffusion model: the profile's, the step cap and the full model's schedule fields."""
+    sched = {**schedule, **_steps(max_steps, "diffusion").get("schedule", {})}
     return train_diffusion(apply_overrides(diffusion_profile(profile), {"run": str(folder), "data": str(data),
-                                                                       "condition": "points", **_steps(max_steps, "diffusion")}), log)
+                                                                       "condition": "points", "schedule": sched}), log)
 
 
 def _steps(max_steps, stage: str) -> dict:
@@ -114,11 +119,12 @@ def _steps(max_steps, stage: str) -> dict:
 
 
 def train_baselines(run: str | Path, data: str | Path, profile: str = "cpu", max_steps: int | dict | None = None,
-                    names=TRAINED_BASELINES, log=print) -> dict:
+                    names=TRAINED_BASELINES, log=print, diffusion_schedule: dict | None = None) -> dict:
     """Train the generative baselines into <run>/baselines/ (retrieval needs no training).
     max_steps caps every stage's optimiser steps (None: the profile's), or is a mapping
     {"vqvae": n, "diffusion": m} per stage (a stage left out keeps the profile's), so that
-    a baseline gets the same budget as the full model's stages."""
+    a baseline gets the same budget as the full model's stages; diffusion_schedule holds
+    other schedule fields the full model's diffusion stage was given (its batch_size)."""
     run, data = Path(run).resolve(), Path(data).resolve()
     for need in ("tokens/tokens.npz", "align/condition_bank.npz", "vqvae"):
         if not (run / need).exists():
@@ -129,5 +135,5 @@ def train_baselines(run: str | Path, data: str | Path, profile: str = "cpu", max
         if name not in trainers:
             raise ConfigError(f"unknown trained baseline {name!r}; known: {', '.join(trainers)}")
         log(f"baseline {name}: training into {_baseline_dir(run, name)}")
-        results[name] = trainers[name](run, data, profile, max_steps, log)
+        results[name] = trainers[name](run, data, profile, max_steps, diffusion_schedule or {}, log)
     return results
