@@ -1,8 +1,11 @@
 """Two evaluations side by side (an earlier shipped model's and a new one's): the headline
 metrics of each method that both or either scored, in the tables' scale, with intervals.
 
-    python jobs/compare_reports.py OLD/eval/metrics.json NEW/eval/metrics.json \
+    python jobs/compare_reports.py OLD/eval/metrics.json NEW/eval/metrics.json[,NEW/eval_unconditional/metrics.json] \
         [--labels v1,v2] [-o NEW/eval/change.md]
+
+Either side may be several evaluations of one run, comma-separated (settings evaluated
+apart): each setting is read from the first file that has it.
 """
 from __future__ import annotations
 
@@ -16,6 +19,24 @@ HEADLINE = (("image", "cd", True), ("image", "seg_acc", False), ("points", "cd",
             ("points", "acc_err", True), ("points", "comp_err", True))
 UNCONDITIONAL = (("ir", True), ("cov", False), ("mmd", True), ("jsd", True))
 METHODS = ("full", "full_fit", "retrieval", "retrieval_fit", "flat_codebook")
+SETTINGS = ("image", "points", "unconditional")
+
+
+def merged(parts: list[dict]) -> dict:
+    """One evaluation from several of the same run: each setting (and each baseline's) from
+    the first part that has it; the header fields from the first part."""
+    out = {k: v for k, v in parts[0].items() if k not in SETTINGS}
+    out["baselines"], out["intervals"] = {}, {}
+    for part in parts:
+        for setting in SETTINGS:
+            if setting in part:
+                out.setdefault(setting, part[setting])
+            if setting in part.get("intervals", {}):
+                out["intervals"].setdefault(setting, part["intervals"][setting])
+        for name, block in part.get("baselines", {}).items():
+            for setting, values in block.items():
+                out["baselines"].setdefault(name, {}).setdefault(setting, values)
+    return out
 
 
 def method_values(metrics: dict, method: str, setting: str) -> dict | None:
@@ -71,7 +92,7 @@ def main(argv=None) -> int:
         print("compare_reports: error: --labels needs two names, comma-separated", file=sys.stderr)
         return 2
     try:
-        old, new = (json.loads(Path(p).read_text()) for p in (args.old, args.new))
+        old, new = (merged([json.loads(Path(p).read_text()) for p in side.split(",")]) for side in (args.old, args.new))
     except (OSError, json.JSONDecodeError) as e:
         print(f"compare_reports: error: {e}", file=sys.stderr)
         return 2

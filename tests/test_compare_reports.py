@@ -35,3 +35,16 @@ def test_compare_reports_a_missing_file_in_one_line(tmp_path, capsys):
     r = script_in_process(JOB, [tmp_path / "none.json", tmp_path / "none.json"], capsys)
     assert r.returncode == 2 and "compare_reports: error:" in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_one_side_may_be_several_evaluations_of_one_run(tmp_path, capsys):
+    old, conditioned, unconditional = tmp_path / "old.json", tmp_path / "a.json", tmp_path / "b.json"
+    old.write_text(json.dumps(_metrics(0.25, 0.2, with_fit=False)))
+    a = _metrics(0.10, 0.05, with_fit=False)
+    del a["unconditional"]
+    conditioned.write_text(json.dumps(a))
+    unconditional.write_text(json.dumps({"run": "runs/x", "paper_scale": {"ir": 100}, "unconditional": {"ir": 0.07}}))
+    r = script_in_process(JOB, [old, f"{conditioned},{unconditional}"], capsys)
+    assert r.returncode == 0, r.stderr
+    assert "| image | cd (lower is better) | full | 25.00 [24.00, 26.00] | 10.00 [9.00, 11.00] |" in r.stdout
+    assert "| unconditional | ir (lower is better) | full | 20.00 | 7.00 |" in r.stdout

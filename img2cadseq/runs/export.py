@@ -27,7 +27,8 @@ from img2cadseq.runs.layout import SHIPPED_FILES, portable_name, portable_paths
 EXPORT_KEYS = {"kind", "config", "codec", "state_dict", "metrics", "condition", "layout", "point_config",
                "sequence_config", "lora", "model", "extra"}
 REPORT_FILES = ("eval/report.md", "eval/metrics.json", "eval/grid.png", "eval/distributions.png",
-                "eval/change.md", "eval/latency.json",
+                "eval/change.md", "eval/latency.json", "eval_unconditional/report.md", "eval_unconditional/metrics.json",
+                "eval_unconditional/distributions.png",
                 "eval_cadprompt/report.md", "eval_cadprompt/metrics.json", "eval_cadprompt/grid.png",
                 "eval_scans/scans.md", "eval_scans/scans.json",
                 "diagnostics/diagnostics.md", "diagnostics/diagnostics.json", "diagnostics_flat/diagnostics.md",
