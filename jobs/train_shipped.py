@@ -4,7 +4,7 @@ every stage of a profile, and the flat-codebook baseline on the same data and st
 
     python jobs/train_shipped.py --out runs/v2 [--datasets DIR] [--n 1500] [--seed 0]
         [--cadprompt ../shared/data/cadprompt | --no-real] [--profile cpu] [--max-len auto]
-        [--stage-steps vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=400]
+        [--stage-steps vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=300]
         [--diffusion-batch-size 16] [--no-baselines]
 
 DIR (default OUT/datasets) gets families/, random/, cadprompt/ (each prepared on Ray Data;
@@ -43,7 +43,7 @@ from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
 from img2cadseq.train.vqvae_stage import train_vqvae
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_STEPS = "vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=400"
+DEFAULT_STEPS = "vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=300"
 
 
 def auto_max_len(percentiles: dict) -> int:

@@ -4,8 +4,8 @@ metadata only (`runs.layout.SHIPPED_FILES`), no optimiser state, no Ray checkpoi
 Every model file is loaded with weights_only=True and written again holding only its
 exported keys, so what ships is plain data whatever the run folder held. The evaluation
 report (eval/: report.md, metrics.json, grid.png; change.md, the comparison with the model it
-replaces; latency.json), the real held-out half's report (eval_cadprompt/) and its meshes
-as scans (eval_scans/), the diagnostics (jobs/diagnose.py) and the real parts' table
+replaces; latency.json; settings evaluated apart in eval_points/ and eval_unconditional/),
+the real held-out half's report (eval_cadprompt/) and its meshes as scans (eval_scans/), the diagnostics (jobs/diagnose.py) and the real parts' table
 (jobs/eval_real_parts.py) come along when the run has them, and
 MANIFEST.json lists each file's size and sha256.
 """
@@ -29,7 +29,9 @@ EXPORT_KEYS = {"kind", "config", "codec", "state_dict", "metrics", "condition", 
 REPORT_FILES = ("eval/report.md", "eval/metrics.json", "eval/grid.png", "eval/distributions.png",
                 "eval/change.md", "eval/latency.json", "eval_unconditional/report.md", "eval_unconditional/metrics.json",
                 "eval_unconditional/distributions.png",
+                "eval_points/report.md", "eval_points/metrics.json", "eval_points/distributions.png",
                 "eval_cadprompt/report.md", "eval_cadprompt/metrics.json", "eval_cadprompt/grid.png",
+                "eval_cadprompt/per_model.json",
                 "eval_scans/scans.md", "eval_scans/scans.json",
                 "diagnostics/diagnostics.md", "diagnostics/diagnostics.json", "diagnostics_flat/diagnostics.md",
                 "eval_real_parts/real_parts.md", "eval_real_parts/metrics.json")
