@@ -4,7 +4,7 @@ VENV := .venv
 VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench clean vendor
+.PHONY: demo test bench clean vendor shipped
 
 $(VPY):
 	$(PY) -m venv $(VENV)
@@ -19,6 +19,31 @@ $(STAMP): $(VPY) pyproject.toml
 
 demo: $(STAMP)
 	$(VPY) jobs/run_all.py --out runs/demo
+
+# the shipped model, trained, evaluated and exported (docs/shipped-model.md; hours on 2 CPUs)
+SHIP := runs/v2/cpu
+SHIP_DATA := runs/v2/datasets
+EVAL := $(VPY) -m img2cadseq evaluate --run $(SHIP) --candidates 4 --steps 10
+shipped: $(STAMP)
+	$(VPY) jobs/train_shipped.py --out $(SHIP) --datasets $(SHIP_DATA)
+	$(EVAL) --data $(SHIP_DATA)/gen --split heldout --max-models 150 --setting image --fit 0 \
+		--baselines retrieval,flat_codebook -o $(SHIP)/eval
+	$(EVAL) --data $(SHIP_DATA)/gen --split heldout --max-models 150 --setting points --fit 2 \
+		--baselines retrieval,flat_codebook -o $(SHIP)/eval_points
+	$(EVAL) --data $(SHIP_DATA)/cadprompt --split test --setting image --fit 0 --baselines retrieval \
+		-o $(SHIP)/eval_cadprompt
+	$(VPY) jobs/part_table.py $(SHIP)/eval_cadprompt/per_model.json -o $(SHIP)/eval_cadprompt/parts.md
+	$(VPY) benchmarks/bench_serve.py --run $(SHIP) --data $(SHIP_DATA)/gen --skip-steps --skip-load \
+		--candidates 4 --repeats 10 --heldout 10 -o $(SHIP)/eval/latency.json
+	$(VPY) jobs/eval_scans.py --run $(SHIP) --out $(SHIP)/eval_scans --candidates 4 --steps 10 --fit 2
+	$(VPY) -m img2cadseq evaluate --run $(SHIP) --data $(SHIP_DATA)/gen --split heldout --setting unconditional \
+		--samples 200 --steps 100 --baselines flat_codebook -o $(SHIP)/eval_unconditional
+	$(VPY) jobs/diagnose.py --run $(SHIP) --data $(SHIP_DATA)/gen --split heldout --max-models 30 \
+		--guidance-models 0 --out $(SHIP)/diagnostics
+	$(VPY) jobs/compare_reports.py img2cadseq/pretrained/cpu/eval/metrics.json \
+		$(SHIP)/eval/metrics.json,$(SHIP)/eval_points/metrics.json,$(SHIP)/eval_unconditional/metrics.json \
+		--labels "shipped before,$(SHIP)" -o $(SHIP)/eval/change.md
+	$(VPY) jobs/export_model.py --run $(SHIP)
 
 test: $(STAMP)
 	$(VPY) -m pytest -q

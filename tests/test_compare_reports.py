@@ -48,3 +48,23 @@ def test_one_side_may_be_several_evaluations_of_one_run(tmp_path, capsys):
     assert r.returncode == 0, r.stderr
     assert "| image | cd (lower is better) | full | 25.00 [24.00, 26.00] | 10.00 [9.00, 11.00] |" in r.stdout
     assert "| unconditional | ir (lower is better) | full | 20.00 | 7.00 |" in r.stdout
+
+
+def test_part_table_gives_each_model_a_row_with_its_cd_or_why_it_has_none(tmp_path, capsys):
+    per_model = {"pairs": {"image": [
+        {"id": "b", "method": "full", "metrics": {"cd": 0.1234}},
+        {"id": "b", "method": "retrieval", "metrics": {"cd": 0.2}},
+        {"id": "a", "method": "full", "reason": "no valid candidate (4 TokenError)", "error": "no prediction"},
+        {"id": "a", "method": "retrieval", "metrics": {"cd": 0.05}}]}}
+    path = tmp_path / "per_model.json"
+    path.write_text(json.dumps(per_model))
+    r = script_in_process(REPO / "jobs" / "part_table.py", [path], capsys)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert "Valid STEP: full 1/2, retrieval 2/2." in lines[0]
+    assert "| model | full | retrieval |" in lines
+    assert lines[-2:] == ["| a | no valid STEP: no valid candidate (4 TokenError) | 5.00 |", "| b | 12.34 | 20.00 |"]
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    r = script_in_process(REPO / "jobs" / "part_table.py", [bad], capsys)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1

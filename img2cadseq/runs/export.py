@@ -31,7 +31,7 @@ REPORT_FILES = ("eval/report.md", "eval/metrics.json", "eval/grid.png", "eval/di
                 "eval_unconditional/distributions.png",
                 "eval_points/report.md", "eval_points/metrics.json", "eval_points/distributions.png",
                 "eval_cadprompt/report.md", "eval_cadprompt/metrics.json", "eval_cadprompt/grid.png",
-                "eval_cadprompt/per_model.json",
+                "eval_cadprompt/parts.md",
                 "eval_scans/scans.md", "eval_scans/scans.json",
                 "diagnostics/diagnostics.md", "diagnostics/diagnostics.json", "diagnostics_flat/diagnostics.md",
                 "eval_real_parts/real_parts.md", "eval_real_parts/metrics.json")
