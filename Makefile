@@ -20,7 +20,8 @@ $(STAMP): $(VPY) pyproject.toml
 demo: $(STAMP)
 	$(VPY) jobs/run_all.py --out runs/demo
 
-# the shipped model, trained, evaluated and exported (docs/shipped-model.md; hours on 2 CPUs)
+# a shipped-model candidate, trained, evaluated and compared with the shipped one (docs/shipped-model.md;
+# many hours on 2 CPUs). Export it (jobs/export_model.py --run runs/v2/cpu) only if SHIP/eval/change.md says it is better.
 SHIP := runs/v2/cpu
 SHIP_DATA := runs/v2/datasets
 EVAL := $(VPY) -m img2cadseq evaluate --run $(SHIP) --candidates 4 --steps 10
@@ -42,8 +43,7 @@ shipped: $(STAMP)
 		--guidance-models 0 --out $(SHIP)/diagnostics
 	$(VPY) jobs/compare_reports.py img2cadseq/pretrained/cpu/eval/metrics.json \
 		$(SHIP)/eval/metrics.json,$(SHIP)/eval_points/metrics.json,$(SHIP)/eval_unconditional/metrics.json \
-		--labels "shipped before,$(SHIP)" -o $(SHIP)/eval/change.md
-	$(VPY) jobs/export_model.py --run $(SHIP)
+		--labels "shipped,$(SHIP)" -o $(SHIP)/eval/change.md
 
 test: $(STAMP)
 	$(VPY) -m pytest -q

@@ -4,15 +4,16 @@ every stage of a profile, and the flat-codebook baseline on the same data and st
 
     python jobs/train_shipped.py --out runs/v2 [--datasets DIR] [--n 1500] [--seed 0]
         [--cadprompt ../shared/data/cadprompt | --no-real] [--profile cpu] [--max-len auto]
-        [--stage-steps vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=300]
+        [--stage-steps vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=2000]
         [--diffusion-batch-size 16] [--no-baselines]
 
 DIR (default OUT/datasets) gets families/, random/, cadprompt/ (each prepared on Ray Data;
 a rerun resumes), mix/ (the training mix) and gen/ (the generated parts alone, for the
 generated held-out evaluation). The real parts' test half (img2cadseq/data/cadprompt_split.json)
 is held out of every stage. --max-len auto leaves the longest 1% of programs out of the
-tokens (docs/shipped-model.md says why). Evaluation, diagnosis and export follow:
-docs/shipped-model.md gives the commands.
+tokens (docs/training.md says why). The default diffusion budget is the model it would
+replace (2,000 steps): 300, as run on 2026-12-23, left the sequences ungrammatical
+(docs/shipped-model.md). Evaluation, diagnosis and the comparison follow: `make shipped`.
 """
 from __future__ import annotations
 
@@ -43,7 +44,7 @@ from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
 from img2cadseq.train.vqvae_stage import train_vqvae
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_STEPS = "vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=300"
+DEFAULT_STEPS = "vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=2000"
 
 
 def auto_max_len(percentiles: dict) -> int:

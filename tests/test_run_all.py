@@ -232,7 +232,8 @@ def test_evaluate_job_alone_on_one_setting(demo_run, tmp_path):
 
 @pytest.mark.parametrize("args,message", [
     (["--run", "NO_RUN"], "not a trained run"),
-    (["--run", "NO_RUN", "--setting", "sketches"], "invalid choice"),
+    (["--run", "NO_RUN", "--setting", "sketches"], "--setting: unknown setting 'sketches'"),
+    (["--run", "NO_RUN", "--setting", "image,sketches"], "--setting: unknown setting 'sketches'"),
     (["--run", "NO_RUN", "--baselines", "oracle"], "unknown 'oracle'"),
 ])
 def test_evaluate_bad_input_is_one_line_and_exit_2(tmp_path, args, message, capsys):

@@ -49,13 +49,17 @@ def run_evaluate(args: argparse.Namespace) -> int:
     unknown = [b for b in names if b not in BASELINES]
     if unknown:
         raise ConfigError(f"--baselines: unknown {unknown[0]!r}; known: {', '.join(BASELINES)}, none")
+    settings = SETTINGS if args.setting == "all" else tuple(s.strip() for s in args.setting.split(",") if s.strip())
+    bad = [s for s in settings if s not in SETTINGS]
+    if bad or not settings:
+        raise ConfigError(f"--setting: unknown setting {bad[0] if bad else args.setting!r}; known: "
+                          f"{', '.join(SETTINGS)}, all")
     RunLayout(args.run).require_trained()
     data = args.data or str(RunLayout(args.run).root / "data")
     if args.train_baselines:
         todo = [b for b in names if b != "retrieval" and not is_trained(args.run, b)]
         if todo:
             train_baselines(args.run, data, args.profile, args.max_steps or None, todo)
-    settings = SETTINGS if args.setting == "all" else tuple(s.strip() for s in args.setting.split(",") if s.strip())
     evaluate_run(args.run, data, settings, args.output, candidates=args.candidates, samples=args.samples,
                  max_models=args.max_models, seed=args.seed, steps=args.steps, n_points=args.points,
                  baselines=names, repeats=args.repeats, split=args.split,
