@@ -22,11 +22,13 @@ demo: $(STAMP)
 
 # a shipped-model candidate, trained, evaluated and compared with the shipped one (docs/shipped-model.md;
 # many hours on 2 CPUs). Export it (jobs/export_model.py --run runs/v2/cpu) only if SHIP/eval/change.md says it is better.
+# v2's figures (docs/shipped-model.md): make shipped SHIP_STEPS=vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=300
 SHIP := runs/v2/cpu
 SHIP_DATA := runs/v2/datasets
+SHIP_STEPS ?= vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=2000
 EVAL := $(VPY) -m img2cadseq evaluate --run $(SHIP) --candidates 4 --steps 10
 shipped: $(STAMP)
-	$(VPY) jobs/train_shipped.py --out $(SHIP) --datasets $(SHIP_DATA)
+	$(VPY) jobs/train_shipped.py --out $(SHIP) --datasets $(SHIP_DATA) --stage-steps $(SHIP_STEPS)
 	$(EVAL) --data $(SHIP_DATA)/gen --split heldout --max-models 150 --setting image --fit 0 \
 		--baselines retrieval,flat_codebook -o $(SHIP)/eval
 	$(EVAL) --data $(SHIP_DATA)/gen --split heldout --max-models 150 --setting points --fit 2 \
