@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -40,16 +39,11 @@ from img2cadseq.train.config import (
 )
 from img2cadseq.train.diffusion_stage import train_diffusion
 from img2cadseq.train.image2points_stage import train_image2points
-from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
+from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding, parse_max_len
 from img2cadseq.train.vqvae_stage import train_vqvae
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_STEPS = "vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=2000"
-
-
-def auto_max_len(percentiles: dict) -> int:
-    """The 99th percentile of the programs' token lengths, rounded up to a multiple of 8."""
-    return int(math.ceil(percentiles["99"] / 8) * 8)
 
 
 def prepare_mix(root: Path, n: int, seed: int, cadprompt: Path | None, log=print) -> tuple[Path, Path]:
@@ -94,8 +88,10 @@ def main(argv=None) -> int:
         caps = stage_caps(0, args.stage_steps)
         if args.n < 1 or args.diffusion_batch_size < 1:
             raise ValueError("--n and --diffusion-batch-size must be at least 1")
-        if args.max_len != "auto" and not args.max_len.isdigit():
-            raise ValueError(f"--max-len: {args.max_len!r} is not auto or a token count")
+        try:
+            max_len = parse_max_len(args.max_len)
+        except ValueError as e:
+            raise ValueError(f"--max-len: {e}") from None
         cadprompt = None if args.no_real else Path(args.cadprompt)
         if cadprompt is not None and not cadprompt.is_dir():
             raise ValueError(f"--cadprompt: {cadprompt} is not a folder (give the real parts, or --no-real)")
@@ -122,8 +118,6 @@ def main(argv=None) -> int:
         timed("vqvae", train_vqvae, [apply_overrides(vqvae_profile(args.profile, level), {**common, **steps("vqvae")})
                                      for level in ("eb", "sp", "cc")])
         evaluate_autoencoding(run, mix)
-        uncapped = encode_tokens(run, mix)
-        max_len = auto_max_len(uncapped["length_percentiles"]) if args.max_len == "auto" else int(args.max_len)
         tokens = encode_tokens(run, mix, max_len=max_len)
         for mode, stage in (("base", "image2points_base"), ("lora", "image2points")):
             timed(stage, train_image2points,
@@ -145,7 +139,7 @@ def main(argv=None) -> int:
         "job": "train_shipped", "profile": args.profile, "stage_steps": caps,
         "diffusion_batch_size": args.diffusion_batch_size, "n": args.n, "seed": args.seed,
         "data": {"mix": ["families", "random"] + ([] if cadprompt is None else ["cadprompt (train half)"]),
-                 "programs": tokens["programs"], "max_len": max_len, "left_out_long": tokens["left_out_long"]},
+                 "programs": tokens["programs"], "max_len": tokens["max_len"], "left_out_long": tokens["left_out_long"]},
         "seconds": seconds, "command": "python jobs/train_shipped.py " + " ".join(argv or sys.argv[1:])}, indent=1))
     print(f"trained in {time.time() - t_start:.0f} s into {run}; evaluate, diagnose and export: "
           f"docs/shipped-model.md")

@@ -202,6 +202,28 @@ def test_training_loss_at_t_T_vlb_and_aux_equal_the_cross_entropy():
     assert out["loss"].item() == pytest.approx(total, rel=1e-6)
 
 
+def test_training_loss_equals_the_bound_computed_from_the_full_posteriors():
+    # training_loss runs the head on the masked positions only and uses KL = nll / t there;
+    # the general bound (schedule.vlb_loss over all positions' (K+1)-way posteriors) from
+    # the same draws must give the same vlb and aux, at every t mixed in one batch
+    T, K, B, L = 12, 9, 6, 20
+    cfg = DiffusionConfig(vocab_size=K, seq_len=L, num_timesteps=T, **TINY)
+    torch.manual_seed(1)
+    model = VQDiffusion(cfg).eval()
+    x0 = torch.randint(0, K, (B, L))
+    cond = torch.randn(B, 4)
+    t = torch.tensor([1, 2, 3, 6, 11, 12])
+    out = model.training_loss(x0, cond, t=t, generator=torch.Generator().manual_seed(5))
+    x_t = model.schedule.add_noise(x0, t, torch.Generator().manual_seed(5))
+    log_p = model.log_p_x0(x_t, t, cond)
+    vlb = T * model.schedule.vlb_loss(log_p, x0, x_t, t).mean()
+    masked = x_t == K
+    nll = -log_p.gather(-1, x0[..., None])[..., 0]
+    assert 0 < masked.sum() < B * L
+    assert out["vlb"].item() == pytest.approx(vlb.item(), rel=1e-5)
+    assert out["aux"].item() == pytest.approx((nll[masked].mean()).item(), rel=1e-5)
+
+
 def test_training_loss_backward_and_condition_drop():
     cfg = DiffusionConfig(vocab_size=6, seq_len=5, num_timesteps=8, cond_drop_prob=0.5, **TINY)
     torch.manual_seed(0)

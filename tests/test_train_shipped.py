@@ -22,9 +22,9 @@ def test_train_shipped_rejects_bad_options_in_one_line(tmp_path, args, message, 
 
 
 def test_the_automatic_length_cap_is_the_99th_percentile_rounded_up_to_8():
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("train_shipped", JOB)
-    job = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(job)
-    assert job.auto_max_len({"99": 201.5}) == 208
-    assert job.auto_max_len({"99": 208.0}) == 208
+    from img2cadseq.train.tokens_stage import auto_max_len, parse_max_len
+    assert auto_max_len(list(range(1, 101))) == 104        # p99 of 1..100 is 99.01
+    assert auto_max_len([208] * 10) == 208
+    assert parse_max_len("auto") == "auto" and parse_max_len("96") == 96
+    with pytest.raises(ValueError, match="'-3' is not auto or a token count"):
+        parse_max_len("-3")

@@ -21,7 +21,7 @@ from img2cadseq.pipeline.unconditional import generate
 from img2cadseq.train.config import apply_overrides, diffusion_profile, vqvae_profile
 from img2cadseq.train.diffusion_stage import train_diffusion
 from img2cadseq.runs.stages import load_tokens
-from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
+from img2cadseq.train.tokens_stage import auto_max_len, encode_tokens, evaluate_autoencoding
 from img2cadseq.train.vqvae_stage import train_vqvae
 
 pytestmark = pytest.mark.slow
@@ -84,6 +84,8 @@ def test_a_length_cap_leaves_the_longer_programs_out_of_the_tokens_and_counts_th
     assert sum(summary["left_out_long"].values()) == len(full["ids"]) - kept
     with pytest.raises(ConfigError, match="--max-len"):
         encode_tokens(capped, tiny_data, log=lambda *a: None, max_len=-1)
+    auto = encode_tokens(capped, tiny_data, log=lambda *a: None, max_len="auto")
+    assert auto["max_len"] == auto_max_len(lengths) and auto["layout"]["seq_len"] <= auto["max_len"]
 
 
 def test_diffusion_trains_and_generate_writes_steps_json_and_contact_sheet(tiny_run, tmp_path):

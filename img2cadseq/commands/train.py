@@ -28,7 +28,7 @@ from img2cadseq.train.config import (
 )
 from img2cadseq.train.diffusion_stage import train_diffusion
 from img2cadseq.train.image2points_stage import train_image2points
-from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding
+from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding, parse_max_len
 from img2cadseq.train.vqvae_stage import refit_residuals, train_vqvae
 
 LEVELS = ("eb", "sp", "cc")
@@ -130,6 +130,13 @@ def run_align(args) -> int:
     return 0
 
 
+def _max_len(text: str) -> int | str:
+    try:
+        return parse_max_len(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def run_tokens(args) -> int:
     encode_tokens(args.run, args.data, max_len=args.max_len)
     if args.evaluate:
@@ -179,9 +186,9 @@ def register(top) -> None:
     p.add_argument("--run", required=True)
     p.add_argument("--data", required=True)
     p.add_argument("--evaluate", action="store_true", help="also measure held-out autoencoding (compile rate)")
-    p.add_argument("--max-len", type=int, default=0,
-                   help="leave out of the tokens the programs longer than this many tokens (0: none); the "
-                        "diffusion model's cost grows with the longest sequence")
+    p.add_argument("--max-len", type=_max_len, default=0,
+                   help="leave out of the tokens the programs longer than this many tokens (0: none; auto: "
+                        "the 99th percentile); the diffusion model's cost grows with the longest sequence")
     p.set_defaults(func=run_tokens)
 
     p = top.add_parser("generate", help="unconditional samples from a trained run -> STEP, JSON, contact sheet")

@@ -346,6 +346,11 @@ class DenoisingTransformer(nn.Module):
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None = None,
                 drop: torch.Tensor | None = None) -> torch.Tensor:
+        return self.head(self.features(x_t, t, cond, drop))
+
+    def features(self, x_t: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None = None,
+                 drop: torch.Tensor | None = None) -> torch.Tensor:
+        """The final normalised hidden states (B, L, C), before the head (same arguments as forward)."""
         B, L = x_t.shape
         if L > self.cfg.seq_len:
             raise ValueError(f"sequence length {L} > seq_len {self.cfg.seq_len}")
@@ -356,7 +361,7 @@ class DenoisingTransformer(nn.Module):
         x = self.drop(self.tok_emb(x_t) + self.pos_emb[:, :L])
         for block in self.blocks:
             x = block(x, c, temb)
-        return self.head(self.ln_f(x))
+        return self.ln_f(x)
 
 
 class VQDiffusion(nn.Module):
@@ -397,11 +402,22 @@ class VQDiffusion(nn.Module):
         drop = None
         if cond is not None and self.training and self.cfg.cond_drop_prob > 0:
             drop = torch.rand(B, generator=generator, device=device) < self.cfg.cond_drop_prob
-        log_p = self.log_p_x0(x_t, t, cond, drop)
-        vlb = T * self.schedule.vlb_loss(log_p, x0, x_t, t).mean()
+        # Both terms need -log p_theta(x0 | x_t) at the masked positions only: an unmasked
+        # position's posterior is its own token on both sides of the KL (0), and a masked
+        # one's KL(q(x_{t-1}|x_t,x0) || p_theta) is exactly -log p_theta(x0|x_t) / t (the
+        # unmasking probability 1/t times the log-ratio at x0; the stay-masked mass is the
+        # same on both sides). So the head and the softmax over K run on the masked
+        # positions alone, and no (B, L, K+1) posterior is built: the same value as
+        # `AbsorbingSchedule.vlb_loss` (tests/test_diffusion.py checks it), for a fraction
+        # of the step's time.
         masked = x_t == self.mask_id
-        nll = -log_p.gather(-1, x0[..., None])[..., 0]
-        aux = (nll * masked).sum() / masked.sum().clamp(min=1)
+        hidden = self.denoiser.features(x_t, t, cond, drop)[masked]              # (M, C)
+        log_p = F.log_softmax(self.denoiser.head(hidden).float(), dim=-1)        # (M, K)
+        nll = -log_p.gather(-1, x0[masked][:, None])[:, 0].clamp(min=LOG_ZERO)   # (M,)
+        row = masked.nonzero()[:, 0]
+        per_row = torch.zeros(B, device=device).index_add(0, row, nll / t[row].float())
+        vlb = T * per_row.mean() / x0.shape[1]
+        aux = nll.sum() / masked.sum().clamp(min=1)
         return dict(loss=vlb + self.cfg.lambda_aux * aux, vlb=vlb, aux=aux)
 
     @torch.no_grad()

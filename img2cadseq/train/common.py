@@ -32,8 +32,16 @@ from img2cadseq.plainfile import load_plain
 from img2cadseq.ray_session import ray_session
 
 
+# a profile's warm-up is sized for its own step count; a run capped to fewer steps warms
+# up over at most this share of them (300 steps under a 200-step warm-up spent two thirds
+# of the run below the set learning rate)
+MAX_WARMUP_SHARE = 0.1
+
+
 def lr_factor(step: int, warmup: int, total: int) -> float:
-    """Linear warm-up to 1, then cosine decay to 0 at `total` steps."""
+    """Linear warm-up to 1, then cosine decay to 0 at `total` steps; the warm-up is at
+    most MAX_WARMUP_SHARE of `total` (at least one step)."""
+    warmup = min(warmup, max(1, int(total * MAX_WARMUP_SHARE)))
     if step < warmup:
         return (step + 1) / max(1, warmup)
     progress = min(1.0, (step - warmup) / max(1, total - warmup))

@@ -10,6 +10,7 @@ VQ-VAEs were trained on (recorded in `<run>/vqvae/*/model.pt`).
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
@@ -26,12 +27,27 @@ from img2cadseq.runs.layout import RunLayout
 from img2cadseq.train.vqvae_stage import heldout_split
 
 
-def encode_tokens(run: str | Path, data: str | Path, log=print, *, max_len: int = 0) -> dict:
+def auto_max_len(lengths) -> int:
+    """The 99th percentile of the programs' token lengths, rounded up to a multiple of 8."""
+    return int(math.ceil(float(np.percentile(lengths, 99)) / 8) * 8)
+
+
+def parse_max_len(text: str) -> int | str:
+    """A --max-len value: "auto", or a token count (0: no cap); ValueError names it otherwise."""
+    if text == "auto":
+        return text
+    if not text.isdigit():
+        raise ValueError(f"{text!r} is not auto or a token count")
+    return int(text)
+
+
+def encode_tokens(run: str | Path, data: str | Path, log=print, *, max_len: int | str = 0) -> dict:
     """Encode every program of `data`; with `max_len`, the programs whose sequence is longer
     are left out of tokens.npz (so out of the alignment's and the diffusion model's training)
-    and counted in layout.json's `left_out_long`, and seq_len is at most `max_len`."""
-    if max_len < 0:
-        raise ConfigError(f"--max-len must be 0 (no cap) or positive, got {max_len}")
+    and counted in layout.json's `left_out_long`, and seq_len is at most `max_len`.
+    max_len "auto" caps at `auto_max_len` of these programs (the longest 1% left out)."""
+    if max_len != "auto" and (not isinstance(max_len, int) or max_len < 0):
+        raise ConfigError(f"--max-len must be auto, 0 (no cap) or positive, got {max_len!r}")
     run, data = Path(run).resolve(), Path(data).resolve()
     tokenizer = HierarchicalTokenizer.load(RunLayout(run).vqvae)
     programs = load_program_features(data, encoding=tokenizer.encoding)
@@ -39,6 +55,8 @@ def encode_tokens(run: str | Path, data: str | Path, log=print, *, max_len: int 
     codes = tokenizer.encode_codes(programs)
     unpadded = [assemble(c, tokenizer.layout, pad=False) for c in codes]
     all_lengths = np.array([len(s) for s in unpadded])
+    if max_len == "auto":
+        max_len = auto_max_len(all_lengths)
     if max_len:
         keep = [i for i, s in enumerate(unpadded) if len(s) <= max_len]
         if not keep:
