@@ -92,6 +92,21 @@ def _uniform(shape: torch.Size, generator, device) -> torch.Tensor:
                       for g, rows in generator])
 
 
+def _masked_groups(generator, masked: torch.Tensor):
+    """The generator groups of `_uniform` over rows (B,), as groups over the masked positions
+    of those rows (masked (B, L) bool, taken in row-major order); a single generator as is."""
+    if generator is None or isinstance(generator, torch.Generator):
+        return generator
+    counts = masked.sum(-1).tolist()
+    if sum(rows for _, rows in generator) != len(counts):
+        raise ValueError(f"generator groups cover {sum(r for _, r in generator)} rows, expected {len(counts)}")
+    out, a = [], 0
+    for g, rows in generator:
+        out.append((g, int(sum(counts[a:a + rows]))))
+        a += rows
+    return out
+
+
 def _sample_categorical(log_probs: torch.Tensor, generator=None) -> torch.Tensor:
     """Gumbel-max draw from (..., C) log-probabilities -> (...,) long (generator: see `_uniform`)."""
     u = _uniform(log_probs.shape, generator, log_probs.device)
@@ -125,11 +140,15 @@ def truncate_log_probs(log_p: torch.Tensor, r: float) -> torch.Tensor:
         return log_p
     shape, K = log_p.shape, log_p.shape[-1]
     flat = log_p.reshape(-1, K)
-    # the top 64 classes hold mass r in almost every row, and then no class below them is
-    # kept: sorting all K classes (the sampler's costliest step at large K) is left to the rest
+    # the top 64 classes hold mass r in most rows of a trained model, and then no class below
+    # them is kept: a wider top-k, then sorting all K classes (the sampler's costliest step at
+    # large K), is left to the rows they do not cover
     keep, covered = _keep_top_mass(flat, min(K, 64), r)
-    if not bool(covered.all()):
-        keep[~covered] = _keep_top_mass(flat[~covered], K, r)[0]
+    for k in (512, K):
+        if bool(covered.all()):
+            break
+        rest = ~covered
+        keep[rest], covered[rest] = _keep_top_mass(flat[rest], min(K, k), r)
     keep = keep.reshape(shape)
     return F.log_softmax(torch.where(keep, log_p, LOG_ZERO), dim=-1)
 
@@ -212,14 +231,22 @@ class AbsorbingSchedule:
     def step(self, log_p_x0: torch.Tensor, t: int, s: int, x_t: torch.Tensor, generator=None) -> torch.Tensor:
         """One reverse step: draw x_s (B, L) from p(x_s | x_t); s = 0 unmasks every position.
 
-        The draw is the Gumbel-max over `posterior_log_probs` of a masked position (an
-        unmasked one stays put), computed without building the one-hot rows of the
-        unmasked positions: the same numbers, for less of the sampler's time (docs/serving.md).
+        log_p_x0 (B, L, K); an unmasked position stays put, a masked one is drawn by
+        `draw_masked` (generator: see `_uniform`, over the B rows).
+        """
+        return torch.where(x_t == self.mask_id, self.draw_masked(log_p_x0, t, s, generator), x_t)
+
+    def draw_masked(self, log_p_x0: torch.Tensor, t: int, s: int, generator=None) -> torch.Tensor:
+        """x_s of positions masked at t: log_p_x0 (..., K) -> (...,) long in [0, K] (K: still masked).
+
+        The Gumbel-max over `posterior_log_probs` of a masked position, computed without
+        building any one-hot rows: the same numbers, for less of the sampler's time
+        (docs/serving.md). generator: see `_uniform`, over the leading dimension.
         """
         K = log_p_x0.shape[-1]
         if K != self.mask_id:
             raise ValueError(f"log_p_x0 has {K} classes, the mask id is {self.mask_id}: they must match")
-        device = x_t.device
+        device = log_p_x0.device
         ab_t = self.alpha_bar(torch.tensor([t], device=device))
         ab_s = self.alpha_bar(torch.tensor([s], device=device))
         log_denom = _log(1.0 - ab_t)
@@ -230,8 +257,7 @@ class AbsorbingSchedule:
         if s == 0:
             # the mask's probability is exactly 0 here; rule out the clamped LOG_ZERO too
             log_post[..., self.mask_id] = float("-inf")
-        x_s = _sample_categorical(log_post, generator)
-        return torch.where(x_t == self.mask_id, x_s, x_t)
+        return _sample_categorical(log_post, generator)
 
     def vlb_loss(self, log_p_x0: torch.Tensor, x0: torch.Tensor, x_t: torch.Tensor,
                  t: torch.Tensor) -> torch.Tensor:
@@ -452,17 +478,22 @@ class VQDiffusion(nn.Module):
         timesteps = self.schedule.set_timesteps(steps if steps is not None else self.cfg.num_timesteps)
         for i, t in enumerate(timesteps):
             s = timesteps[i + 1] if i + 1 < len(timesteps) else 0
+            # an unmasked position never changes again: the head, the softmax over K and the
+            # draw run on the (M,) masked positions only, in row-major order
+            masked = x == K
             if guided:
                 tt = torch.full((2 * n,), t, dtype=torch.long, device=device)
-                log_p_c, log_p_u = self.log_p_x0(torch.cat([x, x]), tt, cond2, drop2).chunk(2)
+                hidden = self.denoiser.features(torch.cat([x, x]), tt, cond2, drop2)[torch.cat([masked, masked])]
+                log_p_c, log_p_u = F.log_softmax(self.denoiser.head(hidden).float(), dim=-1).chunk(2)
                 log_p = guided_log_probs(log_p_c, log_p_u, guidance_scale)
             else:
                 tt = torch.full((n,), t, dtype=torch.long, device=device)
-                log_p = self.log_p_x0(x, tt, cond)
+                log_p = F.log_softmax(self.denoiser.head(self.denoiser.features(x, tt, cond)[masked]).float(),
+                                      dim=-1)
             if temperature != 1.0:
                 log_p = F.log_softmax(log_p / temperature, dim=-1)
             log_p = truncate_log_probs(log_p, truncation)
-            x = self.schedule.step(log_p, t, s, x, generator)
+            x = x.masked_scatter(masked, self.schedule.draw_masked(log_p, t, s, _masked_groups(generator, masked)))
         return x
 
 
