@@ -5,7 +5,10 @@ metrics of each method that both or either scored, in the tables' scale, with in
         [--labels v1,v2] [-o NEW/eval/change.md]
 
 Either side may be several evaluations of one run, comma-separated (settings evaluated
-apart): each setting is read from the first file that has it.
+apart): each setting is read from the first file that has it. Where both sides were
+evaluated on some of the same models (the per_model.json beside each metrics.json), a
+second table gives the paired difference (after - before) over those models, with its
+interval and verdict.
 """
 from __future__ import annotations
 
@@ -13,6 +16,8 @@ import argparse
 import json
 import sys
 from pathlib import Path
+
+from img2cadseq.eval.intervals import paired_difference, verdict
 
 # (setting, metric, lower is better), as the report's headline columns
 HEADLINE = (("image", "cd", True), ("image", "seg_acc", False), ("points", "cd", True),
@@ -39,6 +44,46 @@ def merged(parts: list[dict]) -> dict:
     return out
 
 
+def per_model_records(paths: list[Path]) -> dict:
+    """{setting: [record, ...]} from the per_model.json beside each metrics.json (those that exist)."""
+    records: dict = {}
+    for path in paths:
+        beside = path.parent / "per_model.json"
+        if beside.is_file():
+            for setting, rows in json.loads(beside.read_text()).get("pairs", {}).items():
+                records.setdefault(setting, rows)
+    return records
+
+
+def _values(records: list[dict], method: str, metric: str) -> dict:
+    return {r["id"]: r["metrics"][metric] for r in records
+            if r.get("method") == method and metric in r.get("metrics", {})}
+
+
+def paired(old_records: dict, new_records: dict, scale: dict, labels=("before", "after")) -> str:
+    """Markdown: after - before per headline metric and method, over the models both scored."""
+    lines = []
+    for setting, metric, lower in HEADLINE:
+        for method in METHODS:
+            a = _values(old_records.get(setting, []), method, metric)
+            b = _values(new_records.get(setting, []), method, metric)
+            diff = paired_difference(b, a)
+            if not diff["n"]:
+                continue
+            k = scale.get(metric, 1)
+            ci = f"[{diff['ci'][0] * k:.2f}, {diff['ci'][1] * k:.2f}]" if diff["ci"] else "-"
+            word = {"holds": f"{labels[1]} better", "reversed": f"{labels[0]} better"}.get(
+                verdict(diff, "lower" if lower else "higher"), "not resolved")
+            better = "lower" if lower else "higher"
+            lines.append(f"| {setting} | {metric} ({better} is better) | {method} | {diff['n']} | "
+                         f"{diff['mean'] * k:+.2f} | {ci} | {word} |")
+    if not lines:
+        return ""
+    return "\n".join(["", f"Paired over the models both evaluations scored ({labels[1]} - {labels[0]}):", "",
+                      "| setting | metric | method | models | mean difference | interval | verdict |",
+                      "|---|---|---|---|---|---|---|", *lines]) + "\n"
+
+
 def method_values(metrics: dict, method: str, setting: str) -> dict | None:
     """The metrics of one method in one setting (the full model's sit at the top level)."""
     block = metrics.get(setting) if method == "full" else metrics.get("baselines", {}).get(method, {}).get(setting)
@@ -59,7 +104,7 @@ def compare(old: dict, new: dict, labels=("before", "after")) -> str:
     lines = [(f"{labels[0]}: `{old.get('run')}` ({old.get('models')} models, {old.get('candidates')} candidates, "
               f"{old.get('steps')} steps); {labels[1]}: `{new.get('run')}` ({new.get('models')} models, "
               f"{new.get('candidates')} candidates, {new.get('steps')} steps). Scaled as the tables, 95% "
-              "intervals. Each model is judged on its own held-out split, so compare levels, not pairs."), "",
+              "intervals. Where the two were judged on different held-out models, compare levels, not pairs."), "",
              f"| setting | metric | method | {labels[0]} | {labels[1]} |", "|---|---|---|---|---|"]
     for setting, metric, lower in HEADLINE:
         for method in METHODS:
@@ -91,12 +136,14 @@ def main(argv=None) -> int:
     if len(labels) != 2:
         print("compare_reports: error: --labels needs two names, comma-separated", file=sys.stderr)
         return 2
+    sides = [[Path(p) for p in side.split(",")] for side in (args.old, args.new)]
     try:
-        old, new = (merged([json.loads(Path(p).read_text()) for p in side.split(",")]) for side in (args.old, args.new))
+        old, new = (merged([json.loads(p.read_text()) for p in side]) for side in sides)
+        records = [per_model_records(side) for side in sides]
     except (OSError, json.JSONDecodeError) as e:
         print(f"compare_reports: error: {e}", file=sys.stderr)
         return 2
-    text = compare(old, new, labels)
+    text = compare(old, new, labels) + paired(*records, new.get("paper_scale", {}), labels)
     if args.output:
         Path(args.output).write_text(text)
     else:

@@ -50,6 +50,19 @@ def test_one_side_may_be_several_evaluations_of_one_run(tmp_path, capsys):
     assert "| unconditional | ir (lower is better) | full | 20.00 | 7.00 |" in r.stdout
 
 
+def test_models_both_sides_scored_get_a_paired_difference(tmp_path, capsys):
+    for side, cds in (("old", {"a": 0.30, "b": 0.40, "c": 0.50, "x": 0.9}), ("new", {"a": 0.10, "b": 0.20, "c": 0.30})):
+        (tmp_path / side).mkdir()
+        (tmp_path / side / "metrics.json").write_text(json.dumps(_metrics(0.2, 0.1, with_fit=False)))
+        (tmp_path / side / "per_model.json").write_text(json.dumps({"pairs": {"image": [
+            {"id": i, "method": "full", "metrics": {"cd": v}} for i, v in cds.items()]}}))
+    r = script_in_process(JOB, [tmp_path / "old" / "metrics.json", tmp_path / "new" / "metrics.json",
+                                "--labels", "v1,v3"], capsys)
+    assert r.returncode == 0, r.stderr
+    # every shared model is 0.20 better: the interval is a point, wholly below 0
+    assert "| image | cd (lower is better) | full | 3 | -20.00 | [-20.00, -20.00] | v3 better |" in r.stdout
+
+
 def test_part_table_gives_each_model_a_row_with_its_cd_or_why_it_has_none(tmp_path, capsys):
     per_model = {"pairs": {"image": [
         {"id": "b", "method": "full", "metrics": {"cd": 0.1234}},
