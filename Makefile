@@ -21,11 +21,12 @@ demo: $(STAMP)
 	$(VPY) jobs/run_all.py --out runs/demo
 
 # a shipped-model candidate, trained, evaluated and compared with the shipped one (docs/shipped-model.md;
-# many hours on 2 CPUs). Export it (jobs/export_model.py --run runs/v2/cpu) only if SHIP/eval/change.md says it is better.
-# v2's figures (docs/shipped-model.md): make shipped SHIP_STEPS=vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=300
-SHIP := runs/v2/cpu
-SHIP_DATA := runs/v2/datasets
-SHIP_STEPS ?= vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=2000
+# many hours on 2 CPUs). Export it (jobs/export_model.py --run runs/shipped/cpu) only if SHIP/eval/change.md
+# says it is better. The default steps are the shipped v3's; v2's were diffusion=300.
+SHIP := runs/shipped/cpu
+SHIPPED := img2cadseq/pretrained/cpu
+SHIP_DATA := runs/shipped/datasets
+SHIP_STEPS ?= vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=2500
 EVAL := $(VPY) -m img2cadseq evaluate --run $(SHIP) --candidates 4 --steps 10
 shipped: $(STAMP)
 	$(VPY) jobs/train_shipped.py --out $(SHIP) --datasets $(SHIP_DATA) --stage-steps $(SHIP_STEPS)
@@ -43,9 +44,12 @@ shipped: $(STAMP)
 		--samples 200 --steps 100 --baselines flat_codebook -o $(SHIP)/eval_unconditional
 	$(VPY) jobs/diagnose.py --run $(SHIP) --data $(SHIP_DATA)/gen --split heldout --max-models 30 \
 		--guidance-models 0 --out $(SHIP)/diagnostics
-	$(VPY) jobs/compare_reports.py img2cadseq/pretrained/cpu/eval/metrics.json \
+	$(VPY) jobs/eval_real_parts.py --run $(SHIP) --out $(SHIP)/eval_real_parts --steps 10
+	$(VPY) jobs/compare_reports.py $(SHIPPED)/eval/metrics.json,$(SHIPPED)/eval_points/metrics.json,$(SHIPPED)/eval_unconditional/metrics.json \
 		$(SHIP)/eval/metrics.json,$(SHIP)/eval_points/metrics.json,$(SHIP)/eval_unconditional/metrics.json \
 		--labels "shipped,$(SHIP)" -o $(SHIP)/eval/change.md
+	$(VPY) jobs/compare_reports.py $(SHIPPED)/eval_cadprompt/metrics.json $(SHIP)/eval_cadprompt/metrics.json \
+		--labels "shipped,$(SHIP)" -o $(SHIP)/eval_cadprompt/change.md
 
 test: $(STAMP)
 	$(VPY) -m pytest -q

@@ -2,18 +2,18 @@
 families, the broad random generator, the training half of the real cadprompt parts),
 every stage of a profile, and the flat-codebook baseline on the same data and steps.
 
-    python jobs/train_shipped.py --out runs/v2 [--datasets DIR] [--n 1500] [--seed 0]
+    python jobs/train_shipped.py --out runs/shipped/cpu [--datasets DIR] [--n 1500] [--seed 0]
         [--cadprompt ../shared/data/cadprompt | --no-real] [--profile cpu] [--max-len auto]
-        [--stage-steps vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=2000]
+        [--stage-steps vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=2500]
         [--diffusion-batch-size 16] [--no-baselines]
 
 DIR (default OUT/datasets) gets families/, random/, cadprompt/ (each prepared on Ray Data;
 a rerun resumes), mix/ (the training mix) and gen/ (the generated parts alone, for the
 generated held-out evaluation). The real parts' test half (img2cadseq/data/cadprompt_split.json)
 is held out of every stage. --max-len auto leaves the longest 1% of programs out of the
-tokens (docs/training.md says why). The default diffusion budget is the model it would
-replace (2,000 steps): 300, as run on 2026-12-23, left the sequences ungrammatical
-(docs/shipped-model.md). Evaluation, diagnosis and the comparison follow: `make shipped`.
+tokens (docs/training.md says why). The default steps are the shipped model's (v3,
+docs/shipped-model.md); v2's 300 diffusion steps left the sequences ungrammatical.
+Evaluation, diagnosis and the comparison follow: `make shipped`.
 """
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ from img2cadseq.train.tokens_stage import encode_tokens, evaluate_autoencoding, 
 from img2cadseq.train.vqvae_stage import train_vqvae
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_STEPS = "vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=2000"
+DEFAULT_STEPS = "vqvae=1000,image2points_base=800,image2points=120,align=300,diffusion=2500"
 
 
 def prepare_mix(root: Path, n: int, seed: int, cadprompt: Path | None, log=print) -> tuple[Path, Path]:

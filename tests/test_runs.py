@@ -56,8 +56,8 @@ def test_export_ships_weights_and_metadata_only(demo_run, tmp_path):
 
     import numpy as np
 
-    from img2cadseq.runs.export import export_run
     from img2cadseq.pipeline.reconstructor import Reconstructor
+    from img2cadseq.runs.export import EXPORT_KEYS, export_run
     from img2cadseq.runs.layout import SHIPPED_FILES
     run, _ = demo_run
     src = tmp_path / "run"
@@ -82,6 +82,11 @@ def test_export_ships_weights_and_metadata_only(demo_run, tmp_path):
     a = Reconstructor(src, steps=3).reconstruct_cloud(cloud, 2, seed=1)
     b = Reconstructor(out, steps=3).reconstruct_cloud(cloud, 2, seed=1)
     assert [c.tokens for c in a.candidates] == [c.tokens for c in b.candidates]
+    # decoded by the same tokenizer: its residual codebooks travel with the export
+    assert [(c.valid, c.reason, c.chamfer) for c in a.candidates] == [(c.valid, c.reason, c.chamfer) for c in b.candidates]
+    for level in ("eb", "sp", "cc"):
+        assert load_plain(out / f"vqvae/{level}/model.pt").keys() == (
+            load_plain(src / f"vqvae/{level}/model.pt").keys() & EXPORT_KEYS), level
     with pytest.raises(ConfigError, match="not a fully trained run"):
         export_run(tmp_path / "nothing", tmp_path / "x")
 

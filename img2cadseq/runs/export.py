@@ -24,14 +24,19 @@ from img2cadseq.plainfile import load_plain
 from img2cadseq.runs.layout import SHIPPED_FILES, portable_name, portable_paths
 
 # the keys each export may hold (anything else, an optimiser's state for one, stays behind)
+# (residual: a VQ-VAE's residual codebooks, part of its tokenizer's vocabulary)
 EXPORT_KEYS = {"kind", "config", "codec", "state_dict", "metrics", "condition", "layout", "point_config",
-               "sequence_config", "lora", "model", "extra"}
-REPORT_FILES = ("eval/report.md", "eval/metrics.json", "eval/grid.png", "eval/distributions.png",
+               "sequence_config", "lora", "model", "extra", "residual"}
+# per_model.json: a later evaluation on the same held-out models compares with the shipped
+# model model by model (jobs/compare_reports.py)
+REPORT_FILES = ("eval/report.md", "eval/metrics.json", "eval/per_model.json", "eval/grid.png", "eval/distributions.png",
                 "eval/change.md", "eval/latency.json", "eval_unconditional/report.md", "eval_unconditional/metrics.json",
                 "eval_unconditional/distributions.png",
-                "eval_points/report.md", "eval_points/metrics.json", "eval_points/distributions.png",
-                "eval_cadprompt/report.md", "eval_cadprompt/metrics.json", "eval_cadprompt/grid.png",
-                "eval_cadprompt/parts.md",
+                "eval_points/report.md", "eval_points/metrics.json", "eval_points/per_model.json",
+                "eval_points/distributions.png",
+                "eval_cadprompt/report.md", "eval_cadprompt/metrics.json", "eval_cadprompt/per_model.json",
+                "eval_cadprompt/grid.png",
+                "eval_cadprompt/parts.md", "eval_cadprompt/change.md",
                 "eval_scans/scans.md", "eval_scans/scans.json",
                 "diagnostics/diagnostics.md", "diagnostics/diagnostics.json", "diagnostics_flat/diagnostics.md",
                 "eval_real_parts/real_parts.md", "eval_real_parts/metrics.json")
