@@ -72,7 +72,7 @@ def test_one_image_gives_the_clis_candidates_and_a_valid_step(server, tmp_path):
     from img2cadseq.pipeline.reconstructor import Reconstructor
     from img2cadseq.pipeline.inputs import load_image
     png = _render(run)
-    r = _post(url, png, candidates=8, seed=3, steps=20)
+    r = _post(url, png, candidates=8, seed=0, steps=20)
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["input"] == "image" and len(body["candidates"]) == 8
@@ -80,7 +80,7 @@ def test_one_image_gives_the_clis_candidates_and_a_valid_step(server, tmp_path):
     # the CLI's reconstructor, same image, seed and steps (and the fit of the 2 best): the same
     # candidates, ranked the same
     (tmp_path / "in.png").write_bytes(png)
-    cli = Reconstructor(run, steps=20, fit=2).reconstruct_image(load_image(tmp_path / "in.png"), 8, 3)
+    cli = Reconstructor(run, steps=20, fit=2).reconstruct_image(load_image(tmp_path / "in.png"), 8, 0)
     assert [(c.sample, c.valid) for c in cli.candidates] == [(c["sample"], c["valid"]) for c in body["candidates"]], \
         ([c.reason for c in cli.candidates], [c["reason"] for c in body["candidates"]])
     for mine, theirs in zip(cli.candidates, body["candidates"]):
@@ -115,7 +115,7 @@ def test_one_image_gives_the_clis_candidates_and_a_valid_step(server, tmp_path):
 
 def test_a_results_dimensions_edit_into_a_new_result_and_bad_edits_are_400(server, tmp_path):
     url, run = server
-    body = _post(url, _render(run), candidates=8, seed=3, steps=20).json()
+    body = _post(url, _render(run), candidates=8, seed=0, steps=20).json()
     assert body["best"] is not None
     rid, variables = body["id"], body["variables"]
     assert requests.get(f"{url}/v1/results/{rid}/variables", timeout=30).json() == {"id": rid, "variables": variables}
