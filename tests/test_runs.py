@@ -78,6 +78,8 @@ def test_export_ships_weights_and_metadata_only(demo_run, tmp_path):
     for name in SHIPPED_FILES:
         if name.endswith(".pt"):
             assert not _absolute_paths({k: v for k, v in load_plain(out / name).items() if k != "state_dict"}), name
+        elif name.endswith(".json"):
+            assert not _absolute_paths(json.loads((out / name).read_text())), name
     cloud = np.random.default_rng(0).normal(size=(256, 3)).astype(np.float32) * 0.3
     a = Reconstructor(src, steps=3).reconstruct_cloud(cloud, 2, seed=1)
     b = Reconstructor(out, steps=3).reconstruct_cloud(cloud, 2, seed=1)

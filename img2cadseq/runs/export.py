@@ -82,6 +82,9 @@ def _write_export(run: Path, out: Path, extra: dict | None) -> dict:
             # weights as trained; the metadata without this machine's paths
             torch.save({k: v if k == "state_dict" else portable_paths(v, run) for k, v in state.items()
                         if k in EXPORT_KEYS}, dst)
+        elif name in SHIPPED_FILES and name.endswith(".json"):
+            # metadata too (tokens/layout.json names the data it was encoded from)
+            dst.write_text(json.dumps(portable_paths(json.loads(src.read_text()), run), indent=1))
         else:
             shutil.copyfile(src, dst)
         files[name] = {"bytes": dst.stat().st_size, "sha256": _sha256(dst)}
