@@ -107,7 +107,7 @@ def serving(run: Path, images: list[bytes], n_requests: int, repeats: int, candi
                              for c in (1, 4, 16)]
                 print(mode, json.dumps(out[mode]), flush=True)
             if mode == "batched":
-                lat = {"true": [], "false": []}
+                lat, stages = {"true": [], "false": []}, {"true": [], "false": []}
                 for i in range(repeats):
                     for fit in ("true", "false"):
                         t0 = time.perf_counter()
@@ -115,9 +115,13 @@ def serving(run: Path, images: list[bytes], n_requests: int, repeats: int, candi
                                           data={"candidates": "4", "seed": str(i), "fit": fit}, timeout=600)
                         assert r.status_code == 200, r.text
                         lat[fit].append(time.perf_counter() - t0)
+                        stages[fit].append(r.json()["timings"])
                 for fit, key in (("true", "warm_single_4_candidates"), ("false", "warm_single_4_candidates_no_fit")):
+                    # the server's own clock per stage (`timings` of each reply), median over the repeats
+                    per_stage = {name: round(statistics.median(t.get(name, 0.0) for t in stages[fit]), 3)
+                                 for name in dict.fromkeys(n for t in stages[fit] for n in t)}
                     out[key] = {"median_s": round(statistics.median(lat[fit]), 3), "min_s": round(min(lat[fit]), 3),
-                                "repeats": repeats}
+                                "repeats": repeats, "stages_median_s": per_stage}
                     print(key, out[key], flush=True)
                 out["fit_over_no_fit"] = round(out["warm_single_4_candidates"]["median_s"] /
                                                out["warm_single_4_candidates_no_fit"]["median_s"], 2)

@@ -133,6 +133,15 @@ def test_inference_never_imports_training(graph):
     assert not wrong, "\n".join(wrong)
 
 
+def test_only_orchestration_imports_training(graph):
+    """`train/` is imported by the rooms that launch training and nothing else: a sweep's
+    trials, the `img2cadseq train` and `evaluate --baselines` commands (docs/design.md)."""
+    orchestration = ("img2cadseq.sweep", "img2cadseq.commands")
+    wrong = [f"{m} imports {t}" for m, ts in sorted(graph.items()) for t in sorted(ts)
+             if t.startswith("img2cadseq.train") and not m.startswith(("img2cadseq.train",) + orchestration)]
+    assert not wrong, "\n".join(wrong)
+
+
 def test_package_root_holds_entry_points_and_ground_floor():
     ground = set(floors()[0] + floors()[1] + floors()[-1])
     loose = {module_name(p) for p in (REPO / "img2cadseq").glob("*.py")}
