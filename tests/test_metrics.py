@@ -220,6 +220,16 @@ def test_fit_unit_cube():
     assert np.abs(M.fit_unit_cube(p, center=None)).max() == pytest.approx(1.0)
 
 
+def test_reference_subset_size_keeps_three_samples_per_reference():
+    assert M.reference_subset_size(3000, 5000) == 1000      # BrepGen: 3,000 against 1,000
+    assert M.reference_subset_size(1803, 601) == 601        # the default 3 x held-out: all of it
+    assert M.reference_subset_size(200, 601) == 66          # fewer samples: a smaller draw
+    assert M.reference_subset_size(2, 601) == 1
+    assert M.reference_subset_size(9000, 601) == 601
+    with pytest.raises(ValueError):
+        M.reference_subset_size(0, 10)
+
+
 def test_repeated_subset_protocol():
     ref = clouds(6, n=60, seed=4)
     res = M.repeated_subset_protocol(ref, ref, subset_size=3, repeats=4, seed=0)

@@ -9,9 +9,10 @@ baselines beside the full model (`jobs/evaluate.py`).
   same way, reported as the paper's Tab. 2 (Acc Err, Comp Err, Precision, Recall).
 - unconditional: `samples` sequences with the null condition (default 3 x the held-out
   models, at most 3,000, as BrepGen's protocol) -> IR, and for the valid ones MMD, COV,
-  JSD against all the held-out shapes (`max_models` limits only the conditioned
+  JSD against the held-out shapes (`max_models` limits only the conditioned
   settings; 2,000 points each, `fit_unit_cube`d, the repeated-subset protocol: draws of
-  min(1,000, held-out) references, so a split under 1,000 gives identical draws),
+  min(1,000, held-out, samples / 3) references, `metrics.reference_subset_size`, so the
+  default samples of a split under 1,000 give identical draws of all of it),
   Novelty against the training shapes and Uniqueness within the batch (both by
   `metrics.geometry_key`; the token-sequence versions are reported beside them).
 
@@ -208,7 +209,7 @@ def _unconditional(methods: Methods, ds: EvalData, held_ids: list[str], run: Pat
         raise ConfigError("unconditional: no held-out ground truth compiles")
     train_keys = {r["key"] for r in _clouds([(ds.programs[m], 0) for m in ds.ids("train")], 1, cloud=False)
                   if r["valid"]}
-    size = min(1000, len(ref))
+    size = M.reference_subset_size(n_samples, len(ref))
     out, nearest = {}, {}
     for method, sampler in methods.samplers().items():
         t0 = time.time()

@@ -520,6 +520,16 @@ def geometry_key(points_or_shape, digits: int = 3, bits: int = 6) -> Hashable:
             round(info.volume, digits) + 0.0, ext)
 
 
+def reference_subset_size(samples: int, references: int, cap: int = 1000) -> int:
+    """The protocol's reference draw for `samples` generated sequences: a third of them
+    (BrepGen: 3,000 samples against 1,000 test shapes), at most `cap` and the reference
+    set. COV is at most len(gen) / len(ref), so a reference draw larger than the samples
+    would cap it below 1 whatever the model."""
+    if samples < 1 or references < 1:
+        raise ValueError("samples and references must be at least 1")
+    return max(1, min(cap, references, samples // 3))
+
+
 def repeated_subset_protocol(gen: Sequence, ref: Sequence, subset_size: int = 1000, repeats: int = 10,
                              seed: int = 0, gen_subset_size: int | None = None, squared: bool = True,
                              resolution: int = JSD_RESOLUTION, workers: int = 1, distances=None) -> dict:
