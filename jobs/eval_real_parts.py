@@ -17,7 +17,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 from img2cadseq.config import ConfigError, PrepareConfig
-from img2cadseq.runs.layout import SHIPPED_RUN, resolve_run
+from img2cadseq.runs.layout import SHIPPED_RUN, portable_name, resolve_run
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -77,7 +77,9 @@ def main(argv=None) -> int:
     failed = {e["id"]: f"{e['error_type']}: {e['reason']}" for e in pq.read_table(errors).to_pylist()} \
         if errors.is_file() else {}
     table = per_part_table(per_model, failed)
-    (out / "real_parts.md").write_text(f"# Real DeepCAD parts through `{run}`\n\nInput `{args.input}`, "
+    # the table ships with the model: no absolute path of this machine in it
+    (out / "real_parts.md").write_text(f"# Real DeepCAD parts through `{portable_name(run)}`\n\n"
+                                       f"Input `{portable_name(args.input)}`, "
                                        f"{args.candidates} candidates, {args.steps} steps, guidance {args.guidance:g}, view-0 renders of the "
                                        f"project's renderer; CD scaled as the paper's tables.\n\n{table}\n")
     print(table)

@@ -259,6 +259,7 @@ def test_real_parts_job_reports_every_part(demo_run, tmp_path):
                         "--candidates", "2", "--steps", "5"], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     table = (out / "real_parts.md").read_text()
+    assert "`/" not in table  # no absolute path of this machine: the table ships with the model
     rows = [line for line in table.splitlines() if line.startswith("| 0")]
     assert len(rows) == len(deepcad_files())
     assert sum("not prepared: EmptyProfileError" in line for line in rows) == len(deepcad_files()) - len(
