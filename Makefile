@@ -39,9 +39,11 @@ shipped: $(STAMP)
 	$(VPY) jobs/part_table.py $(SHIP)/eval_cadprompt/per_model.json -o $(SHIP)/eval_cadprompt/parts.md
 	$(VPY) benchmarks/bench_serve.py --run $(SHIP) --data $(SHIP_DATA)/gen --skip-steps --skip-load \
 		--candidates 4 --repeats 10 --heldout 10 -o $(SHIP)/eval/latency.json
-	$(VPY) jobs/eval_scans.py --run $(SHIP) --out $(SHIP)/eval_scans --candidates 4 --steps 10 --fit 2
+	$(VPY) jobs/eval_scans.py --run $(SHIP) --out $(SHIP)/eval_scans --candidates 8 --steps 10 --fit 2
 	$(VPY) -m img2cadseq evaluate --run $(SHIP) --data $(SHIP_DATA)/gen --split heldout --setting unconditional \
 		--samples 200 --steps 100 --baselines flat_codebook -o $(SHIP)/eval_unconditional
+	$(VPY) benchmarks/cov_ceiling.py --metrics $(SHIP)/eval_unconditional/metrics.json \
+		--json $(SHIP)/eval_unconditional/ceiling.json
 	$(VPY) jobs/diagnose.py --run $(SHIP) --data $(SHIP_DATA)/gen --split heldout --max-models 30 \
 		--guidance-models 0 --out $(SHIP)/diagnostics
 	$(VPY) jobs/eval_real_parts.py --run $(SHIP) --out $(SHIP)/eval_real_parts --steps 10

@@ -4,9 +4,11 @@ metadata only (`runs.layout.SHIPPED_FILES`), no optimiser state, no Ray checkpoi
 Every model file is loaded with weights_only=True and written again holding only its
 exported keys, so what ships is plain data whatever the run folder held. The evaluation
 report (eval/: report.md, metrics.json, grid.png; change.md, the comparison with the model it
-replaces; latency.json; settings evaluated apart in eval_points/ and eval_unconditional/),
-the real held-out half's report (eval_cadprompt/) and its meshes as scans (eval_scans/), the diagnostics (jobs/diagnose.py) and the real parts' table
-(jobs/eval_real_parts.py) come along when the run has them, and
+replaces; latency.json; settings evaluated apart in eval_points/ and eval_unconditional/, the
+latter with the protocol's ceiling, benchmarks/cov_ceiling.py), the real held-out half's
+report (eval_cadprompt/) and its meshes as scans (eval_scans/), the diagnostics
+(jobs/diagnose.py) and the real parts' table (jobs/eval_real_parts.py) come along when the
+run has them, and
 MANIFEST.json lists each file's size and sha256.
 """
 from __future__ import annotations
@@ -30,7 +32,8 @@ EXPORT_KEYS = {"kind", "config", "codec", "state_dict", "metrics", "condition", 
 # per_model.json: a later evaluation on the same held-out models compares with the shipped
 # model model by model (jobs/compare_reports.py)
 REPORT_FILES = ("eval/report.md", "eval/metrics.json", "eval/per_model.json", "eval/grid.png", "eval/distributions.png",
-                "eval/change.md", "eval/latency.json", "eval_unconditional/report.md", "eval_unconditional/metrics.json",
+                "eval/change.md", "eval/latency.json",
+                "eval_unconditional/report.md", "eval_unconditional/metrics.json", "eval_unconditional/ceiling.json",
                 "eval_unconditional/distributions.png",
                 "eval_points/report.md", "eval_points/metrics.json", "eval_points/per_model.json",
                 "eval_points/distributions.png",
