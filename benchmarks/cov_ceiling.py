@@ -27,27 +27,23 @@ import numpy as np
 from img2cadseq.config import ConfigError
 from img2cadseq.eval import metrics as M
 from img2cadseq.eval.dataset import EVAL_SPLITS, EvalData
-from img2cadseq.eval.evaluate import _clouds
+from img2cadseq.eval.evaluate import unconditional_clouds, unconditional_protocol
 from img2cadseq.ray_session import ray_session
 
 
 def ceiling(data: str, samples: int, valid: int, split: str, seed: int, repeats: int = 10) -> dict:
     ds = EvalData(data)
     split, rows = ds.heldout_rows(split)
-    held_ids = [ds.images.ids[r] for r in rows]
     train = ds.ids("train")
     if valid < 1 or valid > len(train):
         raise ConfigError(f"--valid must be in 1..{len(train)} (the training parts)")
+    pick = [train[i] for i in np.random.default_rng(seed + 1).permutation(len(train))]
     with ray_session():
         from img2cadseq.eval.tasks import pairwise_chamfer_on_ray  # Ray and OCC: loaded only where needed
-        # the held-out clouds exactly as the evaluation samples them (seed + index)
-        ref = [r["cloud"] for r in _clouds([(ds.programs[m], seed + i) for i, m in enumerate(held_ids)],
-                                           M.UNCONDITIONAL_POINTS) if r["valid"]]
-        pick = np.random.default_rng(seed + 1).permutation(len(train))
-        gen = []
-        for chunk in np.array_split(pick, max(1, len(pick) // max(valid, 1))):
-            items = [(ds.programs[train[i]], seed + k) for k, i in enumerate(chunk)]
-            gen += [r["cloud"] for r in _clouds(items, M.UNCONDITIONAL_POINTS) if r["valid"]]
+        ref = unconditional_clouds([ds.programs[ds.images.ids[r]] for r in rows], seed)  # as the evaluation's
+        gen = []  # the first `valid` training parts (in the shuffled order) that compile
+        for start in range(0, len(pick), valid):
+            gen += unconditional_clouds([ds.programs[m] for m in pick[start:start + valid]], seed + start)
             if len(gen) >= valid:
                 break
         gen = gen[:valid]
@@ -55,8 +51,7 @@ def ceiling(data: str, samples: int, valid: int, split: str, seed: int, repeats:
     out = {"data": str(data), "split": split, "references": len(ref), "generated": len(gen), "samples": samples,
            "draws": {}}
     for name, size in (("protocol", M.reference_subset_size(samples, len(ref))), ("all_references", len(ref))):
-        p = M.repeated_subset_protocol(gen, ref, subset_size=size, repeats=repeats, seed=seed,
-                                       gen_subset_size=min(len(gen), 3 * size), distances=full)
+        p = unconditional_protocol(gen, ref, size, repeats, seed, full)
         out["draws"][name] = {"subset_size": size, "mean": p["mean"], "std": p["std"]}
     return out
 

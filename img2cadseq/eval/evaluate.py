@@ -199,12 +199,26 @@ def _clouds(items: list[tuple], n_points: int, cloud: bool = True) -> list[dict]
     return run_chunks(cloud_chunk, items, 8, n_points, cloud)
 
 
+def unconditional_clouds(programs: list, seed: int) -> list:
+    """The (2,000, 3) clouds of the programs that compile, in the unconditional frame, the
+    i-th drawn with seed + i (on Ray: call inside a Ray session). The held-out reference
+    and the samples are both taken this way."""
+    return [r["cloud"] for r in _clouds([(p, seed + i) for i, p in enumerate(programs)], M.UNCONDITIONAL_POINTS)
+            if r["valid"]]
+
+
+def unconditional_protocol(gen: list, ref: list, size: int, repeats: int, seed: int, distances) -> dict:
+    """`metrics.repeated_subset_protocol` as the evaluation runs it: draws of `size`
+    references against up to 3 x size generated clouds; distances: the full Chamfer matrix."""
+    return M.repeated_subset_protocol(gen, ref, subset_size=size, repeats=repeats, seed=seed,
+                                      gen_subset_size=min(len(gen), 3 * size), distances=distances)
+
+
 def _unconditional(methods: Methods, ds: EvalData, held_ids: list[str], run: Path, n_samples: int, seed: int,
                    repeats: int, truncation: float, log) -> tuple[dict, dict]:
     """({method: metrics}, {method: per-sample squared Chamfer to the nearest held-out shape})."""
     from img2cadseq.eval.tasks import pairwise_chamfer_on_ray  # OCC: loaded only where it is needed
-    ref = [r["cloud"] for r in _clouds([(ds.programs[m], seed + i) for i, m in enumerate(held_ids)],
-                                       M.UNCONDITIONAL_POINTS) if r["valid"]]
+    ref = unconditional_clouds([ds.programs[m] for m in held_ids], seed)
     if not ref:
         raise ConfigError("unconditional: no held-out ground truth compiles")
     train_keys = {r["key"] for r in _clouds([(ds.programs[m], 0) for m in ds.ids("train")], 1, cloud=False)
@@ -229,8 +243,7 @@ def _unconditional(methods: Methods, ds: EvalData, held_ids: list[str], run: Pat
         if valid:
             gen = [s["cloud"] for s in valid]
             full = pairwise_chamfer_on_ray(gen, ref)  # once; the protocol's draws slice it
-            protocol = M.repeated_subset_protocol(gen, ref, subset_size=size, repeats=repeats, seed=seed,
-                                                  gen_subset_size=min(len(gen), 3 * size), distances=full)
+            protocol = unconditional_protocol(gen, ref, size, repeats, seed, full)
             keys = [s["key"] for s in valid]
             res.update(mmd=protocol["mean"]["mmd"], cov=protocol["mean"]["cov"], jsd=protocol["mean"]["jsd"],
                        std=protocol["std"], novelty=M.novelty(keys, train_keys), uniqueness=M.uniqueness(keys))
