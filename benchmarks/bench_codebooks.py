@@ -24,11 +24,11 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from img2cadseq.cad.synth_generators import generator_of
 from img2cadseq.data.datasets import load_program_features
 from img2cadseq.models.fidelity import accuracy_by_stages, fit_residuals
 from img2cadseq.models.level_sequences import LevelDataset, collate_level, fit_codec, level_sequences
 from img2cadseq.models.vqvae import LevelVQVAE, train_step
+from img2cadseq.synth.generators import generator_of
 from img2cadseq.train.config import vqvae_profile
 from img2cadseq.train.vqvae_stage import level_model_config
 

@@ -24,7 +24,7 @@ from pathlib import Path
 from img2cadseq.cad import kernel
 from img2cadseq.cad.deepcad_json import read_deepcad_json
 from img2cadseq.cad.errors import CADError
-from img2cadseq.cad.synth import generate
+from img2cadseq.synth.families import generate
 
 
 def timed_compiles(programs, repeat: int) -> list[float]:

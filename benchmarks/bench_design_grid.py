@@ -23,7 +23,8 @@ import numpy as np
 from img2cadseq.cad import kernel
 from img2cadseq.cad.deepcad_json import read_deepcad_json
 from img2cadseq.cad.errors import CADError
-from img2cadseq.cad.snap import _roundable, part_size, perturb_consistently, snap_program
+from img2cadseq.cad.snap import _roundable, part_size, snap_program
+from img2cadseq.cad.snap_measure import perturb_consistently
 
 ROUND_RELATIONS = ("round radius", "round extent", "round offset")
 

@@ -31,13 +31,13 @@ from scipy.spatial import cKDTree
 
 from img2cadseq.cad import kernel
 from img2cadseq.cad.errors import CADError
-from img2cadseq.cad.fit import SharedLengths, chamfer, fit_program
+from img2cadseq.cad.fit import SharedLengths, chamfer_loss, fit_program
 from img2cadseq.cad.normalize import normalize
-from img2cadseq.cad.snap import perturb_consistently
-from img2cadseq.cad.synth import generate_part
+from img2cadseq.cad.snap_measure import perturb_consistently
 from img2cadseq.geometry.distance import chamfer_distance
 from img2cadseq.pipeline.reconstructor import Reconstructor
 from img2cadseq.runs.layout import resolve_run
+from img2cadseq.synth.families import generate_part
 
 
 def _powell(program, target, budget_s: float):
@@ -58,7 +58,7 @@ def _powell(program, target, budget_s: float):
         except CADError:
             return 1e3
         pts = kernel.surface_samples(shape, 1024, np.random.default_rng(0))
-        value = float(chamfer(torch.from_numpy(pts), target_t, tree))
+        value = float(chamfer_loss(torch.from_numpy(pts), target_t, tree))
         if value < best[0]:
             best[:] = [value, prog]
         return value
@@ -111,7 +111,7 @@ def main(argv=None) -> int:
         if args.out:
             Path(args.out).write_text(json.dumps(summary, indent=1))
         return 0
-    rec = Reconstructor(resolve_run(args.run), steps=args.steps, image2points=False)
+    rec = Reconstructor(resolve_run(args.run), steps=args.steps, image2points=False, fit=False)
     rows = []
     for i in range(args.n):
         shape, _ = kernel.compile_valid(generate_part(i, seed=args.seed))

@@ -14,7 +14,7 @@ import json
 import sys
 import time
 
-from img2cadseq.cad.synth import generate_part
+from img2cadseq.synth.families import generate_part
 
 
 def main(argv=None) -> int:
@@ -26,7 +26,7 @@ def main(argv=None) -> int:
     from img2cadseq.eval import metrics  # OCC: loaded only where it is needed
     shapes = [kernel.compile_program(generate_part(i, 0)) for i in range(args.shapes)]
     t0 = time.perf_counter()
-    dense = [metrics.surface_points(s, metrics.IMAGE_POINTS, seed=i) for i, s in enumerate(shapes)]
+    dense = [metrics.labelled_surface_points(s, metrics.IMAGE_POINTS, seed=i) for i, s in enumerate(shapes)]
     t_sample = (time.perf_counter() - t0) / len(shapes)
     t0 = time.perf_counter()
     for a, b in zip(shapes[:-1], shapes[1:]):

@@ -3,7 +3,7 @@
     python benchmarks/bench_prepare.py [--n 192] [--shard-size 8] [--repeat R]
         [--modes loop,pool,ray1,ray2,actors1,actors2] [--json FILE]
 
-Every mode runs `data.prepare.build_shard` (one `try_build_record` per item, one parquet
+Every mode runs `data.shard_work.build_shard` (one `try_build_record` per item, one parquet
 shard) over the same plan (`--source synth`, `--n` parts, `--seed`), each into its own
 fresh folder under /tmp (deleted at the end):
 
@@ -49,7 +49,9 @@ import time
 from pathlib import Path
 
 from img2cadseq.config import PrepareConfig
-from img2cadseq.data import prepare as prep
+from img2cadseq.data.plan import make_plan
+from img2cadseq.data.prepare import prepare
+from img2cadseq.data.shard_work import SHARD_DIR, build_shard
 
 MODES = ("loop", "pool", "ray1", "ray2", "actors1", "actors2")
 STEPS = ("load", "compile", "tessellate", "sample", "encode", "render")
@@ -68,19 +70,19 @@ def _init_worker(image_size: int) -> None:
 
 def _pool_shard(args) -> int:
     k, items, cfg, out = args
-    return len(prep.build_shard(k, items, cfg, out, _renderer)["ids"])
+    return len(build_shard(k, items, cfg, out, _renderer)["ids"])
 
 
 def run_loop(cfg: PrepareConfig, out: Path) -> None:
     from img2cadseq.geometry.render import MeshRenderer  # VTK: loaded only where it is needed
-    plan = prep.make_plan(cfg, out)
+    plan = make_plan(cfg, out)
     renderer = MeshRenderer(cfg.record.image_size)
     for k, items in enumerate(plan["shards"]):
-        prep.build_shard(k, items, cfg.record, out, renderer)
+        build_shard(k, items, cfg.record, out, renderer)
 
 
 def run_pool(cfg: PrepareConfig, out: Path) -> None:
-    plan = prep.make_plan(cfg, out)
+    plan = make_plan(cfg, out)
     jobs = [(k, items, cfg.record, out) for k, items in enumerate(plan["shards"])]
     with mp.get_context("spawn").Pool(2, _init_worker, (cfg.record.image_size,)) as pool:
         for _ in pool.imap_unordered(_pool_shard, jobs, chunksize=1):
@@ -88,7 +90,7 @@ def run_pool(cfg: PrepareConfig, out: Path) -> None:
 
 
 def run_ray(cfg: PrepareConfig, out: Path) -> None:
-    prep.prepare(cfg, log=lambda msg: None)
+    prepare(cfg, log=lambda msg: None)
 
 
 def measure(mode: str, args, root: Path) -> dict:
@@ -113,7 +115,7 @@ def measure(mode: str, args, root: Path) -> dict:
     finally:
         if ray.is_initialized():
             ray.shutdown()
-    files = sorted((out / prep.SHARD_DIR).glob("*.done.json"), key=lambda p: p.stat().st_mtime)
+    files = sorted((out / SHARD_DIR).glob("*.done.json"), key=lambda p: p.stat().st_mtime)
     markers = [json.loads(p.read_text()) for p in files]
     ends = [p.stat().st_mtime for p in files]
     sizes = [len(m["ids"]) + len(m["errors"]) for m in markers]

@@ -1,7 +1,7 @@
 """Serving benchmark on a trained run (default runs/demo, after `make demo`):
 
 1. requests/s and p50/p99 latency at concurrency 1, 4 and 16, with batching on (the
-   config's batch sizes) and off (batch size 1 in ImageToPoints and Sampler), in one
+   config's batch sizes) and off (batch size 1 in PredictClouds and Sampler), in one
    process on one machine, so the two are compared as a ratio;
 2. the warm latency of one request with 4 candidates (median of --repeats), with the fit
    of the 2 best (the default) and without (fit=false), alternating;
@@ -29,7 +29,7 @@ from PIL import Image
 
 from img2cadseq.data.datasets import ImagePointDataset
 from img2cadseq.geometry.distance import chamfer_distance
-from img2cadseq.pipeline.candidates import surface_points
+from img2cadseq.pipeline.candidates import ranking_points
 from img2cadseq.pipeline.inputs import load_image
 from img2cadseq.pipeline.reconstructor import Reconstructor
 from img2cadseq.ray_session import free_port
@@ -98,7 +98,7 @@ def serving(run: Path, images: list[bytes], n_requests: int, repeats: int, candi
             args["run"] = str(run)
             args["limits"]["max_inflight"] = 64
             if mode == "unbatched":
-                for name in ("ImageToPoints", "Sampler"):
+                for name in ("PredictClouds", "Sampler"):
                     args["deployments"][name]["max_batch_size"] = 1
             serve.run(build_app(args), name="img2cadseq", route_prefix="/")
             load(url, images, 4, 8, candidates)  # warm up every replica
@@ -135,7 +135,7 @@ def serving(run: Path, images: list[bytes], n_requests: int, repeats: int, candi
 
 
 def steps_sweep(run: Path, renders: list, candidates: int, steps_list=(100, 50, 20, 10)) -> dict:
-    rec = Reconstructor(run, snap=False)  # the Chamfer of each step count, as measured before snapping
+    rec = Reconstructor(run, snap=False, fit=False)  # the Chamfer of each step count, as measured before snapping
     out = {"models": len(renders), "candidates": candidates, "by_steps": {}}
     with tempfile.TemporaryDirectory() as tmp:
         images = []
@@ -144,14 +144,14 @@ def steps_sweep(run: Path, renders: list, candidates: int, steps_list=(100, 50, 
             path.write_bytes(png)
             images.append(load_image(path))
     for steps in steps_list:
-        rec.sampler.steps = steps
+        rec.options.steps = steps
         cds, t0 = [], time.perf_counter()
         for i, ((_, _, gt), image) in enumerate(zip(renders, images)):
             best = rec.reconstruct_image(image, candidates, seed=i).best
             if best is None:
                 cds.append(None)
                 continue
-            pts = surface_points(best.shape, 4096, np.random.default_rng(i))
+            pts = ranking_points(best.shape, 4096, np.random.default_rng(i))
             cds.append(float(chamfer_distance(pts, gt, squared=False)))
         scored = [c for c in cds if c is not None]
         out["by_steps"][steps] = {"mean_cd": round(float(np.mean(scored)), 5) if scored else None,

@@ -34,7 +34,6 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from img2cadseq.cad.normalize import normalize
-from img2cadseq.cad.synth import generate_part
 from img2cadseq.encoding.hierarchy import encode_program
 from img2cadseq.encoding.tokens import TokenLayout
 from img2cadseq.models.alignment import AlignmentModel
@@ -44,6 +43,7 @@ from img2cadseq.models.level_sequences import LevelDataset, collate_level, fit_c
 from img2cadseq.models.vqvae import LevelVQVAE, vqvae_loss
 from img2cadseq.ray_session import ray_session
 from img2cadseq.runs.layout import SHIPPED_RUN
+from img2cadseq.synth.families import generate_part
 from img2cadseq.train.align_stage import train_alignment
 from img2cadseq.train.common import autocast
 from img2cadseq.train.config import (

@@ -72,7 +72,7 @@ class PrepareConfig:
     limit: int | None = None           # first N models only (sorted by id)
     synth_n: int = 300
     synth_seed: int = 0
-    synth_generator: str = "families"  # families | random | mix (cad.synth_generators)
+    synth_generator: str = "families"  # families | random | mix (synth.generators)
     split_file: str | None = None      # default: <input>/train_val_test_split.json if present
     curate: bool = False               # abc: curate CAD-220K tiers first
     record: RecordConfig = field(default_factory=RecordConfig)

@@ -1,8 +1,10 @@
 """Run work that may hang or crash (OpenCascade on a generated program) in a child
 process of its own, under a time limit.
 
-`IsolatedWorker.call("module:function", *args, timeout=s)` runs the function in a
-persistent child process and returns its result. A call that runs past `timeout` kills
+`IsolatedWorker.call(function, *args, timeout=s)` runs a module-level function in a
+persistent child process and returns its result (pass its "module:function" name instead
+only where the caller must not import the module itself: OCC kept out of a parent that
+forks). A call that runs past `timeout` kills
 the child and raises `WorkerTimeout`; a child that dies raises `WorkerCrashed`. Either
 way the next call gets a fresh child, so one stuck model costs its own call and nothing
 else. Arguments and results cross a socket between our own two processes (pickled:
@@ -29,10 +31,10 @@ import threading
 import time
 from multiprocessing.connection import Connection
 
-# what the OpenCascade work of the evaluation and the reconstructor imports, loaded by the
-# child before its first call so that no model's time limit pays for cadquery's imports
-OCC_PRELOAD = ("img2cadseq.cad.kernel", "img2cadseq.cad.deepcad_json", "img2cadseq.eval.metrics",
-               "img2cadseq.pipeline")
+# what the reconstruction chain's OpenCascade work imports (`pipeline.chain`'s steps), loaded by
+# the child before its first call so that no candidate's time limit pays for cadquery's
+# imports; the evaluation's tasks import the metrics on their first call (under its own limit)
+OCC_PRELOAD = ("img2cadseq.cad.kernel", "img2cadseq.cad.deepcad_json", "img2cadseq.pipeline.chain")
 
 
 class WorkerTimeout(Exception):
@@ -44,11 +46,13 @@ class WorkerCrashed(Exception):
 
 
 class WorkerError(Exception):
-    """The function raised; `type_name` is the original exception's class name."""
+    """The function raised; `type_names` are the original exception's class names, its
+    MRO most specific first (`reasons.plain_reason` reads them), `type_name` the first."""
 
-    def __init__(self, type_name: str, message: str):
+    def __init__(self, type_names: list[str] | str, message: str):
         super().__init__(message)
-        self.type_name = type_name
+        self.type_names = [type_names] if isinstance(type_names, str) else list(type_names)
+        self.type_name = self.type_names[0]
 
 
 # address space of one child: its imports (torch, cadquery) map a good part of it; the rest
@@ -86,14 +90,21 @@ def _child(conn, preload: tuple[str, ...]) -> None:
                 fn = functions[target] = getattr(importlib.import_module(module), name)
             conn.send(("ok", fn(*args)))
         except (Exception, MemoryError) as e:  # every failure goes back to the caller as a typed result
-            conn.send(("error", type(e).__name__, str(e)))
+            conn.send(("error", [c.__name__ for c in type(e).__mro__], str(e)))
+
+
+# a child works on one part at a time with one thread: its results then do not depend on the
+# parent's thread count (a fit's float sums differ between 1 and 2 threads), so the command
+# line and a server replica (whose Ray actor has one) compute the same candidates
+CHILD_THREADS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 
 
 def _child_env() -> dict:
     """The parent's environment, with its sys.path as PYTHONPATH (as multiprocessing's
-    spawn passes it): a module the parent imports from a path it added imports there too."""
+    spawn passes it: a module the parent imports from a path it added imports there too)
+    and one thread (CHILD_THREADS)."""
     paths = [p for p in sys.path if p and os.path.isdir(p)]
-    return {**os.environ, "PYTHONPATH": os.pathsep.join(paths)}
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(paths), **CHILD_THREADS}
 
 
 class IsolatedWorker:
@@ -126,7 +137,10 @@ class IsolatedWorker:
         self._proc = self._conn = None
         self.restarts += 1
 
-    def call(self, target: str, *args, timeout: float):
+    def call(self, target, *args, timeout: float):
+        """target: a module-level function (or its "module:function" name), run in the child."""
+        if callable(target):
+            target = f"{target.__module__}:{target.__qualname__}"
         with self._lock:
             if not self._alive():
                 self._start()
@@ -164,18 +178,6 @@ class IsolatedWorker:
                     self._proc.kill()
                     self._proc.wait(5)
                 self._proc = self._conn = None
-
-
-def failure_reason(e: Exception) -> str:
-    """An error row's reason for a limited call that failed: "Timeout: ...",
-    "WorkerCrashed: ...", or the function's own exception type and message."""
-    if isinstance(e, WorkerTimeout):
-        return f"Timeout: {e}"
-    if isinstance(e, WorkerCrashed):
-        return f"WorkerCrashed: {e}"
-    if isinstance(e, WorkerError):
-        return f"{e.type_name}: {e}"
-    return f"{type(e).__name__}: {e}"
 
 
 _PROCESS_WORKERS: dict[tuple[str, ...], IsolatedWorker] = {}

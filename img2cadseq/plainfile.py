@@ -9,6 +9,7 @@ import torch
 
 from img2cadseq.atomic import replacing
 from img2cadseq.config import ConfigError
+from img2cadseq.reasons import names_a_python_exception
 
 
 def save_plain(obj: dict, path: str | Path) -> None:
@@ -26,7 +27,8 @@ def _load_failure(e: Exception) -> str:
     text = " ".join(str(e).split())
     if "WeightsUnpickler error:" in text:
         text = "a pickled object or instruction: " + text.split("WeightsUnpickler error:", 1)[1].split(" Check the")[0]
-    return f"{type(e).__name__}: {text.strip()[:160]}"
+    text = text.strip()[:160]
+    return "not a torch file we can read" if names_a_python_exception(text) else text
 
 
 def load_plain(path: str | Path) -> dict:

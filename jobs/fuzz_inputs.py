@@ -3,7 +3,7 @@
     python jobs/fuzz_inputs.py [--cases 1000] [--targets deepcad,tokens,features,inputs]
                                [--seed 0] [--time-limit 30] [--deepcad-data DIR] [--out summary.json]
 
-Each target (img2cadseq/eval/fuzzing.py says what it feeds to what) gets --cases cases drawn
+Each target (img2cadseq/testing/fuzzing.py says what it feeds to what) gets --cases cases drawn
 by hypothesis, each run in an isolated worker process under --time-limit seconds: a case
 past it is a hang (the worker is killed and replaced). Prints per target the cases run,
 how many passed, the typed errors and the untyped failures by type, and the hangs (for
@@ -20,11 +20,8 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from hypothesis import HealthCheck, Phase, given, settings
-from hypothesis import seed as fixed_seed
-
-from img2cadseq.eval import fuzzing
 from img2cadseq.isolated import IsolatedWorker
+from img2cadseq.testing import fuzzing
 
 EXAMPLES_KEPT = 3  # cases kept in the summary per failure type
 
@@ -110,6 +107,10 @@ class Tally:
 def fuzz_target(target: str, strategy, n: int, seed: int, worker, time_limit: float) -> Tally:
     """Run n cases of a strategy through the worker; every case runs (no shrinking, no
     stop at the first failure: the point is the count)."""
+    # hypothesis is a dev dependency, not in the production image: imported here so that
+    # --help and the options' checks run without it (main says when it is missing)
+    from hypothesis import HealthCheck, Phase, given, settings
+    from hypothesis import seed as fixed_seed
     tally = Tally(by_kind=target == "inputs")
 
     @fixed_seed(seed)
@@ -152,8 +153,9 @@ def main(argv=None) -> int:
     if "deepcad" in args.targets:
         print(f"deepcad: mutating {len(real)} real samples" if real else
               f"deepcad: no real samples at {fuzzing.shared_deepcad_dir()}; random and generated documents only")
-    worker = IsolatedWorker(preload=("img2cadseq.eval.fuzzing", "img2cadseq.cad.kernel", "img2cadseq.encoding.tokens",
-                                     "img2cadseq.pipeline", "img2cadseq.geometry.scan", "pymeshlab", "trimesh"))
+    worker = IsolatedWorker(preload=("img2cadseq.testing.fuzzing", "img2cadseq.cad.kernel",
+                                     "img2cadseq.encoding.tokens", "img2cadseq.pipeline", "img2cadseq.geometry.scan",
+                                     "pymeshlab", "trimesh"))
     real_docs = fuzzing.read_documents(real) if "deepcad" in args.targets else ()
     t0 = time.monotonic()
     tallies = {}

@@ -28,11 +28,12 @@ import numpy as np
 
 from img2cadseq.cad.normalize import normalize
 from img2cadseq.cad.program import Circle
-from img2cadseq.cad.snap import near_relations, part_size, perturb_consistently, relations, snap_program
-from img2cadseq.cad.synth import generate_part
+from img2cadseq.cad.snap import part_size, relations, snap_program
+from img2cadseq.cad.snap_measure import near_relations, perturb_consistently
 from img2cadseq.encoding.hierarchy import HierarchyConfig, decode_program, encode_program
 from img2cadseq.runs.layout import resolve_run
 from img2cadseq.runs.stages import load_tokenizer
+from img2cadseq.synth.families import generate_part
 
 
 def noisy_pairs(n: int, noise: float, seed: int):
@@ -62,7 +63,7 @@ def vqvae_pairs(n: int, seed: int, run: str, skipped: dict, generator: str = "fa
     """(exact decode, VQ-VAE round trip, None) for generated parts with the same structure
     both ways; the rest counted in `skipped` by reason. `moves` collects each vertex's
     move over the part's bounding-box diagonal."""
-    from img2cadseq.cad.synth_generators import generate_part as generated  # OCC: loaded only where it is needed
+    from img2cadseq.synth.generators import generate_part as generated  # OCC: loaded only where it is needed
     tokenizer = load_tokenizer(run)
     for i in range(n):
         try:

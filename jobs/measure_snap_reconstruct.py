@@ -22,12 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
-from img2cadseq.cad.synth import generate_part, part_name
 from img2cadseq.config import ConfigError
 from img2cadseq.data.splits import hashed_split
-from img2cadseq.pipeline.candidates import surface_points
+from img2cadseq.pipeline.candidates import ranking_points
 from img2cadseq.pipeline.reconstructor import Reconstructor
 from img2cadseq.runs.layout import resolve_run
+from img2cadseq.synth.families import generate_part, part_name
 
 MM_PER_METRE = 1000.0  # generated parts are in metres (the DeepCAD convention)
 
@@ -52,7 +52,7 @@ def part_cloud(program, n_points: int, seed: int) -> np.ndarray:
     """(n_points, 3) on the part's surface, in mm."""
     from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     shape, _ = kernel.compile_valid(program)
-    return surface_points(shape, n_points, np.random.default_rng(seed)) * MM_PER_METRE
+    return ranking_points(shape, n_points, np.random.default_rng(seed)) * MM_PER_METRE
 
 
 def candidate_row(c) -> dict:
@@ -127,7 +127,7 @@ def main(argv=None) -> int:
             raise ConfigError("--n, --candidates and --steps must be at least 1, --points at least 16")
         run = resolve_run(args.run)
         parts = heldout_parts(run, args.n)
-        rec = Reconstructor(run, device="cpu", steps=args.steps, snap=True)
+        rec = Reconstructor(run, device="cpu", steps=args.steps, snap=True, fit=False)
     except ConfigError as e:
         print(f"measure_snap_reconstruct: error: {e}", file=sys.stderr)
         return 2

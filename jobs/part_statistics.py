@@ -3,7 +3,7 @@
     python jobs/part_statistics.py --generated random:300:0 --generated families:300:0 \
         --deepcad ../shared/data/cadprompt --json stats.json
 
---generated GENERATOR:N:SEED (repeatable) generates a batch (`cad.synth_generators.generate`,
+--generated GENERATOR:N:SEED (repeatable) generates a batch (`synth.generators.generate`,
 near-duplicates dropped); --deepcad DIR (repeatable) reads every DeepCAD cad_json file in
 a folder (a file that fails to read counts against the validity rate). Every part is
 compiled to count its faces. Each column is described in `cad.part_stats`.
@@ -17,7 +17,7 @@ from pathlib import Path
 from img2cadseq.cad.deepcad_json import read_deepcad_json
 from img2cadseq.cad.errors import CADError
 from img2cadseq.cad.part_stats import markdown_table, program_stats
-from img2cadseq.cad.synth_generators import GENERATORS, generate
+from img2cadseq.synth.generators import GENERATORS, generate
 
 
 def _generated(spec: str) -> tuple[str, dict]:

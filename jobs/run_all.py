@@ -103,7 +103,7 @@ def main(argv=None) -> int:
         print(f"\n== [{time.time() - t_start:5.0f} s] {name}", flush=True)
 
     stage("parts")
-    from img2cadseq.cad.synth_batch import write_synth_batch  # OCC: loaded only where it is needed
+    from img2cadseq.synth.batch import write_synth_batch  # OCC: loaded only where it is needed
     out = Path(args.out) / "parts"
     summary = write_synth_batch(args.n, args.seed, out)
     print(json.dumps({k: v for k, v in summary.items() if k != "failures"}, indent=1))

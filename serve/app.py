@@ -19,6 +19,7 @@ queue is full, 503 (Retry-After) when a stage is down or the request ran out of 
 # through Serve's class-based ingress
 
 import asyncio
+import dataclasses
 import importlib.metadata as md
 import json
 import logging
@@ -27,7 +28,6 @@ import shutil
 import time
 from pathlib import Path
 
-import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
@@ -37,19 +37,25 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from img2cadseq.cad.variables import EditError, Variable, checked_values
 from img2cadseq.config import InputError
-from img2cadseq.models.image2points import ImageToPointsConfig, fuse_clouds
-from img2cadseq.pipeline.candidates import ranking_key
-from img2cadseq.pipeline.inputs import normalize_points
-from img2cadseq.pipeline.outputs import units_note
+from img2cadseq.models.image2points import ImageToPointsConfig
+from img2cadseq.pipeline.candidates import Reconstruction, rank
+from img2cadseq.pipeline.chain import (PreparedCloud, SampleRequest, apply_fits, candidate_jobs, fit_jobs,
+                                       prepare_cloud, snap_settings)
+from img2cadseq.pipeline.options import ReconstructOptions
+from img2cadseq.pipeline.outputs import units_note, variable_unit
 from img2cadseq.ray_session import free_port
 from img2cadseq.runs.layout import RunLayout, portable_name, resolve_run
 from img2cadseq.runs.stages import describe
-from serve.deployments import CompileRank, ImageToPoints, Sampler
+from serve.deployments import CompileRank, PredictClouds, Sampler
 from serve.inputs import read_upload
 from serve.results import MEDIA_TYPES, ResultStore
 from serve.settings import ServeSettings, parse_settings, read_config
 
 STATIC = Path(__file__).with_name("static")
+RESULT_BASE = "model"   # a result's files are model.step, model.json, ... (`outputs.write_result`)
+# the answer's "files" keys -> the suffix `outputs.write_result` gives each file
+RESULT_URLS = {"step": "step", "json": "json", "cadquery": "py", "mesh": "stl", "glb": "glb", "points": "points.ply",
+               "preview": "preview.png", "variables": "variables.json", "report": "report.json"}
 OPTION_FIELDS = ("candidates", "seed", "steps", "size_mm", "snap", "fit")
 BOOLEANS = {"true": True, "1": True, "yes": True, "on": True, "false": False, "0": False, "no": False, "off": False}
 MAX_SEED = 2 ** 63 - 1
@@ -102,11 +108,6 @@ def _int_field(form, name: str, default: int, low: int, high: int) -> int:
     return value
 
 
-def _ranked(cands: list[dict]) -> list[dict]:
-    """The candidates' records in the pipeline's order (`candidates.ranking_key`)."""
-    return sorted(cands, key=lambda c: ranking_key(c["valid"], c["chamfer"], c["sample"]))
-
-
 def _bool_field(form, name: str, default: bool) -> bool:
     raw = form.get(name)
     if raw is None or raw == "":
@@ -131,12 +132,6 @@ def _size_field(form) -> float | None:
     if not 0 < value <= 1e6:
         raise BadRequest(f"size_mm: must be a positive length in mm (at most 1e6), got {raw[:40]}")
     return value
-
-
-def variable_unit(input_kind: str, size_mm: float | None) -> str:
-    """The unit of a served part's variables: mm when its scale is known (a point file or
-    scan is in mm; a photo only with size_mm), else mm at the assumed 1 unit = 100 mm."""
-    return "mm" if input_kind != "image" or size_mm else "mm (assumed scale)"
 
 
 def describe_served(settings: ServeSettings) -> dict:
@@ -205,7 +200,7 @@ class Ingress:
             raise BadRequest(f"unknown field {unknown[0]!r}; send the file as {file_field!r} and options among "
                              f"{', '.join(OPTION_FIELDS)}")
         lim = self.limits
-        return {"candidates": _int_field(form, "candidates", lim.default_candidates, 1, lim.max_candidates),
+        return {"candidates": _int_field(form, "candidates", self.settings.sampler.candidates, 1, lim.max_candidates),
                 "seed": _int_field(form, "seed", 0, 0, MAX_SEED),
                 "steps": _int_field(form, "steps", self.settings.sampler.steps, 1, lim.max_steps),
                 "size_mm": _size_field(form),
@@ -232,7 +227,23 @@ class Ingress:
             self._pruned_at = time.time()
             self.store.prune()
 
-    # --- one reconstruction --------------------------------------------------------------
+    # --- one reconstruction: the chain's steps (pipeline.chain), fanned out and gathered ---
+
+    def _request_options(self, opts: dict) -> ReconstructOptions:
+        """The served options with what the request may change."""
+        return dataclasses.replace(self.settings.sampler, candidates=opts["candidates"], steps=opts["steps"],
+                                   snap=opts["snap"], fit=opts["fit"])
+
+    async def _prepare(self, uploads: list, folder: Path) -> PreparedCloud:
+        """prepare_cloud: the views' clouds predicted by PredictClouds and fused, or the points normalised."""
+        if uploads[0].kind != "image":
+            return prepare_cloud(points=uploads[0].data)
+        i2p_cfg = await self.i2p_config()
+        if i2p_cfg is None:
+            raise BadRequest("this run has no image -> points model: send a point file", 422)
+        Image.fromarray(uploads[0].data).save(folder / "input.png")
+        predicted = await asyncio.gather(*(self._call(self.i2p.predict, u.data) for u in uploads))
+        return prepare_cloud(predicted=list(predicted), image2points_config=i2p_cfg)
 
     async def _reconstruct(self, files: list[tuple[str, bytes]], opts: dict) -> dict:
         """files: one (name, content), or several images: views of one part."""
@@ -247,100 +258,71 @@ class Ingress:
             raise BadRequest("several files are views of one part: send images only (one point file at most)")
         upload, name = uploads[0], files[0][0]
         rid, folder = self.store.new()
-        scale, translate = 1.0, np.zeros(3)
         clock, timings = time.perf_counter(), {}
 
-        def lap(name):
+        def lap(stage):
             nonlocal clock
             now = time.perf_counter()
-            timings[name] = round(now - clock, 3)
+            timings[stage] = round(now - clock, 3)
             clock = now
-        framing = None
+        options, seed, size_mm = self._request_options(opts), opts["seed"], opts["size_mm"]
+        prepared = await self._prepare(uploads, folder)
         if upload.kind == "image":
-            i2p_cfg = await self.i2p_config()
-            if i2p_cfg is None:
-                raise BadRequest("this run has no image -> points model: send a point file", 422)
-            Image.fromarray(upload.data).save(folder / "input.png")
-            predicted = await asyncio.gather(*(self._call(self.i2p.predict, u.data) for u in uploads))
-            cloud = fuse_clouds(i2p_cfg, [p["cloud"] for p in predicted])
-            framing = [p["framing"] for p in predicted]
             lap("image_to_points_s")
-        else:
-            normalised, scale, translate = normalize_points(upload.data)
-            cloud = normalised.astype(np.float32)
-        k, seed = opts["candidates"], opts["seed"]
-        sampled = await self._call(self.sampler.sample, {"cloud": cloud, "k": k, "seed": seed, "steps": opts["steps"]})
+        sampled = await self._call(self.sampler.sample, SampleRequest(prepared.cloud, options.candidates, seed,
+                                                                      options.steps))
         lap("sample_s")
-        snap = self._snap_settings(opts, upload.kind, scale)
-        jobs = [{"index": i, "tokens": sampled["tokens"][i], "program": sampled["programs"][i], "target": cloud,
-                 "seed": seed, "preview": str(folder / f"sample_{i:02d}.png"), "snap": snap} for i in range(k)]
-        cands = await asyncio.gather(*(self._call(self.compiler.evaluate, job) for job in jobs))
+        snap = snap_settings(options, prepared.mm_per_unit, size_mm)
+        previews = {i: str(folder / f"sample_{i:02d}.png") for i in range(options.candidates)}
+        jobs = candidate_jobs(sampled, prepared.cloud, seed, options, snap, [previews[i] for i in sorted(previews)])
+        ranked = rank(list(await asyncio.gather(*(self._call(self.compiler.compile, job) for job in jobs))))
         lap("compile_rank_s")
-        ranked = _ranked(cands)
-        if opts["fit"]:
-            ranked = await self._fit(ranked, sampled["programs"], jobs)
+        if options.fit:
+            fits = fit_jobs(ranked, options.fit_candidates, prepared.cloud, seed, options, snap, previews)
+            ranked = apply_fits(ranked, list(await asyncio.gather(*(self._call(self.compiler.fit, j) for j in fits))))
             lap("fit_s")
-        base = f"/v1/results/{rid}"
-        for rank, c in enumerate(ranked):
-            c["rank"] = rank
-            c["preview"] = f"{base}/sample_{c['sample']:02d}.png" if c["valid"] else None
-            c["glb"] = f"{base}/sample_{c['sample']:02d}.glb" if c["valid"] else None
-        result = {"id": rid, "filename": name, "input": upload.kind, "format": upload.format, "views": len(uploads),
-                  "options": opts, "units": units_note(upload.kind, opts["size_mm"]),
-                  "variable_unit": variable_unit(upload.kind, opts["size_mm"]),
-                  "candidates": [{key: c.get(key) for key in ("rank", "sample", "valid", "reason", "chamfer", "faces",
-                                                              "preview", "glb", "snap", "fit")
-                                  if key != "fit" or c.get(key)}
-                                 for c in ranked],
-                  "best": None, "files": {}}
-        if upload.kind == "image":
-            result["files"]["input"] = f"{base}/input.png"
-            result["framing"] = framing
-        if upload.scan is not None:
-            result["scan"] = upload.scan
-        best = ranked[0] if ranked and ranked[0]["valid"] else None
-        if best is not None:
-            sheet = [(str(folder / f"sample_{c['sample']:02d}.png") if c["valid"] else None,
-                      f"#{c['rank']} " + (f"CD {c['chamfer']:.3f}" if c["valid"] else "invalid")) for c in ranked]
-            exported = await self._call(self.compiler.export, {
-                "program": best.get("program") or sampled["programs"][best["sample"]], "folder": str(folder),
-                "input_kind": upload.kind,
-                "scale": scale, "translate": np.asarray(translate).tolist(), "size_mm": opts["size_mm"],
-                "unit": variable_unit(upload.kind, opts["size_mm"]), "sheet": sheet, "cloud": cloud})
-            if "error" in exported:
-                result["export_error"] = exported["error"]
-            else:
-                result["best"] = {"rank": 0, "sample": best["sample"], "chamfer": best["chamfer"],
-                                  "faces": best["faces"], "snapped": bool(best.get("snap") and best["snap"]["applied"]),
-                                  "fitted": bool(best.get("fit") and best["fit"]["applied"])}
-                result["files"].update({"step": f"{base}/model.step", "json": f"{base}/model.json",
-                                        "cadquery": f"{base}/model.py", "preview": f"{base}/preview.png",
-                                        "sheet": f"{base}/candidates.png", "mesh": f"{base}/model.stl",
-                                        "glb": f"{base}/model.glb", "points": f"{base}/points.ply"})
-                result["variables"] = exported["variables"]
-            lap("export_s")
+        rec = Reconstruction(ranked, prepared.cloud, sampled.refined, sampled.scores, prepared.kind, prepared.scale,
+                             prepared.translate, prepared.framing, {"scan": upload.scan} if upload.scan else {})
+        report = await self._call(self.compiler.write_result, rec, str(folder / RESULT_BASE), size_mm,
+                                  {c.sample: previews[c.sample] for c in ranked if c.valid})
+        lap("write_result_s")
+        result = self._result_body(rid, name, upload, len(uploads), opts, rec, report)
         result["timings"] = timings
         (folder / "result.json").write_text(json.dumps(result, indent=1))
         return result
 
-    async def _fit(self, ranked: list[dict], programs: list[dict], jobs: list[dict]) -> list[dict]:
-        """The best `fit_candidates` valid candidates fitted to the cloud in parallel
-        (`serve.work.fit`), then all ranked again."""
-        s = self.settings.sampler
-        todo = [c for c in ranked if c["valid"]][:s.fit_candidates]
-        fitted = await asyncio.gather(*(self._call(self.compiler.fit, {
-            **jobs[c["sample"]], "program": c.get("program") or programs[c["sample"]], "chamfer": c["chamfer"],
-            "budget_s": s.fit_budget_s}) for c in todo))
-        for c, f in zip(todo, fitted):
-            c["fit"] = f["fit"]
-            if f["fit"]["applied"]:
-                c.update(program=f["program"], chamfer=f["chamfer"], faces=f["faces"])
-        return _ranked(ranked)
+    def _result_body(self, rid: str, name: str, upload, views: int, opts: dict, rec: Reconstruction,
+                     report: dict) -> dict:
+        """The HTTP answer: the report's facts with the URLs of the files."""
+        base = f"/v1/results/{rid}"
+        result = {"id": rid, "filename": name, "input": upload.kind, "format": upload.format, "views": views,
+                  "options": opts, "units": units_note(upload.kind, opts["size_mm"]),
+                  "variable_unit": variable_unit(upload.kind, opts["size_mm"]), "best": None, "files": {}}
+        result["candidates"] = [
+            {"rank": c.rank, "sample": c.sample, "valid": c.valid, "reason": c.reason, "chamfer": c.chamfer,
+             "faces": c.faces, "snap": c.snap,
+             "preview": f"{base}/sample_{c.sample:02d}.png" if c.valid else None,
+             "glb": f"{base}/sample_{c.sample:02d}.glb" if c.valid else None, **({"fit": c.fit} if c.fit else {})}
+            for c in rec.candidates]
+        if upload.kind == "image":
+            result["files"]["input"] = f"{base}/input.png"
+            result["framing"] = rec.framing
+        if upload.scan is not None:
+            result["scan"] = upload.scan
+        if "error" in report:
+            result["export_error"] = report["error"]
+        elif report["best"] is not None:
+            best = report["best"]
+            result["best"] = {k: best[k] for k in ("rank", "sample", "chamfer", "faces", "snapped", "fitted")}
+            result["variables"] = best["variables"]
+            result["files"].update({key: f"{base}/{best['files'][ext]}" for key, ext in RESULT_URLS.items()})
+            result["files"]["sheet"] = f"{base}/{RESULT_BASE}.candidates.png"
+        return result
 
     # --- editing a result --------------------------------------------------------------------
 
     def _variables(self, rid: str) -> list[dict]:
-        path = self.store.path(rid, "variables.json")
+        path = self.store.path(rid, f"{RESULT_BASE}.variables.json")
         if path is None:
             raise BadRequest(f"no result {rid[:40]!r} with named dimensions (a reconstruction with a valid part)", 404)
         return json.loads(path.read_text())
@@ -356,23 +338,14 @@ class Ingress:
             shutil.rmtree(folder, ignore_errors=True)
             raise BadRequest(done["error"])
         base = f"/v1/results/{new}"
+        files = {key: f"{RESULT_BASE}.{ext}" for key, ext in RESULT_URLS.items()}
+        files["input"] = "input.png"
         result = {"id": new, "parent": rid, "filename": parent.get("filename"), "input": parent.get("input"),
                   "edited": values, "units": parent.get("units"), "variable_unit": unit,
                   "variables": done["variables"],
-                  "files": {"step": f"{base}/model.step", "json": f"{base}/model.json", "cadquery": f"{base}/model.py",
-                            "mesh": f"{base}/model.stl", "glb": f"{base}/model.glb", "preview": f"{base}/preview.png",
-                            **({"points": f"{base}/points.ply"} if "points.ply" in done["files"] else {}),
-                            **({"input": f"{base}/input.png"} if "input.png" in done["files"] else {})}}
+                  "files": {key: f"{base}/{name}" for key, name in files.items() if name in done["files"]}}
         (folder / "result.json").write_text(json.dumps(result, indent=1))
         return result
-
-    def _snap_settings(self, opts: dict, kind: str, scale: float) -> dict | None:
-        """The candidates' `candidates.SnapSettings` fields (None: no snapping): a point file's
-        scale is known (its units are mm), an image's only with size_mm."""
-        if not opts["snap"]:
-            return None
-        return {"tolerance": self.settings.sampler.snap_tolerance, "size_mm": opts["size_mm"],
-                "mm_per_unit": 1.0 / scale if kind == "points" else None}
 
     async def _timed(self, files: list[tuple[str, bytes]], opts: dict) -> dict:
         try:
@@ -505,14 +478,14 @@ def build_app(args: dict | None = None):
     settings.run = str(run)
     settings.results.dir = str(Path(settings.results.dir).resolve())
     d = settings.deployment
-    s, lim = settings.sampler, settings.limits
-    i2p = ImageToPoints.options(**d("ImageToPoints").options()).bind(
-        str(run), d("ImageToPoints").max_batch_size, d("ImageToPoints").batch_wait_timeout_s,
-        d("ImageToPoints").torch_threads)
+    s = settings.sampler
+    i2p = PredictClouds.options(**d("PredictClouds").options()).bind(
+        str(run), d("PredictClouds").max_batch_size, d("PredictClouds").batch_wait_timeout_s,
+        d("PredictClouds").torch_threads)
     sampler = Sampler.options(**d("Sampler").options()).bind(
-        str(run), s.steps, s.truncation, s.guidance, d("Sampler").max_batch_size, d("Sampler").batch_wait_timeout_s,
+        str(run), s.to_dict(), d("Sampler").max_batch_size, d("Sampler").batch_wait_timeout_s,
         d("Sampler").torch_threads)
-    compiler = CompileRank.options(**d("CompileRank").options()).bind(lim.compile_timeout_s, s.rank_points)
+    compiler = CompileRank.options(**d("CompileRank").options()).bind(s.compile_timeout_s)
     return Ingress.options(**d("Ingress").options()).bind(i2p, sampler, compiler, settings)
 
 

@@ -16,7 +16,8 @@ applications:
     args:
       run: ""              # the trained run folder served (relative to where `serve run` starts);
                            # "": the model shipped in img2cadseq/pretrained/cpu
-      sampler:
+      sampler:              # the chain's options (img2cadseq/pipeline/options.py, as `reconstruct`'s); left out: its default
+        candidates: 4       # a request's default (its `candidates` field, up to limits.max_candidates)
         steps: 10           # reverse diffusion steps: the fewest within 5% of 100 steps' mean Chamfer (bench_serve.py)
         truncation: 0.8
         guidance: 1.0
@@ -26,6 +27,7 @@ applications:
         fit: true           # fit the best candidates' dimensions to the cloud (kept if valid and closer); a request's fit=false wins
         fit_candidates: 2
         fit_budget_s: 5.0   # per fitted candidate: a limit for the slow case (a fit within it is deterministic)
+        compile_timeout_s: 20   # per candidate part; a hung compile is killed
       limits:
         max_upload_bytes: 20000000      # per file
         max_body_bytes: 100000000       # per request (a batch of files)
@@ -33,10 +35,8 @@ applications:
         max_triangles: 2000000          # a scan (mesh) over this is refused from its header
         max_batch_files: 64
         max_candidates: 16
-        default_candidates: 4
         max_steps: 100
         request_timeout_s: 120
-        compile_timeout_s: 20           # per candidate part; a hung compile is killed
         max_inflight: 32                # requests (batch items) in progress; then 429 + Retry-After
       results:
         dir: serve_results              # one folder per request id
@@ -47,7 +47,7 @@ applications:
           num_cpus: 0.1
           num_replicas: 1
           max_ongoing_requests: 256
-        ImageToPoints:
+        PredictClouds:
           num_cpus: 0.2
           num_replicas: 1
           max_batch_size: 16

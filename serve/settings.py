@@ -1,5 +1,7 @@
 """The serving application's settings: the `args` block of serve/config.yaml, checked
-key by key (an unknown key, a wrong type or a bad value is one line naming the key)."""
+key by key (an unknown key, a wrong type or a bad value is one line naming the key). The
+chain's options (`args.sampler`) are `ReconstructOptions`, the command line's, with its
+defaults; a request may change candidates, steps, snap and fit within `limits`."""
 from __future__ import annotations
 
 import dataclasses
@@ -8,27 +10,12 @@ from pathlib import Path
 
 import yaml
 
-from img2cadseq.cad.fit import FitSettings
-from img2cadseq.cad.snap import DEFAULT_TOLERANCE as SNAP_TOLERANCE
 from img2cadseq.config import ConfigError
 from img2cadseq.geometry.scan import DEFAULT_MAX_TRIANGLES
+from img2cadseq.pipeline.options import ReconstructOptions
 
 CONFIG_FILE = Path(__file__).with_name("config.yaml")
-DEPLOYMENTS = ("Ingress", "ImageToPoints", "Sampler", "CompileRank")
-FIT_BUDGET_S = FitSettings.time_budget_s
-
-
-@dataclass
-class SamplerSettings:
-    steps: int = 10
-    truncation: float = 0.8
-    guidance: float = 1.0
-    rank_points: int = 2048
-    snap: bool = True              # snap each candidate (candidates.snap_candidate); a request may say snap=false
-    snap_tolerance: float = SNAP_TOLERANCE  # times the part's bounding-box diagonal (cad.snap)
-    fit: bool = True               # fit the best candidates to the cloud (candidates.fit_candidate); a request may say fit=false
-    fit_candidates: int = 2        # how many of the best valid candidates are fitted
-    fit_budget_s: float = FIT_BUDGET_S   # per candidate; the fit's round in progress finishes
+DEPLOYMENTS = ("Ingress", "PredictClouds", "Sampler", "CompileRank")
 
 
 @dataclass
@@ -39,10 +26,8 @@ class Limits:
     max_triangles: int = DEFAULT_MAX_TRIANGLES   # a larger scan is refused from its header
     max_batch_files: int = 64
     max_candidates: int = 16
-    default_candidates: int = 4
     max_steps: int = 100
     request_timeout_s: float = 120.0
-    compile_timeout_s: float = 20.0
     max_inflight: int = 32
 
 
@@ -83,7 +68,7 @@ class DeploymentSettings:
 @dataclass
 class ServeSettings:
     run: str = ""                  # "": the model shipped with the package (runs.SHIPPED_RUN)
-    sampler: SamplerSettings = field(default_factory=SamplerSettings)
+    sampler: ReconstructOptions = field(default_factory=ReconstructOptions)
     limits: Limits = field(default_factory=Limits)
     results: ResultSettings = field(default_factory=ResultSettings)
     deployments: dict = field(default_factory=dict)   # name -> DeploymentSettings
@@ -134,7 +119,7 @@ def parse_settings(args: dict | None) -> ServeSettings:
             raise ConfigError(f"args.{key}: unknown key; known: {', '.join(sorted(known))}")
     settings = ServeSettings(
         run=_check(args.get("run", ""), "", "args.run"),
-        sampler=_build(SamplerSettings, args.get("sampler", {}), "args.sampler"),
+        sampler=_options(args.get("sampler", {})),
         limits=_build(Limits, args.get("limits", {}), "args.limits"),
         results=_build(ResultSettings, args.get("results", {}), "args.results"))
     deployments = args.get("deployments", {}) or {}
@@ -149,22 +134,23 @@ def parse_settings(args: dict | None) -> ServeSettings:
         settings.deployments[name] = _build(DeploymentSettings, values, f"args.deployments.{name}")
     lim = settings.limits
     for key in ("max_upload_bytes", "max_body_bytes", "max_pixels", "max_triangles", "max_batch_files",
-                "max_candidates", "default_candidates", "max_steps", "max_inflight"):
+                "max_candidates", "max_steps", "max_inflight"):
         if getattr(lim, key) < 1:
             raise ConfigError(f"args.limits.{key}: must be at least 1")
-    if not 1 <= lim.default_candidates <= lim.max_candidates:
-        raise ConfigError("args.limits.default_candidates: must be between 1 and max_candidates")
-    if not 1 <= settings.sampler.steps <= lim.max_steps:
-        raise ConfigError("args.sampler.steps: must be between 1 and limits.max_steps")
-    if not 0 < settings.sampler.truncation <= 1:
-        raise ConfigError("args.sampler.truncation: must be in (0, 1]")
-    if not settings.sampler.snap_tolerance > 0:
-        raise ConfigError("args.sampler.snap_tolerance: must be positive")
-    if not 1 <= settings.sampler.fit_candidates <= lim.max_candidates:
-        raise ConfigError("args.sampler.fit_candidates: must be between 1 and limits.max_candidates")
-    if not settings.sampler.fit_budget_s > 0:
-        raise ConfigError("args.sampler.fit_budget_s: must be positive")
+    o = settings.sampler
+    if not 1 <= o.candidates <= lim.max_candidates:
+        raise ConfigError("args.sampler: candidates must be between 1 and limits.max_candidates")
+    if not 1 <= o.steps <= lim.max_steps:
+        raise ConfigError("args.sampler: steps must be between 1 and limits.max_steps")
+    if not 1 <= o.fit_candidates <= lim.max_candidates:
+        raise ConfigError("args.sampler: fit_candidates must be between 1 and limits.max_candidates")
     return settings
+
+
+def _options(values) -> ReconstructOptions:
+    if not isinstance(values, dict):
+        raise ConfigError(f"args.sampler: expected a mapping, got {type(values).__name__}")
+    return ReconstructOptions.build(values, "args.sampler")
 
 
 def read_config(path: str | Path | None = None) -> tuple[dict, dict]:

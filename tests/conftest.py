@@ -100,10 +100,11 @@ def seed0_parts():
     the CADError compiling it raised: compiled once a session for the tests that need the
     same parts compiled (test_synth's validity rate and sample, test_roundtrip_synth's
     originals). -> [(program, SolidInfo | CADError)]."""
-    from img2cadseq.cad import kernel, synth
+    from img2cadseq.cad import kernel
     from img2cadseq.cad.errors import CADError
+    from img2cadseq.synth import families
     parts = []
-    for program in synth.generate(1000, seed=0):
+    for program in families.generate(1000, seed=0):
         try:
             parts.append((program, kernel.solid_info(kernel.compile_program(program))))
         except CADError as e:

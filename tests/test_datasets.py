@@ -11,7 +11,9 @@ from img2cadseq.cad.deepcad_json import program_from_deepcad
 from img2cadseq.cad.kernel import compile_program, solid_info
 from img2cadseq.config import PrepareConfig, RecordConfig
 from img2cadseq.data.datasets import ImagePointDataset, PointDataset, ProgramDataset, collate_programs
-from img2cadseq.data.prepare import build_shard, make_plan, write_manifest
+from img2cadseq.data.manifest import write_manifest
+from img2cadseq.data.plan import make_plan
+from img2cadseq.data.shard_work import build_shard
 from img2cadseq.encoding.hierarchy import ProgramFeatures, decode_program, encode_program
 from img2cadseq.geometry.render import MeshRenderer
 

@@ -7,6 +7,7 @@ import pytest
 import shapes
 
 from img2cadseq.cad.deepcad_json import program_to_deepcad
+from img2cadseq.cad.errors import OpenLoopError
 from img2cadseq.eval import metrics as M
 from img2cadseq.eval import tasks
 from img2cadseq.eval.evaluate import _summarise_pairs
@@ -37,10 +38,13 @@ def test_a_box_against_a_cylinder_is_far_and_mislabelled():
 
 def test_a_failed_prediction_is_recorded_with_its_reason_not_raised():
     truth = json.dumps(program_to_deepcad(shapes.box()))
-    assert tasks.pair_metrics(None, truth, 500, 0) == {"error": "no prediction"}
-    assert tasks.pair_metrics(ValueError("loop not closed"), truth, 500, 0)["error"] == "ValueError: loop not closed"
+    assert tasks.pair_metrics(None, truth, 500, 0) == {"error": "no prediction: the method gave no program"}
+    assert tasks.pair_metrics(OpenLoopError("loop 1 is open"), truth, 500, 0)["error"] == "open loop: loop 1 is open"
+    # a Python error's own text goes to the log, the row says what kind of failure it was
+    assert tasks.pair_metrics(ValueError("could not convert"), truth, 500, 0)["error"] == \
+        "invalid geometry: the geometry cannot be measured or built"
     r = tasks.pair_metrics(shapes.box(), "{not json", 500, 0)
-    assert r["error"].startswith("ground truth: ")
+    assert r["error"].startswith("unreadable program: the ground truth: "), r["error"]
 
 
 def test_shape_clouds_are_in_the_unconditional_frame_and_keyed_by_geometry():
@@ -51,14 +55,15 @@ def test_shape_clouds_are_in_the_unconditional_frame_and_keyed_by_geometry():
     assert np.abs(a["cloud"]).max() == pytest.approx(1.0, abs=1e-6)
     assert np.allclose(a["cloud"].mean(0), 0, atol=1e-6)
     assert a["key"] == b["key"] != c["key"]  # the same solid, however it came
-    bad = tasks.shape_cloud(ValueError("no curve"), 2000, 0)
-    assert bad == {"valid": False, "error": "ValueError: no curve", "key": None, "cloud": None}
+    bad = tasks.shape_cloud(OpenLoopError("no curve"), 2000, 0)
+    assert bad == {"valid": False, "error": "open loop: no curve", "key": None, "cloud": None}
 
 
 def test_pair_summary_averages_scored_pairs_and_counts_failures():
     rows = [{"metrics": {k: v for k in ("cd", "cd_squared", "hf", "seg_acc", "acc_err", "comp_err", "precision",
                                         "recall")}} for v in (0.1, 0.3)]
-    rows += [{"error": "no valid candidate (3 CADError)"}, {"error": "no prediction"}]
+    rows += [{"error": "no valid candidate (3 self-intersecting profile)"},
+             {"error": "no prediction: the method gave no program"}]
     s = _summarise_pairs(rows, n_models=4)
     assert s["cd"] == pytest.approx(0.2) and s["median"]["seg_acc"] == pytest.approx(0.2)
     assert (s["models"], s["scored"], s["failed"]) == (4, 2, 2)

@@ -10,7 +10,8 @@ from img2cadseq.cad import kernel
 from img2cadseq.cad.fit import FitSettings, SharedLengths, angle_pairs, fit_program, turn_frames
 from img2cadseq.cad.normalize import normalize
 from img2cadseq.cad.program import CADProgram, Circle
-from img2cadseq.cad.snap import perturb_consistently, relations
+from img2cadseq.cad.snap import relations
+from img2cadseq.cad.snap_measure import perturb_consistently
 from img2cadseq.geometry.distance import chamfer_distance
 from img2cadseq.pipeline.candidates import Candidate, SnapSettings, fit_candidate
 

@@ -14,7 +14,6 @@ from img2cadseq.cad import kernel
 from img2cadseq.cad.deepcad_json import read_deepcad_json
 from img2cadseq.cad.normalize import normalize
 from img2cadseq.cad.program import Arc, CADProgram, Circle, Line, Loop
-from img2cadseq.cad.synth import generate_part
 from img2cadseq.config import ConfigError, PrepareConfig, RecordConfig
 from img2cadseq.data.datasets import load_program_features
 from img2cadseq.models.level_sequences import LevelDataset, fit_codec, level_sequences
@@ -25,6 +24,7 @@ from img2cadseq.encoding.tokens import LENIENT, features_to_program
 from img2cadseq.models.tokenizer import HierarchicalTokenizer
 from img2cadseq.models.levels import LEVELS, FeatureCodec, level_spec
 from img2cadseq.models.vqvae import LevelVQVAE, VQVAEConfig
+from img2cadseq.synth.families import generate_part
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -259,7 +259,9 @@ def test_tokenizer_refuses_levels_on_different_encodings():
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory) -> Path:
     """12 generated parts prepared in-process (the per-shard function, no Ray), no renders."""
-    from img2cadseq.data.prepare import build_shard, make_plan, write_manifest
+    from img2cadseq.data.manifest import write_manifest
+    from img2cadseq.data.plan import make_plan
+    from img2cadseq.data.shard_work import build_shard
     out = tmp_path_factory.mktemp("flat_data")
     cfg = PrepareConfig(source="synth", synth_n=12, shard_size=6, output=str(out),
                         record=RecordConfig(n_points=64, render=False))

@@ -2,7 +2,7 @@
 decoder features and input files (images, point files, meshes) raise only the project's
 typed errors, and never hang.
 
-The strategies live in img2cadseq/eval/fuzzing.py, shared with jobs/fuzz_inputs.py (which
+The strategies live in img2cadseq/testing/fuzzing.py, shared with jobs/fuzz_inputs.py (which
 runs thousands of cases and counts them); here a few hundred, derandomized so that CI
 draws the same cases every run. Cases that run OpenCascade go through an IsolatedWorker
 whose timeout is the per-case limit; the others run here under hypothesis' deadline.
@@ -19,8 +19,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from conftest import REPO, deepcad_files, needs_deepcad, script_in_process
-from img2cadseq.eval import fuzzing
 from img2cadseq.isolated import IsolatedWorker
+from img2cadseq.testing import fuzzing
 
 pytestmark = pytest.mark.slow
 
@@ -32,7 +32,7 @@ IN_WORKER = settings(HERE, deadline=None)  # the worker's timeout is the per-cas
 
 @pytest.fixture(scope="module")
 def worker():
-    w = IsolatedWorker(preload=("img2cadseq.eval.fuzzing", "img2cadseq.cad.kernel"))
+    w = IsolatedWorker(preload=("img2cadseq.testing.fuzzing", "img2cadseq.cad.kernel"))
     w.warm_up()
     yield w
     w.close()
@@ -166,3 +166,20 @@ def test_fuzz_job_refuses_bad_options_with_one_line(args, capsys):
     else:
         r = script_in_process(REPO / "jobs" / "fuzz_inputs.py", args, capsys)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_fuzzing_imports_without_hypothesis():
+    """hypothesis is a dev dependency: the fuzzing module (what an IsolatedWorker preloads)
+    imports it only where a strategy is built."""
+    code = ("import sys; import img2cadseq.testing.fuzzing; "
+            "assert 'hypothesis' not in sys.modules, sorted(m for m in sys.modules if m.startswith('hypothesis'))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+
+
+def test_fuzz_job_without_hypothesis_helps_and_says_what_is_missing(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "hypothesis", None)  # an import of it raises ImportError
+    r = script_in_process(REPO / "jobs" / "fuzz_inputs.py", ["--help"], capsys)
+    assert r.returncode == 0 and "--cases" in r.stdout, r.stderr
+    r = script_in_process(REPO / "jobs" / "fuzz_inputs.py", ["--cases", "2", "--targets", "features"], capsys)
+    assert r.returncode == 2 and "hypothesis is not installed" in r.stderr, r.stderr

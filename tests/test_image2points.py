@@ -7,7 +7,7 @@ import torch.nn.functional as F
 from img2cadseq.models.image2points import (ImageToPoints, ImageToPointsConfig, LoRAConfig, add_lora,
                                             has_lora, load_base_for_finetune, load_checkpoint, lora_state_dict,
                                             merge_lora, point_loss, save_checkpoint, trainable_parameter_names)
-from img2cadseq.models.point_ops import chamfer_distance
+from img2cadseq.models.point_ops import batched_chamfer_distance
 
 # the global (point-query) decoder; tests/test_dense_image2points.py covers the dense one
 TINY = dict(image_size=32, patch_size=8, width=32, depth=2, heads=2, n_points=64, n_queries=16, decoder_depth=2,
@@ -105,7 +105,7 @@ def test_config_validation():
 
 def test_point_loss_is_batch_mean_chamfer():
     a, b = target_cloud(seed=5), target_cloud(M=40, seed=6)
-    torch.testing.assert_close(point_loss(a, b), chamfer_distance(a, b).mean())
+    torch.testing.assert_close(point_loss(a, b), batched_chamfer_distance(a, b).mean())
     assert point_loss(a, a).item() < 1e-6  # cdist's matmul path is not exactly 0
 
 

@@ -13,9 +13,9 @@ from img2cadseq.cad.cq_script import program_to_cadquery_script
 from img2cadseq.cad.deepcad_json import read_deepcad_json
 from img2cadseq.cad.program import Arc, Circle, Line
 from img2cadseq.cad.script_import import ScriptImportError, program_from_cadquery_script
-from img2cadseq.cad.synth import generate_part
 from img2cadseq.cli import main as cli_main
 from img2cadseq.encoding.hierarchy import encode_program
+from img2cadseq.synth.families import generate_part
 
 TOL = 1e-9
 

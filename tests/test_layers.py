@@ -124,13 +124,45 @@ def test_no_circle(graph):
     assert found is None, "import circle: " + " -> ".join(found)
 
 
-def test_inference_never_imports_training(graph):
+INFERENCE = ("img2cadseq.pipeline", "img2cadseq.runs", "img2cadseq.models", "serve")
+
+
+def named_modules(path: Path) -> set[str]:
+    """The project modules a file names in a string: a preload list's "img2cadseq.x.y", an
+    isolated call's "img2cadseq.x.y:function" (what an import graph does not see)."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str):
+            m = re.fullmatch(r"((?:img2cadseq|serve)(?:\.\w+)+)(?::\w+)?", node.value)
+            if m:
+                out.add(m.group(1))
+    return out
+
+
+def test_inference_never_imports_training_or_evaluation(graph):
     """The product (the pipeline, the server, the run loaders) loads trained stages through
-    `runs`, never through `train/`: training code stays out of a serving process."""
-    inference = ("img2cadseq.pipeline", "img2cadseq.runs", "img2cadseq.models", "serve")
-    wrong = [f"{m} imports {t}" for m, ts in sorted(graph.items()) for t in sorted(ts)
-             if m.startswith(inference) and t.startswith("img2cadseq.train")]
+    `runs`, never through `train/`, and ranks with `geometry`, never `eval/`: training and
+    evaluation code stay out of a serving process, its isolated children included (a
+    module named in a string, as a preload list does, counts as imported)."""
+    named = {m: named_modules(p) for m, p in modules().items()}
+    wrong = [f"{m} imports {t}" for m in sorted(graph) for t in sorted(graph[m] | named[m])
+             if m.startswith(INFERENCE) and t.startswith(("img2cadseq.train", "img2cadseq.eval"))]
     assert not wrong, "\n".join(wrong)
+
+
+def test_the_chain_passes_through_the_same_steps_from_the_ingress_and_from_reconstruct(graph):
+    """One chain: the reconstructor and the server's deployments import the step functions
+    of `pipeline.chain` and none of the per-candidate work beneath them (`candidates`'
+    evaluate/fit), so neither can chain the steps its own way."""
+    text = {m: modules()[m].read_text() for m in ("img2cadseq.pipeline.reconstructor", "serve.deployments",
+                                                  "serve.app")}
+    for step in ("compile_isolated", "sample"):
+        assert f"{step}(" in text["img2cadseq.pipeline.reconstructor"] and step in text["serve.deployments"], step
+    for step in ("prepare_cloud", "candidate_jobs", "fit_jobs", "apply_fits", "rank("):
+        assert step in text["serve.app"], step
+    for m in text:
+        assert "evaluate_candidate" not in text[m] and "fit_candidate(" not in text[m], m
+        assert "img2cadseq.pipeline.chain" in graph[m], m
 
 
 def test_only_orchestration_imports_training(graph):
@@ -158,4 +190,5 @@ def test_the_checks_catch_what_they_are_for():
     assert wrong_imports({"img2cadseq.eval.a": {"img2cadseq.eval.b", "img2cadseq.cad.kernel",
                                                 "img2cadseq.config"}}, fl) == []
     assert circle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert named_modules(REPO / "img2cadseq" / "isolated.py") >= {"img2cadseq.pipeline.chain"}
     assert circle({"a": {"b"}, "b": {"c"}, "c": set()}) is None

@@ -25,7 +25,7 @@ def plane_grid(n=30, h=0.05):
 def cylinder():
     """shapes.cylinder() normalised: radius 0.6, height 1.5, three faces (side, two caps)."""
     shape = kernel.compile_program(shapes.cylinder())
-    return shape, M.surface_points(shape, 2000, seed=1), M.surface_points(shape, 2000, seed=2)
+    return shape, M.labelled_surface_points(shape, 2000, seed=1), M.labelled_surface_points(shape, 2000, seed=2)
 
 
 @pytest.fixture(scope="module")
@@ -69,8 +69,8 @@ def test_unit_cube_against_a_copy_shifted_by_a_tenth(unit_cube):
     sq_one = (d ** 2 + (d ** 2 - 8 * d ** 3 / 3 + 2 * d ** 4) + 4 * d ** 3 / 3) / 6
     un_one = (d + (1 - (1 - 2 * d) ** 3) / 6 + 2 * d ** 2) / 6
     assert sq_one == pytest.approx(0.0031444, abs=1e-7) and un_one == pytest.approx(0.0335556, abs=1e-7)
-    sparse = M.surface_points(unit_cube, 8000, seed=1, normalize=False).points
-    dense = M.surface_points(unit_cube, 200_000, seed=2, normalize=False).points
+    sparse = M.labelled_surface_points(unit_cube, 8000, seed=1, normalize=False).points
+    dense = M.labelled_surface_points(unit_cube, 200_000, seed=2, normalize=False).points
     assert np.allclose(sparse.min(0), 0, atol=1e-9) and np.allclose(sparse.max(0), 1, atol=1e-9)
     shift = np.array([d, 0.0, 0.0])
     cd_sq = M.one_way_distance(sparse, dense + shift, squared=True) + M.one_way_distance(sparse + shift, dense,
@@ -130,8 +130,8 @@ def test_wrong_labels_give_no_matches(cylinder):
 
 def test_face_level_precision_and_recall_count_faces():
     box = kernel.compile_program(shapes.box())
-    pred = M.surface_points(box, 3000, seed=3)
-    gt = M.surface_points(box, 3000, seed=4)
+    pred = M.labelled_surface_points(box, 3000, seed=3)
+    gt = M.labelled_surface_points(box, 3000, seed=4)
     assert len(np.unique(pred.faces)) == 6
     keep = gt.faces != 0  # the ground truth without one face
     args = (pred.points, pred.labels, gt.points[keep], gt.labels[keep], 0.1, pred.faces, gt.faces[keep])
@@ -273,8 +273,8 @@ def test_geometry_keys():
     # normalised: the same box at twice the size has the same key
     assert M.geometry_key(kernel.compile_program(shapes.box(0.08, 0.06, 0.02))) == M.geometry_key(box)
     assert M.geometry_key(kernel.compile_program(shapes.cylinder())) != M.geometry_key(box)
-    pts = M.surface_points(box, 500, seed=0).points
-    assert M.geometry_key(pts) == M.geometry_key(M.surface_points(box, 500, seed=0).points)
+    pts = M.labelled_surface_points(box, 500, seed=0).points
+    assert M.geometry_key(pts) == M.geometry_key(M.labelled_surface_points(box, 500, seed=0).points)
     assert M.novelty([M.geometry_key(box)], [M.geometry_key(box)]) == 0.0
 
 

@@ -15,9 +15,10 @@ import requests
 import trimesh
 from PIL import Image
 
-from img2cadseq.cad import kernel, synth
+from img2cadseq.cad import kernel
 from img2cadseq.pipeline.compile_check import render_shape
 from img2cadseq.ray_session import free_port
+from img2cadseq.synth import families
 
 pytestmark = pytest.mark.slow
 
@@ -84,7 +85,7 @@ def page(browser, page_url):
 
 def _part(family: str, seed: int):
     """A generated part the shipped model never saw (it trained on the batch of seed 0)."""
-    return synth.generate_program(family, np.random.default_rng(10_000 + seed), f"{family}_{seed}")
+    return families.generate_program(family, np.random.default_rng(10_000 + seed), f"{family}_{seed}")
 
 
 def _render_png(program, path: Path) -> None:

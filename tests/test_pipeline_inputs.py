@@ -120,8 +120,7 @@ def test_condition_lookup_orders_rows_by_id_and_flags_missing_ones(tmp_path):
 def _reconstruction(kind="image", scale=1.0, translate=(0.0, 0.0, 0.0)):
     """A Reconstruction whose best candidate is a box of 0.04 x 0.03 x 0.01 (normalised frame)."""
     from img2cadseq.cad import kernel
-    from img2cadseq.pipeline.candidates import Candidate
-    from img2cadseq.pipeline.reconstructor import Reconstruction
+    from img2cadseq.pipeline.candidates import Candidate, Reconstruction
     from shapes import box
     program = box()
     shape, info = kernel.compile_valid(program)
@@ -136,12 +135,15 @@ def _box_mm(step):
 
 
 def test_every_output_keeps_the_whole_stem_given(tmp_path):
-    from img2cadseq.pipeline.outputs import write_reconstruction
-    report = write_reconstruction(_reconstruction(), tmp_path / "part.v2.step", all_candidates=True)
-    for name in ("part.v2.step", "part.v2.json", "part.v2.py", "part.v2.report.json",
-                 "part.v2_candidates/candidate_00.step"):
+    from img2cadseq.pipeline.outputs import RESULT_FILES, write_result
+    report = write_result(_reconstruction(), tmp_path / "part.v2", all_candidates=True)
+    for name in [f"part.v2.{ext}" for ext in RESULT_FILES] + ["part.v2_candidates/candidate_00.step"]:
         assert (tmp_path / name).is_file(), name
-    assert not (tmp_path / "part.step").exists() and report["best"]["step"] == str(tmp_path / "part.v2.step")
+    assert not (tmp_path / "part.step").exists() and report["best"]["files"]["step"] == "part.v2.step"
+    # the report names its files relative to its folder: never this machine's path
+    assert str(tmp_path) not in (tmp_path / "part.v2.report.json").read_text()
+    assert report["candidates"][0]["files"]["step"] == "part.v2_candidates/candidate_00.step"
+    assert report["best"]["variables"] and report["variable_unit"] == "mm (assumed scale)"
     # an image has no scale: 1 unit = 100 mm
     np.testing.assert_allclose(_box_mm(tmp_path / "part.v2.step"), [1.0, 3.0, 4.0], rtol=1e-6)
 
@@ -156,11 +158,11 @@ def test_the_cloud_is_written_in_the_steps_frame_and_units(tmp_path, kind, scale
     import trimesh
 
     from img2cadseq.cad import kernel
-    from img2cadseq.pipeline.outputs import write_reconstruction
+    from img2cadseq.pipeline.outputs import write_result
     rec = _reconstruction(kind, scale, translate)
     rec.coarse_points = np.array(kernel.bounding_box(rec.best.shape)).reshape(2, 3)
-    report = write_reconstruction(rec, tmp_path / "p.step", size_mm=size_mm)
-    assert report["best"]["points"] == str(tmp_path / "p.points.ply")
+    report = write_result(rec, tmp_path / "p", size_mm=size_mm)
+    assert report["best"]["files"]["points.ply"] == "p.points.ply"
     cloud = np.asarray(trimesh.load(tmp_path / "p.points.ply").vertices)
     step_box = np.array(kernel.bounding_box(kernel.read_step(tmp_path / "p.step"))).reshape(2, 3)
     np.testing.assert_allclose(cloud, step_box, atol=1e-6 * np.abs(step_box).max())
@@ -169,12 +171,12 @@ def test_the_cloud_is_written_in_the_steps_frame_and_units(tmp_path, kind, scale
 def test_size_mm_fixes_the_scale_of_every_file(tmp_path):
     import subprocess
     import sys
-    from img2cadseq.pipeline.outputs import write_reconstruction
-    report = write_reconstruction(_reconstruction(), tmp_path / "p.step", size_mm=80.0)
+    from img2cadseq.pipeline.outputs import write_result
+    report = write_result(_reconstruction(), tmp_path / "p", size_mm=80.0)
     assert report["units"].startswith("mm") and "80" in report["units"]
     np.testing.assert_allclose(_box_mm(tmp_path / "p.step"), [20.0, 60.0, 80.0], rtol=1e-6)
     # a point file's frame (scale 2, so its units are half the normalised ones), then 50 mm
-    write_reconstruction(_reconstruction("points", 2.0, (0.1, 0, 0)), tmp_path / "q.step", size_mm=50.0)
+    write_result(_reconstruction("points", 2.0, (0.1, 0, 0)), tmp_path / "q", size_mm=50.0)
     np.testing.assert_allclose(_box_mm(tmp_path / "q.step"), [12.5, 37.5, 50.0], rtol=1e-6)
     r = subprocess.run([sys.executable, "-c", "import runpy; b = runpy.run_path('p.py')['result'].val().BoundingBox();"
                         "print(b.xlen, b.ylen, b.zlen)"], capture_output=True, text=True, cwd=tmp_path, timeout=120)
@@ -207,20 +209,26 @@ def _noisy_part(index: int):
     """A generated part with every length moved by up to 0.2 % (equal values alike), and a
     target cloud on its own surface."""
     from img2cadseq.cad import kernel
-    from img2cadseq.cad.snap import perturb_consistently
-    from img2cadseq.cad.synth import generate_part
-    from img2cadseq.pipeline.candidates import surface_points
+    from img2cadseq.cad.snap_measure import perturb_consistently
+    from img2cadseq.synth.families import generate_part
+    from img2cadseq.pipeline.candidates import ranking_points
     noisy = perturb_consistently(generate_part(index), lambda v, rng: v * (1 + rng.uniform(-2e-3, 2e-3)), seed=index)
-    return noisy, surface_points(kernel.compile_valid(noisy)[0], 1024, np.random.default_rng(1)).astype(np.float32)
+    return noisy, ranking_points(kernel.compile_valid(noisy)[0], 1024, np.random.default_rng(1)).astype(np.float32)
 
 
 def test_a_snapped_candidate_is_kept_valid_with_its_summary():
-    from img2cadseq.pipeline.candidates import _evaluate_in_child, evaluate_candidate
+    from img2cadseq.isolated import process_worker
+    from img2cadseq.pipeline.candidates import evaluate_candidate
+    from img2cadseq.pipeline.chain import CandidateJob, compile_isolated
     noisy, target = _noisy_part(17)
     plain = evaluate_candidate(0, [], noisy, target, 0, 512)
-    # in mm (the part's units are metres): an extent of 0.998 mm goes to 1 mm, a slanted pair becomes perpendicular
-    valid, reason, chamfer, faces, program, snap = _evaluate_in_child(0, noisy, target, 0, 512,
-                                                                      SnapSettings(mm_per_unit=1000.0))
+    # in mm (the part's units are metres): an extent of 0.998 mm goes to 1 mm, a slanted pair becomes perpendicular;
+    # in the isolated child, as the chain compiles every candidate
+    job = CandidateJob(0, [], noisy, "", target, 0, 512, SnapSettings(mm_per_unit=1000.0))
+    cand = compile_isolated(process_worker(), job, 120.0)
+    valid, reason, chamfer, faces, program, snap = (cand.valid, cand.reason, cand.chamfer, cand.faces, cand.program,
+                                                    cand.snap)
+    assert cand.shape is None  # an OCC shape does not cross processes
     assert valid and reason == "" and faces > 0 and program != noisy and plain.snap is None
     assert snap["applied"] and snap["reverted"] is None and snap["snaps"] == len(snap["relations"]) >= 2
     assert {r["relation"] for r in snap["relations"]} >= {"parallel/perpendicular", "round extent"}

@@ -10,13 +10,13 @@ import pytest
 from conftest import ABC, DEEPCAD, EMPTY_PROFILE_FILES, REPO, deepcad_files, main_in_process, needs_abc, needs_deepcad
 
 from img2cadseq.cad import kernel
-from img2cadseq.cad.synth_batch import write_synth_batch
 from img2cadseq.cli import main as cli_main
 from img2cadseq.config import PrepareConfig, RecordConfig
 from img2cadseq.data.curate import scaled_targets, tier_names, tier_of
 from img2cadseq.data.prepare import prepare
 from img2cadseq.data.shards import ShardFile
 from img2cadseq.data.splits import hashed_split, load_official_split
+from img2cadseq.synth.batch import write_synth_batch
 
 SMALL = RecordConfig(n_points=512, n_views=2, image_size=64)
 

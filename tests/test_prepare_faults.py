@@ -14,7 +14,8 @@ from conftest import REPO, script_in_process
 
 from img2cadseq.config import PrepareConfig, RecordConfig
 from img2cadseq.data.datasets import PreparedDataset
-from img2cadseq.data.prepare import marker_path, prepare
+from img2cadseq.data.prepare import prepare
+from img2cadseq.data.shard_work import marker_path
 from img2cadseq.data.shards import ShardFile, temporary_leftovers
 from img2cadseq.data.sources import list_items
 

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 import torch
 
-from img2cadseq.cad.synth import generate_part
 from img2cadseq.cad.normalize import normalize
 from img2cadseq.models.level_sequences import fit_codec
 from img2cadseq.encoding.hierarchy import encode_program
@@ -13,6 +12,7 @@ from img2cadseq.models.tokenizer import HierarchicalTokenizer
 from img2cadseq.models.residual_codebooks import ResidualCodebooks, kmeans
 from img2cadseq.models.vqvae import LevelVQVAE, VQVAEConfig
 from img2cadseq.models.fidelity import accuracy_by_stages, fit_residuals
+from img2cadseq.synth.families import generate_part
 
 
 def _features(program) -> dict:

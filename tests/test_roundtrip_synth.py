@@ -3,8 +3,8 @@ import pytest
 
 from img2cadseq.cad import kernel
 from img2cadseq.cad.errors import CADError
-from img2cadseq.cad.synth import generate
 from img2cadseq.commands.cad import roundtrip_report
+from img2cadseq.synth.families import generate
 
 
 class _Compiled:
@@ -32,12 +32,15 @@ def test_roundtrip_is_exact_on_1000_generated_parts(seed0_parts, monkeypatch):
     monkeypatch.setattr(kernel, "solid_info", lambda s: s.info if isinstance(s, _Compiled) else solid_info(s))
     failures, checked = [], 0
     for program, info in seed0_parts:
+        if isinstance(info, CADError):
+            continue  # an original the kernel refuses: the generator's own validity rate is tested in test_synth.py
         current.update(program=program, info=info)
+        checked += 1
         try:
             report = roundtrip_report(program)
-        except CADError:
-            continue  # the generator's own validity rate is tested in test_synth.py
-        checked += 1
+        except CADError as e:  # the original compiles, so a decoded program the kernel refuses is a failure
+            failures.append((program.name, f"{type(e).__name__}: {e}"))
+            continue
         if not (report["volume_rel_error"] < 1e-6 and report["bbox_rel_error"] < 1e-6
                 and report["max_feature_error"] < 1e-9 and report["valid"]):
             failures.append((program.name, report))

@@ -81,8 +81,8 @@ def test_export_ships_weights_and_metadata_only(demo_run, tmp_path):
         elif name.endswith(".json"):
             assert not _absolute_paths(json.loads((out / name).read_text())), name
     cloud = np.random.default_rng(0).normal(size=(256, 3)).astype(np.float32) * 0.3
-    a = Reconstructor(src, steps=3).reconstruct_cloud(cloud, 2, seed=1)
-    b = Reconstructor(out, steps=3).reconstruct_cloud(cloud, 2, seed=1)
+    a = Reconstructor(src, steps=3, fit=False).reconstruct_cloud(cloud, 2, seed=1)
+    b = Reconstructor(out, steps=3, fit=False).reconstruct_cloud(cloud, 2, seed=1)
     assert [c.tokens for c in a.candidates] == [c.tokens for c in b.candidates]
     # decoded by the same tokenizer: its residual codebooks travel with the export
     assert [(c.valid, c.reason, c.chamfer) for c in a.candidates] == [(c.valid, c.reason, c.chamfer) for c in b.candidates]

@@ -8,7 +8,7 @@ from img2cadseq.cad.cq_script import program_to_cadquery_script
 from img2cadseq.cad.program import XY_PLANE, CADProgram, Circle, Extent, ExtentType, Extrude, Operation, \
     Profile, SketchPlane
 from img2cadseq.cad.script_import import program_from_cadquery_script
-from img2cadseq.cad.synth import generate_part
+from img2cadseq.synth.families import generate_part
 from test_cq_script import _check_script
 from test_import_script import _roundtrip_problems
 

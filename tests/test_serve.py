@@ -3,7 +3,10 @@ HTTP, on the tiny trained run of the main job (`demo_run`, shared with test_run_
 import concurrent.futures as cf
 import io
 import json
+import os
 import time
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +19,7 @@ pytestmark = pytest.mark.slow
 
 HANG_SEED = 4242  # serve.work's test hook: candidate 0 of a request with this seed hangs
 COMPILE_TIMEOUT_S = 4
+FIT_BUDGET_S = 60.0
 
 
 @pytest.fixture(scope="module")
@@ -28,9 +32,16 @@ def server(ray_local, demo_run, tmp_path_factory):
     args = read_config()[1]["args"]
     args = {**args, "run": str(run),
             "results": {"dir": str(tmp_path_factory.mktemp("results")), "max_age_s": 3600, "max_bytes": 10 ** 9},
-            "limits": {**args["limits"], "compile_timeout_s": COMPILE_TIMEOUT_S, "request_timeout_s": 90,
+            # a fit stopped by its time budget on a loaded machine would differ from the CLI's: FIT_BUDGET_S is
+            # far above a fit of a tiny part, so both finish their rounds
+            "sampler": {**args["sampler"], "compile_timeout_s": COMPILE_TIMEOUT_S, "fit_budget_s": FIT_BUDGET_S},
+            "limits": {**args["limits"], "request_timeout_s": 90,
                        "max_inflight": 48, "max_upload_bytes": 2_000_000, "max_body_bytes": 8_000_000}}
+    # one torch thread in every model replica, as the CLI run they are compared with (float sums differ with the
+    # thread count, at 1e-7 in a predicted cloud, and a fit can carry that on)
     args["deployments"] = {**args["deployments"],
+                           "PredictClouds": {**args["deployments"]["PredictClouds"], "torch_threads": 1},
+                           "Sampler": {**args["deployments"]["Sampler"], "torch_threads": 1},
                            "CompileRank": {**args["deployments"]["CompileRank"],
                                            "env": {"IMG2CADSEQ_TEST_HANG_SEED": str(HANG_SEED)}}}
     port = free_port(18000, 18999)
@@ -66,36 +77,58 @@ def test_health_and_model(server):
     assert info["stages"]["diffusion"]["condition"] == "points"
 
 
-def test_one_image_gives_the_clis_candidates_and_a_valid_step(server, tmp_path):
+def _comparable(name: str, content: bytes):
+    """A result file as the CLI and the server must both have written it: a STEP without
+    its header's time stamp, a report without the seconds its fit took (JSON: parsed)."""
+    if name.endswith(".step"):
+        return b"\n".join(line for line in content.splitlines() if not line.startswith(b"FILE_NAME"))
+    if name.endswith("report.json"):
+        def drop(v):
+            if isinstance(v, dict):
+                return {k: drop(x) for k, x in v.items() if k != "seconds"}
+            return [drop(x) for x in v] if isinstance(v, list) else v
+        return drop(json.loads(content))
+    return json.loads(content) if name.endswith(".json") else content
+
+
+def test_one_image_gives_the_clis_files_and_a_valid_step(server, tmp_path):
+    """The command line and the server run the one chain (pipeline.chain): for the same
+    image, seed and options they write the same files, byte for byte (a STEP's time stamp
+    and the fit's seconds aside)."""
+    import subprocess
+    import sys
+
+    from img2cadseq.pipeline.outputs import RESULT_FILES
     url, run = server
     from img2cadseq.cad import kernel
-    from img2cadseq.pipeline.reconstructor import Reconstructor
-    from img2cadseq.pipeline.inputs import load_image
     png = _render(run)
     r = _post(url, png, candidates=8, seed=0, steps=20)
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["input"] == "image" and len(body["candidates"]) == 8
     assert [c["rank"] for c in body["candidates"]] == list(range(8))
-    # the CLI's reconstructor, same image, seed and steps (and the fit of the 2 best): the same
-    # candidates, ranked the same
     (tmp_path / "in.png").write_bytes(png)
-    cli = Reconstructor(run, steps=20, fit=2).reconstruct_image(load_image(tmp_path / "in.png"), 8, 0)
-    assert [(c.sample, c.valid) for c in cli.candidates] == [(c["sample"], c["valid"]) for c in body["candidates"]], \
-        ([c.reason for c in cli.candidates], [c["reason"] for c in body["candidates"]])
-    for mine, theirs in zip(cli.candidates, body["candidates"]):
-        # a fitted candidate's program reached the server's fit as DeepCAD JSON, whose last digits the fit's
-        # steps carry on (by 3% on the tiny demo's best of seed 0): its Chamfer agrees to 5%, an unfitted
-        # one's to float precision
-        fitted = bool(theirs.get("fit") and theirs["fit"]["applied"])
-        assert (mine.chamfer is None and theirs["chamfer"] is None) or \
-            mine.chamfer == pytest.approx(theirs["chamfer"], rel=5e-2 if fitted else 1e-6)
-    assert body["best"] is not None, f"no valid candidate: {[c['reason'] for c in body['candidates']]}"
+    (tmp_path / "options.json").write_text(json.dumps({"fit_budget_s": FIT_BUDGET_S}))
+    cli = subprocess.run([sys.executable, "-m", "img2cadseq", "reconstruct", str(tmp_path / "in.png"), "--checkpoint",
+                          str(run), "-o", str(tmp_path / "cli" / "model.step"), "--candidates", "8", "--steps", "20",
+                          "--seed", "0", "--config", str(tmp_path / "options.json")], capture_output=True, text=True,
+                         timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert cli.returncode == 0, cli.stderr[-2000:]
+    report = json.loads((tmp_path / "cli" / "model.report.json").read_text())
+    assert [(c["sample"], c["valid"], c["chamfer"]) for c in report["candidates"]] == \
+        [(c["sample"], c["valid"], c["chamfer"]) for c in body["candidates"]]
+    served = {Path(u).name: u for u in body["files"].values()}
+    for ext in RESULT_FILES:
+        name = f"model.{ext}"
+        got = requests.get(url + served[name], timeout=30)
+        assert got.status_code == 200, name
+        assert _comparable(name, got.content) == _comparable(name, (tmp_path / "cli" / name).read_bytes()), name
+    assert body["best"] is not None and body["variables"] == report["best"]["variables"]
     step = requests.get(url + body["files"]["step"], timeout=30)
     assert step.status_code == 200 and step.content.startswith(b"ISO-10303-21")
     (tmp_path / "best.step").write_bytes(step.content)
     assert kernel.solid_info(kernel.read_step(tmp_path / "best.step")).valid
-    for key in ("json", "cadquery", "preview", "sheet", "mesh", "glb", "input", "points"):
+    for key in ("json", "cadquery", "preview", "sheet", "mesh", "glb", "input", "points", "variables", "report"):
         got = requests.get(url + body["files"][key], timeout=30)
         assert got.status_code == 200 and len(got.content) > 50, key
     # the 3D view's glTF of the best and of every valid candidate: the part and the cloud as points
@@ -170,7 +203,7 @@ def test_several_views_of_one_part_give_the_clis_fused_candidates(server, tmp_pa
     assert body["views"] == 3 and len(body["candidates"]) == 4
     for v, png in enumerate(views):
         (tmp_path / f"v{v}.png").write_bytes(png)
-    cli = Reconstructor(run, steps=10, fit=2).reconstruct_views([load_image(tmp_path / f"v{v}.png") for v in range(3)],
+    cli = Reconstructor(run, steps=10, fit_candidates=2).reconstruct_views([load_image(tmp_path / f"v{v}.png") for v in range(3)],
                                                                 4, 5)
     assert [(c.sample, c.valid) for c in cli.candidates] == [(c["sample"], c["valid"]) for c in body["candidates"]]
     # views are images: a point file among them is refused in one line
@@ -188,7 +221,7 @@ def test_size_mm_and_a_point_file(server, tmp_path):
     from img2cadseq.data.datasets import PointDataset
     pts = PointDataset(run / "data")[0]["points"].numpy() * 40.0 + 5.0
     text = "\n".join(" ".join(f"{v:.5f}" for v in p) for p in pts).encode()
-    r = _post(url, text, name="cloud.xyz", candidates=8, seed=1, steps=10, size_mm=120)
+    r = _post(url, text, name="cloud.xyz", candidates=8, seed=6, steps=10, size_mm=120)
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["input"] == "points" and body["format"] == "xyz" and "input" not in body["files"]
@@ -204,10 +237,12 @@ def test_size_mm_and_a_point_file(server, tmp_path):
             assert c["chamfer"] == (c["snap"]["chamfer_after"] if c["snap"]["applied"] else c["snap"]["chamfer_before"])
     valid = sum(c["valid"] for c in body["candidates"])
     assert body["options"]["fit"] is True and sum(bool(c.get("fit")) for c in body["candidates"]) == min(2, valid)
-    if body["best"] is not None:
-        (tmp_path / "p.step").write_bytes(requests.get(url + body["files"]["step"], timeout=30).content)
-        lo, hi = np.array(kernel.bounding_box(kernel.read_step(tmp_path / "p.step"))).reshape(2, 3)
-        assert (hi - lo).max() == pytest.approx(120.0, rel=1e-3)
+    # seed 6 of the tiny demo run gives this cloud 2 valid parts of 8 (measured; seeds 0-9 give 0-2): its STEP is
+    # 120 mm long
+    assert body["best"] is not None, [c["reason"] for c in body["candidates"]]
+    (tmp_path / "p.step").write_bytes(requests.get(url + body["files"]["step"], timeout=30).content)
+    lo, hi = np.array(kernel.bounding_box(kernel.read_step(tmp_path / "p.step"))).reshape(2, 3)
+    assert (hi - lo).max() == pytest.approx(120.0, rel=1e-3)
 
 
 def _box_stl(tmp_path, fragment: bool = True) -> bytes:
@@ -363,8 +398,8 @@ def test_a_hung_compile_is_killed_and_recorded_as_a_timeout(server):
     r = _post(url, _render(run), candidates=3, steps=5, seed=HANG_SEED)
     assert r.status_code == 200, r.text
     cands = {c["sample"]: c for c in r.json()["candidates"]}
-    assert not cands[0]["valid"] and cands[0]["reason"].startswith("Timeout"), cands[0]
-    assert all(not c["reason"].startswith("Timeout") for s, c in cands.items() if s != 0)
+    assert not cands[0]["valid"] and cands[0]["reason"].startswith("time limit: candidate 0:"), cands[0]
+    assert all(not c["reason"].startswith("time limit") for s, c in cands.items() if s != 0)
     assert time.time() - t0 < 60
     assert _post(url, _render(run), candidates=2, steps=5, seed=1).status_code == 200  # the pool recovered
 

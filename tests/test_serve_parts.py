@@ -100,17 +100,22 @@ def test_the_shipped_config_parses_and_bad_keys_are_named():
     _, app = read_config()
     settings = parse_settings(app["args"])
     assert settings.run == "" and settings.limits.max_candidates == 16 and settings.sampler.snap is True
+    # the served options are the command line's, with its defaults (one set of them: ReconstructOptions)
+    from img2cadseq.pipeline.options import ReconstructOptions
+    assert settings.sampler == ReconstructOptions() == parse_settings({}).sampler
     opts = settings.deployment("CompileRank").options()
     assert "autoscaling_config" in opts and opts["ray_actor_options"]["num_cpus"] < 1
     total = sum(settings.deployment(n).num_cpus * (settings.deployment(n).num_replicas or 0) for n in
-                ("Ingress", "ImageToPoints", "Sampler")) + 0.3 * 2
+                ("Ingress", "PredictClouds", "Sampler")) + 0.3 * 2
     assert total <= 2  # fits the 2-CPU machine
     for args, message in [({"limits": {"max_candidates": "many"}}, "args.limits.max_candidates: expected an integer"),
                           ({"limits": {"colour": 1}}, "args.limits.colour: unknown key"),
                           ({"deployments": {"Nope": {}}}, "args.deployments.Nope: unknown deployment"),
-                          ({"sampler": {"steps": -3}}, "args.sampler.steps: must not be negative"),
-                          ({"sampler": {"snap": "yes"}}, "args.sampler.snap: expected true or false"),
-                          ({"sampler": {"snap_tolerance": 0}}, "args.sampler.snap_tolerance: must be positive"),
+                          ({"sampler": {"steps": -3}}, "args.sampler: steps must be at least 1"),
+                          ({"sampler": {"steps": 500}}, "args.sampler: steps must be between 1 and limits.max_steps"),
+                          ({"sampler": {"snap": "yes"}}, "args.sampler: snap: expected true or false"),
+                          ({"sampler": {"snap_tolerance": 0}}, "args.sampler: snap_tolerance must be positive"),
+                          ({"sampler": {"colour": 1}}, "args.sampler: unknown key 'colour'"),
                           ({"bogus": 1}, "args.bogus: unknown key")]:
         with pytest.raises(ConfigError, match=message):
             parse_settings(args)

@@ -29,7 +29,7 @@ def test_reconstruct_without_a_checkpoint_uses_the_shipped_model(tmp_path):
     from PIL import Image
 
     from img2cadseq.cad import kernel
-    from img2cadseq.cad.synth import generate_part
+    from img2cadseq.synth.families import generate_part
     from img2cadseq.pipeline.compile_check import render_shape
     shape, _ = kernel.compile_valid(generate_part(3, seed=123))
     Image.fromarray(render_shape(shape, 256)).save(tmp_path / "part.png")
@@ -50,7 +50,7 @@ def test_a_scan_reconstructs_with_its_fit_recorded_and_no_fit_compares(tmp_path)
     import numpy as np
 
     from img2cadseq.cad import kernel
-    from img2cadseq.cad.synth import generate_part
+    from img2cadseq.synth.families import generate_part
     shape, _ = kernel.compile_valid(generate_part(0, seed=123))
     tess = kernel.tessellate(shape)
     import trimesh
@@ -64,20 +64,22 @@ def test_a_scan_reconstructs_with_its_fit_recorded_and_no_fit_compares(tmp_path)
         return json.loads((tmp_path / f"out{len(extra)}.report.json").read_text())
     fitted, plain = run(), run("--no-fit")
     assert fitted["scan"]["triangles"] == len(tess.triangles) and fitted["scan"]["n_points"] == 4096
+    # a known answer: the shipped model reconstructs this clean generated part (3 to 6 of the 8
+    # candidates valid over --seed 0..4, measured), so two are fitted and there is a best
     valid = [c for c in fitted["candidates"] if c["valid"]]
-    assert sum("fit" in c for c in fitted["candidates"]) == min(2, len(valid))
-    for c in fitted["candidates"]:
-        if "fit" in c:
-            f = c["fit"]
-            assert {"applied", "chamfer_before", "chamfer_after", "seconds", "reverted"} <= set(f)
-            assert c["chamfer"] == (f["chamfer_after"] if f["applied"] else f["chamfer_before"])
+    assert len(valid) >= 2 and fitted["best"] is not None and plain["best"] is not None
+    fits = [c for c in fitted["candidates"] if "fit" in c]
+    assert len(fits) == 2
+    for c in fits:
+        f = c["fit"]
+        assert {"applied", "chamfer_before", "chamfer_after", "seconds", "reverted"} <= set(f)
+        assert c["chamfer"] == (f["chamfer_after"] if f["applied"] else f["chamfer_before"])
     assert not any("fit" in c for c in plain["candidates"])
     assert sorted(c["sample"] for c in plain["candidates"]) == sorted(c["sample"] for c in fitted["candidates"])
-    if fitted["best"] is not None:
-        assert fitted["best"]["chamfer"] <= min(c["chamfer"] for c in plain["candidates"] if c["valid"]) + 1e-12
-        lo, hi = np.array(kernel.bounding_box(kernel.read_step(tmp_path / "out0.step"))).reshape(2, 3)
-        true_lo, true_hi = tess.vertices.min(0) * 1000.0, tess.vertices.max(0) * 1000.0
-        assert (hi - lo).max() == pytest.approx((true_hi - true_lo).max(), rel=0.5)  # mm, the scan's scale
+    assert fitted["best"]["chamfer"] <= min(c["chamfer"] for c in plain["candidates"] if c["valid"]) + 1e-12
+    lo, hi = np.array(kernel.bounding_box(kernel.read_step(tmp_path / "out0.step"))).reshape(2, 3)
+    true_lo, true_hi = tess.vertices.min(0) * 1000.0, tess.vertices.max(0) * 1000.0
+    assert (hi - lo).max() == pytest.approx((true_hi - true_lo).max(), rel=0.5)  # mm, the scan's scale
 
 
 @pytest.mark.slow

@@ -8,9 +8,10 @@ import pytest
 from img2cadseq.cad.deepcad_json import read_deepcad_json, write_deepcad_json
 from img2cadseq.cad.program import (CADProgram, Circle, Extent, ExtentType, Extrude, Line, Loop,
                                     Operation, Profile, SketchPlane)
-from img2cadseq.cad.snap import part_size, perturb_consistently, relations, snap_program
-from img2cadseq.cad.synth import generate_part, loop_through
+from img2cadseq.cad.snap import part_size, relations, snap_program
+from img2cadseq.cad.snap_measure import perturb_consistently
 from img2cadseq.cli import main
+from img2cadseq.synth.families import generate_part, loop_through
 
 from conftest import compilable_deepcad_files, needs_deepcad
 
@@ -96,7 +97,7 @@ def test_invalid_snap_falls_back(monkeypatch):
             return None if program.extrudes[0].profiles[0].loops[0].curves[1].start[0] != \
                 program.extrudes[0].profiles[0].loops[0].curves[1].end[0] else "InvalidProgramError: test"
         return check
-    monkeypatch.setattr(snap, "_checker", fake_checker)
+    monkeypatch.setattr(snap, "checker", fake_checker)
     original = _skewed_rectangle()
     snapped, report = snap_program(original)
     assert snapped == original and report["snaps"] == [] and "lines" in report["dropped"]
@@ -159,7 +160,7 @@ def test_a_profile_near_symmetric_about_the_sketch_y_axis_becomes_exactly_symmet
 def test_a_short_rotated_rectangle_gets_exactly_parallel_and_perpendicular_sides():
     """Sides of 6 x 3 mm on a 60 mm plate, each corner moved by up to 0.25 mm: a side turns
     by up to 9 degrees, far beyond a fixed angle tolerance, but within what its length allows."""
-    from img2cadseq.cad.synth import rect_loop
+    from img2cadseq.synth.families import rect_loop
     plate = loop_through([(0.0, 0.0), (60 * MM, 0.0), (60 * MM, 40 * MM), (0.0, 40 * MM)])
     slot = rect_loop(30 * MM, 20 * MM, 6 * MM, 3 * MM, angle=math.radians(25))
     moved = [(x + dx * MM, y + dy * MM) for (x, y), (dx, dy) in
@@ -203,7 +204,7 @@ def test_relations_recovered_on_generated_parts_at_half_a_percent():
 
 @needs_deepcad
 def test_snapping_real_deepcad_parts_keeps_them_valid():
-    from img2cadseq.cad.snap import solid_problem
+    from img2cadseq.cad.validity import solid_problem
     for path in compilable_deepcad_files():
         program = read_deepcad_json(path)
         if solid_problem(program) is not None:
@@ -229,7 +230,7 @@ def test_box_grid_rounds_to_a_hundredth_of_the_part_only_when_asked():
 # --- the design grid ---------------------------------------------------------------------
 
 def test_design_grid_reads_metric_or_inch_from_the_values():
-    from img2cadseq.cad.snap import INCH_STEPS_MM, METRIC_STEPS_MM, design_grid, exactly_on_grid
+    from img2cadseq.cad.design_grid import INCH_STEPS_MM, METRIC_STEPS_MM, design_grid, exactly_on_grid
     assert design_grid([25.4, 6.35, 9.525, 3.175], 0.5) == ("inch", INCH_STEPS_MM)
     assert design_grid([20.0, 5.0, 12.5, 3.0], 0.5) == ("metric", METRIC_STEPS_MM)
     assert design_grid([20.03, 5.01, 12.49], 0.5)[0] == "metric"        # near the grid counts too

@@ -7,13 +7,14 @@ import sys
 import pytest
 from conftest import REPO, main_in_process
 
-from img2cadseq.cad import kernel, synth
+from img2cadseq.cad import kernel
 from img2cadseq.cad.part_stats import program_stats
 from img2cadseq.cad.program import Arc, CADProgram, Circle, Extent, ExtentType, Extrude, Operation, Profile
-from img2cadseq.cad.synth import rect_loop
-from img2cadseq.cad.synth_generators import generate, generate_part, generator_of, part_name
-from img2cadseq.cad.synth_random import (drop_near_duplicates, generate_random_part, signature)
 from img2cadseq.cli import main as cli_main
+from img2cadseq.synth import families
+from img2cadseq.synth.families import rect_loop
+from img2cadseq.synth.generators import generate, generate_part, generator_of, part_name
+from img2cadseq.synth.random_parts import (drop_near_duplicates, generate_random_part, signature)
 
 N = 50  # seed 0: enough parts for every kind of feature, an off-axis plane included (part 41)
 
@@ -41,9 +42,9 @@ def test_a_part_does_not_depend_on_n_or_on_the_call(batch):
 
 def test_names_and_the_mix_interleave():
     assert part_name(7, 2, "random") == "random_2_00007" and generator_of("random_2_00007") == "random"
-    assert synth.family_of("random_2_00007") == "random" and generator_of("00000007") is None
-    assert part_name(4, 2, "mix") == synth.part_name(4, 2) and part_name(5, 2, "mix") == "random_2_00005"
-    assert generate_part(0, 2, "mix") == synth.generate_part(0, 2)
+    assert families.family_of("random_2_00007") == "random" and generator_of("00000007") is None
+    assert part_name(4, 2, "mix") == families.part_name(4, 2) and part_name(5, 2, "mix") == "random_2_00005"
+    assert generate_part(0, 2, "mix") == families.generate_part(0, 2)
     assert generator_of(part_name(0, 2, "families")) == "families"
 
 
@@ -62,7 +63,7 @@ def test_batch_statistics_are_in_range(batch):
 
 
 def _plate(w, h, t, name):
-    plane = synth.plane_from_normal((0, 0, 0), (0, 0, 1))
+    plane = families.plane_from_normal((0, 0, 0), (0, 0, 1))
     return CADProgram((Extrude(plane, (Profile((rect_loop(0, 0, w, h),)),), Extent(ExtentType.ONE_SIDE, t),
                                Operation.NEW),), name)
 
@@ -88,7 +89,7 @@ def test_cad_synth_writes_a_mix_batch(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["generator"] == "mix" and summary["failed"] == 0 and summary["duplicates"] == []
     assert sorted(p.stem for p in out.glob("*.json") if p.name != "summary.json") == \
-        sorted([synth.part_name(0, 0), "random_0_00001", synth.part_name(2, 0)])
+        sorted([families.part_name(0, 0), "random_0_00001", families.part_name(2, 0)])
 
 
 @pytest.mark.parametrize("argv, words", [

@@ -1,7 +1,7 @@
 """Per-model time limits where OpenCascade can hang: the reconstructor's candidate
 compile and the evaluation's compile tasks run each model in an isolated child process;
 a program that really hangs (kernel.HANG_FOR_TESTS, the compile step's test hook) is an
-invalid candidate or an error row with reason Timeout, its child is replaced, and the
+invalid candidate or an error row with reason "time limit", its child is replaced, and the
 next model goes on."""
 import dataclasses
 import subprocess
@@ -14,7 +14,8 @@ from conftest import main_in_process
 from img2cadseq.cad.kernel import HANG_FOR_TESTS
 from img2cadseq.eval.tasks import pair_metrics, pair_metrics_limited, shape_cloud_limited
 from img2cadseq.isolated import process_worker
-from img2cadseq.pipeline.candidates import CandidateSampler
+from img2cadseq.pipeline.chain import CandidateSampler
+from img2cadseq.pipeline.options import ReconstructOptions
 from shapes import box, cylinder
 
 pytestmark = pytest.mark.timeout(300)
@@ -32,13 +33,13 @@ def warm_worker():
 
 
 def test_a_hanging_candidate_is_invalid_with_reason_timeout_and_the_next_one_compiles(warm_worker):
-    short = CandidateSampler(None, None, compile_timeout_s=3.0)
-    long = CandidateSampler(None, None, compile_timeout_s=120.0)  # its call starts the replacement child
+    short = CandidateSampler(None, None, ReconstructOptions(compile_timeout_s=3.0))
+    long = CandidateSampler(None, None, ReconstructOptions(compile_timeout_s=120.0))  # its call starts the replacement child
     restarts = warm_worker.restarts
     t0 = time.monotonic()
     hung = short.evaluate(0, [1, 2], _hanging(box()), None, seed=0)
     assert time.monotonic() - t0 < 30
-    assert not hung.valid and hung.reason.startswith("Timeout:") and hung.program is not None
+    assert not hung.valid and hung.reason.startswith("time limit: candidate 0:") and hung.program is not None
     assert warm_worker.restarts == restarts + 1  # the stuck child was killed
     ok = long.evaluate(1, [3], box(), None, seed=0)
     assert ok.valid and ok.faces == 6 and ok.shape is None  # checked in the child
@@ -49,18 +50,18 @@ def test_a_hanging_candidate_is_invalid_with_reason_timeout_and_the_next_one_com
 
 def test_the_evaluations_pair_task_gives_a_timeout_row_and_goes_on(warm_worker):
     row = pair_metrics_limited(_hanging(box()), box(), n_points=256, seed=0, timeout_s=3.0)
-    assert row["error"].startswith("Timeout:") and "metrics" not in row
+    assert row["error"].startswith("time limit:") and "metrics" not in row
     row = pair_metrics_limited(box(), cylinder(), n_points=256, seed=0, timeout_s=120.0)
     assert row["metrics"] == pair_metrics(box(), cylinder(), n_points=256, seed=0)["metrics"]  # as in-process
     cloud = shape_cloud_limited(_hanging(cylinder()), 128, seed=0, timeout_s=3.0)
-    assert not cloud["valid"] and cloud["error"].startswith("Timeout:")
+    assert not cloud["valid"] and cloud["error"].startswith("time limit:")
     assert shape_cloud_limited(cylinder(), 128, seed=0, timeout_s=120.0)["valid"]
 
 
 def test_a_decode_failure_reaches_the_row_with_its_own_reason(warm_worker):
     from img2cadseq.cad.errors import EmptyProfileError
     row = pair_metrics_limited(EmptyProfileError("Extrude 1"), box(), n_points=256, seed=0, timeout_s=120.0)
-    assert row["error"].startswith("EmptyProfileError:") and "Extrude 1" in row["error"]
+    assert row["error"].startswith("empty profile:") and "Extrude 1" in row["error"]
 
 
 def test_timeouts_on_ray_workers(ray_local):
@@ -68,7 +69,7 @@ def test_timeouts_on_ray_workers(ray_local):
     remote = ray_local.remote(num_cpus=1, max_retries=0)(pair_metrics_limited)
     rows = ray_local.get([remote.remote(_hanging(box()), box(), 128, 0, 0, 20.0),
                           remote.remote(cylinder(), cylinder(), 128, 0, 0, 120.0)])
-    assert rows[0]["error"].startswith("Timeout:")
+    assert rows[0]["error"].startswith("time limit:")
     assert "metrics" in rows[1]
 
 

@@ -6,12 +6,12 @@ from conftest import compilable_deepcad_files, needs_deepcad
 
 from img2cadseq.cad.deepcad_json import read_deepcad_json
 from img2cadseq.cad.normalize import normalize
-from img2cadseq.cad.synth import generate_part
 from img2cadseq.models.level_sequences import fit_codec
 from img2cadseq.encoding.hierarchy import decode_program, encode_program
 from img2cadseq.encoding.tokens import (END, PAD, ProgramCodes, TokenError, TokenLayout, assemble, features_to_program, parse)
 from img2cadseq.models.tokenizer import HierarchicalTokenizer
 from img2cadseq.models.vqvae import LevelVQVAE, VQVAEConfig
+from img2cadseq.synth.families import generate_part
 
 LAYOUT = TokenLayout(eb_size=4, sp_size=5, cc_size=6, seq_len=16)
 
@@ -45,7 +45,7 @@ def test_assemble_and_parse_round_trip():
     ([2, 11, 1], "a curve before the first loop"),
     ([2, 2, 6, 11, 1], "block 1 has no loop"),
     ([2, 6, 6, 11, 1], "loop 0 has no curve"),
-    ([1], "no block"),
+    ([1], "no extrude block"),
     ([2, 6, 11, 3, 1], "block 2 has no loop"),
 ])
 def test_parse_rejects_sequences_that_are_not_programs(tokens, reason):
@@ -119,5 +119,5 @@ def test_lenient_parse_leaves_out_tokens_that_belong_to_nothing():
     assert codes.eb == [1] and codes.sp == [3] and codes.cc == [[4, 5]] and codes.skipped == 5
     with pytest.raises(TokenError):
         parse(seq, LAYOUT)
-    with pytest.raises(TokenError, match="no block"):
+    with pytest.raises(TokenError, match="no extrude block"):
         parse([eb, sp, END], LAYOUT, strict=False)

@@ -5,12 +5,12 @@ import pytest
 import torch
 
 from img2cadseq.cad.normalize import normalize
-from img2cadseq.cad.synth import generate_part
 from img2cadseq.models.level_sequences import LevelDataset, collate_level, fit_codec, level_sequences
 from img2cadseq.encoding.hierarchy import encode_program, loop_closure_residual
 from img2cadseq.models.levels import LEVELS, FeatureCodec
 from img2cadseq.models.quantizer import QuantizerConfig, VectorQuantizer
 from img2cadseq.models.vqvae import LevelVQVAE, VQVAEConfig, loop_closure_loss, reconstruction_counts, train_step
+from img2cadseq.synth.families import generate_part
 
 
 def _programs(n=12):

@@ -234,7 +234,8 @@ def read_deepcad_json(path: str | Path) -> CADProgram:
     except FileNotFoundError:
         raise InvalidInputError(f"{path}: no such file") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InvalidInputError(f"{path}: not valid JSON ({e.__class__.__name__})") from None
+        where = f"line {e.lineno}" if isinstance(e, json.JSONDecodeError) else "not UTF-8 text"
+        raise InvalidInputError(f"{path}: not valid JSON ({where})") from None
     return program_from_deepcad(data, name=path.stem)
 
 

@@ -435,9 +435,10 @@ class _Points(torch.nn.Module):
         return torch.exp(log_scale) * world + shift
 
 
-def chamfer(a: torch.Tensor, b: torch.Tensor, b_tree=None) -> torch.Tensor:
+def chamfer_loss(a: torch.Tensor, b: torch.Tensor, b_tree=None) -> torch.Tensor:
     """Two-sided Chamfer (sum of the two mean nearest distances, unsquared) of (M, 3) and
-    (N, 3). The nearest pairs come from k-d trees (b_tree: one of b, when reused); only the
+    (N, 3): the value of `geometry.distance.chamfer_distance(a, b, squared=False)`, as a
+    torch loss. The nearest pairs come from k-d trees (b_tree: one of b, when reused); only the
     paired distances carry the gradient, which is the Chamfer's gradient wherever it has one."""
     a_np = a.detach().numpy()
     b_tree = b_tree or cKDTree(b.detach().numpy())
@@ -543,7 +544,7 @@ def fit_program(program: CADProgram, target: np.ndarray, settings: FitSettings =
             break
         model = _Points(lengths, att, frames)
         with torch.no_grad():
-            start = float(chamfer(torch.from_numpy(samples), target_t, tree))
+            start = float(chamfer_loss(torch.from_numpy(samples), target_t, tree))
         if first is None:
             first = start
         if best[1] is None or start < best[1]:
@@ -557,7 +558,7 @@ def fit_program(program: CADProgram, target: np.ndarray, settings: FitSettings =
         for _ in range(settings.steps):
             opt.zero_grad()
             theta = theta0 * torch.exp(phi)
-            loss = chamfer(model(theta, log_scale, shift), target_t, tree) + \
+            loss = chamfer_loss(model(theta, log_scale, shift), target_t, tree) + \
                 RELATION_WEIGHT * _angle_penalty(model.slots(theta), pairs)
             loss.backward()
             opt.step()
@@ -573,7 +574,7 @@ def fit_program(program: CADProgram, target: np.ndarray, settings: FitSettings =
         else:
             with torch.no_grad():
                 samples = kernel.surface_samples(solid, settings.points, rng)
-                end = float(chamfer(torch.from_numpy(samples), target_t, tree))
+                end = float(chamfer_loss(torch.from_numpy(samples), target_t, tree))
                 if best[1] is None or end < best[1]:
                     best = (current, end, float(torch.exp(log_scale)), shift.tolist(), (theta0 * torch.exp(phi)).numpy())
     if first is None:

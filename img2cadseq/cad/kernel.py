@@ -68,6 +68,7 @@ from img2cadseq.cad.errors import (
 )
 from img2cadseq.cad.normalize import NORM_FACTOR, normalization
 from img2cadseq.cad.program import Arc, CADProgram, Circle, Extrude, Line, Loop, Operation, SketchPlane
+from img2cadseq.reasons import plain_detail
 
 # OCC's Precision::Confusion: shorter than this, an edge cannot exist.
 CONFUSION = 1e-7
@@ -306,7 +307,8 @@ def compile_program(program: CADProgram, clean: bool = True) -> TopoDS_Shape:
     except CADError:
         raise
     except Exception as e:  # OCP raises Standard_Failure subclasses for kernel errors
-        raise KernelError(f"OpenCascade failed: {type(e).__name__}: {e}".splitlines()[0]) from None
+        detail = plain_detail(e)  # OCC's own exception type goes to the log
+        raise KernelError("OpenCascade could not build the solid" + (f" ({detail})" if detail else "")) from None
     return body
 
 

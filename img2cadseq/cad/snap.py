@@ -23,7 +23,7 @@ horizontal, two holes of radii 4.98 and 5.02, a boss 0.01 off the centre of its 
 
 Clustered values go to their mean. When the part's real size is known (`size_mm`: its
 largest bounding-box extent in millimetres), radii, extents and plane offsets then go to
-the design grid (`design_grid`): the part is read as metric or inch from its values, and
+the design grid (`cad.design_grid`): the part is read as metric or inch from its values, and
 each value goes to the coarsest step of that system (1, 0.5, 0.1 mm; or 1/8 down to
 1/64 in) within a tenth of the step, 0.5 % of the value and the tolerance; distinct clusters never round onto
 one value, and a value already on the grid does not move. A part with any value exactly on
@@ -39,9 +39,13 @@ sizes (or a 3 mm plate and a 3.5 mm pocket) are not merged on a large part.
 
 Every snap is recorded in the report (relation, entities, before, after). The snapped
 program is compiled (`kernel.compile_valid`, in an isolated child process under a time
-limit by default: a program can hang OpenCascade); if its solid is not valid, the snap
-groups are applied one at a time and a group that breaks validity is dropped (the report
-says which and why). Not snapped: arcs' radii and centres, symmetry about other lines.
+limit by default: a program can hang OpenCascade; `cad.validity`); if its solid is not
+valid, the snap groups are applied one at a time and a group that breaks validity is
+dropped (the report says which and why). Not snapped: arcs' radii and centres, symmetry
+about other lines.
+
+`relations` lists the relations of these kinds that a program holds exactly; the noise
+that measures the snapping is in `cad.snap_measure`.
 """
 from __future__ import annotations
 
@@ -50,15 +54,14 @@ from dataclasses import replace
 
 import numpy as np
 
-from img2cadseq.cad.errors import CADError
+from img2cadseq.cad.design_grid import Rounder, design_grid, exactly_on_grid
 from img2cadseq.cad.normalize import program_bbox
 from img2cadseq.cad.program import Arc, CADProgram, Circle, Extent, Extrude, Line, Loop, Point2, Profile
-from img2cadseq.isolated import failure_reason, process_worker
+from img2cadseq.cad.validity import COMPILE_TIMEOUT_S, checker
 
 DEFAULT_TOLERANCE = 0.005
 DEFAULT_ANGLE_TOLERANCE_DEG = 15.0
 RADIUS_REL_TOLERANCE = 0.02
-COMPILE_TIMEOUT_S = 60.0
 # circles' axes are merged within this many tolerances (see _snap_centres)
 CONCENTRIC_REACH = 4.0
 # a line-arc join may turn by up to this (a short arc's tangent is poorly known)
@@ -109,72 +112,6 @@ def _clusters_points(points: list[np.ndarray], tol: float) -> list[list[int]]:
     for a in range(len(points)):
         out.setdefault(find(a), []).append(a)
     return list(out.values())
-
-
-# the design grids, coarsest step first, in mm
-METRIC_STEPS_MM = (1.0, 0.5, 0.1)
-INCH_STEPS_MM = tuple(25.4 / d for d in (8, 16, 32, 64))
-# a value is on a step when within this fraction of the step, this fraction of itself (a
-# decoded or measured value errs in proportion to its size), and the length tolerance
-GRID_REACH = 0.1
-VALUE_REACH = 0.005
-
-
-def _reach(v: float, step: float, tol: float) -> float:
-    return min(GRID_REACH * step, VALUE_REACH * abs(v), tol)
-
-
-def _on_step(v: float, step: float, tol: float) -> bool:
-    return abs(v - round(v / step) * step) <= _reach(v, step, tol)
-
-
-def exactly_on_grid(values_mm: list[float], steps_mm) -> bool:
-    """True when a non-zero value lies on the finest step to 1e-9 of itself: the part is
-    exact (a designer's file; noise leaves no value on the grid), and rounding would only
-    move what was designed off the grid."""
-    fine = steps_mm[-1]
-    return any(abs(v - round(v / fine) * fine) <= 1e-9 * abs(v) for v in values_mm if abs(v) > 1e-9)
-
-
-def design_grid(values_mm: list[float], tol_mm: float) -> tuple[str, tuple[float, ...]]:
-    """("metric" | "inch", its steps in mm, coarsest first) for a part's lengths in mm: the
-    system whose two coarsest steps hold more of the values (each value counted once, at
-    its coarsest step, weighted 2 for the coarsest); metric on a tie."""
-    def score(steps):
-        total = 0
-        for v in values_mm:
-            if abs(v) <= 1e-9:
-                continue
-            total += 2 if _on_step(v, steps[0], tol_mm) else (1 if _on_step(v, steps[1], tol_mm) else 0)
-        return total
-    return ("inch", INCH_STEPS_MM) if score(INCH_STEPS_MM) > score(METRIC_STEPS_MM) else ("metric", METRIC_STEPS_MM)
-
-
-class _Rounder:
-    """Round each value to the coarsest grid step (program units) it lies near (within
-    GRID_REACH of the step and `tol`); never two clusters onto one value. tol 0: no rounding."""
-
-    def __init__(self, steps, tol: float):
-        self.steps, self.tol = tuple(steps), tol
-
-    def _round(self, v: float) -> float:
-        if self.tol <= 0:
-            return v
-        for step in self.steps:
-            r = round(v / step) * step
-            r = float(round(r, 12)) if abs(r) > 0 else 0.0
-            if abs(r - v) <= _reach(v, step, self.tol) and abs(r) > 0:
-                return r
-        return v
-
-    def round_all(self, values: list[float]) -> list[float]:
-        rounded = [self._round(v) for v in values]
-        seen: dict[float, int] = {}
-        for i, r in enumerate(rounded):
-            if r != values[i]:
-                seen[r] = seen.get(r, 0) + 1
-        collide = {r for r, n in seen.items() if n > 1} | {v for v in values if v in seen}
-        return [values[i] if rounded[i] in collide else rounded[i] for i in range(len(values))]
 
 
 # --- lines ------------------------------------------------------------------------
@@ -766,36 +703,6 @@ def _snap_extents(program, tol, rounder, records) -> CADProgram:
     return program.with_extrudes(out)
 
 
-# --- validity -----------------------------------------------------------------------
-
-def solid_problem(program: CADProgram) -> str | None:
-    """None when the program compiles to a valid solid, else the reason (runs OCC)."""
-    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
-    try:
-        kernel.compile_valid(program)
-    except CADError as e:
-        return f"{type(e).__name__}: {e}"
-    return None
-
-
-def _checker(timeout_s: float | None):
-    if timeout_s is None:
-        return solid_problem
-
-    def check(program):
-        try:
-            return process_worker(("img2cadseq.cad.kernel",)).call(
-                "img2cadseq.cad.snap:solid_problem", program, timeout=timeout_s)
-        except Exception as e:  # Timeout, a crashed child
-            return failure_reason(e)
-    return check
-
-
-def checked_problem(program: CADProgram, timeout_s: float | None = COMPILE_TIMEOUT_S) -> str | None:
-    """`solid_problem` under a time limit in an isolated child (None: in this process)."""
-    return _checker(timeout_s)(program)
-
-
 # --- the whole ----------------------------------------------------------------------
 
 def part_size(program: CADProgram) -> tuple[float, float]:
@@ -862,7 +769,7 @@ def snap_program(program: CADProgram, tolerance: float = DEFAULT_TOLERANCE,
     else:
         steps = [largest / 100.0] if box_grid else []
     grid = steps[0] if steps else None
-    rounder = _Rounder(steps, tol if (round_values and steps) else 0.0)
+    rounder = Rounder(steps, tol if (round_values and steps) else 0.0)
     ang_tol = math.radians(angle_tolerance_deg)
     report = {"tolerance": tolerance, "abs_tolerance": tol, "angle_tolerance_deg": angle_tolerance_deg,
               "round_grid": grid, "round_steps": steps, "units": system, "size_mm": size_mm, "snaps": [],
@@ -872,7 +779,7 @@ def snap_program(program: CADProgram, tolerance: float = DEFAULT_TOLERANCE,
     if not records:
         return program, report
     if validate:
-        check = _checker(compile_timeout_s)
+        check = checker(compile_timeout_s)
         problem = check(snapped)
         if problem is not None:  # one group at a time, keeping those that keep the solid valid
             kept, records, snapped = [], [], program
@@ -901,7 +808,7 @@ def snap_program(program: CADProgram, tolerance: float = DEFAULT_TOLERANCE,
     return snapped, report
 
 
-# --- measurement: the relations a program holds exactly, and consistent noise -------------
+# --- measurement: the relations a program holds exactly --------------------------------
 
 def relations(program: CADProgram, rel_eps: float = 1e-9) -> dict[str, set]:
     """The relations of the kinds snapped that hold within rel_eps (times the part size,
@@ -970,45 +877,3 @@ def relations(program: CADProgram, rel_eps: float = 1e-9) -> dict[str, set]:
             if abs(dists[x][1] - dists[y][1]) <= eps:
                 out["extent"].add((dists[x][0], dists[y][0]))
     return out
-
-
-def perturb_consistently(program: CADProgram, noise, seed: int = 0) -> CADProgram:
-    """Every distinct length (a coordinate of a sketch point, a radius, an extent
-    distance, a plane origin coordinate) moved by its own random amount, equal values by
-    the same amount: `noise(value, rng) -> new value`. Sweeps and axes are left alone."""
-    rng = np.random.default_rng(seed)
-    table: dict[float, float] = {}
-
-    def f(v: float) -> float:
-        key = float(np.float64(v).round(12))
-        if key not in table:
-            table[key] = float(noise(key, rng))
-        return table[key]
-
-    def pt(p):
-        return (f(p[0]), f(p[1]))
-
-    def curve(c):
-        if isinstance(c, Circle):
-            return Circle(pt(c.center), abs(f(c.radius)), c.ccw)
-        if isinstance(c, Arc):
-            return Arc(pt(c.start), pt(c.end), c.sweep)
-        return Line(pt(c.start), pt(c.end))
-    out = []
-    for e in program.extrudes:
-        profiles = tuple(Profile(tuple(Loop(tuple(curve(c) for c in lp.curves)) for lp in p.loops))
-                         for p in e.profiles)
-        plane = replace(e.plane, origin=tuple(f(v) for v in e.plane.origin))
-        extent = Extent(e.extent.type, math.copysign(abs(f(abs(e.extent.distance_one))), e.extent.distance_one),
-                        math.copysign(abs(f(abs(e.extent.distance_two))), e.extent.distance_two)
-                        if e.extent.distance_two else 0.0)
-        out.append(replace(e, plane=plane, profiles=profiles, extent=extent))
-    return program.with_extrudes(out)
-
-
-def near_relations(program: CADProgram, amplitude: float) -> dict[str, set]:
-    """The length relations (radius, concentric, coplanar, extent) that hold to within
-    twice `amplitude` (absolute): pairs a perturbation of that amplitude can make equal,
-    which no tolerance can then tell from real ones (see jobs/measure_snap.py)."""
-    near = relations(program, rel_eps=2.0 * amplitude / part_size(program)[0])
-    return {k: near[k] for k in ("radius", "concentric", "coplanar", "extent")}

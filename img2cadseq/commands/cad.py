@@ -9,7 +9,8 @@ from img2cadseq.cad.cq_script import program_to_cadquery_script
 from img2cadseq.cad.deepcad_json import read_deepcad_json, write_deepcad_json
 from img2cadseq.cad.normalize import normalize as normalize_program
 from img2cadseq.cad.script_import import read_cadquery_script
-from img2cadseq.cad.snap import COMPILE_TIMEOUT_S, checked_problem, part_size, snap_program
+from img2cadseq.cad.snap import part_size, snap_program
+from img2cadseq.cad.validity import COMPILE_TIMEOUT_S, checked_problem
 from img2cadseq.commands.common import UsageError
 from img2cadseq.encoding.hierarchy import decode_program, encode_program
 
@@ -150,7 +151,7 @@ def cmd_synth(args) -> int:
         raise UsageError("--n must be at least 1")
     if args.seed < 0:
         raise UsageError("--seed must not be negative")
-    from img2cadseq.cad.synth_batch import write_synth_batch  # OCC: loaded only where it is needed
+    from img2cadseq.synth.batch import write_synth_batch  # OCC: loaded only where it is needed
     summary = write_synth_batch(args.n, args.seed, Path(args.output), progress=not args.quiet,
                                 generator=args.generator)
     dropped = len(summary.get("duplicates", []))

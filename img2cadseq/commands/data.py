@@ -88,7 +88,7 @@ def _check(cfg: PrepareConfig) -> None:
         raise ConfigError("resources.cpus_per_worker must be > 0")
     if cfg.source == "synth" and cfg.synth_n < 1:
         raise ConfigError("synth_n must be at least 1")
-    from img2cadseq.cad.synth_generators import GENERATORS  # OCC: loaded only where it is needed
+    from img2cadseq.synth.generators import GENERATORS  # OCC: loaded only where it is needed
     if cfg.synth_generator not in GENERATORS:
         raise ConfigError(f"synth_generator must be one of {', '.join(GENERATORS)}, got {cfg.synth_generator!r}")
     from img2cadseq.data.prepare import check_model_timeout  # OCC: loaded only where it is needed

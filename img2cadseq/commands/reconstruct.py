@@ -7,11 +7,11 @@ from pathlib import Path
 
 from img2cadseq.config import ConfigError, InputError, read_config_file
 from img2cadseq.geometry.scan import DEFAULT_MAX_TRIANGLES, MESH_SUFFIXES, UNITS_MM, load_scan
-from img2cadseq.pipeline.candidates import COMPILE_TIMEOUT_S
 from img2cadseq.pipeline.inputs import load_image, load_points
 from img2cadseq.pipeline.options import ReconstructOptions
-from img2cadseq.pipeline.outputs import write_reconstruction
+from img2cadseq.pipeline.outputs import write_result
 from img2cadseq.pipeline.reconstructor import Reconstructor
+from img2cadseq.reasons import kind_of
 from img2cadseq.runs.layout import resolve_run
 
 
@@ -22,10 +22,12 @@ def register(top) -> None:
                                             "fused into one cloud), or one scan: a triangle mesh "
                                             ".stl/.obj/.ply/.off")
     p.add_argument("--points", help="a point cloud instead (.ply, .xyz, .txt, .csv, .npy, ...)")
-    p.add_argument("-o", "--output", required=True, help="OUT.step (OUT.json, OUT.py, OUT.report.json beside it)")
+    p.add_argument("-o", "--output", required=True, help="OUT.step (OUT.json, OUT.py, OUT.stl, OUT.glb, OUT.points.ply, "
+                                                          "OUT.preview.png, OUT.variables.json, OUT.report.json "
+                                                          "beside it: the server's files)")
     p.add_argument("--checkpoint", help="run folder with every stage trained (default: the model shipped in "
                                         "img2cadseq/pretrained/cpu)")
-    p.add_argument("--candidates", type=int, help="token sequences sampled and ranked (default 8)")
+    p.add_argument("--candidates", type=int, help="token sequences sampled and ranked (default 4)")
     p.add_argument("--all-candidates", action="store_true", help="also write every valid candidate")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int,
@@ -39,9 +41,9 @@ def register(top) -> None:
                    help="keep the candidates as decoded (default: fit the best ones' dimensions to the cloud, "
                         "topology and relations fixed, keeping a fitted one only if it is valid and closer)")
     p.add_argument("--fit-candidates", type=int, help="how many of the best valid candidates are fitted (default 2)")
-    p.add_argument("--config", help="JSON/YAML with candidates, steps, truncation, guidance, snap, fit, "
-                                    "fit_candidates (a sampler "
-                                    "sweep's best.json); options given here win")
+    p.add_argument("--config", help="JSON/YAML of the chain's options (candidates, steps, truncation, guidance, snap, "
+                                    "snap_tolerance, fit, fit_candidates, fit_budget_s, rank_points, "
+                                    "compile_timeout_s; a sampler sweep's best.json); options given here win")
     p.add_argument("--units", choices=tuple(UNITS_MM), default="mm",
                    help="what one unit of a scan's coordinates is (default mm); sets the part's size in mm")
     p.add_argument("--max-triangles", type=int, default=DEFAULT_MAX_TRIANGLES,
@@ -50,7 +52,7 @@ def register(top) -> None:
                    help="the part's longest side in mm (fixes an image's scale; default 1 unit = 100 mm)")
     p.add_argument("--compile-timeout", type=float, default=None,
                    help="seconds one candidate may take to compile before it counts as invalid with reason "
-                        "Timeout (default 20)")
+                        "\"time limit\" (default 20)")
     p.set_defaults(func=run_reconstruct)
 
 
@@ -62,11 +64,11 @@ def run_reconstruct(args) -> int:
         raise InputError(f"{scans[0]}: a scan is one part on its own; give it alone (not with images or other scans)")
     if not args.max_triangles > 0:
         raise InputError("--max-triangles must be a positive number")
+    if args.compile_timeout is not None and not args.compile_timeout > 0:
+        raise InputError("--compile-timeout must be a positive number of seconds")
     opts = reconstruct_options(args)
     if args.size_mm is not None and not args.size_mm > 0:
         raise InputError("--size-mm must be a positive length in mm")
-    if args.compile_timeout is not None and not args.compile_timeout > 0:
-        raise InputError("--compile-timeout must be a positive number of seconds")
     if not args.output.lower().endswith((".step", ".stp")):
         raise InputError(f"{args.output}: the output must be a .step file")
     # read the input before loading models, so a bad file fails fast
@@ -76,29 +78,28 @@ def run_reconstruct(args) -> int:
         scan = load_scan(scans[0], units=args.units, max_triangles=args.max_triangles, seed=args.seed)
         points = scan.points * scan.mm_per_unit         # in mm: the STEP is written in mm
     images = [load_image(path) for path in args.image if not scans]
-    rec = Reconstructor(resolve_run(args.checkpoint), steps=opts.steps, truncation=opts.truncation,
-                        guidance_scale=opts.guidance, compile_timeout_s=args.compile_timeout or COMPILE_TIMEOUT_S,
-                        snap=opts.snap, fit=opts.fit_candidates if opts.fit else 0)
+    rec = Reconstructor(resolve_run(args.checkpoint), opts)
     if points is not None:
-        result = rec.reconstruct_points(points, opts.candidates, args.seed, size_mm=args.size_mm)
+        result = rec.reconstruct_points(points, seed=args.seed, size_mm=args.size_mm)
     else:
-        result = rec.reconstruct_views(images, opts.candidates, args.seed, size_mm=args.size_mm)
+        result = rec.reconstruct_views(images, seed=args.seed, size_mm=args.size_mm)
     if scan is not None:
         result.notes["scan"] = scan.summary()
-    report = write_reconstruction(result, args.output, args.all_candidates, size_mm=args.size_mm)
+    base = Path(args.output).with_suffix("")
+    report = write_result(result, base, args.size_mm, args.all_candidates)
     valid = sum(c.valid for c in result.candidates)
     for f in result.framing:
         if f.get("warning"):
             print(f"img2cadseq: warning: {f['warning']}", file=sys.stderr)
     if report["best"] is None:
-        reasons = sorted({c.reason.split(":")[0] for c in result.candidates})
+        reasons = sorted({kind_of(c.reason) for c in result.candidates})
         print(f"img2cadseq: no valid candidate among {opts.candidates} ({', '.join(reasons)}); "
               f"see {report_path(args.output)}", file=sys.stderr)
         return 1
+    files = {k: base.parent / name for k, name in report["best"]["files"].items()}
     print(f"{args.output}: best of {opts.candidates} candidates ({valid} valid{snapped_note(result)}), Chamfer "
           f"{report['best']['chamfer']:.4f} to the {cloud_name(args)} cloud; "
-          f"program in {report['best']['json']} and {report['best']['cadquery']}, the cloud in "
-          f"{report['best']['points']}")
+          f"program in {files['json']} and {files['py']}, the cloud in {files['points.ply']}")
     return 0
 
 
@@ -130,10 +131,13 @@ def reconstruct_options(args) -> ReconstructOptions:
     values.update({k: getattr(args, k) for k in ("candidates", "steps", "truncation", "guidance", "snap", "fit",
                                                  "fit_candidates")
                    if getattr(args, k, None) is not None})
+    if getattr(args, "compile_timeout", None) is not None:
+        values["compile_timeout_s"] = args.compile_timeout
     try:
         return ReconstructOptions.build(values, "options")
     except ConfigError as e:
-        raise InputError(str(e).replace("options: ", "--", 1)) from None
+        raise InputError(str(e).replace("options: ", "--", 1).replace("--compile_timeout_s", "--compile-timeout")
+                         .replace("--fit_candidates", "--fit-candidates")) from None
 
 
 def report_path(output: str) -> str:

@@ -1,6 +1,6 @@
 """The per-model time limit of the prepare job: what runs in the isolated child.
 
-Each record-building worker (`prepare.ShardBuilder`) keeps one persistent child process
+Each record-building worker (`shard_work.ShardBuilder`) keeps one persistent child process
 (`isolated.IsolatedWorker`) and builds every model in it with `build`, under
 `resources.model_timeout_s`. A model that hangs in OpenCascade is killed with its child
 after the limit, becomes a `Timeout` error row, and the next model gets a fresh child;

@@ -17,8 +17,8 @@ from PIL import Image, ImageFilter
 from img2cadseq.cad import kernel
 from img2cadseq.cad.deepcad_json import write_deepcad_json
 from img2cadseq.cad.normalize import normalize
-from img2cadseq.cad.synth import generate_part
 from img2cadseq.geometry.render import MeshRenderer, random_cameras
+from img2cadseq.synth.families import generate_part
 
 KEY = (1.0, 0.0, 1.0)  # magenta: never a shade of the grey part
 

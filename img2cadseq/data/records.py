@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from img2cadseq.cad import kernel, synth_generators
+from img2cadseq.cad import kernel
 from img2cadseq.cad.deepcad_json import program_to_deepcad, read_deepcad_json
 from img2cadseq.cad.errors import CADError, InvalidInputError
 from img2cadseq.cad.normalize import normalize
@@ -41,6 +41,7 @@ from img2cadseq.data.sources import PROGRAM_SUFFIXES, STEP_SUFFIXES
 from img2cadseq.encoding.hierarchy import encode_program
 from img2cadseq.geometry.raycast import N_LAYERS, ray_layers
 from img2cadseq.geometry.sampling import face_primitives, sample_surface
+from img2cadseq.synth import generators
 
 
 def model_rng(model_id: str, seed: int) -> np.random.Generator:
@@ -65,8 +66,8 @@ def load_item(item: dict):
         raise InvalidInputError(item["error"])
     source = item["source"]
     if source == "synth":
-        program = synth_generators.generate_part(int(item["index"]), int(item["seed"]),
-                                                 item.get("generator", synth_generators.DEFAULT_GENERATOR))
+        program = generators.generate_part(int(item["index"]), int(item["seed"]),
+                                           item.get("generator", generators.DEFAULT_GENERATOR))
     else:
         path = Path(item["path"])
         suffix = path.suffix.lower()

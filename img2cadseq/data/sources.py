@@ -1,7 +1,7 @@
 """The items (model descriptions) of each source, sorted by id.
 
 - synth: parts `0..n-1` of a generator (families, random or mix) with a seed
-  (`cad.synth_generators.generate_part`); the item names its generator. Near-duplicate
+  (`synth.generators.generate_part`); the item names its generator. Near-duplicate
   random parts are not dropped here: that needs every earlier part built first.
 - deepcad: every `*.json` under the input folder except the split file; the id is the
   path relative to the folder without the suffix ("0000/00000007" in the DeepCAD
@@ -24,7 +24,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from img2cadseq.cad.errors import InvalidInputError
-from img2cadseq.cad.synth_generators import DEFAULT_GENERATOR, part_name
+from img2cadseq.synth.generators import DEFAULT_GENERATOR, part_name
 
 SOURCES = ("synth", "deepcad", "abc", "printcad")
 PROGRAM_SUFFIXES = (".json",)

@@ -226,7 +226,7 @@ def parse(tokens, layout: TokenLayout, strict: bool = True) -> ProgramCodes:
         fail(f"block {len(blocks)} has no loop")
         blocks.pop()
     if not blocks:
-        raise TokenError("no block")
+        raise TokenError("no extrude block with a sketch loop in the sequence")
     codes = ProgramCodes(skipped=skipped)
     residual = any(layout.stages(lv) for lv in LEVEL_ORDER)
     for b, (eb, eb_res, loops) in enumerate(blocks):

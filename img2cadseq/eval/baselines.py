@@ -31,7 +31,8 @@ import torch
 
 from img2cadseq.config import ConfigError
 from img2cadseq.models.image2points import image_batch, image_features, prepare_image
-from img2cadseq.pipeline.candidates import CandidateSampler
+from img2cadseq.pipeline.chain import CandidateSampler
+from img2cadseq.pipeline.options import ReconstructOptions
 from img2cadseq.runs.layout import IMAGE_FEATURES, RunLayout
 from img2cadseq.runs.stages import load_image2points
 
@@ -94,12 +95,12 @@ class Retrieval:
 class NoBridgeReconstructor:
     """Image -> ViT features -> K sequences -> the first valid candidate (module docstring)."""
 
-    def __init__(self, run: str | Path, device: torch.device | str | None = None, steps: int | None = 50,
+    def __init__(self, run: str | Path, device: torch.device | str | None = None, steps: int = ReconstructOptions.steps,
                  truncation: float = 0.8, guidance_scale: float = 1.0):
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         folder = baseline_dir(run, "no_bridge")
-        self.sampler, meta = CandidateSampler.load(folder, self.device, steps=steps, truncation=truncation,
-                                                   guidance_scale=guidance_scale, snap=False)
+        options = ReconstructOptions(steps=steps, truncation=truncation, guidance=guidance_scale, snap=False, fit=False)
+        self.sampler, meta = CandidateSampler.load(folder, self.device, options)
         if meta.get("condition") != IMAGE_FEATURES:
             raise ConfigError(f"{folder}/diffusion/model.pt: not conditioned on image features")
         self.image2points = load_image2points(run, self.device)

@@ -54,6 +54,7 @@ from img2cadseq.eval.intervals import orderings, pair_intervals, wilson_interval
 from img2cadseq.pipeline.reconstructor import Reconstructor
 from img2cadseq.pipeline.unconditional import sample_tokens
 from img2cadseq.ray_session import ray_session, run_chunks
+from img2cadseq.reasons import kind_of
 from img2cadseq.runs.layout import RunLayout
 from img2cadseq.runs.stages import load_tokens
 
@@ -65,7 +66,7 @@ def _best_program(cands) -> dict:
     best = cands[0] if cands and cands[0].valid else None
     if best is not None:
         return {"program": best.program, "valid_candidates": sum(c.valid for c in cands)}
-    reasons = Counter(c.reason.split(":")[0] for c in cands)
+    reasons = Counter(kind_of(c.reason) for c in cands)
     return {"program": None, "valid_candidates": 0,
             "reason": "no valid candidate (" + ", ".join(f"{n} {r}" for r, n in reasons.most_common()) + ")"}
 
@@ -74,7 +75,7 @@ class Methods:
     """The full model and whichever baselines are trained, loaded once."""
 
     def __init__(self, run: Path, programs: dict, baselines, steps, log, guidance: float = 1.0, fit: int = 0):
-        self.full = Reconstructor(run, steps=steps, guidance_scale=guidance, snap=False)
+        self.full = Reconstructor(run, steps=steps, guidance=guidance, snap=False, fit=False)
         self.fit = fit
         self.missing = {}
         self.retrieval = self.flat = self.no_bridge = None
@@ -87,7 +88,8 @@ class Methods:
             if name == "retrieval":
                 self.retrieval = Retrieval(self.full, programs)
             elif name == "flat_codebook":
-                self.flat = Reconstructor(baseline_dir(run, name), steps=steps, guidance_scale=guidance, snap=False)
+                self.flat = Reconstructor(baseline_dir(run, name), steps=steps, guidance=guidance, snap=False,
+                                          fit=False)
             elif name == "no_bridge":
                 self.no_bridge = NoBridgeReconstructor(run, steps=steps, guidance_scale=guidance)
         for name, why in self.missing.items():
@@ -157,7 +159,7 @@ def _summarise_pairs(rows: list[dict], n_models: int) -> dict:
     out = {k: (float(np.mean([r["metrics"][k] for r in ok])) if ok else None) for k in PAIR_KEYS}
     out["median"] = {k: (float(np.median([r["metrics"][k] for r in ok])) if ok else None) for k in PAIR_KEYS}
     out.update(models=n_models, scored=len(ok), failed=len(rows) - len(ok),
-               failures=dict(Counter(r["error"].split(" (")[0] for r in rows if "error" in r)))
+               failures=dict(Counter(kind_of(r["error"]) for r in rows if "error" in r)))
     return out
 
 
@@ -236,7 +238,7 @@ def _unconditional(methods: Methods, ds: EvalData, held_ids: list[str], run: Pat
         train_tokens = {tuple(t) for t in arrays["tokens"][arrays["splits"] == "train"].tolist()}
         seqs = [tuple(t) for t in tokens.tolist()]
         res = {"samples": n_samples, "valid": len(valid), "ir": M.invalid_rate([s["valid"] for s in shapes]),
-               "failures": dict(Counter(s["error"].split(":")[0] for s in shapes if not s["valid"])),
+               "failures": dict(Counter(kind_of(s["error"]) for s in shapes if not s["valid"])),
                "novelty_tokens": M.novelty(seqs, train_tokens), "uniqueness_tokens": M.uniqueness(seqs),
                "reference_shapes": len(ref), "subset_size": size, "repeats": repeats,
                "mmd": None, "cov": None, "jsd": None, "novelty": None, "uniqueness": None}

@@ -30,10 +30,11 @@ from img2cadseq.cad.deepcad_json import program_from_deepcad
 from img2cadseq.eval.dataset import EvalData
 from img2cadseq.geometry.distance import chamfer_distance
 from img2cadseq.geometry.sheets import example_sheet, points_image
-from img2cadseq.pipeline.candidates import surface_points
+from img2cadseq.pipeline.candidates import ranking_points
 from img2cadseq.pipeline.compile_check import render_shape
-from img2cadseq.pipeline.outputs import write_reconstruction
+from img2cadseq.pipeline.outputs import write_result
 from img2cadseq.pipeline.reconstructor import Reconstructor
+from img2cadseq.reasons import plain_reason
 
 
 def _first_valid(rec):
@@ -50,7 +51,7 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
     _, rows = ds.heldout_rows()
     train_rows = ds.rows("train") or rows
     rows = rows[::max(1, len(rows) // n)][:n]  # spread over the split (ids are grouped by part family)
-    rec = Reconstructor(run, steps=steps, guidance_scale=guidance_scale, snap=False)
+    rec = Reconstructor(run, steps=steps, guidance=guidance_scale, snap=False, fit=False)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     t0 = time.time()
@@ -60,7 +61,7 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
         item = ds.item(i)
         model_id, image, gt = item["id"], item["image"], item["points"]
         r = rec.reconstruct_image(image, candidates, seed_i)
-        write_reconstruction(r, out / f"{model_id}.step")
+        write_result(r, out / model_id)
         uncond = rec.reconstruct_cloud(r.coarse_points, candidates, seed_i, conditional=False)
         # point-cloud-conditioned: the ground-truth cloud itself as the input
         from_points = rec.reconstruct_cloud(gt, candidates, seed_i, kind="points")
@@ -68,7 +69,7 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
         def cd(c):
             if c is None or not c.valid:
                 return None
-            return float(chamfer_distance(surface_points(c.solid(), len(gt), rng), gt, squared=False))
+            return float(chamfer_distance(ranking_points(c.solid(), len(gt), rng), gt, squared=False))
 
         others = [j for j in train_rows if j != i]  # never the model itself (tiny sets hold out nothing)
         other = ds.item(int(rng.choice(others)))["points"] if others else None
@@ -83,7 +84,7 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
             program = program_from_deepcad(json.loads(ds.programs[model_id]), name=model_id)
             truth = render_shape(kernel.compile_program(program), sheet_size)
         except Exception as e:  # the sheet shows a crossed tile; the scores above do not need it
-            log(f"{model_id}: no ground-truth render ({type(e).__name__})")
+            log(f"{model_id}: no ground-truth render ({plain_reason(e)})")
         recon_img = render_shape(r.best.solid(), sheet_size) if r.best is not None else None
         example_sheet([image, points_image(r.coarse_points, r.scores, sheet_size), recon_img, truth],
                       ["input", "predicted points", "reconstruction", "ground truth"], sheet_size).save(

@@ -34,7 +34,7 @@ What is known of the reference code (DeepCAD `evaluation/evaluate_ae_cd.py` and
   BrepGen 10 times) and averaged. The paper follows BrepGen: 3,000 valid generated
   models, 1,000 test shapes drawn 10 times (`repeated_subset_protocol`).
 
-Frames: `surface_points(normalize=True)` puts a shape in the project's (DeepCAD's)
+Frames: `labelled_surface_points(normalize=True)` puts a shape in the project's (DeepCAD's)
 normalised frame, its bounding box centred at the origin with the largest half-extent
 0.75, and the conditioned metrics (and the 0.1 threshold) are measured there (a choice:
 the paper does not name its frame). For the unconditional metrics pass clouds through
@@ -146,7 +146,7 @@ class SurfacePoints(NamedTuple):
     faces: np.ndarray
 
 
-def surface_points(shape, n: int, seed=0, normalize: bool = True) -> SurfacePoints:
+def labelled_surface_points(shape, n: int, seed=0, normalize: bool = True) -> SurfacePoints:
     """n points uniformly (by area) on the solid's surface, with their primitive labels.
 
     The common sampling path of all point metrics: `kernel.normalized_shape` (if
@@ -230,7 +230,7 @@ def _within_same_label(q, ql, ref, rl, threshold, workers) -> np.ndarray:
 
 def _face_groups(points, labels, faces):
     """[(points of face, label)] for each distinct face id; a face's label is the most
-    common label of its points (they are all the same for `surface_points`)."""
+    common label of its points (they are all the same for `labelled_surface_points`)."""
     out = []
     for f in np.unique(faces):
         sel = faces == f
@@ -243,14 +243,14 @@ def primitive_precision_recall(pred_points, pred_labels, gt_points, gt_labels, t
                                pred_faces=None, gt_faces=None, one_to_one: bool = True,
                                workers: int = 1) -> PrecisionRecall:
     """Precision and recall of primitives within a distance `threshold` (paper: 0.1, in
-    the points' units: the normalised frame for `surface_points`).
+    the points' units: the normalised frame for `labelled_surface_points`).
 
     The paper: "the percentage of generated primitives that match ground truth
     primitives (Precision), and the percentage of ground truth primitives successfully
     recovered (Recall), within a distance threshold of 0.1". The rest is a choice:
 
     - With face ids (pred_faces, gt_faces: the BRep face of each point, as
-      `surface_points` returns), a primitive is a face: its sample points and its type.
+      `labelled_surface_points` returns), a primitive is a face: its sample points and its type.
       A predicted face and a ground-truth face can match when their types are equal and
       the unsquared symmetric Chamfer distance between their points (`chamfer_distance`
       with squared=False: the sum of both one-way means) is <= threshold. one_to_one
@@ -303,7 +303,7 @@ def reconstruction_metrics(pred_shape, gt_shape, n_points: int = IMAGE_POINTS, s
                            threshold: float = 0.1, workers: int = 1) -> dict:
     """All conditioned metrics of one (prediction, ground truth) pair of valid shapes
     (pairs whose prediction fails to compile are excluded by the caller, as the paper
-    does), both normalised and sampled with `surface_points` (n_points each, from two
+    does), both normalised and sampled with `labelled_surface_points` (n_points each, from two
     independent streams spawned from `seed`, an int or a SeedSequence):
 
     cd (unsquared Chamfer, sum of both one-way means), cd_squared (DeepCAD's), hf (of
@@ -312,8 +312,8 @@ def reconstruction_metrics(pred_shape, gt_shape, n_points: int = IMAGE_POINTS, s
     """
     root = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
     sp, sg = root.spawn(2)
-    p = surface_points(pred_shape, n_points, sp)
-    g = surface_points(gt_shape, n_points, sg)
+    p = labelled_surface_points(pred_shape, n_points, sp)
+    g = labelled_surface_points(gt_shape, n_points, sg)
     acc = accuracy_error(p.points, g.points, workers)
     comp = completeness_error(p.points, g.points, workers)
     pr = primitive_precision_recall(p.points, p.labels, g.points, g.labels, threshold, p.faces, g.faces,

@@ -10,11 +10,11 @@ import matplotlib.pyplot as plt
 import numpy as np
 from PIL import Image
 
-from img2cadseq.cad.synth import family_of
 from img2cadseq.eval.baselines import BASELINES, PAPER_NAMES
 from img2cadseq.eval.intervals import LEVEL, RESAMPLES
 from img2cadseq.eval.metrics import PAPER_SCALE
 from img2cadseq.geometry.sheets import example_sheet
+from img2cadseq.synth.families import family_of
 
 # (key in metrics.json, key in PAPER_SCALE, column title, better)
 COLUMNS = {

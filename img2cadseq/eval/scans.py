@@ -26,6 +26,7 @@ from img2cadseq.data.splits import NAMED_SPLITS
 from img2cadseq.eval import metrics as M
 from img2cadseq.eval.intervals import bootstrap_mean_ci, paired_difference, wilson_interval
 from img2cadseq.geometry.scan import load_scan
+from img2cadseq.reasons import kind_of
 
 METHODS = ("full", "full_fit")
 
@@ -39,7 +40,7 @@ def heldout_meshes(folder: Path, split: str = "cadprompt") -> list[Path]:
 
 
 def mesh_points(path: Path, n: int, seed: int) -> np.ndarray:
-    """(n, 3) area-uniform points of a mesh, normalised as `metrics.surface_points` does."""
+    """(n, 3) area-uniform points of a mesh, normalised as `metrics.labelled_surface_points` does."""
     mesh = trimesh.load(path, force="mesh")
     pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
     lo, hi = pts.min(0), pts.max(0)
@@ -56,7 +57,7 @@ def _score(cand, truth: np.ndarray, seed: int, tmp: Path) -> dict:
     kernel.export_step(shape, step)
     if not kernel.solid_info(kernel.read_step(step)).valid:
         return {"valid": False, "reason": "the STEP file does not read back valid"}
-    pred = M.surface_points(shape, M.IMAGE_POINTS, seed).points
+    pred = M.labelled_surface_points(shape, M.IMAGE_POINTS, seed).points
     return {"valid": True, "cd": float(M.chamfer_distance(pred, truth, squared=False)), "faces": cand.faces}
 
 
@@ -71,7 +72,7 @@ def reconstruct_scan(rec, path: Path, k: int, fit: int, seed: int, tmp: Path) ->
     row["scan"] = scan.summary()
     result = rec.reconstruct_points(scan.points * scan.mm_per_unit, k, seed)
     truth = mesh_points(path, M.IMAGE_POINTS, seed)
-    reasons = sorted({c.reason.split(":")[0] for c in result.candidates if not c.valid})
+    reasons = sorted({kind_of(c.reason) for c in result.candidates if not c.valid})
     row["full"] = {**_score(result.best, truth, seed, tmp), "valid_candidates": sum(c.valid for c in result.candidates),
                    "reasons": reasons}
     row["sample_s"] = round(time.perf_counter() - t0, 3)

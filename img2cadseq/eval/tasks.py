@@ -20,8 +20,9 @@ import numpy as np
 from img2cadseq.cad.deepcad_json import program_from_deepcad
 from img2cadseq.cad.errors import CADError
 from img2cadseq.eval import metrics as M
-from img2cadseq.isolated import failure_reason, process_worker
+from img2cadseq.isolated import process_worker
 from img2cadseq.pipeline.compile_check import render_shape
+from img2cadseq.reasons import compose, plain_reason
 
 # one model's compile(s), points, metrics and renders; far above the slowest model measured (docs/reliability.md)
 MODEL_TIMEOUT_S = 60.0
@@ -35,16 +36,16 @@ class NoProgram:
 
 
 def _plain(program):
-    return NoProgram(f"{type(program).__name__}: {program}") if isinstance(program, Exception) else program
+    return NoProgram(plain_reason(program)) if isinstance(program, Exception) else program
 
 
 def _compile(program):
     """program -> (shape, None), or (None, reason)."""
     from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     if program is None:
-        return None, "no prediction"
+        return None, compose("no prediction", "the method gave no program")
     if isinstance(program, Exception):
-        return None, f"{type(program).__name__}: {program}"
+        return None, plain_reason(program)
     if isinstance(program, NoProgram):
         return None, program.reason
     try:
@@ -52,7 +53,7 @@ def _compile(program):
             program = program_from_deepcad(json.loads(program))
         return kernel.compile_valid(program)[0], None
     except (CADError, ValueError, RuntimeError, KeyError) as e:
-        return None, f"{type(e).__name__}: {e}"
+        return None, plain_reason(e)
 
 
 def _render(shape, size: int):
@@ -72,13 +73,13 @@ def pair_metrics(pred, truth, n_points: int, seed: int, render_size: int = 0) ->
         out["pred_image"] = _render(pred_shape, render_size) if pred_shape is not None else None
         out["truth_image"] = _render(truth_shape, render_size) if truth_shape is not None else None
     if truth_shape is None:
-        return {**out, "error": f"ground truth: {truth_reason}"}
+        return {**out, "error": truth_reason.replace(": ", ": the ground truth: ", 1)}
     if pred_shape is None:
         return {**out, "error": reason}
     try:
         out["metrics"] = M.reconstruction_metrics(pred_shape, truth_shape, n_points, seed)
     except (ValueError, RuntimeError) as e:
-        out["error"] = f"{type(e).__name__}: {e}"
+        out["error"] = plain_reason(e, "measuring the prediction against the ground truth")
     return out
 
 
@@ -86,10 +87,10 @@ def pair_metrics_limited(pred, truth, n_points: int, seed: int, render_size: int
                          timeout_s: float = MODEL_TIMEOUT_S) -> dict:
     """pair_metrics under `timeout_s` in this process's isolated child."""
     try:
-        return process_worker().call("img2cadseq.eval.tasks:pair_metrics", _plain(pred), truth, n_points, seed, render_size,
+        return process_worker().call(pair_metrics, _plain(pred), truth, n_points, seed, render_size,
                                      timeout=timeout_s)
     except Exception as e:  # Timeout, a crashed child, or what pair_metrics raised
-        return {"error": failure_reason(e)}
+        return {"error": plain_reason(e, "measuring the prediction")}
 
 
 def shape_cloud(program, n_points: int, seed: int, cloud: bool = True) -> dict:
@@ -100,9 +101,9 @@ def shape_cloud(program, n_points: int, seed: int, cloud: bool = True) -> dict:
         return {"valid": False, "error": reason, "key": None, "cloud": None}
     try:
         key = M.geometry_key(shape)
-        pts = M.fit_unit_cube(M.surface_points(shape, n_points, seed).points) if cloud else None
+        pts = M.fit_unit_cube(M.labelled_surface_points(shape, n_points, seed).points) if cloud else None
     except (ValueError, RuntimeError) as e:
-        return {"valid": False, "error": f"{type(e).__name__}: {e}", "key": None, "cloud": None}
+        return {"valid": False, "error": plain_reason(e, "sampling the solid's surface"), "key": None, "cloud": None}
     return {"valid": True, "error": None, "key": key, "cloud": None if pts is None else pts.astype(np.float32)}
 
 
@@ -110,10 +111,10 @@ def shape_cloud_limited(program, n_points: int, seed: int, cloud: bool = True,
                         timeout_s: float = MODEL_TIMEOUT_S) -> dict:
     """shape_cloud under `timeout_s` in this process's isolated child."""
     try:
-        return process_worker().call("img2cadseq.eval.tasks:shape_cloud", _plain(program), n_points, seed, cloud,
+        return process_worker().call(shape_cloud, _plain(program), n_points, seed, cloud,
                                      timeout=timeout_s)
     except Exception as e:
-        return {"valid": False, "error": failure_reason(e), "key": None, "cloud": None}
+        return {"valid": False, "error": plain_reason(e, "compiling the sample"), "key": None, "cloud": None}
 
 
 def cloud_chunk(items: list[tuple], n_points: int, cloud: bool) -> list[dict]:

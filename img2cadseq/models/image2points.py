@@ -49,10 +49,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from img2cadseq.config import ConfigError
 from img2cadseq.geometry.framing import Framing, frame_image, resize_square, to_tensor
 from img2cadseq.geometry.raycast import N_LAYERS
 from img2cadseq.models.blocks import MLP, CrossAttention, SelfAttention, init_weights
-from img2cadseq.models.point_ops import chamfer_distance, farthest_point_sample
+from img2cadseq.models.point_ops import batched_chamfer_distance, farthest_point_sample
 from img2cadseq.plainfile import save_plain
 
 # images in [0, 1] are mapped to roughly [-2, 2]: (x - 0.5) / 0.25
@@ -441,7 +442,7 @@ class ImageToPoints(nn.Module):
 
 def point_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     """pred (B, N, 3), gt (B, M, 3) -> scalar: Chamfer distance, mean over the batch."""
-    return chamfer_distance(pred, gt).mean()
+    return batched_chamfer_distance(pred, gt).mean()
 
 
 # ---------------------------------------------------------------------------------------
@@ -531,11 +532,11 @@ def save_checkpoint(path: str | Path, model: ImageToPoints, cfg: ImageToPointsCo
 def _from_dict(cls, d, path, what):
     names = {f.name for f in dataclasses.fields(cls)}
     if not isinstance(d, dict) or set(d) - names:
-        raise ValueError(f"{path}: bad {what} in checkpoint: {d!r}")
+        raise ConfigError(f"{path}: bad {what} in checkpoint: {str(d)[:200]}")
     try:
         return cls(**d)
     except (TypeError, ValueError) as e:
-        raise ValueError(f"{path}: bad {what} in checkpoint: {e}") from e
+        raise ConfigError(f"{path}: bad {what} in checkpoint: {e}") from e
 
 
 def load_checkpoint(path: str | Path, map_location="cpu", backbone: nn.Module | None = None):
@@ -547,16 +548,16 @@ def load_checkpoint(path: str | Path, map_location="cpu", backbone: nn.Module | 
     """
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"{path}: no such checkpoint file")
+        raise ConfigError(f"{path}: no such checkpoint file")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # unpickling garbage raises a zoo of types
         # torch's own message advises weights_only=False, which is wrong advice for garbage
-        raise ValueError(f"{path}: not a readable torch checkpoint ({type(e).__name__}; loaded with "
-                         f"weights_only=True, so only tensors and plain data are accepted)") from e
+        raise ConfigError(f"{path}: not a readable torch checkpoint (loaded with weights_only=True, so only "
+                          f"tensors and plain data are accepted; retrain or re-export it)") from e
     keys = {"config", "lora", "model", "extra"}
     if not isinstance(ckpt, dict) or not keys <= set(ckpt):
-        raise ValueError(f"{path}: not an ImageToPoints checkpoint (needs keys {sorted(keys)})")
+        raise ConfigError(f"{path}: not an ImageToPoints checkpoint (needs keys {sorted(keys)})")
     config = dict(ckpt["config"]) if isinstance(ckpt["config"], dict) else ckpt["config"]
     if isinstance(config, dict) and "decoder" not in config:  # written before the dense decoder existed
         config.update(decoder="global", framing=False)
@@ -567,12 +568,12 @@ def load_checkpoint(path: str | Path, map_location="cpu", backbone: nn.Module | 
         if lora is not None:
             add_lora(model, lora)
     except ValueError as e:
-        raise ValueError(f"{path}: cannot rebuild the model: {e}") from e
+        raise ConfigError(f"{path}: cannot rebuild the model: {e}") from e
     try:
         model.load_state_dict(ckpt["model"])
     except RuntimeError as e:
         reason = " ".join(str(e).split())
-        raise ValueError(f"{path}: weights do not fit the model: {reason[:500]}") from e
+        raise ConfigError(f"{path}: weights do not fit the model: {reason[:500]}") from e
     if isinstance(map_location, (str, torch.device)):
         model.to(map_location)
     return model.eval(), cfg, lora, ckpt["extra"]

@@ -45,11 +45,13 @@ def _nearest_sq(a: torch.Tensor, b: torch.Tensor, chunk: int) -> torch.Tensor:
     return torch.cat(parts, dim=1)
 
 
-def chamfer_distance(a: torch.Tensor, b: torch.Tensor, chunk: int = 1024) -> torch.Tensor:
-    """Symmetric Chamfer distance per cloud: mean squared nearest distance a->b plus b->a.
+def batched_chamfer_distance(a: torch.Tensor, b: torch.Tensor, chunk: int = 1024) -> torch.Tensor:
+    """Symmetric Chamfer distance per cloud of a batch: mean squared nearest distance a->b
+    plus b->a.
 
     a (B, N, 3), b (B, M, 3) -> (B,). Differentiable in both clouds. The same definition
-    (squared distances, sum of the two means) as `img2cadseq.geometry.distance.chamfer_distance`.
+    (squared distances, sum of the two means) as `img2cadseq.geometry.distance.chamfer_distance`
+    (numpy, one pair of clouds, no gradient).
     """
     return _nearest_sq(a, b, chunk).mean(1) + _nearest_sq(b, a, chunk).mean(1)
 
@@ -91,4 +93,4 @@ def farthest_point_sample(points: torch.Tensor, valid: torch.Tensor, n: int) -> 
     return torch.from_numpy(out).to(points.device)
 
 
-__all__ = ["knn", "gather_neighbours", "chamfer_distance", "farthest_point_sample"]
+__all__ = ["knn", "gather_neighbours", "batched_chamfer_distance", "farthest_point_sample"]

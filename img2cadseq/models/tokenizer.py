@@ -115,8 +115,8 @@ class HierarchicalTokenizer:
             try:  # tensors and plain data only: a pickled object in a shared run folder never runs
                 state = torch.load(path, map_location="cpu", weights_only=True)
             except Exception as e:
-                raise ConfigError(f"{path}: not a plain torch export (loaded with weights_only=True: "
-                                 f"{type(e).__name__})") from None
+                raise ConfigError(f"{path}: not a plain torch export (loaded with weights_only=True; "
+                                  f"retrain or re-export it)") from e
             models[level] = load_state(state)
             residuals[level] = ResidualCodebooks.from_state_dict(state.get("residual"))
         return cls(models, seq_len, device, residuals=residuals)

@@ -1,22 +1,20 @@
-"""Candidates: sampling token sequences, decoding them to programs, compiling, snapping,
-fitting and ranking them (each compile in an isolated child under a time limit)."""
+"""Candidates and what is done to one: compiled and measured against the cloud
+(`evaluate_candidate`), snapped (`snap_candidate`), fitted (`fit_candidate`), ranked
+(`ranking_key`, `rank`); and the `Reconstruction` that holds a ranked list. The chain
+that runs these over k sampled programs, in isolated children, is `pipeline.chain`."""
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
-from pathlib import Path
+from dataclasses import dataclass, field, replace
 
 import numpy as np
-import torch
 
 from img2cadseq.cad.errors import CADError
 from img2cadseq.cad.fit import FitSettings, fit_program
 from img2cadseq.cad.snap import DEFAULT_TOLERANCE as SNAP_TOLERANCE
 from img2cadseq.cad.snap import part_size, relations, snap_program
-from img2cadseq.config import ConfigError
 from img2cadseq.geometry.distance import chamfer_distance
-from img2cadseq.isolated import failure_reason, process_worker
-from img2cadseq.runs.stages import load_generator
+from img2cadseq.reasons import compose, plain_reason
 
 # a candidate's compile (and its Chamfer points) past this is a Timeout: far above any
 # valid program's compile time (docs/reliability.md), so 20 s is only ever a hang
@@ -32,7 +30,7 @@ _FAILURES = (CADError, ValueError, RuntimeError)
 SNAP_CHAMFER_GUARD = 1.02
 
 
-def surface_points(shape, n: int, rng: np.random.Generator) -> np.ndarray:
+def ranking_points(shape, n: int, rng: np.random.Generator) -> np.ndarray:
     """(n, 3) points uniformly over a solid's surface (`kernel.surface_samples`: a coarse
     mesh is enough to rank)."""
     from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
@@ -93,146 +91,21 @@ class Candidate:
                 **({"fit": self.fit} if self.fit is not None else {})}
 
 
-class CandidateSampler:
-    """A diffusion model and its tokenizer: k token sequences for one condition, decoded
-    to programs, compiled, and ranked valid first, then by the Chamfer distance of each
-    valid solid to `target` (a cloud in the normalised frame; without one, valid ones keep
-    their sampling order). Used by the reconstructor, the evaluation baselines and, one
-    step at a time (`sample_tokens`, `decode`, `evaluate`, `rank`), by the server.
-
-    With `compile_timeout_s`, each candidate compiles in a child process of its own
-    (`isolated.process_worker`) under that limit: one that OpenCascade never finishes is
-    an invalid candidate with reason Timeout, and the child is replaced. None compiles
-    in this process, with no limit. The limit covers the candidate's snapping too.
-
-    With `snap`, every decoded program is snapped (`snap_candidate`, with
-    `snap_tolerance`); the evaluation passes snap=False so that its figures stay
-    comparable with those measured before snapping existed.
-
-    With `fit` = K > 0 and a target, the K best valid candidates are then fitted to the
-    target (`fit_candidate`, in the child under the time limit plus the fit's budget)
-    and all are ranked again (`fit_ranked`).
-    """
-
-    def __init__(self, diffusion, tokenizer, steps: int | None = 50, truncation: float = 0.8,
-                 guidance_scale: float = 1.0, rank_points: int = 2048,
-                 compile_timeout_s: float | None = COMPILE_TIMEOUT_S, snap: bool = True,
-                 snap_tolerance: float = SnapSettings.tolerance, fit: int = 0,
-                 fit_settings: FitSettings = FitSettings()):
-        self.diffusion, self.tokenizer = diffusion, tokenizer
-        self.steps, self.truncation, self.guidance_scale = steps, truncation, guidance_scale
-        self.rank_points, self.compile_timeout_s = rank_points, compile_timeout_s
-        self.snap, self.snap_tolerance = snap, snap_tolerance
-        self.fit, self.fit_settings = fit, fit_settings
-
-    def snap_settings(self, mm_per_unit: float | None = None, size_mm: float | None = None) -> SnapSettings | None:
-        """The candidates' `SnapSettings` for a part of that scale; None when snapping is off."""
-        return SnapSettings(self.snap_tolerance, mm_per_unit, size_mm) if self.snap else None
-
-    @classmethod
-    def load(cls, run: str | Path, device: torch.device, **options) -> tuple["CandidateSampler", dict]:
-        """From the run's diffusion export and codebooks; also returns the export's metadata."""
-        diffusion, tokenizer, meta = load_generator(run, device)
-        return cls(diffusion, tokenizer, **options), meta
-
-    @torch.no_grad()
-    def sample_tokens(self, cond: torch.Tensor | None, k: int, generator, steps: int | None = None) -> np.ndarray:
-        """(k, L) int tokens. cond: (1, D) (repeated for the k samples), (k, D), or None
-        for the null condition. generator: one torch.Generator, or [(generator, rows), ...]
-        giving each group of rows its own stream (several requests in one call)."""
-        if k < 1:
-            raise ConfigError("--candidates must be at least 1")
-        if cond is not None and cond.shape[0] == 1:
-            cond = cond.expand(k, -1)
-        return self.diffusion.sample(k, cond=cond, steps=steps or self.steps, truncation=self.truncation,
-                                     guidance_scale=self.guidance_scale, generator=generator).cpu().numpy()
-
-    def decode(self, tokens: np.ndarray) -> list:
-        """(k, L) tokens -> k programs (CADProgram, or the Exception that stood in the way)."""
-        return self.tokenizer.decode(tokens, name_prefix="candidate")
-
-    def evaluate(self, index: int, seq: list[int], program, target: np.ndarray | None, seed: int,
-                 mm_per_unit: float | None = None, size_mm: float | None = None) -> Candidate:
-        """Compile one decoded candidate and, with a target cloud, its Chamfer distance to it
-        (surface points drawn from a stream of its own: `seed` and its sampling index);
-        snapped first when snapping is on (mm_per_unit, size_mm: see `SnapSettings`)."""
-        snap = self.snap_settings(mm_per_unit, size_mm)
-        if self.compile_timeout_s is None or isinstance(program, Exception):
-            return evaluate_candidate(index, seq, program, target, seed, self.rank_points, snap)
-        summary = None
-        try:
-            valid, reason, chamfer, faces, program, summary = process_worker().call(
-                "img2cadseq.pipeline.candidates:_evaluate_in_child", index, program, target, seed, self.rank_points, snap,
-                timeout=self.compile_timeout_s)
-        except Exception as e:  # Timeout, a crashed child, or what the function raised
-            valid, reason, chamfer, faces = False, failure_reason(e), None, 0
-        return Candidate(0, index, seq, valid, reason, chamfer, faces, program, snap=summary)
-
-    @staticmethod
-    def rank(cands: list[Candidate]) -> list[Candidate]:
-        """Valid first, then by Chamfer, then in sampling order; sets each rank."""
-        cands = sorted(cands, key=lambda c: ranking_key(c.valid, c.chamfer, c.sample))
-        for r, c in enumerate(cands):
-            c.rank = r
-        return cands
-
-    @torch.no_grad()
-    def candidates(self, cond: torch.Tensor | None, k: int, generator: torch.Generator, seed: int,
-                   target: np.ndarray | None = None, mm_per_unit: float | None = None,
-                   size_mm: float | None = None) -> list[Candidate]:
-        """cond: (1, D) (repeated for the k samples) or None for the null condition."""
-        tokens = self.sample_tokens(cond, k, generator)
-        programs = self.decode(tokens)
-        ranked = self.rank([self.evaluate(i, seq, prog, target, seed, mm_per_unit, size_mm)
-                            for i, (seq, prog) in enumerate(zip(tokens.tolist(), programs))])
-        return self.fit_ranked(ranked, target, seed, mm_per_unit, size_mm)
-
-    def fit_ranked(self, ranked: list[Candidate], target: np.ndarray | None, seed: int,
-                   mm_per_unit: float | None = None, size_mm: float | None = None,
-                   k: int | None = None) -> list[Candidate]:
-        """The first k (default `self.fit`) valid candidates of a ranked list fitted to the
-        target, and the list ranked again; unchanged without a target or with k = 0."""
-        k = self.fit if k is None else k
-        if not k or target is None:
-            return ranked
-        snap = self.snap_settings(mm_per_unit, size_mm)
-        for cand in [c for c in ranked if c.valid][:k]:
-            self.fit_one(cand, target, seed, snap)
-        return self.rank(ranked)
-
-    def fit_one(self, cand: Candidate, target: np.ndarray, seed: int, snap: SnapSettings | None,
-                settings: FitSettings | None = None) -> Candidate:
-        """`fit_candidate` in the isolated child under the time limit (plus the fit's own
-        budget), or here without a limit; a timeout or crash leaves the candidate as it was."""
-        settings = settings or self.fit_settings
-        if self.compile_timeout_s is None:
-            return fit_candidate(cand, target, seed, self.rank_points, settings, snap)
-        try:
-            program, chamfer, faces, summary = process_worker().call(
-                "img2cadseq.pipeline.candidates:_fit_in_child", cand.sample, cand.program, cand.chamfer, target, seed,
-                self.rank_points, settings, snap, timeout=self.compile_timeout_s + settings.time_budget_s)
-        except Exception as e:  # Timeout, a crashed child
-            cand.fit = {"applied": False, "chamfer_before": cand.chamfer, "chamfer_after": None,
-                        "reverted": failure_reason(e)[:300]}
-            return cand
-        cand.fit = summary
-        if summary["applied"]:
-            cand.program, cand.chamfer, cand.faces, cand.shape = program, chamfer, faces, None
-        return cand
-
-
 def evaluate_candidate(index: int, seq: list[int], program, target: np.ndarray | None, seed: int,
                        rank_points: int = 2048, snap: SnapSettings | None = None) -> Candidate:
-    """See `CandidateSampler.evaluate`; program is a CADProgram or an Exception. With
-    `snap`, the candidate is snapped after it is measured (`snap_candidate`)."""
+    """One decoded candidate compiled and, with a target cloud (N, 3), its Chamfer distance
+    to it (surface points drawn from a stream of its own: `seed` and its sampling index);
+    program is a CADProgram or the Exception that stood in its way. With `snap`, the
+    candidate is snapped after it is measured (`snap_candidate`). An invalid one's reason
+    is in plain words (`reasons.plain_reason`)."""
     if isinstance(program, Exception):
-        return Candidate(0, index, seq, False, f"{type(program).__name__}: {program}")
+        return Candidate(0, index, seq, False, plain_reason(program, f"candidate {index}"))
     cand = Candidate(0, index, seq, False, program=program)
     try:
         cand.shape, cand.faces, cand.chamfer = _measure(program, target, seed, index, rank_points)
         cand.valid = True
     except _FAILURES as e:
-        cand.reason = f"{type(e).__name__}: {e}"
+        cand.reason = plain_reason(e, f"candidate {index}")
     return snap_candidate(cand, target, seed, rank_points, snap) if snap is not None else cand
 
 
@@ -244,7 +117,7 @@ def _measure(program, target: np.ndarray | None, seed: int, index: int, rank_poi
     shape, info = kernel.compile_valid(program)
     if target is None:
         return shape, info.faces, None
-    pts = surface_points(shape, rank_points, np.random.default_rng([seed, index]))
+    pts = ranking_points(shape, rank_points, np.random.default_rng([seed, index]))
     return shape, info.faces, float(chamfer_distance(pts, target, squared=False))
 
 
@@ -262,7 +135,7 @@ def snap_candidate(cand: Candidate, target: np.ndarray | None, seed: int, rank_p
         snapped, report = snap_program(cand.program, tolerance=settings.tolerance,
                                        size_mm=settings.part_mm(cand.program), validate=True, compile_timeout_s=None)
     except _FAILURES + (ArithmeticError,) as e:  # a degenerate program the snapper cannot read
-        summary["reverted"] = f"snap failed: {type(e).__name__}: {e}"
+        summary["reverted"] = plain_reason(e, "the snapper could not read the program; kept as decoded")
         return cand
     summary["snaps"] = len(report["snaps"])
     summary["relations"] = [_short_record(r) for r in report["snaps"]]
@@ -273,7 +146,7 @@ def snap_candidate(cand: Candidate, target: np.ndarray | None, seed: int, rank_p
     try:
         shape, faces, chamfer = _measure(snapped, target, seed, cand.sample, rank_points)
     except _FAILURES as e:
-        summary["reverted"] = f"invalid: {type(e).__name__}: {e}"[:300]
+        summary["reverted"] = plain_reason(e, "the snapped part is not valid; kept as decoded")
         return cand
     summary["chamfer_after"] = chamfer
     summary["reverted"] = _guard(cand, chamfer)
@@ -313,7 +186,7 @@ def fit_candidate(cand: Candidate, target: np.ndarray, seed: int, rank_points: i
     exactly), measured as the ranking measures, and kept only when its solid is valid,
     every relation the candidate held still holds, and its Chamfer is lower; else the
     candidate as it was. When the scale is known, the snapped fit is also rounded to the
-    design grid (`cad.snap.design_grid`), and the rounded one is kept when it is valid,
+    design grid (`cad.design_grid.design_grid`), and the rounded one is kept when it is valid,
     holds the relations and its Chamfer is no worse than the unrounded one's. Either way
     `cand.fit` says what happened: applied, the Chamfer before and after, the fit's own
     record (variables, their values before and after, rounds, seconds), the rounding, and
@@ -330,10 +203,13 @@ def fit_candidate(cand: Candidate, target: np.ndarray, seed: int, rank_points: i
             try:
                 lost = _lost_relations(held, program)
                 if lost:
-                    raise ValueError("relations lost: " + lost)
+                    reason = reason or compose("relations lost", f"the fitted part loses {lost}; kept as it was")
+                    if label == "rounded":
+                        summary["rounding"]["kept"], summary["rounding"]["why_not"] = False, reason
+                    continue
                 shape, faces, chamfer = _measure(program, target, seed, cand.sample, rank_points)
             except _FAILURES + (ArithmeticError,) as e:
-                reason = reason or f"{type(e).__name__}: {e}"[:300]
+                reason = reason or plain_reason(e, "the fitted part; kept as it was")
                 if label == "rounded":
                     summary["rounding"]["kept"], summary["rounding"]["why_not"] = False, reason
                 continue
@@ -344,7 +220,7 @@ def fit_candidate(cand: Candidate, target: np.ndarray, seed: int, rank_points: i
                     continue
             measured = (program, shape, faces, chamfer)
         if measured is None:
-            summary["reverted"] = (reason or "no version measured").removeprefix("ValueError: ")
+            summary["reverted"] = reason or compose("not fitted", "no fitted version could be measured")
             return cand
     finally:
         summary["seconds"] = round(time.perf_counter() - t0, 3)
@@ -386,17 +262,31 @@ def _lost_relations(held: dict, after) -> str:
     return ", ".join(f"{k} {len(held[k] - now[k])}" for k in held if held[k] - now[k])
 
 
-def _fit_in_child(index: int, program, chamfer: float | None, target: np.ndarray, seed: int, rank_points: int,
-                  settings: FitSettings, snap: SnapSettings | None) -> tuple:
-    """fit_candidate as plain data (the program kept, its Chamfer, faces, the fit summary)."""
-    c = fit_candidate(Candidate(0, index, [], True, chamfer=chamfer, program=program), target, seed, rank_points,
-                      settings, snap)
-    return c.program, c.chamfer, c.faces, c.fit
+def rank(cands: list[Candidate]) -> list[Candidate]:
+    """Valid first, then by Chamfer, then in sampling order (`ranking_key`); sets each rank."""
+    cands = sorted(cands, key=lambda c: ranking_key(c.valid, c.chamfer, c.sample))
+    for r, c in enumerate(cands):
+        c.rank = r
+    return cands
 
 
-def _evaluate_in_child(index: int, program, target: np.ndarray | None, seed: int, rank_points: int,
-                       snap: SnapSettings | None = None) -> tuple:
-    """evaluate_candidate as plain data (valid, reason, chamfer, faces, the program kept,
-    the snap summary): a shape does not cross processes."""
-    c = evaluate_candidate(index, [], program, target, seed, rank_points, snap)
-    return c.valid, c.reason, c.chamfer, c.faces, c.program, c.snap
+@dataclass
+class Reconstruction:
+    """What the chain gives for one input (`pipeline.chain`)."""
+    candidates: list[Candidate]             # ranked: valid first, then by Chamfer
+    coarse_points: np.ndarray               # (N, 3) the predicted (or given, normalised) cloud
+    refined_points: np.ndarray              # (M, 3) after the importance resampling
+    scores: np.ndarray                      # (N,) importance of each coarse point
+    input_kind: str                         # "image" | "points"
+    scale: float = 1.0                      # normalised = scale * input + translate (points)
+    translate: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    framing: list[dict] = field(default_factory=list)  # images: how each was framed (`Framing.to_dict`)
+    notes: dict = field(default_factory=dict)          # more facts for the report (a scan's cleaning)
+
+    @property
+    def candidates_in_order(self) -> list[Candidate]:
+        return sorted(self.candidates, key=lambda c: c.sample)
+
+    @property
+    def best(self) -> Candidate | None:
+        return self.candidates[0] if self.candidates and self.candidates[0].valid else None

@@ -15,6 +15,7 @@ import numpy as np
 from img2cadseq.cad.deepcad_json import write_deepcad_json
 from img2cadseq.cad.errors import CADError
 from img2cadseq.ray_session import run_chunks
+from img2cadseq.reasons import plain_reason
 
 _RENDERER = {}
 
@@ -30,12 +31,12 @@ def check_program(program, out_dir: str | None = None, render_size: int = 0) -> 
     result = {"name": getattr(program, "name", ""), "valid": False, "reason": "", "solids": 0, "faces": 0,
               "image": None}
     if isinstance(program, Exception):
-        result["reason"] = f"{type(program).__name__}: {program}"
+        result["reason"] = plain_reason(program, result["name"])
         return result
     try:
         shape, info = kernel.compile_valid(program)
     except (CADError, ValueError, RuntimeError) as e:
-        result["reason"] = f"{type(e).__name__}: {e}"
+        result["reason"] = plain_reason(e, result["name"])
         return result
     result.update(solids=info.solids, faces=info.faces, valid=True)
     if out_dir:

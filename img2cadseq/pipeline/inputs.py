@@ -10,6 +10,7 @@ import trimesh
 from PIL import Image, UnidentifiedImageError
 
 from img2cadseq.config import InputError
+from img2cadseq.reasons import plain_detail
 from img2cadseq.geometry.framing import resize_square
 
 MAX_IMAGE_PIXELS = 40_000_000      # a larger "photo" is refused (decompression bombs, mistakes)
@@ -54,9 +55,11 @@ def load_image(path: str | Path, size: int | None = None, max_pixels: int | None
     except Image.DecompressionBombError:  # PIL's own limit (2 x ours) stops it before it reads the size out
         raise InputError(f"{path}: more than the {max_pixels:,} pixels accepted") from None
     except UnidentifiedImageError as e:
-        raise InputError(f"{path}: not a readable image ({type(e).__name__})") from None
+        plain_detail(e)
+        raise InputError(f"{path}: not a readable image (not a PNG, JPEG or other image format we read)") from None
     except (OSError, ValueError) as e:  # PIL raises ValueError on some broken headers (PPM)
-        raise InputError(f"{path}: not a readable image ({' '.join(str(e).split())[:160]})") from None
+        detail = plain_detail(e)
+        raise InputError(f"{path}: not a readable image" + (f" ({detail})" if detail else "")) from None
     arr = np.asarray(im)
     border = np.concatenate([arr[0], arr[-1], arr[:, 0], arr[:, -1]]).reshape(-1, 3)
     fill = tuple(int(v) for v in np.median(border, axis=0))
@@ -85,7 +88,8 @@ def load_points(path: str | Path) -> np.ndarray:
             pts = np.loadtxt(path, delimiter="," if suffix == ".csv" else None, ndmin=2)[:, :3]
         pts = np.asarray(pts, dtype=np.float64)  # an .npy of strings or records fails here
     except Exception as e:  # every reader has its own error types
-        raise InputError(f"{path}: not a readable point file ({type(e).__name__}: {str(e)[:120]})") from None
+        detail = plain_detail(e)
+        raise InputError(f"{path}: not a readable point file" + (f" ({detail[:120]})" if detail else "")) from None
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise InputError(f"{path}: expected N x 3 coordinates, got shape {pts.shape}")
     pts = pts[:, :3]

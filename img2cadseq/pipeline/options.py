@@ -1,40 +1,48 @@
-"""The sampler options of a reconstruction, shared by the command line, its --config file,
-the sampler sweep and the server."""
+"""The options of the reconstruction chain, with their one set of defaults: read by the
+command line (and its --config file), the server's config (`args.sampler`), the sampler
+sweep and the evaluation."""
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
 
+from img2cadseq.cad.fit import FitSettings
+from img2cadseq.cad.snap import DEFAULT_TOLERANCE as SNAP_TOLERANCE
 from img2cadseq.config import ConfigError
 
 
 @dataclass
 class ReconstructOptions:
-    """The sampler options of `reconstruct`, also the keys of its --config file (a sampler
-    sweep's best.json) and the parameters of a sampler sweep."""
-    candidates: int = 8      # token sequences sampled and ranked
-    steps: int = 10          # diffusion sampling steps (as the server: benchmarks/bench_serve.py)
-    truncation: float = 0.8
+    """The chain's options (`pipeline.chain`): the keys of `reconstruct --config` (a sampler
+    sweep's best.json), of the server's `args.sampler`, and the parameters of a sampler
+    sweep. The defaults are the product's settings (4 candidates, 10 steps, snap, fit of 2)."""
+    candidates: int = 4      # token sequences sampled and ranked (a request's default in the server)
+    steps: int = 10          # reverse diffusion steps: the fewest within 5% of 100 steps' mean Chamfer (bench_serve.py)
+    truncation: float = 0.8  # kept probability mass (1 = none)
     guidance: float = 1.0    # classifier-free guidance scale (1 = none)
     snap: bool = True        # snap each candidate (candidates.snap_candidate); --no-snap: off
+    snap_tolerance: float = SNAP_TOLERANCE  # times the part's bounding-box diagonal (cad.snap)
     fit: bool = True         # fit the best candidates to the cloud (candidates.fit_candidate); --no-fit: off
     fit_candidates: int = 2  # how many of the best valid candidates are fitted
+    fit_budget_s: float = FitSettings.time_budget_s  # per fitted candidate; the fit's round in progress finishes
+    rank_points: int = 2048  # surface points of a candidate measured against the cloud
+    compile_timeout_s: float | None = 20.0  # per candidate, in its isolated child; past it: "time limit". None: in this process
 
     @classmethod
     def build(cls, values: dict, where: str) -> "ReconstructOptions":
         """From a mapping (unknown keys, wrong types and out-of-range values: ConfigError)."""
-        fields = {f.name: f.type for f in dataclasses.fields(cls)}
+        fields = {f.name: str(f.type).split(" | ")[0] for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - set(fields))
         if unknown:
             raise ConfigError(f"{where}: unknown key {unknown[0]!r}; known: {', '.join(fields)}")
         out = {}
         for key, value in values.items():
-            if fields[key] in (bool, "bool"):
+            if fields[key] == "bool":
                 if not isinstance(value, bool):
                     raise ConfigError(f"{where}: {key}: expected true or false, got {value!r}")
                 out[key] = value
                 continue
-            integer = fields[key] in (int, "int")
+            integer = fields[key] == "int"
             if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and value != int(value)):
                 raise ConfigError(f"{where}: {key}: expected {'an integer' if integer else 'a number'}, got {value!r}")
             out[key] = int(value) if integer else float(value)
@@ -49,4 +57,12 @@ class ReconstructOptions:
             raise ConfigError(f"{where}: truncation must be in (0, 1]")
         if not opts.guidance > 0:
             raise ConfigError(f"{where}: guidance must be positive")
+        for key in ("snap_tolerance", "fit_budget_s", "compile_timeout_s"):
+            if not getattr(opts, key) > 0:
+                raise ConfigError(f"{where}: {key} must be positive")
+        if opts.rank_points < 16:
+            raise ConfigError(f"{where}: rank_points must be at least 16")
         return opts
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)

@@ -41,7 +41,7 @@ from img2cadseq.models.image2points import (
     save_checkpoint,
     trainable_parameter_names,
 )
-from img2cadseq.models.point_ops import chamfer_distance
+from img2cadseq.models.point_ops import batched_chamfer_distance
 from img2cadseq.runs.layout import RunLayout, portable_paths
 from img2cadseq.train.common import StageLog, fit_module, fit_stage, worker_setup
 from img2cadseq.train.config import ImageToPointsStageConfig
@@ -101,7 +101,7 @@ def train_loop_per_worker(config: dict) -> None:
 
 
 @torch.no_grad()
-def heldout_chamfer(model: ImageToPoints, data: str | Path, split: str = "val", batch_size: int = 32,
+def heldout_points_chamfer(model: ImageToPoints, data: str | Path, split: str = "val", batch_size: int = 32,
                     max_models: int = 256) -> float | None:
     """Mean Chamfer distance (squared, sum of the two means) between predicted and
     ground-truth points on view 0 of up to max_models models of `split` (framed, not
@@ -115,7 +115,7 @@ def heldout_chamfer(model: ImageToPoints, data: str | Path, split: str = "val", 
     for a in range(0, n, batch_size):
         rows = [ds[i] for i in range(a, min(n, a + batch_size))]
         pred = model(torch.stack([r["image"] for r in rows]))
-        total += float(chamfer_distance(pred, torch.stack([r["points"] for r in rows])).sum())
+        total += float(batched_chamfer_distance(pred, torch.stack([r["points"] for r in rows])).sum())
     return total / n
 
 
@@ -145,14 +145,14 @@ def train_image2points(cfg: ImageToPointsStageConfig, log=print) -> dict:
                    "schedule": dataclasses.asdict(cfg.schedule), "resources": dataclasses.asdict(cfg.resources),
                    "augment": dataclasses.asdict(cfg.augment), "amp": cfg.amp}
     start = _start_model(cfg)
-    before = heldout_chamfer(start, cfg.data)
+    before = heldout_points_chamfer(start, cfg.data)
     log(f"image2points ({cfg.mode}): {len(ImagePointDataset(cfg.data, 'train'))} training models, "
         f"{cfg.resources.num_workers} worker(s), stage folder {stage_dir}; held-out Chamfer before {before}")
     t0 = time.time()
     state, result = fit_stage(train_loop_per_worker, loop_config, stage_dir, cfg.resources)
     model = build_model(loop_config)
     model.load_state_dict(state["model"])
-    after = heldout_chamfer(model, cfg.data)
+    after = heldout_points_chamfer(model, cfg.data)
     model_cfg = model.cfg
     lora = LoRAConfig(**loop_config["lora"]) if cfg.mode == "lora" else None
     metrics = {"mode": cfg.mode, "steps": state["step"], "train_seconds": round(time.time() - t0, 1),

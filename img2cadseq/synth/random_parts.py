@@ -1,9 +1,9 @@
 """A broad random part generator in the spirit of CAD-Recode's, beside the hand-written
-families of `synth`.
+families (`families`).
 
 A part is 1-8 extrudes (mostly one or two, a tail to eight, as in DeepCAD): a New body
 first, then Join and Cut features. Every sketch is a random 2-D region
-(`synth_sketch.draw_region`: unions and differences of circles, rectangles, polygons,
+(`random_regions.draw_region`: unions and differences of circles, rectangles, polygons,
 stadiums and rounded rectangles) whose boundary is recovered as exact lines, arcs and
 circles, 1-5 loops per sketch. Sketch planes:
 
@@ -39,7 +39,7 @@ from img2cadseq.cad.errors import CADError
 from img2cadseq.cad.frames import canonical_frame
 from img2cadseq.cad.geometry2d import transform_profile
 from img2cadseq.cad.program import CADProgram, Extent, ExtentType, Extrude, Operation, Profile, SketchPlane
-from img2cadseq.cad.synth_sketch import SketchRefused, draw_region, region_profiles
+from img2cadseq.synth.random_regions import SketchRefused, draw_region, region_profiles
 
 GENERATOR = "random"
 # extrudes per part: P(1..8)

@@ -1,18 +1,18 @@
 """Which generator makes synthetic part i: the hand-written families, the random one, or a mix.
 
-- families: `synth.generate_part` (part i of family FAMILIES[i % 11]), the default;
-- random: `synth_random.generate_random_part`;
+- families: `families.generate_part` (part i of family FAMILIES[i % 11]), the default;
+- random: `random_parts.generate_random_part`;
 - mix: even indices from the families, odd indices from the random generator.
 
 Every choice keeps part i a function of (seed, i, generator) alone. `generate` drops
-the random parts' near-duplicates (`synth_random.drop_near_duplicates`, first occurrence
+the random parts' near-duplicates (`random_parts.drop_near_duplicates`, first occurrence
 kept, family parts never dropped), so whether part j is kept depends on parts 0..j only.
 """
 from __future__ import annotations
 
-from img2cadseq.cad import synth, synth_random
 from img2cadseq.cad.errors import InvalidInputError
 from img2cadseq.cad.program import CADProgram
+from img2cadseq.synth import families, random_parts
 
 GENERATORS = ("families", "random", "mix")
 DEFAULT_GENERATOR = "families"
@@ -34,24 +34,24 @@ def source_of(index: int, generator: str) -> str:
 
 def part_name(index: int, seed: int = 0, generator: str = DEFAULT_GENERATOR) -> str:
     if source_of(index, generator) == "random":
-        return synth_random.part_name(index, seed)
-    return synth.part_name(index, seed)
+        return random_parts.part_name(index, seed)
+    return families.part_name(index, seed)
 
 
 def generator_of(name: str) -> str | None:
     """'families' or 'random' for a generated part's name, None for any other id."""
-    if synth_random.is_random_name(name):
+    if random_parts.is_random_name(name):
         return "random"
-    return "families" if synth.family_of(name) else None
+    return "families" if families.family_of(name) else None
 
 
 def generate_part(index: int, seed: int = 0, generator: str = DEFAULT_GENERATOR) -> CADProgram:
     if source_of(index, generator) == "random":
-        return synth_random.generate_random_part(index, seed)
-    return synth.generate_part(index, seed)
+        return random_parts.generate_random_part(index, seed)
+    return families.generate_part(index, seed)
 
 
 def generate(n: int, seed: int = 0, generator: str = DEFAULT_GENERATOR) -> tuple[list[CADProgram], list]:
     """(kept parts, dropped (part, name it repeats)) of parts 0..n-1."""
     check_generator(generator)
-    return synth_random.drop_near_duplicates(generate_part(i, seed, generator) for i in range(n))
+    return random_parts.drop_near_duplicates(generate_part(i, seed, generator) for i in range(n))

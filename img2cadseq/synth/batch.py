@@ -1,7 +1,7 @@
 """Write a batch of generated parts: <name>.json (DeepCAD) + <name>.step (mm) each,
 and summary.json. A part that fails is recorded with its reason; the batch goes on.
 With the random generator (or mix), a random part that repeats an earlier one
-(`synth_random.signature`) is not written and is listed under "duplicates"."""
+(`random_parts.signature`) is not written and is listed under "duplicates"."""
 from __future__ import annotations
 
 import json
@@ -13,7 +13,7 @@ from pathlib import Path
 from img2cadseq.cad import kernel
 from img2cadseq.cad.deepcad_json import write_deepcad_json
 from img2cadseq.cad.errors import CADError
-from img2cadseq.cad.synth_generators import DEFAULT_GENERATOR, check_generator, generate_part, part_name
+from img2cadseq.synth.generators import DEFAULT_GENERATOR, check_generator, generate_part, part_name
 
 
 def write_synth_batch(n: int, seed: int, out: Path, progress: bool = True,

@@ -854,7 +854,7 @@ def part_name(index: int, seed: int = 0, families: Sequence[str] | None = None) 
 
 def family_of(name: str) -> str | None:
     """The family of a generated part's name (`part_name`; "random" for a part of
-    `synth_random`), None for any other id."""
+    `random_parts`), None for any other id."""
     head, _, rest = name.rpartition("_")
     family, _, seed = head.rpartition("_")
     known = family in _BUILDERS or family == "random"

@@ -39,12 +39,10 @@ from pathlib import Path
 import numpy as np
 import torch
 import trimesh
-from hypothesis import strategies as st
 from PIL import Image
 
 from img2cadseq.cad.deepcad_json import program_from_deepcad, program_to_deepcad
 from img2cadseq.cad.errors import CADError
-from img2cadseq.cad.synth import FAMILIES, generate_part
 from img2cadseq.config import InputError
 from img2cadseq.encoding.flat import decoder_for, encoder_for
 from img2cadseq.encoding.hierarchy import HierarchyConfig, ProgramFeatures, decode_program, encode_program
@@ -56,6 +54,7 @@ from img2cadseq.models.tokenizer import HierarchicalTokenizer
 from img2cadseq.pipeline.inputs import load_image, load_points
 from img2cadseq.runs.layout import SHIPPED_RUN
 from img2cadseq.runs.stages import load_tokenizer
+from img2cadseq.synth.families import FAMILIES, generate_part
 
 TARGETS = ("deepcad", "tokens", "features", "inputs")
 ENCODINGS = ("hierarchical", "flat")
@@ -173,7 +172,7 @@ def check(target: str, case, worker=None, timeout: float = 30.0) -> dict:
     if worker is None:
         return run_case(target, case)
     try:
-        return worker.call("img2cadseq.eval.fuzzing:run_case", target, case, timeout=timeout)
+        return worker.call("img2cadseq.testing.fuzzing:run_case", target, case, timeout=timeout)
     except WorkerTimeout as e:
         return {"status": "hang", "type": "hang", "message": str(e)}
     except WorkerCrashed as e:
@@ -203,6 +202,11 @@ def read_documents(paths) -> tuple[dict, ...]:
 # --- strategies (hypothesis) -------------------------------------------------------------
 
 def _st():
+    """hypothesis' strategies module. hypothesis is a dev dependency (pyproject.toml), not in
+    the production image: it is imported here, by the functions that build strategies, so
+    that importing this module (a worker's `run_case`, `jobs/fuzz_inputs.py --help`) does
+    not need it."""
+    from hypothesis import strategies as st  # dev-only dependency: imported where it is used
     return st
 
 
@@ -758,7 +762,7 @@ def cases(target: str, real_docs=()):
 def shared_deepcad_dir() -> Path:
     """Where the real DeepCAD samples are (as tests/conftest.py: $IMG2CADSEQ_SHARED_DATA or
     ../shared/data beside the clone)."""
-    repo = Path(__file__).resolve().parents[1]
+    repo = Path(__file__).resolve().parents[2]  # img2cadseq/testing/fuzzing.py -> the clone
     return Path(os.environ.get("IMG2CADSEQ_SHARED_DATA", repo.parent / "shared" / "data")) / "deepcad"
 
 

@@ -1,4 +1,4 @@
-"""Random 2-D sketch regions for the random part generator (`synth_random`), CAD-Recode style.
+"""Random 2-D sketch regions for the random part generator (`random_parts`), CAD-Recode style.
 
 A region is a union of primitives (circles, rectangles, rotated rectangles, regular and
 random convex polygons, stadiums, rounded rectangles) minus other primitives, combined

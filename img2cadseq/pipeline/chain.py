@@ -1,0 +1,379 @@
+"""The reconstruction chain, defined once: five named steps over plain data.
+
+    prepare_cloud     images -> each one's predicted cloud (`predict_clouds`), fused; or a
+                      point file's points normalised into the training frame
+    sample            the cloud -> z_P (UA-DGCNN) -> k token sequences (VQ-Diffusion) ->
+                      k programs, for several requests in one diffusion call
+    compile_and_rank  each program compiled in an isolated child under a time limit
+                      (`compile_isolated`): valid or not and why, its Chamfer to the cloud,
+                      snapped; then all ranked (`candidates.rank`)
+    fit_best          the best valid candidates fitted to the cloud (`fit_isolated`), and all
+                      ranked again (`apply_fits`)
+    write_result      the best candidate's files and the report (`outputs.write_result`)
+
+`Reconstructor` runs them in order in one process (`Reconstructor.run_chain`). The server
+(serve/) hosts one step per deployment: PredictClouds runs `predict_clouds`, Sampler
+`sample` (batched over requests), CompileRank `compile_isolated`, `fit_isolated` and
+`write_result`; its ingress only fans out and gathers. What travels between them is plain
+data (numpy arrays, lists, CADProgram, the dataclasses below), so a step's result crosses
+Ray and the isolated child as it is, and the command line and the server write the same
+files for the same input and seed.
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from img2cadseq.cad.fit import FitSettings
+from img2cadseq.config import ConfigError
+from img2cadseq.isolated import IsolatedWorker, process_worker
+from img2cadseq.models.alignment import embed_points
+from img2cadseq.models.image2points import fuse_clouds, predict_images
+from img2cadseq.pipeline.candidates import Candidate, SnapSettings, evaluate_candidate, fit_candidate, rank
+from img2cadseq.pipeline.inputs import normalize_points
+from img2cadseq.pipeline.options import ReconstructOptions
+from img2cadseq.pipeline.outputs import write_candidate_views
+from img2cadseq.reasons import plain_reason
+from img2cadseq.runs.stages import load_generator
+
+# IMG2CADSEQ_TEST_HANG_SEED=<seed> makes the compile of candidate 0 of every request with
+# that seed hang for good: the test hook for the per-part time limit (a program that really
+# hangs), never set in production
+HANG_SEED_ENV = "IMG2CADSEQ_TEST_HANG_SEED"
+
+
+# --- prepare_cloud ------------------------------------------------------------------------
+
+@dataclass
+class PreparedCloud:
+    cloud: np.ndarray                       # (N, 3) float32 in the normalised training frame
+    kind: str                               # "image" | "points"
+    scale: float = 1.0                      # normalised = scale * input + translate (points)
+    translate: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    framing: list[dict] = field(default_factory=list)  # images: how each was framed
+
+    @property
+    def mm_per_unit(self) -> float | None:
+        """A point file's scale (its units are mm); None for an image (no scale)."""
+        return 1.0 / self.scale if self.kind == "points" else None
+
+
+def predict_clouds(image2points, images: list[np.ndarray]) -> list[tuple[np.ndarray, dict]]:
+    """Pictures (H_i, W_i, 3) uint8 -> [((N, 3) float32 predicted cloud, how it was framed
+    (`Framing.to_dict`))], one per picture."""
+    clouds, framings = predict_images(image2points, images)
+    return [(c, f.to_dict()) for c, f in zip(clouds, framings)]
+
+
+def prepare_cloud(points: np.ndarray | None = None, predicted: list[tuple[np.ndarray, dict]] | None = None,
+                  image2points_config=None) -> PreparedCloud:
+    """The cloud the chain conditions on and ranks against: a point file's (N, 3) points in
+    mm, normalised (and written back in their frame); or the clouds `predict_clouds` gave
+    for the views of one part, fused (`fuse_clouds`, by the model's config)."""
+    if predicted is not None:
+        cloud = fuse_clouds(image2points_config, [c for c, _ in predicted])
+        return PreparedCloud(np.asarray(cloud, np.float32), "image", framing=[f for _, f in predicted])
+    normalised, scale, translate = normalize_points(np.asarray(points, np.float64))
+    return PreparedCloud(normalised.astype(np.float32), "points", scale, translate)
+
+
+def snap_settings(options: ReconstructOptions, mm_per_unit: float | None = None,
+                  size_mm: float | None = None) -> SnapSettings | None:
+    """The candidates' `SnapSettings` for a part of that scale (a point file's mm_per_unit, or
+    the size_mm a user gave); None when snapping is off."""
+    return SnapSettings(options.snap_tolerance, mm_per_unit, size_mm) if options.snap else None
+
+
+# --- sample ---------------------------------------------------------------------------------
+
+class CandidateSampler:
+    """A diffusion model and its tokenizer with the chain's options (`ReconstructOptions`):
+    token sequences for a condition (`sample_tokens`), decoded (`decode_programs`), and
+    the candidates' steps after it (`candidates`, `fit_ranked`). Used by the reconstructor,
+    the evaluation and its baselines.
+
+    Each candidate compiles in an isolated child (`isolated.IsolatedWorker`) under
+    `options.compile_timeout_s`; one that OpenCascade never finishes is an invalid candidate
+    with a "time limit" reason, and the child is replaced. `compile_timeout_s=None`
+    compiles in this process, with no limit.
+    """
+
+    def __init__(self, diffusion, tokenizer, options: ReconstructOptions | None = None):
+        self.diffusion, self.tokenizer = diffusion, tokenizer
+        self.options = options or ReconstructOptions()
+        self._worker = None
+
+    @classmethod
+    def load(cls, run: str | Path, device: torch.device, options: ReconstructOptions | None = None
+             ) -> tuple["CandidateSampler", dict]:
+        """From the run's diffusion export and codebooks; also returns the export's metadata."""
+        diffusion, tokenizer, meta = load_generator(run, device)
+        return cls(diffusion, tokenizer, options), meta
+
+    @property
+    def steps(self) -> int:
+        return self.options.steps
+
+    @property
+    def worker(self) -> IsolatedWorker | None:
+        """The isolated child the candidates compile in (None: in this process)."""
+        if self.options.compile_timeout_s is None:
+            return None
+        if self._worker is None:
+            self._worker = process_worker()
+        return self._worker
+
+    def snap_settings(self, mm_per_unit: float | None = None, size_mm: float | None = None) -> SnapSettings | None:
+        return snap_settings(self.options, mm_per_unit, size_mm)
+
+    @torch.no_grad()
+    def sample_tokens(self, cond: torch.Tensor | None, k: int, generator, steps: int | None = None) -> np.ndarray:
+        """(k, L) int tokens. cond: (1, D) (repeated for the k samples), (k, D), or None
+        for the null condition. generator: one torch.Generator, or [(generator, rows), ...]
+        giving each group of rows its own stream (several requests in one call)."""
+        if k < 1:
+            raise ConfigError("--candidates must be at least 1")
+        if cond is not None and cond.shape[0] == 1:
+            cond = cond.expand(k, -1)
+        return self.diffusion.sample(k, cond=cond, steps=steps or self.options.steps,
+                                     truncation=self.options.truncation, guidance_scale=self.options.guidance,
+                                     generator=generator).cpu().numpy()
+
+    def decode_programs(self, tokens: np.ndarray) -> tuple[list, list[str]]:
+        """(k, L) tokens -> (k programs: CADProgram, or None where it did not decode; k
+        reasons: "" or why not, in plain words)."""
+        decoded = self.tokenizer.decode(tokens, name_prefix="candidate")
+        programs = [None if isinstance(p, Exception) else p for p in decoded]
+        reasons = [plain_reason(p, f"candidate {i}") if isinstance(p, Exception) else ""
+                   for i, p in enumerate(decoded)]
+        return programs, reasons
+
+    def evaluate(self, index: int, tokens: list[int], program, target: np.ndarray | None, seed: int,
+                 mm_per_unit: float | None = None, size_mm: float | None = None) -> Candidate:
+        """compile_and_rank's step for one program (CADProgram, or the Exception that stood in
+        its way), in the isolated child."""
+        failed = isinstance(program, Exception)
+        job = CandidateJob(index, tokens, None if failed else program,
+                           plain_reason(program, f"candidate {index}") if failed else "", target, seed,
+                           self.options.rank_points, self.snap_settings(mm_per_unit, size_mm))
+        return compile_isolated(self.worker, job, self.options.compile_timeout_s)
+
+    def fit_one(self, cand: Candidate, target: np.ndarray, seed: int, snap: SnapSettings | None,
+                settings: FitSettings | None = None) -> Candidate:
+        """fit_best's step for one valid candidate, in the isolated child."""
+        settings = settings or replace(FitSettings(), time_budget_s=float(self.options.fit_budget_s))
+        job = FitJob(replace(cand, shape=None), target, seed, self.options.rank_points, settings, snap)
+        return fit_isolated(self.worker, job, self.options.compile_timeout_s)
+
+    rank = staticmethod(rank)
+
+    def candidates(self, cond: torch.Tensor | None, k: int, generator: torch.Generator, seed: int,
+                   target: np.ndarray | None = None, mm_per_unit: float | None = None,
+                   size_mm: float | None = None) -> list[Candidate]:
+        """sample -> compile_and_rank -> fit_best for a condition (1, D) (or None: the null
+        condition), ranked against `target` (N, 3) when given."""
+        tokens = self.sample_tokens(cond, k, generator)
+        programs, reasons = self.decode_programs(tokens)
+        sampled = Sampled(tokens.tolist(), programs, reasons, np.zeros((0, 3), np.float32), np.zeros(0, np.float32))
+        snap = self.snap_settings(mm_per_unit, size_mm)
+        jobs = candidate_jobs(sampled, target, seed, self.options, snap)
+        ranked = rank([compile_isolated(self.worker, job, self.options.compile_timeout_s) for job in jobs])
+        return self.fit_ranked(ranked, target, seed, mm_per_unit, size_mm)
+
+    def fit_ranked(self, ranked: list[Candidate], target: np.ndarray | None, seed: int,
+                   mm_per_unit: float | None = None, size_mm: float | None = None,
+                   k: int | None = None, settings: FitSettings | None = None) -> list[Candidate]:
+        """fit_best: the first k (default: the options' fit_candidates when fit is on) valid
+        candidates fitted to the target, and all ranked again; unchanged without a target
+        or with k = 0."""
+        k = (self.options.fit_candidates if self.options.fit else 0) if k is None else k
+        if not k or target is None:
+            return ranked
+        jobs = fit_jobs(ranked, k, target, seed, self.options, self.snap_settings(mm_per_unit, size_mm),
+                        settings=settings)
+        return apply_fits(ranked, [fit_isolated(self.worker, job, self.options.compile_timeout_s) for job in jobs])
+
+
+@dataclass
+class SampleRequest:
+    cloud: np.ndarray                # (N, 3) float32, normalised
+    k: int                           # candidates
+    seed: int
+    steps: int                       # reverse diffusion steps
+    conditional: bool = True         # False: the null condition (a baseline), ranked the same way
+
+
+@dataclass
+class Sampled:
+    tokens: list[list[int]]          # k token sequences
+    programs: list                   # k CADProgram, or None where it did not decode
+    reasons: list[str]               # k: "" or why it did not decode (plain words)
+    refined: np.ndarray              # (M, 3) the resampled cloud UA-DGCNN embedded
+    scores: np.ndarray               # (N,) importance of each input point (0 where the bootstrap left it out)
+
+
+@torch.no_grad()
+def embed(align, cloud: np.ndarray, generator: torch.Generator) -> tuple[dict, np.ndarray]:
+    """A normalised cloud (N, 3) -> (the UA-DGCNN outputs for a bootstrap of it, as in
+    training: "z" (1, D) is z_P, "refined" (1, M, 3); the importance (N,) of each point, 0
+    where the bootstrap left it out)."""
+    device = next(align.parameters()).device
+    points = torch.from_numpy(np.asarray(cloud, np.float32)).to(device)[None]
+    out, idx = embed_points(align, points, generator)
+    scores = np.zeros(len(cloud), np.float32)
+    scores[idx[0].cpu().numpy()] = out["scores"][0].float().cpu().numpy()
+    return out, scores
+
+
+@torch.no_grad()
+def sample(sampler: CandidateSampler, align, requests: list[SampleRequest]) -> list[Sampled]:
+    """sample: each request's cloud embedded (z_P, from a bootstrap drawn with the request's
+    own seeded generator), then the candidates of every request with the same steps in one
+    diffusion call, each request drawing from its own stream, so that a request gets the
+    same candidates whatever it is batched with; decoded to programs."""
+    device = next(align.parameters()).device
+    embedded = []
+    for r in requests:
+        gen = torch.Generator(device=device).manual_seed(int(r.seed))
+        embedded.append((gen, *embed(align, r.cloud, gen)))
+    results: list[Sampled | None] = [None] * len(requests)
+    groups: dict[tuple, list[int]] = {}
+    for i, r in enumerate(requests):
+        groups.setdefault((int(r.steps), bool(r.conditional)), []).append(i)
+    for (steps, conditional), rows in groups.items():
+        cond = torch.cat([embedded[i][1]["z"].float().expand(int(requests[i].k), -1) for i in rows]) \
+            if conditional else None
+        streams = [(embedded[i][0], int(requests[i].k)) for i in rows]
+        tokens = sampler.sample_tokens(cond, sum(int(requests[i].k) for i in rows), streams, steps=steps)
+        programs, reasons = sampler.decode_programs(tokens)
+        at = 0
+        for i in rows:
+            k = int(requests[i].k)
+            results[i] = Sampled(tokens[at:at + k].tolist(), programs[at:at + k], reasons[at:at + k],
+                                 embedded[i][1]["refined"][0].float().cpu().numpy(), embedded[i][2])
+            at += k
+    return results
+
+
+# --- compile_and_rank -------------------------------------------------------------------------
+
+@dataclass
+class CandidateJob:
+    index: int                       # sampling order
+    tokens: list[int]
+    program: object                  # CADProgram, or None when it did not decode
+    reason: str                      # why it did not decode ("" when it did)
+    target: np.ndarray | None        # (N, 3) the cloud it is ranked against
+    seed: int
+    rank_points: int
+    snap: SnapSettings | None        # None: not snapped
+    preview: str | None = None       # a PNG path: a valid one's render (and its 3D view beside it)
+
+
+def candidate_jobs(sampled: Sampled, target: np.ndarray | None, seed: int, options: ReconstructOptions,
+                   snap: SnapSettings | None, previews: list[str] | None = None) -> list[CandidateJob]:
+    """One `CandidateJob` per sampled program (previews: a PNG path per candidate, or None)."""
+    return [CandidateJob(i, sampled.tokens[i], sampled.programs[i], sampled.reasons[i], target, seed,
+                         options.rank_points, snap, previews[i] if previews else None)
+            for i in range(len(sampled.tokens))]
+
+
+def _hang_hook(job: CandidateJob) -> None:
+    if job.index == 0 and os.environ.get(HANG_SEED_ENV) == str(job.seed):
+        time.sleep(10 ** 6)
+
+
+def compile_candidate(job: CandidateJob) -> Candidate:
+    """One candidate compiled, measured and snapped (`candidates.evaluate_candidate`); a
+    valid one's render goes to job.preview."""
+    _hang_hook(job)
+    if job.program is None:
+        return Candidate(0, job.index, job.tokens, False, job.reason)
+    cand = evaluate_candidate(job.index, job.tokens, job.program, job.target, job.seed, job.rank_points, job.snap)
+    if cand.valid and job.preview:
+        write_candidate_views(cand.solid(), job.target, job.preview)
+    return cand
+
+
+def _compile_in_child(job: CandidateJob) -> Candidate:
+    """compile_candidate without the shape (an OCC shape does not cross processes)."""
+    cand = compile_candidate(job)
+    cand.shape = None
+    return cand
+
+
+def compile_isolated(worker: IsolatedWorker | None, job: CandidateJob, timeout_s: float | None) -> Candidate:
+    """compile_candidate in the worker's child under the time limit (in this process when
+    worker is None); a hang or a crash is an invalid candidate with its reason, never a
+    failed request."""
+    if worker is None:
+        return compile_candidate(job)
+    try:
+        return worker.call(_compile_in_child, job, timeout=timeout_s)
+    except Exception as e:  # the time limit, a crashed child, or a fault of ours in it
+        return Candidate(0, job.index, job.tokens, False, plain_reason(e, f"candidate {job.index}"),
+                         program=job.program)
+
+
+# --- fit_best -----------------------------------------------------------------------------------
+
+@dataclass
+class FitJob:
+    candidate: Candidate             # valid, without its shape
+    target: np.ndarray               # (N, 3)
+    seed: int
+    rank_points: int
+    settings: FitSettings
+    snap: SnapSettings | None
+    preview: str | None = None       # redrawn when the fitted program is kept
+
+
+def fit_jobs(ranked: list[Candidate], n: int, target: np.ndarray, seed: int, options: ReconstructOptions,
+             snap: SnapSettings | None, previews: dict[int, str] | None = None,
+             settings: FitSettings | None = None) -> list[FitJob]:
+    """A `FitJob` for each of the first n valid candidates of a ranked list (previews: a PNG
+    path per sample index)."""
+    settings = settings or replace(FitSettings(), time_budget_s=float(options.fit_budget_s))
+    return [FitJob(replace(c, shape=None), target, seed, options.rank_points, settings, snap,
+                   (previews or {}).get(c.sample))
+            for c in [c for c in ranked if c.valid][:n]]
+
+
+def fit_one(job: FitJob) -> Candidate:
+    """The candidate fitted to the target (`candidates.fit_candidate`), or as it was; its
+    preview redrawn when the fitted program is kept."""
+    cand = fit_candidate(job.candidate, job.target, job.seed, job.rank_points, job.settings, job.snap)
+    if cand.fit["applied"] and job.preview:
+        write_candidate_views(cand.solid(), job.target, job.preview)
+    return cand
+
+
+def _fit_in_child(job: FitJob) -> Candidate:
+    cand = fit_one(job)
+    cand.shape = None
+    return cand
+
+
+def fit_isolated(worker: IsolatedWorker | None, job: FitJob, timeout_s: float | None) -> Candidate:
+    """fit_one in the worker's child under the time limit plus the fit's budget (here when
+    worker is None); a hang or a crash leaves the candidate as it was, saying why."""
+    if worker is None:
+        return fit_one(job)
+    try:
+        return worker.call(_fit_in_child, job, timeout=timeout_s + job.settings.time_budget_s)
+    except Exception as e:  # the time limit, a crashed child, or a fault of ours in it
+        cand = replace(job.candidate)
+        cand.fit = {"applied": False, "chamfer_before": cand.chamfer, "chamfer_after": None,
+                    "reverted": plain_reason(e, f"fitting candidate {cand.sample}; kept as it was")}
+        return cand
+
+
+def apply_fits(ranked: list[Candidate], fitted: list[Candidate]) -> list[Candidate]:
+    """The ranked list with each fitted candidate in place of its unfitted self, ranked again."""
+    by_sample = {c.sample: c for c in fitted}
+    return rank([by_sample.get(c.sample, c) for c in ranked])
