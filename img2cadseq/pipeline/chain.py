@@ -300,24 +300,30 @@ def compile_candidate(job: CandidateJob) -> Candidate:
     return cand
 
 
-def _compile_in_child(job: CandidateJob) -> Candidate:
-    """compile_candidate without the shape (an OCC shape does not cross processes)."""
-    cand = compile_candidate(job)
+def _shapeless(step, job) -> Candidate:
+    """A step's candidate without its shape (an OCC shape does not cross processes)."""
+    cand = step(job)
     cand.shape = None
     return cand
+
+
+def _isolated(worker: IsolatedWorker | None, step, job, timeout_s: float | None, failed) -> Candidate:
+    """step(job) in the worker's child under the time limit (here when worker is None);
+    failed(exception) is the candidate when the child hangs, crashes or raises."""
+    if worker is None:
+        return step(job)
+    try:
+        return worker.call(_shapeless, step, job, timeout=timeout_s)
+    except Exception as e:  # the time limit, a crashed child, or a fault of ours in it
+        return failed(e)
 
 
 def compile_isolated(worker: IsolatedWorker | None, job: CandidateJob, timeout_s: float | None) -> Candidate:
     """compile_candidate in the worker's child under the time limit (in this process when
     worker is None); a hang or a crash is an invalid candidate with its reason, never a
     failed request."""
-    if worker is None:
-        return compile_candidate(job)
-    try:
-        return worker.call(_compile_in_child, job, timeout=timeout_s)
-    except Exception as e:  # the time limit, a crashed child, or a fault of ours in it
-        return Candidate(0, job.index, job.tokens, False, plain_reason(e, f"candidate {job.index}"),
-                         program=job.program)
+    return _isolated(worker, compile_candidate, job, timeout_s, lambda e: Candidate(
+        0, job.index, job.tokens, False, plain_reason(e, f"candidate {job.index}"), program=job.program))
 
 
 # --- fit_best -----------------------------------------------------------------------------------
@@ -353,24 +359,16 @@ def fit_one(job: FitJob) -> Candidate:
     return cand
 
 
-def _fit_in_child(job: FitJob) -> Candidate:
-    cand = fit_one(job)
-    cand.shape = None
-    return cand
-
-
 def fit_isolated(worker: IsolatedWorker | None, job: FitJob, timeout_s: float | None) -> Candidate:
     """fit_one in the worker's child under the time limit plus the fit's budget (here when
     worker is None); a hang or a crash leaves the candidate as it was, saying why."""
-    if worker is None:
-        return fit_one(job)
-    try:
-        return worker.call(_fit_in_child, job, timeout=timeout_s + job.settings.time_budget_s)
-    except Exception as e:  # the time limit, a crashed child, or a fault of ours in it
+    def failed(e: Exception) -> Candidate:
         cand = replace(job.candidate)
         cand.fit = {"applied": False, "chamfer_before": cand.chamfer, "chamfer_after": None,
                     "reverted": plain_reason(e, f"fitting candidate {cand.sample}; kept as it was")}
         return cand
+    return _isolated(worker, fit_one, job, None if timeout_s is None else timeout_s + job.settings.time_budget_s,
+                     failed)
 
 
 def apply_fits(ranked: list[Candidate], fitted: list[Candidate]) -> list[Candidate]:
