@@ -1,4 +1,5 @@
-"""The main job, as `make demo` runs it (small), and `img2cadseq reconstruct` on its run."""
+"""The main job, as `make demo` runs it (small), and `img2cadseq reconstruct` on its parts (with the shipped
+model, whose answers are known: the run's tiny models rarely compile anything)."""
 import json
 import subprocess
 import sys
@@ -80,11 +81,14 @@ def _reconstruct(run, *args, timeout=300):
                           timeout=timeout, cwd=REPO)
 
 
-def _a_render(run, tmp_path):
+def _a_render(run, tmp_path, family):
+    """View 1 and the cloud of the run's one part of `family` (the demo run makes one of each
+    of the first six families)."""
     from PIL import Image
 
     from img2cadseq.data.datasets import ImagePointDataset
-    item = ImagePointDataset(run / "data", view=1)[0]
+    ds = ImagePointDataset(run / "data", view=1)
+    item = next(ds[i] for i in range(len(ds)) if ds[i]["id"].startswith(family + "_"))
     path = tmp_path / "view.png"
     Image.fromarray((item["image"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)).save(path)
     return path, item["points"].numpy()
@@ -92,14 +96,16 @@ def _a_render(run, tmp_path):
 
 @pytest.mark.slow
 def test_reconstruct_an_image_is_ranked_reported_and_repeatable(demo_run, tmp_path):
+    from img2cadseq.runs.layout import SHIPPED_RUN
     run, _ = demo_run
-    image, _ = _a_render(run, tmp_path)
+    image, _ = _a_render(run, tmp_path, "flange")
     reports = []
     for name in ("a", "b"):
-        r = _reconstruct(run, str(image), "-o", str(tmp_path / f"{name}.step"), "--candidates", "6", "--seed", "3",
-                         "--steps", "20")
-        # the tiny models may find no valid candidate: that is exit 1 with the reasons, never a crash
-        assert r.returncode in (0, 1), r.stderr[-2000:]
+        # a known answer: the demo run's tiny models rarely compile anything, the shipped model
+        # reconstructs this render (3 to 5 of the 6 candidates valid over --seed 0..5, measured)
+        r = _reconstruct(SHIPPED_RUN, str(image), "-o", str(tmp_path / f"{name}.step"), "--candidates", "6",
+                         "--seed", "3", "--steps", "10")
+        assert r.returncode == 0, r.stderr[-2000:]
         assert "Traceback" not in r.stderr
         reports.append(json.loads((tmp_path / f"{name}.report.json").read_text()))
     def untimed(cands):  # a fit records its seconds, the one thing a second run may change
@@ -110,49 +116,54 @@ def test_reconstruct_an_image_is_ranked_reported_and_repeatable(demo_run, tmp_pa
     cands = reports[0]["candidates"]
     assert [c["rank"] for c in cands] == list(range(6)) and sorted(c["sample"] for c in cands) == list(range(6))
     valid = [c for c in cands if c["valid"]]
+    assert valid and reports[0]["best"] is not None
     assert cands[:len(valid)] == valid  # valid first ...
     assert [c["chamfer"] for c in valid] == sorted(c["chamfer"] for c in valid)  # ... then by Chamfer
     assert all(c["reason"] for c in cands if not c["valid"])
-    if valid:
-        from img2cadseq.cad import kernel
-        shape = kernel.read_step(tmp_path / "a.step")
-        assert kernel.solid_info(shape).valid
-        assert (tmp_path / "a.json").is_file() and "cadquery" in (tmp_path / "a.py").read_text()
+    assert reports[0]["best"]["chamfer"] == valid[0]["chamfer"]
+    from img2cadseq.cad import kernel
+    shape = kernel.read_step(tmp_path / "a.step")
+    assert kernel.solid_info(shape).valid
+    assert (tmp_path / "a.json").is_file() and "cadquery" in (tmp_path / "a.py").read_text()
 
 
 @pytest.mark.slow
 def test_reconstruct_a_point_cloud_file(demo_run, tmp_path):
+    from img2cadseq.runs.layout import SHIPPED_RUN
     run, _ = demo_run
-    _, points = _a_render(run, tmp_path)
+    _, points = _a_render(run, tmp_path, "ring_washer")
     import trimesh
     cloud = tmp_path / "cloud.ply"
     trimesh.PointCloud(points * 40.0 + 5.0).export(cloud)  # arbitrary units and offset
-    r = _reconstruct(run, "--points", str(cloud), "-o", str(tmp_path / "p.step"), "--candidates", "4",
-                     "--steps", "20", "--all-candidates")
-    assert r.returncode in (0, 1), r.stderr[-2000:]
+    # a known answer: the shipped model reconstructs this cloud (2 to 4 of the 4 candidates valid
+    # over --seed 0..5, measured); --no-fit in both runs, so that the two differ by the snap alone
+    r = _reconstruct(SHIPPED_RUN, "--points", str(cloud), "-o", str(tmp_path / "p.step"), "--candidates", "4",
+                     "--steps", "20", "--all-candidates", "--no-fit")
+    assert r.returncode == 0, r.stderr[-2000:]
     report = json.loads((tmp_path / "p.report.json").read_text())
-    assert report["input"] == "points" and len(report["candidates"]) == 4
+    assert report["input"] == "points" and len(report["candidates"]) == 4 and report["best"] is not None
     # snapped by default; --no-snap gives the same candidates unsnapped, without snap records
-    r = _reconstruct(run, "--points", str(cloud), "-o", str(tmp_path / "raw.step"), "--candidates", "4",
-                     "--steps", "20", "--no-snap")
-    assert r.returncode in (0, 1), r.stderr[-2000:]
+    r = _reconstruct(SHIPPED_RUN, "--points", str(cloud), "-o", str(tmp_path / "raw.step"), "--candidates", "4",
+                     "--steps", "20", "--no-snap", "--no-fit")
+    assert r.returncode == 0, r.stderr[-2000:]
     raw = {c["sample"]: c for c in json.loads((tmp_path / "raw.report.json").read_text())["candidates"]}
     assert all("snap" not in c for c in raw.values())
     assert all("snap" in c for c in report["candidates"] if c["valid"])  # the others: not decoded, or Timeout
-    for c in (c for c in report["candidates"] if "snap" in c):
+    snapped = [c for c in report["candidates"] if "snap" in c]
+    assert snapped
+    for c in snapped:
         assert c["snap"]["chamfer_before"] == raw[c["sample"]]["chamfer"]  # the same stream of surface points
         assert c["chamfer"] == (c["snap"]["chamfer_after"] if c["snap"]["applied"] else raw[c["sample"]]["chamfer"])
-    if report["best"] is not None:
-        from img2cadseq.cad import kernel
-        lo, hi = np.array(kernel.bounding_box(kernel.read_step(tmp_path / "p.step"))).reshape(2, 3)
-        # written back in the cloud's own frame: about 40 x the normalised size, centred near 5
-        assert 10 < (hi - lo).max() < 150 and np.all(np.abs((lo + hi) / 2 - 5.0) < 40)
-        # the CadQuery script builds the same solid, in the same frame
-        r = subprocess.run([sys.executable, "-c", "import runpy, numpy as np; r = runpy.run_path('p.py')['result'];"
-                            "b = r.val().BoundingBox(); print(b.xmin, b.ymin, b.zmin, b.xmax, b.ymax, b.zmax)"],
-                           capture_output=True, text=True, timeout=120, cwd=tmp_path)
-        assert r.returncode == 0, r.stderr[-2000:]
-        np.testing.assert_allclose(np.array(r.stdout.split(), float).reshape(2, 3), [lo, hi], atol=0.05 * (hi - lo).max())
+    from img2cadseq.cad import kernel
+    lo, hi = np.array(kernel.bounding_box(kernel.read_step(tmp_path / "p.step"))).reshape(2, 3)
+    # written back in the cloud's own frame: about 40 x the normalised size, centred near 5
+    assert 10 < (hi - lo).max() < 150 and np.all(np.abs((lo + hi) / 2 - 5.0) < 40)
+    # the CadQuery script builds the same solid, in the same frame
+    r = subprocess.run([sys.executable, "-c", "import runpy, numpy as np; r = runpy.run_path('p.py')['result'];"
+                        "b = r.val().BoundingBox(); print(b.xmin, b.ymin, b.zmin, b.xmax, b.ymax, b.zmax)"],
+                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    np.testing.assert_allclose(np.array(r.stdout.split(), float).reshape(2, 3), [lo, hi], atol=0.05 * (hi - lo).max())
 
 
 RECONSTRUCT_BAD_INPUT = [

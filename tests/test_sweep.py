@@ -204,8 +204,10 @@ def test_an_impossible_value_errors_one_trial_and_the_sweep_finishes(tiny_run, t
 @pytest.mark.slow
 def test_sampler_sweep_writes_a_reconstruct_config(tiny_run, tmp_path, ray_local):
     from img2cadseq.sweep.driver import SweepRequest, run_sweep
-    cfg = write_config(tmp_path / "s.json", sampler={"steps": {"choice": [2, 4]}, "candidates": {"choice": [1, 2]},
-                                                   "truncation": {"uniform": [0.7, 1.0]}})
+    # values at which the shipped model reconstructs the cloud below whichever trial wins (the
+    # product's defaults, the first trial, included): see the reconstruction at the end
+    cfg = write_config(tmp_path / "s.json", sampler={"steps": {"choice": [4, 10]}, "candidates": {"choice": [6, 8]},
+                                                   "truncation": {"uniform": [0.7, 0.9]}})
     summary = run_sweep(SweepRequest(run=str(tiny_run), data=str(tiny_run / "data"), num_samples=3, stage="sampler",
                                      profile="tiny", config=cfg, name="sampler"))
     out = tiny_run / "sweep" / "sampler"
@@ -213,18 +215,24 @@ def test_sampler_sweep_writes_a_reconstruct_config(tiny_run, tmp_path, ray_local
     assert len(rows) == 3 and summary["error"] == 0 and all(r["status"] == "completed" for r in rows)
     best = read_config_file(out / "best.json")
     assert set(best) == {"steps", "candidates", "truncation"}
-    # the reconstructor takes it as it is
+    # the reconstructor takes it as it is: a known answer, the shipped model on the run's ring
+    # washer (valid candidates at every seed 0..5 for each of the trials' values, measured; the
+    # tiny run's own models rarely compile anything)
     cloud = tmp_path / "cloud.npy"
     import numpy as np
     from img2cadseq.eval.dataset import EvalData
+    from img2cadseq.runs.layout import SHIPPED_RUN
     ds = EvalData(tiny_run / "data")
-    np.save(cloud, ds.item(ds.rows("train")[0])["points"])
+    points = next(item["points"] for item in map(ds.item, ds.rows("train")) if item["id"].startswith("ring_washer_"))
+    np.save(cloud, points)
     r = subprocess.run([sys.executable, "-m", "img2cadseq.cli", "reconstruct", "--points", str(cloud), "-o",
-                        str(tmp_path / "p.step"), "--checkpoint", str(tiny_run), "--config", str(out / "best.json")],
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode in (0, 1), r.stderr
-    # "best of K candidates" or "no valid candidate among K": K from best.json
-    assert re.search(rf"(of|among) {best['candidates']}\b", r.stdout + r.stderr), r.stdout + r.stderr
+                        str(tmp_path / "p.step"), "--checkpoint", str(SHIPPED_RUN), "--config", str(out / "best.json"),
+                        "--no-fit"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    # "best of K candidates": K from best.json
+    assert re.search(rf"best of {best['candidates']} candidates", r.stdout), r.stdout + r.stderr
+    report = json.loads((tmp_path / "p.report.json").read_text())
+    assert len(report["candidates"]) == best["candidates"] and report["best"] is not None
 
 
 @pytest.mark.slow
