@@ -29,7 +29,7 @@ from img2cadseq.pipeline.chain import (CandidateJob, FitJob, Sampled, SampleRequ
 from img2cadseq.pipeline.options import ReconstructOptions
 from img2cadseq.pipeline.outputs import write_result
 from img2cadseq.pipeline.reconstructor import Reconstructor
-from img2cadseq.reasons import compose, plain_reason
+from img2cadseq.reasons import plain_reason
 from img2cadseq.runs.stages import load_image2points
 from serve import work
 
@@ -113,10 +113,7 @@ class CompileRank:
         try:
             return await asyncio.to_thread(self.worker.call, work.edit, job, timeout=WRITE_TIMEOUT_FACTOR * self.timeout)
         except Exception as e:  # the time limit, a crashed child, or a fault of ours in it
-            reason = plain_reason(e, names)
-            if reason.startswith("internal error"):
-                return {"error": reason}
-            return {"error": compose("not a valid part", f"{names}: {reason}", todo="try other values")}
+            return {"error": f"{names}: the part did not compile ({plain_reason(e)}); try other values"}
 
     def __del__(self):
         self.worker.close()

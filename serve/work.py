@@ -15,7 +15,7 @@ from img2cadseq.cad.deepcad_json import write_deepcad_json
 from img2cadseq.cad.errors import CADError
 from img2cadseq.cad.variables import edited_program, mm_per_unit
 from img2cadseq.pipeline.outputs import SCRIPT_MIN_USES, write_preview, write_variables, write_views
-from img2cadseq.reasons import compose, plain_reason
+from img2cadseq.reasons import plain_reason
 
 BASE = "model"                    # a result's files: model.step, model.json, ... (`outputs.write_result`)
 
@@ -35,7 +35,7 @@ def edit(job: dict) -> dict:
     try:
         shape, _ = kernel.compile_valid(program)
     except CADError as e:
-        return {"error": compose("not a valid part", f"{named}: " + plain_reason(e), todo="try other values")}
+        return {"error": f"{named}: the part is not a valid solid ({plain_reason(e)}); try other values"}
     kernel.export_step(shape, folder / f"{BASE}.step", to_mm=to_mm)
     write_deepcad_json(program, folder / f"{BASE}.json")
     (folder / f"{BASE}.py").write_text(program_to_cadquery_script(program, to_mm=to_mm, min_uses=SCRIPT_MIN_USES))

@@ -50,7 +50,11 @@ def _compile(program):
         return None, program.reason
     try:
         if isinstance(program, str):
-            program = program_from_deepcad(json.loads(program))
+            try:
+                data = json.loads(program)
+            except json.JSONDecodeError as e:
+                return None, compose("unreadable program", f"not valid DeepCAD JSON (line {e.lineno})")
+            program = program_from_deepcad(data)
         return kernel.compile_valid(program)[0], None
     except (CADError, ValueError, RuntimeError, KeyError) as e:
         return None, plain_reason(e)
