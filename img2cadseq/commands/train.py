@@ -13,7 +13,7 @@ import torch
 
 from img2cadseq.config import ConfigError, read_config_file
 from img2cadseq.encoding.flat import ENCODINGS
-from img2cadseq.pipeline.unconditional import generate
+from img2cadseq.pipeline.unconditional import MAX_DRAWS_PER_PART, generate
 from img2cadseq.runs.layout import resolve_run
 from img2cadseq.train.align_stage import train_alignment
 from img2cadseq.train.condition_bank import build_condition_bank
@@ -145,9 +145,11 @@ def run_tokens(args) -> int:
 
 
 def run_generate(args) -> int:
-    generate(resolve_run(args.checkpoint), args.n, args.output, steps=args.steps, truncation=args.truncation,
-             seed=args.seed, batch_size=args.batch_size)
-    return 0
+    """0 when the n parts asked for were made (valid ones, unless --raw), 1 when the draws ran out first."""
+    summary = generate(resolve_run(args.checkpoint), args.n, args.output, steps=args.steps,
+                       truncation=args.truncation, seed=args.seed, batch_size=args.batch_size,
+                       valid_only=not args.raw)
+    return 0 if args.raw or summary["valid"] >= args.n else 1
 
 
 def register(top) -> None:
@@ -191,7 +193,8 @@ def register(top) -> None:
                         "the 99th percentile); the diffusion model's cost grows with the longest sequence")
     p.set_defaults(func=run_tokens)
 
-    p = top.add_parser("generate", help="unconditional samples from a trained run -> STEP, JSON, contact sheet")
+    p = top.add_parser("generate", help="unconditional parts from a trained run -> STEP, JSON, contact sheet "
+                                        "(valid solids only, unless --raw)")
     p.add_argument("--checkpoint", help="run folder, e.g. runs/demo (default: the model shipped in "
                                          "img2cadseq/pretrained/cpu)")
     p.add_argument("--n", type=int, default=16)
@@ -201,4 +204,8 @@ def register(top) -> None:
                    help="keep the most probable tokens up to this probability mass (default 0.8; 1 = none)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--raw", action="store_true",
+                   help="write the n draws as they came, invalid ones too, unsnapped (default: draw until n are "
+                        f"valid solids, at most {MAX_DRAWS_PER_PART} draws a part, each snapped as reconstruct "
+                        "snaps; the summary says how many it drew)")
     p.set_defaults(func=run_generate)

@@ -14,6 +14,7 @@ import numpy as np
 
 from img2cadseq.cad.deepcad_json import write_deepcad_json
 from img2cadseq.cad.errors import CADError
+from img2cadseq.pipeline.candidates import Candidate, SnapSettings, snap_candidate
 from img2cadseq.ray_session import run_chunks
 from img2cadseq.reasons import plain_reason
 
@@ -25,18 +26,29 @@ _RENDERER = {}
 UNIT_MM = 100.0
 
 
-def check_program(program, out_dir: str | None = None, render_size: int = 0) -> dict:
-    """{"name", "valid", "reason", "solids", "faces", "image" (H, W, 3) uint8 or None}."""
+def check_program(program, out_dir: str | None = None, render_size: int = 0, snap: bool = False) -> dict:
+    """{"name", "valid", "reason", "solids", "faces", "image" (H, W, 3) uint8 or None, and
+    with snap "snap": what snapping did}. snap: the program snapped first as `reconstruct`
+    snaps a candidate without a scale (`candidates.snap_candidate`: kept when its solid is
+    valid; one made valid is kept too), and the snapped one checked and written."""
     from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
-    result = {"name": getattr(program, "name", ""), "valid": False, "reason": "", "solids": 0, "faces": 0,
-              "image": None}
+    name = getattr(program, "name", "")
+    result = {"name": name, "valid": False, "reason": "", "solids": 0, "faces": 0, "image": None}
     if isinstance(program, Exception):
-        result["reason"] = plain_reason(program, result["name"])
+        result["reason"] = plain_reason(program, name)
         return result
     try:
         shape, info = kernel.compile_valid(program)
     except (CADError, ValueError, RuntimeError) as e:
-        result["reason"] = plain_reason(e, result["name"])
+        shape, result["reason"] = None, plain_reason(e, name)
+    if snap:
+        cand = snap_candidate(Candidate(0, 0, [], shape is not None, result["reason"], program=program, shape=shape),
+                              None, 0, 0, SnapSettings())
+        result["snap"] = cand.snap
+        if cand.snap["applied"]:
+            program, shape, result["reason"] = cand.program, cand.shape, ""
+            info = kernel.solid_info(shape)
+    if shape is None:
         return result
     result.update(solids=info.solids, faces=info.faces, valid=True)
     if out_dir:
@@ -60,15 +72,15 @@ def render_shape(shape, size: int) -> np.ndarray:
     return renderer.render(tess.vertices, tess.triangles, [cam], normals=tess.normals)[0]
 
 
-def _check_chunk(programs, out_dir, render_size):
-    return [check_program(p, out_dir, render_size) for p in programs]
+def _check_chunk(programs, out_dir, render_size, snap=False):
+    return [check_program(p, out_dir, render_size, snap) for p in programs]
 
 
 def check_programs(programs: list, out_dir: str | Path | None = None, render_size: int = 0,
-                   chunk_size: int = 8, cpus_per_task: float = 1.0) -> list[dict]:
+                   chunk_size: int = 8, cpus_per_task: float = 1.0, snap: bool = False) -> list[dict]:
     """check_program over `programs` (CADProgram or the Exception that stood in its way)
     on Ray tasks, in order; Ray must be initialised."""
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         out_dir = str(Path(out_dir).resolve())
-    return run_chunks(_check_chunk, programs, chunk_size, out_dir, render_size, cpus=cpus_per_task)
+    return run_chunks(_check_chunk, programs, chunk_size, out_dir, render_size, snap, cpus=cpus_per_task)
