@@ -84,11 +84,22 @@ def test_a_scan_reconstructs_with_its_fit_recorded_and_no_fit_compares(tmp_path)
 
 @pytest.mark.slow
 def test_generate_without_a_checkpoint_uses_the_shipped_model(tmp_path):
-    """`img2cadseq generate` falls back to the shipped model as `reconstruct` and the server do."""
-    r = subprocess.run([sys.executable, "-m", "img2cadseq.cli", "generate", "--n", "3", "--steps", "10",
-                        "-o", str(tmp_path / "samples")], capture_output=True, text=True, timeout=600)
+    """`img2cadseq generate` falls back to the shipped model as `reconstruct` and the server do,
+    and hands back the n valid parts asked for: it draws until it has them (at most 4 n
+    draws), snapped as `reconstruct` snaps, and says how many it drew."""
+    from img2cadseq.cad import kernel
+    r = subprocess.run([sys.executable, "-m", "img2cadseq.cli", "generate", "--n", "16", "--steps", "10",
+                        "-o", str(tmp_path / "samples")], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
+    assert "generated 16 valid parts of the 16 asked for" in r.stdout, r.stdout
     summary = json.loads((tmp_path / "samples" / "summary.json").read_text())
-    assert summary["n"] == 3 and summary["run"] == str(SHIPPED_RUN)
+    assert summary["n"] == 16 and summary["run"] == str(SHIPPED_RUN) and summary["valid_only"]
+    assert 16 <= summary["drawn"] <= 64 and summary["valid"] >= 16 and len(summary["parts"]) == 16
+    steps = sorted((tmp_path / "samples").glob("*.step"))
+    assert [p.stem for p in steps] == sorted(summary["parts"])
+    for step in steps[:3]:  # each a valid solid (three read back: reading is the slow part)
+        assert kernel.solid_info(kernel.read_step(step)).valid
     samples = json.loads((tmp_path / "samples" / "samples.json").read_text())
-    assert len(samples) == 3 and all(len(s["tokens"]) > 0 for s in samples)
+    assert len(samples) == summary["drawn"] and all(len(s["tokens"]) > 0 for s in samples)
+    assert summary["invalid_rate"] == pytest.approx(1 - sum(s["valid"] for s in samples) / len(samples))
+    assert all(s["valid"] or s["reason"] for s in samples) and all("snap" in s for s in samples)

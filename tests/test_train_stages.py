@@ -103,6 +103,12 @@ def test_diffusion_trains_and_generate_writes_steps_json_and_contact_sheet(tiny_
         assert s["valid"] or s["reason"]
     with Image.open(out / "contact_sheet.png") as im:
         assert im.width >= 128 and im.height >= 128
+    # valid parts only: draws in rounds, never past 4 draws a part, keeps at most the n asked for
+    valid = generate(run, 2, tmp_path / "valid", steps=10, seed=1, log=lambda *a: None, valid_only=True)
+    assert valid["valid_only"] and 1 <= valid["drawn"] <= 8 and valid["valid"] <= valid["drawn"]
+    assert valid["drawn"] == 8 or valid["valid"] >= 2  # stopped by the cap, or by having enough
+    kept = sorted(p.stem for p in (tmp_path / "valid").glob("*.step"))
+    assert kept == sorted(valid["parts"]) and len(kept) == min(valid["valid"], 2)
 
 
 def test_training_resumes_after_a_worker_is_killed_twice_and_skips_a_corrupted_checkpoint(tiny_run, tmp_path):
