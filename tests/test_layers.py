@@ -156,8 +156,13 @@ def test_the_chain_passes_through_the_same_steps_from_the_ingress_and_from_recon
     evaluate/fit), so neither can chain the steps its own way."""
     text = {m: modules()[m].read_text() for m in ("img2cadseq.pipeline.reconstructor", "serve.deployments",
                                                   "serve.app")}
+    # the reconstructor compiles through CandidateSampler.compile_and_rank, which is compile_isolated per
+    # candidate (the step CompileRank hosts)
+    assert "compile_and_rank(" in text["img2cadseq.pipeline.reconstructor"]
+    assert "compile_isolated(self.worker" in modules()["img2cadseq.pipeline.chain"].read_text()
     for step in ("compile_isolated", "sample"):
-        assert f"{step}(" in text["img2cadseq.pipeline.reconstructor"] and step in text["serve.deployments"], step
+        assert step in text["serve.deployments"], step
+    assert "sample(" in text["img2cadseq.pipeline.reconstructor"]
     for step in ("prepare_cloud", "candidate_jobs", "fit_jobs", "apply_fits", "rank("):
         assert step in text["serve.app"], step
     for m in text:

@@ -166,8 +166,8 @@ class CandidateSampler:
     def fit_one(self, cand: Candidate, target: np.ndarray, seed: int, snap: SnapSettings | None,
                 settings: FitSettings | None = None) -> Candidate:
         """fit_best's step for one valid candidate, in the isolated child."""
-        settings = settings or replace(FitSettings(), time_budget_s=float(self.options.fit_budget_s))
-        job = FitJob(replace(cand, shape=None), target, seed, self.options.rank_points, settings, snap)
+        job = FitJob(replace(cand, shape=None), target, seed, self.options.rank_points,
+                     settings or fit_settings(self.options), snap)
         return fit_isolated(self.worker, job, self.options.compile_timeout_s)
 
     rank = staticmethod(rank)
@@ -180,10 +180,14 @@ class CandidateSampler:
         tokens = self.sample_tokens(cond, k, generator)
         programs, reasons = self.decode_programs(tokens)
         sampled = Sampled(tokens.tolist(), programs, reasons, np.zeros((0, 3), np.float32), np.zeros(0, np.float32))
-        snap = self.snap_settings(mm_per_unit, size_mm)
-        jobs = candidate_jobs(sampled, target, seed, self.options, snap)
-        ranked = rank([compile_isolated(self.worker, job, self.options.compile_timeout_s) for job in jobs])
+        ranked = self.compile_and_rank(sampled, target, seed, mm_per_unit, size_mm)
         return self.fit_ranked(ranked, target, seed, mm_per_unit, size_mm)
+
+    def compile_and_rank(self, sampled: "Sampled", target: np.ndarray | None, seed: int,
+                         mm_per_unit: float | None = None, size_mm: float | None = None) -> list[Candidate]:
+        """compile_and_rank in one process: each sampled program in the isolated child, in turn, then ranked."""
+        jobs = candidate_jobs(sampled, target, seed, self.options, self.snap_settings(mm_per_unit, size_mm))
+        return rank([compile_isolated(self.worker, job, self.options.compile_timeout_s) for job in jobs])
 
     def fit_ranked(self, ranked: list[Candidate], target: np.ndarray | None, seed: int,
                    mm_per_unit: float | None = None, size_mm: float | None = None,
@@ -339,12 +343,17 @@ class FitJob:
     preview: str | None = None       # redrawn when the fitted program is kept
 
 
+def fit_settings(options: ReconstructOptions) -> FitSettings:
+    """The fit's settings under the options' time budget per candidate."""
+    return replace(FitSettings(), time_budget_s=float(options.fit_budget_s))
+
+
 def fit_jobs(ranked: list[Candidate], n: int, target: np.ndarray, seed: int, options: ReconstructOptions,
              snap: SnapSettings | None, previews: dict[int, str] | None = None,
              settings: FitSettings | None = None) -> list[FitJob]:
     """A `FitJob` for each of the first n valid candidates of a ranked list (previews: a PNG
     path per sample index)."""
-    settings = settings or replace(FitSettings(), time_budget_s=float(options.fit_budget_s))
+    settings = settings or fit_settings(options)
     return [FitJob(replace(c, shape=None), target, seed, options.rank_points, settings, snap,
                    (previews or {}).get(c.sample))
             for c in [c for c in ranked if c.valid][:n]]

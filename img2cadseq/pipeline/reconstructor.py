@@ -31,9 +31,9 @@ import torch
 
 from img2cadseq.config import ConfigError
 from img2cadseq.models.alignment import load_alignment
-from img2cadseq.pipeline.candidates import Reconstruction, rank
-from img2cadseq.pipeline.chain import (CandidateSampler, PreparedCloud, SampleRequest, candidate_jobs,
-                                       compile_isolated, embed, predict_clouds, prepare_cloud, sample)
+from img2cadseq.pipeline.candidates import Reconstruction
+from img2cadseq.pipeline.chain import (CandidateSampler, PreparedCloud, SampleRequest, embed, predict_clouds,
+                                       prepare_cloud, sample)
 from img2cadseq.pipeline.options import ReconstructOptions
 from img2cadseq.runs.layout import RunLayout
 from img2cadseq.runs.stages import load_image2points
@@ -115,10 +115,7 @@ class Reconstructor:
         cloud = prepared.cloud
         sampled = sample(self.sampler, self.align, [SampleRequest(cloud, k, seed, self.options.steps, conditional)])[0]
         mm_per_unit = mm_per_unit if mm_per_unit is not None else prepared.mm_per_unit
-        snap = self.sampler.snap_settings(mm_per_unit, size_mm)
-        jobs = candidate_jobs(sampled, cloud, seed, self.options, snap)
-        worker, timeout = self.sampler.worker, self.options.compile_timeout_s
-        ranked = rank([compile_isolated(worker, job, timeout) for job in jobs])
+        ranked = self.sampler.compile_and_rank(sampled, cloud, seed, mm_per_unit, size_mm)
         ranked = self.sampler.fit_ranked(ranked, cloud, seed, mm_per_unit, size_mm)
         return Reconstruction(ranked, cloud, sampled.refined, sampled.scores, prepared.kind, prepared.scale,
                               prepared.translate, prepared.framing)
