@@ -2,7 +2,7 @@
 or the page; the exception's type and text go to the log, never into the reason.
 
 A reason reads "<kind>: <what failed, where> (<what to do>)". The kind is a few plain
-words (`reason.split(":")[0]` groups reasons in reports): "self-intersecting profile",
+words (`kind_of(reason)` groups reasons in reports): "self-intersecting profile",
 "time limit", "internal error", ... A CAD error's own message is ours, one line in
 plain words (`img2cadseq.cad.errors`), so it is kept; any other exception's text is not.
 
