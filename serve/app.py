@@ -274,11 +274,13 @@ class Ingress:
         lap("sample_s")
         snap = snap_settings(options, prepared.mm_per_unit, size_mm)
         previews = {i: str(folder / f"sample_{i:02d}.png") for i in range(options.candidates)}
-        jobs = candidate_jobs(sampled, prepared.cloud, seed, options, snap, [previews[i] for i in sorted(previews)])
+        jobs = candidate_jobs(sampled, prepared.cloud, seed, options, snap, [previews[i] for i in sorted(previews)],
+                              prepared.picture)
         ranked = rank(list(await asyncio.gather(*(self._call(self.compiler.compile, job) for job in jobs))))
         lap("compile_rank_s")
         if options.fit:
-            fits = fit_jobs(ranked, options.fit_candidates, prepared.cloud, seed, options, snap, previews)
+            fits = fit_jobs(ranked, options.fit_candidates, prepared.cloud, seed, options, snap, previews,
+                            picture=prepared.picture)
             ranked = apply_fits(ranked, list(await asyncio.gather(*(self._call(self.compiler.fit, j) for j in fits))))
             lap("fit_s")
         rec = Reconstruction(ranked, prepared.cloud, sampled.refined, sampled.scores, prepared.kind, prepared.scale,

@@ -14,6 +14,7 @@ from img2cadseq.cad.fit import FitSettings, fit_program
 from img2cadseq.cad.snap import DEFAULT_TOLERANCE as SNAP_TOLERANCE
 from img2cadseq.cad.snap import part_size, relations, snap_program
 from img2cadseq.geometry.distance import chamfer_distance
+from img2cadseq.pipeline.picture import PictureView, PictureWeights, combined_score, measure_picture, picture_summary
 from img2cadseq.reasons import compose, plain_reason
 
 # a candidate's compile (and its Chamfer points) past this is a Timeout: far above any
@@ -56,10 +57,11 @@ class SnapSettings:
         return None
 
 
-def ranking_key(valid: bool, chamfer: float | None, sample: int) -> tuple:
-    """How candidates rank, here and in the server: valid first, then by Chamfer (a
-    candidate without one last), then in sampling order."""
-    return (not valid, chamfer if chamfer is not None else float("inf"), sample)
+def ranking_key(valid: bool, score: float | None, sample: int) -> tuple:
+    """How candidates rank, here and in the server: valid first, then by score (the Chamfer,
+    with the picture's terms for an image: `picture.combined_score`; a candidate without
+    one last), then in sampling order."""
+    return (not valid, score if score is not None else float("inf"), sample)
 
 
 @dataclass
@@ -75,6 +77,12 @@ class Candidate:
     shape: object = None                   # TopoDS_Shape when valid and compiled here (see solid())
     snap: dict | None = None               # what snapping did (`snap_candidate`); None: not snapped
     fit: dict | None = None                # what fitting did (`fit_candidate`); None: not fitted
+    picture: dict | None = None            # how it matches the input picture (`picture.measure_picture`); None: no picture
+    score: float | None = None             # what it is ranked by (`picture.combined_score`); None: its Chamfer
+
+    @property
+    def ranking_score(self) -> float | None:
+        return self.score if self.score is not None else self.chamfer
 
     def solid(self):
         """The valid candidate's TopoDS_Shape; one checked in a child process under the time
@@ -88,7 +96,17 @@ class Candidate:
     def summary(self) -> dict:
         return {"rank": self.rank, "sample": self.sample, "valid": self.valid, "reason": self.reason, "chamfer": self.chamfer,
                 "faces": self.faces, "tokens": self.tokens, **({"snap": self.snap} if self.snap is not None else {}),
-                **({"fit": self.fit} if self.fit is not None else {})}
+                **({"fit": self.fit} if self.fit is not None else {}),
+                **({"picture": picture_summary(self.picture), "score": self.score} if self.picture is not None else {})}
+
+
+def score_picture(cand: Candidate, views: list[PictureView] | None, weights: PictureWeights) -> Candidate:
+    """A valid candidate measured against the input's picture views (`picture.measure_picture`)
+    and its ranking score set (`picture.combined_score`); unchanged without views or weights."""
+    if cand.valid and views and weights.on:
+        cand.picture = measure_picture(cand.solid(), views)
+        cand.score = combined_score(cand.chamfer, cand.picture, weights)
+    return cand
 
 
 def evaluate_candidate(index: int, seq: list[int], program, target: np.ndarray | None, seed: int,
@@ -263,8 +281,9 @@ def _lost_relations(held: dict, after) -> str:
 
 
 def rank(cands: list[Candidate]) -> list[Candidate]:
-    """Valid first, then by Chamfer, then in sampling order (`ranking_key`); sets each rank."""
-    cands = sorted(cands, key=lambda c: ranking_key(c.valid, c.chamfer, c.sample))
+    """Valid first, then by score (the Chamfer, with the picture's terms when measured), then in
+    sampling order (`ranking_key`); sets each rank."""
+    cands = sorted(cands, key=lambda c: ranking_key(c.valid, c.ranking_score, c.sample))
     for r, c in enumerate(cands):
         c.rank = r
     return cands
@@ -273,7 +292,7 @@ def rank(cands: list[Candidate]) -> list[Candidate]:
 @dataclass
 class Reconstruction:
     """What the chain gives for one input (`pipeline.chain`)."""
-    candidates: list[Candidate]             # ranked: valid first, then by Chamfer
+    candidates: list[Candidate]             # ranked: valid first, then by score
     coarse_points: np.ndarray               # (N, 3) the predicted (or given, normalised) cloud
     refined_points: np.ndarray              # (M, 3) after the importance resampling
     scores: np.ndarray                      # (N,) importance of each coarse point

@@ -33,11 +33,13 @@ from img2cadseq.cad.fit import FitSettings
 from img2cadseq.config import ConfigError
 from img2cadseq.isolated import IsolatedWorker, process_worker
 from img2cadseq.models.alignment import embed_points
-from img2cadseq.models.image2points import fuse_clouds, predict_images
-from img2cadseq.pipeline.candidates import Candidate, SnapSettings, evaluate_candidate, fit_candidate, rank
+from img2cadseq.models.image2points import fuse_clouds, image_batch, prepare_image
+from img2cadseq.pipeline.candidates import (Candidate, SnapSettings, evaluate_candidate, fit_candidate, rank,
+                                            score_picture)
 from img2cadseq.pipeline.inputs import normalize_points
 from img2cadseq.pipeline.options import ReconstructOptions
 from img2cadseq.pipeline.outputs import write_candidate_views
+from img2cadseq.pipeline.picture import PictureView, PictureWeights, picture_view
 from img2cadseq.reasons import plain_reason
 from img2cadseq.runs.stages import load_generator
 
@@ -56,6 +58,7 @@ class PreparedCloud:
     scale: float = 1.0                      # normalised = scale * input + translate (points)
     translate: np.ndarray = field(default_factory=lambda: np.zeros(3))
     framing: list[dict] = field(default_factory=list)  # images: how each was framed
+    picture: list[PictureView] | None = None           # images: each view's evidence (`pipeline.picture`)
 
     @property
     def mm_per_unit(self) -> float | None:
@@ -63,21 +66,32 @@ class PreparedCloud:
         return 1.0 / self.scale if self.kind == "points" else None
 
 
-def predict_clouds(image2points, images: list[np.ndarray]) -> list[tuple[np.ndarray, dict]]:
+@torch.no_grad()
+def predict_clouds(image2points, images: list[np.ndarray]) -> list[tuple[np.ndarray, dict, PictureView]]:
     """Pictures (H_i, W_i, 3) uint8 -> [((N, 3) float32 predicted cloud, how it was framed
-    (`Framing.to_dict`))], one per picture."""
-    clouds, framings = predict_images(image2points, images)
-    return [(c, f.to_dict()) for c, f in zip(clouds, framings)]
+    (`Framing.to_dict`), the view's picture evidence (`picture.picture_view`))], one per picture."""
+    prepared = [prepare_image(image2points.cfg, im) for im in images]
+    device = next(image2points.parameters()).device
+    clouds = image2points(image_batch([p for p, _ in prepared], device)).float().cpu().numpy()
+    out = []
+    for cloud, (framed, framing), image in zip(clouds, prepared, images):
+        h, w = image.shape[:2]
+        box = (framing.box.cx, framing.box.cy, framing.box.side) if framing.box is not None else \
+            (w / 2.0, h / 2.0, float(max(w, h)))  # resized whole: the square it was padded to
+        out.append((cloud, framing.to_dict(), picture_view(framed, box)))
+    return out
 
 
-def prepare_cloud(points: np.ndarray | None = None, predicted: list[tuple[np.ndarray, dict]] | None = None,
+def prepare_cloud(points: np.ndarray | None = None, predicted: list[tuple] | None = None,
                   image2points_config=None) -> PreparedCloud:
     """The cloud the chain conditions on and ranks against: a point file's (N, 3) points in
     mm, normalised (and written back in their frame); or the clouds `predict_clouds` gave
-    for the views of one part, fused (`fuse_clouds`, by the model's config)."""
+    for the views of one part, fused (`fuse_clouds`, by the model's config), with each
+    view's picture evidence."""
     if predicted is not None:
-        cloud = fuse_clouds(image2points_config, [c for c, _ in predicted])
-        return PreparedCloud(np.asarray(cloud, np.float32), "image", framing=[f for _, f in predicted])
+        cloud = fuse_clouds(image2points_config, [c for c, _, _ in predicted])
+        return PreparedCloud(np.asarray(cloud, np.float32), "image", framing=[f for _, f, _ in predicted],
+                             picture=[v for _, _, v in predicted])
     normalised, scale, translate = normalize_points(np.asarray(points, np.float64))
     return PreparedCloud(normalised.astype(np.float32), "points", scale, translate)
 
@@ -154,44 +168,50 @@ class CandidateSampler:
         return programs, reasons
 
     def evaluate(self, index: int, tokens: list[int], program, target: np.ndarray | None, seed: int,
-                 mm_per_unit: float | None = None, size_mm: float | None = None) -> Candidate:
+                 mm_per_unit: float | None = None, size_mm: float | None = None,
+                 picture: list[PictureView] | None = None) -> Candidate:
         """compile_and_rank's step for one program (CADProgram, or the Exception that stood in
         its way), in the isolated child."""
         failed = isinstance(program, Exception)
         job = CandidateJob(index, tokens, None if failed else program,
                            plain_reason(program, f"candidate {index}") if failed else "", target, seed,
-                           self.options.rank_points, self.snap_settings(mm_per_unit, size_mm))
+                           self.options.rank_points, self.snap_settings(mm_per_unit, size_mm),
+                           picture=picture, weights=self.options.picture_weights)
         return compile_isolated(self.worker, job, self.options.compile_timeout_s)
 
     def fit_one(self, cand: Candidate, target: np.ndarray, seed: int, snap: SnapSettings | None,
-                settings: FitSettings | None = None) -> Candidate:
+                settings: FitSettings | None = None, picture: list[PictureView] | None = None) -> Candidate:
         """fit_best's step for one valid candidate, in the isolated child."""
         job = FitJob(replace(cand, shape=None), target, seed, self.options.rank_points,
-                     settings or fit_settings(self.options), snap)
+                     settings or fit_settings(self.options), snap, picture=picture,
+                     weights=self.options.picture_weights)
         return fit_isolated(self.worker, job, self.options.compile_timeout_s)
 
     rank = staticmethod(rank)
 
     def candidates(self, cond: torch.Tensor | None, k: int, generator: torch.Generator, seed: int,
                    target: np.ndarray | None = None, mm_per_unit: float | None = None,
-                   size_mm: float | None = None) -> list[Candidate]:
+                   size_mm: float | None = None, picture: list[PictureView] | None = None) -> list[Candidate]:
         """sample -> compile_and_rank -> fit_best for a condition (1, D) (or None: the null
-        condition), ranked against `target` (N, 3) when given."""
+        condition), ranked against `target` (N, 3) (and the picture's views) when given."""
         tokens = self.sample_tokens(cond, k, generator)
         programs, reasons = self.decode_programs(tokens)
         sampled = Sampled(tokens.tolist(), programs, reasons, np.zeros((0, 3), np.float32), np.zeros(0, np.float32))
-        ranked = self.compile_and_rank(sampled, target, seed, mm_per_unit, size_mm)
-        return self.fit_ranked(ranked, target, seed, mm_per_unit, size_mm)
+        ranked = self.compile_and_rank(sampled, target, seed, mm_per_unit, size_mm, picture)
+        return self.fit_ranked(ranked, target, seed, mm_per_unit, size_mm, picture=picture)
 
     def compile_and_rank(self, sampled: "Sampled", target: np.ndarray | None, seed: int,
-                         mm_per_unit: float | None = None, size_mm: float | None = None) -> list[Candidate]:
+                         mm_per_unit: float | None = None, size_mm: float | None = None,
+                         picture: list[PictureView] | None = None) -> list[Candidate]:
         """compile_and_rank in one process: each sampled program in the isolated child, in turn, then ranked."""
-        jobs = candidate_jobs(sampled, target, seed, self.options, self.snap_settings(mm_per_unit, size_mm))
+        jobs = candidate_jobs(sampled, target, seed, self.options, self.snap_settings(mm_per_unit, size_mm),
+                              picture=picture)
         return rank([compile_isolated(self.worker, job, self.options.compile_timeout_s) for job in jobs])
 
     def fit_ranked(self, ranked: list[Candidate], target: np.ndarray | None, seed: int,
                    mm_per_unit: float | None = None, size_mm: float | None = None,
-                   k: int | None = None, settings: FitSettings | None = None) -> list[Candidate]:
+                   k: int | None = None, settings: FitSettings | None = None,
+                   picture: list[PictureView] | None = None) -> list[Candidate]:
         """fit_best: the first k (default: the options' fit_candidates when fit is on) valid
         candidates fitted to the target, and all ranked again; unchanged without a target
         or with k = 0."""
@@ -199,7 +219,7 @@ class CandidateSampler:
         if not k or target is None:
             return ranked
         jobs = fit_jobs(ranked, k, target, seed, self.options, self.snap_settings(mm_per_unit, size_mm),
-                        settings=settings)
+                        settings=settings, picture=picture)
         return apply_fits(ranked, [fit_isolated(self.worker, job, self.options.compile_timeout_s) for job in jobs])
 
 
@@ -277,13 +297,18 @@ class CandidateJob:
     rank_points: int
     snap: SnapSettings | None        # None: not snapped
     preview: str | None = None       # a PNG path: a valid one's render (and its 3D view beside it)
+    picture: list[PictureView] | None = None  # an image's views: the candidate is also scored by them
+    weights: PictureWeights = PictureWeights()
 
 
 def candidate_jobs(sampled: Sampled, target: np.ndarray | None, seed: int, options: ReconstructOptions,
-                   snap: SnapSettings | None, previews: list[str] | None = None) -> list[CandidateJob]:
-    """One `CandidateJob` per sampled program (previews: a PNG path per candidate, or None)."""
+                   snap: SnapSettings | None, previews: list[str] | None = None,
+                   picture: list[PictureView] | None = None) -> list[CandidateJob]:
+    """One `CandidateJob` per sampled program (previews: a PNG path per candidate, or None;
+    picture: the input's views, for an image)."""
     return [CandidateJob(i, sampled.tokens[i], sampled.programs[i], sampled.reasons[i], target, seed,
-                         options.rank_points, snap, previews[i] if previews else None)
+                         options.rank_points, snap, previews[i] if previews else None, picture,
+                         options.picture_weights)
             for i in range(len(sampled.tokens))]
 
 
@@ -293,12 +318,14 @@ def _hang_hook(job: CandidateJob) -> None:
 
 
 def compile_candidate(job: CandidateJob) -> Candidate:
-    """One candidate compiled, measured and snapped (`candidates.evaluate_candidate`); a
-    valid one's render goes to job.preview."""
+    """One candidate compiled, measured and snapped (`candidates.evaluate_candidate`), and
+    scored by the picture for an image (`candidates.score_picture`); a valid one's render
+    goes to job.preview."""
     _hang_hook(job)
     if job.program is None:
         return Candidate(0, job.index, job.tokens, False, job.reason)
     cand = evaluate_candidate(job.index, job.tokens, job.program, job.target, job.seed, job.rank_points, job.snap)
+    cand = score_picture(cand, job.picture, job.weights)
     if cand.valid and job.preview:
         write_candidate_views(cand.solid(), job.target, job.preview)
     return cand
@@ -341,6 +368,8 @@ class FitJob:
     settings: FitSettings
     snap: SnapSettings | None
     preview: str | None = None       # redrawn when the fitted program is kept
+    picture: list[PictureView] | None = None  # an image's views: the fitted candidate is scored again by them
+    weights: PictureWeights = PictureWeights()
 
 
 def fit_settings(options: ReconstructOptions) -> FitSettings:
@@ -350,21 +379,23 @@ def fit_settings(options: ReconstructOptions) -> FitSettings:
 
 def fit_jobs(ranked: list[Candidate], n: int, target: np.ndarray, seed: int, options: ReconstructOptions,
              snap: SnapSettings | None, previews: dict[int, str] | None = None,
-             settings: FitSettings | None = None) -> list[FitJob]:
+             settings: FitSettings | None = None, picture: list[PictureView] | None = None) -> list[FitJob]:
     """A `FitJob` for each of the first n valid candidates of a ranked list (previews: a PNG
-    path per sample index)."""
+    path per sample index; picture: the input's views, for an image)."""
     settings = settings or fit_settings(options)
     return [FitJob(replace(c, shape=None), target, seed, options.rank_points, settings, snap,
-                   (previews or {}).get(c.sample))
+                   (previews or {}).get(c.sample), picture, options.picture_weights)
             for c in [c for c in ranked if c.valid][:n]]
 
 
 def fit_one(job: FitJob) -> Candidate:
-    """The candidate fitted to the target (`candidates.fit_candidate`), or as it was; its
-    preview redrawn when the fitted program is kept."""
+    """The candidate fitted to the target (`candidates.fit_candidate`), or as it was; when
+    the fitted program is kept, scored by the picture again and its preview redrawn."""
     cand = fit_candidate(job.candidate, job.target, job.seed, job.rank_points, job.settings, job.snap)
-    if cand.fit["applied"] and job.preview:
-        write_candidate_views(cand.solid(), job.target, job.preview)
+    if cand.fit["applied"]:
+        cand = score_picture(cand, job.picture, job.weights)
+        if job.preview:
+            write_candidate_views(cand.solid(), job.target, job.preview)
     return cand
 
 

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from img2cadseq.cad.fit import FitSettings
 from img2cadseq.cad.snap import DEFAULT_TOLERANCE as SNAP_TOLERANCE
 from img2cadseq.config import ConfigError
+from img2cadseq.pipeline.picture import PictureWeights
 
 
 @dataclass
@@ -26,6 +27,10 @@ class ReconstructOptions:
     fit_candidates: int = 2  # how many of the best valid candidates are fitted
     fit_budget_s: float = FitSettings.time_budget_s  # per fitted candidate; the fit's round in progress finishes
     rank_points: int = 2048  # surface points of a candidate measured against the cloud
+    # an image's candidates also ranked by the picture (pipeline.picture): the weights of
+    # (1 - silhouette IoU) and of the outline Chamfer beside the cloud Chamfer; 0 and 0: off
+    picture_iou_weight: float = 0.0
+    picture_outline_weight: float = 0.0
     compile_timeout_s: float | None = 20.0  # per candidate, in its isolated child; past it: "time limit". None: in this process
 
     @classmethod
@@ -60,9 +65,16 @@ class ReconstructOptions:
         for key in ("snap_tolerance", "fit_budget_s", "compile_timeout_s"):
             if not getattr(opts, key) > 0:
                 raise ConfigError(f"{where}: {key} must be positive")
+        for key in ("picture_iou_weight", "picture_outline_weight"):
+            if getattr(opts, key) < 0:
+                raise ConfigError(f"{where}: {key} must be at least 0")
         if opts.rank_points < 16:
             raise ConfigError(f"{where}: rank_points must be at least 16")
         return opts
+
+    @property
+    def picture_weights(self) -> PictureWeights:
+        return PictureWeights(self.picture_iou_weight, self.picture_outline_weight)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

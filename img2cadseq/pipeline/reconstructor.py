@@ -115,7 +115,7 @@ class Reconstructor:
         cloud = prepared.cloud
         sampled = sample(self.sampler, self.align, [SampleRequest(cloud, k, seed, self.options.steps, conditional)])[0]
         mm_per_unit = mm_per_unit if mm_per_unit is not None else prepared.mm_per_unit
-        ranked = self.sampler.compile_and_rank(sampled, cloud, seed, mm_per_unit, size_mm)
-        ranked = self.sampler.fit_ranked(ranked, cloud, seed, mm_per_unit, size_mm)
+        ranked = self.sampler.compile_and_rank(sampled, cloud, seed, mm_per_unit, size_mm, prepared.picture)
+        ranked = self.sampler.fit_ranked(ranked, cloud, seed, mm_per_unit, size_mm, picture=prepared.picture)
         return Reconstruction(ranked, cloud, sampled.refined, sampled.scores, prepared.kind, prepared.scale,
                               prepared.translate, prepared.framing)

@@ -1,0 +1,103 @@
+"""The picture as evidence: each candidate seen from the camera that best explains the
+input's silhouette, and scored by how well it covers it.
+
+For an image input, each view's foreground mask (`picture_mask`, from the model's framed
+input) travels with the cloud. A valid candidate is tessellated and, per view, its camera
+searched (`geometry.camera_search.match`: every azimuth and elevation, then refined with
+roll, scale and offset); it gets the silhouette IoU and the outline Chamfer at that camera,
+averaged over the views. The ranking then orders candidates by
+
+    score = chamfer + iou_weight * (1 - IoU) + outline_weight * outline
+
+(`PictureWeights`, chosen on validation renders: benchmarks/bench_picture_ranking.py),
+where chamfer is the usual Chamfer to the predicted cloud, so a candidate must agree with
+both the cloud and the picture. A point-file input has no picture: its score is its Chamfer.
+
+The camera found and the outline drawn at it, in the pixels of the picture the user gave,
+go to the report, so the page can draw what was matched over the input.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from img2cadseq.geometry.camera_search import SIZE, Target, match, resample_mask
+from img2cadseq.geometry.framing import foreground_mask
+from img2cadseq.geometry.silhouette import outline_segments
+
+# the candidate's mesh for the silhouettes: a coarser tessellation than the exports' (a
+# pixel at SIZE is about 1/100 of the part)
+SILHOUETTE_DEFLECTION = (0.01, 0.5)
+
+
+@dataclass(frozen=True)
+class PictureWeights:
+    """How much the picture counts beside the cloud Chamfer (module docstring)."""
+    iou: float = 0.0
+    outline: float = 0.0
+
+    @property
+    def on(self) -> bool:
+        return self.iou > 0 or self.outline > 0
+
+
+@dataclass
+class PictureView:
+    """One view's evidence: its foreground mask at SIZE (None: no part was found in it) and
+    the square of the given picture that the model saw (centre x, centre y, side, in its pixels)."""
+    mask: np.ndarray | None
+    box: tuple[float, float, float]
+
+
+def picture_view(framed: np.ndarray, box: tuple[float, float, float]) -> PictureView:
+    """The model's framed input (S, S, 3) uint8 and the square of the given picture it shows -> the view's evidence."""
+    mask, why = foreground_mask(framed)
+    return PictureView(None if why is not None else resample_mask(mask, SIZE), tuple(float(v) for v in box))
+
+
+def measure_picture(shape, views: list[PictureView]) -> dict | None:
+    """A valid candidate's solid against the views: {"iou", "outline" (mean over the views
+    with a mask; the outline as a share of the picture's side), "views": [{"camera", "iou",
+    "outline", "segments" (the silhouette's outline at that camera, [x0, y0, x1, y1] in the
+    given picture's pixels)} or None], "seconds"}; None when no view has a mask."""
+    from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
+    usable = [v for v in views if v.mask is not None]
+    if not usable:
+        return None
+    t0 = time.perf_counter()
+    tess = kernel.tessellate(shape, *SILHOUETTE_DEFLECTION)
+    out = []
+    for view in views:
+        if view.mask is None:
+            out.append(None)
+            continue
+        found = match(tess.vertices, tess.triangles, Target.from_mask(view.mask))
+        out.append({**found.summary(), "segments": _in_picture(outline_segments(found.silhouette), view.box)})
+    scored = [v for v in out if v is not None]
+    return {"iou": float(np.mean([v["iou"] for v in scored])), "outline": float(np.mean([v["outline"] for v in scored])),
+            "views": out, "seconds": round(time.perf_counter() - t0, 4)}
+
+
+def _in_picture(segments: list[list[float]], box: tuple[float, float, float]) -> list[list[float]]:
+    """Segments in SIZE pixels of the framed view -> in the given picture's pixels, 2 decimals."""
+    cx, cy, side = box
+    k = side / SIZE
+    return [[round(cx + (x0 - SIZE / 2) * k, 2), round(cy + (y0 - SIZE / 2) * k, 2),
+             round(cx + (x1 - SIZE / 2) * k, 2), round(cy + (y1 - SIZE / 2) * k, 2)] for x0, y0, x1, y1 in segments]
+
+
+def combined_score(chamfer: float | None, picture: dict | None, weights: PictureWeights) -> float | None:
+    """The ranking's score (module docstring); the Chamfer alone without a picture."""
+    if chamfer is None or picture is None or not weights.on:
+        return chamfer
+    return float(chamfer + weights.iou * (1.0 - picture["iou"]) + weights.outline * picture["outline"])
+
+
+def picture_summary(picture: dict | None) -> dict | None:
+    """A candidate's picture record without the outlines (the per-candidate report rows)."""
+    if picture is None:
+        return None
+    return {"iou": round(picture["iou"], 4), "outline": round(picture["outline"], 5),
+            "cameras": [None if v is None else v["camera"] for v in picture["views"]]}
