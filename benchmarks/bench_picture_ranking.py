@@ -11,7 +11,8 @@ like a photo: `data.augment.composite`) goes through the chain as `reconstruct` 
 at the product's candidates and steps without snapping or fitting (as the evaluation).
 Each valid candidate is measured: its Chamfer to the predicted cloud, the picture's
 silhouette IoU and outline Chamfer at the camera found, and, against the ground truth,
-the evaluation's CD (10,000 points, `metrics.reconstruction_metrics`). The rankings are
+the evaluation's CD (10,000 points each, sampled as `metrics.reconstruction_metrics`
+samples them). The rankings are
 then compared offline on the same candidates:
 
 - cloud: today's ranking (Chamfer to the predicted cloud);
@@ -47,6 +48,7 @@ from img2cadseq.runs.layout import SHIPPED_RUN, resolve_run
 IOU_WEIGHTS = (0.0, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
 OUTLINE_WEIGHTS = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0)
 SCALE = M.PAPER_SCALE["cd"]
+POINTS = 10_000  # per shape, as the evaluation's CD (`metrics.reconstruction_metrics`)
 
 
 def measure(rec_model: Reconstructor, image: np.ndarray, truth, seed: int, k: int) -> dict:
@@ -54,12 +56,14 @@ def measure(rec_model: Reconstructor, image: np.ndarray, truth, seed: int, k: in
     t0 = time.perf_counter()
     rec = rec_model.reconstruct_image(image, k, seed)
     seconds = time.perf_counter() - t0
-    truth_shape = _solid(truth)
+    pred_seed, truth_seed = np.random.SeedSequence(seed).spawn(2)  # as metrics.reconstruction_metrics
+    truth_points = M.labelled_surface_points(_solid(truth), POINTS, truth_seed).points
     rows = []
     for c in rec.candidates_in_order:
         if not c.valid:
             continue
-        gt = M.reconstruction_metrics(c.solid(), truth_shape, 10_000, seed)["cd"]
+        pts = M.labelled_surface_points(c.solid(), POINTS, pred_seed).points
+        gt = M.accuracy_error(pts, truth_points) + M.completeness_error(pts, truth_points)
         rows.append({"sample": c.sample, "chamfer": c.chamfer, "iou": c.picture["iou"] if c.picture else None,
                      "outline": c.picture["outline"] if c.picture else None, "cd": float(gt),
                      "search_s": c.picture.get("seconds") if c.picture else None})
@@ -147,6 +151,8 @@ def main(argv=None) -> int:
     ap.add_argument("--weights", default=None, help="w_iou,w_outline: use these instead of choosing them")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).with_suffix(".parts.jsonl").unlink(missing_ok=True)
     model = Reconstructor(resolve_run(args.run or SHIPPED_RUN), snap=False, fit=False, steps=args.steps,
                           picture_iou_weight=1.0, picture_outline_weight=1.0)
     out = {"command": "python benchmarks/bench_picture_ranking.py " + " ".join(argv or sys.argv[1:]),
@@ -170,6 +176,8 @@ def main(argv=None) -> int:
             m.update(id=item["id"], photo=photo,
                      half="val" if args.split == "halves" and i % 2 == 0 else "test")
             parts.append(m)
+            with open(Path(args.out).with_suffix(".parts.jsonl"), "a") as f:  # a long run's progress
+                f.write(json.dumps({"set": Path(data).name, **m}) + "\n")
             print(f"{Path(data).name} {i + 1}/{len(rows)} {item['id']}: {len(m['candidates'])} valid, "
                   f"{m['seconds']:.1f} s", flush=True)
         parts_by_set[Path(data).name] = parts

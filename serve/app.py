@@ -42,6 +42,7 @@ from img2cadseq.pipeline.candidates import Reconstruction, rank
 from img2cadseq.pipeline.chain import (PreparedCloud, SampleRequest, apply_fits, candidate_jobs, fit_jobs,
                                        prepare_cloud, snap_settings)
 from img2cadseq.pipeline.options import ReconstructOptions
+from img2cadseq.pipeline.picture import picture_summary
 from img2cadseq.pipeline.outputs import units_note, variable_unit
 from img2cadseq.ray_session import free_port
 from img2cadseq.runs.layout import RunLayout, portable_name, resolve_run
@@ -304,11 +305,14 @@ class Ingress:
             {"rank": c.rank, "sample": c.sample, "valid": c.valid, "reason": c.reason, "chamfer": c.chamfer,
              "faces": c.faces, "snap": c.snap,
              "preview": f"{base}/sample_{c.sample:02d}.png" if c.valid else None,
-             "glb": f"{base}/sample_{c.sample:02d}.glb" if c.valid else None, **({"fit": c.fit} if c.fit else {})}
+             "glb": f"{base}/sample_{c.sample:02d}.glb" if c.valid else None, **({"fit": c.fit} if c.fit else {}),
+             **({"picture": picture_summary(c.picture), "score": c.score} if c.picture else {})}
             for c in rec.candidates]
         if upload.kind == "image":
             result["files"]["input"] = f"{base}/input.png"
             result["framing"] = rec.framing
+            if report.get("picture"):  # the camera found in each view, and the outline the page draws
+                result["picture"] = report["picture"]
         if upload.scan is not None:
             result["scan"] = upload.scan
         if "error" in report:

@@ -41,9 +41,13 @@ def register(top) -> None:
                    help="keep the candidates as decoded (default: fit the best ones' dimensions to the cloud, "
                         "topology and relations fixed, keeping a fitted one only if it is valid and closer)")
     p.add_argument("--fit-candidates", type=int, help="how many of the best valid candidates are fitted (default 2)")
+    p.add_argument("--no-picture", dest="picture", action="store_false", default=None,
+                   help="rank an image's candidates by the Chamfer to its predicted cloud only (default: also by "
+                        "how their silhouette covers the picture's, from the camera found; docs/picture.md)")
     p.add_argument("--config", help="JSON/YAML of the chain's options (candidates, steps, truncation, guidance, snap, "
                                     "snap_tolerance, fit, fit_candidates, fit_budget_s, rank_points, "
-                                    "compile_timeout_s; a sampler sweep's best.json); options given here win")
+                                    "picture_iou_weight, picture_outline_weight, compile_timeout_s; a sampler "
+                                    "sweep's best.json); options given here win")
     p.add_argument("--units", choices=tuple(UNITS_MM), default="mm",
                    help="what one unit of a scan's coordinates is (default mm); sets the part's size in mm")
     p.add_argument("--max-triangles", type=int, default=DEFAULT_MAX_TRIANGLES,
@@ -100,6 +104,9 @@ def run_reconstruct(args) -> int:
     print(f"{args.output}: best of {opts.candidates} candidates ({valid} valid{snapped_note(result)}), Chamfer "
           f"{report['best']['chamfer']:.4f} to the {cloud_name(args)} cloud; "
           f"program in {files['json']} and {files['py']}, the cloud in {files['points.ply']}")
+    if report.get("picture"):
+        print(f"{args.output}: its silhouette covers the picture's at IoU {report['picture']['iou']:.2f} from the "
+              f"camera found (in {report_path(args.output)})")
     return 0
 
 
@@ -133,6 +140,8 @@ def reconstruct_options(args) -> ReconstructOptions:
                    if getattr(args, k, None) is not None})
     if getattr(args, "compile_timeout", None) is not None:
         values["compile_timeout_s"] = args.compile_timeout
+    if getattr(args, "picture", None) is False:
+        values.update(picture_iou_weight=0.0, picture_outline_weight=0.0)
     try:
         return ReconstructOptions.build(values, "options")
     except ConfigError as e:

@@ -78,7 +78,7 @@ def predict_clouds(image2points, images: list[np.ndarray]) -> list[tuple[np.ndar
         h, w = image.shape[:2]
         box = (framing.box.cx, framing.box.cy, framing.box.side) if framing.box is not None else \
             (w / 2.0, h / 2.0, float(max(w, h)))  # resized whole: the square it was padded to
-        out.append((cloud, framing.to_dict(), picture_view(framed, box)))
+        out.append((cloud, framing.to_dict(), picture_view(framed, box, (w, h))))
     return out
 
 

@@ -45,23 +45,28 @@ class PictureWeights:
 
 @dataclass
 class PictureView:
-    """One view's evidence: its foreground mask at SIZE (None: no part was found in it) and
-    the square of the given picture that the model saw (centre x, centre y, side, in its pixels)."""
+    """One view's evidence: its foreground mask at SIZE (None: no part was found in it),
+    the square of the given picture that the model saw (centre x, centre y, side, in its
+    pixels) and the given picture's width and height."""
     mask: np.ndarray | None
     box: tuple[float, float, float]
+    size: tuple[int, int]
 
 
-def picture_view(framed: np.ndarray, box: tuple[float, float, float]) -> PictureView:
-    """The model's framed input (S, S, 3) uint8 and the square of the given picture it shows -> the view's evidence."""
+def picture_view(framed: np.ndarray, box: tuple[float, float, float], size: tuple[int, int]) -> PictureView:
+    """The model's framed input (S, S, 3) uint8, the square of the given picture it shows
+    and that picture's (width, height) -> the view's evidence."""
     mask, why = foreground_mask(framed)
-    return PictureView(None if why is not None else resample_mask(mask, SIZE), tuple(float(v) for v in box))
+    return PictureView(None if why is not None else resample_mask(mask, SIZE), tuple(float(v) for v in box),
+                       (int(size[0]), int(size[1])))
 
 
 def measure_picture(shape, views: list[PictureView]) -> dict | None:
     """A valid candidate's solid against the views: {"iou", "outline" (mean over the views
     with a mask; the outline as a share of the picture's side), "views": [{"camera", "iou",
-    "outline", "segments" (the silhouette's outline at that camera, [x0, y0, x1, y1] in the
-    given picture's pixels)} or None], "seconds"}; None when no view has a mask."""
+    "outline", "picture_size" ([width, height]), "segments" (the silhouette's outline at that
+    camera, [x0, y0, x1, y1] in the given picture's pixels)} or None], "seconds"}; None when
+    no view has a mask."""
     from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     usable = [v for v in views if v.mask is not None]
     if not usable:
@@ -74,7 +79,8 @@ def measure_picture(shape, views: list[PictureView]) -> dict | None:
             out.append(None)
             continue
         found = match(tess.vertices, tess.triangles, Target.from_mask(view.mask))
-        out.append({**found.summary(), "segments": _in_picture(outline_segments(found.silhouette), view.box)})
+        out.append({**found.summary(), "picture_size": list(view.size),
+                    "segments": _in_picture(outline_segments(found.silhouette), view.box)})
     scored = [v for v in out if v is not None]
     return {"iou": float(np.mean([v["iou"] for v in scored])), "outline": float(np.mean([v["outline"] for v in scored])),
             "views": out, "seconds": round(time.perf_counter() - t0, 4)}

@@ -93,9 +93,31 @@ function downloads(files, cls, title) {
   return links;
 }
 
+const SVG = "http://www.w3.org/2000/svg";
+
+// the best candidate's silhouette outline at the camera found in the picture, drawn over it
+function outlineOver(view) {
+  const [w, h] = view.picture_size;
+  const svg = document.createElementNS(SVG, "svg");
+  svg.setAttribute("class", "outline");
+  svg.setAttribute("viewBox", `0 0 ${w} ${h}`);
+  svg.setAttribute("preserveAspectRatio", "xMidYMid meet");
+  const path = document.createElementNS(SVG, "path");
+  path.setAttribute("d", view.segments.map(([x0, y0, x1, y1]) => `M${x0} ${y0}L${x1} ${y1}`).join(""));
+  path.setAttribute("vector-effect", "non-scaling-stroke");
+  svg.append(path);
+  return svg;
+}
+
 function inputTile(item) {
   const input = el("div", { class: "input" });
-  if (item.files.input) input.append(el("img", { src: item.files.input, alt: "input" }));
+  const view = item.picture && item.picture.views[0];
+  if (item.files.input && view) {
+    const frame = el("div", { class: "picture" }, el("img", { src: item.files.input, alt: "input" }));
+    frame.append(outlineOver(view));
+    input.append(frame);
+    input.append(el("div", { class: "matched" }, `outline at the camera found: IoU ${view.iou.toFixed(2)}`));
+  } else if (item.files.input) input.append(el("img", { src: item.files.input, alt: "input" }));
   else input.append(el("div", { class: "cand" }, item.scan ? `scan (${item.format}, ${item.scan.triangles} triangles)`
                                                      : `point file (${item.format})`));
   input.append(el("div", {}, item.views > 1 ? `input (1 of ${item.views} views)` : "input"));

@@ -1,0 +1,63 @@
+"""Ranking an image's candidates by the picture (pipeline.picture): the score, the order it
+gives, the options that turn it off, and the picture's evidence taken from a framed render."""
+import numpy as np
+import pytest
+
+import shapes
+from img2cadseq.cad import kernel
+from img2cadseq.config import ConfigError
+from img2cadseq.geometry.render import Camera, MeshRenderer
+from img2cadseq.geometry.framing import frame_image
+from img2cadseq.pipeline.candidates import Candidate, rank
+from img2cadseq.pipeline.options import ReconstructOptions
+from img2cadseq.pipeline.picture import PictureWeights, combined_score, measure_picture, picture_view
+
+
+def test_the_score_adds_the_pictures_terms_to_the_chamfer():
+    picture = {"iou": 0.8, "outline": 0.01}
+    assert combined_score(0.1, picture, PictureWeights(0.5, 2.0)) == pytest.approx(0.1 + 0.5 * 0.2 + 2.0 * 0.01)
+    assert combined_score(0.1, picture, PictureWeights()) == 0.1      # off: the Chamfer alone
+    assert combined_score(0.1, None, PictureWeights(1.0, 1.0)) == 0.1  # no picture (a point file)
+
+
+def test_a_candidate_that_matches_the_picture_outranks_a_closer_one_to_the_cloud():
+    near_cloud = Candidate(0, 0, [], True, chamfer=0.10, score=combined_score(0.10, {"iou": 0.6, "outline": 0.0},
+                                                                              PictureWeights(1.0, 0.0)))
+    near_picture = Candidate(0, 1, [], True, chamfer=0.12, score=combined_score(0.12, {"iou": 0.95, "outline": 0.0},
+                                                                                PictureWeights(1.0, 0.0)))
+    invalid = Candidate(0, 2, [], False, "no solid")
+    assert [c.sample for c in rank([near_cloud, invalid, near_picture])] == [1, 0, 2]
+    # without scores, the Chamfer ranks as before
+    near_cloud.score = near_picture.score = None
+    assert [c.sample for c in rank([near_picture, near_cloud, invalid])] == [0, 1, 2]
+
+
+def test_the_weights_are_options_and_may_not_be_negative():
+    opts = ReconstructOptions.build({"picture_iou_weight": 0.5, "picture_outline_weight": 2}, "cfg")
+    assert opts.picture_weights == PictureWeights(0.5, 2.0)
+    with pytest.raises(ConfigError, match="picture_iou_weight must be at least 0"):
+        ReconstructOptions.build({"picture_iou_weight": -1}, "cfg")
+
+
+def test_a_part_measured_against_its_own_render_covers_it_and_its_outline_lands_on_it():
+    shape, _ = kernel.compile_valid(shapes.tilted_boss())
+    shape, _, _ = kernel.normalized_shape(shape)
+    tess = kernel.tessellate(shape, 0.005, 0.3)
+    tess.vertices[:] *= 0.5  # well inside the render
+    image = MeshRenderer(224).render(tess.vertices, tess.triangles, [Camera(60.0, 30.0, 2.5, 40.0, 224)],
+                                     normals=tess.normals)[0]
+    framed, framing = frame_image(image, 224)
+    assert framing.framed
+    view = picture_view(framed, (framing.box.cx, framing.box.cy, framing.box.side), (224, 224))
+    scaled = kernel.affine_shape(shape, 0.5, (0.0, 0.0, 0.0))
+    got = measure_picture(scaled, [view])
+    assert got["iou"] > 0.9
+    seg = np.array(got["views"][0]["segments"])
+    x0, y0, x1, y1 = framing.part_box
+    # the outline, in the given picture's pixels, spans the part's box there (within 3 px)
+    assert abs(seg[:, [0, 2]].min() - x0) < 3 and abs(seg[:, [0, 2]].max() - x1) < 3
+    assert abs(seg[:, [1, 3]].min() - y0) < 3 and abs(seg[:, [1, 3]].max() - y1) < 3
+    # a wrong part covers it worse
+    other, _ = kernel.compile_valid(shapes.rounded_slot())
+    other, _, _ = kernel.normalized_shape(other)
+    assert measure_picture(kernel.affine_shape(other, 0.5, (0.0, 0.0, 0.0)), [view])["iou"] < got["iou"] - 0.05
