@@ -16,10 +16,18 @@ samples them). The rankings are
 then compared offline on the same candidates:
 
 - cloud: today's ranking (Chamfer to the predicted cloud);
-- picture: IoU alone;
-- combined: chamfer + w_iou (1 - IoU) + w_outline outline, the weights the grid search
-  picks on the validation half (lowest mean CD of the chosen candidates);
+- picture: IoU alone (each candidate at its own camera); picture_at_cloud_camera: IoU
+  alone at the predicted cloud's camera, refined near it;
+- combined: chamfer + w_iou (1 - IoU) + w_outline outline, the weights and the camera
+  (each candidate's own or the cloud's) the grid search picks on the validation half
+  (lowest mean CD of the chosen candidates);
 - oracle: the candidate nearest the ground truth (what a perfect ranking could reach).
+
+With --fit-weight, each part is also reconstructed three ways with the fit (2 best
+candidates, as the product): "full_fit" (the cloud ranking, fitted to the cloud: today's
+product), "picture_rank_fit" (the picture ranking, fitted to the cloud) and "picture_fit"
+(the picture ranking, with the picture's term in the fit: `cad.fit.PictureTerm`), each
+scored by the CD of its best candidate.
 
 Reported per data set and half: the mean CD x10^2 of the chosen candidates with a 95%
 bootstrap interval, the paired difference of each ranking against the cloud ranking, the
@@ -65,7 +73,9 @@ def measure(rec_model: Reconstructor, image: np.ndarray, truth, seed: int, k: in
         pts = M.labelled_surface_points(c.solid(), POINTS, pred_seed).points
         gt = M.accuracy_error(pts, truth_points) + M.completeness_error(pts, truth_points)
         rows.append({"sample": c.sample, "chamfer": c.chamfer, "iou": c.picture["iou"] if c.picture else None,
-                     "outline": c.picture["outline"] if c.picture else None, "cd": float(gt),
+                     "outline": c.picture["outline"] if c.picture else None,
+                     "cloud_iou": c.picture.get("cloud_iou") if c.picture else None,
+                     "cloud_outline": c.picture.get("cloud_outline") if c.picture else None, "cd": float(gt),
                      "search_s": c.picture.get("seconds") if c.picture else None})
     return {"candidates": rows, "k": k, "seconds": round(seconds, 3), "framed": bool(rec.framing[0]["framed"])}
 
@@ -75,44 +85,52 @@ def _solid(program):
     return kernel.compile_valid(program)[0]
 
 
-def chosen(rows: list[dict], w_iou: float, w_outline: float) -> dict | None:
-    scored = [r for r in rows if r["iou"] is not None]
+def chosen(rows: list[dict], w_iou: float, w_outline: float, cloud_camera: bool = False) -> dict | None:
+    """The candidate the combined score ranks first (cloud_camera: its IoU and outline at the cloud's camera)."""
+    iou, outline = ("cloud_iou", "cloud_outline") if cloud_camera else ("iou", "outline")
+    scored = [r for r in rows if r[iou] is not None]
     if not scored:
         return None
-    return min(scored, key=lambda r: (r["chamfer"] + w_iou * (1 - r["iou"]) + w_outline * r["outline"], r["sample"]))
+    return min(scored, key=lambda r: (r["chamfer"] + w_iou * (1 - r[iou]) + w_outline * r[outline], r["sample"]))
 
 
 def rule_cds(parts: list[dict], rule) -> list[float | None]:
     return [None if (c := rule(p["candidates"])) is None else c["cd"] for p in parts]
 
 
-def rules(w_iou: float, w_outline: float) -> dict:
+def _most(rows: list[dict], key: str) -> dict | None:
+    return max((r for r in rows if r[key] is not None), key=lambda r: (r[key], -r["sample"]), default=None)
+
+
+def rules(w_iou: float, w_outline: float, cloud_camera: bool) -> dict:
     return {"cloud": lambda rows: chosen(rows, 0.0, 0.0),
-            "picture": lambda rows: max((r for r in rows if r["iou"] is not None), key=lambda r: (r["iou"], -r["sample"]),
-                                        default=None),
-            "combined": lambda rows: chosen(rows, w_iou, w_outline),
+            "picture": lambda rows: _most(rows, "iou"),
+            "picture_at_cloud_camera": lambda rows: _most(rows, "cloud_iou"),
+            "combined": lambda rows: chosen(rows, w_iou, w_outline, cloud_camera),
             "oracle": lambda rows: min(rows, key=lambda r: r["cd"], default=None)}
 
 
-def pick_weights(parts: list[dict]) -> tuple[float, float, float]:
-    """(w_iou, w_outline, the validation mean CD) of the grid's best."""
+def pick_weights(parts: list[dict]) -> tuple[float, float, bool, float]:
+    """(w_iou, w_outline, cloud_camera, the validation mean CD) of the grid's best; ties go
+    to the smaller weights (the cloud ranking first)."""
     best = None
-    for wi in IOU_WEIGHTS:
-        for wo in OUTLINE_WEIGHTS:
-            cds = [v for v in rule_cds(parts, lambda rows: chosen(rows, wi, wo)) if v is not None]
-            if not cds:
-                continue
-            m = float(np.mean(cds))
-            if best is None or m < best[2] - 1e-12:
-                best = (wi, wo, m)
+    for cam in (False, True):
+        for wi in IOU_WEIGHTS:
+            for wo in OUTLINE_WEIGHTS:
+                cds = [v for v in rule_cds(parts, lambda rows: chosen(rows, wi, wo, cam)) if v is not None]
+                if not cds:
+                    continue
+                m = float(np.mean(cds))
+                if best is None or m < best[3] - 1e-12:
+                    best = (wi, wo, cam, m)
     if best is None:
         raise ConfigError("no validation part has a valid candidate: nothing to choose the weights on")
     return best
 
 
-def summarise(parts: list[dict], w_iou: float, w_outline: float) -> dict:
+def summarise(parts: list[dict], w_iou: float, w_outline: float, cloud_camera: bool) -> dict:
     out = {"parts": len(parts), "scored": sum(1 for p in parts if p["candidates"])}
-    table = {name: rule_cds(parts, rule) for name, rule in rules(w_iou, w_outline).items()}
+    table = {name: rule_cds(parts, rule) for name, rule in rules(w_iou, w_outline, cloud_camera).items()}
     for name, cds in table.items():
         by_id = {p["id"]: v * SCALE for p, v in zip(parts, cds) if v is not None}
         if not by_id:
@@ -127,7 +145,8 @@ def summarise(parts: list[dict], w_iou: float, w_outline: float) -> dict:
             out[name]["minus_cloud"] = {"n": diff["n"], "mean": round(diff["mean"], 3),
                                         "interval": None if diff["ci"] is None else [round(v, 3) for v in diff["ci"]],
                                         "verdict": verdict(diff, "lower")}
-    ious = [c["iou"] for p in parts if (c := chosen(p["candidates"], w_iou, w_outline)) is not None]
+    key = "cloud_iou" if cloud_camera else "iou"
+    ious = [c[key] for p in parts if (c := chosen(p["candidates"], w_iou, w_outline, cloud_camera)) is not None]
     out["combined"]["median_iou"] = round(float(np.median(ious)), 4) if ious else None
     cloud_ious = [c["iou"] for p in parts if (c := chosen(p["candidates"], 0, 0)) is not None]
     out["cloud"]["median_iou"] = round(float(np.median(cloud_ious)), 4) if cloud_ious else None
@@ -135,6 +154,57 @@ def summarise(parts: list[dict], w_iou: float, w_outline: float) -> dict:
     out["search_s_per_candidate"] = {"median": round(float(np.median(searches)), 4),
                                      "p90": round(float(np.percentile(searches, 90)), 4)} if searches else None
     out["request_s_median"] = round(float(np.median([p["seconds"] for p in parts])), 3)
+    return out
+
+
+FIT_METHODS = ("full_fit", "picture_rank_fit", "picture_fit")
+
+
+def fit_models(run, steps: int, weights: dict, fit_weight: float) -> dict:
+    """The product's chain with the fit, three ways (module docstring, --fit-weight)."""
+    rank = dict(picture_iou_weight=weights["iou"], picture_outline_weight=weights["outline"],
+                picture_cloud_camera=weights["cloud_camera"])
+    return {"full_fit": Reconstructor(run, snap=False, steps=steps),
+            "picture_rank_fit": Reconstructor(run, snap=False, steps=steps, **rank),
+            "picture_fit": Reconstructor(run, snap=False, steps=steps, picture_fit_weight=fit_weight, **rank)}
+
+
+def measure_fits(models: dict, image: np.ndarray, truth, seed: int, k: int) -> dict:
+    """{method: {"cd", "seconds", "fitted"}} of the best candidate of each way of fitting."""
+    pred_seed, truth_seed = np.random.SeedSequence(seed).spawn(2)
+    truth_points = M.labelled_surface_points(_solid(truth), POINTS, truth_seed).points
+    out = {}
+    for name, model in models.items():
+        t0 = time.perf_counter()
+        best = model.reconstruct_image(image, k, seed).best
+        seconds = round(time.perf_counter() - t0, 3)
+        if best is None:
+            out[name] = {"cd": None, "seconds": seconds}
+            continue
+        pts = M.labelled_surface_points(best.solid(), POINTS, pred_seed).points
+        out[name] = {"cd": float(M.accuracy_error(pts, truth_points) + M.completeness_error(pts, truth_points)),
+                     "seconds": seconds, "fitted": bool(best.fit and best.fit["applied"]),
+                     "iou": best.picture["iou"] if best.picture else None}
+    return out
+
+
+def summarise_fits(parts: list[dict]) -> dict:
+    out = {"parts": len(parts)}
+    for name in FIT_METHODS:
+        by_id = {p["id"]: p["fits"][name]["cd"] * SCALE for p in parts if p["fits"][name]["cd"] is not None}
+        if not by_id:
+            continue
+        vals = list(by_id.values())
+        ci = bootstrap_mean_ci(vals)
+        out[name] = {"cd": round(float(np.mean(vals)), 3), "median": round(float(np.median(vals)), 3),
+                     "interval": None if ci is None else [round(v, 3) for v in ci], "scored": len(vals),
+                     "seconds_median": round(float(np.median([p["fits"][name]["seconds"] for p in parts])), 3)}
+        if name != "full_fit":
+            base = {p["id"]: p["fits"]["full_fit"]["cd"] * SCALE for p in parts if p["fits"]["full_fit"]["cd"] is not None}
+            diff = paired_difference(by_id, base)
+            out[name]["minus_full_fit"] = {"n": diff["n"], "mean": round(diff["mean"], 3),
+                                           "interval": None if diff["ci"] is None else [round(v, 3) for v in diff["ci"]],
+                                           "verdict": verdict(diff, "lower")}
     return out
 
 
@@ -148,13 +218,26 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--photo-share", type=float, default=0.0, help="share of the parts given as photo-like composites")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--weights", default=None, help="w_iou,w_outline: use these instead of choosing them")
+    ap.add_argument("--weights", default=None,
+                    help="w_iou,w_outline,free|cloud: use these instead of choosing them on the validation halves")
+    ap.add_argument("--fit-weight", type=float, default=None,
+                    help="also reconstruct each part with the fit three ways (the product's fit to the cloud; "
+                         "after the picture ranking; with the picture's term in the fit at this weight), "
+                         "with the weights given by --weights")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).with_suffix(".parts.jsonl").unlink(missing_ok=True)
-    model = Reconstructor(resolve_run(args.run or SHIPPED_RUN), snap=False, fit=False, steps=args.steps,
-                          picture_iou_weight=1.0, picture_outline_weight=1.0)
+    run = resolve_run(args.run or SHIPPED_RUN)
+    model = Reconstructor(run, snap=False, fit=False, steps=args.steps, picture_iou_weight=1.0,
+                          picture_outline_weight=1.0)
+    given = None
+    if args.weights:
+        w_iou, w_outline, cam = args.weights.split(",")
+        given = {"iou": float(w_iou), "outline": float(w_outline), "cloud_camera": cam == "cloud"}
+    if args.fit_weight is not None and given is None:
+        raise SystemExit("--fit-weight needs --weights (the ranking's, chosen on validation)")
+    fits = fit_models(run, args.steps, given, args.fit_weight) if args.fit_weight is not None else None
     out = {"command": "python benchmarks/bench_picture_ranking.py " + " ".join(argv or sys.argv[1:]),
            "run": str(args.run or "shipped"), "candidates": args.candidates, "steps": args.steps, "sets": {}}
     parts_by_set = {}
@@ -175,6 +258,8 @@ def main(argv=None) -> int:
             m = measure(model, image, truth, args.seed + i, args.candidates)
             m.update(id=item["id"], photo=photo,
                      half="val" if args.split == "halves" and i % 2 == 0 else "test")
+            if fits is not None:
+                m["fits"] = measure_fits(fits, image, truth, args.seed + i, args.candidates)
             parts.append(m)
             with open(Path(args.out).with_suffix(".parts.jsonl"), "a") as f:  # a long run's progress
                 f.write(json.dumps({"set": Path(data).name, **m}) + "\n")
@@ -182,23 +267,25 @@ def main(argv=None) -> int:
                   f"{m['seconds']:.1f} s", flush=True)
         parts_by_set[Path(data).name] = parts
     val = [p for parts in parts_by_set.values() for p in parts if p["half"] == "val"]
-    if args.weights:
-        w_iou, w_outline = (float(v) for v in args.weights.split(","))
-        out["weights"] = {"iou": w_iou, "outline": w_outline, "chosen_on": "given"}
+    if given is not None:
+        w_iou, w_outline, cam = given["iou"], given["outline"], given["cloud_camera"]
+        out["weights"] = {**given, "chosen_on": "given"}
     else:
-        w_iou, w_outline, val_cd = pick_weights(val)
-        out["weights"] = {"iou": w_iou, "outline": w_outline, "chosen_on": "validation halves",
+        w_iou, w_outline, cam, val_cd = pick_weights(val)
+        out["weights"] = {"iou": w_iou, "outline": w_outline, "cloud_camera": cam, "chosen_on": "validation halves",
                           "validation_cd": round(val_cd * SCALE, 3)}
     for name, parts in parts_by_set.items():
         for half in ("val", "test"):
             sel = [p for p in parts if p["half"] == half]
             if sel:
-                out["sets"][f"{name}/{half}"] = summarise(sel, w_iou, w_outline)
+                out["sets"][f"{name}/{half}"] = summarise(sel, w_iou, w_outline, cam)
+                if fits is not None:
+                    out["sets"][f"{name}/{half}"]["fits"] = summarise_fits(sel)
                 photos = [p for p in sel if p["photo"]]
                 clean = [p for p in sel if not p["photo"]]
                 if photos and clean:
-                    out["sets"][f"{name}/{half}/photo"] = summarise(photos, w_iou, w_outline)
-                    out["sets"][f"{name}/{half}/clean"] = summarise(clean, w_iou, w_outline)
+                    out["sets"][f"{name}/{half}/photo"] = summarise(photos, w_iou, w_outline, cam)
+                    out["sets"][f"{name}/{half}/clean"] = summarise(clean, w_iou, w_outline, cam)
     out["parts"] = parts_by_set
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1))

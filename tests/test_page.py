@@ -16,6 +16,7 @@ import trimesh
 from PIL import Image
 
 from img2cadseq.cad import kernel
+from img2cadseq.geometry.framing import foreground_mask, mask_bounds
 from img2cadseq.pipeline.compile_check import render_shape
 from img2cadseq.ray_session import free_port
 from img2cadseq.synth import families
@@ -132,6 +133,18 @@ def test_the_part_is_drawn_in_3d_and_turns_with_the_mouse(page, tmp_path):
     assert np.abs(after - before).mean() > 1.0, "a drag did not turn the part"
     # the input image is shown over the view, and a click on another candidate shows that one
     assert page.locator(".stage img.inset").count() == 1
+    # the best candidate's outline at the camera found is drawn over the input, on the part
+    outline = page.evaluate("""() => { const p = document.querySelector('.input svg.outline path');
+        const b = p.getBBox(); return {d: p.getAttribute('d').length, box: [b.x, b.y, b.x + b.width, b.y + b.height]}; }""")
+    assert outline["d"] > 100
+    mask, why = foreground_mask(np.asarray(Image.open(render).convert("RGB")))
+    assert why is None
+    part = mask_bounds(mask)
+    inter = [max(outline["box"][0], part[0]), max(outline["box"][1], part[1]),
+             min(outline["box"][2], part[2]), min(outline["box"][3], part[3])]
+    area = lambda b: max(0.0, b[2] - b[0]) * max(0.0, b[3] - b[1])  # noqa: E731
+    assert area(inter) / (area(outline["box"]) + area(part) - area(inter)) > 0.6, (outline["box"], part)
+    assert "IoU" in page.locator(".input .matched").first.inner_text()
     first = page.locator("canvas.view3d").first.get_attribute("data-loaded")
     others = page.locator(".cand.clickable:not(.best)")
     if others.count():

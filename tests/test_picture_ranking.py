@@ -61,3 +61,28 @@ def test_a_part_measured_against_its_own_render_covers_it_and_its_outline_lands_
     other, _ = kernel.compile_valid(shapes.rounded_slot())
     other, _, _ = kernel.normalized_shape(other)
     assert measure_picture(kernel.affine_shape(other, 0.5, (0.0, 0.0, 0.0)), [view])["iou"] < got["iou"] - 0.05
+
+
+def test_the_fits_picture_term_is_least_at_the_part_that_casts_the_mask():
+    import torch
+
+    from img2cadseq.cad.fit import picture_loss
+    from img2cadseq.pipeline.picture import picture_terms
+    shape, _ = kernel.compile_valid(shapes.tilted_boss())
+    shape, _, _ = kernel.normalized_shape(shape)
+    shape = kernel.affine_shape(shape, 0.5, (0.0, 0.0, 0.0))
+    tess = kernel.tessellate(shape, 0.005, 0.3)
+    image = MeshRenderer(224).render(tess.vertices, tess.triangles, [Camera(60.0, 30.0, 2.5, 40.0, 224)],
+                                     normals=tess.normals)[0]
+    framed, framing = frame_image(image, 224)
+    view = picture_view(framed, (framing.box.cx, framing.box.cy, framing.box.side), (224, 224))
+    (term,) = picture_terms(measure_picture(shape, [view]), [view], weight=1.0)
+    points = torch.from_numpy(kernel.surface_samples(shape, 3000, np.random.default_rng(0)))
+    at = {s: float(picture_loss(points * s, term)) for s in (0.8, 0.9, 1.0, 1.1, 1.2)}
+    assert at[1.0] < 0.02  # about a pixel from the outline, over the mask's side of 128
+    assert min(at, key=at.get) == 1.0 and at[0.8] > at[0.9] > at[1.0] < at[1.1] < at[1.2]
+    # its gradient says which way: a shrunken part is pulled back out
+    scale = torch.tensor(0.85, dtype=torch.float64, requires_grad=True)
+    picture_loss(points * scale, term).backward()
+    assert scale.grad < 0
+    assert picture_terms(None, [view], 1.0) == () and picture_terms(measure_picture(shape, [view]), [view], 0.0) == ()

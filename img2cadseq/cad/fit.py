@@ -447,12 +447,54 @@ def chamfer_loss(a: torch.Tensor, b: torch.Tensor, b_tree=None) -> torch.Tensor:
     return (a - b[to_b]).norm(dim=1).mean() + (b - a[to_a]).norm(dim=1).mean()
 
 
+@dataclass(frozen=True)
+class PictureTerm:
+    """A picture the fitted part must fill, seen through the camera found for it (the
+    pipeline's `picture` step): every surface point must project inside the picture's mask,
+    and every pixel of the mask's outline must have a projected point near it. In pixels of
+    the mask, divided by its side, times `weight` against the Chamfer."""
+    rotation: np.ndarray        # (3, 3) world -> camera (rows: right, down, forward)
+    distance: float             # the camera's distance from the origin
+    scale: float                # pixels per unit of x / z
+    cx: float
+    cy: float
+    outside: np.ndarray         # (S, S) float: pixels from each pixel to the mask (0 inside)
+    outline: np.ndarray         # (B, 2) the mask's outline pixel centres (u, v)
+    weight: float = 1.0
+
+
+def picture_loss(points: torch.Tensor, term: PictureTerm) -> torch.Tensor:
+    """(M, 3) points -> the term's loss (`PictureTerm`): the mean distance outside the mask
+    of their projections (bilinear in the distance map, so it has a gradient) plus the mean
+    distance from each outline pixel to its nearest projection, over the mask's side."""
+    size = term.outside.shape[0]
+    cam = points @ torch.from_numpy(np.asarray(term.rotation, np.float64)).T
+    z = (cam[:, 2] + term.distance).clamp_min(1e-6)
+    uv = term.scale * cam[:, :2] / z[:, None] + torch.tensor([term.cx, term.cy], dtype=points.dtype)
+    grid = (uv / size * 2.0 - 1.0)[None, None]                       # align_corners=False
+    outside = torch.from_numpy(np.asarray(term.outside, np.float64))[None, None].to(points.dtype)
+    inside = torch.nn.functional.grid_sample(outside, grid, mode="bilinear", padding_mode="border",
+                                             align_corners=False).mean()
+    outline = torch.from_numpy(np.asarray(term.outline, np.float64)).to(points.dtype)
+    nearest = torch.from_numpy(cKDTree(uv.detach().numpy()).query(outline.numpy())[1])
+    cover = (uv[nearest] - outline).norm(dim=1).mean()
+    return term.weight * (inside + cover) / size
+
+
+def _objective(points: torch.Tensor, target: torch.Tensor, tree, pictures) -> torch.Tensor:
+    """The Chamfer to the target plus each picture's term."""
+    loss = chamfer_loss(points, target, tree)
+    for term in pictures:
+        loss = loss + picture_loss(points, term)
+    return loss
+
+
 # --- the fit ------------------------------------------------------------------------------
 
 @dataclass
 class FitResult:
     program: CADProgram              # the fitted program (the input when nothing helped)
-    chamfer_before: float            # of the fit's own samples, at the start
+    chamfer_before: float            # of the fit's own samples, at the start (plus the pictures' terms)
     chamfer_after: float             # the same, at the end (the caller measures its own)
     variables: int
     rounds: int                      # rounds that compiled
@@ -497,10 +539,12 @@ def _valid_or_back(lengths, current, phi, log_scale, shift, valid_state, theta0)
 
 
 def fit_program(program: CADProgram, target: np.ndarray, settings: FitSettings = FitSettings(),
-                shape=None) -> FitResult:
-    """Fit the program to a target cloud (N, 3) in the program's frame (module docstring).
-    `shape`: the program's compiled solid, when the caller has it. Raises CADError when
-    the program itself does not compile to a valid solid."""
+                shape=None, pictures: tuple[PictureTerm, ...] = ()) -> FitResult:
+    """Fit the program to a target cloud (N, 3) in the program's frame (module docstring),
+    and to the pictures given (`PictureTerm`: the loss adds each one's term, and the
+    round kept is the one of the lowest sum). `shape`: the program's compiled solid, when
+    the caller has it. Raises CADError when the program itself does not compile to a
+    valid solid."""
     from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     t0 = time.perf_counter()
     rng = np.random.default_rng(settings.seed)
@@ -544,7 +588,7 @@ def fit_program(program: CADProgram, target: np.ndarray, settings: FitSettings =
             break
         model = _Points(lengths, att, frames)
         with torch.no_grad():
-            start = float(chamfer_loss(torch.from_numpy(samples), target_t, tree))
+            start = float(_objective(torch.from_numpy(samples), target_t, tree, pictures))
         if first is None:
             first = start
         if best[1] is None or start < best[1]:
@@ -558,7 +602,7 @@ def fit_program(program: CADProgram, target: np.ndarray, settings: FitSettings =
         for _ in range(settings.steps):
             opt.zero_grad()
             theta = theta0 * torch.exp(phi)
-            loss = chamfer_loss(model(theta, log_scale, shift), target_t, tree) + \
+            loss = _objective(model(theta, log_scale, shift), target_t, tree, pictures) + \
                 RELATION_WEIGHT * _angle_penalty(model.slots(theta), pairs)
             loss.backward()
             opt.step()
@@ -574,7 +618,7 @@ def fit_program(program: CADProgram, target: np.ndarray, settings: FitSettings =
         else:
             with torch.no_grad():
                 samples = kernel.surface_samples(solid, settings.points, rng)
-                end = float(chamfer_loss(torch.from_numpy(samples), target_t, tree))
+                end = float(_objective(torch.from_numpy(samples), target_t, tree, pictures))
                 if best[1] is None or end < best[1]:
                     best = (current, end, float(torch.exp(log_scale)), shift.tolist(), (theta0 * torch.exp(phi)).numpy())
     if first is None:

@@ -114,11 +114,12 @@ def coarse_views(vertices: np.ndarray, triangles: np.ndarray, target: Target, st
     return [_rescaled(views[i], SIZE / COARSE_SIZE) for i in best]
 
 
-def refine(vertices: np.ndarray, triangles: np.ndarray, target: Target, view: View) -> tuple[View, float]:
+def refine(vertices: np.ndarray, triangles: np.ndarray, target: Target, view: View,
+           first_steps: np.ndarray = FIRST_STEPS) -> tuple[View, float]:
     """A pattern search from view (module docstring) at REFINE_SIZE: (the best view, its IoU there)."""
     k = REFINE_SIZE / SIZE
     best = float(iou(silhouettes(vertices, triangles, [_rescaled(view, k)], REFINE_SIZE)[0], target.refine))
-    steps = FIRST_STEPS.copy()
+    steps = np.array(first_steps, float)
     for _ in range(MAX_ROUNDS):
         deltas = np.concatenate([np.diag(steps), -np.diag(steps)])
         trial = [_moved(view, d) for d in deltas]
@@ -134,31 +135,68 @@ def refine(vertices: np.ndarray, triangles: np.ndarray, target: Target, view: Vi
     return view, best
 
 
-def match(vertices: np.ndarray, triangles: np.ndarray, target: Target, seeds: list[View] = (),
-          starts: int = STARTS) -> Match:
+# a seeded search stays near its seed: its first steps
+SEEDED_STEPS = FIRST_STEPS / 4.0
+
+
+def match(vertices: np.ndarray, triangles: np.ndarray, target: Target, seed: View | None = None) -> Match:
     """The camera of one picture for a mesh ((V, 3) vertices, (T, 3) triangles in the
-    picture's world frame): the coarse grid's best `starts` and any `seeds`, refined; the
-    best by IoU, with its outline Chamfer."""
-    candidates = list(seeds) + coarse_views(vertices, triangles, target, starts)
-    refined = [refine(vertices, triangles, target, v) for v in candidates]
+    picture's world frame): the coarse grid's best STARTS refined, the best by IoU, with its
+    outline Chamfer; with a seed (`cloud_view`), only the seed refined, in small steps."""
+    if seed is not None:
+        refined = [refine(vertices, triangles, target, seed, SEEDED_STEPS)]
+    else:
+        refined = [refine(vertices, triangles, target, v) for v in coarse_views(vertices, triangles, target)]
     view = max(refined, key=lambda r: r[1])[0]
     silhouette = silhouettes(vertices, triangles, [view], SIZE)[0]
     return Match(view, float(iou(silhouette, target.mask)), outline_chamfer(silhouette, target.distance, target.edge),
                  silhouette)
 
 
-def point_silhouette(points: np.ndarray, view: View, size: int = SIZE, radius: int = 1) -> np.ndarray:
-    """(N, 3) points splatted through a view -> (size, size) bool, each point a disc of
-    `radius` pixels (a cloud's silhouette, where there are no triangles)."""
-    from scipy import ndimage
-    view = _rescaled(view, size / SIZE)
-    xy = normalised_projection(points, [view.azimuth_deg], [view.elevation_deg], [view.roll_deg])[0]
-    uv = np.floor(xy * view.scale + np.array([view.cx, view.cy])).astype(np.int64)
-    ok = (uv >= 0).all(1) & (uv < size).all(1)
-    out = np.zeros((size, size), bool)
-    out[uv[ok, 1], uv[ok, 0]] = True
-    return ndimage.binary_dilation(out, iterations=radius) if radius else out
+def point_silhouettes(points: np.ndarray, views: list[View], size: int) -> np.ndarray:
+    """(N, 3) points splatted through C views (SIZE pixels) -> (C, size, size) bool, each
+    point its pixel and the 8 around it (a cloud's silhouette, where there are no triangles)."""
+    k = size / SIZE
+    xy = normalised_projection(points, [v.azimuth_deg for v in views], [v.elevation_deg for v in views],
+                               [v.roll_deg for v in views])
+    scale = np.array([v.scale for v in views])[:, None, None] * k
+    offset = np.array([[v.cx, v.cy] for v in views])[:, None, :] * k
+    uv = np.floor(xy * scale + offset).astype(np.int64)  # (C, N, 2)
+    out = np.zeros((len(views), size + 2, size + 2), bool)
+    c = np.broadcast_to(np.arange(len(views))[:, None], uv.shape[:2])
+    for dy in (0, 1, 2):
+        for dx in (0, 1, 2):
+            u, v = uv[..., 0] + dx, uv[..., 1] + dy
+            ok = (u >= 0) & (u < size + 2) & (v >= 0) & (v < size + 2)
+            out[c[ok], v[ok], u[ok]] = True
+    return out[:, 1:-1, 1:-1]
+
+
+def cloud_view(points: np.ndarray, target: Target) -> View:
+    """The camera of a picture for the cloud predicted from it ((N, 3), in the part frame the
+    candidates share): the coarse grid and a pattern search as `match`, on the cloud's
+    splatted silhouette. Seeding each candidate's search with it keeps the camera the
+    cloud's, so a candidate turned away from the cloud's orientation matches worse."""
+    az, el = np.meshgrid(np.array(AZIMUTHS, float), np.array(ELEVATIONS, float), indexing="ij")
+    az, el = az.ravel(), el.ravel()
+    views = [_rescaled(v, SIZE / COARSE_SIZE)
+             for v in _box_views(points, az, el, np.zeros_like(az), target.box, COARSE_SIZE)]
+    scores = iou(point_silhouettes(points, views, COARSE_SIZE), target.coarse[None])
+    view = views[int(np.argmax(scores))]
+    best = float(iou(point_silhouettes(points, [view], REFINE_SIZE)[0], target.refine))
+    steps = FIRST_STEPS.copy()
+    for _ in range(MAX_ROUNDS):
+        trial = [_moved(view, d) for d in np.concatenate([np.diag(steps), -np.diag(steps)])]
+        got = iou(point_silhouettes(points, trial, REFINE_SIZE), target.refine[None])
+        i = int(np.argmax(got))
+        if got[i] > best + 1e-6:
+            view, best = trial[i], float(got[i])
+            continue
+        if np.all(steps <= LAST_STEPS):
+            break
+        steps = np.maximum(steps / 2.0, LAST_STEPS)
+    return view
 
 
 __all__ = ["SIZE", "COARSE_SIZE", "Target", "Match", "resample_mask", "coarse_views", "refine", "match",
-           "point_silhouette"]
+           "point_silhouettes", "cloud_view"]

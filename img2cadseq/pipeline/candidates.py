@@ -14,7 +14,8 @@ from img2cadseq.cad.fit import FitSettings, fit_program
 from img2cadseq.cad.snap import DEFAULT_TOLERANCE as SNAP_TOLERANCE
 from img2cadseq.cad.snap import part_size, relations, snap_program
 from img2cadseq.geometry.distance import chamfer_distance
-from img2cadseq.pipeline.picture import PictureView, PictureWeights, combined_score, measure_picture, picture_summary
+from img2cadseq.pipeline.picture import (PictureView, PictureWeights, combined_score, measure_picture, picture_summary,
+                                         picture_terms)
 from img2cadseq.reasons import compose, plain_reason
 
 # a candidate's compile (and its Chamfer points) past this is a Timeout: far above any
@@ -198,7 +199,8 @@ def _short_record(record: dict) -> dict:
 
 
 def fit_candidate(cand: Candidate, target: np.ndarray, seed: int, rank_points: int, settings: FitSettings,
-                  snap: SnapSettings | None = None) -> Candidate:
+                  snap: SnapSettings | None = None, picture: list[PictureView] | None = None,
+                  weights: PictureWeights = PictureWeights(), picture_fit_weight: float = 0.0) -> Candidate:
     """The valid candidate fitted to the target (`cad.fit.fit_program`), then snapped again
     when snapping is on (re-imposing the relations the shared variables do not hold
     exactly), measured as the ranking measures, and kept only when its solid is valid,
@@ -208,13 +210,22 @@ def fit_candidate(cand: Candidate, target: np.ndarray, seed: int, rank_points: i
     holds the relations and its Chamfer is no worse than the unrounded one's. Either way
     `cand.fit` says what happened: applied, the Chamfer before and after, the fit's own
     record (variables, their values before and after, rounds, seconds), the rounding, and
-    why it was reverted."""
+    why it was reverted.
+
+    For an image measured against its picture (`score_picture`), the fit also pulls the
+    part's silhouette onto the picture's mask at the camera found (`picture.picture_terms`,
+    with picture_fit_weight > 0), and the fitted candidate is measured against the picture
+    again and kept only when its ranking score (`picture.combined_score`) is lower."""
     t0 = time.perf_counter()
     summary = {"applied": False, "chamfer_before": cand.chamfer, "chamfer_after": None, "reverted": None}
     cand.fit = summary
+    scored = cand.picture is not None and bool(picture) and weights.on
     try:
+        terms = picture_terms(cand.picture, picture, picture_fit_weight, weights.cloud_camera) if scored else ()
+        if terms:
+            summary["picture_terms"] = len(terms)
         result = fit_program(cand.program, target, replace(settings, seed=int(seed) * 1000 + cand.sample),
-                             shape=cand.shape)
+                             shape=cand.shape, pictures=terms)
         summary["fit"] = result.summary()
         measured, reason, held = None, None, relations(cand.program)
         for label, program in _resnapped(result.program, snap, summary):
@@ -244,11 +255,18 @@ def fit_candidate(cand: Candidate, target: np.ndarray, seed: int, rank_points: i
         summary["seconds"] = round(time.perf_counter() - t0, 3)
     program, shape, faces, chamfer = measured
     summary["chamfer_after"] = chamfer
-    if cand.chamfer is not None and not chamfer < cand.chamfer:
+    fitted_picture = measure_picture(shape, picture) if scored else None
+    score = combined_score(chamfer, fitted_picture, weights) if scored else chamfer
+    if scored:
+        summary["score_before"], summary["score_after"] = cand.ranking_score, score
+    before = cand.ranking_score if scored else cand.chamfer
+    if before is not None and not score < before:
         summary["reverted"] = "no better"
         return cand
     summary["applied"] = True
     cand.program, cand.shape, cand.faces, cand.chamfer = program, shape, faces, chamfer
+    if scored:
+        cand.picture, cand.score = fitted_picture, score
     return cand
 
 

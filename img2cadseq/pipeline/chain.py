@@ -78,7 +78,7 @@ def predict_clouds(image2points, images: list[np.ndarray]) -> list[tuple[np.ndar
         h, w = image.shape[:2]
         box = (framing.box.cx, framing.box.cy, framing.box.side) if framing.box is not None else \
             (w / 2.0, h / 2.0, float(max(w, h)))  # resized whole: the square it was padded to
-        out.append((cloud, framing.to_dict(), picture_view(framed, box, (w, h))))
+        out.append((cloud, framing.to_dict(), picture_view(framed, box, (w, h), cloud)))
     return out
 
 
@@ -184,7 +184,7 @@ class CandidateSampler:
         """fit_best's step for one valid candidate, in the isolated child."""
         job = FitJob(replace(cand, shape=None), target, seed, self.options.rank_points,
                      settings or fit_settings(self.options), snap, picture=picture,
-                     weights=self.options.picture_weights)
+                     weights=self.options.picture_weights, picture_fit_weight=self.options.picture_fit_weight)
         return fit_isolated(self.worker, job, self.options.compile_timeout_s)
 
     rank = staticmethod(rank)
@@ -368,8 +368,9 @@ class FitJob:
     settings: FitSettings
     snap: SnapSettings | None
     preview: str | None = None       # redrawn when the fitted program is kept
-    picture: list[PictureView] | None = None  # an image's views: the fitted candidate is scored again by them
+    picture: list[PictureView] | None = None  # an image's views: the fit also pulls the part onto them
     weights: PictureWeights = PictureWeights()
+    picture_fit_weight: float = 0.0
 
 
 def fit_settings(options: ReconstructOptions) -> FitSettings:
@@ -384,18 +385,17 @@ def fit_jobs(ranked: list[Candidate], n: int, target: np.ndarray, seed: int, opt
     path per sample index; picture: the input's views, for an image)."""
     settings = settings or fit_settings(options)
     return [FitJob(replace(c, shape=None), target, seed, options.rank_points, settings, snap,
-                   (previews or {}).get(c.sample), picture, options.picture_weights)
+                   (previews or {}).get(c.sample), picture, options.picture_weights, options.picture_fit_weight)
             for c in [c for c in ranked if c.valid][:n]]
 
 
 def fit_one(job: FitJob) -> Candidate:
-    """The candidate fitted to the target (`candidates.fit_candidate`), or as it was; when
-    the fitted program is kept, scored by the picture again and its preview redrawn."""
-    cand = fit_candidate(job.candidate, job.target, job.seed, job.rank_points, job.settings, job.snap)
-    if cand.fit["applied"]:
-        cand = score_picture(cand, job.picture, job.weights)
-        if job.preview:
-            write_candidate_views(cand.solid(), job.target, job.preview)
+    """The candidate fitted to the target (and an image's picture: `candidates.fit_candidate`),
+    or as it was; its preview redrawn when the fitted program is kept."""
+    cand = fit_candidate(job.candidate, job.target, job.seed, job.rank_points, job.settings, job.snap, job.picture,
+                         job.weights, job.picture_fit_weight)
+    if cand.fit["applied"] and job.preview:
+        write_candidate_views(cand.solid(), job.target, job.preview)
     return cand
 
 

@@ -31,6 +31,8 @@ class ReconstructOptions:
     # (1 - silhouette IoU) and of the outline Chamfer beside the cloud Chamfer; 0 and 0: off
     picture_iou_weight: float = 0.0
     picture_outline_weight: float = 0.0
+    picture_cloud_camera: bool = False  # score at the predicted cloud's camera, not each candidate's own
+    picture_fit_weight: float = 0.0     # the fit's pull of the part's silhouette onto the picture (cad.fit.PictureTerm)
     compile_timeout_s: float | None = 20.0  # per candidate, in its isolated child; past it: "time limit". None: in this process
 
     @classmethod
@@ -65,7 +67,7 @@ class ReconstructOptions:
         for key in ("snap_tolerance", "fit_budget_s", "compile_timeout_s"):
             if not getattr(opts, key) > 0:
                 raise ConfigError(f"{where}: {key} must be positive")
-        for key in ("picture_iou_weight", "picture_outline_weight"):
+        for key in ("picture_iou_weight", "picture_outline_weight", "picture_fit_weight"):
             if getattr(opts, key) < 0:
                 raise ConfigError(f"{where}: {key} must be at least 0")
         if opts.rank_points < 16:
@@ -74,7 +76,7 @@ class ReconstructOptions:
 
     @property
     def picture_weights(self) -> PictureWeights:
-        return PictureWeights(self.picture_iou_weight, self.picture_outline_weight)
+        return PictureWeights(self.picture_iou_weight, self.picture_outline_weight, self.picture_cloud_camera)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -22,10 +22,12 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
-from img2cadseq.geometry.camera_search import SIZE, Target, match, resample_mask
+from img2cadseq.cad.fit import PictureTerm
+from img2cadseq.geometry.camera_search import SIZE, Target, cloud_view, match, resample_mask
 from img2cadseq.geometry.framing import foreground_mask
-from img2cadseq.geometry.silhouette import outline_segments
+from img2cadseq.geometry.silhouette import DISTANCE, View, boundary, outline_segments, rotations
 
 # the candidate's mesh for the silhouettes: a coarser tessellation than the exports' (a
 # pixel at SIZE is about 1/100 of the part)
@@ -37,6 +39,7 @@ class PictureWeights:
     """How much the picture counts beside the cloud Chamfer (module docstring)."""
     iou: float = 0.0
     outline: float = 0.0
+    cloud_camera: bool = False   # score at the predicted cloud's camera (refined near it), not each candidate's own
 
     @property
     def on(self) -> bool:
@@ -51,14 +54,19 @@ class PictureView:
     mask: np.ndarray | None
     box: tuple[float, float, float]
     size: tuple[int, int]
+    cloud_camera: View | None = None     # the camera of the cloud predicted from this view (`cloud_view`)
 
 
-def picture_view(framed: np.ndarray, box: tuple[float, float, float], size: tuple[int, int]) -> PictureView:
-    """The model's framed input (S, S, 3) uint8, the square of the given picture it shows
-    and that picture's (width, height) -> the view's evidence."""
+def picture_view(framed: np.ndarray, box: tuple[float, float, float], size: tuple[int, int],
+                 cloud: np.ndarray | None = None) -> PictureView:
+    """The model's framed input (S, S, 3) uint8, the square of the given picture it shows,
+    that picture's (width, height) and the cloud predicted from it (N, 3) -> the view's evidence."""
     mask, why = foreground_mask(framed)
-    return PictureView(None if why is not None else resample_mask(mask, SIZE), tuple(float(v) for v in box),
-                       (int(size[0]), int(size[1])))
+    if why is not None:
+        return PictureView(None, tuple(float(v) for v in box), (int(size[0]), int(size[1])))
+    mask = resample_mask(mask, SIZE)
+    camera = cloud_view(np.asarray(cloud, np.float64), Target.from_mask(mask)) if cloud is not None else None
+    return PictureView(mask, tuple(float(v) for v in box), (int(size[0]), int(size[1])), camera)
 
 
 def measure_picture(shape, views: list[PictureView]) -> dict | None:
@@ -78,12 +86,23 @@ def measure_picture(shape, views: list[PictureView]) -> dict | None:
         if view.mask is None:
             out.append(None)
             continue
-        found = match(tess.vertices, tess.triangles, Target.from_mask(view.mask))
-        out.append({**found.summary(), "picture_size": list(view.size),
-                    "segments": _in_picture(outline_segments(found.silhouette), view.box)})
+        target = Target.from_mask(view.mask)
+        found = match(tess.vertices, tess.triangles, target)
+        row = {**found.summary(), "picture_size": list(view.size),
+               "segments": _in_picture(outline_segments(found.silhouette), view.box)}
+        if view.cloud_camera is not None:
+            at_cloud = match(tess.vertices, tess.triangles, target, seed=view.cloud_camera)
+            row["at_cloud_camera"] = {**at_cloud.summary(),
+                                      "segments": _in_picture(outline_segments(at_cloud.silhouette), view.box)}
+        out.append(row)
     scored = [v for v in out if v is not None]
-    return {"iou": float(np.mean([v["iou"] for v in scored])), "outline": float(np.mean([v["outline"] for v in scored])),
-            "views": out, "seconds": round(time.perf_counter() - t0, 4)}
+    seeded = [v["at_cloud_camera"] for v in scored if "at_cloud_camera" in v]
+    result = {"iou": float(np.mean([v["iou"] for v in scored])), "outline": float(np.mean([v["outline"] for v in scored])),
+              "views": out, "seconds": round(time.perf_counter() - t0, 4)}
+    if len(seeded) == len(scored):
+        result["cloud_iou"] = float(np.mean([v["iou"] for v in seeded]))
+        result["cloud_outline"] = float(np.mean([v["outline"] for v in seeded]))
+    return result
 
 
 def _in_picture(segments: list[list[float]], box: tuple[float, float, float]) -> list[list[float]]:
@@ -98,12 +117,36 @@ def combined_score(chamfer: float | None, picture: dict | None, weights: Picture
     """The ranking's score (module docstring); the Chamfer alone without a picture."""
     if chamfer is None or picture is None or not weights.on:
         return chamfer
-    return float(chamfer + weights.iou * (1.0 - picture["iou"]) + weights.outline * picture["outline"])
+    iou, outline = (picture["cloud_iou"], picture["cloud_outline"]) if weights.cloud_camera and "cloud_iou" in picture \
+        else (picture["iou"], picture["outline"])
+    return float(chamfer + weights.iou * (1.0 - iou) + weights.outline * outline)
 
 
 def picture_summary(picture: dict | None) -> dict | None:
     """A candidate's picture record without the outlines (the per-candidate report rows)."""
     if picture is None:
         return None
-    return {"iou": round(picture["iou"], 4), "outline": round(picture["outline"], 5),
-            "cameras": [None if v is None else v["camera"] for v in picture["views"]]}
+    out = {"iou": round(picture["iou"], 4), "outline": round(picture["outline"], 5),
+           "cameras": [None if v is None else v["camera"] for v in picture["views"]]}
+    if "cloud_iou" in picture:
+        out.update(cloud_iou=round(picture["cloud_iou"], 4), cloud_outline=round(picture["cloud_outline"], 5))
+    return out
+
+
+def picture_terms(picture: dict | None, views: list[PictureView] | None, weight: float,
+                  cloud_camera: bool = False) -> tuple[PictureTerm, ...]:
+    """The fit's picture terms (`cad.fit.PictureTerm`) for a candidate measured by
+    `measure_picture`: each view's mask through the camera found for it (at the cloud's
+    camera with cloud_camera); () without a picture or with weight 0."""
+    if not picture or not views or not weight > 0:
+        return ()
+    terms = []
+    for view, found in zip(views, picture["views"]):
+        if view.mask is None or found is None:
+            continue
+        camera = found["at_cloud_camera"]["camera"] if cloud_camera and "at_cloud_camera" in found else found["camera"]
+        v = View.from_dict(camera)
+        outline = np.argwhere(boundary(view.mask))[:, ::-1] + 0.5  # (u, v) pixel centres
+        terms.append(PictureTerm(rotations([v.azimuth_deg], [v.elevation_deg], [v.roll_deg])[0], DISTANCE, v.scale,
+                                 v.cx, v.cy, ndimage.distance_transform_edt(~view.mask), outline, float(weight)))
+    return tuple(terms)
