@@ -25,9 +25,9 @@ then compared offline on the same candidates:
 
 With --fit-weight, each part is also reconstructed three ways with the fit (2 best
 candidates, as the product): "full_fit" (the cloud ranking, fitted to the cloud: today's
-product), "picture_rank_fit" (the picture ranking, fitted to the cloud) and "picture_fit"
-(the picture ranking, with the picture's term in the fit: `cad.fit.PictureTerm`), each
-scored by the CD of its best candidate.
+product), "picture_rank_fit" (the picture ranking, fitted to the cloud) and "picture_fit@W"
+(the picture ranking, with the picture's term in the fit at weight W: `cad.fit.PictureTerm`),
+each scored by the CD of its best candidate.
 
 Reported per data set and half: the mean CD x10^2 of the chosen candidates with a 95%
 bootstrap interval, the paired difference of each ranking against the cloud ranking, the
@@ -50,6 +50,8 @@ from img2cadseq.data.augment import composite
 from img2cadseq.eval import metrics as M
 from img2cadseq.eval.dataset import EvalData
 from img2cadseq.eval.intervals import bootstrap_mean_ci, paired_difference, verdict
+from img2cadseq.models.image2points import prepare_image
+from img2cadseq.pipeline.picture import measure_picture, picture_view
 from img2cadseq.pipeline.reconstructor import Reconstructor
 from img2cadseq.runs.layout import SHIPPED_RUN, resolve_run
 
@@ -77,7 +79,18 @@ def measure(rec_model: Reconstructor, image: np.ndarray, truth, seed: int, k: in
                      "cloud_iou": c.picture.get("cloud_iou") if c.picture else None,
                      "cloud_outline": c.picture.get("cloud_outline") if c.picture else None, "cd": float(gt),
                      "search_s": c.picture.get("seconds") if c.picture else None})
-    return {"candidates": rows, "k": k, "seconds": round(seconds, 3), "framed": bool(rec.framing[0]["framed"])}
+    return {"candidates": rows, "k": k, "seconds": round(seconds, 3), "framed": bool(rec.framing[0]["framed"]),
+            "truth_iou": truth_iou(rec_model, image, truth)}
+
+
+def truth_iou(rec_model: Reconstructor, image: np.ndarray, truth) -> float | None:
+    """The ground-truth part's own silhouette IoU with the picture's mask at its best camera:
+    the ceiling of the IoU (the mask is found from the picture, not given)."""
+    framed, framing = prepare_image(rec_model.image2points.cfg, image)
+    h, w = image.shape[:2]
+    box = (framing.box.cx, framing.box.cy, framing.box.side) if framing.box is not None else (w / 2, h / 2, max(w, h))
+    found = measure_picture(_solid(truth), [picture_view(framed, box, (w, h))])
+    return None if found is None else found["iou"]
 
 
 def _solid(program):
@@ -154,19 +167,21 @@ def summarise(parts: list[dict], w_iou: float, w_outline: float, cloud_camera: b
     out["search_s_per_candidate"] = {"median": round(float(np.median(searches)), 4),
                                      "p90": round(float(np.percentile(searches, 90)), 4)} if searches else None
     out["request_s_median"] = round(float(np.median([p["seconds"] for p in parts])), 3)
+    truth = [p["truth_iou"] for p in parts if p.get("truth_iou") is not None]
+    out["truth_iou_median"] = round(float(np.median(truth)), 4) if truth else None
     return out
 
 
-FIT_METHODS = ("full_fit", "picture_rank_fit", "picture_fit")
-
-
-def fit_models(run, steps: int, weights: dict, fit_weight: float) -> dict:
-    """The product's chain with the fit, three ways (module docstring, --fit-weight)."""
+def fit_models(run, steps: int, weights: dict, fit_weights: list[float]) -> dict:
+    """The product's chain with the fit, three ways (module docstring, --fit-weight): the
+    picture's term at each of fit_weights."""
     rank = dict(picture_iou_weight=weights["iou"], picture_outline_weight=weights["outline"],
                 picture_cloud_camera=weights["cloud_camera"])
-    return {"full_fit": Reconstructor(run, snap=False, steps=steps),
-            "picture_rank_fit": Reconstructor(run, snap=False, steps=steps, **rank),
-            "picture_fit": Reconstructor(run, snap=False, steps=steps, picture_fit_weight=fit_weight, **rank)}
+    models = {"full_fit": Reconstructor(run, snap=False, steps=steps, picture=False),
+              "picture_rank_fit": Reconstructor(run, snap=False, steps=steps, **rank)}
+    for w in fit_weights:
+        models[f"picture_fit@{w:g}"] = Reconstructor(run, snap=False, steps=steps, picture_fit_weight=w, **rank)
+    return models
 
 
 def measure_fits(models: dict, image: np.ndarray, truth, seed: int, k: int) -> dict:
@@ -190,7 +205,7 @@ def measure_fits(models: dict, image: np.ndarray, truth, seed: int, k: int) -> d
 
 def summarise_fits(parts: list[dict]) -> dict:
     out = {"parts": len(parts)}
-    for name in FIT_METHODS:
+    for name in parts[0]["fits"]:
         by_id = {p["id"]: p["fits"][name]["cd"] * SCALE for p in parts if p["fits"][name]["cd"] is not None}
         if not by_id:
             continue
@@ -208,6 +223,27 @@ def summarise_fits(parts: list[dict]) -> dict:
     return out
 
 
+def latency(run, images: list[np.ndarray], weights: dict, fit_weight: float, repeats: int) -> dict:
+    """Warm seconds of one request in one process at the product's settings (4 candidates,
+    10 steps, snap, fit of 2), the picture off and on, alternating over the images
+    (`repeats` each, after one warm-up), as medians and their ratio."""
+    on = dict(picture_iou_weight=weights["iou"], picture_outline_weight=weights["outline"],
+              picture_cloud_camera=weights["cloud_camera"], picture_fit_weight=fit_weight)
+    models = {"off": Reconstructor(run, picture=False),
+              "on": Reconstructor(run, **on)}
+    for m in models.values():
+        m.reconstruct_image(images[0], seed=0)
+    times = {k: [] for k in models}
+    for i in range(repeats):
+        for name, m in models.items():
+            t0 = time.perf_counter()
+            m.reconstruct_image(images[i % len(images)], seed=i)
+            times[name].append(time.perf_counter() - t0)
+    med = {k: round(float(np.median(v)), 3) for k, v in times.items()}
+    return {"median_s": med, "ratio_on_off": round(med["on"] / med["off"], 3), "repeats": repeats,
+            "settings": "4 candidates, 10 steps, snap, fit of 2 (the product's), in one process on this machine"}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", action="append", required=True, help="prepared data folder (repeatable)")
@@ -220,10 +256,13 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--weights", default=None,
                     help="w_iou,w_outline,free|cloud: use these instead of choosing them on the validation halves")
-    ap.add_argument("--fit-weight", type=float, default=None,
-                    help="also reconstruct each part with the fit three ways (the product's fit to the cloud; "
-                         "after the picture ranking; with the picture's term in the fit at this weight), "
-                         "with the weights given by --weights")
+    ap.add_argument("--fit-weight", default=None,
+                    help="W[,W...]: also reconstruct each part with the fit: the product's fit to the cloud; "
+                         "after the picture ranking; with the picture's term in the fit at each weight W "
+                         "(the ranking's weights from --weights)")
+    ap.add_argument("--latency", type=int, default=0,
+                    help="instead: warm request seconds at the product's settings, picture off and on, this many "
+                         "each (needs --weights and --fit-weight)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -237,7 +276,18 @@ def main(argv=None) -> int:
         given = {"iou": float(w_iou), "outline": float(w_outline), "cloud_camera": cam == "cloud"}
     if args.fit_weight is not None and given is None:
         raise SystemExit("--fit-weight needs --weights (the ranking's, chosen on validation)")
-    fits = fit_models(run, args.steps, given, args.fit_weight) if args.fit_weight is not None else None
+    if args.latency:
+        if given is None or args.fit_weight is None:
+            raise SystemExit("--latency needs --weights and --fit-weight")
+        ds = EvalData(args.data[0])
+        images = [ds.item(r)["image"] for r in ds.heldout_rows("all")[1][:args.latency]]
+        out = {"command": "python benchmarks/bench_picture_ranking.py " + " ".join(argv or sys.argv[1:]),
+               "latency": latency(run, images, given, float(args.fit_weight.split(",")[0]), args.latency)}
+        Path(args.out).write_text(json.dumps(out, indent=1))
+        print(json.dumps(out, indent=1))
+        return 0
+    fit_weights = [float(w) for w in args.fit_weight.split(",")] if args.fit_weight is not None else None
+    fits = fit_models(run, args.steps, given, fit_weights) if fit_weights else None
     out = {"command": "python benchmarks/bench_picture_ranking.py " + " ".join(argv or sys.argv[1:]),
            "run": str(args.run or "shipped"), "candidates": args.candidates, "steps": args.steps, "sets": {}}
     parts_by_set = {}

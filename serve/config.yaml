@@ -28,6 +28,10 @@ applications:
         fit_candidates: 2
         fit_budget_s: 5.0   # per fitted candidate: a limit for the slow case (a fit within it is deterministic)
         compile_timeout_s: 20   # per candidate part; a hung compile is killed
+        picture: true       # an image's candidates measured against the picture (camera, IoU, the outline the page draws)
+        picture_iou_weight: 0.0       # ... and ranked by it: off, as validation chose (docs/picture.md)
+        picture_outline_weight: 0.0
+        picture_fit_weight: 0.0       # the fit's pull onto the picture: off (docs/picture.md)
       limits:
         max_upload_bytes: 20000000      # per file
         max_body_bytes: 100000000       # per request (a batch of files)

@@ -5,6 +5,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from img2cadseq.runs.layout import SHIPPED_FILES, SHIPPED_RUN, resolve_run
@@ -40,6 +41,15 @@ def test_reconstruct_without_a_checkpoint_uses_the_shipped_model(tmp_path):
     assert kernel.solid_info(kernel.read_step(tmp_path / "out.step")).valid
     report = json.loads((tmp_path / "out.report.json").read_text())
     assert report["best"] is not None
+    # the picture: the best part's camera in the render, its silhouette's cover and outline there
+    (view,) = report["picture"]["views"]
+    assert view["picture_size"] == [256, 256]
+    assert 0.5 < view["iou"] <= 1.0 and report["picture"]["iou"] == view["iou"]
+    seg = np.array(view["segments"])
+    assert len(seg) > 20 and seg.min() >= 0 and seg.max() <= 256
+    assert set(view["camera"]) == {"azimuth_deg", "elevation_deg", "roll_deg", "scale", "cx", "cy"}
+    assert all("picture" in c for c in report["candidates"] if c["valid"])
+    assert "IoU" in r.stdout
 
 
 @pytest.mark.slow

@@ -42,11 +42,13 @@ def register(top) -> None:
                         "topology and relations fixed, keeping a fitted one only if it is valid and closer)")
     p.add_argument("--fit-candidates", type=int, help="how many of the best valid candidates are fitted (default 2)")
     p.add_argument("--no-picture", dest="picture", action="store_false", default=None,
-                   help="rank an image's candidates by the Chamfer to its predicted cloud only (default: also by "
-                        "how their silhouette covers the picture's, from the camera found; docs/picture.md)")
+                   help="do not measure an image's candidates against the picture (default: each one's camera "
+                        "is found and its silhouette compared with the picture's, which the ranking weighs "
+                        "and the report gives; docs/picture.md)")
     p.add_argument("--config", help="JSON/YAML of the chain's options (candidates, steps, truncation, guidance, snap, "
                                     "snap_tolerance, fit, fit_candidates, fit_budget_s, rank_points, "
-                                    "picture_iou_weight, picture_outline_weight, compile_timeout_s; a sampler "
+                                    "picture, picture_iou_weight, picture_outline_weight, picture_cloud_camera, "
+                                    "picture_fit_weight, compile_timeout_s; a sampler "
                                     "sweep's best.json); options given here win")
     p.add_argument("--units", choices=tuple(UNITS_MM), default="mm",
                    help="what one unit of a scan's coordinates is (default mm); sets the part's size in mm")
@@ -141,7 +143,7 @@ def reconstruct_options(args) -> ReconstructOptions:
     if getattr(args, "compile_timeout", None) is not None:
         values["compile_timeout_s"] = args.compile_timeout
     if getattr(args, "picture", None) is False:
-        values.update(picture_iou_weight=0.0, picture_outline_weight=0.0)
+        values.update(picture=False, picture_iou_weight=0.0, picture_outline_weight=0.0, picture_fit_weight=0.0)
     try:
         return ReconstructOptions.build(values, "options")
     except ConfigError as e:

@@ -23,6 +23,11 @@ its reason; so is a model whose ground truth does not compile. Per-model seeds a
 seed + index, the same for every method. No method snaps its candidates (snap=False, unlike
 `reconstruct`): the figures stay comparable with those measured before snapping existed.
 
+For images, "full_picture" is the full model's same candidates ranked by the picture as
+`reconstruct` ranks them (`pipeline.picture`: the cloud Chamfer with the silhouette IoU
+at each candidate's camera, at the product's weights); "full" stays the paper's ranking
+by the cloud alone.
+
 With `fit` (K, default 2 as `reconstruct`), two more methods are scored beside them in the
 image and point settings: "full_fit", the same candidates with the K best fitted to the
 cloud (`candidates.fit_candidate`, without snapping) and ranked again, and
@@ -51,6 +56,8 @@ from img2cadseq.eval.baselines import (
 )
 from img2cadseq.eval.dataset import EvalData
 from img2cadseq.eval.intervals import orderings, pair_intervals, wilson_interval
+from img2cadseq.pipeline.candidates import rank_by_picture
+from img2cadseq.pipeline.options import ReconstructOptions
 from img2cadseq.pipeline.reconstructor import Reconstructor
 from img2cadseq.pipeline.unconditional import sample_tokens
 from img2cadseq.ray_session import ray_session, run_chunks
@@ -75,7 +82,10 @@ class Methods:
     """The full model and whichever baselines are trained, loaded once."""
 
     def __init__(self, run: Path, programs: dict, baselines, steps, log, guidance: float = 1.0, fit: int = 0):
-        self.full = Reconstructor(run, steps=steps, guidance=guidance, snap=False, fit=False)
+        # the paper's ranking (the cloud alone); the picture is measured for "full_picture"
+        self.full = Reconstructor(run, steps=steps, guidance=guidance, snap=False, fit=False,
+                                  picture_iou_weight=0.0, picture_outline_weight=0.0)
+        self.picture_weights = ReconstructOptions().picture_weights
         self.fit = fit
         self.missing = {}
         self.retrieval = self.flat = self.no_bridge = None
@@ -89,7 +99,7 @@ class Methods:
                 self.retrieval = Retrieval(self.full, programs)
             elif name == "flat_codebook":
                 self.flat = Reconstructor(baseline_dir(run, name), steps=steps, guidance=guidance, snap=False,
-                                          fit=False)
+                                          fit=False, picture=False)  # ranked as "full": by the cloud
             elif name == "no_bridge":
                 self.no_bridge = NoBridgeReconstructor(run, steps=steps, guidance_scale=guidance)
         for name, why in self.missing.items():
@@ -99,6 +109,8 @@ class Methods:
         """{method: prediction dict} for one render."""
         r = self.full.reconstruct_image(image, k, seed)
         out = {"full": _best_program(r.candidates)}
+        if self.picture_weights.on:
+            out["full_picture"] = _best_program(rank_by_picture(r.candidates, self.picture_weights))
         if self.retrieval is not None:
             out["retrieval"] = self.retrieval.predict(r.coarse_points, seed)
         self._add_fitted(out, r.candidates, r.coarse_points, seed)

@@ -21,7 +21,8 @@ ORDERED_METRICS = (("points", "acc_err", "lower"), ("points", "comp_err", "lower
                    ("image", "cd", "lower"), ("image", "seg_acc", "higher"))
 BASELINES_FOR_ORDERING = ("retrieval", "flat_codebook")
 # (method, baseline) pairs the fit's goals are judged on, in the image and point settings by CD
-FIT_ORDERINGS = (("full_fit", "full"), ("full_fit", "retrieval_fit"), ("retrieval_fit", "retrieval"))
+FIT_ORDERINGS = (("full_fit", "full"), ("full_fit", "retrieval_fit"), ("retrieval_fit", "retrieval"),
+                 ("full_picture", "full"))
 
 
 def _quantiles(stats: np.ndarray, level: float) -> tuple[float, float]:

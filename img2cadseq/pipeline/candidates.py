@@ -103,8 +103,9 @@ class Candidate:
 
 def score_picture(cand: Candidate, views: list[PictureView] | None, weights: PictureWeights) -> Candidate:
     """A valid candidate measured against the input's picture views (`picture.measure_picture`)
-    and its ranking score set (`picture.combined_score`); unchanged without views or weights."""
-    if cand.valid and views and weights.on:
+    and its ranking score set (`picture.combined_score`: its Chamfer when the weights are
+    off); unchanged without views."""
+    if cand.valid and views:
         cand.picture = measure_picture(cand.solid(), views)
         cand.score = combined_score(cand.chamfer, cand.picture, weights)
     return cand
@@ -219,7 +220,7 @@ def fit_candidate(cand: Candidate, target: np.ndarray, seed: int, rank_points: i
     t0 = time.perf_counter()
     summary = {"applied": False, "chamfer_before": cand.chamfer, "chamfer_after": None, "reverted": None}
     cand.fit = summary
-    scored = cand.picture is not None and bool(picture) and weights.on
+    scored = cand.picture is not None and bool(picture)
     try:
         terms = picture_terms(cand.picture, picture, picture_fit_weight, weights.cloud_camera) if scored else ()
         if terms:
@@ -305,6 +306,13 @@ def rank(cands: list[Candidate]) -> list[Candidate]:
     for r, c in enumerate(cands):
         c.rank = r
     return cands
+
+
+def rank_by_picture(cands: list[Candidate], weights: PictureWeights) -> list[Candidate]:
+    """Copies of the candidates with their scores taken again at these weights
+    (`picture.combined_score`) and ranked: the same candidates ranked another way."""
+    out = [replace(c, score=combined_score(c.chamfer, c.picture, weights)) for c in cands]
+    return rank(out)
 
 
 @dataclass

@@ -39,7 +39,7 @@ from img2cadseq.pipeline.candidates import (Candidate, SnapSettings, evaluate_ca
 from img2cadseq.pipeline.inputs import normalize_points
 from img2cadseq.pipeline.options import ReconstructOptions
 from img2cadseq.pipeline.outputs import write_candidate_views
-from img2cadseq.pipeline.picture import PictureView, PictureWeights, picture_view
+from img2cadseq.pipeline.picture import PictureView, PictureWeights, picture_view, with_cloud_cameras
 from img2cadseq.reasons import plain_reason
 from img2cadseq.runs.stages import load_generator
 
@@ -78,7 +78,7 @@ def predict_clouds(image2points, images: list[np.ndarray]) -> list[tuple[np.ndar
         h, w = image.shape[:2]
         box = (framing.box.cx, framing.box.cy, framing.box.side) if framing.box is not None else \
             (w / 2.0, h / 2.0, float(max(w, h)))  # resized whole: the square it was padded to
-        out.append((cloud, framing.to_dict(), picture_view(framed, box, (w, h), cloud)))
+        out.append((cloud, framing.to_dict(), picture_view(framed, box, (w, h))))
     return out
 
 
@@ -176,15 +176,16 @@ class CandidateSampler:
         job = CandidateJob(index, tokens, None if failed else program,
                            plain_reason(program, f"candidate {index}") if failed else "", target, seed,
                            self.options.rank_points, self.snap_settings(mm_per_unit, size_mm),
-                           picture=picture, weights=self.options.picture_weights)
+                           picture=job_picture(self.options, picture, target), weights=self.options.picture_weights)
         return compile_isolated(self.worker, job, self.options.compile_timeout_s)
 
     def fit_one(self, cand: Candidate, target: np.ndarray, seed: int, snap: SnapSettings | None,
                 settings: FitSettings | None = None, picture: list[PictureView] | None = None) -> Candidate:
         """fit_best's step for one valid candidate, in the isolated child."""
         job = FitJob(replace(cand, shape=None), target, seed, self.options.rank_points,
-                     settings or fit_settings(self.options), snap, picture=picture,
-                     weights=self.options.picture_weights, picture_fit_weight=self.options.picture_fit_weight)
+                     settings or fit_settings(self.options), snap,
+                     picture=picture if self.options.picture else None, weights=self.options.picture_weights,
+                     picture_fit_weight=self.options.picture_fit_weight)
         return fit_isolated(self.worker, job, self.options.compile_timeout_s)
 
     rank = staticmethod(rank)
@@ -306,10 +307,20 @@ def candidate_jobs(sampled: Sampled, target: np.ndarray | None, seed: int, optio
                    picture: list[PictureView] | None = None) -> list[CandidateJob]:
     """One `CandidateJob` per sampled program (previews: a PNG path per candidate, or None;
     picture: the input's views, for an image)."""
+    picture = job_picture(options, picture, target)
     return [CandidateJob(i, sampled.tokens[i], sampled.programs[i], sampled.reasons[i], target, seed,
                          options.rank_points, snap, previews[i] if previews else None, picture,
                          options.picture_weights)
             for i in range(len(sampled.tokens))]
+
+
+def job_picture(options: ReconstructOptions, picture: list[PictureView] | None,
+                cloud: np.ndarray | None) -> list[PictureView] | None:
+    """The views the candidates are measured against: none with the picture off, and with
+    the predicted cloud's camera in each when they are scored at it."""
+    if not options.picture or not picture:
+        return None
+    return with_cloud_cameras(picture, cloud) if options.picture_cloud_camera and cloud is not None else picture
 
 
 def _hang_hook(job: CandidateJob) -> None:
@@ -385,7 +396,8 @@ def fit_jobs(ranked: list[Candidate], n: int, target: np.ndarray, seed: int, opt
     path per sample index; picture: the input's views, for an image)."""
     settings = settings or fit_settings(options)
     return [FitJob(replace(c, shape=None), target, seed, options.rank_points, settings, snap,
-                   (previews or {}).get(c.sample), picture, options.picture_weights, options.picture_fit_weight)
+                   (previews or {}).get(c.sample), picture if options.picture else None, options.picture_weights,
+                   options.picture_fit_weight)
             for c in [c for c in ranked if c.valid][:n]]
 
 

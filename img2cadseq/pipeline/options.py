@@ -27,8 +27,11 @@ class ReconstructOptions:
     fit_candidates: int = 2  # how many of the best valid candidates are fitted
     fit_budget_s: float = FitSettings.time_budget_s  # per fitted candidate; the fit's round in progress finishes
     rank_points: int = 2048  # surface points of a candidate measured against the cloud
-    # an image's candidates also ranked by the picture (pipeline.picture): the weights of
-    # (1 - silhouette IoU) and of the outline Chamfer beside the cloud Chamfer; 0 and 0: off
+    # an image's candidates measured against the picture (pipeline.picture: the camera found,
+    # the silhouette IoU and outline, drawn on the page); --no-picture: off
+    picture: bool = True
+    # and ranked by it: the weights of (1 - silhouette IoU) and of the outline Chamfer beside
+    # the cloud Chamfer (0 and 0: by the Chamfer alone)
     picture_iou_weight: float = 0.0
     picture_outline_weight: float = 0.0
     picture_cloud_camera: bool = False  # score at the predicted cloud's camera, not each candidate's own

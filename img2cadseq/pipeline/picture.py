@@ -19,7 +19,7 @@ go to the report, so the page can draw what was matched over the input.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import ndimage
@@ -54,19 +54,23 @@ class PictureView:
     mask: np.ndarray | None
     box: tuple[float, float, float]
     size: tuple[int, int]
-    cloud_camera: View | None = None     # the camera of the cloud predicted from this view (`cloud_view`)
+    cloud_camera: View | None = None     # the predicted cloud's camera in this view (`with_cloud_cameras`)
 
 
-def picture_view(framed: np.ndarray, box: tuple[float, float, float], size: tuple[int, int],
-                 cloud: np.ndarray | None = None) -> PictureView:
-    """The model's framed input (S, S, 3) uint8, the square of the given picture it shows,
-    that picture's (width, height) and the cloud predicted from it (N, 3) -> the view's evidence."""
+def picture_view(framed: np.ndarray, box: tuple[float, float, float], size: tuple[int, int]) -> PictureView:
+    """The model's framed input (S, S, 3) uint8, the square of the given picture it shows
+    and that picture's (width, height) -> the view's evidence."""
     mask, why = foreground_mask(framed)
-    if why is not None:
-        return PictureView(None, tuple(float(v) for v in box), (int(size[0]), int(size[1])))
-    mask = resample_mask(mask, SIZE)
-    camera = cloud_view(np.asarray(cloud, np.float64), Target.from_mask(mask)) if cloud is not None else None
-    return PictureView(mask, tuple(float(v) for v in box), (int(size[0]), int(size[1])), camera)
+    return PictureView(None if why is not None else resample_mask(mask, SIZE), tuple(float(v) for v in box),
+                       (int(size[0]), int(size[1])))
+
+
+def with_cloud_cameras(views: list[PictureView], cloud: np.ndarray) -> list[PictureView]:
+    """The views with the camera of the (fused) predicted cloud (N, 3) in each (`cloud_view`):
+    the seed when candidates are scored at the cloud's camera."""
+    return [v if v.mask is None or v.cloud_camera is not None else
+            replace(v, cloud_camera=cloud_view(np.asarray(cloud, np.float64), Target.from_mask(v.mask)))
+            for v in views]
 
 
 def measure_picture(shape, views: list[PictureView]) -> dict | None:
