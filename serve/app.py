@@ -285,7 +285,8 @@ class Ingress:
             ranked = apply_fits(ranked, list(await asyncio.gather(*(self._call(self.compiler.fit, j) for j in fits))))
             lap("fit_s")
         rec = Reconstruction(ranked, prepared.cloud, sampled.refined, sampled.scores, prepared.kind, prepared.scale,
-                             prepared.translate, prepared.framing, {"scan": upload.scan} if upload.scan else {})
+                             prepared.translate, prepared.framing, {"scan": upload.scan} if upload.scan else {},
+                             prepared.picture if options.picture else None)
         report = await self._call(self.compiler.write_result, rec, str(folder / RESULT_BASE), size_mm,
                                   {c.sample: previews[c.sample] for c in ranked if c.valid})
         lap("write_result_s")

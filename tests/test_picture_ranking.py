@@ -57,6 +57,15 @@ def test_a_part_measured_against_its_own_render_covers_it_and_its_outline_lands_
     # the outline, in the given picture's pixels, spans the part's box there (within 3 px)
     assert abs(seg[:, [0, 2]].min() - x0) < 3 and abs(seg[:, [0, 2]].max() - x1) < 3
     assert abs(seg[:, [1, 3]].min() - y0) < 3 and abs(seg[:, [1, 3]].max() - y1) < 3
+    # several views of one part: each gets its own camera, and every view counts
+    second = MeshRenderer(224).render(tess.vertices, tess.triangles, [Camera(200.0, 10.0, 2.5, 40.0, 224)],
+                                      normals=tess.normals)[0]
+    framed2, framing2 = frame_image(second, 224)
+    view2 = picture_view(framed2, (framing2.box.cx, framing2.box.cy, framing2.box.side), (224, 224))
+    both = measure_picture(scaled, [view, view2])
+    assert len(both["views"]) == 2 and both["views"][1]["iou"] > 0.9
+    assert both["iou"] == pytest.approx((both["views"][0]["iou"] + both["views"][1]["iou"]) / 2)
+    assert both["views"][0]["camera"] != both["views"][1]["camera"]
     # a wrong part covers it worse
     other, _ = kernel.compile_valid(shapes.rounded_slot())
     other, _, _ = kernel.normalized_shape(other)

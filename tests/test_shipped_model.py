@@ -48,7 +48,9 @@ def test_reconstruct_without_a_checkpoint_uses_the_shipped_model(tmp_path):
     seg = np.array(view["segments"])
     assert len(seg) > 20 and seg.min() >= 0 and seg.max() <= 256
     assert set(view["camera"]) == {"azimuth_deg", "elevation_deg", "roll_deg", "scale", "cx", "cy"}
-    assert all("picture" in c for c in report["candidates"] if c["valid"])
+    # ranked by the cloud (the weights off), so only the best was measured against the picture
+    assert "picture" in report["candidates"][0]
+    assert not any("picture" in c for c in report["candidates"][1:])
     assert "IoU" in r.stdout
 
 

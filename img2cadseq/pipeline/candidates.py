@@ -103,9 +103,9 @@ class Candidate:
 
 def score_picture(cand: Candidate, views: list[PictureView] | None, weights: PictureWeights) -> Candidate:
     """A valid candidate measured against the input's picture views (`picture.measure_picture`)
-    and its ranking score set (`picture.combined_score`: its Chamfer when the weights are
-    off); unchanged without views."""
-    if cand.valid and views:
+    and its ranking score set (`picture.combined_score`); unchanged without views or with the
+    weights off (then only the best is measured, by `outputs.write_result`)."""
+    if cand.valid and views and weights.on:
         cand.picture = measure_picture(cand.solid(), views)
         cand.score = combined_score(cand.chamfer, cand.picture, weights)
     return cand
@@ -220,7 +220,7 @@ def fit_candidate(cand: Candidate, target: np.ndarray, seed: int, rank_points: i
     t0 = time.perf_counter()
     summary = {"applied": False, "chamfer_before": cand.chamfer, "chamfer_after": None, "reverted": None}
     cand.fit = summary
-    scored = cand.picture is not None and bool(picture)
+    scored = cand.picture is not None and bool(picture) and weights.on
     try:
         terms = picture_terms(cand.picture, picture, picture_fit_weight, weights.cloud_camera) if scored else ()
         if terms:
@@ -327,6 +327,7 @@ class Reconstruction:
     translate: np.ndarray = field(default_factory=lambda: np.zeros(3))
     framing: list[dict] = field(default_factory=list)  # images: how each was framed (`Framing.to_dict`)
     notes: dict = field(default_factory=dict)          # more facts for the report (a scan's cleaning)
+    picture: list[PictureView] | None = None           # images: the views the best is measured against
 
     @property
     def candidates_in_order(self) -> list[Candidate]:

@@ -118,4 +118,5 @@ class Reconstructor:
         ranked = self.sampler.compile_and_rank(sampled, cloud, seed, mm_per_unit, size_mm, prepared.picture)
         ranked = self.sampler.fit_ranked(ranked, cloud, seed, mm_per_unit, size_mm, picture=prepared.picture)
         return Reconstruction(ranked, cloud, sampled.refined, sampled.scores, prepared.kind, prepared.scale,
-                              prepared.translate, prepared.framing)
+                              prepared.translate, prepared.framing,
+                              picture=prepared.picture if self.options.picture else None)
