@@ -95,3 +95,15 @@ def test_the_fits_picture_term_is_least_at_the_part_that_casts_the_mask():
     picture_loss(points * scale, term).backward()
     assert scale.grad < 0
     assert picture_terms(None, [view], 1.0) == () and picture_terms(measure_picture(shape, [view]), [view], 0.0) == ()
+
+
+def test_the_same_candidates_ranked_again_by_the_cloud_alone_are_copies():
+    from img2cadseq.pipeline.candidates import rank_by_picture
+    w = PictureWeights(1.0, 0.0)
+    a = Candidate(0, 0, [], True, chamfer=0.10, picture={"iou": 0.5, "outline": 0.0})
+    b = Candidate(0, 1, [], True, chamfer=0.12, picture={"iou": 0.99, "outline": 0.0})
+    by_picture = rank_by_picture([a, b], w)
+    assert [c.sample for c in by_picture] == [1, 0]
+    by_cloud = rank_by_picture(by_picture, PictureWeights())
+    assert [c.sample for c in by_cloud] == [0, 1]
+    assert [c.sample for c in by_picture] == [1, 0] and a.score is None  # the lists given are left as they were

@@ -57,7 +57,7 @@ from img2cadseq.eval.baselines import (
 from img2cadseq.eval.dataset import EvalData
 from img2cadseq.eval.intervals import orderings, pair_intervals, wilson_interval
 from img2cadseq.pipeline.candidates import rank_by_picture
-from img2cadseq.pipeline.options import ReconstructOptions
+from img2cadseq.pipeline.picture import PictureWeights
 from img2cadseq.pipeline.reconstructor import Reconstructor
 from img2cadseq.pipeline.unconditional import sample_tokens
 from img2cadseq.ray_session import ray_session, run_chunks
@@ -82,10 +82,10 @@ class Methods:
     """The full model and whichever baselines are trained, loaded once."""
 
     def __init__(self, run: Path, programs: dict, baselines, steps, log, guidance: float = 1.0, fit: int = 0):
-        # the paper's ranking (the cloud alone); the picture is measured for "full_picture"
-        self.full = Reconstructor(run, steps=steps, guidance=guidance, snap=False, fit=False,
-                                  picture_iou_weight=0.0, picture_outline_weight=0.0)
-        self.picture_weights = ReconstructOptions().picture_weights
+        # ranked as the product ranks (the picture's weights, when on: "full_picture"); "full"
+        # is the same candidates ranked by the cloud alone, as the paper does
+        self.full = Reconstructor(run, steps=steps, guidance=guidance, snap=False, fit=False)
+        self.picture_weights = self.full.options.picture_weights
         self.fit = fit
         self.missing = {}
         self.retrieval = self.flat = self.no_bridge = None
@@ -108,12 +108,13 @@ class Methods:
     def image(self, image: np.ndarray, k: int, seed: int) -> dict:
         """{method: prediction dict} for one render."""
         r = self.full.reconstruct_image(image, k, seed)
-        out = {"full": _best_program(r.candidates)}
+        by_cloud = rank_by_picture(r.candidates, PictureWeights()) if self.picture_weights.on else r.candidates
+        out = {"full": _best_program(by_cloud)}
         if self.picture_weights.on:
-            out["full_picture"] = _best_program(rank_by_picture(r.candidates, self.picture_weights))
+            out["full_picture"] = _best_program(r.candidates)
         if self.retrieval is not None:
             out["retrieval"] = self.retrieval.predict(r.coarse_points, seed)
-        self._add_fitted(out, r.candidates, r.coarse_points, seed)
+        self._add_fitted(out, by_cloud, r.coarse_points, seed)
         if self.flat is not None:
             out["flat_codebook"] = _best_program(self.flat.reconstruct_image(image, k, seed).candidates)
         if self.no_bridge is not None:
