@@ -85,3 +85,22 @@ def test_the_search_finds_the_camera_of_a_framed_render_it_was_not_told():
     # a wrong part matches worse at its own best camera
     other = _mesh(shapes.rounded_slot())
     assert CS.match(other.vertices, other.triangles, CS.Target.from_mask(mask)).iou < found.iou - 0.05
+
+
+def test_the_clouds_camera_is_found_from_its_points_alone():
+    tess = _mesh(_asymmetric_part())
+    truth = Camera(130.0, 35.0, S.DISTANCE, 40.0, 224)
+    image = MeshRenderer(224).render(tess.vertices, tess.triangles, [truth], normals=tess.normals)[0]
+    framed, _ = frame_image(image, 224)
+    mask, _ = foreground_mask(framed)
+    target = CS.Target.from_mask(mask)
+    shape, _ = kernel.compile_valid(_asymmetric_part())
+    shape, _, _ = kernel.normalized_shape(shape)
+    cloud = kernel.surface_samples(shape, 2048, np.random.default_rng(0)) * 0.5  # as _mesh scales it
+    view = CS.cloud_view(cloud, target)
+    assert S.degrees_apart(view.azimuth_deg, 130.0) < 15.0 and abs(view.elevation_deg - 35.0) < 15.0
+    # a mesh's search seeded there stays near it and covers the mask as well as the free one
+    seeded = CS.match(tess.vertices, tess.triangles, target, seed=view)
+    free = CS.match(tess.vertices, tess.triangles, target)
+    assert seeded.iou > free.iou - 0.03
+    assert S.degrees_apart(seeded.view.azimuth_deg, view.azimuth_deg) < 15.0

@@ -114,25 +114,31 @@ def coarse_views(vertices: np.ndarray, triangles: np.ndarray, target: Target, st
     return [_rescaled(views[i], SIZE / COARSE_SIZE) for i in best]
 
 
-def refine(vertices: np.ndarray, triangles: np.ndarray, target: Target, view: View,
-           first_steps: np.ndarray = FIRST_STEPS) -> tuple[View, float]:
-    """A pattern search from view (module docstring) at REFINE_SIZE: (the best view, its IoU there)."""
-    k = REFINE_SIZE / SIZE
-    best = float(iou(silhouettes(vertices, triangles, [_rescaled(view, k)], REFINE_SIZE)[0], target.refine))
+def pattern_search(view: View, score, first_steps: np.ndarray = FIRST_STEPS) -> tuple[View, float]:
+    """From view, a step either way along each of the six parameters, taking the best trial
+    that scores higher, the steps halved when none does, down to LAST_STEPS:
+    score(views) -> (C,) scores. -> (the best view, its score)."""
+    best = float(score([view])[0])
     steps = np.array(first_steps, float)
     for _ in range(MAX_ROUNDS):
-        deltas = np.concatenate([np.diag(steps), -np.diag(steps)])
-        trial = [_moved(view, d) for d in deltas]
-        scores = iou(silhouettes(vertices, triangles, [_rescaled(v, k) for v in trial], REFINE_SIZE),
-                     target.refine[None])
-        i = int(np.argmax(scores))
-        if scores[i] > best + 1e-6:
-            view, best = trial[i], float(scores[i])
+        trial = [_moved(view, d) for d in np.concatenate([np.diag(steps), -np.diag(steps)])]
+        got = score(trial)
+        i = int(np.argmax(got))
+        if got[i] > best + 1e-6:
+            view, best = trial[i], float(got[i])
             continue
         if np.all(steps <= LAST_STEPS):
             break
         steps = np.maximum(steps / 2.0, LAST_STEPS)
     return view, best
+
+
+def refine(vertices: np.ndarray, triangles: np.ndarray, target: Target, view: View,
+           first_steps: np.ndarray = FIRST_STEPS) -> tuple[View, float]:
+    """The pattern search from view by the mesh's IoU at REFINE_SIZE: (the best view, its IoU there)."""
+    k = REFINE_SIZE / SIZE
+    return pattern_search(view, lambda views: iou(silhouettes(vertices, triangles, [_rescaled(v, k) for v in views],
+                                                              REFINE_SIZE), target.refine[None]), first_steps)
 
 
 # a seeded search stays near its seed: its first steps
@@ -182,20 +188,8 @@ def cloud_view(points: np.ndarray, target: Target) -> View:
     views = [_rescaled(v, SIZE / COARSE_SIZE)
              for v in _box_views(points, az, el, np.zeros_like(az), target.box, COARSE_SIZE)]
     scores = iou(point_silhouettes(points, views, COARSE_SIZE), target.coarse[None])
-    view = views[int(np.argmax(scores))]
-    best = float(iou(point_silhouettes(points, [view], REFINE_SIZE)[0], target.refine))
-    steps = FIRST_STEPS.copy()
-    for _ in range(MAX_ROUNDS):
-        trial = [_moved(view, d) for d in np.concatenate([np.diag(steps), -np.diag(steps)])]
-        got = iou(point_silhouettes(points, trial, REFINE_SIZE), target.refine[None])
-        i = int(np.argmax(got))
-        if got[i] > best + 1e-6:
-            view, best = trial[i], float(got[i])
-            continue
-        if np.all(steps <= LAST_STEPS):
-            break
-        steps = np.maximum(steps / 2.0, LAST_STEPS)
-    return view
+    return pattern_search(views[int(np.argmax(scores))],
+                          lambda vs: iou(point_silhouettes(points, vs, REFINE_SIZE), target.refine[None]))[0]
 
 
 __all__ = ["SIZE", "COARSE_SIZE", "Target", "Match", "resample_mask", "coarse_views", "refine", "match",

@@ -6,7 +6,8 @@
                       k programs, for several requests in one diffusion call
     compile_and_rank  each program compiled in an isolated child under a time limit
                       (`compile_isolated`): valid or not and why, its Chamfer to the cloud,
-                      snapped; then all ranked (`candidates.rank`)
+                      snapped, for an image measured against the picture when the ranking
+                      weighs it (`pipeline.picture`); then all ranked (`candidates.rank`)
     fit_best          the best valid candidates fitted to the cloud (`fit_isolated`), and all
                       ranked again (`apply_fits`)
     write_result      the best candidate's files and the report (`outputs.write_result`)
