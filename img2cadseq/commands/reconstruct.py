@@ -107,9 +107,17 @@ def run_reconstruct(args) -> int:
           f"{report['best']['chamfer']:.4f} to the {cloud_name(args)} cloud; "
           f"program in {files['json']} and {files['py']}, the cloud in {files['points.ply']}")
     if report.get("picture"):
-        print(f"{args.output}: its silhouette covers the picture's at IoU {report['picture']['iou']:.2f} from the "
-              f"camera found (in {report_path(args.output)})")
+        iou = report["picture"]["iou"]
+        low = "; low: the part may not be where framing found it, or not this part (see the outline in the report)" \
+            if iou < LOW_PICTURE_IOU else ""
+        print(f"{args.output}: its silhouette covers the picture's at IoU {iou:.2f} from the camera found "
+              f"(in {report_path(args.output)}){low}")
     return 0
+
+
+# below this the best part's silhouette hardly covers the picture's part: worth a word
+# (the parts the picture benchmark scored have a median of 0.84, the ground truth 0.95)
+LOW_PICTURE_IOU = 0.5
 
 
 def snapped_note(result) -> str:
