@@ -116,7 +116,8 @@ function inputTile(item) {
     const frame = el("div", { class: "picture" }, el("img", { src: item.files.input, alt: "input" }));
     frame.append(outlineOver(view));
     input.append(frame);
-    input.append(el("div", { class: "matched" }, `outline at the camera found: IoU ${view.iou.toFixed(2)}`));
+    const low = view.iou < 0.5 ? " (low: the part may be mis-framed, or not this part)" : "";
+    input.append(el("div", { class: "matched" }, `outline at the camera found: IoU ${view.iou.toFixed(2)}${low}`));
   } else if (item.files.input) input.append(el("img", { src: item.files.input, alt: "input" }));
   else input.append(el("div", { class: "cand" }, item.scan ? `scan (${item.format}, ${item.scan.triangles} triangles)`
                                                      : `point file (${item.format})`));
