@@ -107,3 +107,20 @@ def test_the_same_candidates_ranked_again_by_the_cloud_alone_are_copies():
     by_cloud = rank_by_picture(by_picture, PictureWeights())
     assert [c.sample for c in by_cloud] == [0, 1]
     assert [c.sample for c in by_picture] == [1, 0] and a.score is None  # the lists given are left as they were
+
+
+def test_a_view_that_cannot_be_measured_leaves_the_part_valid_and_written(tmp_path):
+    from img2cadseq.pipeline.candidates import Reconstruction, score_picture
+    from img2cadseq.pipeline.outputs import write_result
+    from img2cadseq.pipeline.picture import PictureView
+    # a view whose mask no candidate can be measured against (empty): the part stays valid
+    program = shapes.plate_with_hole()
+    shape, info = kernel.compile_valid(program)
+    broken = [PictureView(np.zeros((128, 128), bool), (112.0, 112.0, 224.0), (224, 224))]
+    cand = score_picture(Candidate(0, 0, [], True, chamfer=0.1, program=program, shape=shape), broken,
+                         PictureWeights(1.0, 0.0))
+    assert cand.valid and cand.picture is None and cand.score == 0.1
+    rec = Reconstruction([cand], np.zeros((8, 3)), np.zeros((8, 3)), np.zeros(8), "image", picture=broken)
+    report = write_result(rec, tmp_path / "part")
+    assert (tmp_path / "part.step").is_file() and "picture" not in report
+    assert "measuring the part against the picture" in report["picture_error"]

@@ -4,6 +4,7 @@
 that runs these over k sampled programs, in isolated children, is `pipeline.chain`."""
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field, replace
 
@@ -17,6 +18,8 @@ from img2cadseq.geometry.distance import chamfer_distance
 from img2cadseq.pipeline.picture import (PictureView, PictureWeights, combined_score, measure_picture, picture_summary,
                                          picture_terms)
 from img2cadseq.reasons import compose, plain_reason
+
+log = logging.getLogger(__name__)
 
 # a candidate's compile (and its Chamfer points) past this is a Timeout: far above any
 # valid program's compile time (docs/reliability.md), so 20 s is only ever a hang
@@ -106,7 +109,11 @@ def score_picture(cand: Candidate, views: list[PictureView] | None, weights: Pic
     and its ranking score set (`picture.combined_score`); unchanged without views or with the
     weights off (then only the best is measured, by `outputs.write_result`)."""
     if cand.valid and views and weights.on:
-        cand.picture = measure_picture(cand.solid(), views)
+        try:
+            cand.picture = measure_picture(cand.solid(), views)
+        except _FAILURES as e:  # the candidate stays valid, ranked by its Chamfer alone
+            cand.picture = None
+            log.warning("candidate %d: not measured against the picture: %s: %s", cand.sample, type(e).__name__, e)
         cand.score = combined_score(cand.chamfer, cand.picture, weights)
     return cand
 
@@ -256,7 +263,11 @@ def fit_candidate(cand: Candidate, target: np.ndarray, seed: int, rank_points: i
         summary["seconds"] = round(time.perf_counter() - t0, 3)
     program, shape, faces, chamfer = measured
     summary["chamfer_after"] = chamfer
-    fitted_picture = measure_picture(shape, picture) if scored else None
+    try:
+        fitted_picture = measure_picture(shape, picture) if scored else None
+    except _FAILURES as e:
+        summary["reverted"] = plain_reason(e, "measuring the fitted part against the picture; kept as it was")
+        return cand
     score = combined_score(chamfer, fitted_picture, weights) if scored else chamfer
     if scored:
         summary["score_before"], summary["score_after"] = cand.ranking_score, score

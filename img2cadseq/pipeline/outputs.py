@@ -18,6 +18,7 @@ from img2cadseq.geometry.sheets import contact_sheet
 from img2cadseq.pipeline.candidates import Reconstruction
 from img2cadseq.pipeline.compile_check import render_shape
 from img2cadseq.pipeline.picture import measure_picture, picture_summary
+from img2cadseq.reasons import plain_reason
 
 IMAGE_UNIT_MM = 100.0              # as compile_check.UNIT_MM
 PREVIEW_SIZE = 256
@@ -186,8 +187,11 @@ def write_result(rec: Reconstruction, base: str | Path, size_mm: float | None = 
                           "fitted": bool(best.fit and best.fit["applied"]), "variables": variables,
                           "files": {ext: base.name + "." + ext for ext in RESULT_FILES}}
         if best.picture is None and rec.picture:  # not measured to rank (the weights off): the best alone
-            best.picture = measure_picture(shape, rec.picture)
-            report["candidates"][0]["picture"] = picture_summary(best.picture)
+            try:
+                best.picture = measure_picture(shape, rec.picture)
+                report["candidates"][0]["picture"] = picture_summary(best.picture)
+            except (ValueError, RuntimeError) as e:  # the part's files are written all the same
+                report["picture_error"] = plain_reason(e, "measuring the part against the picture")
         if best.picture is not None:
             report["picture"] = {k: best.picture[k] for k in ("iou", "outline", "views")}
     if previews:

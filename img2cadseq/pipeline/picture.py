@@ -61,8 +61,10 @@ def picture_view(framed: np.ndarray, box: tuple[float, float, float], size: tupl
     """The model's framed input (S, S, 3) uint8, the square of the given picture it shows
     and that picture's (width, height) -> the view's evidence."""
     mask, why = foreground_mask(framed)
-    return PictureView(None if why is not None else resample_mask(mask, SIZE), tuple(float(v) for v in box),
-                       (int(size[0]), int(size[1])))
+    mask = resample_mask(mask, SIZE) if why is None else None
+    if mask is not None and not mask.any():  # a part too thin to keep a pixel at SIZE
+        mask = None
+    return PictureView(mask, tuple(float(v) for v in box), (int(size[0]), int(size[1])))
 
 
 def with_cloud_cameras(views: list[PictureView], cloud: np.ndarray) -> list[PictureView]:
