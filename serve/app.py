@@ -40,7 +40,7 @@ from img2cadseq.config import InputError
 from img2cadseq.models.image2points import ImageToPointsConfig
 from img2cadseq.pipeline.candidates import Reconstruction, rank
 from img2cadseq.pipeline.chain import (PreparedCloud, SampleRequest, apply_fits, candidate_jobs, fit_jobs,
-                                       prepare_cloud, snap_settings)
+                                       job_picture, prepare_cloud, snap_settings)
 from img2cadseq.pipeline.options import ReconstructOptions
 from img2cadseq.pipeline.picture import picture_summary
 from img2cadseq.pipeline.outputs import units_note, variable_unit
@@ -286,7 +286,7 @@ class Ingress:
             lap("fit_s")
         rec = Reconstruction(ranked, prepared.cloud, sampled.refined, sampled.scores, prepared.kind, prepared.scale,
                              prepared.translate, prepared.framing, {"scan": upload.scan} if upload.scan else {},
-                             prepared.picture if options.picture else None)
+                             job_picture(options, prepared.picture))
         report = await self._call(self.compiler.write_result, rec, str(folder / RESULT_BASE), size_mm,
                                   {c.sample: previews[c.sample] for c in ranked if c.valid})
         lap("write_result_s")

@@ -13,6 +13,11 @@ from img2cadseq.pipeline.options import ReconstructOptions
 from img2cadseq.pipeline.picture import PictureWeights, combined_score, measure_picture, picture_view
 
 
+def _mesh_of(shape):
+    tess = kernel.tessellate(shape, 0.005, 0.3)
+    return tess.vertices, tess.triangles
+
+
 def test_the_score_adds_the_pictures_terms_to_the_chamfer():
     picture = {"iou": 0.8, "outline": 0.01}
     assert combined_score(0.1, picture, PictureWeights(0.5, 2.0)) == pytest.approx(0.1 + 0.5 * 0.2 + 2.0 * 0.01)
@@ -120,6 +125,15 @@ def test_a_view_that_cannot_be_measured_leaves_the_part_valid_and_written(tmp_pa
     cand = score_picture(Candidate(0, 0, [], True, chamfer=0.1, program=program, shape=shape), broken,
                          PictureWeights(1.0, 0.0))
     assert cand.valid and cand.picture is None and cand.score == 0.1
+    # the fit's weight alone measures the candidates too (the fit needs each one's camera),
+    # and the ranking stays the Chamfer's
+    plate = kernel.affine_shape(kernel.normalized_shape(shape)[0], 0.5, (0.0, 0.0, 0.0))
+    image = MeshRenderer(224).render(*_mesh_of(plate), [Camera(60.0, 30.0, 2.5, 40.0, 224)])[0]
+    framed, framing = frame_image(image, 224)
+    views = [picture_view(framed, (framing.box.cx, framing.box.cy, framing.box.side), (224, 224))]
+    fit_only = score_picture(Candidate(0, 0, [], True, chamfer=0.1, program=program, shape=plate), views,
+                             PictureWeights(fit=1.0))
+    assert fit_only.picture is not None and fit_only.picture["iou"] > 0.9 and fit_only.score == 0.1
     rec = Reconstruction([cand], np.zeros((8, 3)), np.zeros((8, 3)), np.zeros(8), "image", picture=broken)
     report = write_result(rec, tmp_path / "part")
     assert (tmp_path / "part.step").is_file() and "picture" not in report

@@ -151,7 +151,7 @@ def reconstruct_options(args) -> ReconstructOptions:
     if getattr(args, "compile_timeout", None) is not None:
         values["compile_timeout_s"] = args.compile_timeout
     if getattr(args, "picture", None) is False:
-        values.update(picture=False, picture_iou_weight=0.0, picture_outline_weight=0.0, picture_fit_weight=0.0)
+        values["picture"] = False  # nothing is measured, so neither the ranking nor the fit weighs it
     try:
         return ReconstructOptions.build(values, "options")
     except ConfigError as e:

@@ -106,9 +106,10 @@ class Candidate:
 
 def score_picture(cand: Candidate, views: list[PictureView] | None, weights: PictureWeights) -> Candidate:
     """A valid candidate measured against the input's picture views (`picture.measure_picture`)
-    and its ranking score set (`picture.combined_score`); unchanged without views or with the
-    weights off (then only the best is measured, by `outputs.write_result`)."""
-    if cand.valid and views and weights.on:
+    and its ranking score set (`picture.combined_score`); unchanged without views, or when
+    neither the ranking nor the fit uses the picture (then only the best is measured, by
+    `outputs.write_result`)."""
+    if cand.valid and views and weights.measured:
         try:
             cand.picture = measure_picture(cand.solid(), views)
         except _FAILURES as e:  # the candidate stays valid, ranked by its Chamfer alone
@@ -208,7 +209,7 @@ def _short_record(record: dict) -> dict:
 
 def fit_candidate(cand: Candidate, target: np.ndarray, seed: int, rank_points: int, settings: FitSettings,
                   snap: SnapSettings | None = None, picture: list[PictureView] | None = None,
-                  weights: PictureWeights = PictureWeights(), picture_fit_weight: float = 0.0) -> Candidate:
+                  weights: PictureWeights = PictureWeights()) -> Candidate:
     """The valid candidate fitted to the target (`cad.fit.fit_program`), then snapped again
     when snapping is on (re-imposing the relations the shared variables do not hold
     exactly), measured as the ranking measures, and kept only when its solid is valid,
@@ -222,14 +223,14 @@ def fit_candidate(cand: Candidate, target: np.ndarray, seed: int, rank_points: i
 
     For an image measured against its picture (`score_picture`), the fit also pulls the
     part's silhouette onto the picture's mask at the camera found (`picture.picture_terms`,
-    with picture_fit_weight > 0), and the fitted candidate is measured against the picture
+    with weights.fit > 0), and the fitted candidate is measured against the picture
     again and kept only when its ranking score (`picture.combined_score`) is lower."""
     t0 = time.perf_counter()
     summary = {"applied": False, "chamfer_before": cand.chamfer, "chamfer_after": None, "reverted": None}
     cand.fit = summary
-    scored = cand.picture is not None and bool(picture) and weights.on
+    scored = cand.picture is not None and bool(picture) and weights.measured
     try:
-        terms = picture_terms(cand.picture, picture, picture_fit_weight, weights.cloud_camera) if scored else ()
+        terms = picture_terms(cand.picture, picture, weights.fit, weights.cloud_camera) if scored else ()
         if terms:
             summary["picture_terms"] = len(terms)
         result = fit_program(cand.program, target, replace(settings, seed=int(seed) * 1000 + cand.sample),

@@ -184,9 +184,8 @@ class CandidateSampler:
                 settings: FitSettings | None = None, picture: list[PictureView] | None = None) -> Candidate:
         """fit_best's step for one valid candidate, in the isolated child."""
         job = FitJob(replace(cand, shape=None), target, seed, self.options.rank_points,
-                     settings or fit_settings(self.options), snap,
-                     picture=picture if self.options.picture else None, weights=self.options.picture_weights,
-                     picture_fit_weight=self.options.picture_fit_weight)
+                     settings or fit_settings(self.options), snap, picture=job_picture(self.options, picture),
+                     weights=self.options.picture_weights)
         return fit_isolated(self.worker, job, self.options.compile_timeout_s)
 
     rank = staticmethod(rank)
@@ -316,9 +315,9 @@ def candidate_jobs(sampled: Sampled, target: np.ndarray | None, seed: int, optio
 
 
 def job_picture(options: ReconstructOptions, picture: list[PictureView] | None,
-                cloud: np.ndarray | None) -> list[PictureView] | None:
-    """The views the candidates are measured against: none with the picture off, and with
-    the predicted cloud's camera in each when they are scored at it."""
+                cloud: np.ndarray | None = None) -> list[PictureView] | None:
+    """The views the candidates are measured against: none with the picture off, and, given
+    the predicted cloud, with its camera in each when they are scored at it."""
     if not options.picture or not picture:
         return None
     return with_cloud_cameras(picture, cloud) if options.picture_cloud_camera and cloud is not None else picture
@@ -382,7 +381,6 @@ class FitJob:
     preview: str | None = None       # redrawn when the fitted program is kept
     picture: list[PictureView] | None = None  # an image's views: the fit also pulls the part onto them
     weights: PictureWeights = PictureWeights()
-    picture_fit_weight: float = 0.0
 
 
 def fit_settings(options: ReconstructOptions) -> FitSettings:
@@ -397,8 +395,7 @@ def fit_jobs(ranked: list[Candidate], n: int, target: np.ndarray, seed: int, opt
     path per sample index; picture: the input's views, for an image)."""
     settings = settings or fit_settings(options)
     return [FitJob(replace(c, shape=None), target, seed, options.rank_points, settings, snap,
-                   (previews or {}).get(c.sample), picture if options.picture else None, options.picture_weights,
-                   options.picture_fit_weight)
+                   (previews or {}).get(c.sample), job_picture(options, picture), options.picture_weights)
             for c in [c for c in ranked if c.valid][:n]]
 
 
@@ -406,7 +403,7 @@ def fit_one(job: FitJob) -> Candidate:
     """The candidate fitted to the target (and an image's picture: `candidates.fit_candidate`),
     or as it was; its preview redrawn when the fitted program is kept."""
     cand = fit_candidate(job.candidate, job.target, job.seed, job.rank_points, job.settings, job.snap, job.picture,
-                         job.weights, job.picture_fit_weight)
+                         job.weights)
     if cand.fit["applied"] and job.preview:
         write_candidate_views(cand.solid(), job.target, job.preview)
     return cand

@@ -79,7 +79,8 @@ class ReconstructOptions:
 
     @property
     def picture_weights(self) -> PictureWeights:
-        return PictureWeights(self.picture_iou_weight, self.picture_outline_weight, self.picture_cloud_camera)
+        return PictureWeights(self.picture_iou_weight, self.picture_outline_weight, self.picture_cloud_camera,
+                              self.picture_fit_weight)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -40,10 +40,17 @@ class PictureWeights:
     iou: float = 0.0
     outline: float = 0.0
     cloud_camera: bool = False   # score at the predicted cloud's camera (refined near it), not each candidate's own
+    fit: float = 0.0             # the fit's pull of the part's silhouette onto the picture (`picture_terms`)
 
     @property
     def on(self) -> bool:
+        """The ranking weighs the picture."""
         return self.iou > 0 or self.outline > 0
+
+    @property
+    def measured(self) -> bool:
+        """Every valid candidate is measured against the picture: to rank, or to fit to it."""
+        return self.on or self.fit > 0
 
 
 @dataclass

@@ -32,8 +32,8 @@ import torch
 from img2cadseq.config import ConfigError
 from img2cadseq.models.alignment import load_alignment
 from img2cadseq.pipeline.candidates import Reconstruction
-from img2cadseq.pipeline.chain import (CandidateSampler, PreparedCloud, SampleRequest, embed, predict_clouds,
-                                       prepare_cloud, sample)
+from img2cadseq.pipeline.chain import (CandidateSampler, PreparedCloud, SampleRequest, embed, job_picture,
+                                       predict_clouds, prepare_cloud, sample)
 from img2cadseq.pipeline.options import ReconstructOptions
 from img2cadseq.runs.layout import RunLayout
 from img2cadseq.runs.stages import load_image2points
@@ -119,4 +119,4 @@ class Reconstructor:
         ranked = self.sampler.fit_ranked(ranked, cloud, seed, mm_per_unit, size_mm, picture=prepared.picture)
         return Reconstruction(ranked, cloud, sampled.refined, sampled.scores, prepared.kind, prepared.scale,
                               prepared.translate, prepared.framing,
-                              picture=prepared.picture if self.options.picture else None)
+                              picture=job_picture(self.options, prepared.picture))
