@@ -87,9 +87,7 @@ def truth_iou(rec_model: Reconstructor, image: np.ndarray, truth) -> float | Non
     """The ground-truth part's own silhouette IoU with the picture's mask at its best camera:
     the ceiling of the IoU (the mask is found from the picture, not given)."""
     framed, framing = prepare_image(rec_model.image2points.cfg, image)
-    h, w = image.shape[:2]
-    box = (framing.box.cx, framing.box.cy, framing.box.side) if framing.box is not None else (w / 2, h / 2, max(w, h))
-    found = measure_picture(_solid(truth), [picture_view(framed, box, (w, h))])
+    found = measure_picture(_solid(truth), [picture_view(image, framed, framing)])
     return None if found is None else found["iou"]
 
 

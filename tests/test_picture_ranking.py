@@ -53,7 +53,7 @@ def test_a_part_measured_against_its_own_render_covers_it_and_its_outline_lands_
                                      normals=tess.normals)[0]
     framed, framing = frame_image(image, 224)
     assert framing.framed
-    view = picture_view(framed, (framing.box.cx, framing.box.cy, framing.box.side), (224, 224))
+    view = picture_view(image, framed, framing)
     scaled = kernel.affine_shape(shape, 0.5, (0.0, 0.0, 0.0))
     got = measure_picture(scaled, [view])
     assert got["iou"] > 0.9
@@ -66,7 +66,7 @@ def test_a_part_measured_against_its_own_render_covers_it_and_its_outline_lands_
     second = MeshRenderer(224).render(tess.vertices, tess.triangles, [Camera(200.0, 10.0, 2.5, 40.0, 224)],
                                       normals=tess.normals)[0]
     framed2, framing2 = frame_image(second, 224)
-    view2 = picture_view(framed2, (framing2.box.cx, framing2.box.cy, framing2.box.side), (224, 224))
+    view2 = picture_view(second, framed2, framing2)
     both = measure_picture(scaled, [view, view2])
     assert len(both["views"]) == 2 and both["views"][1]["iou"] > 0.9
     assert both["iou"] == pytest.approx((both["views"][0]["iou"] + both["views"][1]["iou"]) / 2)
@@ -89,7 +89,7 @@ def test_the_fits_picture_term_is_least_at_the_part_that_casts_the_mask():
     image = MeshRenderer(224).render(tess.vertices, tess.triangles, [Camera(60.0, 30.0, 2.5, 40.0, 224)],
                                      normals=tess.normals)[0]
     framed, framing = frame_image(image, 224)
-    view = picture_view(framed, (framing.box.cx, framing.box.cy, framing.box.side), (224, 224))
+    view = picture_view(image, framed, framing)
     (term,) = picture_terms(measure_picture(shape, [view]), [view], weight=1.0)
     points = torch.from_numpy(kernel.surface_samples(shape, 3000, np.random.default_rng(0)))
     at = {s: float(picture_loss(points * s, term)) for s in (0.8, 0.9, 1.0, 1.1, 1.2)}
@@ -130,7 +130,7 @@ def test_a_view_that_cannot_be_measured_leaves_the_part_valid_and_written(tmp_pa
     plate = kernel.affine_shape(kernel.normalized_shape(shape)[0], 0.5, (0.0, 0.0, 0.0))
     image = MeshRenderer(224).render(*_mesh_of(plate), [Camera(60.0, 30.0, 2.5, 40.0, 224)])[0]
     framed, framing = frame_image(image, 224)
-    views = [picture_view(framed, (framing.box.cx, framing.box.cy, framing.box.side), (224, 224))]
+    views = [picture_view(image, framed, framing)]
     fit_only = score_picture(Candidate(0, 0, [], True, chamfer=0.1, program=program, shape=plate), views,
                              PictureWeights(fit=1.0))
     assert fit_only.picture is not None and fit_only.picture["iou"] > 0.9 and fit_only.score == 0.1

@@ -598,13 +598,17 @@ def image_batch(images: list[np.ndarray], device) -> torch.Tensor:
 
 
 @torch.no_grad()
+def predict_framed(model: ImageToPoints, inputs: list[np.ndarray]) -> np.ndarray:
+    """The model's inputs (`prepare_image`: (S, S, 3) uint8) -> (B, n_points, 3) float32
+    clouds in the normalised part frame."""
+    return model(image_batch(inputs, next(model.parameters()).device)).float().cpu().numpy()
+
+
 def predict_images(model: ImageToPoints, images: list[np.ndarray]) -> tuple[np.ndarray, list[Framing]]:
     """Pictures of any size -> ((B, n_points, 3) float32 clouds in the normalised part
     frame, how each was framed)."""
     prepared = [prepare_image(model.cfg, im) for im in images]
-    device = next(model.parameters()).device
-    clouds = model(image_batch([p for p, _ in prepared], device)).float().cpu().numpy()
-    return clouds, [f for _, f in prepared]
+    return predict_framed(model, [p for p, _ in prepared]), [f for _, f in prepared]
 
 
 def fuse_clouds(cfg: ImageToPointsConfig, clouds: list[np.ndarray]) -> np.ndarray:
@@ -648,4 +652,4 @@ __all__ = ["ImageToPointsConfig", "LoRAConfig", "ImageEncoder", "PointDecoder", 
            "point_loss", "dense_loss", "part_symmetries", "maps_to_points", "DECODERS", "N_LAYERS",
            "add_lora", "has_lora", "merge_lora", "lora_state_dict", "trainable_parameter_names",
            "save_checkpoint", "load_checkpoint", "load_base_for_finetune", "image_features", "prepare_image",
-           "image_batch", "predict_images", "fuse_clouds"]
+           "image_batch", "predict_framed", "predict_images", "fuse_clouds"]

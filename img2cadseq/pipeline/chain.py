@@ -34,7 +34,7 @@ from img2cadseq.cad.fit import FitSettings
 from img2cadseq.config import ConfigError
 from img2cadseq.isolated import IsolatedWorker, process_worker
 from img2cadseq.models.alignment import embed_points
-from img2cadseq.models.image2points import fuse_clouds, image_batch, prepare_image
+from img2cadseq.models.image2points import fuse_clouds, predict_framed, prepare_image
 from img2cadseq.pipeline.candidates import (Candidate, SnapSettings, evaluate_candidate, fit_candidate, rank,
                                             score_picture)
 from img2cadseq.pipeline.inputs import normalize_points
@@ -67,20 +67,13 @@ class PreparedCloud:
         return 1.0 / self.scale if self.kind == "points" else None
 
 
-@torch.no_grad()
 def predict_clouds(image2points, images: list[np.ndarray]) -> list[tuple[np.ndarray, dict, PictureView]]:
     """Pictures (H_i, W_i, 3) uint8 -> [((N, 3) float32 predicted cloud, how it was framed
     (`Framing.to_dict`), the view's picture evidence (`picture.picture_view`))], one per picture."""
     prepared = [prepare_image(image2points.cfg, im) for im in images]
-    device = next(image2points.parameters()).device
-    clouds = image2points(image_batch([p for p, _ in prepared], device)).float().cpu().numpy()
-    out = []
-    for cloud, (framed, framing), image in zip(clouds, prepared, images):
-        h, w = image.shape[:2]
-        box = (framing.box.cx, framing.box.cy, framing.box.side) if framing.box is not None else \
-            (w / 2.0, h / 2.0, float(max(w, h)))  # resized whole: the square it was padded to
-        out.append((cloud, framing.to_dict(), picture_view(framed, box, (w, h))))
-    return out
+    clouds = predict_framed(image2points, [p for p, _ in prepared])
+    return [(cloud, framing.to_dict(), picture_view(image, framed, framing))
+            for cloud, (framed, framing), image in zip(clouds, prepared, images)]
 
 
 def prepare_cloud(points: np.ndarray | None = None, predicted: list[tuple] | None = None,

@@ -158,8 +158,8 @@ def write_result(rec: Reconstruction, base: str | Path, size_mm: float | None = 
     against, in the STEP's frame and units), BASE.preview.png and BASE.variables.json (the
     script's named dimensions); and always BASE.report.json: every candidate's rank,
     validity, reason, Chamfer, what snapping and fitting did, for images how each was
-    framed and, with the picture ranking on, the best's camera and outline in each view
-    ("picture": `picture.measure_picture`), the files (named relative to BASE's folder). BASE keeps every dot of its name
+    framed and, with the picture on (the default), the best's camera and outline in each
+    view ("picture": `picture.measure_picture`), the files (named relative to BASE's folder). BASE keeps every dot of its name
     (part.v2 -> part.v2.step). With all_candidates also BASE_candidates/candidate_<rank>.*;
     with previews ({sample: PNG path} of the candidates' renders) also
     BASE.candidates.png, a sheet of them in rank order. Returns the report."""

@@ -1,7 +1,7 @@
 """The picture as evidence: each candidate seen from the camera that best explains the
 input's silhouette, and scored by how well it covers it.
 
-For an image input, each view's foreground mask (`picture_mask`, from the model's framed
+For an image input, each view's foreground mask (`picture_view`, from the model's framed
 input) travels with the cloud. A valid candidate is tessellated and, per view, its camera
 searched (`geometry.camera_search.match`: every azimuth and elevation, then refined with
 roll, scale and offset); it gets the silhouette IoU and the outline Chamfer at that camera,
@@ -26,7 +26,7 @@ from scipy import ndimage
 
 from img2cadseq.cad.fit import PictureTerm
 from img2cadseq.geometry.camera_search import SIZE, Target, cloud_view, match, resample_mask
-from img2cadseq.geometry.framing import foreground_mask
+from img2cadseq.geometry.framing import Framing, foreground_mask
 from img2cadseq.geometry.silhouette import DISTANCE, View, boundary, outline_segments, rotations
 
 # the candidate's mesh for the silhouettes: a coarser tessellation than the exports' (a
@@ -64,14 +64,17 @@ class PictureView:
     cloud_camera: View | None = None     # the predicted cloud's camera in this view (`with_cloud_cameras`)
 
 
-def picture_view(framed: np.ndarray, box: tuple[float, float, float], size: tuple[int, int]) -> PictureView:
-    """The model's framed input (S, S, 3) uint8, the square of the given picture it shows
-    and that picture's (width, height) -> the view's evidence."""
+def picture_view(image: np.ndarray, framed: np.ndarray, framing: Framing) -> PictureView:
+    """The picture given (H, W, 3), the model's input made from it (S, S, 3) uint8 and how
+    it was made (`models.image2points.prepare_image`) -> the view's evidence."""
+    h, w = image.shape[:2]
+    box = (framing.box.cx, framing.box.cy, framing.box.side) if framing.box is not None else \
+        (w / 2.0, h / 2.0, float(max(w, h)))  # resized whole: the square it was padded to
     mask, why = foreground_mask(framed)
     mask = resample_mask(mask, SIZE) if why is None else None
     if mask is not None and not mask.any():  # a part too thin to keep a pixel at SIZE
         mask = None
-    return PictureView(mask, tuple(float(v) for v in box), (int(size[0]), int(size[1])))
+    return PictureView(mask, tuple(float(v) for v in box), (int(w), int(h)))
 
 
 def with_cloud_cameras(views: list[PictureView], cloud: np.ndarray) -> list[PictureView]:
