@@ -139,23 +139,34 @@ def pick_weights(parts: list[dict]) -> tuple[float, float, bool, float]:
     return best
 
 
+def _rounded(ci) -> list[float] | None:
+    return None if ci is None else [round(v, 3) for v in ci]
+
+
+def mean_row(by_id: dict) -> dict:
+    """{part id: CD x10^2} -> its mean, median and 95% interval."""
+    vals = list(by_id.values())
+    return {"cd": round(float(np.mean(vals)), 3), "median": round(float(np.median(vals)), 3),
+            "interval": _rounded(bootstrap_mean_ci(vals))}
+
+
+def paired_row(by_id: dict, base: dict) -> dict:
+    """The paired difference by_id - base over the parts both scored, with its verdict (lower is better)."""
+    diff = paired_difference(by_id, base)
+    return {"n": diff["n"], "mean": round(diff["mean"], 3), "interval": _rounded(diff["ci"]),
+            "verdict": verdict(diff, "lower")}
+
+
 def summarise(parts: list[dict], w_iou: float, w_outline: float, cloud_camera: bool) -> dict:
     out = {"parts": len(parts), "scored": sum(1 for p in parts if p["candidates"])}
     table = {name: rule_cds(parts, rule) for name, rule in rules(w_iou, w_outline, cloud_camera).items()}
-    for name, cds in table.items():
-        by_id = {p["id"]: v * SCALE for p, v in zip(parts, cds) if v is not None}
+    by_rule = {name: {p["id"]: v * SCALE for p, v in zip(parts, cds) if v is not None} for name, cds in table.items()}
+    for name, by_id in by_rule.items():
         if not by_id:
             continue
-        vals = list(by_id.values())
-        ci = bootstrap_mean_ci(vals)
-        out[name] = {"cd": round(float(np.mean(vals)), 3), "median": round(float(np.median(vals)), 3),
-                     "interval": None if ci is None else [round(v, 3) for v in ci]}
+        out[name] = mean_row(by_id)
         if name != "cloud":
-            cloud = {p["id"]: v * SCALE for p, v in zip(parts, table["cloud"]) if v is not None}
-            diff = paired_difference(by_id, cloud)
-            out[name]["minus_cloud"] = {"n": diff["n"], "mean": round(diff["mean"], 3),
-                                        "interval": None if diff["ci"] is None else [round(v, 3) for v in diff["ci"]],
-                                        "verdict": verdict(diff, "lower")}
+            out[name]["minus_cloud"] = paired_row(by_id, by_rule["cloud"])
     key = "cloud_iou" if cloud_camera else "iou"
     ious = [c[key] for p in parts if (c := chosen(p["candidates"], w_iou, w_outline, cloud_camera)) is not None]
     out["combined"]["median_iou"] = round(float(np.median(ious)), 4) if ious else None
@@ -203,21 +214,15 @@ def measure_fits(models: dict, image: np.ndarray, truth, seed: int, k: int) -> d
 
 def summarise_fits(parts: list[dict]) -> dict:
     out = {"parts": len(parts)}
-    for name in parts[0]["fits"]:
-        by_id = {p["id"]: p["fits"][name]["cd"] * SCALE for p in parts if p["fits"][name]["cd"] is not None}
+    by_method = {name: {p["id"]: p["fits"][name]["cd"] * SCALE for p in parts if p["fits"][name]["cd"] is not None}
+                 for name in parts[0]["fits"]}
+    for name, by_id in by_method.items():
         if not by_id:
             continue
-        vals = list(by_id.values())
-        ci = bootstrap_mean_ci(vals)
-        out[name] = {"cd": round(float(np.mean(vals)), 3), "median": round(float(np.median(vals)), 3),
-                     "interval": None if ci is None else [round(v, 3) for v in ci], "scored": len(vals),
+        out[name] = {**mean_row(by_id), "scored": len(by_id),
                      "seconds_median": round(float(np.median([p["fits"][name]["seconds"] for p in parts])), 3)}
         if name != "full_fit":
-            base = {p["id"]: p["fits"]["full_fit"]["cd"] * SCALE for p in parts if p["fits"]["full_fit"]["cd"] is not None}
-            diff = paired_difference(by_id, base)
-            out[name]["minus_full_fit"] = {"n": diff["n"], "mean": round(diff["mean"], 3),
-                                           "interval": None if diff["ci"] is None else [round(v, 3) for v in diff["ci"]],
-                                           "verdict": verdict(diff, "lower")}
+            out[name]["minus_full_fit"] = paired_row(by_id, by_method["full_fit"])
     return out
 
 
