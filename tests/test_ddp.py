@@ -205,3 +205,18 @@ def test_every_trainable_parameter_of_image_to_points_is_reached(tmp_path):
     global_cfg = dataclasses.replace(cfg.model, decoder="global", framing=False)
     flat = ImageToPoints(global_cfg).train()
     assert _unreached(flat, point_loss(flat(image), gt)) == []
+
+
+def test_every_trainable_parameter_of_the_view_decoder_is_reached():
+    import dataclasses
+
+    from img2cadseq.models.image2points import ImageToPoints, view_loss
+    from img2cadseq.train.config import image2points_profile
+    model_cfg = dataclasses.replace(image2points_profile("tiny", "base").model, decoder="view")
+    torch.manual_seed(0)
+    G = model_cfg.dense_size
+    image, gt = torch.rand(2, 3, model_cfg.image_size, model_cfg.image_size), torch.rand(2, 64, 3)
+    hit, targets = torch.rand(2, G, G) > 0.5, torch.rand(2, 2, G, G, 3)
+    model = ImageToPoints(model_cfg).train()
+    loss = view_loss(model(image, maps=True), hit, targets, torch.eye(3).expand(2, 3, 3), gt)["loss"]
+    assert _unreached(model, loss) == []

@@ -160,3 +160,102 @@ def test_part_symmetries_are_distinct_orthogonal_poses_about_z():
     assert torch.allclose(sym[0], torch.eye(3))
     assert len({tuple(m.round(decimals=4).flatten().tolist()) for m in sym}) == 48
     assert torch.allclose(sym[:, 2, :2], torch.zeros(48, 2))  # z stays on z
+
+
+# ---------------------------------------------------------------------------------------
+# the view decoder: viewer-centred layers and one rotation
+
+
+def test_rotation_from_6d_known_answers():
+    from img2cadseq.models.image2points import rotation_from_6d
+    eye = rotation_from_6d(torch.tensor([[1.0, 0, 0, 0, 1, 0], [2.0, 0, 0, 1, 3, 0]]))
+    assert torch.allclose(eye, torch.eye(3).expand(2, 3, 3), atol=1e-6)
+    r = rotation_from_6d(torch.randn(5, 6))
+    assert torch.allclose(r @ r.transpose(1, 2), torch.eye(3).expand(5, 3, 3), atol=1e-5)
+    assert torch.allclose(torch.linalg.det(r), torch.ones(5), atol=1e-5)
+
+
+def test_view_decoder_turns_its_layers_into_the_part_frame():
+    model = tiny(decoder="view")
+    x = torch.rand(2, 3, 32, 32)
+    maps = model(x, maps=True)
+    assert maps["view_layers"].shape == maps["layers"].shape == (2, 2, 16, 16, 3)
+    rot = maps["rotation"]
+    assert rot.shape == (2, 3, 3) and torch.allclose(torch.linalg.det(rot), torch.ones(2), atol=1e-5)
+    # part frame = rotation^T (camera axes): turning the layers back gives the view layers
+    back = torch.einsum("bij,blhwj->blhwi", rot, maps["layers"])
+    assert torch.allclose(back, maps["view_layers"], atol=1e-5)
+    assert model(x).shape == (2, 64, 3)
+
+
+def _turn(axis: str, degrees: float) -> torch.Tensor:
+    import math
+    c, s = math.cos(math.radians(degrees)), math.sin(math.radians(degrees))
+    return {"x": torch.tensor([[1.0, 0, 0], [0, c, -s], [0, s, c]]),
+            "z": torch.tensor([[c, -s, 0.0], [s, c, 0], [0, 0, 1]])}[axis]
+
+
+def test_view_loss_known_answer():
+    from img2cadseq.models.image2points import view_loss
+    torch.manual_seed(0)
+    hit = torch.zeros(2, 4, 4, dtype=torch.bool)
+    hit[:, :2] = True
+    targets = torch.rand(2, 2, 4, 4, 3) - 0.5
+    surface = targets[:, :, :2].reshape(2, -1, 3)
+    rot = torch.stack([_turn("x", 30.0), _turn("z", -50.0) @ _turn("x", 70.0)])
+    view = torch.einsum("bij,blhwj->blhwi", rot, targets)  # the targets in the camera's axes
+    logits = torch.where(hit, 30.0, -30.0)
+
+    def maps(rotation, view_layers=view):
+        return {"logits": logits, "view_layers": view_layers, "rotation": rotation,
+                "layers": torch.einsum("bji,blhwj->blhwi", rotation, view_layers)}
+
+    out = view_loss(maps(rot), hit, targets, rot, surface)
+    assert out["mask"] < 1e-6 and out["cells"] < 1e-5 and out["pose"] < 1e-6 and out["chamfer"] < 1e-3
+    # a symmetric pose (a quarter turn about the part's z) costs no pose: the Chamfer tells it apart
+    turned = view_loss(maps(rot @ _turn("z", 90.0)), hit, targets, rot, surface)
+    assert turned["pose"] < 1e-6 and turned["cells"] < 1e-5 and turned["chamfer"] > 0.05
+    # 15 degrees off about x: ||R - R'||_F^2 = 4 (1 - cos 15), a third of it
+    off = view_loss(maps(rot @ _turn("x", 15.0)), hit, targets, rot, surface)
+    assert off["pose"].item() == pytest.approx(4 * (1 - np.cos(np.radians(15))) / 3, rel=1e-4)
+    # the cell term is in the camera's axes: a shift of 0.1 in x costs 0.1
+    shifted = view_loss(maps(rot, view + torch.tensor([0.1, 0, 0])), hit, targets, rot, surface)
+    assert shifted["cells"].item() == pytest.approx(0.1, abs=1e-5)
+    # a row without targets does not count
+    known = torch.tensor([True, False])
+    bad_rot = rot.clone()
+    bad_rot[1] = torch.eye(3)
+    assert view_loss(maps(bad_rot), hit, targets, rot, surface, known)["pose"] < 1e-6
+
+
+def test_a_few_steps_fit_one_view_with_the_view_decoder():
+    from img2cadseq.models.image2points import view_loss
+    model = tiny(decoder="view").train()
+    x = torch.rand(2, 3, 32, 32)
+    hit = torch.zeros(2, 16, 16, dtype=torch.bool)
+    hit[:, 4:12, 4:12] = True
+    targets = torch.rand(2, 2, 16, 16, 3) - 0.5
+    rot = torch.stack([_turn("x", 30.0), _turn("z", 60.0)])
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(40):
+        loss = view_loss(model(x, maps=True), hit, targets, rot, targets[:, :, 4:12, 4:12].reshape(2, -1, 3))["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.6 * losses[0]
+
+
+def test_view_checkpoints_and_fused_clouds(tmp_path):
+    from img2cadseq.models.image2points import fuse_clouds
+    model = tiny(seed=4, decoder="view")
+    save_checkpoint(tmp_path / "v.pt", model, model.cfg)
+    back, cfg, _, _ = load_checkpoint(tmp_path / "v.pt")
+    assert cfg.decoder == "view" and back.dense
+    x = torch.rand(2, 3, 32, 32)
+    assert torch.allclose(back(x, maps=True)["layers"], model(x, maps=True)["layers"])
+    a, b = back(x).numpy()
+    fused = fuse_clouds(cfg, [a, b])  # surface samples: a subset of the union, not a mean
+    union = np.concatenate([a, b])
+    assert fused.shape == a.shape and np.abs(fused[:, None] - union[None]).sum(-1).min(1).max() < 1e-6

@@ -1,6 +1,7 @@
 """Known answers for the dense targets: ray-cast front/back layers of a box (img2cadseq/geometry/raycast.py)
 and their framing into training targets (img2cadseq/data/augment.py)."""
 import numpy as np
+import torch
 import pytest
 import trimesh
 
@@ -66,6 +67,7 @@ def test_framed_targets_stay_on_their_pixels(box):
     grid = 32
     out = training_view(image, depth, cam.intrinsics(), cam.extrinsics(), 64, grid, np.random.default_rng(0))
     assert out["known"] and out["image"].shape == (3, 64, 64) and out["targets"].shape == (2, grid, grid, 3)
+    assert torch.allclose(out["rotation"], torch.tensor(cam.extrinsics()[:3, :3], dtype=torch.float32))
     b = part_box((image != 255).any(-1))
     hit = out["hit"].numpy()
     assert 0.25 < hit.mean() < 0.75  # framed: the part fills the crop

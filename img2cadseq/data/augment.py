@@ -113,7 +113,8 @@ def training_view(image: np.ndarray, depth: np.ndarray | None, intrinsics: np.nd
                   input_size: int, grid: int, rng: np.random.Generator,
                   augment: AugmentConfig | None = None) -> dict[str, torch.Tensor]:
     """One prepared view -> {"image" (3, input_size, input_size) in [0, 1], "hit" (grid,
-    grid) bool, "targets" (N_LAYERS, grid, grid, 3) part-frame points, "known" bool}.
+    grid) bool, "targets" (N_LAYERS, grid, grid, 3) part-frame points, "rotation" (3, 3)
+    the camera's part -> camera rotation (the identity without a camera), "known" bool}.
 
     image: the (S, S, 3) uint8 render on white; depth: its (N_LAYERS, G, G) hit distances
     (None, or a view without a camera: no targets, known False, and the image is only
@@ -135,14 +136,17 @@ def training_view(image: np.ndarray, depth: np.ndarray | None, intrinsics: np.nd
     L = 0 if depth is None else len(depth)
     if not has_camera:
         return {"image": x, "hit": torch.zeros(grid, grid, dtype=torch.bool),
-                "targets": torch.zeros(max(L, 1), grid, grid, 3), "known": torch.tensor(False)}
+                "targets": torch.zeros(max(L, 1), grid, grid, 3), "rotation": torch.eye(3),
+                "known": torch.tensor(False)}
     depth = np.asarray(depth, np.float32)
     pts = torch.from_numpy(layer_points(depth, intrinsics, extrinsics, S))  # (L, G, G, 3)
     G = pts.shape[1]
     stacked = torch.cat([pts.permute(0, 3, 1, 2).reshape(L * 3, G, G), torch.from_numpy(depth[:1] > 0).float()])
     cropped = crop_square(stacked, box, grid, source_size=(S, S), mode="nearest")
     targets = cropped[:-1].reshape(L, 3, grid, grid).permute(0, 2, 3, 1).contiguous()
-    return {"image": x, "hit": cropped[-1] > 0.5, "targets": targets, "known": torch.tensor(True)}
+    rotation = torch.from_numpy(np.asarray(extrinsics, np.float32)[:3, :3].copy())
+    return {"image": x, "hit": cropped[-1] > 0.5, "targets": targets, "rotation": rotation,
+            "known": torch.tensor(True)}
 
 
 def composite(render: np.ndarray, rng: np.random.Generator, canvas: int = 448, share: float = 0.4,

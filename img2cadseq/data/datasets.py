@@ -173,7 +173,7 @@ def require_layers(root: str | Path, manifest: dict) -> None:
 class DenseViewDataset(PreparedDataset):
     """One view per model, framed (and with `augment`, repainted) as `data.augment.
     training_view` does: {"id", "image" (3, input_size, input_size) in [0, 1], "hit"
-    (grid, grid) bool, "targets" (N_LAYERS, grid, grid, 3), "known" bool, "points" (N, 3)}.
+    (grid, grid) bool, "targets" (N_LAYERS, grid, grid, 3), "rotation" (3, 3), "known" bool, "points" (N, 3)}.
 
     view: "random" (among the model's views) or a fixed index. Each item's random draws
     come from torch's generator, so DataLoader seeding governs them.

@@ -20,10 +20,16 @@ attention Query and Value projections. No pretrained backbone ships with this pr
       against ray-cast targets (`geometry.raycast`, stored by `data prepare`): the
       foreground and the layers per cell (in the best of the part's symmetric poses),
       and the layers as a set against the surface (`dense_loss`).
+    - "view" (`ViewDecoder`): the same convolutional decoder, but each cell's layers are
+      predicted in the camera's axes, centred on the part (viewer-centred: a cell's x, y
+      follow its pixel, only its depth along the ray is inferred), plus one rotation per
+      image (a 6-D head on the pooled tokens) that turns them into the part frame. A
+      symmetric part's pose ambiguity then sits in one rotation, not in every cell.
+      Trained by `view_loss`.
     - "global" (`PointDecoder`, the earlier model, kept for comparison): learned point
       queries that self-attend and cross-attend to the tokens, each query emitting
       n_points // n_queries unconstrained xyz points, trained by Chamfer.
-    Neither decoder has a Linear called q_proj / v_proj, and adapters are only ever
+    No decoder has a Linear called q_proj / v_proj, and adapters are only ever
     injected into `model.backbone`, so LoRA never lands in the decoder.
 
 LoRA itself is the real peft library (`peft.inject_adapter_in_model` on the backbone):
@@ -59,7 +65,8 @@ from img2cadseq.plainfile import save_plain
 # images in [0, 1] are mapped to roughly [-2, 2]: (x - 0.5) / 0.25
 PIXEL_MEAN = 0.5
 PIXEL_STD = 0.25
-DECODERS = ("dense", "global")
+DECODERS = ("dense", "view", "global")
+MAP_DECODERS = ("dense", "view")  # the decoders that predict per-cell maps, trained on ray-cast layers
 
 
 @dataclass
@@ -74,7 +81,7 @@ class ImageToPointsConfig:
     decoder_depth: int = 2     # global decoder blocks
     dropout: float = 0.0
     backbone_dim: int = 0      # 0: the built-in encoder's width; else a user backbone's token size
-    decoder: str = "dense"     # dense (per-cell ray layers) | global (point queries); a checkpoint without it is global
+    decoder: str = "dense"     # dense (per-cell part-frame layers) | view (viewer-centred layers + a rotation) | global (point queries); a checkpoint without it is global
     dense_size: int = 56       # dense: the output grid's side, image_size // patch_size times a power of 2
     dense_channels: int = 64   # dense: channels at the finest scale (doubling towards the tokens, up to width)
     framing: bool = True       # inputs are framed to the part (`geometry.framing`); False for global checkpoints
@@ -82,7 +89,7 @@ class ImageToPointsConfig:
     def __post_init__(self):
         if self.decoder not in DECODERS:
             raise ValueError(f"decoder must be one of {', '.join(DECODERS)}, not {self.decoder!r}")
-        if self.decoder == "dense":
+        if self.decoder in MAP_DECODERS:
             ratio = self.dense_size / max(1, self.image_size // self.patch_size)
             if ratio < 1 or ratio != int(ratio) or int(ratio) & (int(ratio) - 1):
                 raise ValueError(f"dense_size {self.dense_size} must be the token grid's side "
@@ -331,6 +338,41 @@ def maps_to_points(maps: dict[str, torch.Tensor], n_points: int) -> torch.Tensor
     return pts.gather(1, idx[..., None].expand(-1, -1, 3))
 
 
+def rotation_from_6d(x: torch.Tensor) -> torch.Tensor:
+    """(B, 6) -> (B, 3, 3) rotations: the two 3-vectors Gram-Schmidt orthonormalised into
+    the first two rows, the third their cross product (the continuous 6-D representation
+    of Zhou et al., CVPR 2019)."""
+    r1 = F.normalize(x[:, :3], dim=-1)
+    b = x[:, 3:]
+    r2 = F.normalize(b - (r1 * b).sum(-1, keepdim=True) * r1, dim=-1)
+    return torch.stack([r1, r2, torch.linalg.cross(r1, r2, dim=-1)], dim=-2)
+
+
+class ViewDecoder(nn.Module):
+    """Tokens (B, g*g, width) and the image (B, 3, H, W) -> {"logits" (B, G, G),
+    "view_layers" (B, N_LAYERS, G, G, 3) each cell's front/back hits in the camera's axes
+    (OpenCV: x right, y down, z away), centred on the part, "rotation" (B, 3, 3) part ->
+    camera axes, "layers" (B, N_LAYERS, G, G, 3) = rotation^T view_layers, the part frame}.
+
+    The cell maps come from a `DenseDecoder` (the same trunk), the rotation from the
+    mean token through a small MLP to the 6-D representation (`rotation_from_6d`).
+    """
+
+    def __init__(self, cfg: ImageToPointsConfig):
+        super().__init__()
+        self.cells = DenseDecoder(cfg)
+        self.pose = nn.Sequential(nn.LayerNorm(cfg.width), nn.Linear(cfg.width, cfg.width), nn.GELU(),
+                                  nn.Linear(cfg.width, 6))
+        self.pose.apply(init_weights)
+
+    def forward(self, tokens: torch.Tensor, image: torch.Tensor) -> dict[str, torch.Tensor]:
+        out = self.cells(tokens, image)
+        rotation = rotation_from_6d(self.pose(tokens.mean(1)).float())
+        view_layers = out["layers"]
+        layers = torch.einsum("bji,blhwj->blhwi", rotation.to(view_layers.dtype), view_layers)
+        return {"logits": out["logits"], "view_layers": view_layers, "rotation": rotation, "layers": layers}
+
+
 def _masked_chamfer(pred: torch.Tensor, valid: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     """pred (B, P, 3) of which valid (B, P) count, gt (B, M, 3) -> (B,): the mean distance
     (not squared) from each valid predicted point to gt plus from each gt point to the
@@ -354,6 +396,30 @@ def part_symmetries(steps: int = 12) -> torch.Tensor:
             for mz in (1.0, -1.0):
                 mats.append(rot @ torch.diag(torch.tensor([mx, 1.0, mz])))
     return torch.stack(mats)
+
+
+@functools.lru_cache(maxsize=4)
+def proper_symmetries(steps: int = 12) -> torch.Tensor:
+    """The rotations (determinant +1) among `part_symmetries`: the poses a rotation can reach."""
+    mats = part_symmetries(steps)
+    return mats[torch.linalg.det(mats) > 0]
+
+
+def _cell_subset(valid: torch.Tensor, max_points: int, generator: torch.Generator | None) -> torch.Tensor | None:
+    """valid (B, N) -> (B, max_points) indices of a random subset, the valid cells first;
+    None when N is at most max_points (keep every cell)."""
+    if valid.shape[1] <= max_points:
+        return None
+    noise = torch.rand(valid.shape, device=valid.device, generator=generator)
+    return (noise - valid.float()).argsort(1)[:, :max_points]
+
+
+def _take(keep: torch.Tensor | None, *tensors: torch.Tensor) -> list[torch.Tensor]:
+    """Each (B, N, ...) tensor at the (B, K) indices keep (all of them when keep is None)."""
+    if keep is None:
+        return list(tensors)
+    return [t.gather(1, keep.view(*keep.shape, *([1] * (t.dim() - 2))).expand(-1, -1, *t.shape[2:]))
+            for t in tensors]
 
 
 def dense_loss(maps: dict[str, torch.Tensor], hit: torch.Tensor, targets: torch.Tensor, points: torch.Tensor,
@@ -385,11 +451,7 @@ def dense_loss(maps: dict[str, torch.Tensor], hit: torch.Tensor, targets: torch.
     if not on.any():
         return {"loss": mask, "mask": mask, "cells": zero, "chamfer": zero}
     flat, valid, goal = layers.reshape(B, -1, 3), on.reshape(B, -1), targets.reshape(B, -1, 3)
-    if flat.shape[1] > max_points:  # a random subset, the valid cells first
-        noise = torch.rand(valid.shape, device=valid.device, generator=generator)
-        keep = (noise - valid.float()).argsort(1)[:, :max_points]
-        index = keep[..., None].expand(-1, -1, 3)
-        flat, valid, goal = flat.gather(1, index), valid.gather(1, keep), goal.gather(1, index)
+    flat, valid, goal = _take(_cell_subset(valid, max_points, generator), flat, valid, goal)
     posed = torch.einsum("bnj,sij->bsni", goal, part_symmetries().to(layers))  # every target in every pose
     err = (flat[:, None] - posed).abs().sum(-1)  # (B, S, N)
     per_pose = (err * valid[:, None]).sum(-1) / valid.sum(-1, keepdim=True).clamp_min(1)
@@ -397,6 +459,47 @@ def dense_loss(maps: dict[str, torch.Tensor], hit: torch.Tensor, targets: torch.
     cells = per_pose.min(1).values[rows].mean()
     chamfer = _masked_chamfer(flat[rows], valid[rows], points[rows]).mean()
     return {"loss": mask + cells + chamfer, "mask": mask, "cells": cells, "chamfer": chamfer}
+
+
+def view_loss(maps: dict[str, torch.Tensor], hit: torch.Tensor, targets: torch.Tensor, rotation: torch.Tensor,
+              points: torch.Tensor, known: torch.Tensor | None = None, max_points: int = 1024,
+              generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    """Loss of `ViewDecoder` maps against ray-cast targets.
+
+    hit, targets, points, known as `dense_loss`; rotation (B, 3, 3) each view's true part ->
+    camera rotation (its extrinsic's). -> {"loss", "mask", "cells", "pose", "chamfer"},
+    loss = mask + cells + pose + chamfer:
+    - mask: binary cross-entropy of the foreground;
+    - cells: the mean L1 distance (summed over xyz) of the hit cells' view layers to the
+      targets turned into the camera's axes: viewer-centred targets are the same for
+      every symmetric pose, so no pose search is needed per cell;
+    - pose: the squared Frobenius distance of the predicted rotation to the nearest of
+      the true one's symmetric poses (`proper_symmetries`), a third of it (0..4);
+    - chamfer: the part-frame layers (rotation^T view layers, up to max_points hit cells)
+      against the surface points, two-sided, unsquared: it picks, among the poses, the
+      ones the part really has.
+    """
+    known = torch.ones(hit.shape[0], dtype=torch.bool, device=hit.device) if known is None else known
+    zero = maps["logits"].sum() * 0.0
+    if not known.any():
+        return {"loss": zero, "mask": zero, "cells": zero, "pose": zero, "chamfer": zero}
+    logits, view, layers = (maps[k][known].float() for k in ("logits", "view_layers", "layers"))
+    pred_rot, true_rot = maps["rotation"][known].float(), rotation[known].float()
+    hit, targets, points = hit[known], targets[known].float(), points[known].float()
+    mask = F.binary_cross_entropy_with_logits(logits, hit.float())
+    posed = torch.einsum("bij,sjk->bsik", true_rot, proper_symmetries().to(true_rot))
+    pose = ((pred_rot[:, None] - posed) ** 2).sum((-1, -2)).min(1).values.mean() / 3.0
+    B, L = layers.shape[:2]
+    on = hit[:, None].expand(-1, L, -1, -1).reshape(B, -1)
+    if not on.any():
+        return {"loss": mask + pose, "mask": mask, "cells": zero, "pose": pose, "chamfer": zero}
+    goal = torch.einsum("bij,bnj->bni", true_rot, targets.reshape(B, -1, 3))
+    err = (view.reshape(B, -1, 3) - goal).abs().sum(-1)
+    rows = on.any(1)
+    cells = ((err * on).sum(1) / on.sum(1).clamp_min(1))[rows].mean()
+    flat, valid = _take(_cell_subset(on, max_points, generator), layers.reshape(B, -1, 3), on)
+    chamfer = _masked_chamfer(flat[rows], valid[rows], points[rows]).mean()
+    return {"loss": mask + cells + pose + chamfer, "mask": mask, "cells": cells, "pose": pose, "chamfer": chamfer}
 
 
 class ImageToPoints(nn.Module):
@@ -418,15 +521,17 @@ class ImageToPoints(nn.Module):
         self.backbone = backbone
         self.adapter = nn.Identity() if cfg.token_dim == cfg.width else nn.Linear(cfg.token_dim, cfg.width)
         self.adapter.apply(init_weights)
-        self.decoder = DenseDecoder(cfg) if cfg.decoder == "dense" else PointDecoder(cfg)
+        decoders = {"dense": DenseDecoder, "view": ViewDecoder, "global": PointDecoder}
+        self.decoder = decoders[cfg.decoder](cfg)
 
     @property
     def dense(self) -> bool:
-        return self.cfg.decoder == "dense"
+        """The decoder predicts per-cell maps (dense or view), trained on ray-cast layers."""
+        return self.cfg.decoder in MAP_DECODERS
 
     def forward(self, image: torch.Tensor, maps: bool = False):
-        """-> points (B, n_points, 3); with maps=True (dense decoder only) the per-cell
-        maps of `DenseDecoder` instead, for the training loss."""
+        """-> points (B, n_points, 3); with maps=True (map decoders only) the per-cell
+        maps of `DenseDecoder` / `ViewDecoder` instead, for the training loss."""
         tokens = self.backbone(image)
         if tokens.dim() != 3 or tokens.shape[-1] != self.cfg.token_dim:
             raise ValueError(f"backbone returned {tuple(tokens.shape)}, expected (B, T, {self.cfg.token_dim}) "
@@ -434,7 +539,7 @@ class ImageToPoints(nn.Module):
         tokens = self.adapter(tokens)
         if not self.dense:
             if maps:
-                raise ValueError("maps=True needs the dense decoder")
+                raise ValueError("maps=True needs a map decoder (dense or view)")
             return self.decoder(tokens)
         out = self.decoder(tokens, image)
         return out if maps else maps_to_points(out, self.cfg.n_points)
@@ -613,7 +718,7 @@ def predict_images(model: ImageToPoints, images: list[np.ndarray]) -> tuple[np.n
 
 def fuse_clouds(cfg: ImageToPointsConfig, clouds: list[np.ndarray]) -> np.ndarray:
     """The clouds predicted from several views of one part, each (N, 3) -> one (N, 3)
-    float32. The dense model's clouds are surface samples: their union, farthest-point
+    float32. A map model's (dense, view) clouds are surface samples: their union, farthest-point
     resampled to N. The global model's point i of every view comes from the same query:
     averaged point by point. One cloud comes back unchanged."""
     clouds = [np.asarray(c, np.float32) for c in clouds]
@@ -623,7 +728,7 @@ def fuse_clouds(cfg: ImageToPointsConfig, clouds: list[np.ndarray]) -> np.ndarra
         raise ValueError(f"fuse_clouds: clouds of different shapes {sorted({c.shape for c in clouds})}")
     if len(clouds) == 1:
         return clouds[0]
-    if cfg.decoder != "dense":
+    if cfg.decoder not in MAP_DECODERS:
         return np.mean(clouds, axis=0).astype(np.float32)
     union = torch.from_numpy(np.concatenate(clouds))[None]
     idx = farthest_point_sample(union, torch.ones(union.shape[:2], dtype=torch.bool), len(clouds[0]))
@@ -648,8 +753,9 @@ def load_base_for_finetune(path: str | Path, lora: LoRAConfig, backbone: nn.Modu
     return add_lora(model, lora).train()
 
 
-__all__ = ["ImageToPointsConfig", "LoRAConfig", "ImageEncoder", "PointDecoder", "DenseDecoder", "ImageToPoints",
-           "point_loss", "dense_loss", "part_symmetries", "maps_to_points", "DECODERS", "N_LAYERS",
+__all__ = ["ImageToPointsConfig", "LoRAConfig", "ImageEncoder", "PointDecoder", "DenseDecoder", "ViewDecoder",
+           "ImageToPoints", "point_loss", "dense_loss", "view_loss", "part_symmetries", "proper_symmetries",
+           "rotation_from_6d", "maps_to_points", "DECODERS", "MAP_DECODERS", "N_LAYERS",
            "add_lora", "has_lora", "merge_lora", "lora_state_dict", "trainable_parameter_names",
            "save_checkpoint", "load_checkpoint", "load_base_for_finetune", "image_features", "prepare_image",
            "image_batch", "predict_framed", "predict_images", "fuse_clouds"]

@@ -9,9 +9,9 @@ Two modes (section 3.2 of the paper):
   <run>/image2points/model.pt. A user with their own pretrained backbone saves it with
   `image2points.save_checkpoint` and points `base_checkpoint` at it.
 
-The dense decoder (the default, `ImageToPointsConfig.decoder`) trains per cell on the
-ray-cast layers of the prepared data (`data.augment.training_view`: repainted like a
-photo, framed as every input is); the global one by Chamfer to the surface points.
+The map decoders (dense, the default, and view: `ImageToPointsConfig.decoder`) train per
+cell on the ray-cast layers of the prepared data (`data.augment.training_view`: repainted
+like a photo, framed as every input is); the global one by Chamfer to the surface points.
 
 Both measure the held-out Chamfer distance (val split, view 0, framed without
 augmentation) of the model they start from and of the one they end with, into
@@ -34,12 +34,14 @@ from img2cadseq.models.image2points import (
     ImageToPoints,
     ImageToPointsConfig,
     LoRAConfig,
+    MAP_DECODERS,
     dense_loss,
     load_base_for_finetune,
     load_checkpoint,
     point_loss,
     save_checkpoint,
     trainable_parameter_names,
+    view_loss,
 )
 from img2cadseq.models.point_ops import batched_chamfer_distance
 from img2cadseq.runs.layout import RunLayout, portable_paths
@@ -62,12 +64,13 @@ def build_model(config: dict) -> ImageToPoints:
 
 
 def _dataset(model_cfg: ImageToPointsConfig, data, split: str, view="random", augment: AugmentConfig | None = None):
-    if model_cfg.decoder == "dense":
+    if model_cfg.decoder in MAP_DECODERS:
         return DenseViewDataset(data, split, model_cfg.image_size, model_cfg.dense_size, view=view, augment=augment)
     return ImagePointDataset(data, split, view=view)
 
 
-_BATCH_KEYS = {"dense": ("image", "hit", "targets", "known", "points"), "global": ("image", "points")}
+_BATCH_KEYS = {"dense": ("image", "hit", "targets", "known", "points"),
+               "view": ("image", "hit", "targets", "rotation", "known", "points"), "global": ("image", "points")}
 
 
 def _collate(decoder: str):
@@ -95,6 +98,10 @@ def train_loop_per_worker(config: dict) -> None:
             maps = net(image, maps=True)
             return dense_loss(maps, batch["hit"].to(device), batch["targets"].to(device), gt,
                               batch["known"].to(device)), len(image)
+        if decoder == "view":
+            maps = net(image, maps=True)
+            return view_loss(maps, batch["hit"].to(device), batch["targets"].to(device), batch["rotation"].to(device),
+                             gt, batch["known"].to(device)), len(image)
         return {"loss": point_loss(net(image).float(), gt)}, len(image)
 
     fit_module(config, model, loader, loss_fn, rank=rank, world=world, device=device, log=log)
