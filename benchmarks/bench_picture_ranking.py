@@ -49,7 +49,7 @@ from img2cadseq.config import ConfigError
 from img2cadseq.data.augment import composite
 from img2cadseq.eval import metrics as M
 from img2cadseq.eval.dataset import EvalData
-from img2cadseq.eval.intervals import bootstrap_mean_ci, paired_difference, verdict
+from img2cadseq.eval.intervals import bootstrap_mean_ci, paired_row
 from img2cadseq.models.image2points import prepare_image
 from img2cadseq.pipeline.picture import measure_picture, picture_view
 from img2cadseq.pipeline.reconstructor import Reconstructor
@@ -148,13 +148,6 @@ def mean_row(by_id: dict) -> dict:
     vals = list(by_id.values())
     return {"cd": round(float(np.mean(vals)), 3), "median": round(float(np.median(vals)), 3),
             "interval": _rounded(bootstrap_mean_ci(vals))}
-
-
-def paired_row(by_id: dict, base: dict) -> dict:
-    """The paired difference by_id - base over the parts both scored, with its verdict (lower is better)."""
-    diff = paired_difference(by_id, base)
-    return {"n": diff["n"], "mean": round(diff["mean"], 3), "interval": _rounded(diff["ci"]),
-            "verdict": verdict(diff, "lower")}
 
 
 def summarise(parts: list[dict], w_iou: float, w_outline: float, cloud_camera: bool) -> dict:

@@ -56,3 +56,15 @@ def test_orderings_and_their_report_section():
     assert "| image | cd (lower is better) | retrieval | 60 | -5.00 |" in text
     assert "full model better" in text and "not resolved" in text
     assert "IR 5.0%" in text and "goal at most 10%, met" in text and "COV 40.0%" in text and "not met" in text
+
+
+def test_paired_row_reports_the_difference_and_its_verdict():
+    from img2cadseq.eval.intervals import paired_row
+    a = {f"m{i}": 1.0 + 0.01 * (i % 3) for i in range(30)}
+    b = {**{k: v + 0.5 for k, v in a.items()}, "only_b": 9.0}
+    row = paired_row(a, b)
+    assert row["n"] == 30 and row["mean"] == -0.5 and row["verdict"] == "holds"
+    assert row["interval"][0] <= -0.5 <= row["interval"][1]
+    assert paired_row(b, a)["verdict"] == "reversed"
+    assert paired_row(a, b, better="higher")["verdict"] == "reversed"
+    assert paired_row({}, b) == {"n": 0, "mean": None, "interval": None, "verdict": "unresolved"}

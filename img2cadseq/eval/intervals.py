@@ -70,6 +70,15 @@ def verdict(diff: dict, better: str) -> str:
     return "holds" if good else "reversed" if bad else "unresolved"
 
 
+def paired_row(a: dict, b: dict, better: str = "lower", digits: int = 3) -> dict:
+    """a, b: {model id: value} -> the paired difference a - b as a report row:
+    {"n", "mean", "interval" ([lo, hi] or None), "verdict"}, rounded to digits."""
+    diff = paired_difference(a, b)
+    return {"n": diff["n"], "mean": None if diff["mean"] is None else round(diff["mean"], digits),
+            "interval": None if diff["ci"] is None else [round(v, digits) for v in diff["ci"]],
+            "verdict": verdict(diff, better)}
+
+
 def _per_model(records: list[dict], method: str, key: str) -> dict:
     return {r["id"]: r["metrics"][key] for r in records
             if r["method"] == method and key in r.get("metrics", {})}
@@ -109,5 +118,5 @@ def _mean_ratio(a: dict, b: dict) -> float | None:
     return float(np.mean([a[i] for i in ids])) / den if den > 0 else None
 
 
-__all__ = ["bootstrap_mean_ci", "paired_difference", "wilson_interval", "verdict", "pair_intervals", "orderings",
+__all__ = ["bootstrap_mean_ci", "paired_difference", "wilson_interval", "verdict", "paired_row", "pair_intervals", "orderings",
            "ORDERED_METRICS", "RESAMPLES", "LEVEL"]
