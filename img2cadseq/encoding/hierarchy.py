@@ -47,6 +47,7 @@ import torch
 from img2cadseq.cad import geometry2d as g2
 from img2cadseq.cad.errors import DegenerateCurveError, InvalidProgramError
 from img2cadseq.cad.frames import block_in_frame, canonical_frame
+from img2cadseq.cad.loop_repair import separate_crossing_loops
 from img2cadseq.cad.program import (
     Arc,
     CADProgram,
@@ -79,6 +80,7 @@ class HierarchyConfig:
     min_arc_sweep: float = 0.0    # decoded arcs sweeping less than this (radians) become lines
     angle_snap_deg: float = 0.0   # lossy decoding: directions and sweeps this close to the grid snap to it
     angle_grid_deg: float = 15.0
+    separate_crossing: bool = False  # lossy decoding: loops of a block that cross are separated (`cad.loop_repair`)
 
 
 @dataclass
@@ -344,14 +346,19 @@ def _checked_loop(loop_decoder: LoopDecoder, sp_row, cc_rows, cfg: HierarchyConf
 def decode_blocks(feats: ProgramFeatures, loop_decoder: LoopDecoder, cfg: HierarchyConfig,
                   name: str = "") -> CADProgram:
     """Features -> program: each block's loops rebuilt by loop_decoder(SP row, CC rows, cfg).
-    Features or curves that are not finite numbers (MAX_DECODED) raise InvalidProgramError."""
+    Features or curves that are not finite numbers (MAX_DECODED) raise InvalidProgramError.
+    With cfg.separate_crossing, a block's crossing loops are separated first and the
+    program's meta counts them ("separated_loops")."""
     check_features(feats)
-    extrudes = []
+    extrudes, separated = [], 0
     for b, row in enumerate(np.asarray(feats.eb, float)):
         loops = [_checked_loop(loop_decoder, feats.sp[i], feats.loop_rows(i), cfg, f"Extrude {b + 1}, loop {k}")
                  for k, i in enumerate(np.flatnonzero(feats.sp_block == b), 1)]
+        if cfg.separate_crossing:
+            loops, moves = separate_crossing_loops([lp for lp in loops if lp.curves])
+            separated += len(moves)
         extrudes.append(decode_block(row, loops, b))
-    return CADProgram(tuple(extrudes), name)
+    return CADProgram(tuple(extrudes), name, meta={"separated_loops": separated} if separated else {})
 
 
 def decode_program(feats: ProgramFeatures, cfg: HierarchyConfig = HierarchyConfig(),

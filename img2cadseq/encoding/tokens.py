@@ -40,8 +40,10 @@ LEVEL_ORDER = ("eb", "sp", "cc")
 # start, an arc row whose chord is under 0.2 radius is a circle, and arcs sweeping under
 # ~0.6 degrees are lines. The closing tolerance was chosen on one set of samples of a
 # cpu-profile run and checked on another (docs/training.md, Tokens); the solids are still
-# held to BRepCheck.
-LENIENT = HierarchyConfig(snap_tolerance=1.0, circle_chord_ratio=0.2, min_arc_sweep=0.01, angle_snap_deg=2.0)
+# held to BRepCheck. Loops that cross (a decode moved loops that nearly touch) are separated
+# (`cad.loop_repair`).
+LENIENT = HierarchyConfig(snap_tolerance=1.0, circle_chord_ratio=0.2, min_arc_sweep=0.01, angle_snap_deg=2.0,
+                          separate_crossing=True)
 
 
 class TokenError(ValueError):

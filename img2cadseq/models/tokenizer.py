@@ -16,8 +16,9 @@ import torch
 from img2cadseq.cad.errors import CADError
 from img2cadseq.cad.program import CADProgram
 from img2cadseq.config import ConfigError
-from img2cadseq.encoding.hierarchy import ProgramFeatures
+from img2cadseq.encoding.hierarchy import HierarchyConfig, ProgramFeatures
 from img2cadseq.encoding.tokens import (
+    LENIENT,
     LEVEL_ORDER,
     ProgramCodes,
     TokenError,
@@ -205,10 +206,12 @@ class HierarchicalTokenizer:
                                        np.concatenate([np.full(len(r), j) for j, r in enumerate(rows)]).astype(np.int64)))
         return out
 
-    def decode(self, sequences, name_prefix: str = "sample", strict: bool = False) -> list[CADProgram | Exception]:
+    def decode(self, sequences, name_prefix: str = "sample", strict: bool = False,
+               cfg: HierarchyConfig = LENIENT) -> list[CADProgram | Exception]:
         """Token sequences -> programs; an entry is the exception when a sequence cannot
         be read (TokenError) or its features do not form a program. Not strict: tokens
-        that belong to nothing are left out (see `parse`)."""
+        that belong to nothing are left out (see `parse`). cfg: the lossy decoding's
+        leniency (`encoding.tokens.LENIENT`: gaps closed, crossing loops separated)."""
         parsed: list[ProgramCodes | Exception] = []
         for seq in sequences:
             try:
@@ -225,7 +228,7 @@ class HierarchicalTokenizer:
                 out.append(p)
                 continue
             try:
-                out.append(features_to_program(next(feats), f"{name_prefix}_{i:05d}", encoding=self.encoding))
+                out.append(features_to_program(next(feats), f"{name_prefix}_{i:05d}", cfg, encoding=self.encoding))
             except (CADError, ValueError, ZeroDivisionError) as e:
                 out.append(e)
         return out
