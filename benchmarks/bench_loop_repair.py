@@ -89,11 +89,7 @@ def main(argv=None) -> int:
         every = np.array(list(cds[name].values()))
         out[name]["cd_compiled"] = {"n": len(every), "mean": round(float(every.mean()), 3) if len(every) else None}
     out["separated_minus_as_decoded"] = paired_row(cds["separated"], cds["as_decoded"])
-    text = json.dumps(out, indent=1)
-    if args.out:
-        Path(args.out).write_text(text)
-    print(text)
-    return 0
+    return _report(out, args.out)
 
 
 def generated(run, args, argv) -> int:
@@ -124,9 +120,13 @@ def generated(run, args, argv) -> int:
         out[name] = {"valid": round(valid / args.generated, 4), "interval": [round(lo, 4), round(hi, 4)],
                      "failures": dict(fails.most_common()), "loops_separated": separated}
         print(f"{name}: {valid}/{args.generated} valid, failures {dict(fails)}", flush=True)
+    return _report(out, args.out)
+
+
+def _report(out: dict, path: str | None) -> int:
     text = json.dumps(out, indent=1)
-    if args.out:
-        Path(args.out).write_text(text)
+    if path:
+        Path(path).write_text(text)
     print(text)
     return 0
 
