@@ -101,3 +101,11 @@ def test_the_lenient_decode_separates_and_says_so():
     radii = [c.radius for p in repaired.extrudes[0].profiles for lp in p.loops for c in lp.curves
              if hasattr(c, "radius") and not isinstance(c, Line)]
     assert np.allclose(sorted(radii)[-1:], [0.004], rtol=1e-6)
+
+
+def test_an_arc_turning_past_a_full_circle_is_no_polygon():
+    from img2cadseq.cad.program import Arc
+    wild = Loop((Arc((0.0, 0.0), (1.0, 0.0), 1e9), Line((1.0, 0.0), (0.0, 0.0))))  # what random features can decode to
+    assert loop_polygon(wild).is_empty
+    outer = shapes.rect_loop(-5, -5, 5, 5)
+    assert separate_crossing_loops([outer, wild]) == ([outer, wild], [])

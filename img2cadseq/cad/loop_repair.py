@@ -30,7 +30,7 @@ from shapely.errors import GEOSException
 from shapely.geometry import Polygon
 
 from img2cadseq.cad import geometry2d as g2
-from img2cadseq.cad.program import Arc, Circle, Line, Loop
+from img2cadseq.cad.program import TWO_PI, Line, Loop
 
 ARC_STEP = math.radians(5.0)  # polygon sampling of arcs and circles
 # the scalings tried, mildest first: a few percent clears a decode's crossing; beyond a
@@ -55,13 +55,15 @@ class Separation:
 
 def loop_polygon(loop: Loop) -> Polygon:
     """The loop as a polygon: each line's start, each arc or circle sampled every ARC_STEP;
-    an empty polygon for a loop of fewer than 3 distinct points or a non-finite one (a
-    degenerate loop, which the compiler names)."""
+    an empty polygon for a loop of fewer than 3 distinct points, a non-finite one or an arc
+    turning more than a full circle (a degenerate loop, which the compiler names)."""
     pts = []
     for c in loop.curves:
         if isinstance(c, Line):
             pts.append(c.start)
             continue
+        if not abs(c.sweep) <= TWO_PI + 1e-9:  # no curve of a valid loop turns more than once (NaN too)
+            return Polygon()
         n = max(2, int(math.ceil(abs(c.sweep) / ARC_STEP)))
         pts.extend(c.point_at(k / n) for k in range(n))
     if len(set(pts)) < 3 or not all(math.isfinite(v) for p in pts for v in p):
