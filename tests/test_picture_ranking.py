@@ -138,3 +138,11 @@ def test_a_view_that_cannot_be_measured_leaves_the_part_valid_and_written(tmp_pa
     report = write_result(rec, tmp_path / "part")
     assert (tmp_path / "part.step").is_file() and "picture" not in report
     assert "measuring the part against the picture" in report["picture_error"]
+
+
+def test_the_outline_is_clipped_to_the_picture():
+    from img2cadseq.pipeline.picture import _in_picture
+    # the framed view (128 px) is a 256-px square centred at (100, 100) of a 200 x 150 picture
+    got = _in_picture([[64, 64, 100, 64], [64, 10, 64, 120], [120, 60, 128, 60], [0, 0, 128, 0]],
+                      (100.0, 100.0, 256.0), (200, 150))
+    assert got == [[100.0, 100.0, 172.0, 100.0], [100.0, 0.0, 100.0, 150.0]]

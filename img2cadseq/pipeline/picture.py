@@ -105,11 +105,12 @@ def measure_picture(shape, views: list[PictureView]) -> dict | None:
         target = Target.from_mask(view.mask)
         found = match(tess.vertices, tess.triangles, target)
         row = {**found.summary(), "picture_size": list(view.size),
-               "segments": _in_picture(outline_segments(found.silhouette), view.box)}
+               "segments": _in_picture(outline_segments(found.silhouette), view.box, view.size)}
         if view.cloud_camera is not None:
             at_cloud = match(tess.vertices, tess.triangles, target, seed=view.cloud_camera)
             row["at_cloud_camera"] = {**at_cloud.summary(),
-                                      "segments": _in_picture(outline_segments(at_cloud.silhouette), view.box)}
+                                      "segments": _in_picture(outline_segments(at_cloud.silhouette), view.box,
+                                                              view.size)}
         out.append(row)
     scored = [v for v in out if v is not None]
     seeded = [v["at_cloud_camera"] for v in scored if "at_cloud_camera" in v]
@@ -121,12 +122,29 @@ def measure_picture(shape, views: list[PictureView]) -> dict | None:
     return result
 
 
-def _in_picture(segments: list[list[float]], box: tuple[float, float, float]) -> list[list[float]]:
-    """Segments in SIZE pixels of the framed view -> in the given picture's pixels, 2 decimals."""
+def _in_picture(segments: list[list[float]], box: tuple[float, float, float],
+                size: tuple[int, int]) -> list[list[float]]:
+    """Segments in SIZE pixels of the framed view -> in the given picture's pixels (size:
+    width, height), 2 decimals, clipped to the picture: the framed view can reach past the
+    picture's edge where the part is near it, and what lies outside is not drawn."""
     cx, cy, side = box
     k = side / SIZE
-    return [[round(cx + (x0 - SIZE / 2) * k, 2), round(cy + (y0 - SIZE / 2) * k, 2),
-             round(cx + (x1 - SIZE / 2) * k, 2), round(cy + (y1 - SIZE / 2) * k, 2)] for x0, y0, x1, y1 in segments]
+    width, height = size
+    out = []
+    for x0, y0, x1, y1 in segments:
+        x0, x1 = cx + (x0 - SIZE / 2) * k, cx + (x1 - SIZE / 2) * k
+        y0, y1 = cy + (y0 - SIZE / 2) * k, cy + (y1 - SIZE / 2) * k
+        if y0 == y1:  # a row's edge: kept where it runs inside the picture
+            if not 0 <= y0 <= height:
+                continue
+            x0, x1 = max(x0, 0.0), min(x1, float(width))
+        else:
+            if not 0 <= x0 <= width:
+                continue
+            y0, y1 = max(y0, 0.0), min(y1, float(height))
+        if x1 - x0 > 0 or y1 - y0 > 0:
+            out.append([round(x0, 2), round(y0, 2), round(x1, 2), round(y1, 2)])
+    return out
 
 
 def combined_score(chamfer: float | None, picture: dict | None, weights: PictureWeights) -> float | None:
