@@ -18,7 +18,7 @@ import torch
 from img2cadseq.config import DataResources, PrepareConfig, RecordConfig
 from img2cadseq.data.datasets import ImagePointDataset, image_tensor
 from img2cadseq.data.prepare import prepare
-from img2cadseq.models.alignment import embed_cloud
+from img2cadseq.models.alignment import embed_points
 from img2cadseq.models.image2points import ImageToPoints, ImageToPointsConfig, save_checkpoint
 from img2cadseq.runs.layout import RunLayout
 from img2cadseq.models.alignment import load_alignment
@@ -76,22 +76,23 @@ def _bank(path) -> dict:
 
 
 @torch.inference_mode()
-def _reference(run, data, ids: list[str], seed: int = 0) -> np.ndarray:
-    """Row by row in this process, one image at a time: z (n, DRAWS + VIEWS, D)."""
+def _reference(run, data, ids: list[str], seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Row by row in this process, one image at a time: z (n, DRAWS + VIEWS, D) and the
+    resampled clouds (n, DRAWS + VIEWS, P, 3)."""
     model, _ = load_alignment(RunLayout(run).align_model)
     i2p = load_image2points(run)
     images = ImagePointDataset(data)
     rows = {m: i for i, m in enumerate(images.ids)}
-    out = []
+    zs, clouds = [], []
     for m in ids:
         r = images.row(rows[m])
-        cloud = torch.from_numpy(np.array(r["points"], np.float32))[None]
-        z = [embed_cloud(model, cloud, torch.Generator().manual_seed(row_seed(seed, m, k)))[0] for k in range(DRAWS)]
-        for v in range(VIEWS):
-            predicted = i2p(image_tensor(r["images"][v])[None])
-            z.append(embed_cloud(model, predicted, torch.Generator().manual_seed(row_seed(seed, m, DRAWS + v)))[0])
-        out.append(torch.stack(z).numpy())
-    return np.stack(out)
+        inputs = [torch.from_numpy(np.array(r["points"], np.float32))[None]] * DRAWS
+        inputs += [i2p(image_tensor(r["images"][v])[None]) for v in range(VIEWS)]
+        outs = [embed_points(model, cloud, torch.Generator().manual_seed(row_seed(seed, m, k)))[0]
+                for k, cloud in enumerate(inputs)]
+        zs.append(torch.stack([o["z"][0] for o in outs]).numpy())
+        clouds.append(torch.stack([o["refined"][0] for o in outs]).numpy())
+    return np.stack(zs), np.stack(clouds)
 
 
 def test_bank_matches_the_row_by_row_reference_and_keeps_the_format(bank_run, bank_data):
@@ -100,12 +101,16 @@ def test_bank_matches_the_row_by_row_reference_and_keeps_the_format(bank_run, ba
                                 resources=BankResources(workers=2, cpus_per_worker=0.5, batch=3))
     assert path == RunLayout(run).condition_bank
     bank = _bank(path)
-    assert set(bank) == {"ids", "splits", "z", "sources"}
+    assert set(bank) == {"ids", "splits", "z", "points", "sources"}
     assert bank["ids"].tolist() == ids and bank["splits"].tolist() == splits  # manifest order, the skipped one out
     assert bank["sources"].tolist() == ["points"] * DRAWS + [f"view{v}" for v in range(VIEWS)]
     dim = align_profile("tiny").point.out_dim
     assert bank["z"].dtype == np.float32 and bank["z"].shape == (len(ids), DRAWS + VIEWS, dim)
-    np.testing.assert_allclose(bank["z"], _reference(run, bank_data, ids), rtol=1e-5, atol=1e-6)
+    z, clouds = _reference(run, bank_data, ids)
+    np.testing.assert_allclose(bank["z"], z, rtol=1e-5, atol=1e-6)
+    n_out = align_profile("tiny").point.n_out
+    assert bank["points"].dtype == np.float16 and bank["points"].shape == (len(ids), DRAWS + VIEWS, n_out, 3)
+    np.testing.assert_allclose(bank["points"], clouds, atol=1e-3)  # float16 of coordinates within 0.75
     # the slots are different draws, not copies
     assert not np.allclose(bank["z"][:, 0], bank["z"][:, 1]) and not np.allclose(bank["z"][:, 0], bank["z"][:, 2])
     assert [p.name for p in RunLayout(run).align.iterdir() if p.name.startswith(".")] == []  # no temporary left
@@ -130,12 +135,14 @@ def test_a_missing_view_keeps_the_first_draw_and_leaves_the_other_slots_alone(ba
     model, _ = load_alignment(RunLayout(run).align_model)
     i2p = load_image2points(run)
     record = dict(ImagePointDataset(bank_data).row(0))
-    full = embed_model(model, i2p, record, DRAWS, VIEWS, seed=0)
+    full, full_points = embed_model(model, i2p, record, DRAWS, VIEWS, seed=0)
     record["view_mask"] = np.array([True, False, True, True])
-    masked = embed_model(model, i2p, record, DRAWS, VIEWS, seed=0)
+    masked, masked_points = embed_model(model, i2p, record, DRAWS, VIEWS, seed=0)
     assert np.array_equal(masked[DRAWS + 1], masked[0])
+    assert np.array_equal(masked_points[DRAWS + 1], masked_points[0])
     keep = [k for k in range(DRAWS + VIEWS) if k != DRAWS + 1]
     assert np.array_equal(masked[keep], full[keep])
+    assert np.array_equal(masked_points[keep], full_points[keep])
 
 
 def test_an_unreadable_shard_fails_naming_its_models_and_keeps_the_previous_bank(bank_run, bank_data, tmp_path):

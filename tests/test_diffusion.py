@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 
 from img2cadseq.models.diffusion import (AbsorbingSchedule, DiffusionConfig, VQDiffusion, guided_log_probs,
-                                         truncate_log_probs)
+                                         pack_condition, truncate_log_probs)
 
 TINY = dict(width=32, depth=2, heads=2, cond_dim=4, dropout=0.0)
 SEQ_A = [0, 1, 2, 3, 4, 5, 6, 7]
@@ -287,6 +287,49 @@ def test_step_unmasks_everything_at_s0_and_keeps_unmasked():
     assert abs(frac - 0.1) < 5 * math.sqrt(0.09 / 4000)
 
 
+def _gumbel_draw(log_post: torch.Tensor, g: torch.Generator) -> torch.Tensor:
+    """The sampler before the two-step draw: Gumbel-max over all K + 1 posterior classes."""
+    u = torch.rand(log_post.shape, generator=g)
+    return (log_post - torch.log(-torch.log(u.clamp(min=1e-20)))).argmax(-1)
+
+
+@pytest.mark.parametrize("t, s", [(10, 7), (4, 1), (3, 0)])
+def test_two_step_draw_has_the_posterior_distribution_chi_square(t, s):
+    """Each masked position's x_s, drawn 40,000 times, against the exact posterior (a
+    goodness-of-fit test) and against the Gumbel draw it replaced (a two-sample test), with
+    a truncated class that must never come out."""
+    from scipy.stats import chi2_contingency, chisquare
+    K, n = 5, 40_000
+    sched = AbsorbingSchedule(10, mask_id=K)
+    log_p = truncate_log_probs(torch.log(torch.tensor([0.45, 0.3, 0.15, 0.08, 0.02])), 0.97)[None].expand(n, K)
+    x_t = torch.full((n,), K)
+    exact = sched.posterior_log_probs(log_p[None], x_t[None], torch.tensor([t]), torch.tensor([s]))[0, 0].exp()
+    new = sched.draw_masked(log_p, t, s, torch.Generator().manual_seed(1))
+    old = _gumbel_draw(sched.posterior_log_probs(log_p[None], x_t[None], torch.tensor([t]), torch.tensor([s]))[0],
+                       torch.Generator().manual_seed(2))
+    counts_new = torch.bincount(new, minlength=K + 1).double()
+    counts_old = torch.bincount(old, minlength=K + 1).double()
+    assert counts_new[4] == 0  # truncated away (r = 0.97 keeps the first four classes)
+    live = (exact > 1e-12).nonzero()[:, 0]
+    assert set(new.unique().tolist()) <= set(live.tolist())
+    expected = exact[live].double() / exact[live].double().sum() * float(counts_new[live].sum())
+    assert chisquare(counts_new[live].numpy(), expected.numpy()).pvalue > 1e-3
+    table = torch.stack([counts_new[live], counts_old[live]]).numpy()
+    assert chi2_contingency(table).pvalue > 1e-3
+    if s == 0:
+        assert counts_new[K] == 0  # nothing stays masked at the last step
+
+
+def test_two_step_draw_keeps_each_request_stream_apart():
+    sched = AbsorbingSchedule(10, mask_id=6)
+    log_p = F.log_softmax(torch.randn(5, 6, generator=torch.Generator().manual_seed(0)), -1)
+    alone = [sched.draw_masked(log_p[:2], 5, 2, torch.Generator().manual_seed(3)),
+             sched.draw_masked(log_p[2:], 5, 2, torch.Generator().manual_seed(4))]
+    together = sched.draw_masked(log_p, 5, 2, [(torch.Generator().manual_seed(3), 2),
+                                               (torch.Generator().manual_seed(4), 3)])
+    assert torch.equal(together, torch.cat(alone))
+
+
 def test_sampling_with_fewer_steps_gives_valid_tokens_deterministically():
     cfg = DiffusionConfig(vocab_size=7, seq_len=9, num_timesteps=100, **TINY)
     torch.manual_seed(0)
@@ -385,6 +428,47 @@ def test_the_default_condition_layout_is_that_of_older_exports():
     net = VQDiffusion(DiffusionConfig(vocab_size=9, seq_len=6, num_timesteps=10, **TINY)).denoiser
     keys = {k: tuple(v.shape) for k, v in net.state_dict().items() if "cond" in k}
     assert keys == {"cond_proj.weight": (32, 4), "cond_proj.bias": (32,), "null_cond": (1, 1, 32)}
+
+
+def _two_clouds(P=6):
+    """Two point sets told apart only by their shape: a line along x, and one along z."""
+    s = torch.linspace(-0.5, 0.5, P)
+    line_x = torch.stack([s, torch.zeros(P), torch.zeros(P)], -1)
+    return torch.stack([line_x, line_x[:, [2, 1, 0]]])
+
+
+@pytest.mark.parametrize("layout", ["points", "points+z"])
+def test_point_tokens_alone_steer_the_samples(layout):
+    """e.g. points+z with the SAME z_P for both sequences: only the point tokens say which."""
+    cfg = DiffusionConfig(vocab_size=8, seq_len=8, num_timesteps=20, cond_drop_prob=0.2, cond_layout=layout,
+                          cond_points=6, **TINY)
+    torch.manual_seed(0)
+    model = VQDiffusion(cfg)
+    seqs = torch.tensor([SEQ_A, SEQ_B])
+    conds = pack_condition(cfg, torch.ones(2, 4), _two_clouds())
+    assert conds.shape == (2, cfg.cond_width) == (2, (4 if layout == "points+z" else 0) + 18)
+    train(model, seqs, conds, steps=300)
+    g = torch.Generator().manual_seed(2)
+    for i in range(2):
+        samples = model.sample(16, cond=conds[i:i + 1], generator=g)
+        assert (samples == seqs[i]).all(-1).float().mean().item() >= 0.7, (layout, i)
+    # the tokens are a set: the same points in another order condition alike
+    shuffled = pack_condition(cfg, torch.ones(2, 4), _two_clouds()[:, torch.randperm(6)])
+    net, x_t, t = model.denoiser, torch.full((2, 8), 8), torch.tensor([20, 20])
+    assert torch.allclose(net(x_t, t, conds), net(x_t, t, shuffled), atol=1e-5)
+
+
+def test_condition_layouts_pack_check_and_keep_their_parameters():
+    with pytest.raises(ValueError, match="cond_layout"):
+        DiffusionConfig(vocab_size=9, seq_len=6, cond_layout="image")
+    cfg = DiffusionConfig(vocab_size=9, seq_len=6, cond_layout="points", cond_points=6, **TINY)
+    with pytest.raises(ValueError, match=r"takes \(6, 3\) points"):
+        pack_condition(cfg, torch.zeros(1, 4), torch.zeros(1, 5, 3))
+    net = VQDiffusion(cfg).denoiser
+    assert net.cond_proj is None and net.point_tokens is not None  # no unreached z_P projection (DDP)
+    with pytest.raises(ValueError, match="22 features, layout .points. takes 18"):
+        net.condition(torch.zeros(2, 4 + 18), None, 2)
+    assert net.condition(pack_condition(cfg, torch.zeros(2, 4), _two_clouds()), None, 2).shape == (2, 6, 32)
 
 
 @pytest.mark.parametrize("guidance_scale", [1.0, 3.0])

@@ -6,12 +6,13 @@ import torch
 from PIL import Image
 
 from img2cadseq.models.image2points import ImageToPointsConfig, fuse_clouds
-from img2cadseq.config import InputError
+from img2cadseq.config import ConfigError, InputError
 from img2cadseq.pipeline.candidates import SnapSettings
 from img2cadseq.pipeline.inputs import load_image, load_points, normalize_points
 from img2cadseq.geometry.framing import resize_square
 from img2cadseq.models.alignment import bootstrap_indices
-from img2cadseq.train.diffusion_stage import condition_lookup
+from img2cadseq.models.diffusion import DiffusionConfig
+from img2cadseq.runs.stages import condition_rows
 from img2cadseq.train.image2points_stage import subsample
 
 
@@ -107,14 +108,25 @@ def test_bootstrap_indices_and_subsample_draw_distinct_points():
     assert subsample(pts, 64) is pts
 
 
-def test_condition_lookup_orders_rows_by_id_and_flags_missing_ones(tmp_path):
+def test_condition_rows_order_rows_by_id_flag_missing_ones_and_pack_the_layout(tmp_path):
     z = np.arange(3 * 2 * 4, dtype=np.float32).reshape(3, 2, 4)
-    np.savez(tmp_path / "bank.npz", ids=np.array(["a", "b", "c"]), z=z)
-    out, has, _ = condition_lookup(tmp_path / "bank.npz", ["c", "x", "a"])
-    assert has.tolist() == [True, False, True]
-    np.testing.assert_array_equal(out[0].numpy(), z[2])
-    np.testing.assert_array_equal(out[2].numpy(), z[0])
-    assert not out[1].any()
+    points = np.arange(3 * 2 * 5 * 3, dtype=np.float16).reshape(3, 2, 5, 3) / 100
+    np.savez(tmp_path / "bank.npz", ids=np.array(["a", "b", "c"]), z=z, points=points)
+    np.savez(tmp_path / "old.npz", ids=np.array(["a", "b", "c"]), z=z)
+    only_z = DiffusionConfig(vocab_size=8, seq_len=4, cond_dim=4)
+    both = DiffusionConfig(vocab_size=8, seq_len=4, cond_dim=4, cond_layout="points+z", cond_points=5)
+    for bank in ("bank.npz", "old.npz"):  # a bank from before the point tokens still serves z_P
+        out, has, _ = condition_rows(tmp_path / bank, ["c", "x", "a"], only_z)
+        assert has.tolist() == [True, False, True]
+        np.testing.assert_array_equal(out[0].numpy(), z[2])
+        np.testing.assert_array_equal(out[2].numpy(), z[0])
+        assert not out[1].any()
+    out, has, _ = condition_rows(tmp_path / "bank.npz", ["c", "x", "a"], both)
+    assert out.shape == (3, 2, 4 + 15)
+    np.testing.assert_array_equal(out[0, :, :4].numpy(), z[2])
+    np.testing.assert_array_equal(out[0, :, 4:].numpy(), points[2].reshape(2, 15).astype(np.float32))
+    with pytest.raises(ConfigError, match="rebuild it"):
+        condition_rows(tmp_path / "old.npz", ["a"], both)
 
 
 def _reconstruction(kind="image", scale=1.0, translate=(0.0, 0.0, 0.0)):

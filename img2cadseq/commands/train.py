@@ -13,6 +13,7 @@ import torch
 
 from img2cadseq.config import ConfigError, read_config_file
 from img2cadseq.encoding.flat import ENCODINGS
+from img2cadseq.models.diffusion import COND_LAYOUTS
 from img2cadseq.pipeline.unconditional import MAX_DRAWS_PER_PART, generate
 from img2cadseq.runs.layout import resolve_run
 from img2cadseq.train.align_stage import train_alignment
@@ -107,6 +108,8 @@ def run_diffusion(args) -> int:
     cfg = diffusion_profile(args.profile or _default_profile())
     cfg = apply_overrides(cfg, _file_overrides(args), args.config or "config")
     extra = {"condition": args.condition} if args.condition else {}
+    if args.cond_layout:
+        extra["model"] = {"cond_layout": args.cond_layout}
     train_diffusion(apply_overrides(cfg, {**_overrides(args), **extra}))
     return 0
 
@@ -125,7 +128,8 @@ def run_align(args) -> int:
     point = {k: v for k, v in (("lam", args.lam), ("beta", args.beta)) if v is not None}
     seq = {"init_temperature": args.temperature} if args.temperature is not None else {}
     cfg = apply_overrides(cfg, {**_overrides(args), "point": point, "sequence": seq})
-    train_alignment(cfg)
+    if not args.bank_only:
+        train_alignment(cfg)
     build_condition_bank(cfg.run, cfg.data, draws=cfg.bank_draws, resources=cfg.bank)
     return 0
 
@@ -168,6 +172,9 @@ def register(top) -> None:
     p.add_argument("--data", help="prepared data folder (only to encode tokens when <run>/tokens is missing)")
     p.add_argument("--condition", choices=("auto", "points", "none"),
                    help="auto (default): points when <run>/align/condition_bank.npz exists")
+    p.add_argument("--cond-layout", choices=COND_LAYOUTS,
+                   help="what of the bank conditions the model: z (z_P, the paper's), points (the "
+                        "UA-DGCNN's resampled cloud as point tokens) or points+z (default: the profile's)")
     add_common_arguments(p)
     p.set_defaults(func=run_diffusion)
     p = train.add_parser("image2points", help="image -> coarse points: the base model, or LoRA on its q/v")
@@ -182,6 +189,8 @@ def register(top) -> None:
     p.add_argument("--lam", type=float, help="resampling lambda (saliency share)")
     p.add_argument("--beta", type=float, help="resampling beta (saliency temperature)")
     p.add_argument("--temperature", type=float, help="initial InfoNCE temperature (learnable)")
+    p.add_argument("--bank-only", action="store_true",
+                   help="keep the run's trained alignment model and rebuild only its condition bank")
     add_common_arguments(p)
     p.set_defaults(func=run_align)
     p = train.add_parser("tokens", help="encode a prepared dataset with the run's codebooks")

@@ -1,9 +1,10 @@
 """Why a run's reconstructions are as good as they are: the figures behind each stage
 (`jobs/diagnose.py`). Every figure is computed on a held-out split of the run's data.
 
-- condition: does the denoiser use z_P? The masked-token cross-entropy of held-out
-  sequences at fixed noise levels, with each sequence's own ground-truth z_P, with
-  another model's z_P (the rows shuffled) and with the null condition. The gap between
+- condition: does the denoiser use its condition (z_P, point tokens or both, as its
+  layout says)? The masked-token cross-entropy of held-out sequences at fixed noise
+  levels, with each sequence's own ground-truth condition, with another model's (the rows
+  shuffled) and with the null condition. The gap between
   own and shuffled, in nats per masked token, is what the condition tells the model.
 - embedding: does z_P carry shape? Top-1 / top-5 retrieval among the held-out models,
   by cosine: one ground-truth draw's z_P against another draw's (is z_P stable under
@@ -43,7 +44,7 @@ from img2cadseq.models.fidelity import accuracy_by_stages
 from img2cadseq.models.image2points import fuse_clouds, predict_images
 from img2cadseq.pipeline.reconstructor import Reconstructor
 from img2cadseq.runs.layout import RunLayout, portable_name
-from img2cadseq.runs.stages import load_image2points, load_tokenizer, load_tokens
+from img2cadseq.runs.stages import condition_rows, load_image2points, load_tokenizer, load_tokens
 
 
 def _bank(run: Path, ids: list[str]):
@@ -65,9 +66,10 @@ def condition_usage(run: Path, ids: list[str], tokens: np.ndarray, noise_levels=
     """{"own", "shuffled", "null": masked-token cross-entropy (nats), "gain_over_shuffled",
     "gain_over_null", "per_level": {t/T: {...}}} (module docstring)."""
     model, _ = load_diffusion(RunLayout(run).diffusion_model)
-    z, sources = _bank(run, ids)
+    _bank(run, ids)  # every model must have its row
+    rows, _, sources = condition_rows(RunLayout(run).condition_bank, ids, model.cfg)
     truth = [j for j, s in enumerate(sources) if s == "points"] or [0]
-    cond = torch.from_numpy(z[:, truth[0]])
+    cond = rows[:, truth[0]]
     x0 = torch.from_numpy(tokens.astype(np.int64))
     # each row takes the condition of the next row along a random cycle: never its own
     order = np.random.default_rng(seed).permutation(len(ids))

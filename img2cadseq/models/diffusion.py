@@ -21,6 +21,13 @@ Objective (`VQDiffusion.training_loss`), the paper's L_gen = L_vlb + lambda_aux 
   - aux = mean over the masked positions of the batch of -log p_theta(x_0 | x_t)
     (0 when none is masked).
 
+Condition layouts (`DiffusionConfig.cond_layout`): "z" is the paper's one aligned point
+embedding z_P (B, cond_dim); "points" is a set of `cond_points` point tokens, the
+UA-DGCNN's resampled points (B, P, 3) through Fourier features and one linear layer
+(`PointTokens`); "points+z" is both. Whatever the layout, a condition travels as ONE flat
+row (B, cond_width), z_P first then the points' xyz (`pack_condition`), so the bank, the
+batching of requests and guidance handle every layout alike.
+
 Classifier-free guidance: a learned null condition replaces the condition with
 probability `cond_drop_prob` in training; sampling mixes the two predictions.
 
@@ -64,10 +71,44 @@ class DiffusionConfig:
     # are the layout of exports written before these options existed.
     cond_tokens: int = 1
     cond_adaln: bool = False
+    # "z" (z_P only, the paper's), "points" (point tokens only) or "points+z" (module docstring)
+    cond_layout: str = "z"
+    cond_points: int = 0       # P: point tokens per condition (the UA-DGCNN's resampled points)
+    point_frequencies: int = 6  # Fourier octaves of each coordinate: sin/cos(2^k pi x), k < this
 
     def __post_init__(self):
         if self.cond_tokens < 1:
             raise ValueError(f"cond_tokens must be at least 1, got {self.cond_tokens}")
+        if self.cond_layout not in COND_LAYOUTS:
+            raise ValueError(f"cond_layout must be one of {', '.join(COND_LAYOUTS)}, got {self.cond_layout!r}")
+
+    @property
+    def uses_z(self) -> bool:
+        return "z" in self.cond_layout.split("+")
+
+    @property
+    def uses_points(self) -> bool:
+        return "points" in self.cond_layout.split("+")
+
+    @property
+    def cond_width(self) -> int:
+        """Features of one packed condition row: cond_dim (z_P, when used) + 3 * cond_points."""
+        return (self.cond_dim if self.uses_z else 0) + (3 * self.cond_points if self.uses_points else 0)
+
+
+COND_LAYOUTS = ("z", "points", "points+z")
+
+
+def pack_condition(cfg: DiffusionConfig, z: torch.Tensor, points: torch.Tensor | None) -> torch.Tensor:
+    """z (..., cond_dim) z_P and points (..., P, 3) (None for layout "z") -> (..., cond_width):
+    the one flat condition row of `cfg`'s layout."""
+    parts = [z] if cfg.uses_z else []
+    if cfg.uses_points:
+        if points is None or points.shape[-2:] != (cfg.cond_points, 3):
+            got = None if points is None else tuple(points.shape)
+            raise ValueError(f"layout {cfg.cond_layout!r} takes ({cfg.cond_points}, 3) points per condition, got {got}")
+        parts.append(points.flatten(-2).to(z.dtype))
+    return torch.cat(parts, dim=-1)
 
 
 def _log(x: torch.Tensor) -> torch.Tensor:
@@ -105,13 +146,6 @@ def _masked_groups(generator, masked: torch.Tensor):
         out.append((g, int(sum(counts[a:a + rows]))))
         a += rows
     return out
-
-
-def _sample_categorical(log_probs: torch.Tensor, generator=None) -> torch.Tensor:
-    """Gumbel-max draw from (..., C) log-probabilities -> (...,) long (generator: see `_uniform`)."""
-    u = _uniform(log_probs.shape, generator, log_probs.device)
-    gumbel = -torch.log(-torch.log(u.clamp(min=1e-20)))
-    return (log_probs.float() + gumbel).argmax(-1)
 
 
 def _keep_top_mass(rows: torch.Tensor, k: int, r: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -239,25 +273,30 @@ class AbsorbingSchedule:
     def draw_masked(self, log_p_x0: torch.Tensor, t: int, s: int, generator=None) -> torch.Tensor:
         """x_s of positions masked at t: log_p_x0 (..., K) -> (...,) long in [0, K] (K: still masked).
 
-        The Gumbel-max over `posterior_log_probs` of a masked position, computed without
-        building any one-hot rows: the same numbers, for less of the sampler's time
-        (docs/serving.md). generator: see `_uniform`, over the leading dimension.
+        A draw from `posterior_log_probs` of a masked position in two steps: first whether it
+        is unmasked at s, with probability (alpha_bar(s) - alpha_bar(t)) / (1 - alpha_bar(t))
+        (whatever the mass of log_p_x0: both branches scale with it), then, only where it
+        is, its token from p(x0) by inverting its CDF. Two uniforms per position instead of
+        a Gumbel over all K + 1 classes of every masked one (docs/serving.md); the same
+        distribution (tests/test_diffusion.py's chi-square test). Classes at LOG_ZERO or
+        below (truncated away) are never drawn. generator: see `_uniform`, over the leading
+        dimension.
         """
         K = log_p_x0.shape[-1]
         if K != self.mask_id:
             raise ValueError(f"log_p_x0 has {K} classes, the mask id is {self.mask_id}: they must match")
-        device = log_p_x0.device
-        ab_t = self.alpha_bar(torch.tensor([t], device=device))
-        ab_s = self.alpha_bar(torch.tensor([s], device=device))
-        log_denom = _log(1.0 - ab_t)
-        log_p_x0 = log_p_x0.float().clamp(min=LOG_ZERO)
-        log_post = torch.cat([log_p_x0 + (_log(ab_s - ab_t) - log_denom),
-                              (_log(1.0 - ab_s) - log_denom) + torch.logsumexp(log_p_x0, dim=-1, keepdim=True)],
-                             dim=-1).clamp(min=LOG_ZERO)
-        if s == 0:
-            # the mask's probability is exactly 0 here; rule out the clamped LOG_ZERO too
-            log_post[..., self.mask_id] = float("-inf")
-        return _sample_categorical(log_post, generator)
+        lead = log_p_x0.shape[:-1]
+        u = _uniform((*lead, 2), generator, log_p_x0.device).reshape(-1, 2)
+        p_unmask = 1.0 if s == 0 else (t - s) / t  # (ab_s - ab_t) / (1 - ab_t) of the linear schedule
+        rows = (u[:, 0] < p_unmask).nonzero()[:, 0]
+        out = torch.full((u.shape[0],), self.mask_id, dtype=torch.long, device=log_p_x0.device)
+        if len(rows):
+            chosen = log_p_x0.reshape(-1, K)[rows].double()
+            top = chosen.max(-1, keepdim=True).values
+            cdf = torch.where(chosen > LOG_ZERO, (chosen - top).exp(), 0.0).cumsum(-1)
+            target = (u[rows, 1].double() * cdf[:, -1])[:, None]
+            out[rows] = torch.searchsorted(cdf, target, right=True)[:, 0].clamp(max=K - 1)
+        return out.reshape(lead)
 
     def vlb_loss(self, log_p_x0: torch.Tensor, x0: torch.Tensor, x_t: torch.Tensor,
                  t: torch.Tensor) -> torch.Tensor:
@@ -315,11 +354,29 @@ class Block(nn.Module):
         return x
 
 
+class PointTokens(nn.Module):
+    """Point tokens (B, P, 3) xyz in the normalised frame -> (B, P, C): each coordinate
+    and its sin/cos(2^k pi x) for k < frequencies (CAD-Recode's Fourier features), through
+    one linear layer. No positional embedding: the tokens are a set."""
+
+    def __init__(self, frequencies: int, width: int):
+        super().__init__()
+        self.register_buffer("freqs", math.pi * 2.0 ** torch.arange(frequencies, dtype=torch.float32),
+                             persistent=False)
+        self.proj = nn.Linear(3 + 6 * frequencies, width)
+
+    def forward(self, xyz: torch.Tensor) -> torch.Tensor:
+        args = xyz.float()[..., None] * self.freqs                        # (B, P, 3, F)
+        feats = torch.cat([xyz.float(), args.sin().flatten(-2), args.cos().flatten(-2)], dim=-1)
+        return self.proj(feats.to(self.proj.weight.dtype))
+
+
 class DenoisingTransformer(nn.Module):
     """x_t (B, L) long in [0, K] (K = mask), t (B,) long, cond -> logits (B, L, K) over x_0.
 
-    cond: (B, Lc, cond_dim) condition tokens, (B, cond_dim) one condition vector (split
-    into cfg.cond_tokens tokens of width C), or None. None, or the rows of `drop` (B,) bool
+    cond: (B, cond_width) one packed condition row (`pack_condition`: z_P split into
+    cfg.cond_tokens tokens of width C, and/or cfg.cond_points point tokens), (B, Lc,
+    cond_dim) condition tokens (layout "z" with one cond token), or None. None, or the rows of `drop` (B,) bool
     that are True, use the learned null condition (one token of width C) instead. With
     cfg.cond_adaln the mean condition token, projected, is added to the timestep embedding.
     The head has exactly K outputs: the mask is never predicted.
@@ -332,8 +389,11 @@ class DenoisingTransformer(nn.Module):
         self.tok_emb = nn.Embedding(cfg.vocab_size + 1, C)
         self.pos_emb = nn.Parameter(torch.zeros(1, cfg.seq_len, C))
         self.time_mlp = nn.Sequential(nn.Linear(C, C), nn.SiLU(), nn.Linear(C, C))
-        self.cond_proj = nn.Linear(cfg.cond_dim, C * cfg.cond_tokens)
-        self.cond_pos = nn.Parameter(torch.zeros(1, cfg.cond_tokens, C)) if cfg.cond_tokens > 1 else None
+        # layout "points" keeps no z_P projection: a parameter no batch reaches stalls DDP
+        self.cond_proj = nn.Linear(cfg.cond_dim, C * cfg.cond_tokens) if cfg.uses_z else None
+        self.cond_pos = nn.Parameter(torch.zeros(1, cfg.cond_tokens, C)) \
+            if cfg.cond_tokens > 1 and cfg.uses_z else None
+        self.point_tokens = PointTokens(cfg.point_frequencies, C) if cfg.uses_points else None
         self.null_cond = nn.Parameter(torch.zeros(1, 1, C))
         self.cond_to_temb = nn.Linear(C, C) if cfg.cond_adaln else None
         self.drop = nn.Dropout(cfg.dropout)
@@ -351,24 +411,39 @@ class DenoisingTransformer(nn.Module):
             nn.init.zeros_(block.ada[-1].bias)
 
     def condition(self, cond: torch.Tensor | None, drop: torch.Tensor | None, batch: int) -> torch.Tensor:
-        """cond (B, Lc, cond_dim) | (B, cond_dim) | None, drop (B,) bool | None -> (B, Lc, C)."""
+        """cond (B, cond_width) | (B, Lc, cond_dim) | None, drop (B,) bool | None -> (B, Lc, C)."""
         if cond is None:
             return self.null_cond.expand(batch, 1, -1)
         if cond.dim() == 3 and cond.shape[1] == 1:
             cond = cond[:, 0]  # one condition token is one condition vector
         if cond.dim() == 2:
-            c = self.cond_proj(cond).unflatten(-1, (self.cfg.cond_tokens, self.cfg.width))
-            if self.cond_pos is not None:
-                c = c + self.cond_pos.to(c.dtype)
+            c = self.packed_condition(cond)
         else:
             if self.cfg.cond_tokens > 1:
                 raise ValueError(f"cond_tokens {self.cfg.cond_tokens} splits one condition vector (B, "
                                  f"cond_dim); got condition tokens {tuple(cond.shape)}")
+            if not self.cfg.uses_z:
+                raise ValueError(f"layout {self.cfg.cond_layout!r} takes packed condition rows, got tokens")
             c = self.cond_proj(cond)
         if drop is not None:
             # Lc copies of the null token attend exactly like one
             c = torch.where(drop.to(c.device)[:, None, None], self.null_cond.to(c.dtype).expand_as(c), c)
         return c
+
+    def packed_condition(self, cond: torch.Tensor) -> torch.Tensor:
+        """(B, cond_width) packed rows -> (B, Lc, C): the z_P tokens, then the point tokens."""
+        cfg = self.cfg
+        if cond.shape[-1] != cfg.cond_width:
+            raise ValueError(f"condition rows have {cond.shape[-1]} features, layout {cfg.cond_layout!r} "
+                             f"takes {cfg.cond_width}")
+        tokens = []
+        if cfg.uses_z:
+            c = self.cond_proj(cond[:, :cfg.cond_dim]).unflatten(-1, (cfg.cond_tokens, cfg.width))
+            tokens.append(c + self.cond_pos.to(c.dtype) if self.cond_pos is not None else c)
+        if cfg.uses_points:
+            xyz = cond[:, cfg.cond_width - 3 * cfg.cond_points:].unflatten(-1, (cfg.cond_points, 3))
+            tokens.append(self.point_tokens(xyz).to(tokens[0].dtype if tokens else cond.dtype))
+        return torch.cat(tokens, dim=1) if len(tokens) > 1 else tokens[0]
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None = None,
                 drop: torch.Tensor | None = None) -> torch.Tensor:

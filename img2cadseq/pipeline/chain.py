@@ -34,6 +34,7 @@ from img2cadseq.cad.fit import FitSettings
 from img2cadseq.config import ConfigError
 from img2cadseq.isolated import IsolatedWorker, process_worker
 from img2cadseq.models.alignment import embed_points
+from img2cadseq.models.diffusion import pack_condition
 from img2cadseq.models.image2points import fuse_clouds, predict_framed, prepare_image
 from img2cadseq.pipeline.candidates import (Candidate, SnapSettings, evaluate_candidate, fit_candidate, rank,
                                             score_picture)
@@ -141,7 +142,8 @@ class CandidateSampler:
 
     @torch.no_grad()
     def sample_tokens(self, cond: torch.Tensor | None, k: int, generator, steps: int | None = None) -> np.ndarray:
-        """(k, L) int tokens. cond: (1, D) (repeated for the k samples), (k, D), or None
+        """(k, L) int tokens. cond: (1, W) packed condition rows (`request_condition`, repeated
+        for the k samples), (k, W), or None
         for the null condition. generator: one torch.Generator, or [(generator, rows), ...]
         giving each group of rows its own stream (several requests in one call)."""
         if k < 1:
@@ -248,10 +250,21 @@ def embed(align, cloud: np.ndarray, generator: torch.Generator) -> tuple[dict, n
     return out, scores
 
 
+def request_condition(cfg, embedded: dict) -> torch.Tensor:
+    """(1, cond_width): `embed`'s outputs for one cloud as the diffusion model's condition
+    row (z_P, the resampled cloud as point tokens, or both: `pack_condition`)."""
+    refined = embedded["refined"].float()
+    if cfg.uses_points and refined.shape[1] < cfg.cond_points:
+        # a cloud of fewer points than the bank's resamples (a sparse point file): its points
+        # repeated in order, as farthest-point sampling repeats a short cloud
+        refined = refined[:, torch.arange(cfg.cond_points, device=refined.device) % refined.shape[1]]
+    return pack_condition(cfg, embedded["z"].float(), refined)
+
+
 @torch.no_grad()
 def sample(sampler: CandidateSampler, align, requests: list[SampleRequest]) -> list[Sampled]:
-    """sample: each request's cloud embedded (z_P, from a bootstrap drawn with the request's
-    own seeded generator), then the candidates of every request with the same steps in one
+    """sample: each request's cloud embedded (z_P and the resampled cloud, from a bootstrap
+    drawn with the request's own seeded generator), then the candidates of every request with the same steps in one
     diffusion call, each request drawing from its own stream, so that a request gets the
     same candidates whatever it is batched with; decoded to programs."""
     device = next(align.parameters()).device
@@ -264,8 +277,8 @@ def sample(sampler: CandidateSampler, align, requests: list[SampleRequest]) -> l
     for i, r in enumerate(requests):
         groups.setdefault((int(r.steps), bool(r.conditional)), []).append(i)
     for (steps, conditional), rows in groups.items():
-        cond = torch.cat([embedded[i][1]["z"].float().expand(int(requests[i].k), -1) for i in rows]) \
-            if conditional else None
+        cond = torch.cat([request_condition(sampler.diffusion.cfg, embedded[i][1]).expand(int(requests[i].k), -1)
+                          for i in rows]) if conditional else None
         streams = [(embedded[i][0], int(requests[i].k)) for i in rows]
         tokens = sampler.sample_tokens(cond, sum(int(requests[i].k) for i in rows), streams, steps=steps)
         programs, reasons = sampler.decode_programs(tokens)

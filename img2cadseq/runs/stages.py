@@ -10,7 +10,7 @@ import torch
 
 from img2cadseq.config import ConfigError
 from img2cadseq.encoding.tokens import TokenLayout
-from img2cadseq.models.diffusion import load_diffusion
+from img2cadseq.models.diffusion import DiffusionConfig, load_diffusion, pack_condition
 from img2cadseq.models.image2points import load_checkpoint
 from img2cadseq.models.tokenizer import HierarchicalTokenizer
 from img2cadseq.plainfile import load_plain
@@ -79,3 +79,24 @@ def describe(run: str | Path) -> dict:
     baselines = layout.root / "baselines"
     out["baselines"] = sorted(p.name for p in baselines.iterdir() if p.is_dir()) if baselines.is_dir() else []
     return out
+
+
+def condition_rows(bank_path: str | Path, ids: list[str], model_cfg: DiffusionConfig
+                   ) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
+    """(cond (len(ids), A, cond_width) float: each bank slot packed in the model's layout,
+    has (len(ids),) bool, the A slots' sources) from a condition bank; rows of ids missing
+    from the bank are zero and has=False."""
+    with np.load(bank_path) as b:
+        index = {m: i for i, m in enumerate(b["ids"].tolist())}
+        rows = [index[m] for m in ids if m in index]
+        z = torch.from_numpy(b["z"][rows].astype(np.float32))
+        sources = b["sources"].tolist() if "sources" in b.files else ["points"] * z.shape[1]
+        if model_cfg.uses_points and "points" not in b.files:
+            raise ConfigError(f"{bank_path}: no resampled clouds for the point-token condition (the bank predates "
+                              f"it: rebuild it with jobs/train_align.py --bank-only)")
+        points = torch.from_numpy(b["points"][rows].astype(np.float32)) if model_cfg.uses_points else None
+    has = torch.tensor([m in index for m in ids], dtype=torch.bool)
+    packed = pack_condition(model_cfg, z, points)
+    out = torch.zeros(len(ids), *packed.shape[1:])
+    out[has] = packed
+    return out, has, sources

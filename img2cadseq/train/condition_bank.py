@@ -7,6 +7,8 @@ run has an image -> points model, the predicted cloud of each of its rendered vi
 <run>/align/condition_bank.npz with
 
     ids (n,) str, splits (n,) str, z (n, A, D) float32, sources (A,) str,
+    points (n, A, P, 3) float16: the UA-DGCNN's resampled cloud each z came from (the
+    point-token condition's input, `models.diffusion.pack_condition`),
     A = draws + views, sources = ["points"] * draws + ["view0", ...].
 
 A model without view v keeps its first ground-truth draw in that slot. Training the
@@ -52,7 +54,7 @@ import torch
 from img2cadseq.atomic import replacing
 from img2cadseq.config import ConfigError
 from img2cadseq.data.datasets import PreparedDataset
-from img2cadseq.models.alignment import AlignmentModel, embed_cloud, load_alignment
+from img2cadseq.models.alignment import AlignmentModel, embed_points, load_alignment
 from img2cadseq.models.image2points import predict_images
 from img2cadseq.ray_session import ray_session
 from img2cadseq.runs.layout import RunLayout
@@ -92,14 +94,22 @@ def _generator(seed: int, model_id: str, slot: int) -> torch.Generator:
     return torch.Generator().manual_seed(row_seed(seed, model_id, slot))
 
 
+def _embed(model: AlignmentModel, cloud: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """cloud (1, N, 3) -> (z_P (D,), the resampled cloud it was computed from (P, 3))."""
+    out, _ = embed_points(model, cloud, generator)
+    return out["z"][0].float(), out["refined"][0].float()
+
+
 @torch.inference_mode()
-def embed_model(model: AlignmentModel, i2p, record: dict, draws: int, n_views: int, seed: int) -> np.ndarray:
+def embed_model(model: AlignmentModel, i2p, record: dict, draws: int, n_views: int, seed: int
+                ) -> tuple[np.ndarray, np.ndarray]:
     """One model's bank rows: record {"id", "points" (N, 3)[, "images" (V, H, W, 3) uint8,
-    "view_mask" (V,)]} -> z (draws + n_views, D) float32. `i2p`: the image -> points
-    model, used when n_views > 0 (each render framed as the product frames a photo)."""
+    "view_mask" (V,)]} -> (z (draws + n_views, D) float32, points (draws + n_views, P, 3)
+    float32). `i2p`: the image -> points model, used when n_views > 0 (each render framed
+    as the product frames a photo)."""
     model_id = record["id"]
     cloud = torch.from_numpy(np.array(record["points"], np.float32))[None]  # (1, N, 3)
-    z = [embed_cloud(model, cloud, _generator(seed, model_id, k))[0] for k in range(draws)]
+    rows = [_embed(model, cloud, _generator(seed, model_id, k)) for k in range(draws)]
     if n_views:
         mask = np.asarray(record["view_mask"], bool)
         if mask.shape != (n_views,):
@@ -109,9 +119,9 @@ def embed_model(model: AlignmentModel, i2p, record: dict, draws: int, n_views: i
             predicted, _ = predict_images(i2p, [np.asarray(record["images"][v]) for v in valid])  # (V', N', 3)
             by_view = dict(zip(valid.tolist(), torch.from_numpy(predicted)))
         for v in range(n_views):
-            z.append(embed_cloud(model, by_view[v][None], _generator(seed, model_id, draws + v))[0]
-                     if mask[v] else z[0])
-    return torch.stack(z).float().numpy()
+            rows.append(_embed(model, by_view[v][None], _generator(seed, model_id, draws + v))
+                        if mask[v] else rows[0])
+    return torch.stack([z for z, _ in rows]).numpy(), torch.stack([p for _, p in rows]).numpy()
 
 
 class BankEmbedder:
@@ -119,7 +129,8 @@ class BankEmbedder:
     n_views > 0) once, then embeds batches of rows one model at a time.
 
     __call__({"pos" (b,) int64, "row" (b,) int64}) -> {"pos" (b,), "z" (b, A, D) float32,
-    "error" (b,) str ("" when the row succeeded; zeros in z otherwise)}.
+    "points" (b, A, P, 3) float16, "error" (b,) str ("" when the row succeeded; zeros in z
+    and points otherwise)}.
     """
 
     def __init__(self, run: str, data: str, draws: int, n_views: int, seed: int, threads: int = 1):
@@ -131,19 +142,27 @@ class BankEmbedder:
         self.rows = BankRows(data, images=n_views > 0)
         self.draws, self.n_views, self.seed = draws, n_views, seed
         self.dim = self.model.point.cfg.out_dim
+        self.n_points = min(self.model.point.cfg.n_out, self.model.bootstrap_points)
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         rows = batch["row"]
         z = np.zeros((len(rows), self.draws + self.n_views, self.dim), np.float32)
+        points = np.zeros((len(rows), self.draws + self.n_views, self.n_points, 3), np.float16)
         errors = []
         for j, row in enumerate(rows.tolist()):
             try:
-                z[j] = embed_model(self.model, self.i2p, self.rows.row(row), self.draws, self.n_views, self.seed)
+                z[j], points[j] = embed_model(self.model, self.i2p, self.rows.row(row), self.draws, self.n_views,
+                                              self.seed)
                 errors.append("")
             except Exception as e:  # noqa: BLE001 - reported per model; the driver raises
                 line = str(e).strip().splitlines()[0] if str(e).strip() else ""
                 errors.append(f"{type(e).__name__}: {line}" if line else type(e).__name__)
-        return {"pos": batch["pos"], "z": z, "error": np.array(errors, dtype=str)}
+        return {"pos": batch["pos"], "z": z, "points": points, "error": np.array(errors, dtype=str)}
+
+
+def refined_points(align_export: dict) -> int:
+    """P, the points of the cloud UA-DGCNN resamples from a bootstrap (min(n_out, bootstrap))."""
+    return min(int(align_export["point_config"]["n_out"]), int(align_export["sequence_config"]["bootstrap_points"]))
 
 
 def _write_npz(path: Path, **arrays) -> None:
@@ -165,15 +184,17 @@ def _no_progress_bars(context):
         ctx.enable_progress_bars = before
 
 
-def _embed_on_ray(run: Path, data: Path, rows: list[int], draws: int, n_views: int, dim: int, seed: int,
-                  res: BankResources, log) -> tuple[np.ndarray, dict[int, str]]:
-    """z (len(rows), draws + n_views, dim) in the order of `rows`, and {position: error}."""
+def _embed_on_ray(run: Path, data: Path, rows: list[int], draws: int, n_views: int, dim: int, n_points: int,
+                  seed: int, res: BankResources, log) -> tuple[np.ndarray, np.ndarray, dict[int, str]]:
+    """z (len(rows), draws + n_views, dim) and points (len(rows), draws + n_views, n_points,
+    3) in the order of `rows`, and {position: error}."""
     import ray  # Ray: loaded only where it is needed
     from ray.data import ActorPoolStrategy, DataContext  # Ray: loaded only where it is needed
 
     n = len(rows)
     blocks = -(-n // res.batch)
     z = np.zeros((n, draws + n_views, dim), np.float32)
+    points = np.zeros((n, draws + n_views, n_points, 3), np.float16)
     seen = np.zeros(n, bool)
     errors: dict[int, str] = {}
     with ray_session(), _no_progress_bars(DataContext):
@@ -193,6 +214,7 @@ def _embed_on_ray(run: Path, data: Path, rows: list[int], draws: int, n_views: i
         for out in ds.iter_batches(batch_size=None, batch_format="numpy"):
             pos = out["pos"].astype(np.int64)
             z[pos] = out["z"]
+            points[pos] = out["points"]
             seen[pos] = True
             errors.update({int(p): str(e) for p, e in zip(pos, out["error"]) if e})
             if seen.sum() >= next_log:
@@ -200,7 +222,7 @@ def _embed_on_ray(run: Path, data: Path, rows: list[int], draws: int, n_views: i
                 next_log += max(1, n // 10)
     if not seen.all():  # Ray Data lost a block without raising: never write a bank with holes
         raise RuntimeError(f"condition bank: {int((~seen).sum())} of {n} rows never came back from Ray Data")
-    return z, errors
+    return z, points, errors
 
 
 def build_condition_bank(run: str | Path, data: str | Path, draws: int = 2, batch: int | None = None, seed: int = 0,
@@ -217,6 +239,7 @@ def build_condition_bank(run: str | Path, data: str | Path, draws: int = 2, batc
     paths = RunLayout(run)
     _, export = load_alignment(paths.align_model)
     dim = int(export["point_config"]["out_dim"])
+    n_points = refined_points(export)
     with np.load(paths.tokens_npz) as t:
         wanted = dict(zip(t["ids"].tolist(), t["splits"].tolist()))
     has_i2p = paths.latest_image2points() is not None
@@ -229,15 +252,17 @@ def build_condition_bank(run: str | Path, data: str | Path, draws: int = 2, batc
         n_views = int(first_mask.shape[0]) if first_mask.any() else 0
     t0 = time.time()
     if rows:
-        z, errors = _embed_on_ray(run, data, rows, draws, n_views, dim, seed, res, log)
+        z, points, errors = _embed_on_ray(run, data, rows, draws, n_views, dim, n_points, seed, res, log)
         if errors:
             raise BankError({ids_all[rows[p]]: e for p, e in sorted(errors.items())})
     else:
         z = np.zeros((0, draws + n_views, dim), np.float32)
+        points = np.zeros((0, draws + n_views, n_points, 3), np.float16)
     ids = [ids_all[i] for i in rows]
     sources = ["points"] * draws + [f"view{v}" for v in range(n_views)]
     path = paths.condition_bank
-    _write_npz(path, ids=np.array(ids), splits=np.array([wanted[m] for m in ids]), z=z, sources=np.array(sources))
+    _write_npz(path, ids=np.array(ids), splits=np.array([wanted[m] for m in ids]), z=z, points=points,
+               sources=np.array(sources))
     log(f"condition bank: {len(ids)} models x {len(sources)} embeddings ({', '.join(sources)}) in "
         f"{time.time() - t0:.0f} s ({res.workers} actor(s) x {res.cpus_per_worker:g} CPU, batch {res.batch}) -> {path}")
     return path

@@ -5,8 +5,10 @@ sizes the model to the token layout, runs `train_loop_per_worker` on a TorchTrai
 writes `<run>/diffusion/model.pt`.
 
 With condition "points" (the default once <run>/align/condition_bank.npz exists) each
-sequence is trained with one of its model's point embeddings z_P from the bank, and a
-share cond_drop_prob of rows with the learned null condition, so the one model samples
+sequence is trained with one of its model's bank slots (a ground-truth draw or a
+predicted view): its point embedding z_P, its resampled cloud as point tokens, or both,
+as the model's `cond_layout` says (`models.diffusion.pack_condition`), and a share
+cond_drop_prob of rows with the learned null condition, so the one model samples
 image-, point- and unconditionally. With "none" every row uses the null condition. A bank
 holding a `condition` entry names what its embeddings are, and the export records it
 (the no-bridge baseline's bank holds image features: `eval.baselines`).
@@ -25,7 +27,7 @@ from img2cadseq.config import ConfigError
 from img2cadseq.models.diffusion import DiffusionConfig, VQDiffusion
 from img2cadseq.plainfile import load_plain, save_plain
 from img2cadseq.runs.layout import RunLayout
-from img2cadseq.runs.stages import load_tokens
+from img2cadseq.runs.stages import condition_rows, load_tokens
 from img2cadseq.train.common import StageLog, fit_module, fit_stage, worker_setup
 from img2cadseq.train.config import DiffusionStageConfig
 from img2cadseq.train.tokens_stage import encode_tokens
@@ -52,9 +54,10 @@ def train_loop_per_worker(config: dict) -> None:
         keep = z["splits"] == "train"
         train = torch.from_numpy(z["tokens"][keep].astype(np.int64))
         ids = z["ids"][keep].tolist()
+    model = VQDiffusion(DiffusionConfig(**config["model"]))
     bank = None
     if config["condition"] == "points":
-        bank, has, sources = condition_lookup(config["bank"], ids)
+        bank, has, sources = condition_rows(config["bank"], ids, model.cfg)
         train, bank = train[has], bank[has]
         truth = torch.tensor([s == "points" for s in sources])
         share = config.get("truth_share")
@@ -80,7 +83,6 @@ def train_loop_per_worker(config: dict) -> None:
             cond = bank[row, pick].to(device, non_blocking=True)
         return net(x0, cond), len(x0)
 
-    model = VQDiffusion(DiffusionConfig(**config["model"]))
     if config["init_from"]:  # a resumed run's checkpoint replaces these weights in fit_module
         model.load_state_dict(load_plain(config["init_from"])["state_dict"])
     freeze_unreached(model, conditional=bank is not None)
@@ -96,7 +98,8 @@ def freeze_unreached(model: VQDiffusion, conditional: bool) -> list[str]:
     find_unused_parameters searched the graph on every step; frozen, DDP ignores it.
     """
     d = model.denoiser
-    unreached = {"cond_proj": d.cond_proj, "cond_pos": d.cond_pos} if not conditional else \
+    unreached = {"cond_proj": d.cond_proj, "cond_pos": d.cond_pos, "point_tokens": d.point_tokens} \
+        if not conditional else \
         ({"null_cond": d.null_cond} if model.cfg.cond_drop_prob == 0 else {})
     names = []
     for name, part in unreached.items():
@@ -104,20 +107,6 @@ def freeze_unreached(model: VQDiffusion, conditional: bool) -> list[str]:
             p.requires_grad_(False)
             names.append(name)
     return sorted(set(names))
-
-
-def condition_lookup(bank_path: str | Path, ids: list[str]) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
-    """(z (len(ids), A, D) float, has (len(ids),) bool, the A embeddings' sources) from a
-    condition bank; rows of ids missing from the bank are zero and has=False."""
-    with np.load(bank_path) as b:
-        index = {m: i for i, m in enumerate(b["ids"].tolist())}
-        z = torch.from_numpy(b["z"].astype(np.float32))
-        sources = b["sources"].tolist() if "sources" in b.files else ["points"] * z.shape[1]
-    has = torch.tensor([m in index for m in ids], dtype=torch.bool)
-    out = torch.zeros(len(ids), *z.shape[1:])
-    rows = [index[m] for m in ids if m in index]
-    out[has] = z[rows]
-    return out, has, sources
 
 
 def export_diffusion(model: VQDiffusion, layout, metrics: dict, condition: str = "none") -> dict:
@@ -166,6 +155,11 @@ def train_diffusion(cfg: DiffusionStageConfig, log=print) -> dict:
     if bank is not None:
         with np.load(bank) as b:
             model_cfg = dataclasses.replace(model_cfg, cond_dim=int(b["z"].shape[-1]))
+            if model_cfg.uses_points:
+                if "points" not in b.files:
+                    raise ConfigError(f"{bank}: no resampled clouds for the point-token condition (cond_layout "
+                                      f"{model_cfg.cond_layout!r}); rebuild the bank (jobs/train_align.py --bank-only)")
+                model_cfg = dataclasses.replace(model_cfg, cond_points=int(b["points"].shape[2]))
             # a bank may say what its embeddings are (the no-bridge baseline's are image features)
             label = str(b["condition"]) if "condition" in b.files else condition
     init_from = check_init(cfg.init_from, model_cfg) if cfg.init_from else ""
