@@ -170,12 +170,25 @@ def _hole_field(pg, radii=None, tol=1e-6):
     for i in range(fields.count()):
         f = fields.nth(i)
         if "hole" in (f.get_attribute("data-where") or "") and (
-                radii is None or any(abs(r - float(f.input_value())) <= tol for r in radii)):
+                radii is None or any(abs(r - float(f.get_attribute("data-value"))) <= tol for r in radii)):
             return f
     pytest.fail("the reconstruction has no hole radius to edit: "
                 + "; ".join(f"{fields.nth(i).get_attribute('name')} {fields.nth(i).input_value()} "
                             f"{fields.nth(i).get_attribute('data-where')}" for i in range(fields.count()))
                 + f"; the solid's radii {radii}")
+
+
+def _check_designer_numbers(pg, page_url):
+    """The form shows each dimension as the variables API writes it for a designer (on the
+    0.1 mm or 1/64 in grid at its precision, else 4 significant digits), never float noise."""
+    rid = pg.locator(".result a.step").first.get_attribute("href").split("/")[3]
+    api = requests.get(f"{page_url}/v1/results/{rid}/variables", timeout=30).json()["variables"]
+    fields = pg.locator("form.variables input")
+    shown = {fields.nth(i).get_attribute("name"): fields.nth(i).input_value() for i in range(fields.count())}
+    assert api and shown == {v["name"]: v["text"] for v in api}
+    for v in api:
+        digits = v["text"].lstrip("-").replace(".", "").lstrip("0")
+        assert len(digits) <= 7 and float(v["text"]) == pytest.approx(v["value"], rel=1e-3), v
 
 
 def test_editing_a_hole_radius_in_the_form_gives_a_step_with_that_hole(page, page_url, tmp_path):
@@ -187,7 +200,8 @@ def test_editing_a_hole_radius_in_the_form_gives_a_step_with_that_hole(page, pag
     ia = kernel.solid_info(a)
     size = max(hi - lo for lo, hi in zip(*ia.bbox))
     field = _hole_field(page, kernel.cylinder_radii(a), 1e-6 * size)
-    old = float(field.input_value())
+    _check_designer_numbers(page, page_url)
+    old = float(field.get_attribute("data-value"))
     new = round(old * 0.8, 3)
     field.fill(str(new))
     loaded = page.locator("canvas.view3d").first.get_attribute("data-loaded")

@@ -81,3 +81,33 @@ def test_a_bad_edit_is_one_line_naming_what_is_wrong(values, message):
 def test_a_negative_centre_is_a_position_not_an_error():
     variables = part_variables(_script(shapes.plate_with_hole()))
     assert checked_values(variables, {"cx_1": -4, "r_1": 2}) == {"cx_1": -4.0, "r_1": 2.0}
+
+
+@pytest.mark.parametrize("value, text", [
+    (12.8000000000343, "12.8"),     # a snapped 0.1 mm value with float noise
+    (13.0, "13"), (-3.2, "-3.2"), (0.0, "0"),
+    (9.525, "9.525"),               # 3/8 in, on the inch grid, written exactly
+    (89.383644704, "89.38"),        # on no grid: 4 significant digits
+    (1234.5678, "1235"), (0.0123456, "0.01235"),
+    (12.806, "12.81"),              # near the grid but off it: not rounded onto it
+    (5.000000001, "5"),             # 4 significant digits of an off-grid value
+])
+def test_a_dimension_is_written_as_a_designer_would(value, text):
+    from img2cadseq.cad.design_grid import designer_text, grid_text
+    assert designer_text(value) == text
+    assert (grid_text(value) is None) == (value in (89.383644704, 1234.5678, 0.0123456, 12.806, 5.000000001))
+
+
+def test_the_script_writes_grid_values_clean_and_variables_carry_their_text():
+    # 12.8 mm with float noise well below any real offset, and an off-grid radius
+    program = CADProgram((shapes.one_extrude([shapes.rect_loop(-0.05, -0.02, 0.05, 0.02),
+                                              shapes.circle_loop(-0.02, 0, 0.0128000000000343),
+                                              shapes.circle_loop(0.02, 0, 0.00893836447)]),), "noise")
+    source = _script(program)
+    assert ".circle(12.8)" in source or "= 12.8  #" in source
+    assert "12.8000000000343" not in source and "8.93836447" in source  # off the grid: kept exact
+    by_name = {v.name: v for v in part_variables(source)}
+    texts = sorted(v.text for v in by_name.values() if v.kind == "radius")
+    assert texts == ["12.8", "8.938"]
+    assert [v.value for v in by_name.values() if v.text == "8.938"] == [pytest.approx(8.93836447, abs=1e-12)]
+    assert by_name[next(iter(by_name))].to_dict()["text"]  # the API's dicts carry it

@@ -13,9 +13,12 @@ included. For that the script carries what CadQuery itself does not:
   starting S mm along the normal`: the operation (New and Join both become `union`),
   the extent type and, for a two-sided extrude, where the sketch plane lies in the swept
   interval (S);
-- lengths written with the fewest digits (12 significant, more where needed) from which
-  `float(text) / K` gives back the program's number to 2 units in its last place
-  (exactly for an arc's mid point, from which its sweep is computed).
+- lengths written as a designer would where they are on the design grid: a length within
+  1e-11 of itself of a 0.1 mm or 1/64 in multiple is that multiple, at its precision
+  (12.8, not 12.8000000000343: `design_grid.grid_text`); any other with the fewest digits
+  (12 significant, more where needed) from which `float(text) / K` gives back the
+  program's number to 2 units in its last place (exactly for an arc's mid point, from
+  which its sweep is computed, grid or not).
 
 Equal dimensions are named once, in the block "# Shared dimensions (mm)" above the first
 feature, so that editing one edits all its uses: a circle radius written by two or more
@@ -34,6 +37,7 @@ from __future__ import annotations
 import math
 
 from img2cadseq.cad import geometry2d as g2
+from img2cadseq.cad.design_grid import grid_text
 from img2cadseq.cad.frames import block_in_frame
 from img2cadseq.cad.program import Arc, CADProgram, Circle, Line, Loop, Operation
 
@@ -48,9 +52,14 @@ def _num(v: float) -> str:
 
 
 def _len(v: float, k: float, ulps: int = 2) -> str:
-    """v * k with 12 significant digits, or more where needed for float(text) / k to give
+    """v * k on the design grid at its precision (ulps > 0 only: see the module docstring),
+    else with 12 significant digits, or more where needed for float(text) / k to give
     back v to `ulps` units in its last place: 25.4, not 25.400000000000002, for 0.0254 m."""
     v = float(v)
+    if ulps:
+        on_grid = grid_text(v * k)
+        if on_grid is not None:
+            return on_grid
     for digits in range(12, 18):
         s = f"{v * k:.{digits}g}"
         if abs(float(s) / k - v) <= ulps * math.ulp(v):

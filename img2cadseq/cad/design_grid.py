@@ -7,8 +7,14 @@ which system a part's lengths are in, `exactly_on_grid` whether the part is exac
 (a designer's file: nothing of it should move), and `Rounder` takes each value to the
 coarsest step it lies near without rounding two distinct values onto one. The snapping
 (`cad.snap.snap_program`) rounds radii, extents and plane offsets with them.
+
+`grid_text` and `designer_text` write a length as a designer would: 12.8, not
+12.8000000000343, when it is on the finest metric or inch step
+(float noise: 1e-11 of itself, never a real offset), else (`designer_text` only) to 4 significant digits.
 """
 from __future__ import annotations
+
+import math
 
 # the design grids, coarsest step first, in mm
 METRIC_STEPS_MM = (1.0, 0.5, 0.1)
@@ -17,6 +23,41 @@ INCH_STEPS_MM = tuple(25.4 / d for d in (8, 16, 32, 64))
 # decoded or measured value errs in proportion to its size), and the length tolerance
 GRID_REACH = 0.1
 VALUE_REACH = 0.005
+
+
+# a value this close to a grid multiple (relative) is that multiple written with float noise
+_TEXT_REACH = 1e-11
+SIGNIFICANT_DIGITS = 4
+
+
+def _fixed(v: float, decimals: int) -> str:
+    s = f"{v:.{decimals}f}"
+    if "." in s:
+        s = s.rstrip("0").rstrip(".")
+    return "0" if s in ("-0", "") else s
+
+
+def grid_text(v_mm: float) -> str | None:
+    """The text of a length in mm on the finest metric step (0.1 mm: one decimal) or inch
+    step (1/64 in: its exact decimals in mm) to 1e-11 of itself, or None."""
+    v = float(v_mm)
+    if v == 0:
+        return "0"
+    for step, decimals in ((METRIC_STEPS_MM[-1], 1), (INCH_STEPS_MM[-1], 6)):
+        on = round(v / step) * step
+        if abs(v - on) <= _TEXT_REACH * abs(v):
+            return _fixed(on, decimals)
+    return None
+
+
+def designer_text(v_mm: float) -> str:
+    """`grid_text`, else the value to 4 significant digits (no exponent)."""
+    text = grid_text(v_mm)
+    if text is not None:
+        return text
+    v = float(v_mm)
+    magnitude = math.floor(math.log10(abs(v))) if v else 0
+    return _fixed(v, max(0, SIGNIFICANT_DIGITS - 1 - magnitude))
 
 
 def _reach(v: float, step: float, tol: float) -> float:

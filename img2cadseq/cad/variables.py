@@ -13,6 +13,7 @@ import math
 import re
 from dataclasses import asdict, dataclass
 
+from img2cadseq.cad.design_grid import designer_text
 from img2cadseq.cad.errors import InvalidInputError
 from img2cadseq.cad.program import CADProgram
 from img2cadseq.cad.script_import import DEFAULT_MM_PER_UNIT, program_from_cadquery_script
@@ -30,10 +31,15 @@ class EditError(InvalidInputError):
 @dataclass(frozen=True)
 class Variable:
     name: str
-    value: float
+    value: float   # as the script writes it (the part's JSON keeps the program's own number)
     unit: str
     kind: str      # radius | extent | length
     where: str     # the features that use it, as the script's comment says
+    text: str = ""  # the value as a designer writes it (`design_grid.designer_text`); set from value
+
+    def __post_init__(self):
+        if not self.text:
+            object.__setattr__(self, "text", designer_text(self.value))
 
     def to_dict(self) -> dict:
         return asdict(self)

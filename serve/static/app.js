@@ -182,6 +182,9 @@ function showViewError(stage, err) {
 
 // --- the dimensions form: a new part from new values -----------------------------------
 
+// a dimension as a designer writes it (12.8, not 12.8000000000343): the server's text of it
+const shown = (v) => v.text || String(v.value);
+
 function variableForm(item, view, card) {
   const form = el("form", { class: "variables" });
   let current = { id: item.id, variables: item.variables || [] };
@@ -197,7 +200,7 @@ function variableForm(item, view, card) {
     const input = (v) => el("label", { title: v.where },
       el("span", {}, `${v.name} (${v.kind}, ${v.unit})`),
       Object.assign(el("input", { type: "number", step: "any", name: v.name, "data-kind": v.kind,
-                                  "data-where": v.where }), { value: String(v.value) }),
+                                  "data-where": v.where, "data-value": String(v.value) }), { value: shown(v) }),
       el("small", {}, v.where));
     for (const v of sizes) fields.append(input(v));
     if (places.length) {
@@ -216,7 +219,8 @@ function variableForm(item, view, card) {
       const field = form.querySelector(`input[name="${v.name}"]`);
       const value = Number(field.value);
       if (field.value.trim() === "" || Number.isNaN(value)) { message.textContent = `${v.name}: not a number`; return; }
-      if (value !== v.value) changed[v.name] = value;
+      // a field left as shown keeps the full value (the form shows it as a designer writes it)
+      if (field.value.trim() !== shown(v)) changed[v.name] = value;
     }
     if (!Object.keys(changed).length) { message.textContent = "change a value first"; return; }
     apply.disabled = true;
