@@ -159,12 +159,13 @@ def table(results: dict, pairs: dict) -> str:
             rows = r["evaluations"][scale]["rows"]
             t = r["training"]
             pair = pairs[label]["full_vs_retrieval"] if float(scale) == g else None
+            pair_text = "" if pair is None else f"{pair['mean']} {pair['interval']}"
             lines.append(
                 f"| {label} | {c['own']:.3f} / {c['shuffled']:.3f} / {c['null']:.3f} | {c['gain_over_shuffled']:.3f} "
                 f"| {scale}{' (chosen)' if float(scale) == g else ''} | {rows['full']['cd']} {rows['full']['interval']} "
                 f"| {rows['full_fit']['cd']} {rows['full_fit']['interval']} "
                 f"| {rows['retrieval']['cd']} / {rows['retrieval_fit']['cd']} "
-                f"| {'' if pair is None else f'{pair['mean']} {pair['interval']}'} "
+                f"| {pair_text} "
                 f"| {t['samples_per_s']} | {t['seconds_per_step']} |")
     return "\n".join(lines)
 

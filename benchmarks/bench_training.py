@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import shutil
@@ -37,7 +38,7 @@ from img2cadseq.cad.normalize import normalize
 from img2cadseq.encoding.hierarchy import encode_program
 from img2cadseq.encoding.tokens import TokenLayout
 from img2cadseq.models.alignment import AlignmentModel
-from img2cadseq.models.diffusion import VQDiffusion
+from img2cadseq.models.diffusion import VQDiffusion, pack_condition
 from img2cadseq.models.image2points import ImageToPoints, point_loss
 from img2cadseq.models.level_sequences import LevelDataset, collate_level, fit_codec
 from img2cadseq.models.vqvae import LevelVQVAE, vqvae_loss
@@ -104,14 +105,18 @@ def align_case(profile: str, batch: int, device):
     return model, lambda: model(tokens, points, sharp)["loss"]
 
 
-def diffusion_case(profile: str, batch: int, device):
+def diffusion_case(profile: str, batch: int, device, layout: str = "z"):
+    """The denoiser conditioned as `layout` says (z_P, the UA-DGCNN's resampled cloud as
+    point tokens, or both: `models.diffusion.pack_condition`)."""
     cfg = diffusion_profile(profile)
     L = _seq_len()
-    cond_dim = align_profile(profile).point.out_dim
-    model = VQDiffusion(dataclasses.replace(cfg.model, vocab_size=_vocab(profile), seq_len=L,
-                                            cond_dim=cond_dim)).to(device)
+    point = align_profile(profile).point
+    model_cfg = dataclasses.replace(cfg.model, vocab_size=_vocab(profile), seq_len=L, cond_dim=point.out_dim,
+                                    cond_layout=layout, cond_points=point.n_out if layout != "z" else 0)
+    model = VQDiffusion(model_cfg).to(device)
     x0 = _tokens(batch, L, _vocab(profile), device)
-    cond = torch.randn(batch, cond_dim, device=device)
+    cond = pack_condition(model_cfg, torch.randn(batch, point.out_dim, device=device),
+                          torch.rand(batch, point.n_out, 3, device=device) - 0.5)
     return model, lambda: model.training_loss(x0, cond)["loss"]
 
 
@@ -127,7 +132,10 @@ def _tokens(batch: int, L: int, vocab: int, device) -> torch.Tensor:
     return t
 
 
-CASES = {"vqvae_cc": vqvae_case, "image2points": image2points_case, "align": align_case, "diffusion": diffusion_case}
+CASES = {"vqvae_cc": vqvae_case, "image2points": image2points_case, "align": align_case, "diffusion": diffusion_case,
+         # the other condition layouts (not in the default --stages)
+         "diffusion_points": functools.partial(diffusion_case, layout="points"),
+         "diffusion_points+z": functools.partial(diffusion_case, layout="points+z")}
 
 
 def flops_per_sample(model, loss, batch: int) -> float:
@@ -190,7 +198,7 @@ def project(rows: list[dict], gpus: int = 8) -> list[dict]:
     measured samples/s would take."""
     out = []
     for r in rows:
-        if r["profile"] != "paper":
+        if r["profile"] != "paper" or r["stage"] not in PAPER_SAMPLES:
             continue
         samples = PAPER_SAMPLES[r["stage"]]
         gpu_s = samples * r["gflops_per_sample"] * 1e9 / (gpus * A100_BF16_FLOPS * ASSUMED_MFU[r["stage"]])
