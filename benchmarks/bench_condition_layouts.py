@@ -11,18 +11,26 @@ reference the others are paired with. For each run, on the validation split of D
   <run>/diffusion/metrics.csv) and seconds per step;
 - condition information: the masked-token cross-entropy with each sequence's own
   condition, another model's and the null one, nats per masked token
-  (`eval.diagnostics.condition_usage`);
+  (`eval.diagnostics.condition_usage`), of the export and of each checkpoint Ray Train
+  kept along the training (the learning curve);
 - guidance: best-of-4 ranking Chamfer for each scale on `--guidance-models` models of the
   split (`eval.diagnostics.guidance_sweep`); the scale with the lowest mean is the run's;
 - points CD at the product's settings (4 candidates, 10 steps, the fit of 2), with and
   without the fit, and the retrieval rows, by the evaluation itself
-  (`eval.evaluate.evaluate_run`, setting points, split val) at guidance 1 and, where it
-  differs, at the run's scale: <run>/eval_val_points_g<scale>/;
-- paired differences, model by model, of each run's full and full + fit CD against the
-  reference's and against retrieval (+ fit).
+  (`eval.evaluate.evaluate_run`, setting points, split val) at the run's scale, and for
+  the reference also at guidance 1 (today's product): <run>/eval_val_points_g<scale>/;
+- paired differences, model by model, of each run's full and full + fit CD (at its
+  scale) against the reference's (at guidance 1 and at its own scale) and against
+  retrieval (+ fit).
 
-Writes the JSON report and prints a Markdown table. Evaluations already in the run
-folders are read, not redone (delete a folder to redo it).
+Retrieval does not involve the diffusion model, so its rows are the same for every run
+(same bank, clouds and seeds); they are read from one run's evaluation, `--retrieval-from`
+(default the last run's). Evaluations made before 2026-12-25 did not fit the retrieved
+part (`eval.evaluate` dropped the fitted candidate its child sent back), so their
+retrieval + fit row equals retrieval: take the rows from a run evaluated since.
+
+Writes the JSON report and prints a Markdown table. Evaluations and guidance sweeps
+already in the run folders are read, not redone (delete them to redo them).
 """
 from __future__ import annotations
 
@@ -38,6 +46,7 @@ from img2cadseq.eval.dataset import EvalData
 from img2cadseq.eval.diagnostics import condition_usage, guidance_sweep
 from img2cadseq.eval.evaluate import evaluate_run
 from img2cadseq.eval.intervals import paired_row
+from img2cadseq.models.diffusion import DiffusionConfig, VQDiffusion
 from img2cadseq.plainfile import load_plain
 from img2cadseq.runs.layout import RunLayout
 from img2cadseq.runs.stages import load_tokens
@@ -106,22 +115,44 @@ def _row(metrics: dict, records: list, method: str) -> dict:
             "scored": len(values), "models": metrics["models"]}
 
 
+def condition_curve(run: Path, ids: list[str], tokens: np.ndarray) -> list[dict]:
+    """Condition information at each checkpoint Ray Train kept of the run's diffusion stage
+    (the last two: `train.common`), and at the export: [{"step", "own", "shuffled", "null",
+    "gain_over_shuffled"}], by step."""
+    export = load_plain(RunLayout(run).diffusion_model)
+    cfg = DiffusionConfig(**export["config"])
+    rows = []
+    for path in sorted((RunLayout(run).diffusion / "ray").glob("**/checkpoint_*/state.pt")):
+        state = load_plain(path)
+        model = VQDiffusion(cfg)
+        model.load_state_dict({k.removeprefix("model."): v for k, v in state["model"].items()})
+        usage = condition_usage(run, ids, tokens, model=model.eval())
+        rows.append({"step": int(state["step"]), **{k: round(usage[k], 4) for k in
+                                                    ("own", "shuffled", "null", "gain_over_shuffled")}})
+    return sorted({r["step"]: r for r in rows}.values(), key=lambda r: r["step"])
+
+
 def measure(label: str, run: Path, data: Path, scales: list[float], guidance_models: int, max_models: int,
-            log) -> dict:
+            reference: bool, log) -> dict:
     ids, tokens = _val_tokens(run)
     log(f"{label}: training figures, condition information on {len(ids)} {SPLIT} sequences")
     out = {"run": str(run), "training": training_figures(run), "condition": condition_usage(run, ids, tokens)}
     out["condition"].pop("per_level", None)
+    out["condition_curve"] = condition_curve(run, ids, tokens)
     ds = EvalData(data)
     _, rows = ds.heldout_rows(SPLIT)
     held = [ds.images.ids[r] for r in rows]
     chosen = held[::max(1, len(held) // guidance_models)][:guidance_models]
     log(f"{label}: guidance {scales} on {len(chosen)} models")
-    sweep = guidance_sweep(run, ds, chosen, scales=tuple(scales), k=PRODUCT["candidates"], steps=PRODUCT["steps"])
+    cache = run / f"guidance_val_{len(chosen)}.json"  # read, not redone, like the evaluations
+    sweep = json.loads(cache.read_text()) if cache.is_file() else {}
+    if set(sweep) != {f"{g:g}" for g in scales}:
+        sweep = guidance_sweep(run, ds, chosen, scales=tuple(scales), k=PRODUCT["candidates"], steps=PRODUCT["steps"])
+        cache.write_text(json.dumps(sweep, indent=1))
     best = min(sweep, key=lambda s: (sweep[s]["mean_cd"] if sweep[s]["mean_cd"] is not None else np.inf, float(s)))
     out["guidance"] = {"sweep": sweep, "chosen": float(best), "models": len(chosen)}
     out["evaluations"] = {}
-    for g in sorted({1.0, float(best)}):
+    for g in sorted({1.0, float(best)} if reference else {float(best)}):
         log(f"{label}: evaluation at guidance {g:g}")
         metrics, records = _evaluation(run, data, g, max_models, log)
         out["evaluations"][f"{g:g}"] = {
@@ -130,22 +161,36 @@ def measure(label: str, run: Path, data: Path, scales: list[float], guidance_mod
     return out
 
 
+def share_retrieval(results: dict, source: str) -> None:
+    """Every run's retrieval rows and records replaced by `source`'s (see the docstring)."""
+    src = results[source]
+    records = src["evaluations"][f"{src['guidance']['chosen']:g}"]["records"]
+    rows = src["evaluations"][f"{src['guidance']['chosen']:g}"]["rows"]
+    for r in results.values():
+        for e in r["evaluations"].values():
+            e["records"] = [x for x in e["records"] if not x["method"].startswith("retrieval")] + \
+                [x for x in records if x["method"].startswith("retrieval")]
+            e["rows"].update({m: rows[m] for m in ("retrieval", "retrieval_fit")})
+            e["retrieval_from"] = source
+
+
 def paired(results: dict) -> dict:
-    """Each run's full and full + fit CD against the reference run's (at guidance 1 and at
-    each run's own scale) and against retrieval (+ fit) on the same models."""
+    """Each run's full and full + fit CD at its scale against the reference run's (at
+    guidance 1 and at the reference's scale) and against retrieval (+ fit) on the same models."""
     labels = list(results)
-    ref = results[labels[0]]["evaluations"]["1"]["records"]
+    first = results[labels[0]]
+    ref = {"g1": first["evaluations"]["1"]["records"],
+           "own_guidance": first["evaluations"][f"{first['guidance']['chosen']:g}"]["records"]}
     out = {}
     for label, r in results.items():
         own = r["evaluations"][f"{r['guidance']['chosen']:g}"]["records"]
-        at_one = r["evaluations"]["1"]["records"]
         rows = {"full_vs_retrieval": paired_row(_cd(own, "full"), _cd(own, "retrieval"), digits=2),
                 "full_fit_vs_retrieval_fit": paired_row(_cd(own, "full_fit"), _cd(own, "retrieval_fit"), digits=2)}
-        if label != labels[0]:
-            for method in ("full", "full_fit"):
-                rows[f"{method}_vs_{labels[0]}_g1"] = paired_row(_cd(at_one, method), _cd(ref, method), digits=2)
-                rows[f"{method}_best_guidance_vs_{labels[0]}_g1"] = paired_row(_cd(own, method), _cd(ref, method),
-                                                                               digits=2)
+        for method in ("full", "full_fit"):
+            for name, records in ref.items():
+                if not (label == labels[0] and name == "own_guidance"):
+                    rows[f"{method}_vs_{labels[0]}_{name}"] = paired_row(_cd(own, method), _cd(records, method),
+                                                                         digits=2)
         out[label] = rows
     return out
 
@@ -178,6 +223,8 @@ def main(argv=None) -> int:
     ap.add_argument("--guidance", default="1,2,3", help="guidance scales to choose from (default 1,2,3)")
     ap.add_argument("--guidance-models", type=int, default=30)
     ap.add_argument("--max-models", type=int, default=0, help="evaluate this many validation models (0: all)")
+    ap.add_argument("--retrieval-from", help="the run label whose evaluation gives the retrieval rows "
+                                             "(default the last)")
     ap.add_argument("--out", type=Path, help="the JSON report (default: printed only)")
     args = ap.parse_args(argv)
     missing = [f"{label} ({p})" for label, p in args.runs.items() if not RunLayout(p).diffusion_model.is_file()]
@@ -185,10 +232,14 @@ def main(argv=None) -> int:
         print(f"error: no trained diffusion model in {', '.join(missing)}" if missing else
               f"error: {args.data}: no such folder", file=sys.stderr)
         return 2
+    if args.retrieval_from and args.retrieval_from not in args.runs:
+        print(f"error: --retrieval-from {args.retrieval_from}: not one of the --runs labels", file=sys.stderr)
+        return 2
     scales = [float(s) for s in args.guidance.split(",")]
     log = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
-    results = {label: measure(label, run, args.data, scales, args.guidance_models, args.max_models, log)
-               for label, run in args.runs.items()}
+    results = {label: measure(label, run, args.data, scales, args.guidance_models, args.max_models, i == 0, log)
+               for i, (label, run) in enumerate(args.runs.items())}
+    share_retrieval(results, args.retrieval_from or list(results)[-1])
     pairs = paired(results)
     report = {"data": str(args.data), "split": SPLIT, "product": PRODUCT, "cd": "unsquared Chamfer x10^2, "
               "normalised frame, 10,000 points", "runs": {label: {k: v for k, v in r.items()}

@@ -239,6 +239,10 @@ def test_evaluate_job_alone_on_one_setting(demo_run, tmp_path):
     metrics = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert metrics["settings"] == ["points"] and "image" not in metrics and metrics["points_per_shape"] == 1000
     assert set(metrics["baselines"]) == {"retrieval", "full_fit", "retrieval_fit"}  # --fit 2 by default
+    # the retrieved part really went through the fit (kept, or reverted with its reason)
+    pairs = json.loads((tmp_path / "ev" / "per_model.json").read_text())["pairs"]["points"]
+    fits = [p for p in pairs if p["method"] == "retrieval_fit" and p.get("valid_candidates")]
+    assert fits and all(p["fitted"] or p["fit_reverted"] for p in fits), fits
 
 
 @pytest.mark.parametrize("args,message", [

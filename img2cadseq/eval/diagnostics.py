@@ -62,10 +62,12 @@ def _bank(run: Path, ids: list[str]):
 
 @torch.no_grad()
 def condition_usage(run: Path, ids: list[str], tokens: np.ndarray, noise_levels=(0.25, 0.5, 0.75, 1.0),
-                    seed: int = 0, batch: int = 64) -> dict:
+                    seed: int = 0, batch: int = 64, model=None) -> dict:
     """{"own", "shuffled", "null": masked-token cross-entropy (nats), "gain_over_shuffled",
-    "gain_over_null", "per_level": {t/T: {...}}} (module docstring)."""
-    model, _ = load_diffusion(RunLayout(run).diffusion_model)
+    "gain_over_null", "per_level": {t/T: {...}}} (module docstring). model: a VQDiffusion
+    in eval mode (a checkpoint along the training, say); default the run's export."""
+    if model is None:
+        model, _ = load_diffusion(RunLayout(run).diffusion_model)
     _bank(run, ids)  # every model must have its row
     rows, _, sources = condition_rows(RunLayout(run).condition_bank, ids, model.cfg)
     truth = [j for j, s in enumerate(sources) if s == "points"] or [0]

@@ -146,7 +146,7 @@ class Methods:
             program = program_from_deepcad(json.loads(out["retrieval"]["program"]), name="retrieved")
             cand = sampler.evaluate(0, [], program, cloud, seed)
             if cand.valid:
-                sampler.fit_one(cand, cloud, seed, None)
+                cand = sampler.fit_one(cand, cloud, seed, None)  # the fit comes back from its child
             out["retrieval_fit"] = {**_best_program([cand]), **_fit_note([cand], t0),
                                     "retrieved": out["retrieval"]["retrieved"]}
 
