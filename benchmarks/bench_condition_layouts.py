@@ -7,8 +7,9 @@ The runs share everything but the diffusion model (the same tokens, condition ba
 codebooks and alignment; trained with the same data, steps and batch): the first is the
 reference the others are paired with. For each run, on the validation split of DATA:
 
-- training: its optimiser steps, samples/s (median of the logged windows of
-  <run>/diffusion/metrics.csv) and seconds per step;
+- training: its optimiser steps, samples/s (the average over the run that the last row
+  of <run>/diffusion/metrics.csv gives; only as clean as the machine was while it
+  trained: `bench_training.py` times the layouts alone) and seconds per step;
 - condition information: the masked-token cross-entropy with each sequence's own
   condition, another model's and the null one, nats per masked token
   (`eval.diagnostics.condition_usage`), of the export and of each checkpoint Ray Train
@@ -72,7 +73,7 @@ def training_figures(run: Path) -> dict:
         rows = list(csv.DictReader(f))
     export = load_plain(RunLayout(run).diffusion_model)
     cfg, metrics = export["config"], export.get("metrics", {})
-    rate = float(np.median([float(r["samples_per_s"]) for r in rows]))
+    rate = float(rows[-1]["samples_per_s"])  # the stage logs the average since its start
     batch = None
     events = RunLayout(run).diffusion / "events.jsonl"
     for line in events.read_text().splitlines():
