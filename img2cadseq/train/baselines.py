@@ -88,7 +88,8 @@ def train_no_bridge(run: Path, data: Path, profile: str, max_steps, schedule: di
     for name in ("tokens", "vqvae"):
         _link(run, folder, name)
     build_image_feature_bank(run, data, folder / "align" / "condition_bank.npz", log=log)
-    return _train_diffusion(folder, data, profile, max_steps, schedule, log)
+    # its bank holds one image feature per view and no cloud: the one-vector layout
+    return _train_diffusion(folder, data, profile, max_steps, schedule, log, model={"cond_layout": "z"})
 
 
 def train_flat_codebook(run: Path, data: Path, profile: str, max_steps, schedule: dict, log=print) -> dict:
@@ -106,11 +107,13 @@ def train_flat_codebook(run: Path, data: Path, profile: str, max_steps, schedule
     return _train_diffusion(folder, data, profile, max_steps, schedule, log)
 
 
-def _train_diffusion(folder: Path, data: Path, profile: str, max_steps, schedule: dict, log) -> dict:
-    """The baseline's diffusion model: the profile's, the step cap and the full model's schedule fields."""
+def _train_diffusion(folder: Path, data: Path, profile: str, max_steps, schedule: dict, log,
+                     model: dict | None = None) -> dict:
+    """The baseline's diffusion model: the profile's, the step cap and the full model's
+    schedule fields (model: fields of the profile's model replaced)."""
     sched = {**schedule, **_steps(max_steps, "diffusion").get("schedule", {})}
-    return train_diffusion(apply_overrides(diffusion_profile(profile), {"run": str(folder), "data": str(data),
-                                                                       "condition": "points", "schedule": sched}), log)
+    overrides = {"run": str(folder), "data": str(data), "condition": "points", "schedule": sched}
+    return train_diffusion(apply_overrides(diffusion_profile(profile), {**overrides, "model": model or {}}), log)
 
 
 def _steps(max_steps, stage: str) -> dict:
