@@ -2,10 +2,10 @@
 unmasks: `AbsorbingSchedule.draw_masked`) against the Gumbel-max draw over all K + 1
 posterior classes it replaced, timed alternately in one process on the same model.
 
-    python benchmarks/bench_sampler.py [--run RUN] [--candidates 4] [--steps 10] [--repeats 10] [--threads 2]
-        [-o OUT.json]
+    python benchmarks/bench_sampler.py [--run RUN] [--candidates 4] [--steps 10] [--truncation 0.8]
+        [--repeats 10] [--threads 2] [-o OUT.json]
 
-RUN defaults to the shipped model. Each repeat samples `--candidates` sequences for one
+RUN defaults to the shipped model, the truncation to the product's. Each repeat samples `--candidates` sequences for one
 condition (a random z_P-sized row: the draw's cost does not depend on it) with each
 draw in turn; reported: the median seconds of a whole `sample` call with each draw, their
 ratio, and the median seconds of the draws alone (summed over the steps).
@@ -21,6 +21,7 @@ import time
 import torch
 
 from img2cadseq.models.diffusion import LOG_ZERO, AbsorbingSchedule, _log, _uniform, load_diffusion
+from img2cadseq.pipeline.options import ReconstructOptions
 from img2cadseq.runs.layout import SHIPPED_RUN, RunLayout
 
 
@@ -58,6 +59,7 @@ def main(argv=None) -> int:
     ap.add_argument("--run", default=SHIPPED_RUN)
     ap.add_argument("--candidates", type=int, default=4)
     ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--truncation", type=float, default=ReconstructOptions().truncation)
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("-o", "--output")
@@ -78,13 +80,14 @@ def main(argv=None) -> int:
             schedule.draw_masked = draw
             draw.seconds = 0.0
             t0 = time.perf_counter()
-            model.sample(args.candidates, cond=cond.expand(args.candidates, -1), steps=args.steps, truncation=1.0,
+            model.sample(args.candidates, cond=cond.expand(args.candidates, -1), steps=args.steps, truncation=args.truncation,
                          generator=torch.Generator().manual_seed(i))
             if i:
                 seconds[name].append(time.perf_counter() - t0)
                 draw_seconds[name].append(draw.seconds)
     schedule.draw_masked = two_step.fn
-    out = {"run": str(args.run), "candidates": args.candidates, "steps": args.steps, "repeats": args.repeats,
+    out = {"run": str(args.run), "candidates": args.candidates, "steps": args.steps,
+           "truncation": args.truncation, "repeats": args.repeats,
            "threads": args.threads, "vocab_size": model.cfg.vocab_size, "seq_len": model.cfg.seq_len,
            **{f"{name}_sample_median_s": round(statistics.median(v), 4) for name, v in seconds.items()},
            **{f"{name}_draw_median_s": round(statistics.median(v), 4) for name, v in draw_seconds.items()}}

@@ -320,6 +320,34 @@ def test_two_step_draw_has_the_posterior_distribution_chi_square(t, s):
         assert counts_new[K] == 0  # nothing stays masked at the last step
 
 
+def test_two_step_draw_never_gives_a_truncated_class_even_at_u_zero(monkeypatch):
+    """Truncated classes before the kept ones (ids 0, 1) and a uniform of exactly 0: the
+    draw is still a kept class (a CDF searched for the first class reaching the target)."""
+    import img2cadseq.models.diffusion as diffusion
+    K = 5
+    sched = AbsorbingSchedule(10, mask_id=K)
+    log_p = truncate_log_probs(torch.log(torch.tensor([0.01, 0.02, 0.6, 0.27, 0.1])), 0.9)[None].expand(64, K)
+    for u, kept in ((0.0, 4), (1.0 - 2 ** -24, 2)):  # the two ends of the CDF: the last and first kept class
+        monkeypatch.setattr(diffusion, "_uniform", lambda shape, g, device, u=u: torch.full(shape, u))
+        assert sched.draw_masked(log_p, 3, 0).tolist() == [kept] * 64, u
+
+
+def test_a_diffusion_export_from_before_the_layouts_warm_starts(tmp_path):
+    """An export whose config predates cond_layout / cond_points / point_frequencies is
+    the same model as one with their defaults: init_from accepts it."""
+    import dataclasses
+    from img2cadseq.config import ConfigError
+    from img2cadseq.plainfile import save_plain
+    from img2cadseq.train.diffusion_stage import check_init
+    cfg = DiffusionConfig(vocab_size=9, seq_len=6, **TINY)
+    old = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("cond_layout", "cond_points",
+                                                                         "point_frequencies")}
+    save_plain({"kind": "diffusion", "config": old, "state_dict": VQDiffusion(cfg).state_dict()}, tmp_path / "m.pt")
+    assert check_init(str(tmp_path / "m.pt"), cfg) == str((tmp_path / "m.pt").resolve())
+    with pytest.raises(ConfigError, match="cond_layout"):
+        check_init(str(tmp_path / "m.pt"), dataclasses.replace(cfg, cond_layout="points+z", cond_points=4))
+
+
 def test_two_step_draw_keeps_each_request_stream_apart():
     sched = AbsorbingSchedule(10, mask_id=6)
     log_p = F.log_softmax(torch.randn(5, 6, generator=torch.Generator().manual_seed(0)), -1)

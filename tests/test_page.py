@@ -187,8 +187,8 @@ def _check_designer_numbers(pg, page_url):
     shown = {fields.nth(i).get_attribute("name"): fields.nth(i).input_value() for i in range(fields.count())}
     assert api and shown == {v["name"]: v["text"] for v in api}
     for v in api:
-        digits = v["text"].lstrip("-").replace(".", "").lstrip("0")
-        assert len(digits) <= 7 and float(v["text"]) == pytest.approx(v["value"], rel=1e-3), v
+        decimals = len(v["text"].partition(".")[2])
+        assert decimals <= 6 and float(v["text"]) == pytest.approx(v["value"], rel=1e-3), v  # 1/64 in: 6
 
 
 def test_editing_a_hole_radius_in_the_form_gives_a_step_with_that_hole(page, page_url, tmp_path):

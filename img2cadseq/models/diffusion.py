@@ -32,7 +32,7 @@ Classifier-free guidance: a learned null condition replaces the condition with
 probability `cond_drop_prob` in training; sampling mixes the two predictions.
 
 Mixed precision is left to the caller (torch.autocast); log-softmax and everything in the
-schedule run in float32.
+schedule run in float32 (the sampler's CDF over the classes in float64).
 """
 from __future__ import annotations
 
@@ -278,9 +278,9 @@ class AbsorbingSchedule:
         (whatever the mass of log_p_x0: both branches scale with it), then, only where it
         is, its token from p(x0) by inverting its CDF. Two uniforms per position instead of
         a Gumbel over all K + 1 classes of every masked one (docs/serving.md); the same
-        distribution (tests/test_diffusion.py's chi-square test). Classes at LOG_ZERO or
-        below (truncated away) are never drawn. generator: see `_uniform`, over the leading
-        dimension.
+        distribution (tests/test_diffusion.py's chi-square test). Classes below LOG_ZERO / 2
+        (truncated away, or as good as impossible: e^-35) are never drawn. generator: see
+        `_uniform`, over the leading dimension.
         """
         K = log_p_x0.shape[-1]
         if K != self.mask_id:
@@ -293,9 +293,13 @@ class AbsorbingSchedule:
         if len(rows):
             chosen = log_p_x0.reshape(-1, K)[rows].double()
             top = chosen.max(-1, keepdim=True).values
-            cdf = torch.where(chosen > LOG_ZERO, (chosen - top).exp(), 0.0).cumsum(-1)
-            target = (u[rows, 1].double() * cdf[:, -1])[:, None]
-            out[rows] = torch.searchsorted(cdf, target, right=True)[:, 0].clamp(max=K - 1)
+            # truncate_log_probs leaves a dropped class a little above LOG_ZERO (its
+            # renormalisation), hence the margin
+            cdf = torch.where(chosen > LOG_ZERO / 2, (chosen - top).exp(), 0.0).cumsum(-1)
+            # a target in (0, total] and the first class whose CDF reaches it: a class of
+            # weight 0 is never the first (before the first weight, the CDF is 0 < target)
+            target = ((1.0 - u[rows, 1].double()) * cdf[:, -1])[:, None]
+            out[rows] = torch.searchsorted(cdf, target, right=False)[:, 0].clamp(max=K - 1)
         return out.reshape(lead)
 
     def vlb_loss(self, log_p_x0: torch.Tensor, x0: torch.Tensor, x_t: torch.Tensor,
@@ -468,8 +472,9 @@ class DenoisingTransformer(nn.Module):
 class VQDiffusion(nn.Module):
     """Absorbing-state schedule + denoising transformer.
 
-    training_loss: x0 (B, L) long in [0, K), cond (B, Lc, cond_dim) | (B, cond_dim) | None
-    -> {loss, vlb, aux} scalars. sample: n, cond -> (n, L) long in [0, K).
+    training_loss: x0 (B, L) long in [0, K), cond (B, cond_width) packed rows
+    (`pack_condition`) | (B, Lc, cond_dim) | None -> {loss, vlb, aux} scalars.
+    sample: n, cond -> (n, L) long in [0, K).
     """
 
     def __init__(self, cfg: DiffusionConfig):

@@ -188,8 +188,9 @@ class CandidateSampler:
     def candidates(self, cond: torch.Tensor | None, k: int, generator: torch.Generator, seed: int,
                    target: np.ndarray | None = None, mm_per_unit: float | None = None,
                    size_mm: float | None = None, picture: list[PictureView] | None = None) -> list[Candidate]:
-        """sample -> compile_and_rank -> fit_best for a condition (1, D) (or None: the null
-        condition), ranked against `target` (N, 3) (and the picture's views) when given."""
+        """sample -> compile_and_rank -> fit_best for a condition row (1, W)
+        (`request_condition`; or None: the null condition), ranked against `target` (N, 3)
+        (and the picture's views) when given."""
         tokens = self.sample_tokens(cond, k, generator)
         programs, reasons = self.decode_programs(tokens)
         sampled = Sampled(tokens.tolist(), programs, reasons, np.zeros((0, 3), np.float32), np.zeros(0, np.float32))

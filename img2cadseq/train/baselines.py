@@ -15,6 +15,7 @@ import torch
 from img2cadseq.config import ConfigError
 from img2cadseq.data.datasets import ImagePointDataset
 from img2cadseq.models.image2points import image_batch, image_features, prepare_image
+from img2cadseq.plainfile import load_plain
 from img2cadseq.runs.layout import IMAGE_FEATURES, RunLayout
 from img2cadseq.runs.stages import load_image2points
 from img2cadseq.train.config import apply_overrides, diffusion_profile, vqvae_profile
@@ -104,7 +105,10 @@ def train_flat_codebook(run: Path, data: Path, profile: str, max_steps, schedule
     # the same programs as the full model: its length cap, if it had one
     full_layout = json.loads((run / "tokens" / "layout.json").read_text())
     encode_tokens(folder, data, log, max_len=full_layout.get("max_len", 0))
-    return _train_diffusion(folder, data, profile, max_steps, schedule, log)
+    # and the full model's condition, whatever the profile's (an ablation of the codebooks only)
+    full = load_plain(run / "diffusion" / "model.pt") if (run / "diffusion" / "model.pt").is_file() else {}
+    layout = full.get("config", {}).get("cond_layout", "z") if isinstance(full, dict) else "z"
+    return _train_diffusion(folder, data, profile, max_steps, schedule, log, model={"cond_layout": layout})
 
 
 def _train_diffusion(folder: Path, data: Path, profile: str, max_steps, schedule: dict, log,

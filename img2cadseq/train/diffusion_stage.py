@@ -131,7 +131,8 @@ def check_init(path: str, model_cfg: DiffusionConfig) -> str:
     state = load_plain(path) if Path(path).is_file() else None
     if not isinstance(state, dict) or state.get("kind") != "diffusion":
         raise ConfigError(f"init_from {path}: not a diffusion export (a <run>/diffusion/model.pt)")
-    theirs, ours = state["config"], dataclasses.asdict(model_cfg)
+    # an export written before a field existed has that field's default
+    theirs, ours = dataclasses.asdict(DiffusionConfig(**state["config"])), dataclasses.asdict(model_cfg)
     differ = sorted(k for k in ours if theirs.get(k) != ours[k])
     if differ:
         raise ConfigError(f"init_from {path}: its model differs in {', '.join(f'{k} ({theirs.get(k)} != {ours[k]})' for k in differ)}")
@@ -151,6 +152,9 @@ def train_diffusion(cfg: DiffusionStageConfig, log=print) -> dict:
         raise ConfigError(f"{run}/tokens: no training sequences")
     condition, bank = resolve_condition(cfg, run)
     model_cfg = dataclasses.replace(cfg.model, vocab_size=layout.vocab_size, seq_len=layout.seq_len)
+    if condition == "none" and model_cfg.uses_points:
+        raise ConfigError(f"cond_layout {model_cfg.cond_layout!r} conditions on the bank's clouds, and this run "
+                          f"trains unconditionally (no condition bank, or --condition none): use cond_layout z")
     label = condition
     if bank is not None:
         with np.load(bank) as b:
