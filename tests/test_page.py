@@ -24,9 +24,12 @@ from img2cadseq.synth import families
 pytestmark = pytest.mark.slow
 
 # A generated part with holes, seen as a scan (STL, mm): the shipped model reconstructs it
-# with a hole whose radius the form edits (found with these settings; deterministic).
+# with a hole whose radius the form edits for some of the seeds (deterministic for each;
+# which ones depends on the model and the sampler's draws, so the first of HOLE_SEEDS
+# that gives a hole is used).
 HOLED_PART = ("flange", 0)
-SCAN_OPTIONS = {"candidates": "4", "seed": "0", "steps": "10"}
+SCAN_OPTIONS = {"candidates": "4", "steps": "10"}
+HOLE_SEEDS = tuple(range(8))
 BACKGROUND = (244, 245, 247)  # viewer.js
 
 
@@ -153,15 +156,24 @@ def test_the_part_is_drawn_in_3d_and_turns_with_the_mouse(page, tmp_path):
         assert page.locator("canvas.view3d").first.get_attribute("data-loaded").endswith(".glb")
 
 
-def _upload_holed_scan(pg, tmp_path) -> None:
+def _upload_holed_scan(pg, tmp_path, seeds=None) -> int:
+    """Upload the holed part's scan with the first of `seeds` (default HOLE_SEEDS) whose
+    reconstruction has a hole radius in the form; returns that seed."""
+    seeds = HOLE_SEEDS if seeds is None else seeds
     scan = tmp_path / "part.stl"
     _scan_stl(_part(*HOLED_PART), scan)
     for name, value in SCAN_OPTIONS.items():
         pg.fill(f"#{name}", value)
-    pg.set_input_files("#files", str(scan))
-    pg.click("#submit")
-    _wait_done(pg)
-    _wait_drawn(pg)
+    for seed in seeds:
+        pg.fill("#seed", str(seed))
+        pg.set_input_files("#files", str(scan))
+        pg.click("#submit")
+        _wait_done(pg)
+        _wait_drawn(pg)
+        holes = pg.locator("form.variables input[data-kind=radius]")
+        if any("hole" in (holes.nth(i).get_attribute("data-where") or "") for i in range(holes.count())):
+            return seed
+    pytest.fail(f"no seed of {list(seeds)} reconstructs {HOLED_PART} with a hole radius to edit")
 
 
 def _hole_field(pg, radii=None, tol=1e-6):
@@ -235,15 +247,25 @@ def test_editing_a_hole_radius_in_the_form_gives_a_step_with_that_hole(page, pag
 
 
 def test_a_value_that_breaks_the_solid_shows_the_error_and_keeps_the_part(page, tmp_path):
-    _upload_holed_scan(page, tmp_path)
-    field = _hole_field(page)
-    name = field.get_attribute("name")
-    loaded = page.locator("canvas.view3d").first.get_attribute("data-loaded")
-    before = _canvas(page)
-    field.fill("5000")  # far larger than the part
-    page.click("form.variables button")
-    page.wait_for_function("document.querySelector('.edit-error').textContent.includes('valid solid')",
-                           timeout=60_000)
+    # a hole of 5000 mm in a part of about 150: whether that crosses the part's other loops
+    # (invalid) or swallows them (a valid disc) depends on the reconstruction, so the seeds
+    # are tried in turn until one breaks; a valid rebuild shows an edited card instead
+    start = 0
+    while start < len(HOLE_SEEDS):
+        seed = _upload_holed_scan(page, tmp_path, HOLE_SEEDS[start:])
+        field = _hole_field(page)
+        name = field.get_attribute("name")
+        loaded = page.locator("canvas.view3d").first.get_attribute("data-loaded")
+        before = _canvas(page)
+        field.fill("5000")
+        page.click("form.variables button")
+        page.wait_for_function("document.querySelector('.edit-error').textContent.includes('valid solid') || "
+                               "document.querySelector('.result .edited a.step') !== null", timeout=60_000)
+        if page.locator(".edited").count() == 0:
+            break
+        start = HOLE_SEEDS.index(seed) + 1
+    else:
+        pytest.fail(f"a 5000 mm hole rebuilt a valid part for every seed of {list(HOLE_SEEDS)}")
     message = page.locator(".edit-error").text_content()
     assert message.startswith(f"{name} = 5000: the part is not a valid solid (") and "\n" not in message
     assert page.locator("canvas.view3d").first.get_attribute("data-loaded") == loaded

@@ -136,7 +136,7 @@ def test_one_image_gives_the_clis_files_and_a_valid_step(server, tmp_path):
         scene = trimesh.load(io.BytesIO(requests.get(url + glb, timeout=30).content), file_type="glb")
         kinds = sorted(type(g).__name__ for g in scene.geometry.values())
         assert kinds == ["PointCloud", "Trimesh"], (glb, kinds)
-    assert body["variables"] and all(set(v) == {"name", "value", "unit", "kind", "where"} for v in body["variables"])
+    assert body["variables"] and all(set(v) == {"name", "value", "unit", "kind", "where", "text"} for v in body["variables"])
     # the cloud the model saw, in the STEP's frame (1 unit = 100 mm for an image), and how the image was framed
     (tmp_path / "points.ply").write_bytes(requests.get(url + body["files"]["points"], timeout=30).content)
     cloud = np.asarray(trimesh.load(tmp_path / "points.ply").vertices)
