@@ -208,7 +208,8 @@ def table(results: dict, pairs: dict) -> str:
             pair_text = "" if pair is None else f"{pair['mean']} {pair['interval']}"
             lines.append(
                 f"| {label} | {c['own']:.3f} / {c['shuffled']:.3f} / {c['null']:.3f} | {c['gain_over_shuffled']:.3f} "
-                f"| {scale}{' (chosen)' if float(scale) == g else ''} | {rows['full']['cd']} {rows['full']['interval']} "
+                f"| {scale}{' (chosen)' if float(scale) == g else ''} "
+                f"| {rows['full']['cd']} {rows['full']['interval']} "
                 f"| {rows['full_fit']['cd']} {rows['full_fit']['interval']} "
                 f"| {rows['retrieval']['cd']} / {rows['retrieval_fit']['cd']} "
                 f"| {pair_text} "

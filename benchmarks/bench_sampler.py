@@ -80,7 +80,8 @@ def main(argv=None) -> int:
             schedule.draw_masked = draw
             draw.seconds = 0.0
             t0 = time.perf_counter()
-            model.sample(args.candidates, cond=cond.expand(args.candidates, -1), steps=args.steps, truncation=args.truncation,
+            model.sample(args.candidates, cond=cond.expand(args.candidates, -1), steps=args.steps,
+                         truncation=args.truncation,
                          generator=torch.Generator().manual_seed(i))
             if i:
                 seconds[name].append(time.perf_counter() - t0)
