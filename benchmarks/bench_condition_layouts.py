@@ -49,7 +49,7 @@ from img2cadseq.eval.evaluate import evaluate_run
 from img2cadseq.eval.intervals import paired_row
 from img2cadseq.models.diffusion import DiffusionConfig, VQDiffusion
 from img2cadseq.plainfile import load_plain
-from img2cadseq.runs.layout import RunLayout
+from img2cadseq.runs.layout import RunLayout, portable_name
 from img2cadseq.runs.stages import load_tokens
 
 SCALE = 100.0  # CD x10^2, as the tables
@@ -137,7 +137,7 @@ def measure(label: str, run: Path, data: Path, scales: list[float], guidance_mod
             reference: bool, log) -> dict:
     ids, tokens = _val_tokens(run)
     log(f"{label}: training figures, condition information on {len(ids)} {SPLIT} sequences")
-    out = {"run": str(run), "training": training_figures(run), "condition": condition_usage(run, ids, tokens)}
+    out = {"run": portable_name(run), "training": training_figures(run), "condition": condition_usage(run, ids, tokens)}
     out["condition"].pop("per_level", None)
     out["condition_curve"] = condition_curve(run, ids, tokens)
     ds = EvalData(data)
@@ -243,7 +243,7 @@ def main(argv=None) -> int:
                for i, (label, run) in enumerate(args.runs.items())}
     share_retrieval(results, args.retrieval_from or list(results)[-1])
     pairs = paired(results)
-    report = {"data": str(args.data), "split": SPLIT, "product": PRODUCT, "cd": "unsquared Chamfer x10^2, "
+    report = {"data": portable_name(args.data), "split": SPLIT, "product": PRODUCT, "cd": "unsquared Chamfer x10^2, "
               "normalised frame, 10,000 points", "runs": {label: {k: v for k, v in r.items()}
                                                           for label, r in results.items()},
               "paired": pairs}

@@ -22,7 +22,7 @@ import torch
 
 from img2cadseq.models.diffusion import LOG_ZERO, AbsorbingSchedule, _log, _uniform, load_diffusion
 from img2cadseq.pipeline.options import ReconstructOptions
-from img2cadseq.runs.layout import SHIPPED_RUN, RunLayout
+from img2cadseq.runs.layout import SHIPPED_RUN, RunLayout, portable_name
 
 
 def gumbel_draw(schedule: AbsorbingSchedule, log_p_x0: torch.Tensor, t: int, s: int, generator=None) -> torch.Tensor:
@@ -87,7 +87,7 @@ def main(argv=None) -> int:
                 seconds[name].append(time.perf_counter() - t0)
                 draw_seconds[name].append(draw.seconds)
     schedule.draw_masked = two_step.fn
-    out = {"run": str(args.run), "candidates": args.candidates, "steps": args.steps,
+    out = {"run": portable_name(args.run), "candidates": args.candidates, "steps": args.steps,
            "truncation": args.truncation, "repeats": args.repeats,
            "threads": args.threads, "vocab_size": model.cfg.vocab_size, "seq_len": model.cfg.seq_len,
            **{f"{name}_sample_median_s": round(statistics.median(v), 4) for name, v in seconds.items()},

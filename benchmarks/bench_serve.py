@@ -33,6 +33,7 @@ from img2cadseq.pipeline.candidates import ranking_points
 from img2cadseq.pipeline.inputs import load_image
 from img2cadseq.pipeline.reconstructor import Reconstructor
 from img2cadseq.ray_session import free_port
+from img2cadseq.runs.layout import portable_name
 from serve.settings import read_config
 
 
@@ -183,7 +184,7 @@ def main() -> int:
         print(f"bench_serve: error: {run} is not a trained run (make demo)", file=sys.stderr)
         return 2
     renders = heldout_renders(Path(args.data) if args.data else run / "data", args.heldout)
-    figures = {"run": str(run)}
+    figures = {"run": portable_name(run)}
     if not args.skip_steps:
         figures["steps"] = steps_sweep(run, renders, args.candidates)
     if not args.skip_serving:
