@@ -47,17 +47,26 @@ from img2cadseq.runs.layout import RunLayout, portable_name
 from img2cadseq.runs.stages import condition_rows, load_image2points, load_tokenizer, load_tokens
 
 
-def _bank(run: Path, ids: list[str]):
-    """(z (n, A, D) of `ids` in order, sources (A,)) from the run's condition bank."""
+def _bank_path(run: Path) -> Path:
     path = RunLayout(run).condition_bank
     if not path.is_file():
         raise ConfigError(f"{path}: no condition bank (jobs/train_align.py builds it)")
+    return path
+
+
+def _bank(run: Path, ids: list[str]):
+    """(z (n, A, D) of `ids` in order, sources (A,)) from the run's condition bank."""
+    path = _bank_path(run)
     with np.load(path) as b:
         index = {m: i for i, m in enumerate(b["ids"].tolist())}
-        missing = [m for m in ids if m not in index]
-        if missing:
-            raise ConfigError(f"{path}: no embedding for {len(missing)} of the models (first: {missing[0]})")
+        _require_rows(path, ids, [m in index for m in ids])
         return b["z"][[index[m] for m in ids]].astype(np.float32), b["sources"].tolist()
+
+
+def _require_rows(path: Path, ids: list[str], has: list[bool]) -> None:
+    missing = [m for m, ok in zip(ids, has) if not ok]
+    if missing:
+        raise ConfigError(f"{path}: no embedding for {len(missing)} of the models (first: {missing[0]})")
 
 
 @torch.no_grad()
@@ -68,8 +77,9 @@ def condition_usage(run: Path, ids: list[str], tokens: np.ndarray, noise_levels=
     in eval mode (a checkpoint along the training, say); default the run's export."""
     if model is None:
         model, _ = load_diffusion(RunLayout(run).diffusion_model)
-    _bank(run, ids)  # every model must have its row
-    rows, _, sources = condition_rows(RunLayout(run).condition_bank, ids, model.cfg)
+    path = _bank_path(run)
+    rows, has, sources = condition_rows(path, ids, model.cfg)
+    _require_rows(path, ids, has.tolist())
     truth = [j for j, s in enumerate(sources) if s == "points"] or [0]
     cond = rows[:, truth[0]]
     x0 = torch.from_numpy(tokens.astype(np.int64))

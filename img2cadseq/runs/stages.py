@@ -81,6 +81,13 @@ def describe(run: str | Path) -> dict:
     return out
 
 
+def no_bank_points(bank_path: str | Path, model_cfg: DiffusionConfig) -> ConfigError:
+    """The error of a bank without the resampled clouds a point-token layout reads."""
+    return ConfigError(f"{bank_path}: no resampled clouds for the point-token condition (cond_layout "
+                       f"{model_cfg.cond_layout!r}; the bank predates it): rebuild it with "
+                       f"jobs/train_align.py --bank-only")
+
+
 def condition_rows(bank_path: str | Path, ids: list[str], model_cfg: DiffusionConfig
                    ) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
     """(cond (len(ids), A, cond_width) float: each bank slot packed in the model's layout,
@@ -92,8 +99,7 @@ def condition_rows(bank_path: str | Path, ids: list[str], model_cfg: DiffusionCo
         z = torch.from_numpy(b["z"][rows].astype(np.float32))
         sources = b["sources"].tolist() if "sources" in b.files else ["points"] * z.shape[1]
         if model_cfg.uses_points and "points" not in b.files:
-            raise ConfigError(f"{bank_path}: no resampled clouds for the point-token condition (the bank predates "
-                              f"it: rebuild it with jobs/train_align.py --bank-only)")
+            raise no_bank_points(bank_path, model_cfg)
         points = torch.from_numpy(b["points"][rows].astype(np.float32)) if model_cfg.uses_points else None
     has = torch.tensor([m in index for m in ids], dtype=torch.bool)
     packed = pack_condition(model_cfg, z, points)

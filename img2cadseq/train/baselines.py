@@ -106,8 +106,8 @@ def train_flat_codebook(run: Path, data: Path, profile: str, max_steps, schedule
     full_layout = json.loads((run / "tokens" / "layout.json").read_text())
     encode_tokens(folder, data, log, max_len=full_layout.get("max_len", 0))
     # and the full model's condition, whatever the profile's (an ablation of the codebooks only)
-    full = load_plain(run / "diffusion" / "model.pt") if (run / "diffusion" / "model.pt").is_file() else {}
-    layout = full.get("config", {}).get("cond_layout", "z") if isinstance(full, dict) else "z"
+    full = RunLayout(run).diffusion_model
+    layout = load_plain(full)["config"].get("cond_layout", "z") if full.is_file() else "z"
     return _train_diffusion(folder, data, profile, max_steps, schedule, log, model={"cond_layout": layout})
 
 

@@ -135,14 +135,14 @@ class BankEmbedder:
 
     def __init__(self, run: str, data: str, draws: int, n_views: int, seed: int, threads: int = 1):
         torch.set_num_threads(threads)
-        self.model, _ = load_alignment(RunLayout(run).align_model)
+        self.model, export = load_alignment(RunLayout(run).align_model)
         self.i2p = load_image2points(run, required=False) if n_views else None
         if n_views and self.i2p is None:
             raise ConfigError(f"{run}: the bank expects {n_views} views but the run has no image -> points model")
         self.rows = BankRows(data, images=n_views > 0)
         self.draws, self.n_views, self.seed = draws, n_views, seed
         self.dim = self.model.point.cfg.out_dim
-        self.n_points = min(self.model.point.cfg.n_out, self.model.bootstrap_points)
+        self.n_points = refined_points(export)
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         rows = batch["row"]

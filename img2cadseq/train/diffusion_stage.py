@@ -27,7 +27,7 @@ from img2cadseq.config import ConfigError
 from img2cadseq.models.diffusion import DiffusionConfig, VQDiffusion
 from img2cadseq.plainfile import load_plain, save_plain
 from img2cadseq.runs.layout import RunLayout
-from img2cadseq.runs.stages import condition_rows, load_tokens
+from img2cadseq.runs.stages import condition_rows, load_tokens, no_bank_points
 from img2cadseq.train.common import StageLog, fit_module, fit_stage, worker_setup
 from img2cadseq.train.config import DiffusionStageConfig
 from img2cadseq.train.tokens_stage import encode_tokens
@@ -161,8 +161,7 @@ def train_diffusion(cfg: DiffusionStageConfig, log=print) -> dict:
             model_cfg = dataclasses.replace(model_cfg, cond_dim=int(b["z"].shape[-1]))
             if model_cfg.uses_points:
                 if "points" not in b.files:
-                    raise ConfigError(f"{bank}: no resampled clouds for the point-token condition (cond_layout "
-                                      f"{model_cfg.cond_layout!r}); rebuild the bank (jobs/train_align.py --bank-only)")
+                    raise no_bank_points(bank, model_cfg)
                 model_cfg = dataclasses.replace(model_cfg, cond_points=int(b["points"].shape[2]))
             # a bank may say what its embeddings are (the no-bridge baseline's are image features)
             label = str(b["condition"]) if "condition" in b.files else condition
