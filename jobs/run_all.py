@@ -151,7 +151,7 @@ def main(argv=None) -> int:
         return 0
     stage("evaluation (image, points, unconditional; baselines beside the full model)")
     evaluate_run(run, data, candidates=args.candidates, samples=args.samples, n_points=args.eval_points,
-                 baselines=("retrieval", *baselines))
+                 baselines=("retrieval", *baselines), product=2)
     print(f"report: {run / 'eval' / 'report.md'} (in {time.time() - t_start:.0f} s)")
     print(f"run folder {run}: try `img2cadseq reconstruct IMAGE --checkpoint {run} -o out.step` "
           f"or `img2cadseq generate --checkpoint {run} --n 16 -o samples`")

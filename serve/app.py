@@ -271,10 +271,10 @@ class Ingress:
         if upload.kind == "image":
             lap("image_to_points_s")
         sampled = await self._call(self.sampler.sample, SampleRequest(prepared.cloud, options.candidates, seed,
-                                                                      options.steps))
+                                                                      options.steps, retrieved=options.retrieved))
         lap("sample_s")
         snap = snap_settings(options, prepared.mm_per_unit, size_mm)
-        previews = {i: str(folder / f"sample_{i:02d}.png") for i in range(options.candidates)}
+        previews = {i: str(folder / f"sample_{i:02d}.png") for i in range(len(sampled.tokens))}
         jobs = candidate_jobs(sampled, prepared.cloud, seed, options, snap, [previews[i] for i in sorted(previews)],
                               prepared.picture)
         ranked = rank(list(await asyncio.gather(*(self._call(self.compiler.compile, job) for job in jobs))))

@@ -76,7 +76,7 @@ class Sampler:
     @serve.batch(max_batch_size=8, batch_wait_timeout_s=0.05)
     async def sample(self, requests: list[SampleRequest]) -> list[Sampled]:
         self.calls += 1
-        return sample(self.rec.sampler, self.rec.align, requests)
+        return sample(self.rec.sampler, self.rec.align, requests, self.rec.library)
 
 
 @serve.deployment

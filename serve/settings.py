@@ -142,6 +142,8 @@ def parse_settings(args: dict | None) -> ServeSettings:
         raise ConfigError("args.sampler: candidates must be between 1 and limits.max_candidates")
     if not 1 <= o.steps <= lim.max_steps:
         raise ConfigError("args.sampler: steps must be between 1 and limits.max_steps")
+    if not 0 <= o.retrieved <= lim.max_candidates:
+        raise ConfigError("args.sampler: retrieved must be between 0 and limits.max_candidates")
     if not 1 <= o.fit_candidates <= lim.max_candidates:
         raise ConfigError("args.sampler: fit_candidates must be between 1 and limits.max_candidates")
     return settings

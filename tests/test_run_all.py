@@ -166,6 +166,31 @@ def test_reconstruct_a_point_cloud_file(demo_run, tmp_path):
     np.testing.assert_allclose(np.array(r.stdout.split(), float).reshape(2, 3), [lo, hi], atol=0.05 * (hi - lo).max())
 
 
+@pytest.mark.slow
+def test_reconstruct_ranks_retrieved_training_parts_beside_the_generated_ones(demo_run, tmp_path):
+    from img2cadseq.runs.retrieval import load_retrieval_library
+    run, _ = demo_run
+    library = load_retrieval_library(run)  # the align stage wrote it beside the bank
+    with np.load(run / "tokens" / "tokens.npz") as t:
+        train = set(t["ids"][t["splits"] == "train"].tolist())
+    assert library is not None and set(library.ids) <= train and len(library) >= 2
+    _, points = _a_render(run, tmp_path, "ring_washer")
+    np.save(tmp_path / "cloud.npy", points * 40.0)
+    r = _reconstruct(run, "--points", str(tmp_path / "cloud.npy"), "-o", str(tmp_path / "r.step"), "--candidates",
+                     "2", "--retrieved", "2", "--steps", "5", "--no-fit")
+    assert r.returncode == 0, r.stderr[-2000:]
+    cands = json.loads((tmp_path / "r.report.json").read_text())["candidates"]
+    assert sorted(c["sample"] for c in cands) == [0, 1, 2, 3]
+    retrieved = sorted((c for c in cands if c.get("retrieved")), key=lambda c: c["sample"])
+    # the two after the generated ones, training parts of the library, with no tokens of their own;
+    # a training part is a valid solid, so it is ranked by its Chamfer with the rest
+    assert [c["sample"] for c in retrieved] == [2, 3] and all(c["tokens"] == [] for c in retrieved)
+    assert {c["retrieved"] for c in retrieved} <= set(library.ids) and len({c["retrieved"] for c in retrieved}) == 2
+    assert all(c["valid"] and c["chamfer"] is not None for c in retrieved)
+    valid = [c for c in cands if c["valid"]]
+    assert cands[:len(valid)] == valid and [c["chamfer"] for c in valid] == sorted(c["chamfer"] for c in valid)
+
+
 RECONSTRUCT_BAD_INPUT = [
     (lambda p: p.write_bytes(b"not an image at all"), ["IMG"], "not a readable image"),
     (lambda p: p.write_bytes(b""), ["IMG"], "not a readable image"),
@@ -222,9 +247,13 @@ def test_run_all_evaluates_every_setting_with_the_baselines_beside_the_full_mode
     # retrieval returns a training part, which always compiles: every held-out model is scored
     retrieval = metrics["baselines"]["retrieval"]["image"]
     assert retrieval["scored"] == retrieval["models"] == metrics["models"] and 0 <= retrieval["seg_acc"] <= 1
+    # the product (generated + 2 retrieved): never fewer parts scored than retrieval alone
+    for setting in ("image", "points"):
+        assert metrics["baselines"]["product"][setting]["scored"] == metrics["models"], setting
     assert 0 <= metrics["unconditional"]["ir"] <= 1
     report = (out / "eval" / "report.md").read_text()
     assert "## Image-conditioned" in report and "this run: Model 1" in report and "paper: Model 3" in report
+    assert "this run: product (generated + retrieved)" in report
     for figure in ("grid.png", "distributions.png"):
         assert (out / "eval" / figure).stat().st_size > 1000
 
@@ -238,11 +267,17 @@ def test_evaluate_job_alone_on_one_setting(demo_run, tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     metrics = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert metrics["settings"] == ["points"] and "image" not in metrics and metrics["points_per_shape"] == 1000
-    assert set(metrics["baselines"]) == {"retrieval", "full_fit", "retrieval_fit"}  # --fit 2 by default
+    # --fit 2 and --product 2 by default
+    assert set(metrics["baselines"]) == {"retrieval", "full_fit", "retrieval_fit", "product", "product_fit"}
     # the retrieved part really went through the fit (kept, or reverted with its reason)
     pairs = json.loads((tmp_path / "ev" / "per_model.json").read_text())["pairs"]["points"]
     fits = [p for p in pairs if p["method"] == "retrieval_fit" and p.get("valid_candidates")]
     assert fits and all(p["fitted"] or p["fit_reverted"] for p in fits), fits
+    # the product's pick is one of its sources': where it is a generated candidate, it is the full model's
+    by = {(p["id"], p["method"]): p for p in pairs}
+    for p in (p for p in pairs if p["method"] == "product" and "metrics" in p):
+        if not p["from_retrieved"]:
+            assert p["metrics"]["cd"] == by[(p["id"], "full")]["metrics"]["cd"]
 
 
 @pytest.mark.parametrize("args,message", [

@@ -33,6 +33,10 @@ def register(top) -> None:
     p.add_argument("--fit", type=int, default=2,
                    help="also score full + fit and retrieval + fit: the K best candidates (and the retrieved part) "
                         "fitted to the cloud (default 2, as reconstruct; 0: off)")
+    p.add_argument("--product", type=int, default=2,
+                   help="also score the product: the full model's candidates ranked with the R training parts "
+                        "nearest by z_P (reconstruct --retrieved R), and with --fit its best fitted (default 2; "
+                        "0: off; needs the retrieval baseline)")
     p.add_argument("--baselines", default=",".join(BASELINES),
                    help=f"comma-separated, or none (default {','.join(BASELINES)})")
     p.add_argument("--train-baselines", action="store_true",
@@ -63,5 +67,5 @@ def run_evaluate(args: argparse.Namespace) -> int:
     evaluate_run(args.run, data, settings, args.output, candidates=args.candidates, samples=args.samples,
                  max_models=args.max_models, seed=args.seed, steps=args.steps, n_points=args.points,
                  baselines=names, repeats=args.repeats, split=args.split,
-                 guidance=args.guidance, fit=args.fit)
+                 guidance=args.guidance, fit=args.fit, product=args.product)
     return 0

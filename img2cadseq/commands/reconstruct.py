@@ -28,6 +28,9 @@ def register(top) -> None:
     p.add_argument("--checkpoint", help="run folder with every stage trained (default: the model shipped in "
                                         "img2cadseq/pretrained/cpu)")
     p.add_argument("--candidates", type=int, help="token sequences sampled and ranked (default 4)")
+    p.add_argument("--retrieved", type=int,
+                   help="training parts nearest the input by z_P, ranked and fitted beside the generated "
+                        "candidates (needs the run's align/retrieval.npz; default 0: generated only)")
     p.add_argument("--all-candidates", action="store_true", help="also write every valid candidate")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int,
@@ -45,7 +48,8 @@ def register(top) -> None:
                    help="do not measure an image's candidates against the picture (default: each one's camera "
                         "is found and its silhouette compared with the picture's, which the ranking weighs "
                         "and the report gives; docs/picture.md)")
-    p.add_argument("--config", help="JSON/YAML of the chain's options (candidates, steps, truncation, guidance, snap, "
+    p.add_argument("--config", help="JSON/YAML of the chain's options (candidates, retrieved, steps, truncation, "
+                                    "guidance, snap, "
                                     "snap_tolerance, fit, fit_candidates, fit_budget_s, rank_points, "
                                     "picture, picture_iou_weight, picture_outline_weight, picture_cloud_camera, "
                                     "picture_fit_weight, compile_timeout_s; a sampler "
@@ -145,8 +149,8 @@ def reconstruct_options(args) -> ReconstructOptions:
             raise InputError(f"{args.config}: expected a mapping at the top level")
         ReconstructOptions.build(data, args.config)  # the file's own mistakes name the file
         values.update(data)
-    values.update({k: getattr(args, k) for k in ("candidates", "steps", "truncation", "guidance", "snap", "fit",
-                                                 "fit_candidates")
+    values.update({k: getattr(args, k) for k in ("candidates", "retrieved", "steps", "truncation", "guidance", "snap",
+                                                 "fit", "fit_candidates")
                    if getattr(args, k, None) is not None})
     if getattr(args, "compile_timeout", None) is not None:
         values["compile_timeout_s"] = args.compile_timeout

@@ -1,9 +1,11 @@
 """The baselines the evaluation runs beside the full model, through the same metrics.
 
 - `retrieval`: no generation at all. The query cloud (the image's predicted cloud, or the
-  given cloud) is embedded by the run's own UA-DGCNN (z_P, as the reconstructor does) and
-  the training part whose ground-truth embeddings in the condition bank are nearest by
-  cosine is the prediction. What a model that only remembers its training set scores.
+  given cloud) is embedded by the run's own UA-DGCNN (z_P, in the chain itself: its
+  retrieved candidates, `pipeline.chain.add_retrieved`) and the training part whose
+  ground-truth embeddings in the condition bank are nearest by cosine
+  (`runs.retrieval.RetrievalLibrary`) is the prediction. What a model that only remembers
+  its training set scores.
 - `flat_codebook` (the paper's ablation Model 1, "Encoder with HNC-CAD"): the same
   pipeline with the flat sequence encoding (`encoding.flat`: loops in program order, no
   importance sort, absolute curve coordinates instead of the relative Frenet-frame ones).
@@ -53,41 +55,6 @@ def is_trained(run: str | Path, name: str) -> bool:
     if name == "retrieval":
         return RunLayout(run).condition_bank.is_file()
     return RunLayout(run).baseline(name).diffusion_model.is_file()
-
-
-# --- retrieval ---------------------------------------------------------------------------
-
-class Retrieval:
-    """Nearest training part by point embedding (module docstring). Uses the full model's
-    `Reconstructor` for the embedding and the run's condition bank for the training side."""
-
-    def __init__(self, reconstructor, programs: dict[str, str]):
-        bank_path = RunLayout(reconstructor.run).condition_bank
-        if not bank_path.is_file():
-            raise ConfigError(f"{bank_path}: no condition bank (jobs/train_align.py builds it)")
-        with np.load(bank_path) as b:
-            ids, splits, z, sources = b["ids"].tolist(), b["splits"], b["z"], b["sources"].tolist()
-        truth = [j for j, s in enumerate(sources) if s == "points"] or list(range(len(sources)))
-        keep = [i for i, (m, s) in enumerate(zip(ids, splits)) if s == "train" and m in programs]
-        if not keep:
-            raise ConfigError(f"{bank_path}: no training model with a program to retrieve")
-        emb = torch.from_numpy(z[keep][:, truth].mean(1).astype(np.float32))
-        self.ids = [ids[i] for i in keep]
-        self.embeddings = torch.nn.functional.normalize(emb, dim=-1)  # (T, D)
-        self.programs, self.reconstructor = programs, reconstructor
-
-    def nearest(self, cloud: np.ndarray, seed: int) -> tuple[str, float]:
-        """(id of the nearest training part, its cosine similarity) for a normalised cloud (N, 3)."""
-        gen = torch.Generator(device=self.reconstructor.device).manual_seed(seed)
-        out, _ = self.reconstructor.embed(cloud, gen)
-        q = torch.nn.functional.normalize(out["z"].float().cpu(), dim=-1)[0]
-        sim = self.embeddings @ q
-        j = int(sim.argmax())
-        return self.ids[j], float(sim[j])
-
-    def predict(self, cloud: np.ndarray, seed: int) -> dict:
-        model_id, cos = self.nearest(cloud, seed)
-        return {"program": self.programs[model_id], "retrieved": model_id, "cos": cos}
 
 
 # --- Model 3: no point-cloud bridge ------------------------------------------------------

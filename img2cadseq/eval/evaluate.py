@@ -33,6 +33,11 @@ image and point settings: "full_fit", the same candidates with the K best fitted
 cloud (`candidates.fit_candidate`, without snapping) and ranked again, and
 "retrieval_fit", the retrieved training part fitted the same way: what a user would
 otherwise do by hand with the nearest known part.
+
+With `product` (r > 0, and the retrieval baseline on), "product" is what `reconstruct
+--retrieved r` gives: the full model's candidates ranked together with the r training
+parts nearest by z_P (the chain's retrieved candidates), and with fit "product_fit" its K
+best fitted. "full" stays the generated candidates alone: the paper's method.
 """
 from __future__ import annotations
 
@@ -43,26 +48,26 @@ from pathlib import Path
 
 import numpy as np
 
-from img2cadseq.cad.deepcad_json import program_from_deepcad
 from img2cadseq.config import ConfigError
 from img2cadseq.eval import metrics as M
 from img2cadseq.eval.baselines import (
     BASELINE_SETTINGS,
     BASELINES,
     NoBridgeReconstructor,
-    Retrieval,
     baseline_dir,
     is_trained,
 )
 from img2cadseq.eval.dataset import EvalData
 from img2cadseq.eval.intervals import orderings, pair_intervals, wilson_interval
 from img2cadseq.pipeline.candidates import rank_by_picture
+from img2cadseq.pipeline.chain import apply_fits
 from img2cadseq.pipeline.picture import PictureWeights
 from img2cadseq.pipeline.reconstructor import Reconstructor
 from img2cadseq.pipeline.unconditional import sample_tokens
 from img2cadseq.ray_session import ray_session, run_chunks
 from img2cadseq.reasons import kind_of
 from img2cadseq.runs.layout import RunLayout
+from img2cadseq.runs.retrieval import RetrievalLibrary
 from img2cadseq.runs.stages import load_tokens
 
 SETTINGS = ("image", "points", "unconditional")
@@ -79,42 +84,60 @@ def _best_program(cands) -> dict:
 
 
 class Methods:
-    """The full model and whichever baselines are trained, loaded once."""
+    """The full model and whichever baselines are trained, loaded once.
 
-    def __init__(self, run: Path, programs: dict, baselines, steps, log, guidance: float = 1.0, fit: int = 0):
-        # ranked as the product ranks (the picture's weights, when on: "full_picture"); "full"
-        # is the same candidates ranked by the cloud alone, as the paper does
-        self.full = Reconstructor(run, steps=steps, guidance=guidance, snap=False, fit=False)
-        self.picture_weights = self.full.options.picture_weights
-        self.fit = fit
+    With the retrieval baseline on, the full model's chain also retrieves (`retrieved`
+    candidates: the nearest training parts by z_P, from the bank and the data's programs),
+    so one sampling gives every row: "full" is its generated candidates alone, "retrieval"
+    its nearest retrieved part, and with product = r > 0 "product" the generated ones
+    ranked together with the r nearest retrieved parts."""
+
+    def __init__(self, run: Path, programs: dict, baselines, steps, log, guidance: float = 1.0, fit: int = 0,
+                 product: int = 0):
         self.missing = {}
-        self.retrieval = self.flat = self.no_bridge = None
         for name in baselines:
             if not is_trained(run, name):
                 self.missing[name] = ("no align/condition_bank.npz (jobs/train_align.py builds it)" if name == "retrieval"
                                       else f"not trained: python jobs/evaluate.py --run {run} --train-baselines "
                                            f"(or jobs/run_all.py trains them)")
-                continue
-            if name == "retrieval":
-                self.retrieval = Retrieval(self.full, programs)
-            elif name == "flat_codebook":
-                self.flat = Reconstructor(baseline_dir(run, name), steps=steps, guidance=guidance, snap=False,
-                                          fit=False, picture=False)  # ranked as "full": by the cloud
-            elif name == "no_bridge":
-                self.no_bridge = NoBridgeReconstructor(run, steps=steps, guidance_scale=guidance)
         for name, why in self.missing.items():
             log(f"baseline {name}: {why}")
+        self.retrieves = "retrieval" in baselines and "retrieval" not in self.missing
+        self.product = product if self.retrieves else 0
+        if product and not self.retrieves:
+            log("product: not scored (it needs the retrieval baseline's condition bank)")
+        # ranked as the product ranks (the picture's weights, when on: "full_picture"); "full"
+        # is the same candidates ranked by the cloud alone, as the paper does
+        self.full = Reconstructor(run, steps=steps, guidance=guidance, snap=False, fit=False,
+                                  retrieved=max(self.product, 1) if self.retrieves else 0)
+        if self.retrieves:
+            self.full.library = RetrievalLibrary.from_bank(RunLayout(run).condition_bank, programs)
+        self.picture_weights = self.full.options.picture_weights
+        self.fit = fit
+        self.flat = self.no_bridge = None
+        if "flat_codebook" in baselines and "flat_codebook" not in self.missing:
+            self.flat = Reconstructor(baseline_dir(run, "flat_codebook"), steps=steps, guidance=guidance, snap=False,
+                                      fit=False, picture=False)  # ranked as "full": by the cloud
+        if "no_bridge" in baselines and "no_bridge" not in self.missing:
+            self.no_bridge = NoBridgeReconstructor(run, steps=steps, guidance_scale=guidance)
+
+    def _sources(self, ranked: list) -> tuple[list, list, list]:
+        """A ranked list of the chain's candidates -> (the generated ones, the retrieved ones
+        nearest first, the product's: generated and the `product` nearest retrieved), each ranked."""
+        generated = [c for c in ranked if not c.retrieved]
+        retrieved = sorted((c for c in ranked if c.retrieved), key=lambda c: c.sample)
+        chosen = {c.sample for c in retrieved[:self.product]}
+        return generated, retrieved, [c for c in ranked if not c.retrieved or c.sample in chosen]
 
     def image(self, image: np.ndarray, k: int, seed: int) -> dict:
         """{method: prediction dict} for one render."""
         r = self.full.reconstruct_image(image, k, seed)
-        by_cloud = rank_by_picture(r.candidates, PictureWeights()) if self.picture_weights.on else r.candidates
+        generated, retrieved, product = self._sources(r.candidates)
+        by_cloud = rank_by_picture(generated, PictureWeights()) if self.picture_weights.on else generated
         out = {"full": _best_program(by_cloud)}
         if self.picture_weights.on:
-            out["full_picture"] = _best_program(r.candidates)
-        if self.retrieval is not None:
-            out["retrieval"] = self.retrieval.predict(r.coarse_points, seed)
-        self._add_fitted(out, by_cloud, r.coarse_points, seed)
+            out["full_picture"] = _best_program(generated)
+        self._add_sourced(out, by_cloud, retrieved, product, r.coarse_points, seed)
         if self.flat is not None:
             out["flat_codebook"] = _best_program(self.flat.reconstruct_image(image, k, seed).candidates)
         if self.no_bridge is not None:
@@ -122,33 +145,40 @@ class Methods:
         return out
 
     def points(self, cloud: np.ndarray, k: int, seed: int) -> dict:
-        cands = self.full.reconstruct_cloud(cloud, k, seed, kind="points").candidates
-        out = {"full": _best_program(cands)}
-        if self.retrieval is not None:
-            out["retrieval"] = self.retrieval.predict(cloud, seed)
-        self._add_fitted(out, cands, cloud, seed)
+        r = self.full.reconstruct_cloud(cloud, k, seed, kind="points")
+        generated, retrieved, product = self._sources(r.candidates)
+        out = {"full": _best_program(generated)}
+        self._add_sourced(out, generated, retrieved, product, cloud, seed)
         if self.flat is not None:
             out["flat_codebook"] = _best_program(self.flat.reconstruct_cloud(cloud, k, seed, kind="points").candidates)
         return out
 
-    def _add_fitted(self, out: dict, cands: list, cloud: np.ndarray, seed: int) -> None:
-        """out["full_fit"] and out["retrieval_fit"] (with fit on): the full model's K best
-        candidates and the retrieved part fitted to the cloud; each prediction records
-        whether its fit was kept and its seconds."""
+    def _add_sourced(self, out: dict, generated: list, retrieved: list, product: list, cloud: np.ndarray,
+                     seed: int) -> None:
+        """The rows that take retrieved parts ("retrieval", "product") and, with fit on, each
+        row fitted ("full_fit", "retrieval_fit", "product_fit"): its K best valid candidates
+        (the retrieved part) fitted to the cloud and ranked again. A candidate is fitted once
+        and shared by the rows it is in; each fitted row records whether its fit was kept and
+        the seconds of the fits it ran itself."""
+        rows = {"full": generated}
+        if self.retrieves:
+            rows["retrieval"] = retrieved[:1]
+            out["retrieval"] = {**_best_program(retrieved[:1]), "retrieved": retrieved[0].retrieved if retrieved else None}
+        if self.product:
+            rows["product"] = product
+            out["product"] = {**_best_program(product), "from_retrieved": bool(product and product[0].retrieved)}
         if not self.fit:
             return
-        sampler = self.full.sampler
-        t0 = time.perf_counter()
-        ranked = sampler.fit_ranked(cands, cloud, seed, k=self.fit)
-        out["full_fit"] = {**_best_program(ranked), **_fit_note(ranked[:1], t0)}
-        if "retrieval" in out:
+        fitted = {}
+        for name, ranked in rows.items():
             t0 = time.perf_counter()
-            program = program_from_deepcad(json.loads(out["retrieval"]["program"]), name="retrieved")
-            cand = sampler.evaluate(0, [], program, cloud, seed)
-            if cand.valid:
-                cand = sampler.fit_one(cand, cloud, seed, None)  # the fit comes back from its child
-            out["retrieval_fit"] = {**_best_program([cand]), **_fit_note([cand], t0),
-                                    "retrieved": out["retrieval"]["retrieved"]}
+            best = [c for c in ranked if c.valid][:self.fit]
+            for c in best:
+                if c.sample not in fitted:
+                    fitted[c.sample] = self.full.sampler.fit_one(c, cloud, seed, None)  # back from its child
+            ranked = apply_fits(ranked, [fitted[c.sample] for c in best])
+            out[f"{name}_fit"] = {**_best_program(ranked), **_fit_note(ranked[:1], t0),
+                                  **({"retrieved": ranked[0].retrieved} if ranked and ranked[0].retrieved else {})}
 
     def samplers(self) -> dict:
         """{method: CandidateSampler} of the generative methods."""
@@ -285,7 +315,7 @@ def evaluate_run(run: str | Path, data: str | Path | None = None, settings=SETTI
                  candidates: int = 8, samples: int = 0, max_models: int = 0, seed: int = 0, steps: int | None = 50,
                  n_points: int = M.IMAGE_POINTS, baselines=BASELINES, repeats: int = 10, truncation: float = 0.8,
                  grid_rows: int = 8, render_size: int = 128, split: str = "auto", guidance: float = 1.0,
-                 fit: int = 0, log=print) -> dict:
+                 fit: int = 0, product: int = 0, log=print) -> dict:
     """Evaluate `run` (see the module docstring); writes OUT/metrics.json, OUT/per_model.json,
     OUT/report.md and the figures, and returns the metrics. OUT defaults to <run>/eval."""
     from img2cadseq.eval.report import write_report  # OCC: loaded only where it is needed
@@ -301,9 +331,9 @@ def evaluate_run(run: str | Path, data: str | Path | None = None, settings=SETTI
         raise ConfigError(f"unknown baseline {unknown[0]!r}; known: {', '.join(BASELINES)}")
     if not guidance > 0:
         raise ConfigError(f"--guidance must be positive, got {guidance}")
-    if candidates < 1 or n_points < 16 or samples < 0 or max_models < 0 or repeats < 1:
+    if candidates < 1 or n_points < 16 or samples < 0 or max_models < 0 or repeats < 1 or product < 0:
         raise ConfigError("--candidates and --repeats must be at least 1, --points at least 16, "
-                          "--samples and --max-models not negative")
+                          "--samples, --max-models and --product not negative")
     ds = EvalData(data)
     split, rows = ds.heldout_rows(split)
     held_ids = [ds.images.ids[r] for r in rows]  # the unconditional reference: the whole split
@@ -312,11 +342,11 @@ def evaluate_run(run: str | Path, data: str | Path | None = None, settings=SETTI
     t_start = time.time()
     metrics = {"run": str(run), "data": str(data), "split": split, "models": len(rows), "settings": list(settings),
                "candidates": candidates, "points_per_shape": n_points, "seed": seed, "steps": steps,
-               "guidance": guidance, "fit": fit,
+               "guidance": guidance, "fit": fit, "product": product,
                "paper_scale": M.PAPER_SCALE, "baselines": {}}
     records, nearest = {}, {}
     with ray_session():
-        methods = Methods(run, ds.programs, baselines, steps, log, guidance, fit)
+        methods = Methods(run, ds.programs, baselines, steps, log, guidance, fit, product)
         for setting in settings:
             t0 = time.time()
             if setting == "unconditional":

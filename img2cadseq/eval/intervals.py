@@ -22,7 +22,8 @@ ORDERED_METRICS = (("points", "acc_err", "lower"), ("points", "comp_err", "lower
 BASELINES_FOR_ORDERING = ("retrieval", "flat_codebook")
 # (method, baseline) pairs the fit's goals are judged on, in the image and point settings by CD
 FIT_ORDERINGS = (("full_fit", "full"), ("full_fit", "retrieval_fit"), ("retrieval_fit", "retrieval"),
-                 ("full_picture", "full"))
+                 ("full_picture", "full"), ("product", "full"), ("product", "retrieval"),
+                 ("product_fit", "full_fit"), ("product_fit", "retrieval_fit"))
 
 
 def _quantiles(stats: np.ndarray, level: float) -> tuple[float, float]:

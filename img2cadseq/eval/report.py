@@ -39,8 +39,10 @@ TITLES = {"image": "Image-conditioned (paper Tab. 1 and the ablation table)",
           "unconditional": "Unconditional generation (paper Tab. 3)"}
 METHOD_LABELS = {"full": "this run: full model", **{k: f"this run: {v}" for k, v in PAPER_NAMES.items()},
                  "full_fit": "this run: full model + fit", "retrieval_fit": "this run: retrieval + fit",
-                 "full_picture": "this run: full model + picture ranking"}
-FIT_METHODS = ("full_fit", "retrieval_fit")
+                 "full_picture": "this run: full model + picture ranking",
+                 "product": "this run: product (generated + retrieved)", "product_fit": "this run: product + fit"}
+# the rows after the full model's own: fitted, and the product (generated + retrieved)
+DERIVED_METHODS = ("full_fit", "retrieval_fit", "product", "product_fit")
 PICTURE_METHODS = ("full_picture",)
 
 
@@ -58,7 +60,7 @@ def _rows_of(metrics: dict, setting: str):
     """(label, values or None, note) per method of this run, the full model first."""
     if setting in metrics:
         yield METHOD_LABELS["full"], metrics[setting], _count(metrics[setting], setting)
-    for name in (*PICTURE_METHODS, *FIT_METHODS, *BASELINES):
+    for name in (*PICTURE_METHODS, *DERIVED_METHODS, *BASELINES):
         values = metrics.get("baselines", {}).get(name, {}).get(setting)
         if values is None:
             continue

@@ -83,6 +83,7 @@ class Candidate:
     fit: dict | None = None                # what fitting did (`fit_candidate`); None: not fitted
     picture: dict | None = None            # how it matches the input picture (`picture.measure_picture`); None: no picture
     score: float | None = None             # what it is ranked by (`picture.combined_score`); None: its Chamfer
+    retrieved: str = ""                    # the training part's id when retrieved (`chain.add_retrieved`); "": generated
 
     @property
     def ranking_score(self) -> float | None:
@@ -99,7 +100,8 @@ class Candidate:
 
     def summary(self) -> dict:
         return {"rank": self.rank, "sample": self.sample, "valid": self.valid, "reason": self.reason, "chamfer": self.chamfer,
-                "faces": self.faces, "tokens": self.tokens, **({"snap": self.snap} if self.snap is not None else {}),
+                "faces": self.faces, "tokens": self.tokens, **({"retrieved": self.retrieved} if self.retrieved else {}),
+                **({"snap": self.snap} if self.snap is not None else {}),
                 **({"fit": self.fit} if self.fit is not None else {}),
                 **({"picture": picture_summary(self.picture), "score": self.score} if self.picture is not None else {})}
 

@@ -3,7 +3,9 @@
     prepare_cloud     images -> each one's predicted cloud (`predict_clouds`), fused; or a
                       point file's points normalised into the training frame
     sample            the cloud -> z_P (UA-DGCNN) -> k token sequences (VQ-Diffusion) ->
-                      k programs, for several requests in one diffusion call
+                      k programs, for several requests in one diffusion call; with
+                      `retrieved` r > 0, the r training parts nearest by z_P (the run's
+                      retrieval library, `runs.retrieval`) join them as candidates
     compile_and_rank  each program compiled in an isolated child under a time limit
                       (`compile_isolated`): valid or not and why, its Chamfer to the cloud,
                       snapped, for an image measured against the picture when the ranking
@@ -22,6 +24,7 @@ files for the same input and seed.
 """
 from __future__ import annotations
 
+import json
 import os
 import time
 from dataclasses import dataclass, field, replace
@@ -30,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from img2cadseq.cad.deepcad_json import program_from_deepcad
 from img2cadseq.cad.fit import FitSettings
 from img2cadseq.config import ConfigError
 from img2cadseq.isolated import IsolatedWorker, process_worker
@@ -43,6 +47,7 @@ from img2cadseq.pipeline.options import ReconstructOptions
 from img2cadseq.pipeline.outputs import write_candidate_views
 from img2cadseq.pipeline.picture import PictureView, PictureWeights, picture_view, with_cloud_cameras
 from img2cadseq.reasons import plain_reason
+from img2cadseq.runs.retrieval import RetrievalLibrary
 from img2cadseq.runs.stages import load_generator
 
 # IMG2CADSEQ_TEST_HANG_SEED=<seed> makes the compile of candidate 0 of every request with
@@ -227,6 +232,7 @@ class SampleRequest:
     seed: int
     steps: int                       # reverse diffusion steps
     conditional: bool = True         # False: the null condition (a baseline), ranked the same way
+    retrieved: int = 0               # training parts nearest by z_P added as candidates (a library needed)
 
 
 @dataclass
@@ -236,6 +242,12 @@ class Sampled:
     reasons: list[str]               # k: "" or why it did not decode (plain words)
     refined: np.ndarray              # (M, 3) the resampled cloud UA-DGCNN embedded
     scores: np.ndarray               # (N,) importance of each input point (0 where the bootstrap left it out)
+    retrieved: list[str] = field(default_factory=list)  # per candidate: "" generated, else the training id
+
+    @property
+    def generated(self) -> int:
+        """How many of the candidates were generated (they come first)."""
+        return sum(not r for r in self.retrieved) if self.retrieved else len(self.tokens)
 
 
 @torch.no_grad()
@@ -263,11 +275,14 @@ def request_condition(cfg, embedded: dict) -> torch.Tensor:
 
 
 @torch.no_grad()
-def sample(sampler: CandidateSampler, align, requests: list[SampleRequest]) -> list[Sampled]:
+def sample(sampler: CandidateSampler, align, requests: list[SampleRequest],
+           library: RetrievalLibrary | None = None) -> list[Sampled]:
     """sample: each request's cloud embedded (z_P and the resampled cloud, from a bootstrap
     drawn with the request's own seeded generator), then the candidates of every request with the same steps in one
     diffusion call, each request drawing from its own stream, so that a request gets the
-    same candidates whatever it is batched with; decoded to programs."""
+    same candidates whatever it is batched with; decoded to programs. A request's
+    `retrieved` nearest training parts of `library` follow its generated candidates
+    (none without a library)."""
     device = next(align.parameters()).device
     embedded = []
     for r in requests:
@@ -287,9 +302,28 @@ def sample(sampler: CandidateSampler, align, requests: list[SampleRequest]) -> l
         for i in rows:
             k = int(requests[i].k)
             results[i] = Sampled(tokens[at:at + k].tolist(), programs[at:at + k], reasons[at:at + k],
-                                 embedded[i][1]["refined"][0].float().cpu().numpy(), embedded[i][2])
+                                 embedded[i][1]["refined"][0].float().cpu().numpy(), embedded[i][2], [""] * k)
             at += k
+    for r, out, (_, emb, _) in zip(requests, results, embedded):
+        if library is not None and r.retrieved > 0 and r.conditional:
+            add_retrieved(out, library, emb["z"], r.retrieved)
     return results
+
+
+def add_retrieved(sampled: Sampled, library: RetrievalLibrary, z: torch.Tensor, n: int) -> Sampled:
+    """The n training parts of the library nearest z_P (1, D) appended to the sampled
+    candidates, with no tokens (their programs are the training parts' own)."""
+    for row, _ in library.nearest(z, n):
+        model_id = library.ids[row]
+        try:
+            program, reason = program_from_deepcad(json.loads(library.programs[row]), name=f"retrieved_{model_id}"), ""
+        except (ValueError, KeyError, TypeError) as e:
+            program, reason = None, plain_reason(e, f"retrieved part {model_id}")
+        sampled.tokens.append([])
+        sampled.programs.append(program)
+        sampled.reasons.append(reason)
+        sampled.retrieved.append(model_id)
+    return sampled
 
 
 # --- compile_and_rank -------------------------------------------------------------------------
@@ -307,6 +341,7 @@ class CandidateJob:
     preview: str | None = None       # a PNG path: a valid one's render (and its 3D view beside it)
     picture: list[PictureView] | None = None  # an image's views: the candidate is also scored by them
     weights: PictureWeights = PictureWeights()
+    retrieved: str = ""              # the training part's id when retrieved, not generated
 
 
 def candidate_jobs(sampled: Sampled, target: np.ndarray | None, seed: int, options: ReconstructOptions,
@@ -315,9 +350,10 @@ def candidate_jobs(sampled: Sampled, target: np.ndarray | None, seed: int, optio
     """One `CandidateJob` per sampled program (previews: a PNG path per candidate, or None;
     picture: the input's views, for an image)."""
     picture = job_picture(options, picture, target)
+    retrieved = sampled.retrieved or [""] * len(sampled.tokens)
     return [CandidateJob(i, sampled.tokens[i], sampled.programs[i], sampled.reasons[i], target, seed,
                          options.rank_points, snap, previews[i] if previews else None, picture,
-                         options.picture_weights)
+                         options.picture_weights, retrieved[i])
             for i in range(len(sampled.tokens))]
 
 
@@ -371,8 +407,10 @@ def compile_isolated(worker: IsolatedWorker | None, job: CandidateJob, timeout_s
     """compile_candidate in the worker's child under the time limit (in this process when
     worker is None); a hang or a crash is an invalid candidate with its reason, never a
     failed request."""
-    return _isolated(worker, compile_candidate, job, timeout_s, lambda e: Candidate(
+    cand = _isolated(worker, compile_candidate, job, timeout_s, lambda e: Candidate(
         0, job.index, job.tokens, False, plain_reason(e, f"candidate {job.index}"), program=job.program))
+    cand.retrieved = job.retrieved
+    return cand
 
 
 # --- fit_best -----------------------------------------------------------------------------------

@@ -18,6 +18,9 @@ class ReconstructOptions:
     sweep's best.json), of the server's `args.sampler`, and the parameters of a sampler
     sweep. The defaults are the product's settings (4 candidates, 10 steps, snap, fit of 2)."""
     candidates: int = 4      # token sequences sampled and ranked (a request's default in the server)
+    # training parts nearest by z_P (the run's retrieval library) ranked beside the generated
+    # candidates and fitted the same way; 0: generated only (the paper's method)
+    retrieved: int = 0
     steps: int = 10          # reverse diffusion steps: the fewest within 5% of 100 steps' mean Chamfer (bench_serve.py)
     truncation: float = 0.8  # kept probability mass (1 = none)
     guidance: float = 1.0    # classifier-free guidance scale (1 = none)
@@ -59,6 +62,8 @@ class ReconstructOptions:
         opts = cls(**out)
         if opts.candidates < 1:
             raise ConfigError(f"{where}: candidates must be at least 1")
+        if opts.retrieved < 0:
+            raise ConfigError(f"{where}: retrieved must be at least 0")
         if opts.fit_candidates < 1:
             raise ConfigError(f"{where}: fit_candidates must be at least 1")
         if opts.steps < 1:

@@ -3,7 +3,7 @@ the chain's steps run in order in this process (`pipeline.chain`):
 
     image -> coarse points (image2points, LoRA-tuned) -> UA-DGCNN importance, resampling
     and z_P -> K token sequences (VQ-Diffusion conditioned on z_P) -> programs (the
-    VQ-VAE decoders) -> solids (OpenCascade, each in an isolated child) -> ranked -> the
+    VQ-VAE decoders), and with `retrieved` r > 0 the r nearest training parts -> solids (OpenCascade, each in an isolated child) -> ranked -> the
     best fitted -> `outputs.write_result`
 
 Candidates are ranked valid first, then by the Chamfer distance between points sampled
@@ -36,6 +36,7 @@ from img2cadseq.pipeline.chain import (CandidateSampler, PreparedCloud, SampleRe
                                        predict_clouds, prepare_cloud, sample)
 from img2cadseq.pipeline.options import ReconstructOptions
 from img2cadseq.runs.layout import RunLayout
+from img2cadseq.runs.retrieval import load_retrieval_library
 from img2cadseq.runs.stages import load_image2points
 
 
@@ -60,6 +61,8 @@ class Reconstructor:
         self.align, _ = load_alignment(layout.align_model)
         self.align.to(self.device)
         self.image2points = load_image2points(run, self.device, required=False) if image2points else None
+        # the retrieved candidates' source; a run without one reconstructs from generated candidates only
+        self.library = load_retrieval_library(run) if self.options.retrieved else None
 
     def _require_image2points(self):
         if self.image2points is None:
@@ -113,10 +116,15 @@ class Reconstructor:
         if k < 1:
             raise ConfigError("--candidates must be at least 1")
         cloud = prepared.cloud
-        sampled = sample(self.sampler, self.align, [SampleRequest(cloud, k, seed, self.options.steps, conditional)])[0]
+        request = SampleRequest(cloud, k, seed, self.options.steps, conditional, self.options.retrieved)
+        sampled = sample(self.sampler, self.align, [request], self.library)[0]
         mm_per_unit = mm_per_unit if mm_per_unit is not None else prepared.mm_per_unit
         ranked = self.sampler.compile_and_rank(sampled, cloud, seed, mm_per_unit, size_mm, prepared.picture)
         ranked = self.sampler.fit_ranked(ranked, cloud, seed, mm_per_unit, size_mm, picture=prepared.picture)
+        notes = {}
+        if self.options.retrieved and self.library is None:
+            notes["retrieved"] = (f"none: {RunLayout(self.run).retrieval_library} is missing (train align "
+                                  f"--bank-only writes it); generated candidates only")
         return Reconstruction(ranked, cloud, sampled.refined, sampled.scores, prepared.kind, prepared.scale,
-                              prepared.translate, prepared.framing,
+                              prepared.translate, prepared.framing, notes,
                               picture=job_picture(self.options, prepared.picture))

@@ -1,5 +1,6 @@
 """Export a trained run's inference files into a folder that ships: weights and
-metadata only (`runs.layout.SHIPPED_FILES`), no optimiser state, no Ray checkpoints, no data.
+metadata only (`runs.layout.SHIPPED_FILES`, and the retrieval library when the run has one),
+no optimiser state, no Ray checkpoints, no data.
 
 Every model file is loaded with weights_only=True and written again holding only its
 exported keys, so what ships is plain data whatever the run folder held. The evaluation
@@ -29,6 +30,9 @@ from img2cadseq.runs.layout import SHIPPED_FILES, portable_name, portable_paths
 # (residual: a VQ-VAE's residual codebooks, part of its tokenizer's vocabulary)
 EXPORT_KEYS = {"kind", "config", "codec", "state_dict", "metrics", "condition", "layout", "point_config",
                "sequence_config", "lora", "model", "extra", "residual"}
+# what the model uses when the run has it: the training parts the product's retrieved
+# candidates come from (a plain npz of ids, embeddings and programs: `runs.retrieval`)
+OPTIONAL_FILES = ("align/retrieval.npz",)
 # per_model.json: a later evaluation on the same held-out models compares with the shipped
 # model model by model (jobs/compare_reports.py)
 REPORT_FILES = ("eval/report.md", "eval/metrics.json", "eval/per_model.json", "eval/grid.png", "eval/distributions.png",
@@ -77,7 +81,7 @@ def export_run(run: str | Path, out: str | Path, extra: dict | None = None) -> d
 
 def _write_export(run: Path, out: Path, extra: dict | None) -> dict:
     files = {}
-    for name in SHIPPED_FILES + tuple(n for n in REPORT_FILES if (run / n).is_file()):
+    for name in SHIPPED_FILES + tuple(n for n in OPTIONAL_FILES + REPORT_FILES if (run / n).is_file()):
         src, dst = run / name, out / name
         dst.parent.mkdir(parents=True, exist_ok=True)
         if name.endswith(".pt"):

@@ -6,6 +6,7 @@
     <run>/image2points/model.pt            ... the same with LoRA on its q/v
     <run>/align/model.pt                   UA-DGCNN + sequence encoder (InfoNCE)
     <run>/align/condition_bank.npz         z_P of every model, what diffusion trains on
+    <run>/align/retrieval.npz              the training parts' z_P and programs (`runs.retrieval`)
     <run>/diffusion/model.pt               VQ-Diffusion export (+ its token layout)
     <run>/baselines/<name>/                a baseline, itself laid out as a run
 
@@ -72,6 +73,10 @@ class RunLayout:
     @property
     def condition_bank(self) -> Path:
         return self.align / "condition_bank.npz"
+
+    @property
+    def retrieval_library(self) -> Path:
+        return self.align / "retrieval.npz"
 
     @property
     def diffusion(self) -> Path:

@@ -11,6 +11,10 @@ run has an image -> points model, the predicted cloud of each of its rendered vi
     point-token condition's input, `models.diffusion.pack_condition`),
     A = draws + views, sources = ["points"] * draws + ["view0", ...].
 
+Beside it, `write_retrieval_library` writes <run>/align/retrieval.npz: the training
+parts' mean ground-truth z_P and their programs (`runs.retrieval`), what the retrieval
+baseline and the product's retrieved candidates search.
+
 A model without view v keeps its first ground-truth draw in that slot. Training the
 diffusion model on the predicted clouds too is what lets a photo's cloud, noisier than a
 sampled one, steer it.
@@ -53,11 +57,12 @@ import torch
 
 from img2cadseq.atomic import replacing
 from img2cadseq.config import ConfigError
-from img2cadseq.data.datasets import PreparedDataset
+from img2cadseq.data.datasets import PreparedDataset, load_program_features
 from img2cadseq.models.alignment import AlignmentModel, embed_points, load_alignment
 from img2cadseq.models.image2points import predict_images
 from img2cadseq.ray_session import ray_session
 from img2cadseq.runs.layout import RunLayout
+from img2cadseq.runs.retrieval import RetrievalLibrary
 from img2cadseq.runs.stages import load_image2points
 from img2cadseq.train.config import BankResources
 
@@ -265,7 +270,24 @@ def build_condition_bank(run: str | Path, data: str | Path, draws: int = 2, batc
                sources=np.array(sources))
     log(f"condition bank: {len(ids)} models x {len(sources)} embeddings ({', '.join(sources)}) in "
         f"{time.time() - t0:.0f} s ({res.workers} actor(s) x {res.cpus_per_worker:g} CPU, batch {res.batch}) -> {path}")
+    write_retrieval_library(run, data, log)
     return path
 
 
-__all__ = ["BankEmbedder", "BankError", "BankRows", "build_condition_bank", "embed_model", "row_seed"]
+def write_retrieval_library(run: str | Path, data: str | Path, log=print) -> Path | None:
+    """<run>/align/retrieval.npz from the run's condition bank and the data's programs
+    (`runs.retrieval`); None (nothing written) when no training model has a program."""
+    paths = RunLayout(run)
+    programs = {p["id"]: p["program_json"] for p in load_program_features(data, split="train")}
+    try:
+        library = RetrievalLibrary.from_bank(paths.condition_bank, programs)
+    except ConfigError as e:
+        log(f"retrieval library: not written ({e})")
+        return None
+    path = library.save(paths.retrieval_library)
+    log(f"retrieval library: {len(library)} training parts -> {path}")
+    return path
+
+
+__all__ = ["BankEmbedder", "BankError", "BankRows", "build_condition_bank", "embed_model", "row_seed",
+           "write_retrieval_library"]
