@@ -111,7 +111,7 @@ def main(argv=None) -> int:
         if args.out:
             Path(args.out).write_text(json.dumps(summary, indent=1))
         return 0
-    rec = Reconstructor(resolve_run(args.run), steps=args.steps, image2points=False, fit=False)
+    rec = Reconstructor(resolve_run(args.run), steps=args.steps, image2points=False, fit=False, retrieved=0)
     rows = []
     for i in range(args.n):
         shape, _ = kernel.compile_valid(generate_part(i, seed=args.seed))

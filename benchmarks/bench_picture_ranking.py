@@ -179,10 +179,11 @@ def fit_models(run, steps: int, weights: dict, fit_weights: list[float]) -> dict
     picture's term at each of fit_weights."""
     rank = dict(picture_iou_weight=weights["iou"], picture_outline_weight=weights["outline"],
                 picture_cloud_camera=weights["cloud_camera"])
-    models = {"full_fit": Reconstructor(run, snap=False, steps=steps, picture=False),
-              "picture_rank_fit": Reconstructor(run, snap=False, steps=steps, **rank)}
+    models = {"full_fit": Reconstructor(run, snap=False, steps=steps, picture=False, retrieved=0),
+              "picture_rank_fit": Reconstructor(run, snap=False, steps=steps, retrieved=0, **rank)}
     for w in fit_weights:
-        models[f"picture_fit@{w:g}"] = Reconstructor(run, snap=False, steps=steps, picture_fit_weight=w, **rank)
+        models[f"picture_fit@{w:g}"] = Reconstructor(run, snap=False, steps=steps, picture_fit_weight=w,
+                                                      retrieved=0, **rank)
     return models
 
 
@@ -225,8 +226,8 @@ def latency(run, images: list[np.ndarray], weights: dict, fit_weight: float, rep
     (`repeats` each, after one warm-up), as medians and their ratio."""
     on = dict(picture_iou_weight=weights["iou"], picture_outline_weight=weights["outline"],
               picture_cloud_camera=weights["cloud_camera"], picture_fit_weight=fit_weight)
-    models = {"off": Reconstructor(run, picture=False),
-              "on": Reconstructor(run, **on)}
+    models = {"off": Reconstructor(run, picture=False, retrieved=0),
+              "on": Reconstructor(run, retrieved=0, **on)}
     for m in models.values():
         m.reconstruct_image(images[0], seed=0)
     times = {k: [] for k in models}
@@ -264,7 +265,7 @@ def main(argv=None) -> int:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).with_suffix(".parts.jsonl").unlink(missing_ok=True)
     run = resolve_run(args.run or SHIPPED_RUN)
-    model = Reconstructor(run, snap=False, fit=False, steps=args.steps, picture_iou_weight=1.0,
+    model = Reconstructor(run, snap=False, fit=False, retrieved=0, steps=args.steps, picture_iou_weight=1.0,
                           picture_outline_weight=1.0)
     given = None
     if args.weights:

@@ -73,7 +73,7 @@ def main(argv=None) -> int:
         if not meshes:
             raise ConfigError(f"{args.input}: none of the held-out cadprompt ids has a mesh here")
         run = resolve_run(args.run)
-        rec = Reconstructor(run, steps=args.steps, image2points=False, fit=False)
+        rec = Reconstructor(run, steps=args.steps, image2points=False, fit=False, retrieved=0)
     except ConfigError as e:
         print(f"eval_scans: error: {e}", file=sys.stderr)
         return 2

@@ -127,7 +127,7 @@ def main(argv=None) -> int:
             raise ConfigError("--n, --candidates and --steps must be at least 1, --points at least 16")
         run = resolve_run(args.run)
         parts = heldout_parts(run, args.n)
-        rec = Reconstructor(run, device="cpu", steps=args.steps, snap=True, fit=False)
+        rec = Reconstructor(run, device="cpu", steps=args.steps, snap=True, fit=False, retrieved=0)
     except ConfigError as e:
         print(f"measure_snap_reconstruct: error: {e}", file=sys.stderr)
         return 2

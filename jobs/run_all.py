@@ -40,6 +40,7 @@ from pathlib import Path
 
 from img2cadseq.config import PrepareConfig
 from img2cadseq.eval.heldout import reconstruct_heldout
+from img2cadseq.pipeline.options import ReconstructOptions
 from img2cadseq.pipeline.unconditional import generate
 from img2cadseq.train.align_stage import train_alignment
 from img2cadseq.train.baselines import TRAINED_BASELINES, train_baselines
@@ -151,7 +152,7 @@ def main(argv=None) -> int:
         return 0
     stage("evaluation (image, points, unconditional; baselines beside the full model)")
     evaluate_run(run, data, candidates=args.candidates, samples=args.samples, n_points=args.eval_points,
-                 baselines=("retrieval", *baselines), product=2)
+                 baselines=("retrieval", *baselines), product=ReconstructOptions().retrieved)
     print(f"report: {run / 'eval' / 'report.md'} (in {time.time() - t_start:.0f} s)")
     print(f"run folder {run}: try `img2cadseq reconstruct IMAGE --checkpoint {run} -o out.step` "
           f"or `img2cadseq generate --checkpoint {run} --n 16 -o samples`")

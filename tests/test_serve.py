@@ -52,6 +52,15 @@ def server(ray_local, demo_run, tmp_path_factory):
     serve.shutdown()
 
 
+def _retrieved(run) -> int:
+    """The training parts the chain adds to each request's candidates (the product's
+    default, `ReconstructOptions.retrieved`, at most the run's library)."""
+    from img2cadseq.pipeline.options import ReconstructOptions
+    from img2cadseq.runs.retrieval import load_retrieval_library
+    library = load_retrieval_library(run)
+    return min(ReconstructOptions().retrieved, len(library)) if library else 0
+
+
 def _render(run, view=1, index=0) -> bytes:
     from PIL import Image
 
@@ -105,8 +114,11 @@ def test_one_image_gives_the_clis_files_and_a_valid_step(server, tmp_path):
     r = _post(url, png, candidates=8, seed=0, steps=20)
     assert r.status_code == 200, r.text
     body = r.json()
-    assert body["input"] == "image" and len(body["candidates"]) == 8
-    assert [c["rank"] for c in body["candidates"]] == list(range(8))
+    extra = _retrieved(run)
+    assert extra > 0  # the demo run's align stage wrote its library: the served chain retrieves too
+    assert body["input"] == "image" and len(body["candidates"]) == 8 + extra
+    assert [c["rank"] for c in body["candidates"]] == list(range(8 + extra))
+    assert sorted(c["sample"] for c in body["candidates"] if c.get("retrieved")) == list(range(8, 8 + extra))
     (tmp_path / "in.png").write_bytes(png)
     (tmp_path / "options.json").write_text(json.dumps({"fit_budget_s": FIT_BUDGET_S}))
     cli = subprocess.run([sys.executable, "-m", "img2cadseq", "reconstruct", str(tmp_path / "in.png"), "--checkpoint",
@@ -200,7 +212,7 @@ def test_several_views_of_one_part_give_the_clis_fused_candidates(server, tmp_pa
                       timeout=120)
     assert r.status_code == 200, r.text
     body = r.json()
-    assert body["views"] == 3 and len(body["candidates"]) == 4
+    assert body["views"] == 3 and len(body["candidates"]) == 4 + _retrieved(run)
     for v, png in enumerate(views):
         (tmp_path / f"v{v}.png").write_bytes(png)
     cli = Reconstructor(run, steps=10, fit_candidates=2).reconstruct_views([load_image(tmp_path / f"v{v}.png") for v in range(3)],
@@ -256,14 +268,14 @@ def _box_stl(tmp_path, fragment: bool = True) -> bytes:
 
 
 def test_a_scan_is_cleaned_sampled_and_reconstructed_and_bad_meshes_are_400(server, tmp_path):
-    url, _ = server
+    url, run = server
     stl = _box_stl(tmp_path)
     r = _post(url, stl, name="box.stl", candidates=4, seed=2, steps=5)
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["input"] == "points" and body["format"] == "stl" and body["units"] == "input units (mm)"
     assert body["scan"]["cleaning"]["small_components"] == 1 and body["scan"]["size_mm"] == pytest.approx(40.0)
-    assert body["scan"]["n_points"] == 4096 and len(body["candidates"]) == 4
+    assert body["scan"]["n_points"] == 4096 and len(body["candidates"]) == 4 + _retrieved(run)
     nan_stl = b"solid s\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex nan 0 0\nvertex 0 1 0\nendloop\n" \
               b"endfacet\nendsolid s\n"
     plane = "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n" \
@@ -290,7 +302,7 @@ def test_a_batch_keeps_its_order_and_bad_items_do_not_fail_it(server):
     assert [i["filename"] for i in items] == ["a.png", "bad1.png", "b.png", "bad2.png", "c.png"]
     assert ["error" in i for i in items] == [False, True, False, True, False]
     assert "not a readable point file" in items[1]["error"] and "not a readable image" in items[3]["error"]
-    assert all(len(i["candidates"]) == 2 for i in items if "error" not in i)
+    assert all(len(i["candidates"]) == 2 + _retrieved(run) for i in items if "error" not in i)
 
 
 def _malformed(url, png: bytes):

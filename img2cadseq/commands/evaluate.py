@@ -7,6 +7,7 @@ from img2cadseq.config import ConfigError
 from img2cadseq.eval.baselines import BASELINES, is_trained
 from img2cadseq.eval.dataset import EVAL_SPLITS
 from img2cadseq.eval.evaluate import SETTINGS
+from img2cadseq.pipeline.options import ReconstructOptions
 from img2cadseq.runs.layout import RunLayout
 from img2cadseq.train.baselines import train_baselines
 
@@ -33,10 +34,10 @@ def register(top) -> None:
     p.add_argument("--fit", type=int, default=2,
                    help="also score full + fit and retrieval + fit: the K best candidates (and the retrieved part) "
                         "fitted to the cloud (default 2, as reconstruct; 0: off)")
-    p.add_argument("--product", type=int, default=2,
+    p.add_argument("--product", type=int, default=ReconstructOptions().retrieved,
                    help="also score the product: the full model's candidates ranked with the R training parts "
-                        "nearest by z_P (reconstruct --retrieved R), and with --fit its best fitted (default 2; "
-                        "0: off; needs the retrieval baseline)")
+                        "nearest by z_P (reconstruct --retrieved R), and with --fit its best fitted (default "
+                        f"{ReconstructOptions().retrieved}, as reconstruct; 0: off; needs the retrieval baseline)")
     p.add_argument("--baselines", default=",".join(BASELINES),
                    help=f"comma-separated, or none (default {','.join(BASELINES)})")
     p.add_argument("--train-baselines", action="store_true",

@@ -30,7 +30,8 @@ def register(top) -> None:
     p.add_argument("--candidates", type=int, help="token sequences sampled and ranked (default 4)")
     p.add_argument("--retrieved", type=int,
                    help="training parts nearest the input by z_P, ranked and fitted beside the generated "
-                        "candidates (needs the run's align/retrieval.npz; default 0: generated only)")
+                        "candidates (from the run's align/retrieval.npz; default 4; 0: generated only, "
+                        "the paper's method)")
     p.add_argument("--all-candidates", action="store_true", help="also write every valid candidate")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int,

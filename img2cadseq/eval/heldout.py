@@ -51,7 +51,7 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
     _, rows = ds.heldout_rows()
     train_rows = ds.rows("train") or rows
     rows = rows[::max(1, len(rows) // n)][:n]  # spread over the split (ids are grouped by part family)
-    rec = Reconstructor(run, steps=steps, guidance=guidance_scale, snap=False, fit=False)
+    rec = Reconstructor(run, steps=steps, guidance=guidance_scale, snap=False, fit=False, retrieved=0)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     t0 = time.time()

@@ -16,11 +16,13 @@ from img2cadseq.pipeline.picture import PictureWeights
 class ReconstructOptions:
     """The chain's options (`pipeline.chain`): the keys of `reconstruct --config` (a sampler
     sweep's best.json), of the server's `args.sampler`, and the parameters of a sampler
-    sweep. The defaults are the product's settings (4 candidates, 10 steps, snap, fit of 2)."""
+    sweep. The defaults are the product's settings (4 candidates and 4 retrieved parts, 10
+    steps, snap, fit of 2); the research tools pass retrieved=0 to measure the generator."""
     candidates: int = 4      # token sequences sampled and ranked (a request's default in the server)
     # training parts nearest by z_P (the run's retrieval library) ranked beside the generated
-    # candidates and fitted the same way; 0: generated only (the paper's method)
-    retrieved: int = 0
+    # candidates and fitted the same way; 0: generated only (the paper's method). 4: of 1, 2
+    # and 4 the best on validation, and better than either source alone (bench_product.py)
+    retrieved: int = 4
     steps: int = 10          # reverse diffusion steps: the fewest within 5% of 100 steps' mean Chamfer (bench_serve.py)
     truncation: float = 0.8  # kept probability mass (1 = none)
     guidance: float = 1.0    # classifier-free guidance scale (1 = none)

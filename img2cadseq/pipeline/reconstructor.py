@@ -123,8 +123,8 @@ class Reconstructor:
         ranked = self.sampler.fit_ranked(ranked, cloud, seed, mm_per_unit, size_mm, picture=prepared.picture)
         notes = {}
         if self.options.retrieved and self.library is None:
-            notes["retrieved"] = (f"none: {RunLayout(self.run).retrieval_library} is missing (train align "
-                                  f"--bank-only writes it); generated candidates only")
+            notes["retrieved"] = ("none: this model has no retrieval library (align/retrieval.npz: `img2cadseq "
+                                  "train align --bank-only` writes it); generated candidates only")
         return Reconstruction(ranked, cloud, sampled.refined, sampled.scores, prepared.kind, prepared.scale,
                               prepared.translate, prepared.framing, notes,
                               picture=job_picture(self.options, prepared.picture))

@@ -110,7 +110,7 @@ def align_trial(config: dict, ctx: TrialContext) -> None:
                                       "init_from": str(base_model), "resources": resources,
                                       "schedule": {"max_steps": adapt, "checkpoint_every": adapt}})
         train_diffusion(dcfg)
-    rec = Reconstructor(folder, device="cpu", steps=s["objective_steps"], snap=False, fit=False)
+    rec = Reconstructor(folder, device="cpu", steps=s["objective_steps"], snap=False, fit=False, retrieved=0)
     score = heldout_chamfer(rec, ctx.clouds, s["objective_candidates"], s["invalid_chamfer"], s["seed"],
                             s["objective_seeds"])
     _finish(folder, {"heldout_retrieval": metrics["heldout"].get("retrieval_accuracy", float("nan")),
@@ -133,7 +133,7 @@ def sampler_trial(config: dict, ctx: TrialContext) -> None:
     folder = trial_folder(ctx)
     _log_start(folder, config)
     opts = ReconstructOptions.build(config, "trial")
-    rec = Reconstructor(ctx.run, opts, device="cpu", snap=False, fit=False)
+    rec = Reconstructor(ctx.run, opts, device="cpu", snap=False, fit=False, retrieved=0)  # the generator's own
     score = heldout_chamfer(rec, ctx.clouds, opts.candidates, s["invalid_chamfer"], s["seed"], s["objective_seeds"])
     _finish(folder, {**score, "trial_seconds": time.time() - t0})
 

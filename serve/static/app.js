@@ -135,6 +135,8 @@ function showResult(card, item) {
     if (c.valid) cell.append(el("img", { src: c.preview, alt: `candidate ${c.rank}` }));
     else cell.append(el("div", { class: "invalid" }, c.reason));
     cell.append(el("div", {}, `#${c.rank}` + (c.valid ? ` CD ${c.chamfer.toFixed(4)}` : " invalid")));
+    // a training part retrieved by its point embedding, ranked with the generated ones
+    if (c.retrieved) cell.append(el("div", { class: "retrieved", title: c.retrieved }, "retrieved"));
     row.append(cell);
     cells.push([cell, c]);
   }
