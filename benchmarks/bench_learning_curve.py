@@ -2,7 +2,7 @@
 
     python benchmarks/bench_learning_curve.py --data DATA \
         --runs "950=RUN_A+RUN_A_RESUMED,475=RUN_B+RUN_B_RESUMED" [--guidance 2] [--max-models 0] \
-        [--out REPORT.json] [--plot PLOT.png]
+        [--steps 1000,1500,3000] [--out REPORT.json] [--plot PLOT.png]
 
 Each label is a data size (the training programs its runs saw); its runs are the pieces of
 one training (a run, then the same run resumed into a copy of its folder: `train diffusion
@@ -31,9 +31,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench_condition_layouts import PRODUCT, SPLIT, _row, _val_tokens, training_figures
+from bench_condition_layouts import PRODUCT, SPLIT, _cd, _row, _val_tokens, training_figures
 from img2cadseq.eval.diagnostics import condition_usage
 from img2cadseq.eval.evaluate import evaluate_run
+from img2cadseq.eval.intervals import paired_row
 from img2cadseq.plainfile import load_plain
 from img2cadseq.runs.layout import RunLayout, portable_name
 from img2cadseq.runs.stages import load_tokens
@@ -88,16 +89,18 @@ def measure_step(run: Path, data: Path, ids: list[str], tokens: np.ndarray, guid
     metrics = json.loads((out / "metrics.json").read_text())
     records = json.loads((out / "per_model.json").read_text())["pairs"]["points"]
     return {**{k: round(usage[k], 4) for k in ("own", "shuffled", "null", "gain_over_shuffled")},
-            "full": _row(metrics, records, "full"), "full_fit": _row(metrics, records, "full_fit")}
+            "full": _row(metrics, records, "full"), "full_fit": _row(metrics, records, "full_fit"),
+            "_cd": {m: _cd(records, m) for m in ("full", "full_fit")}}
 
 
-def measure(label: str, pieces: list[Path], data: Path, guidance: float, max_models: int, log) -> dict:
+def measure(label: str, pieces: list[Path], data: Path, guidance: float, max_models: int, log,
+            only: set[int] | None = None) -> dict:
     arrays, _ = load_tokens(pieces[0])
     ids, tokens = _val_tokens(pieces[0])
     curve = {}
     for piece in pieces:
         for step, state in sorted(checkpoints(piece).items()):
-            if step in curve:
+            if step in curve or (only and step not in only):
                 continue
             log(f"{label}: step {step} ({portable_name(piece)})")
             curve[step] = {"step": step, "piece": portable_name(piece),
@@ -107,14 +110,30 @@ def measure(label: str, pieces: list[Path], data: Path, guidance: float, max_mod
             "curve": [curve[s] for s in sorted(curve)]}
 
 
+def paired_sizes(results: dict) -> dict:
+    """At each step every size reached: the first size's CD minus each other's, model by
+    model (full and full + fit); the per-model CDs are dropped from the rows after."""
+    labels = list(results)
+    by_step = [{row["step"]: row for row in results[label]["curve"]} for label in labels]
+    out = {}
+    for step in sorted(set.intersection(*(set(b) for b in by_step))):
+        for label, rows in zip(labels[1:], by_step[1:]):
+            a, b = by_step[0][step]["_cd"], rows[step]["_cd"]
+            out[f"{labels[0]}_minus_{label}_at_{step}"] = {m: paired_row(a[m], b[m], digits=2) for m in a}
+    for r in results.values():
+        for row in r["curve"]:
+            row.pop("_cd")
+    return out
+
+
 def table(results: dict) -> str:
-    lines = ["| training programs | steps | nats own / other / null | gain | full CD | full + fit CD |",
+    lines = ["| training programs | steps | nats own / other / null | gain | full CD (valid) | full + fit CD |",
              "|---|---|---|---|---|---|"]
     for r in results.values():
         for row in r["curve"]:
             lines.append(f"| {r['training_programs']} | {row['step']} | {row['own']:.3f} / {row['shuffled']:.3f} / "
                          f"{row['null']:.3f} | {row['gain_over_shuffled']:.3f} | {row['full']['cd']} "
-                         f"{row['full']['interval']} | {row['full_fit']['cd']} {row['full_fit']['interval']} |")
+                         f"{row['full']['interval']} ({row['full']['scored']}/{row['full']['models']}) | {row['full_fit']['cd']} {row['full_fit']['interval']} |")
     return "\n".join(lines)
 
 
@@ -152,6 +171,7 @@ def main(argv=None) -> int:
                     help="label=run[+resumed run...] items, comma-separated, one label per data size")
     ap.add_argument("--guidance", type=float, default=1.0, help="guidance scale of the evaluations (default 1)")
     ap.add_argument("--max-models", type=int, default=0, help="evaluate this many validation models (0: all)")
+    ap.add_argument("--steps", default="", help="only these steps, comma-separated (default: every one kept)")
     ap.add_argument("--out", type=Path, help="the JSON report (default: printed only)")
     ap.add_argument("--plot", type=Path, help="the learning curve's PNG")
     args = ap.parse_args(argv)
@@ -160,12 +180,21 @@ def main(argv=None) -> int:
         print(f"error: no trained diffusion model in {', '.join(missing)}" if missing else
               f"error: {args.data}: no such folder", file=sys.stderr)
         return 2
+    try:
+        only = {int(s) for s in args.steps.split(",") if s.strip()}
+    except ValueError:
+        print(f"error: --steps {args.steps}: expected integers, comma-separated", file=sys.stderr)
+        return 2
     log = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
-    results = {label: measure(label, pieces, args.data, args.guidance, args.max_models, log)
+    results = {label: measure(label, pieces, args.data, args.guidance, args.max_models, log, only)
                for label, pieces in args.runs.items()}
+    pairs = paired_sizes(results)
     report = {"data": portable_name(args.data), "split": SPLIT, "product": PRODUCT, "guidance": args.guidance,
-              "cd": "unsquared Chamfer x10^2, normalised frame, 10,000 points", "sizes": results}
-    md = table(results)
+              "cd": "unsquared Chamfer x10^2, normalised frame, 10,000 points", "sizes": results,
+              "paired_sizes": pairs}
+    md = table(results) + "\n\n" + "\n".join(
+        f"- {name}: full {p['full']['mean']} {p['full']['interval']}, full + fit {p['full_fit']['mean']} "
+        f"{p['full_fit']['interval']}" for name, p in pairs.items())
     print(md)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
