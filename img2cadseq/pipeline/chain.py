@@ -244,11 +244,6 @@ class Sampled:
     scores: np.ndarray               # (N,) importance of each input point (0 where the bootstrap left it out)
     retrieved: list[str] = field(default_factory=list)  # per candidate: "" generated, else the training id
 
-    @property
-    def generated(self) -> int:
-        """How many of the candidates were generated (they come first)."""
-        return sum(not r for r in self.retrieved) if self.retrieved else len(self.tokens)
-
 
 @torch.no_grad()
 def embed(align, cloud: np.ndarray, generator: torch.Generator) -> tuple[dict, np.ndarray]:
