@@ -304,7 +304,7 @@ class Ingress:
                   "variable_unit": variable_unit(upload.kind, opts["size_mm"]), "best": None, "files": {}}
         result["candidates"] = [
             {"rank": c.rank, "sample": c.sample, "valid": c.valid, "reason": c.reason, "chamfer": c.chamfer,
-             "faces": c.faces, "snap": c.snap,
+             "faces": c.faces, "snap": c.snap, **({"retrieved": c.retrieved} if c.retrieved else {}),
              "preview": f"{base}/sample_{c.sample:02d}.png" if c.valid else None,
              "glb": f"{base}/sample_{c.sample:02d}.glb" if c.valid else None, **({"fit": c.fit} if c.fit else {}),
              **({"picture": picture_summary(c.picture), "score": c.score} if c.picture else {})}

@@ -215,8 +215,16 @@ def test_several_views_of_one_part_give_the_clis_fused_candidates(server, tmp_pa
     assert body["views"] == 3 and len(body["candidates"]) == 4 + _retrieved(run)
     for v, png in enumerate(views):
         (tmp_path / f"v{v}.png").write_bytes(png)
-    cli = Reconstructor(run, steps=10, fit_candidates=2).reconstruct_views([load_image(tmp_path / f"v{v}.png") for v in range(3)],
-                                                                4, 5)
+    # the server's options and its replicas' one thread: the retrieved parts are valid, so the fit of the two best
+    # (run to its end within FIT_BUDGET_S) orders them, as the server's does
+    import torch
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        rec = Reconstructor(run, steps=10, fit_candidates=2, compile_timeout_s=COMPILE_TIMEOUT_S, fit_budget_s=FIT_BUDGET_S)
+        cli = rec.reconstruct_views([load_image(tmp_path / f"v{v}.png") for v in range(3)], 4, 5)
+    finally:
+        torch.set_num_threads(threads)
     assert [(c.sample, c.valid) for c in cli.candidates] == [(c["sample"], c["valid"]) for c in body["candidates"]]
     # views are images: a point file among them is refused in one line
     pts = "\n".join(f"{x:.4f} {y:.4f} {z:.4f}" for x, y, z in np.random.default_rng(0).normal(size=(40, 3))).encode()
@@ -470,7 +478,8 @@ def test_the_page_uploads_a_render_shows_candidates_and_downloads_the_step(serve
             page.set_input_files("#files", str(tmp_path / "render.png"))
             page.click("#submit")
             page.wait_for_selector(".result .cand", timeout=120_000)
-            assert page.locator(".result .cand").count() == 8
+            assert page.locator(".result .cand").count() == 8 + _retrieved(run)
+            assert page.locator(".result .cand .retrieved").count() == _retrieved(run)  # tagged as training parts
             page.wait_for_function("document.querySelectorAll('.result .cand img').length > 0 &&"
                                    " [...document.querySelectorAll('.result img')].every(i => i.complete)",
                                    timeout=60_000)
@@ -489,14 +498,14 @@ def test_the_page_uploads_a_render_shows_candidates_and_downloads_the_step(serve
             page.check("#views")
             page.click("#submit")
             page.wait_for_selector("text=input (1 of 3 views)", timeout=120_000)
-            assert page.locator(".result").count() == 1 and page.locator(".result .cand").count() == 2
+            assert page.locator(".result").count() == 1 and page.locator(".result .cand").count() == 2 + _retrieved(run)
             # a scan: an STL mesh gives its own result
             page.uncheck("#views")
             _box_stl(tmp_path, fragment=False)
             page.set_input_files("#files", str(tmp_path / "box.stl"))
             page.click("#submit")
             page.wait_for_selector('.result[data-filename="box.stl"] .cand[data-rank]', timeout=120_000)
-            assert page.locator('.result[data-filename="box.stl"] .cand[data-rank]').count() == 2
+            assert page.locator('.result[data-filename="box.stl"] .cand[data-rank]').count() == 2 + _retrieved(run)
             assert page.locator('.result[data-filename="box.stl"] >> text=scan (stl, 12 triangles)').count() == 1
         finally:
             browser.close()

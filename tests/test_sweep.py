@@ -100,7 +100,7 @@ def test_missing_run_or_data_exits_2(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("config, options, message", [
-    ({"candidate": 3}, [], "unknown key 'candidate'; known: candidates, steps, truncation, guidance"),
+    ({"candidate": 3}, [], "unknown key 'candidate'; known: candidates, retrieved, steps, truncation, guidance"),
     ({"steps": 2.5}, [], "steps: expected an integer"),
     ({"truncation": 0.9}, ["--candidates", "0"], "--candidates must be at least 1"),
     ({}, ["--truncation", "1.5"], "--truncation must be in (0, 1]"),
