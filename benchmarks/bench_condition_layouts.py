@@ -55,6 +55,7 @@ from img2cadseq.runs.stages import load_tokens
 SCALE = 100.0  # CD x10^2, as the tables
 SPLIT = "val"
 PRODUCT = dict(candidates=4, steps=10, fit=2)
+USAGE_KEYS = ("own", "shuffled", "null", "gain_over_shuffled")
 
 
 def _runs(text: str) -> dict[str, Path]:
@@ -116,21 +117,36 @@ def _row(metrics: dict, records: list, method: str) -> dict:
             "scored": len(values), "models": metrics["models"]}
 
 
-def condition_curve(run: Path, ids: list[str], tokens: np.ndarray) -> list[dict]:
-    """Condition information at each checkpoint Ray Train kept of the run's diffusion stage
-    (the last two: `train.common`), and at the export: [{"step", "own", "shuffled", "null",
-    "gain_over_shuffled"}], by step."""
-    export = load_plain(RunLayout(run).diffusion_model)
-    cfg = DiffusionConfig(**export["config"])
-    rows = []
+def checkpoint_weights(run: Path) -> dict[int, dict]:
+    """{step: the diffusion model's state_dict} of each checkpoint Ray Train kept of the
+    run's diffusion stage (the last two: `train.common`), by step."""
+    out = {}
     for path in sorted((RunLayout(run).diffusion / "ray").glob("**/checkpoint_*/state.pt")):
         state = load_plain(path)
+        out[int(state["step"])] = {k.removeprefix("model."): v for k, v in state["model"].items()}
+    return dict(sorted(out.items()))
+
+
+def usage_row(usage: dict) -> dict:
+    """`condition_usage`'s figures as the reports keep them."""
+    return {k: round(usage[k], 4) for k in USAGE_KEYS}
+
+
+def pair_text(pair: dict) -> str:
+    """A `paired_row` as a table cell: its mean and interval."""
+    return f"{pair['mean']} {pair['interval']}"
+
+
+def condition_curve(run: Path, ids: list[str], tokens: np.ndarray) -> list[dict]:
+    """Condition information at each checkpoint Ray Train kept of the run's diffusion stage:
+    [{"step", "own", "shuffled", "null", "gain_over_shuffled"}], by step."""
+    cfg = DiffusionConfig(**load_plain(RunLayout(run).diffusion_model)["config"])
+    rows = []
+    for step, weights in checkpoint_weights(run).items():
         model = VQDiffusion(cfg)
-        model.load_state_dict({k.removeprefix("model."): v for k, v in state["model"].items()})
-        usage = condition_usage(run, ids, tokens, model=model.eval())
-        rows.append({"step": int(state["step"]), **{k: round(usage[k], 4) for k in
-                                                    ("own", "shuffled", "null", "gain_over_shuffled")}})
-    return sorted({r["step"]: r for r in rows}.values(), key=lambda r: r["step"])
+        model.load_state_dict(weights)
+        rows.append({"step": step, **usage_row(condition_usage(run, ids, tokens, model=model.eval()))})
+    return rows
 
 
 def measure(label: str, run: Path, data: Path, scales: list[float], guidance_models: int, max_models: int,
@@ -205,14 +221,14 @@ def table(results: dict, pairs: dict) -> str:
             rows = r["evaluations"][scale]["rows"]
             t = r["training"]
             pair = pairs[label]["full_vs_retrieval"] if float(scale) == g else None
-            pair_text = "" if pair is None else f"{pair['mean']} {pair['interval']}"
+            versus = "" if pair is None else pair_text(pair)
             lines.append(
                 f"| {label} | {c['own']:.3f} / {c['shuffled']:.3f} / {c['null']:.3f} | {c['gain_over_shuffled']:.3f} "
                 f"| {scale}{' (chosen)' if float(scale) == g else ''} "
                 f"| {rows['full']['cd']} {rows['full']['interval']} "
                 f"| {rows['full_fit']['cd']} {rows['full_fit']['interval']} "
                 f"| {rows['retrieval']['cd']} / {rows['retrieval_fit']['cd']} "
-                f"| {pair_text} "
+                f"| {versus} "
                 f"| {t['samples_per_s']} | {t['seconds_per_step']} |")
     return "\n".join(lines)
 

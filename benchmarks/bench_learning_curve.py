@@ -1,4 +1,4 @@
-"""What more compute and more data buy: the diffusion model's validation figures along its training, at several data sizes.
+"""What more steps and more data buy: the diffusion model's val figures along its training, at several data sizes.
 
     python benchmarks/bench_learning_curve.py --data DATA \
         --runs "950=RUN_A+RUN_A_RESUMED,475=RUN_B+RUN_B_RESUMED" [--guidance 2] [--max-models 0] \
@@ -31,7 +31,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench_condition_layouts import PRODUCT, SPLIT, _cd, _row, _val_tokens, training_figures
+from bench_condition_layouts import (PRODUCT, SPLIT, _cd, _row, _val_tokens, checkpoint_weights, pair_text,
+                                     training_figures, usage_row)
 from img2cadseq.eval.diagnostics import condition_usage
 from img2cadseq.eval.evaluate import evaluate_run
 from img2cadseq.eval.intervals import paired_row
@@ -50,19 +51,17 @@ def _labelled(text: str) -> dict[str, list[Path]]:
     return out
 
 
-def checkpoints(piece: Path) -> dict[int, Path | None]:
-    """{step: the checkpoint's state.pt, or None for the export itself} of one piece."""
-    out = {}
-    for path in sorted((RunLayout(piece).diffusion / "ray").glob("**/checkpoint_*/state.pt")):
-        out[int(load_plain(path)["step"])] = path
+def checkpoints(piece: Path) -> dict[int, dict | None]:
+    """{step: the checkpoint's weights, or None for the export itself} of one piece."""
+    out: dict[int, dict | None] = dict(checkpoint_weights(piece))
     export = load_plain(RunLayout(piece).diffusion_model)
     out[int(export.get("metrics", {}).get("steps", max(out, default=0)))] = None
     return out
 
 
-def step_run(piece: Path, step: int, state_path: Path | None) -> Path:
+def step_run(piece: Path, step: int, weights: dict | None) -> Path:
     """A run folder whose diffusion model is the piece's at `step` (the piece itself for its export)."""
-    if state_path is None:
+    if weights is None:
         return piece
     folder = piece / "curve" / f"step{step}"
     model = RunLayout(folder).diffusion_model
@@ -73,7 +72,6 @@ def step_run(piece: Path, step: int, state_path: Path | None) -> Path:
             if not link.exists():
                 link.symlink_to((piece / name).resolve())
         export = load_plain(RunLayout(piece).diffusion_model)
-        weights = {k.removeprefix("model."): v for k, v in load_plain(state_path)["model"].items()}
         torch.save({**export, "state_dict": weights,
                     "metrics": {**export.get("metrics", {}), "steps": step}}, model)
     return folder
@@ -88,7 +86,7 @@ def measure_step(run: Path, data: Path, ids: list[str], tokens: np.ndarray, guid
                      guidance=guidance, log=log, **PRODUCT)
     metrics = json.loads((out / "metrics.json").read_text())
     records = json.loads((out / "per_model.json").read_text())["pairs"]["points"]
-    return {**{k: round(usage[k], 4) for k in ("own", "shuffled", "null", "gain_over_shuffled")},
+    return {**usage_row(usage),
             "full": _row(metrics, records, "full"), "full_fit": _row(metrics, records, "full_fit"),
             "_cd": {m: _cd(records, m) for m in ("full", "full_fit")}}
 
@@ -99,12 +97,12 @@ def measure(label: str, pieces: list[Path], data: Path, guidance: float, max_mod
     ids, tokens = _val_tokens(pieces[0])
     curve = {}
     for piece in pieces:
-        for step, state in sorted(checkpoints(piece).items()):
+        for step, weights in sorted(checkpoints(piece).items()):
             if step in curve or (only and step not in only):
                 continue
             log(f"{label}: step {step} ({portable_name(piece)})")
             curve[step] = {"step": step, "piece": portable_name(piece),
-                           **measure_step(step_run(piece, step, state), data, ids, tokens, guidance, max_models, log)}
+                           **measure_step(step_run(piece, step, weights), data, ids, tokens, guidance, max_models, log)}
     return {"training_programs": int((arrays["splits"] == "train").sum()),
             "pieces": [{"run": portable_name(p), **training_figures(p)} for p in pieces],
             "curve": [curve[s] for s in sorted(curve)]}
@@ -133,7 +131,8 @@ def table(results: dict) -> str:
         for row in r["curve"]:
             lines.append(f"| {r['training_programs']} | {row['step']} | {row['own']:.3f} / {row['shuffled']:.3f} / "
                          f"{row['null']:.3f} | {row['gain_over_shuffled']:.3f} | {row['full']['cd']} "
-                         f"{row['full']['interval']} ({row['full']['scored']}/{row['full']['models']}) | {row['full_fit']['cd']} {row['full_fit']['interval']} |")
+                         f"{row['full']['interval']} ({row['full']['scored']}/{row['full']['models']}) "
+                         f"| {row['full_fit']['cd']} {row['full_fit']['interval']} |")
     return "\n".join(lines)
 
 
@@ -193,8 +192,7 @@ def main(argv=None) -> int:
               "cd": "unsquared Chamfer x10^2, normalised frame, 10,000 points", "sizes": results,
               "paired_sizes": pairs}
     md = table(results) + "\n\n" + "\n".join(
-        f"- {name}: full {p['full']['mean']} {p['full']['interval']}, full + fit {p['full_fit']['mean']} "
-        f"{p['full_fit']['interval']}" for name, p in pairs.items())
+        f"- {name}: full {pair_text(p['full'])}, full + fit {pair_text(p['full_fit'])}" for name, p in pairs.items())
     print(md)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

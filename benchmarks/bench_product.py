@@ -27,7 +27,7 @@ import json
 import sys
 from pathlib import Path
 
-from bench_condition_layouts import PRODUCT, SPLIT, _cd, _row
+from bench_condition_layouts import PRODUCT, SPLIT, _cd, _row, pair_text
 from img2cadseq.eval.evaluate import evaluate_run
 from img2cadseq.eval.intervals import paired_row
 from img2cadseq.runs.layout import RunLayout, portable_name
@@ -75,10 +75,8 @@ def table(results: dict) -> str:
         lines.append(
             f"| {r} | {rows['full']['cd']} / {rows['full_fit']['cd']} | {rows['retrieval']['cd']} / "
             f"{rows['retrieval_fit']['cd']} | {cell(rows['product'])} / {cell(rows['product_fit'])} "
-            f"| {p['product_vs_full']['mean']} {p['product_vs_full']['interval']} "
-            f"({p['product_fit_vs_full_fit']['mean']} {p['product_fit_vs_full_fit']['interval']}) "
-            f"| {p['product_vs_retrieval']['mean']} {p['product_vs_retrieval']['interval']} "
-            f"({p['product_fit_vs_retrieval_fit']['mean']} {p['product_fit_vs_retrieval_fit']['interval']}) "
+            f"| {pair_text(p['product_vs_full'])} ({pair_text(p['product_fit_vs_full_fit'])}) "
+            f"| {pair_text(p['product_vs_retrieval'])} ({pair_text(p['product_fit_vs_retrieval_fit'])}) "
             f"| {res['best_is_retrieved']}/{res['scored']} | {res['seconds_per_model']} |")
     return "\n".join(lines)
 

@@ -136,7 +136,8 @@ def serving(run: Path, images: list[bytes], n_requests: int, repeats: int, candi
 
 
 def steps_sweep(run: Path, renders: list, candidates: int, steps_list=(100, 50, 20, 10)) -> dict:
-    rec = Reconstructor(run, snap=False, fit=False, retrieved=0)  # the Chamfer of each step count, as measured before snapping
+    # the generator's Chamfer at each step count, as measured before snapping
+    rec = Reconstructor(run, snap=False, fit=False, retrieved=0)
     out = {"models": len(renders), "candidates": candidates, "by_steps": {}}
     with tempfile.TemporaryDirectory() as tmp:
         images = []

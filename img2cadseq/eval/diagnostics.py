@@ -251,7 +251,7 @@ def guidance_sweep(run: Path, ds, ids: list[str], scales=(1.0, 2.0, 3.0), k: int
     out = {}
     for scale in scales:
         rec = Reconstructor(run, steps=steps, guidance=scale, image2points=False, snap=False, fit=False,
-                              retrieved=0)
+                            retrieved=0)
         cds, valid = [], 0
         for i, cloud in enumerate(clouds):
             best = rec.reconstruct_cloud(cloud, k, seed + i, kind="points").best

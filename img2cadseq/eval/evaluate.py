@@ -108,10 +108,9 @@ class Methods:
             log("product: not scored (it needs the retrieval baseline's condition bank)")
         # ranked as the product ranks (the picture's weights, when on: "full_picture"); "full"
         # is the same candidates ranked by the cloud alone, as the paper does
-        self.full = Reconstructor(run, steps=steps, guidance=guidance, snap=False, fit=False,
+        library = RetrievalLibrary.from_bank(RunLayout(run).condition_bank, programs) if self.retrieves else None
+        self.full = Reconstructor(run, steps=steps, guidance=guidance, snap=False, fit=False, library=library,
                                   retrieved=max(self.product, 1) if self.retrieves else 0)
-        if self.retrieves:
-            self.full.library = RetrievalLibrary.from_bank(RunLayout(run).condition_bank, programs)
         self.picture_weights = self.full.options.picture_weights
         self.fit = fit
         self.flat = self.no_bridge = None
@@ -163,7 +162,8 @@ class Methods:
         rows = {"full": generated}
         if self.retrieves:
             rows["retrieval"] = retrieved[:1]
-            out["retrieval"] = {**_best_program(retrieved[:1]), "retrieved": retrieved[0].retrieved if retrieved else None}
+            out["retrieval"] = {**_best_program(retrieved[:1]),
+                                "retrieved": retrieved[0].retrieved if retrieved else None}
         if self.product:
             rows["product"] = product
             out["product"] = {**_best_program(product), "from_retrieved": bool(product and product[0].retrieved)}

@@ -83,7 +83,7 @@ class Candidate:
     fit: dict | None = None                # what fitting did (`fit_candidate`); None: not fitted
     picture: dict | None = None            # how it matches the input picture (`picture.measure_picture`); None: no picture
     score: float | None = None             # what it is ranked by (`picture.combined_score`); None: its Chamfer
-    retrieved: str = ""                    # the training part's id when retrieved (`chain.add_retrieved`); "": generated
+    retrieved: str = ""                    # a retrieved training part's id (`chain.add_retrieved`); "": generated
 
     @property
     def ranking_score(self) -> float | None:

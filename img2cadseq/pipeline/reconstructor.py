@@ -3,8 +3,9 @@ the chain's steps run in order in this process (`pipeline.chain`):
 
     image -> coarse points (image2points, LoRA-tuned) -> UA-DGCNN importance, resampling
     and z_P -> K token sequences (VQ-Diffusion conditioned on z_P) -> programs (the
-    VQ-VAE decoders), and with `retrieved` r > 0 the r nearest training parts -> solids (OpenCascade, each in an isolated child) -> ranked -> the
-    best fitted -> `outputs.write_result`
+    VQ-VAE decoders), and with `retrieved` r > 0 the r nearest training parts -> solids
+    (OpenCascade, each in an isolated child) -> ranked -> the best fitted ->
+    `outputs.write_result`
 
 Candidates are ranked valid first, then by the Chamfer distance between points sampled
 on the candidate's surface and the cloud the condition came from (the predicted cloud
@@ -36,7 +37,7 @@ from img2cadseq.pipeline.chain import (CandidateSampler, PreparedCloud, SampleRe
                                        predict_clouds, prepare_cloud, sample)
 from img2cadseq.pipeline.options import ReconstructOptions
 from img2cadseq.runs.layout import RunLayout
-from img2cadseq.runs.retrieval import load_retrieval_library
+from img2cadseq.runs.retrieval import RetrievalLibrary, load_retrieval_library
 from img2cadseq.runs.stages import load_image2points
 
 
@@ -44,10 +45,11 @@ class Reconstructor:
     """The trained stages of a run folder, loaded once, and the chain's options
     (`ReconstructOptions`, its defaults the product's; `**overrides` replace fields of it:
     `Reconstructor(run, steps=3, fit=False)`). image2points=False skips the image model
-    (a point-cloud-only user)."""
+    (a point-cloud-only user). library: the retrieved candidates' source in place of the
+    run's own (`runs.retrieval`; the evaluation builds one from the bank and its data)."""
 
     def __init__(self, run: str | Path, options: ReconstructOptions | None = None, device: str | torch.device | None = None,
-                 image2points: bool = True, **overrides):
+                 image2points: bool = True, library: RetrievalLibrary | None = None, **overrides):
         run = Path(run)
         self.run = run
         layout = RunLayout(run)
@@ -62,7 +64,9 @@ class Reconstructor:
         self.align.to(self.device)
         self.image2points = load_image2points(run, self.device, required=False) if image2points else None
         # the retrieved candidates' source; a run without one reconstructs from generated candidates only
-        self.library = load_retrieval_library(run) if self.options.retrieved else None
+        if library is None and self.options.retrieved:
+            library = load_retrieval_library(run)
+        self.library = library if self.options.retrieved else None
 
     def _require_image2points(self):
         if self.image2points is None:

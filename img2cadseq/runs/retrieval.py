@@ -10,7 +10,8 @@ program, for the retrieval baseline and for the product's retrieved candidates.
 
 Written next to the condition bank by the alignment stage (`train align`, also with
 --bank-only), from the bank and the prepared data's programs; a plain npz read with
-allow_pickle=False (a string array would be as wide as the longest program, times T). The nearest parts to a query are those of highest cosine between its
+allow_pickle=False (bytes and offsets: a string array would be as wide as the longest
+program, times T). The nearest parts to a query are those of highest cosine between its
 z_P and the embeddings.
 """
 from __future__ import annotations
