@@ -53,8 +53,11 @@ shipped: $(STAMP)
 	$(VPY) jobs/compare_reports.py $(SHIPPED)/eval_cadprompt/metrics.json $(SHIP)/eval_cadprompt/metrics.json \
 		--labels "shipped,$(SHIP)" -o $(SHIP)/eval_cadprompt/change.md
 
+# two pytest workers (pytest-xdist), each module on one of them and every test of the tiny
+# demo run on the same one (tests/conftest.py): one tiny run, built once
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(VPY) -m pytest -q
+	$(VPY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 bench: $(STAMP)
 	$(VPY) benchmarks/bench_compile.py

@@ -73,6 +73,7 @@ class PrepareConfig:
     synth_n: int = 300
     synth_seed: int = 0
     synth_generator: str = "families"  # families | random | mix (synth.generators)
+    synth_families: tuple[str, ...] = ()  # a subset of synth.families.FAMILIES (empty: all)
     split_file: str | None = None      # default: <input>/train_val_test_split.json if present
     curate: bool = False               # abc: curate CAD-220K tiers first
     record: RecordConfig = field(default_factory=RecordConfig)

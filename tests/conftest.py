@@ -48,6 +48,18 @@ def start_private_ray(port: int) -> None:
              dashboard_port=port, log_to_driver=False)
 
 
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist (`make test`: -n 2 --dist loadgroup) each module runs on one
+    worker, so its module fixtures are built once, and every module with a test of the
+    tiny demo run (`demo_run`, minutes to build) runs on the same worker, so the run is
+    built once per test run. The other worker meanwhile runs the other modules; each
+    worker that needs Ray starts its own private instance (`ray_local`)."""
+    demo_modules = {item.module.__name__ for item in items if "demo_run" in item.fixturenames}
+    for item in items:
+        name = item.module.__name__
+        item.add_marker(pytest.mark.xdist_group("demo_run" if name in demo_modules else name))
+
+
 @pytest.fixture(scope="session")
 def ray_local():
     """One private local Ray instance for the tests that need Ray (tests/test_multinode.py,
@@ -87,8 +99,9 @@ def demo_run(tmp_path_factory):
         return Path(reuse), subprocess.CompletedProcess([], 0, "", "")
     out = tmp_path_factory.mktemp("demo")
     r = subprocess.run([sys.executable, str(REPO / "tests" / "one_ray_instance.py"), str(REPO / "jobs" / "run_all.py"),
-                        "--out", str(out), "--n", "6", "--profile", "tiny", "--max-steps", "0", "--samples", "3",
-                        "--examples", "2", "--candidates", "3", "--eval-points", "1000"],
+                        "--out", str(out), "--n", "6", "--families", "all", "--profile", "tiny", "--max-steps", "0",
+                        "--ablation", "--samples", "3", "--examples", "2", "--candidates", "3",
+                        "--eval-models", "0", "--eval-points", "1000"],
                        capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     return out, r

@@ -41,14 +41,31 @@ def test_run_all_writes_parts_data_models_samples_and_reconstructions(demo_run):
     # reconstructions: a sheet and a report per example, a STEP file for each one that compiled
     rec = json.loads((out / "reconstructions" / "summary.json").read_text())
     assert rec["n"] == 2 and set(rec["means"]) >= {"reconstruction", "unconditional", "random_training_part"}
+    # the shipped model's reconstruction of each render beside the run's, scored the same way
+    assert rec["reference"] == {"run": "img2cadseq/pretrained/cpu", "label": "shipped model",
+                                "reconstructed": sum(m["reference"] is not None for m in rec["models"])}
+    assert rec["reference"]["reconstructed"] >= 1  # the shipped model compiles the tiny run's parts
     from PIL import Image
     for model in rec["models"]:
         with Image.open(out / "reconstructions" / f"{model['id']}.png") as im:
-            assert im.width == 4 * im.height - 4 * 14  # four tiles in a row, a label strip under them
+            assert im.width == 5 * im.height - 5 * 14  # five tiles in a row, a label strip under them
+            row_height = im.height
+    with Image.open(out / "reconstructions" / "sheet.png") as sheet:  # every example's row, one under another
+        assert sheet.height == 2 * row_height
+    for model in rec["models"]:
         report = json.loads((out / "reconstructions" / f"{model['id']}.report.json").read_text())
         assert len(report["candidates"]) == 3
         assert (report["best"] is not None) == (out / "reconstructions" / f"{model['id']}.step").is_file()
         assert model["random_training_part"] > 0 and model["predicted_cloud"] > 0  # another part, never itself
+    # the report a newcomer reads last: the valid counts beside the shipped model's, the stage times
+    report = (out / "report.md").read_text()
+    assert f"**{rec['reconstructed']}/2** from this run's model" in report
+    assert f"{rec['reference']['reconstructed']}/2 from the shipped model" in report
+    assert f"**{samples['valid']}/3**" in report and "reconstructions/sheet.png" in report
+    # a progress line per stage, numbered, with what is left: 10 stages with the ablation and the evaluation
+    stage_lines = [line for line in r.stdout.splitlines() if line.startswith("== [")]
+    assert len(stage_lines) == 10 and "1/10 parts" in stage_lines[0] and "10/10 evaluation" in stage_lines[-1]
+    assert all(" left" in line or "nearly done" in line for line in stage_lines)
 
 
 @pytest.mark.parametrize("args, message", [
@@ -56,6 +73,8 @@ def test_run_all_writes_parts_data_models_samples_and_reconstructions(demo_run):
     (["--stage-steps", "diffusion=100,decoder=5"], "unknown stage 'decoder'"),
     (["--stage-steps", "align=many"], "needs a step count"),
     (["--baselines", "flat_codebook,oracle"], "unknown 'oracle'"),
+    (["--families", "ring_washer,gear"], "unknown part family 'gear'; known: plate_holes"),
+    (["--eval-models", "-1"], "--eval-models must not be negative"),
 ])
 def test_run_all_rejects_bad_options_in_one_line(tmp_path, args, message, capsys):
     argv = ["--out", str(tmp_path), *args]

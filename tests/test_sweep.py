@@ -241,7 +241,7 @@ def test_resume_after_an_interruption_runs_only_the_remaining_trials(tiny_run, t
     out = tiny_run / "sweep" / "resume"
     trials = out / "trials"
     proc = subprocess.Popen([sys.executable, str(REPO / "jobs" / "sweep.py"), "--run", str(tiny_run), "--data",
-                             str(tiny_run / "data"), "--num-samples", "3", "--profile", "tiny", "--max-steps", "4",
+                             str(tiny_run / "data"), "--num-samples", "2", "--profile", "tiny", "--max-steps", "4",
                              "--config", cfg, "--name", "resume"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     def running_after_a_finished_one() -> bool:
@@ -259,11 +259,12 @@ def test_resume_after_an_interruption_runs_only_the_remaining_trials(tiny_run, t
     finished_before = {p.parent.name for p in trials.glob("*/trial.json")}
     assert proc.returncode == 130 and "--resume" in log, log[-3000:]
     before = _rows(out / "results.csv")
-    assert len(finished_before) < 3 and any(r["status"] == "unfinished" for r in before)
+    assert len(finished_before) == 1 and any(r["status"] == "unfinished" for r in before)
     r = _sweep_cli("--run", str(tiny_run), "--data", str(tiny_run / "data"), "--name", "resume", "--resume")
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     rows = _rows(out / "results.csv")
-    assert len(rows) == 3 and all(r["status"] in ("completed", "stopped early") for r in rows)
+    assert len(rows) == 2 and all(r["status"] in ("completed", "stopped early") for r in rows)
     for name in finished_before:  # started once: the resume did not rerun them
         assert len((trials / name / "starts.jsonl").read_text().splitlines()) == 1
-    assert sum(len((trials / r["trial"] / "starts.jsonl").read_text().splitlines()) for r in rows) <= 3 + 3 - len(finished_before)
+    # the other trial: started before the interruption, then once more by the resume
+    assert sum(len((trials / r["trial"] / "starts.jsonl").read_text().splitlines()) for r in rows) == 3

@@ -81,6 +81,22 @@ def test_a_scaled_copy_is_a_near_duplicate_and_the_first_is_kept():
     assert len(dropped) == 1
 
 
+def test_a_family_subset_draws_part_i_from_its_own_family_and_seed():
+    import numpy as np
+    from img2cadseq.data.records import load_item
+    from img2cadseq.data.sources import synth_items
+    subset = ("ring_washer", "l_bracket")
+    assert [part_name(i, 3, "families", subset) for i in range(3)] == \
+        ["ring_washer_3_00000", "l_bracket_3_00001", "ring_washer_3_00002"]
+    part = generate_part(1, 3, "families", subset)
+    assert part == families.generate_program("l_bracket", np.random.default_rng([3, 1]), "l_bracket_3_00001")
+    # the prepared items carry the subset, and a record rebuilds the same part from its item
+    items = synth_items(2, 3, "families", subset)
+    assert items[1] == {"id": "l_bracket_3_00001", "source": "synth", "index": 1, "seed": 3, "families": list(subset)}
+    assert load_item(items[1])[0].name == "l_bracket_3_00001"
+    assert "families" not in synth_items(1, 3)[0]  # the default's items (and fingerprints) are as before
+
+
 def test_cad_synth_writes_a_mix_batch(tmp_path, capsys):
     out = tmp_path / "mix"
     result = main_in_process(cli_main, ["cad", "synth", "--n", "3", "--seed", "0", "--generator", "mix",
@@ -98,6 +114,8 @@ def test_cad_synth_writes_a_mix_batch(tmp_path, capsys):
     (["cad", "synth", "--n", "2", "--seed", "-1", "--generator", "random", "-o", "x"], "--seed must not be negative"),
     (["data", "prepare", "--source", "synth", "--generator", "bogus", "-o", "x"], "invalid choice: 'bogus'"),
     (["data", "prepare", "--source", "synth", "--generator", "random", "--n", "0", "-o", "x"], "synth_n must be at least 1"),
+    (["data", "prepare", "--source", "synth", "--families", "ring_washer,gear", "-o", "x"],
+     "synth_families: unknown part family 'gear'; known: plate_holes"),
 ])
 def test_bad_generator_options_are_one_line_errors(argv, words, capsys, tmp_path):
     argv = [str(tmp_path / a) if a == "x" else a for a in argv]

@@ -16,6 +16,7 @@ _OVERRIDES = {
     "source": (("source",), str), "input": (("input",), str), "output": (("output",), str),
     "n": (("synth_n",), int), "seed": (("synth_seed",), int),
     "generator": (("synth_generator",), str), "limit": (("limit",), int),
+    "families": (("synth_families",), lambda v: [f for f in v.split(",") if f]),
     "shard_size": (("shard_size",), int), "split_file": (("split_file",), str),
     "points": (("record", "n_points"), int), "views": (("record", "n_views"), int),
     "image_size": (("record", "image_size"), int),
@@ -34,6 +35,8 @@ def add_prepare_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="synth: generator seed")
     p.add_argument("--generator", choices=("families", "random", "mix"),
                    help="synth: families (default), random (CAD-Recode-style) or mix (even indices families, odd random)")
+    p.add_argument("--families", metavar="NAME,...",
+                   help="synth: only these part families (default: all 11; e.g. ring_washer,plate_holes)")
     p.add_argument("--limit", type=int, help="only the first N models (by id)")
     p.add_argument("--shard-size", type=int, help="models per shard (default 8)")
     p.add_argument("--split-file", help="official split JSON (default: <input>/train_val_test_split.json), or "
@@ -88,9 +91,14 @@ def _check(cfg: PrepareConfig) -> None:
         raise ConfigError("resources.cpus_per_worker must be > 0")
     if cfg.source == "synth" and cfg.synth_n < 1:
         raise ConfigError("synth_n must be at least 1")
-    from img2cadseq.synth.generators import GENERATORS  # OCC: loaded only where it is needed
+    from img2cadseq.cad.errors import InvalidInputError
+    from img2cadseq.synth.generators import GENERATORS, check_families  # OCC: loaded only where it is needed
     if cfg.synth_generator not in GENERATORS:
         raise ConfigError(f"synth_generator must be one of {', '.join(GENERATORS)}, got {cfg.synth_generator!r}")
+    try:
+        check_families(cfg.synth_families)
+    except InvalidInputError as e:
+        raise ConfigError(f"synth_families: {e}") from None
     from img2cadseq.data.prepare import check_model_timeout  # OCC: loaded only where it is needed
     check_model_timeout(cfg)
 

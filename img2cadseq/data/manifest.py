@@ -53,6 +53,7 @@ def write_manifest(cfg: PrepareConfig, plan: dict, out: Path, seconds: float, re
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "source": cfg.source, "input": cfg.input,
         "generator": cfg.synth_generator if cfg.source == "synth" else None,
+        "families": list(cfg.synth_families) if cfg.source == "synth" and cfg.synth_families else None,
         "counts": {"models": plan["n_items"], "records": records, "failed": len(errors),
                    "by_split": {s: by_split.get(s, 0) for s in split_lib.SPLITS},
                    "shards": len(plan["shards"]), "shards_resumed": resumed},

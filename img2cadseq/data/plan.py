@@ -24,6 +24,8 @@ def _fingerprint(cfg: PrepareConfig) -> dict:
     d.pop("output")
     if d["synth_generator"] == "families":  # plans made before the option existed lack it
         d.pop("synth_generator")
+    if not d["synth_families"]:
+        d.pop("synth_families")
     if d["input"]:
         d["input"] = str(Path(d["input"]).resolve())
     return d
@@ -42,7 +44,7 @@ def _split_file(cfg: PrepareConfig) -> Path | None:
 
 def make_plan(cfg: PrepareConfig, out: Path) -> dict:
     items = list_items(cfg.source, cfg.input, cfg.synth_n, cfg.synth_seed, None if cfg.curate else cfg.limit,
-                       cfg.synth_generator)
+                       cfg.synth_generator, cfg.synth_families)
     curation = None
     if cfg.curate:
         if cfg.source != "abc":

@@ -67,7 +67,8 @@ def load_item(item: dict):
     source = item["source"]
     if source == "synth":
         program = generators.generate_part(int(item["index"]), int(item["seed"]),
-                                           item.get("generator", generators.DEFAULT_GENERATOR))
+                                           item.get("generator", generators.DEFAULT_GENERATOR),
+                                           item.get("families"))
     else:
         path = Path(item["path"])
         suffix = path.suffix.lower()

@@ -21,6 +21,7 @@
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 from img2cadseq.cad.errors import InvalidInputError
@@ -44,11 +45,15 @@ def _file_items(root: Path, suffixes: tuple[str, ...], source: str) -> list[dict
             for p in _files(root, suffixes)]
 
 
-def synth_items(n: int, seed: int, generator: str = DEFAULT_GENERATOR) -> list[dict]:
-    items = [{"id": part_name(i, seed, generator), "source": "synth", "index": i, "seed": seed} for i in range(n)]
-    if generator != DEFAULT_GENERATOR:  # the families' items stay as they were (their fingerprints too)
-        for item in items:
+def synth_items(n: int, seed: int, generator: str = DEFAULT_GENERATOR,
+                family_names: Sequence[str] = ()) -> list[dict]:
+    items = [{"id": part_name(i, seed, generator, family_names or None), "source": "synth", "index": i, "seed": seed}
+             for i in range(n)]
+    for item in items:  # the default's items stay as they were (their fingerprints too)
+        if generator != DEFAULT_GENERATOR:
             item["generator"] = generator
+        if family_names:
+            item["families"] = list(family_names)
     return items
 
 
@@ -69,11 +74,12 @@ def printcad_item(folder: Path) -> dict:
 
 
 def list_items(source: str, input_dir: str | None, synth_n: int = 0, synth_seed: int = 0,
-               limit: int | None = None, synth_generator: str = DEFAULT_GENERATOR) -> list[dict]:
+               limit: int | None = None, synth_generator: str = DEFAULT_GENERATOR,
+               synth_families: Sequence[str] = ()) -> list[dict]:
     if source not in SOURCES:
         raise InvalidInputError(f"unknown source {source!r}; choose one of {', '.join(SOURCES)}")
     if source == "synth":
-        items = synth_items(synth_n, synth_seed, synth_generator)
+        items = synth_items(synth_n, synth_seed, synth_generator, synth_families)
     else:
         if not input_dir:
             raise InvalidInputError(f"--source {source} needs --input FOLDER")

@@ -1,10 +1,11 @@
 """Reconstruct held-out renders of a prepared dataset and measure whether the condition
 is used.
 
-For each of n held-out models (test split, else val; view 0) the reconstructor turns the
-render into a STEP file; its surface is compared with the model's ground-truth points
-(Chamfer distance, unsquared, the paper's image-conditioned CD, in the normalised frame
-where the part's largest half-extent is 0.75). The same model is also scored against:
+For each of n held-out models (`split`, as EvalData.heldout_rows reads it: by default the
+test split, else val; view 0) the reconstructor turns the render into a STEP file; its
+surface is compared with the model's ground-truth points (Chamfer distance, unsquared,
+the paper's image-conditioned CD, in the normalised frame where the part's largest
+half-extent is 0.75). The same model is also scored against:
 - `unconditional`: the first valid of K samples drawn with the null condition;
 - `unconditional_ranked`: K unconditional samples ranked by the predicted cloud, like the
   reconstructor ranks its own (what ranking alone buys, without the condition);
@@ -17,6 +18,10 @@ where the part's largest half-extent is 0.75). The same model is also scored aga
 Writes OUT/<id>.step (+ .json, .py, .report.json), OUT/<id>.png (input image |
 predicted points coloured by importance | rendered reconstruction | ground truth) and
 OUT/summary.json (per model and mean of each score).
+
+With `reference` (another run folder, the shipped model in the demo) each render is also
+reconstructed by that run, scored the same way ("reference" in the summary) and drawn as
+a column of its own, before the ground truth; OUT/sheet.png stacks every example's row.
 """
 from __future__ import annotations
 
@@ -29,12 +34,13 @@ import numpy as np
 from img2cadseq.cad.deepcad_json import program_from_deepcad
 from img2cadseq.eval.dataset import EvalData
 from img2cadseq.geometry.distance import chamfer_distance
-from img2cadseq.geometry.sheets import example_sheet, points_image
+from img2cadseq.geometry.sheets import example_sheet, points_image, stack_rows
 from img2cadseq.pipeline.candidates import ranking_points
 from img2cadseq.pipeline.compile_check import render_shape
 from img2cadseq.pipeline.outputs import write_result
 from img2cadseq.pipeline.reconstructor import Reconstructor
 from img2cadseq.reasons import plain_reason
+from img2cadseq.runs.layout import portable_name
 
 
 def _first_valid(rec):
@@ -44,18 +50,21 @@ def _first_valid(rec):
 
 def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: int = 8, candidates: int = 8,
                         seed: int = 0, steps: int | None = 50, guidance_scale: float = 1.0, sheet_size: int = 160,
-                        log=print) -> dict:
+                        reference: str | Path | None = None, reference_label: str = "shipped model",
+                        split: str = "auto", log=print) -> dict:
     from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
     run, out = Path(run), Path(out)
     ds = EvalData(data)
-    _, rows = ds.heldout_rows()
+    split, rows = ds.heldout_rows(split)
     train_rows = ds.rows("train") or rows
     rows = rows[::max(1, len(rows) // n)][:n]  # spread over the split (ids are grouped by part family)
     rec = Reconstructor(run, steps=steps, guidance=guidance_scale, snap=False, fit=False, retrieved=0)
+    ref = None if reference is None else Reconstructor(reference, steps=steps, guidance=guidance_scale, snap=False,
+                                                       fit=False, retrieved=0)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     t0 = time.time()
-    results = []
+    results, sheet_rows = [], []
     for n_done, i in enumerate(rows):
         seed_i = seed + n_done  # every example its own draws (one fixed seed would repeat the baselines)
         item = ds.item(i)
@@ -85,10 +94,17 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
             truth = render_shape(kernel.compile_program(program), sheet_size)
         except Exception as e:  # the sheet shows a crossed tile; the scores above do not need it
             log(f"{model_id}: no ground-truth render ({plain_reason(e)})")
-        recon_img = render_shape(r.best.solid(), sheet_size) if r.best is not None else None
-        example_sheet([image, points_image(r.coarse_points, r.scores, sheet_size), recon_img, truth],
-                      ["input", "predicted points", "reconstruction", "ground truth"], sheet_size).save(
-            out / f"{model_id}.png")
+        tiles = [image, points_image(r.coarse_points, r.scores, sheet_size),
+                 render_shape(r.best.solid(), sheet_size) if r.best is not None else None]
+        labels = ["input", "predicted points", "reconstruction"]
+        if ref is not None:
+            ref_r = ref.reconstruct_image(image, candidates, seed_i)
+            scores["reference"] = cd(ref_r.best)
+            tiles.append(render_shape(ref_r.best.solid(), sheet_size) if ref_r.best is not None else None)
+            labels.append(reference_label)
+        row = example_sheet([*tiles, truth], [*labels, "ground truth"], sheet_size)
+        row.save(out / f"{model_id}.png")
+        sheet_rows.append(row)
         valid = sum(c.valid for c in r.candidates)
         results.append({"id": model_id, "valid_candidates": valid, "candidates": candidates, **scores})
         log(f"{model_id}: {valid}/{candidates} valid, CD reconstruction {scores['reconstruction']}, "
@@ -100,12 +116,17 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
                 "models": len(vals)}
 
     keys = ("reconstruction", "conditional_first", "unconditional", "unconditional_ranked",
-            "random_training_part", "predicted_cloud", "point_conditioned")
-    summary = {"run": str(run), "data": str(data), "n": len(results), "candidates": candidates, "seed": seed,
+            "random_training_part", "predicted_cloud", "point_conditioned") + (("reference",) if ref else ())
+    if sheet_rows:
+        stack_rows(sheet_rows).save(out / "sheet.png")
+    summary = {"run": str(run), "data": str(data), "split": split, "n": len(results), "candidates": candidates,
+               "seed": seed,
                "guidance_scale": guidance_scale, "steps": steps,
                "cd": "unsquared Chamfer (sum of the two mean nearest distances), normalised frame",
                "means": {k: mean(k) for k in keys},
                "reconstructed": sum(x["reconstruction"] is not None for x in results),
+               **({"reference": {"run": portable_name(Path(reference)), "label": reference_label,
+                                 "reconstructed": sum(x["reference"] is not None for x in results)}} if ref else {}),
                "seconds": round(time.time() - t0, 1), "models": results}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     log(f"held-out reconstruction: {summary['reconstructed']}/{len(results)} reconstructed; mean CD "

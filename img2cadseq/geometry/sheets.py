@@ -26,6 +26,16 @@ def contact_sheet(images: list[np.ndarray | None], labels: list[str], tile: int)
     return sheet
 
 
+def stack_rows(rows: list) -> Image.Image:
+    """PIL images one under another, left-aligned on white (one sheet of example rows)."""
+    sheet = Image.new("RGB", (max(r.width for r in rows), sum(r.height for r in rows)), "white")
+    y = 0
+    for r in rows:
+        sheet.paste(r, (0, y))
+        y += r.height
+    return sheet
+
+
 def points_image(points: np.ndarray, scores: np.ndarray | None, size: int) -> np.ndarray:
     """(size, size, 3) uint8: the points seen from the sheet's camera, far ones first,
     coloured from blue (score 0) to red (score 1)."""

@@ -8,24 +8,26 @@ import json
 import sys
 import time
 from collections import Counter
+from collections.abc import Sequence
 from pathlib import Path
 
 from img2cadseq.cad import kernel
 from img2cadseq.cad.deepcad_json import write_deepcad_json
 from img2cadseq.cad.errors import CADError
-from img2cadseq.synth.generators import DEFAULT_GENERATOR, check_generator, generate_part, part_name
+from img2cadseq.synth.generators import DEFAULT_GENERATOR, check_families, check_generator, generate_part, part_name
 
 
 def write_synth_batch(n: int, seed: int, out: Path, progress: bool = True,
-                      generator: str = DEFAULT_GENERATOR) -> dict:
+                      generator: str = DEFAULT_GENERATOR, family_names: Sequence[str] = ()) -> dict:
     check_generator(generator)
+    family_names = check_families(family_names) or None
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     failures, duplicates, families, valid_single, seen = [], [], Counter(), 0, {}
     for i in range(n):
-        name = part_name(i, seed, generator)
+        name = part_name(i, seed, generator, family_names)
         try:
-            program = generate_part(i, seed, generator)
+            program = generate_part(i, seed, generator, family_names)
             families[program.meta.get("family", program.meta.get("generator", "unknown"))] += 1
             sig = program.meta.get("signature")
             if sig is not None and sig in seen:
