@@ -19,6 +19,9 @@ export PATH="$repo/.venv/bin:$PATH"
 # stop` would end every Ray process on the machine, private instances included.) Keep
 # it short: Ray's socket paths under it must fit in 107 characters.
 tmp="${RAY_CLUSTER_TMP:-/tmp/ray-cluster-$(id -u)}"
+# a private instance's State API address (img2cadseq.ray_session sets it while one runs):
+# the job CLI would send the readiness check there, which refuses this cluster's token
+unset RAY_API_SERVER_ADDRESS
 case "${1:-}" in
   start)
     [ -s "$HOME/.ray/auth_token" ] || ray get-auth-token --generate >/dev/null

@@ -174,9 +174,12 @@ def main(argv=None) -> int:
     clock.start("samples", "unconditional samples")
     samples = generate(run, args.samples, run / "samples", steps=50)
     clock.start("reconstructions", "held-out reconstructions" + ("" if args.no_shipped else ", the shipped model's beside"))
-    # val and test: a demo-sized set holds out a few parts in each
+    # val and test together: a demo-sized set holds out a few parts in each (a tiny one may hold
+    # out none: then "auto", which falls back to the training parts)
+    by_split = manifest["counts"]["by_split"]
+    split = "heldout" if by_split.get("val", 0) + by_split.get("test", 0) else "auto"
     held = reconstruct_heldout(run, data, run / "reconstructions", n=args.examples, candidates=args.candidates,
-                               reference=None if args.no_shipped else SHIPPED_RUN, split="heldout")
+                               reference=None if args.no_shipped else SHIPPED_RUN, split=split)
     print(f"{held['reconstructed']}/{held['n']} held-out renders reconstructed into {run / 'reconstructions'}")
     from img2cadseq.eval.evaluate import evaluate_run  # OCC: loaded only where it is needed
     if baselines:
@@ -185,7 +188,7 @@ def main(argv=None) -> int:
     if not args.no_eval:
         clock.start("evaluation", "evaluation (image, points, unconditional" + (", baselines" if baselines else "") + ")")
         evaluate_run(run, data, candidates=args.candidates, samples=args.samples, n_points=args.eval_points,
-                     max_models=args.eval_models, split="heldout", baselines=("retrieval", *baselines),
+                     max_models=args.eval_models, split=split, baselines=("retrieval", *baselines),
                      product=ReconstructOptions().retrieved)
     report = write_demo_report(run, samples, held, clock, evaluated=not args.no_eval)
     print("\n" + report.read_text())
@@ -201,7 +204,8 @@ def _cd(value) -> str:
 
 def write_demo_report(run: Path, samples: dict, held: dict, clock: StageClock, evaluated: bool) -> Path:
     """OUT/report.md: what the run learned (valid parts, Chamfer beside the shipped model's and
-    a random training part's), the sheet and the stage times."""
+    a random training part's), the sheet and the stage times; the same figures in
+    OUT/report.json."""
     lines = ["# Demo run", "",
              f"Held-out renders with a valid part: **{held['reconstructed']}/{held['n']}** from this run's model"
              + (f", {held['reference']['reconstructed']}/{held['n']} from the shipped model" if "reference" in held
@@ -223,6 +227,15 @@ def write_demo_report(run: Path, samples: dict, held: dict, clock: StageClock, e
               + f"; total {clock.elapsed():.0f}.", ""]
     path = run / "report.md"
     path.write_text("\n".join(lines))
+    (run / "report.json").write_text(json.dumps({
+        "heldout": {"n": held["n"], "split": held["split"], "candidates": held["candidates"],
+                    "valid": held["reconstructed"],
+                    "reference_valid": held["reference"]["reconstructed"] if "reference" in held else None,
+                    "models": [{k: m.get(k) for k in ("id", "valid_candidates", "reconstruction", "reference",
+                                                      "random_training_part")} for m in held["models"]]},
+        "samples": {"n": samples["n"], "valid": samples["valid"]},
+        "stage_seconds": {k: round(v, 1) for k, v in clock.durations().items()},
+        "total_seconds": round(clock.elapsed(), 1)}, indent=1))
     return path
 
 

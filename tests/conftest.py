@@ -95,8 +95,8 @@ def demo_run(tmp_path_factory):
     per shape, not 10,000 (no test reads those values beyond their ranges)."""
     import sys
     reuse = os.environ.get("IMG2CADSEQ_TEST_DEMO_RUN")  # a folder this same command made, to iterate on tests
-    if reuse and (Path(reuse) / "diffusion" / "model.pt").is_file():
-        return Path(reuse), subprocess.CompletedProcess([], 0, "", "")
+    if reuse and (Path(reuse) / "job.stdout").is_file():
+        return Path(reuse), subprocess.CompletedProcess([], 0, (Path(reuse) / "job.stdout").read_text(), "")
     out = tmp_path_factory.mktemp("demo")
     r = subprocess.run([sys.executable, str(REPO / "tests" / "one_ray_instance.py"), str(REPO / "jobs" / "run_all.py"),
                         "--out", str(out), "--n", "6", "--families", "all", "--profile", "tiny", "--max-steps", "0",
@@ -104,6 +104,7 @@ def demo_run(tmp_path_factory):
                         "--eval-models", "0", "--eval-points", "1000"],
                        capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
+    (out / "job.stdout").write_text(r.stdout)  # for IMG2CADSEQ_TEST_DEMO_RUN
     return out, r
 
 

@@ -23,6 +23,10 @@ def cluster_env(tmp_path_factory):
     env = dict(os.environ, HOME=str(tmp_path_factory.mktemp("home")), RAY_AGENT_PORT=str(free_port(21000, 22000)),
                RAY_CLUSTER_TMP=f"/tmp/ray-test-{os.getpid()}")
     env.pop("RAY_ADDRESS", None)
+    # a private instance's State API address (ray_session.state_api_pinned, set while this
+    # worker's ray_local runs): the job CLI sends its requests there, and that instance
+    # refuses the cluster's auth token ("Invalid authentication token")
+    env.pop("RAY_API_SERVER_ADDRESS", None)
     try:
         subprocess.run([str(REPO / "cluster" / "local.sh"), "start", "2"], env=env, check=True,
                        capture_output=True, timeout=400)

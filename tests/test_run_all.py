@@ -62,6 +62,10 @@ def test_run_all_writes_parts_data_models_samples_and_reconstructions(demo_run):
     assert f"**{rec['reconstructed']}/2** from this run's model" in report
     assert f"{rec['reference']['reconstructed']}/2 from the shipped model" in report
     assert f"**{samples['valid']}/3**" in report and "reconstructions/sheet.png" in report
+    figures = json.loads((out / "report.json").read_text())
+    assert figures["heldout"]["valid"] == rec["reconstructed"] and figures["samples"] == {"n": 3,
+                                                                                        "valid": samples["valid"]}
+    assert list(figures["stage_seconds"])[0] == "parts" and len(figures["stage_seconds"]) == 10
     # a progress line per stage, numbered, with what is left: 10 stages with the ablation and the evaluation
     stage_lines = [line for line in r.stdout.splitlines() if line.startswith("== [")]
     assert len(stage_lines) == 10 and "1/10 parts" in stage_lines[0] and "10/10 evaluation" in stage_lines[-1]
