@@ -53,9 +53,10 @@ shipped: $(STAMP)
 	$(VPY) jobs/compare_reports.py $(SHIPPED)/eval_cadprompt/metrics.json $(SHIP)/eval_cadprompt/metrics.json \
 		--labels "shipped,$(SHIP)" -o $(SHIP)/eval_cadprompt/change.md
 
-# two pytest workers (pytest-xdist), each module on one of them and every test of the tiny
-# demo run on the same one (tests/conftest.py): one tiny run, built once
-TEST_WORKERS ?= 2
+# one process by default: two pytest-xdist workers (TEST_WORKERS=2; tests/conftest.py keeps
+# each module and every demo-run test on one worker) took 31:50 against 35:21, and under the
+# other worker's load the serving load test once got Ray Serve's own 503 (docs/testing.md)
+TEST_WORKERS ?= 0
 test: $(STAMP)
 	$(VPY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 

@@ -23,8 +23,8 @@
 
 It ends with OUT/report.md: how many held-out renders and samples came out valid, the
 Chamfer distances beside the shipped model's, the stage times. Each stage prints a
-`== [seconds] k/n stage · about M min left` line as it starts. At the defaults it takes
-about 11 minutes on 2 CPUs (docs/demo.md has the measured stage times).
+`== [seconds] k/n stage · about M min left` line as it starts. At the defaults it took
+711 s on 2 CPUs, 13 min 41 s with the install from a fresh clone (docs/demo.md).
 
 OUT is then a run folder for `img2cadseq reconstruct IMAGE --checkpoint OUT -o X.step`
 and `img2cadseq generate --checkpoint OUT`.
@@ -75,13 +75,16 @@ DEMO_FAMILIES = ("ring_washer", "stepped_shaft", "l_bracket")
 # the demo's optimiser steps per stage (see DEMO_SECONDS)
 DEMO_STEPS = "vqvae=150,image2points_base=60,image2points=20,align=80,diffusion=600"
 # each stage's seconds at the defaults on the 2-CPU machine (docs/demo.md): the progress
-# lines' estimates, scaled by the run's own pace
-DEMO_SECONDS = {"parts": 2, "data": 18, "codebooks": 65, "image2points": 115, "align": 110, "diffusion": 225,
-                "samples": 15, "reconstructions": 50, "baselines": 430, "evaluation": 40}
+# lines' estimates, scaled by the run's own pace. "baselines" (--ablation) is a guess: 430 s
+# were measured at the earlier demo's 150 diffusion steps, not at these 600
+DEMO_SECONDS = {"parts": 1, "data": 17, "codebooks": 57, "image2points": 121, "align": 129, "diffusion": 261,
+                "samples": 14, "reconstructions": 50, "baselines": 600, "evaluation": 60}
 
 
 def parse_args(argv):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                 epilog="At the defaults it took 711 s on 2 CPUs, 13 min 41 s with the install from "
+                                        "a fresh clone (`make demo`; docs/demo.md has each stage's time).")
     ap.add_argument("--out", default="runs/demo")
     ap.add_argument("--n", type=int, default=48)
     ap.add_argument("--seed", type=int, default=0)
@@ -98,7 +101,7 @@ def parse_args(argv):
     ap.add_argument("--baselines", default="", metavar="NAME,...",
                     help=f"ablation baselines to train and evaluate ({', '.join(TRAINED_BASELINES)}; default none)")
     ap.add_argument("--ablation", action="store_true", help="train and evaluate every ablation baseline "
-                    "(about 7 more minutes at the defaults)")
+                    "(minutes more: another VQ-VAE set and two diffusion models)")
     ap.add_argument("--no-shipped", action="store_true",
                     help="leave the shipped model's reconstructions out of the held-out sheet")
     ap.add_argument("--no-eval", action="store_true", help="stop after training (evaluate later: jobs/evaluate.py)")
@@ -212,7 +215,8 @@ def write_demo_report(run: Path, samples: dict, held: dict, clock: StageClock, e
                 else "") + f" ({held['candidates']} candidates each, generated only).",
              f"Unconditional samples that are valid solids: **{samples['valid']}/{samples['n']}** (raw draws, "
              "not snapped).", "",
-             "Chamfer distance to the ground truth (x10^2, unsquared, mean over the renders that got a valid part):", "",
+             "Chamfer distance of each render's part to its ground truth (x10^2, unsquared; - where no candidate "
+             "was valid):", "",
              "| held-out render | this run | " + ("shipped model | " if "reference" in held else "")
              + "random training part |", "|---|---|" + ("---|" if "reference" in held else "") + "---|"]
     for m in held["models"]:

@@ -49,10 +49,10 @@ def start_private_ray(port: int) -> None:
 
 
 def pytest_collection_modifyitems(config, items):
-    """Under pytest-xdist (`make test`: -n 2 --dist loadgroup) each module runs on one
-    worker, so its module fixtures are built once, and every module with a test of the
-    tiny demo run (`demo_run`, minutes to build) runs on the same worker, so the run is
-    built once per test run. The other worker meanwhile runs the other modules; each
+    """Under pytest-xdist (`make test TEST_WORKERS=2`: -n 2 --dist loadgroup) each module
+    runs on one worker, so its module fixtures are built once, and every module with a
+    test of the tiny demo run (`demo_run`, minutes to build) runs on the same worker, so
+    the run is built once per test run. The other worker meanwhile runs the other modules; each
     worker that needs Ray starts its own private instance (`ray_local`)."""
     demo_modules = {item.module.__name__ for item in items if "demo_run" in item.fixturenames}
     for item in items:

@@ -96,7 +96,7 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
             log(f"{model_id}: no ground-truth render ({plain_reason(e)})")
         tiles = [image, points_image(r.coarse_points, r.scores, sheet_size),
                  render_shape(r.best.solid(), sheet_size) if r.best is not None else None]
-        labels = ["input", "predicted points", "reconstruction"]
+        labels = ["input", "predicted points", "this run" if ref is not None else "reconstruction"]
         if ref is not None:
             ref_r = ref.reconstruct_image(image, candidates, seed_i)
             scores["reference"] = cd(ref_r.best)
