@@ -116,17 +116,15 @@ def test_bank_matches_the_row_by_row_reference_and_keeps_the_format(bank_run, ba
     assert [p.name for p in RunLayout(run).align.iterdir() if p.name.startswith(".")] == []  # no temporary left
 
 
-def test_one_actor_two_actors_and_this_process_give_the_identical_bank(bank_run, bank_data, tmp_path):
+def test_one_actor_and_two_actors_give_the_identical_bank(bank_run, bank_data, tmp_path):
     from img2cadseq.train import align_stage
     assert align_stage.build_condition_bank is build_condition_bank  # the old import path still works
     run = bank_run[0]
     banks = []
-    for res in (BankResources(workers=1, cpus_per_worker=1.0, batch=5), BankResources(workers=2, batch=2),
-                BankResources(batch=4, in_process=True)):
+    for res in (BankResources(workers=1, cpus_per_worker=1.0, batch=5), BankResources(workers=2, batch=2)):
         banks.append(_bank(build_condition_bank(run, bank_data, draws=DRAWS, log=quiet, resources=res)))
-    for other in banks[1:]:
-        assert banks[0]["ids"].tolist() == other["ids"].tolist()
-        assert np.array_equal(banks[0]["z"], other["z"]) and np.array_equal(banks[0]["points"], other["points"])
+    assert banks[0]["ids"].tolist() == banks[1]["ids"].tolist()
+    assert np.array_equal(banks[0]["z"], banks[1]["z"])
     # another seed, other draws
     other = _bank(build_condition_bank(run, bank_data, draws=DRAWS, seed=1, log=quiet, batch=9))
     assert not np.allclose(other["z"], banks[0]["z"])

@@ -94,9 +94,8 @@ def align_trial(config: dict, ctx: TrialContext) -> None:
         "schedule": {"max_steps": steps, "checkpoint_every": max(1, -(-steps // s["reports"]))},
         **align_overrides(config)})
     metrics = train_alignment(cfg, callbacks=[TuneReportCallback()])
-    # in this process, in the CPU share the trial's finished Train worker held: concurrent
-    # trials fit, and no Ray Data pool starts for one actor
-    bank = replace(cfg.bank, workers=1, cpus_per_worker=s["cpus_per_worker"], in_process=True)
+    # one actor in the CPU share the trial's finished Train worker held: concurrent trials fit
+    bank = replace(cfg.bank, workers=1, cpus_per_worker=s["cpus_per_worker"])
     build_condition_bank(folder, ctx.data, draws=cfg.bank_draws, resources=bank)
     adapt = diffusion_steps(s["diffusion_steps"], ctx.profile, ctx.max_steps)
     layout = RunLayout(folder)

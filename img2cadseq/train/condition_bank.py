@@ -25,10 +25,8 @@ compute=ActorPoolStrategy(size=workers), num_cpus=cpus_per_worker)` reads each m
 row group from its parquet shard and embeds it in an actor that loaded both models once;
 the driver puts each batch's rows back in their original order and writes the npz to a
 temporary name, then renames it (a killed job leaves the previous bank). It joins the
-Ray that is up (a test) or a `ray job submit` cluster, or starts a private one
-(`ray_session`). Sizes come from `BankResources` (AlignStageConfig.bank); with
-`in_process` one embedder runs in the calling process instead (a sweep trial, which holds
-its CPU share already and would start a pool for one actor).
+Ray that is up (a sweep trial, a test) or a `ray job submit` cluster, or starts a
+private one (`ray_session`). Sizes come from `BankResources` (AlignStageConfig.bank).
 
 Determinism: every embedding has a generator of its own, seeded from (seed, model id,
 slot) by `row_seed`, and each model goes through the networks by itself (its views as
@@ -232,26 +230,6 @@ def _embed_on_ray(run: Path, data: Path, rows: list[int], draws: int, n_views: i
     return z, points, errors
 
 
-def _embed_here(run: Path, data: Path, rows: list[int], draws: int, n_views: int, dim: int, n_points: int,
-                seed: int, res: BankResources, log) -> tuple[np.ndarray, np.ndarray, dict[int, str]]:
-    """_embed_on_ray's result, embedded in this process by one BankEmbedder (the same
-    embeddings: each model has its own generators)."""
-    before = torch.get_num_threads()
-    embedder = BankEmbedder(str(run), str(data), draws, n_views, seed, threads=max(1, round(res.cpus_per_worker)))
-    try:
-        z = np.zeros((len(rows), draws + n_views, dim), np.float32)
-        points = np.zeros((len(rows), draws + n_views, n_points, 3), np.float16)
-        errors: dict[int, str] = {}
-        for start in range(0, len(rows), res.batch):
-            pos = np.arange(start, min(start + res.batch, len(rows)))
-            out = embedder({"pos": pos, "row": np.asarray(rows, np.int64)[pos]})
-            z[pos], points[pos] = out["z"], out["points"]
-            errors.update({int(p): str(e) for p, e in zip(pos, out["error"]) if e})
-    finally:
-        torch.set_num_threads(before)
-    return z, points, errors
-
-
 def build_condition_bank(run: str | Path, data: str | Path, draws: int = 2, batch: int | None = None, seed: int = 0,
                          log=print, resources: BankResources | None = None) -> Path:
     """Embed every model with tokens (all splits) into <run>/align/condition_bank.npz on a
@@ -279,8 +257,7 @@ def build_condition_bank(run: str | Path, data: str | Path, draws: int = 2, batc
         n_views = int(first_mask.shape[0]) if first_mask.any() else 0
     t0 = time.time()
     if rows:
-        embed = _embed_here if res.in_process else _embed_on_ray
-        z, points, errors = embed(run, data, rows, draws, n_views, dim, n_points, seed, res, log)
+        z, points, errors = _embed_on_ray(run, data, rows, draws, n_views, dim, n_points, seed, res, log)
         if errors:
             raise BankError({ids_all[rows[p]]: e for p, e in sorted(errors.items())})
     else:
@@ -291,9 +268,8 @@ def build_condition_bank(run: str | Path, data: str | Path, draws: int = 2, batc
     path = paths.condition_bank
     _write_npz(path, ids=np.array(ids), splits=np.array([wanted[m] for m in ids]), z=z, points=points,
                sources=np.array(sources))
-    where = "in this process" if res.in_process else f"{res.workers} actor(s) x {res.cpus_per_worker:g} CPU"
     log(f"condition bank: {len(ids)} models x {len(sources)} embeddings ({', '.join(sources)}) in "
-        f"{time.time() - t0:.0f} s ({where}, batch {res.batch}) -> {path}")
+        f"{time.time() - t0:.0f} s ({res.workers} actor(s) x {res.cpus_per_worker:g} CPU, batch {res.batch}) -> {path}")
     write_retrieval_library(run, data, log)
     return path
 

@@ -91,9 +91,6 @@ class BankResources:
     workers: int = 2               # actors, each with the alignment and image -> points models loaded once
     cpus_per_worker: float = 0.5   # Ray slots per actor; torch threads = max(1, round(cpus_per_worker))
     batch: int = 16                # models per actor call (a call takes seconds, not minutes)
-    # embed in the calling process, no Ray Data pool: for a caller that already holds its CPU
-    # share and is one worker anyway (a sweep trial: the pool's start-up, every trial)
-    in_process: bool = False
 
     def __post_init__(self):
         if self.workers < 1 or self.batch < 1:
