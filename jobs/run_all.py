@@ -193,7 +193,7 @@ def main(argv=None) -> int:
         evaluate_run(run, data, candidates=args.candidates, samples=args.samples, n_points=args.eval_points,
                      max_models=args.eval_models, split=split, baselines=("retrieval", *baselines),
                      product=ReconstructOptions().retrieved)
-    report = write_demo_report(run, samples, held, clock, evaluated=not args.no_eval)
+    report = write_demo_report(run, data, samples, held, clock, evaluated=not args.no_eval)
     print("\n" + report.read_text())
     print(f"report: {report} (in {clock.elapsed():.0f} s)")
     print(f"run folder {run}: try `img2cadseq reconstruct IMAGE --checkpoint {run} -o out.step` "
@@ -205,41 +205,42 @@ def _cd(value) -> str:
     return "-" if value is None else f"{100 * value:.2f}"
 
 
-def write_demo_report(run: Path, samples: dict, held: dict, clock: StageClock, evaluated: bool) -> Path:
-    """OUT/report.md: what the run learned (valid parts, Chamfer beside the shipped model's and
-    a random training part's), the sheet and the stage times; the same figures in
-    OUT/report.json."""
-    lines = ["# Demo run", "",
-             f"Held-out renders with a valid part: **{held['reconstructed']}/{held['n']}** from this run's model"
-             + (f", {held['reference']['reconstructed']}/{held['n']} from the shipped model" if "reference" in held
-                else "") + f" ({held['candidates']} candidates each, generated only).",
-             f"Unconditional samples that are valid solids: **{samples['valid']}/{samples['n']}** (raw draws, "
-             "not snapped).", "",
-             "Chamfer distance of each render's part to its ground truth (x10^2, unsquared; - where no candidate "
-             "was valid):", "",
-             "| held-out render | this run | " + ("shipped model | " if "reference" in held else "")
-             + "random training part |", "|---|---|" + ("---|" if "reference" in held else "") + "---|"]
-    for m in held["models"]:
-        lines.append(f"| {m['id']} | {_cd(m['reconstruction'])} | "
-                     + (f"{_cd(m['reference'])} | " if "reference" in held else "")
-                     + f"{_cd(m['random_training_part'])} |")
-    lines += ["", "Each render's row (input, predicted points, this run, the shipped model, ground truth): "
-              "[reconstructions/sheet.png](reconstructions/sheet.png)."]
-    if evaluated:
-        lines.append("The paper's metrics on the held-out split: [eval/report.md](eval/report.md).")
-    lines += ["", "Stage times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in clock.durations().items())
-              + f"; total {clock.elapsed():.0f}.", ""]
-    path = run / "report.md"
-    path.write_text("\n".join(lines))
-    (run / "report.json").write_text(json.dumps({
+def write_demo_report(run: Path, data: Path, samples: dict, held: dict, clock: StageClock, evaluated: bool) -> Path:
+    """OUT/report.json: what the run learned (valid parts, Chamfer beside the reference
+    model's and a random training part's) and the stage times; OUT/report.md the same
+    figures for a reader, with the sheet. Returns report.md's path."""
+    ref = held.get("reference")
+    figures = {
         "heldout": {"n": held["n"], "split": held["split"], "candidates": held["candidates"],
-                    "valid": held["reconstructed"],
-                    "reference_valid": held["reference"]["reconstructed"] if "reference" in held else None,
+                    "valid": held["reconstructed"], "reference_valid": ref["reconstructed"] if ref else None,
                     "models": [{k: m.get(k) for k in ("id", "valid_candidates", "reconstruction", "reference",
                                                       "random_training_part")} for m in held["models"]]},
         "samples": {"n": samples["n"], "valid": samples["valid"]},
         "stage_seconds": {k: round(v, 1) for k, v in clock.durations().items()},
-        "total_seconds": round(clock.elapsed(), 1)}, indent=1))
+        "total_seconds": round(clock.elapsed(), 1)}
+    (run / "report.json").write_text(json.dumps(figures, indent=1))
+    n = held["n"]
+    lines = ["# Demo run", "",
+             f"Held-out renders with a valid part: **{held['reconstructed']}/{n}** from this run's model"
+             + (f", {ref['reconstructed']}/{n} from the {ref['label']}" if ref else "")
+             + f" ({held['candidates']} candidates each, generated only).",
+             f"Unconditional samples that are valid solids: **{samples['valid']}/{samples['n']}** (raw draws, "
+             "not snapped).", "",
+             "Chamfer distance of each render's part to its ground truth (x10^2, unsquared; - where no candidate "
+             "was valid):", "",
+             "| held-out render | this run | " + (f"{ref['label']} | " if ref else "") + "random training part |",
+             "|---|---|" + ("---|" if ref else "") + "---|"]
+    for m in held["models"]:
+        lines.append(f"| {m['id']} | {_cd(m['reconstruction'])} | " + (f"{_cd(m['reference'])} | " if ref else "")
+                     + f"{_cd(m['random_training_part'])} |")
+    lines += ["", "Each render's row (input, predicted points, this run, " + (f"the {ref['label']}, " if ref else "")
+              + "ground truth): [reconstructions/sheet.png](reconstructions/sheet.png)."]
+    lines.append("The paper's metrics on the held-out split: [eval/report.md](eval/report.md)." if evaluated else
+                 f"Not evaluated (--no-eval): `python jobs/evaluate.py --run {run} --data {data}`.")
+    lines += ["", "Stage times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in figures["stage_seconds"].items())
+              + f"; total {figures['total_seconds']:.0f}.", ""]
+    path = run / "report.md"
+    path.write_text("\n".join(lines))
     return path
 
 

@@ -64,6 +64,9 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     t0 = time.time()
+    def best_tile(result):
+        return render_shape(result.best.solid(), sheet_size) if result.best is not None else None
+
     results, sheet_rows = [], []
     for n_done, i in enumerate(rows):
         seed_i = seed + n_done  # every example its own draws (one fixed seed would repeat the baselines)
@@ -94,13 +97,12 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
             truth = render_shape(kernel.compile_program(program), sheet_size)
         except Exception as e:  # the sheet shows a crossed tile; the scores above do not need it
             log(f"{model_id}: no ground-truth render ({plain_reason(e)})")
-        tiles = [image, points_image(r.coarse_points, r.scores, sheet_size),
-                 render_shape(r.best.solid(), sheet_size) if r.best is not None else None]
+        tiles = [image, points_image(r.coarse_points, r.scores, sheet_size), best_tile(r)]
         labels = ["input", "predicted points", "this run" if ref is not None else "reconstruction"]
         if ref is not None:
             ref_r = ref.reconstruct_image(image, candidates, seed_i)
             scores["reference"] = cd(ref_r.best)
-            tiles.append(render_shape(ref_r.best.solid(), sheet_size) if ref_r.best is not None else None)
+            tiles.append(best_tile(ref_r))
             labels.append(reference_label)
         row = example_sheet([*tiles, truth], [*labels, "ground truth"], sheet_size)
         row.save(out / f"{model_id}.png")
@@ -120,8 +122,7 @@ def reconstruct_heldout(run: str | Path, data: str | Path, out: str | Path, n: i
     if sheet_rows:
         stack_rows(sheet_rows).save(out / "sheet.png")
     summary = {"run": str(run), "data": str(data), "split": split, "n": len(results), "candidates": candidates,
-               "seed": seed,
-               "guidance_scale": guidance_scale, "steps": steps,
+               "seed": seed, "guidance_scale": guidance_scale, "steps": steps,
                "cd": "unsquared Chamfer (sum of the two mean nearest distances), normalised frame",
                "means": {k: mean(k) for k in keys},
                "reconstructed": sum(x["reconstruction"] is not None for x in results),

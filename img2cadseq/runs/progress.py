@@ -38,19 +38,18 @@ class StageClock:
         self.names = list(self.expected)
         self.log, self.clock = log, clock
         self.t0 = clock()
-        self.done: list[str] = []
-        self.current: str | None = None
-        self.started: dict[str, float] = {}
+        self.started: dict[str, float] = {}  # stage -> seconds into the run it started; the last one runs
 
     def elapsed(self) -> float:
         return self.clock() - self.t0
 
     def left(self) -> float:
         """Seconds the stages from the current one on are expected to take at this run's pace."""
-        budget_done = sum(self.expected.get(n, 0.0) for n in self.done)
+        *done, current = self.started
+        budget_done = sum(self.expected.get(n, 0.0) for n in done)
         # a pace measured over the first few seconds says little (a stage's start-up dominates)
         pace = self.elapsed() / budget_done if budget_done >= MIN_PACED_SECONDS else 1.0
-        start = self.names.index(self.current) if self.current in self.names else len(self.names)
+        start = self.names.index(current) if current in self.names else len(self.names)
         return pace * sum(self.expected[n] for n in self.names[start:])
 
     def durations(self) -> dict[str, float]:
@@ -60,9 +59,6 @@ class StageClock:
 
     def start(self, name: str, title: str = "") -> None:
         """Stage `name` begins (the previous one, if any, is done); prints its line."""
-        if self.current is not None:
-            self.done.append(self.current)
-        self.current = name
         self.started[name] = self.elapsed()
         where = f"{self.names.index(name) + 1}/{len(self.names)} " if name in self.names else ""
         self.log(f"\n== [{self.elapsed():5.0f} s] {where}{title or name} · {_minutes(self.left())}")

@@ -6,8 +6,9 @@
 
 `family_names` (a subset of `families.FAMILIES`; None: all 11) narrows the family parts,
 as the demo does. Every choice keeps part i a function of (seed, i, generator,
-family_names) alone. `generate` drops the random parts' near-duplicates (`random_parts.drop_near_duplicates`, first occurrence
-kept, family parts never dropped), so whether part j is kept depends on parts 0..j only.
+family_names) alone. `generate` drops the random parts' near-duplicates
+(`random_parts.drop_near_duplicates`, first occurrence kept, family parts never dropped),
+so whether part j is kept depends on parts 0..j only.
 """
 from __future__ import annotations
 
