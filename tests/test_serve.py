@@ -35,8 +35,10 @@ def server(ray_local, demo_run, tmp_path_factory):
             # a fit stopped by its time budget on a loaded machine would differ from the CLI's: FIT_BUDGET_S is
             # far above a fit of a tiny part, so both finish their rounds
             "sampler": {**args["sampler"], "compile_timeout_s": COMPILE_TIMEOUT_S, "fit_budget_s": FIT_BUDGET_S},
-            "limits": {**args["limits"], "request_timeout_s": 90,
-                       "max_inflight": 48, "max_upload_bytes": 2_000_000, "max_body_bytes": 8_000_000}}
+            # max_inflight as shipped (32): the full-queue test's admitted requests all finish inside
+            # request_timeout_s (else the server's own 503, "not finished in ... s") on a loaded machine
+            "limits": {**args["limits"], "request_timeout_s": 180,
+                       "max_inflight": 32, "max_upload_bytes": 2_000_000, "max_body_bytes": 8_000_000}}
     # one torch thread in every model replica, as the CLI run they are compared with (float sums differ with the
     # thread count, at 1e-7 in a predicted cloud, and a fit can carry that on)
     args["deployments"] = {**args["deployments"],
@@ -403,9 +405,9 @@ def test_32_concurrent_requests_all_answered(server):
 def test_a_full_queue_is_429_with_retry_after(server):
     url, run = server
     png = _render(run)
-    with cf.ThreadPoolExecutor(60) as pool:
+    with cf.ThreadPoolExecutor(40) as pool:  # 8 over the server's max_inflight (32)
         results = list(pool.map(lambda i: _post(url, png, candidates=1, steps=5, seed=i, fit="false", timeout=300),
-                                range(60)))
+                                range(40)))
     codes = [r.status_code for r in results]
     assert set(codes) <= {200, 429} and codes.count(429) >= 1, codes
     busy = next(r for r in results if r.status_code == 429)

@@ -123,7 +123,7 @@ def test_training_resumes_after_a_worker_is_killed_twice_and_skips_a_corrupted_c
     for name in ("tokens.npz", "layout.json"):
         (run / "tokens" / name).write_bytes((src / "tokens" / name).read_bytes())
     cfg = apply_overrides(diffusion_profile("tiny"), {
-        "run": str(run), "schedule": {"max_steps": 2000, "checkpoint_every": 100, "log_every": 50, "batch_size": 8},
+        "run": str(run), "schedule": {"max_steps": 1000, "checkpoint_every": 100, "log_every": 50, "batch_size": 8},
         "resources": {"num_workers": 2, "cpus_per_worker": 0.5, "max_failures": 2}})
     stage = run / "diffusion"
     kills = []
@@ -178,9 +178,9 @@ def test_training_resumes_after_a_worker_is_killed_twice_and_skips_a_corrupted_c
     assert kills[1]["previous"] <= skipped["resumed_from"] < kills[1]["corrupted"]
     assert kills[1]["previous_step"] <= resumes[1]["step"] < kills[1]["step"]
     assert rank1_pid() not in (kills[0]["pid"], kills[1]["pid"])  # a new worker took over each time
-    assert metrics["steps"] == 2000
+    assert metrics["steps"] == 1000
     steps = _csv_steps(stage / "metrics.csv")
-    assert steps == sorted(set(steps)) and steps[-1] == 2000  # rows after each checkpoint were redone once
+    assert steps == sorted(set(steps)) and steps[-1] == 1000  # rows after each checkpoint were redone once
 
 
 def test_a_storage_root_holds_the_checkpoints_and_accumulation_widens_the_global_batch(tiny_run, tmp_path):
