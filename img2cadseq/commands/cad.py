@@ -11,12 +11,11 @@ from img2cadseq.cad.normalize import normalize as normalize_program
 from img2cadseq.cad.script_import import read_cadquery_script
 from img2cadseq.cad.snap import part_size, snap_program
 from img2cadseq.cad.validity import COMPILE_TIMEOUT_S, checked_problem
-from img2cadseq.commands.common import UsageError
-from img2cadseq.encoding.hierarchy import decode_program, encode_program
+from img2cadseq.commands.common import GROUP_HELP, UsageError
 
 
 def register(top) -> None:
-    cad = top.add_parser("cad", help="CAD programs, solids and files").add_subparsers(dest="command", required=True)
+    cad = top.add_parser("cad", help=GROUP_HELP["cad"]).add_subparsers(dest="command", required=True)
 
     p = cad.add_parser("compile", help="compile a DeepCAD JSON program to STEP (mm) or STL")
     p.add_argument("input")
@@ -123,6 +122,7 @@ def cmd_info(args) -> int:
 def roundtrip_report(program) -> dict:
     """Program -> hierarchy -> program -> solid, measured against the original."""
     from img2cadseq.cad import kernel  # OCC: loaded only where it is needed
+    from img2cadseq.encoding.hierarchy import decode_program, encode_program  # torch: only the round trip needs it
     feats = encode_program(program)
     decoded = decode_program(feats)
     a = kernel.solid_info(kernel.compile_program(program))

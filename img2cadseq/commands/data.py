@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from img2cadseq.commands.common import GROUP_HELP
 from img2cadseq.config import ConfigError, PrepareConfig, from_dict, read_config_file
 from img2cadseq.data.merge import merge_prepared
 
@@ -122,7 +123,7 @@ def run_prepare(args: argparse.Namespace) -> int:
 
 
 def register(top) -> None:
-    data = top.add_parser("data", help="prepared datasets (Ray Data)").add_subparsers(dest="command", required=True)
+    data = top.add_parser("data", help=GROUP_HELP["data"]).add_subparsers(dest="command", required=True)
     p = data.add_parser("prepare", help="models -> parquet shards of points, renders and features")
     add_prepare_arguments(p)
     p.set_defaults(func=run_prepare)

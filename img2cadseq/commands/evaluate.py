@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 
+from img2cadseq.commands.common import GROUP_HELP
 from img2cadseq.config import ConfigError
 from img2cadseq.eval.baselines import BASELINES, is_trained
 from img2cadseq.eval.dataset import EVAL_SPLITS
@@ -13,7 +14,7 @@ from img2cadseq.train.baselines import train_baselines
 
 
 def register(top) -> None:
-    p = top.add_parser("evaluate", help="the paper's metrics on a run's held-out split, baselines beside it")
+    p = top.add_parser("evaluate", help=GROUP_HELP["evaluate"])
     p.add_argument("--run", required=True, help="a trained run folder (jobs/run_all.py makes one)")
     p.add_argument("--data", help="the prepared data (default RUN/data)")
     p.add_argument("--setting", default="all",

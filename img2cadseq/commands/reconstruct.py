@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from img2cadseq.commands.common import GROUP_HELP
 from img2cadseq.config import ConfigError, InputError, read_config_file
 from img2cadseq.geometry.scan import DEFAULT_MAX_TRIANGLES, MESH_SUFFIXES, UNITS_MM, load_scan
 from img2cadseq.pipeline.inputs import load_image, load_points
@@ -16,8 +17,7 @@ from img2cadseq.runs.layout import resolve_run
 
 
 def register(top) -> None:
-    p = top.add_parser("reconstruct", help="an image, a scan (mesh) or a point cloud -> STEP, DeepCAD JSON and "
-                                           "CadQuery script")
+    p = top.add_parser("reconstruct", help=GROUP_HELP["reconstruct"])
     p.add_argument("image", nargs="*", help="a photo or render of one part (several: views of the same part, "
                                             "fused into one cloud), or one scan: a triangle mesh "
                                             ".stl/.obj/.ply/.off")

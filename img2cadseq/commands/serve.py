@@ -1,9 +1,11 @@
 """`img2cadseq serve`: the Ray Serve application on this machine."""
 from __future__ import annotations
 
+from img2cadseq.commands.common import GROUP_HELP
+
 
 def register(top) -> None:
-    p = top.add_parser("serve", help="the batch-reconstruction HTTP endpoint (Ray Serve), as serve/config.yaml")
+    p = top.add_parser("serve", help=GROUP_HELP["serve"])
     p.add_argument("--checkpoint", help="run folder to serve (default: the config's; none there: the shipped model)")
     p.add_argument("--config", help="a Serve config file (default: serve/config.yaml of the package)")
     p.add_argument("--host", help="address to bind (default: the config's, 127.0.0.1)")

@@ -1,6 +1,7 @@
 """`img2cadseq sweep` (= `python jobs/sweep.py`): see `sweep.driver`."""
 from __future__ import annotations
 
+from img2cadseq.commands.common import GROUP_HELP
 from img2cadseq.sweep.driver import SweepRequest, run_sweep
 from img2cadseq.sweep.outputs import OBJECTIVES
 from img2cadseq.sweep.space import STAGES
@@ -8,8 +9,7 @@ from img2cadseq.train.config import PROFILES
 
 
 def register(top) -> None:
-    p = top.add_parser("sweep", help="a Ray Tune sweep: the alignment's lambda/beta/temperature, or the sampler's "
-                                     "options; results.csv, best.json and a plot in RUN/sweep/NAME")
+    p = top.add_parser("sweep", help=GROUP_HELP["sweep"])
     p.add_argument("--run", required=True, help="a trained run folder (its codebooks, tokens, diffusion model)")
     p.add_argument("--data", required=True, help="its prepared data folder")
     p.add_argument("--num-samples", type=int, default=8, help="trials (times each grid value; default 8)")

@@ -11,6 +11,7 @@ import argparse
 
 import torch
 
+from img2cadseq.commands.common import GROUP_HELP
 from img2cadseq.config import ConfigError, read_config_file
 from img2cadseq.encoding.flat import ENCODINGS
 from img2cadseq.models.diffusion import COND_LAYOUTS
@@ -157,7 +158,7 @@ def run_generate(args) -> int:
 
 
 def register(top) -> None:
-    train = top.add_parser("train", help="train a stage on Ray Train").add_subparsers(dest="command", required=True)
+    train = top.add_parser("train", help=GROUP_HELP["train"]).add_subparsers(dest="command", required=True)
     p = train.add_parser("vqvae", help="the three codebooks (then tokens and the autoencoding check with --level all)")
     p.add_argument("--level", choices=(*LEVELS, "all"), default="all")
     p.add_argument("--data", required=True, help="prepared data folder")
@@ -202,8 +203,7 @@ def register(top) -> None:
                         "the 99th percentile); the diffusion model's cost grows with the longest sequence")
     p.set_defaults(func=run_tokens)
 
-    p = top.add_parser("generate", help="unconditional parts from a trained run -> STEP, JSON, contact sheet "
-                                        "(valid solids only, unless --raw)")
+    p = top.add_parser("generate", help=GROUP_HELP["generate"])
     p.add_argument("--checkpoint", help="run folder, e.g. runs/demo (default: the model shipped in "
                                          "img2cadseq/pretrained/cpu)")
     p.add_argument("--n", type=int, default=16)
