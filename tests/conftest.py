@@ -18,6 +18,10 @@ ABC = SHARED_DATA / "abc"
 # on 2 CPUs takes about 20 s of which 4 s are these waits. Set before any Ray instance starts
 # (the tests' own and the jobs' they run), so every Ray process inherits it.
 os.environ.setdefault("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.25")
+# Ray's metrics agent and usage reporting: no test reads them, and on an idle instance they took
+# a third of its background CPU (0.18 -> 0.12 of a CPU, measured), seconds of every Ray minute.
+os.environ.setdefault("RAY_enable_metrics_collection", "0")
+os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 
 # Files with an extrude that names no profile (see shared/data/README.md).
 EMPTY_PROFILE_FILES = {"00000073", "00000175"}

@@ -161,7 +161,8 @@ def test_a_profile_that_cannot_warm_start_is_refused_before_any_trial(tiny_run, 
 def test_four_trial_align_sweep(tiny_run, tmp_path, ray_local):
     from img2cadseq.sweep.driver import SweepRequest, run_sweep
     from img2cadseq.train.config import align_profile, apply_overrides
-    cfg = write_config(tmp_path / "s.json")
+    # the base run's diffusion model as it is (the impossible-value sweep below adapts it to its trial)
+    cfg = write_config(tmp_path / "s.json", {"diffusion_steps": 0})
     summary = run_sweep(SweepRequest(run=str(tiny_run), data=str(tiny_run / "data"), num_samples=4, profile="tiny",
                                      max_steps=6, config=cfg, name="four"))
     out = tiny_run / "sweep" / "four"
@@ -176,28 +177,34 @@ def test_four_trial_align_sweep(tiny_run, tmp_path, ray_local):
     done = [r for r in rows if r["status"] == "completed"]
     # a tiny model rarely compiles: a held-out model without a valid candidate counts as invalid_chamfer (1)
     assert done and all(0 < float(r["chamfer"]) <= 1 and 0 <= float(r["valid_rate"]) <= 1 for r in done)
-    assert all(r["diffusion_steps"] == "6" for r in done)  # the run's diffusion model adapted to each trial
+    assert all(r["diffusion_steps"] == "0" for r in done)
     best = read_config_file(out / "best.json")
     cfg = apply_overrides(align_profile("tiny"), best)
     winner = min(done, key=lambda r: float(r["chamfer"]))
     assert cfg.point.lam == pytest.approx(float(winner["lam"]))
     assert (out / "objective.png").stat().st_size > 5000 and (out / "tune").is_dir()
-    # each trial is a run folder of its own: the base run's codebooks linked, its own alignment trained
+    # each trial is a run folder of its own: the base run's codebooks and diffusion model linked, its own
+    # alignment trained
     trial = out / "trials" / winner["trial"]
     assert (trial / "vqvae").is_symlink() and (trial / "align" / "model.pt").is_file()
-    assert not (trial / "align").is_symlink() and (trial / "diffusion" / "model.pt").is_file()
+    assert not (trial / "align").is_symlink() and (trial / "diffusion").is_symlink()
 
 
 @pytest.mark.slow
 def test_an_impossible_value_errors_one_trial_and_the_sweep_finishes(tiny_run, tmp_path, ray_local):
     from img2cadseq.sweep.driver import SweepRequest, run_sweep
-    cfg = write_config(tmp_path / "s.json", {"diffusion_steps": 0}, align={"lam": {"grid": [0.5, 1.5]}})
+    # diffusion_steps -1: the profile's, capped by max_steps (4)
+    cfg = write_config(tmp_path / "s.json", {"diffusion_steps": -1}, align={"lam": {"grid": [0.5, 1.5]}})
     summary = run_sweep(SweepRequest(run=str(tiny_run), data=str(tiny_run / "data"), num_samples=1, profile="tiny",
                                      max_steps=4, config=cfg, name="impossible"))
     rows = {float(r["lam"]): r for r in _rows(tiny_run / "sweep" / "impossible" / "results.csv")}
     assert summary["error"] == 1 and rows[1.5]["status"] == "error"
     assert "lam must be in [0, 1]" in rows[1.5]["error"]
     assert rows[0.5]["status"] == "completed" and float(rows[0.5]["chamfer"]) > 0
+    # the run's diffusion model adapted to the trial's alignment: a model of the trial's own
+    assert rows[0.5]["diffusion_steps"] == "4"
+    trial = tiny_run / "sweep" / "impossible" / "trials" / rows[0.5]["trial"]
+    assert not (trial / "diffusion").is_symlink() and (trial / "diffusion" / "model.pt").is_file()
     assert read_config_file(tiny_run / "sweep" / "impossible" / "best.json") == {"point": {"lam": 0.5}}
 
 
