@@ -112,22 +112,40 @@ def demo_run(tmp_path_factory):
     return out, r
 
 
+def in_spawned_pool(fn, items: list, workers: int = 2) -> list:
+    """fn(chunk) for `workers` chunks of `items` in as many spawned processes (never forked:
+    forking after OpenCascade deadlocks, docs/perf-notes), the results flattened in order:
+    the 2 CPUs for a test's thousand compiles. fn must be importable (a module's function)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    size = -(-len(items) // workers)
+    chunks = [items[a:a + size] for a in range(0, len(items), size)]
+    with ProcessPoolExecutor(len(chunks), mp_context=multiprocessing.get_context("spawn")) as pool:
+        return [r for part in pool.map(fn, chunks) for r in part]
+
+
+def compile_infos(programs: list) -> list:
+    """solid_info(compile_program(p)) or the CADError compiling p raised, for each p."""
+    from img2cadseq.cad import kernel
+    from img2cadseq.cad.errors import CADError
+    out = []
+    for program in programs:
+        try:
+            out.append(kernel.solid_info(kernel.compile_program(program)))
+        except CADError as e:
+            out.append(e)
+    return out
+
+
 @pytest.fixture(scope="session")
 def seed0_parts():
     """The 1,000 generated parts of seed 0, each with solid_info(compile_program(part)) or
-    the CADError compiling it raised: compiled once a session for the tests that need the
-    same parts compiled (test_synth's validity rate and sample, test_roundtrip_synth's
-    originals). -> [(program, SolidInfo | CADError)]."""
-    from img2cadseq.cad import kernel
-    from img2cadseq.cad.errors import CADError
+    the CADError compiling it raised: compiled once a session (in two processes) for the tests
+    that need the same parts compiled (test_synth's validity rate and sample,
+    test_roundtrip_synth's originals). -> [(program, SolidInfo | CADError)]."""
     from img2cadseq.synth import families
-    parts = []
-    for program in families.generate(1000, seed=0):
-        try:
-            parts.append((program, kernel.solid_info(kernel.compile_program(program))))
-        except CADError as e:
-            parts.append((program, e))
-    return parts
+    programs = families.generate(1000, seed=0)
+    return list(zip(programs, in_spawned_pool(compile_infos, programs)))
 
 
 def main_in_process(main, argv: list[str], capsys) -> subprocess.CompletedProcess:

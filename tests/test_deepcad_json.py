@@ -22,6 +22,20 @@ def test_empty_profile_extrude_raises_naming_the_feature(stem):
 
 
 @needs_deepcad
+def test_every_cad_error_keeps_its_type_and_message_across_processes():
+    """Ray tasks and process pools pickle what a worker raised or returned."""
+    import pickle
+
+    from img2cadseq.cad import errors
+    kinds = [k for k in vars(errors).values() if isinstance(k, type) and issubclass(k, errors.CADError)]
+    assert EmptyProfileError in kinds and len(kinds) >= 8
+    for kind in kinds:
+        e = kind("Extrude 1") if kind is EmptyProfileError else kind("a reason")
+        back = pickle.loads(pickle.dumps(e))
+        assert type(back) is kind and str(back) == str(e), kind
+    assert str(pickle.loads(pickle.dumps(EmptyProfileError("Extrude 1")))) == "extrude feature 'Extrude 1' has no profiles"
+
+
 def test_trailing_unused_sketch_is_ignored():
     data = json.loads((DEEPCAD / "00000251.json").read_text())
     assert data["sequence"][-1]["type"] == "Sketch"

@@ -83,13 +83,9 @@ def test_best_config_nests_as_the_stage_config():
     assert cfg.sequence.learnable_temperature is False
 
 
-def _sweep_cli(*args, timeout=600, **kw):
-    return subprocess.run([sys.executable, str(REPO / "jobs" / "sweep.py"), *args], capture_output=True, text=True,
-                          timeout=timeout, **kw)
-
-
 def _sweep_in_process(capsys, *args):
-    """jobs/sweep.py ARGS in this process (a Python start costs 3-7 s; the resume test runs it as a user does)."""
+    """jobs/sweep.py ARGS in this process (a Python start costs 3-7 s; the resume test interrupts it as a user
+    does, in a process of its own)."""
     return script_in_process(REPO / "jobs" / "sweep.py", list(args), capsys)
 
 
@@ -243,7 +239,7 @@ def test_sampler_sweep_writes_a_reconstruct_config(tiny_run, tmp_path, ray_local
 
 
 @pytest.mark.slow
-def test_resume_after_an_interruption_runs_only_the_remaining_trials(tiny_run, tmp_path):
+def test_resume_after_an_interruption_runs_only_the_remaining_trials(tiny_run, tmp_path, ray_local, capsys):
     cfg = write_config(tmp_path / "s.json", {"max_concurrent_trials": 1, "diffusion_steps": 0})
     out = tiny_run / "sweep" / "resume"
     trials = out / "trials"
@@ -267,7 +263,9 @@ def test_resume_after_an_interruption_runs_only_the_remaining_trials(tiny_run, t
     assert proc.returncode == 130 and "--resume" in log, log[-3000:]
     before = _rows(out / "results.csv")
     assert len(finished_before) == 1 and any(r["status"] == "unfinished" for r in before)
-    r = _sweep_cli("--run", str(tiny_run), "--data", str(tiny_run / "data"), "--name", "resume", "--resume")
+    # the resume in this process (the interrupted sweep ran as a user runs it, above)
+    r = _sweep_in_process(capsys, "--run", str(tiny_run), "--data", str(tiny_run / "data"), "--name", "resume",
+                          "--resume")
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     rows = _rows(out / "results.csv")
     assert len(rows) == 2 and all(r["status"] in ("completed", "stopped early") for r in rows)

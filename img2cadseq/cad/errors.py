@@ -16,6 +16,9 @@ class EmptyProfileError(CADError):
         super().__init__(f"extrude feature '{feature}' has no profiles")
         self.feature = feature
 
+    def __reduce__(self):  # pickled across processes (Ray tasks, pools): rebuilt from the feature, not the message
+        return type(self), (self.feature,)
+
 
 class UnsupportedFeatureError(CADError):
     """A construct the program model does not carry."""
